@@ -1,0 +1,1 @@
+"""slam_service.backend (DESIGN.md, Layers)."""

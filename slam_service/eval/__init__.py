@@ -1,0 +1,1 @@
+"""slam_service.eval (DESIGN.md, Layers)."""

@@ -1,0 +1,1 @@
+"""slam_service.filters (DESIGN.md, Layers)."""

@@ -1,0 +1,1 @@
+"""slam_service.frontend (DESIGN.md, Layers)."""

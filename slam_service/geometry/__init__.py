@@ -1,0 +1,1 @@
+"""slam_service.geometry (DESIGN.md, Layers)."""

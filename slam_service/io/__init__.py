@@ -1,0 +1,1 @@
+"""slam_service.io (DESIGN.md, Layers)."""

@@ -1,0 +1,113 @@
+"""Typed messages that flow between layers (DESIGN.md, "Data flow"). Data only, no logic.
+
+Conventions (DESIGN.md, "Conventions"):
+- timestamps are ``int`` nanoseconds;
+- poses are 4x4 ``float64`` homogeneous matrices named ``T_a_b`` (maps coordinates in b to a);
+- quaternions are Hamilton ``(w, x, y, z)``;
+- metres, radians, seconds; gravity 9.81 m/s^2 along -z of a gravity-aligned W.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+SensorKind = Literal["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"]
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """An image that is read on demand: ``load()`` returns its encoded bytes.
+
+    Readers do not decode images (decoding belongs to the frontend / worker); they only say where
+    the bytes are, so an archive member or a file on disk is read when it is needed.
+    """
+
+    name: str  # file or archive member name, for error messages
+    load: Callable[[], bytes] = field(repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame: the left (or only) image, plus the right image or the depth image."""
+
+    t_ns: int
+    seq: int
+    image: ImageRef
+    right: ImageRef | None = None
+    depth: ImageRef | None = None
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """Gyroscope [rad/s] and accelerometer [m/s^2] in the IMU (= body) frame B."""
+
+    t_ns: int
+    gyro: FloatArray  # (3,)
+    accel: FloatArray  # (3,)
+
+
+@dataclass(frozen=True)
+class OdometrySample:
+    """Wheel odometry: forward speed [m/s] and yaw rate [rad/s] of the body."""
+
+    t_ns: int
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True)
+class GpsSample:
+    """A position fix of the body in W [m] with its standard deviation [m]."""
+
+    t_ns: int
+    p_w: FloatArray  # (3,)
+    sigma: float
+
+
+@dataclass(frozen=True)
+class GroundTruthPose:
+    """Ground-truth pose ``T_w_x`` of frame x (named by ``frame``: "body" or "cam0") at ``t_ns``."""
+
+    t_ns: int
+    T_w_x: FloatArray  # (4, 4)
+    frame: str = "body"
+
+
+Measurement = Frame | ImuSample | OdometrySample | GpsSample | GroundTruthPose
+
+
+@dataclass
+class Trajectory:
+    """A stamped sequence of poses ``T_w_x`` (N, 4, 4) with int64 nanosecond timestamps (N,)."""
+
+    t_ns: IntArray
+    poses: FloatArray
+
+    def __post_init__(self) -> None:
+        self.t_ns = np.asarray(self.t_ns, dtype=np.int64).reshape(-1)
+        self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
+        if self.t_ns.shape[0] != self.poses.shape[0]:
+            raise ValueError(
+                f"Trajectory: {self.t_ns.shape[0]} timestamps but {self.poses.shape[0]} poses"
+            )
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def positions(self) -> FloatArray:
+        """(N, 3) translations ``p_w_x``."""
+        return self.poses[:, :3, 3]
+
+    @property
+    def t_s(self) -> FloatArray:
+        """(N,) timestamps in float seconds."""
+        return self.t_ns.astype(np.float64) * 1e-9

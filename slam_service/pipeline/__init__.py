@@ -1,0 +1,1 @@
+"""slam_service.pipeline (DESIGN.md, Layers)."""

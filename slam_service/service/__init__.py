@@ -1,0 +1,1 @@
+"""slam_service.service (DESIGN.md, Layers)."""

@@ -1,0 +1,1 @@
+"""slam_service.sim (DESIGN.md, Layers)."""
