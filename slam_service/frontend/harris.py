@@ -58,7 +58,7 @@ def _as_float_image(image: NDArray) -> NDArray[np.float32]:
 
 def structure_tensor(
     image: NDArray, sigma_d: float = 1.0, sigma_i: float = 2.0
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+) -> tuple[NDArray, NDArray, NDArray]:
     """Entries (Mxx, Mxy, Myy) of the Gaussian-windowed structure tensor (notes 7.1.1 step 2)."""
     if sigma_d <= 0 or sigma_i <= 0:
         raise HarrisError(f"sigma_d and sigma_i must be > 0; got {sigma_d}, {sigma_i}")
@@ -187,7 +187,7 @@ def multiscale_harris_corners(
         return Corners(np.zeros((0, 2)), np.zeros(0), np.zeros(0))
     all_uv, all_r, all_s = [], [], []
     for n, (s_d, R) in enumerate(zip(sigmas, responses, strict=True)):
-        radius = max(nms_radius, int(round(nms_radius * s_d / sigma_0)))
+        radius = max(nms_radius, round(nms_radius * s_d / sigma_0))
         rows, cols = non_maximum_suppression(R, radius, relative_threshold * rmax, max(border, radius))
         keep = best_scale[rows, cols] == n  # the scale of its largest response
         rows, cols = rows[keep], cols[keep]
