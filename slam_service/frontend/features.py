@@ -1,0 +1,215 @@
+"""Feature detection and description, chosen by name (notes 7.1): ``harris``, ``harris-multiscale``
+(ours, ``frontend/harris.py``), ``sift`` and ``orb`` (OpenCV). Spatial bucketing keeps the features
+spread over the image (a PnP pose from clustered points is poorly conditioned).
+
+Harris corners get ORB (binary) or SIFT (float) descriptors computed at the corner; their orientation is
+the intensity-centroid angle of ORB, so the descriptor is rotation invariant like ORB's own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from slam_service.frontend.harris import Corners, harris_corners, multiscale_harris_corners
+
+DetectorName = Literal["harris", "harris-multiscale", "sift", "orb"]
+DescriptorName = Literal["orb", "sift"]
+
+
+class FeatureError(ValueError):
+    """Invalid detector configuration or image."""
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """What to detect and how many (defaults measured in benchmarks/RESULTS.md)."""
+
+    name: DetectorName = "orb"
+    max_features: int = 1000
+    grid_cols: int = 8
+    grid_rows: int = 6
+    descriptor: DescriptorName = "orb"  # for the Harris detectors
+    harris_k: float = 0.04
+    harris_threshold: float = 0.001  # relative to the strongest response
+    orb_levels: int = 8
+    orb_scale_factor: float = 1.2
+    orb_fast_threshold: int = 12
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints of one image: pixels (N, 2) as (u, v), size [px] (N,), angle [deg] (N,), response (N,),
+    octave (N,), and descriptors (N, 32) uint8 (binary, Hamming) or (N, 128) float32 (L2)."""
+
+    uv: NDArray[np.float64]
+    size: NDArray[np.float64]
+    angle: NDArray[np.float64]
+    response: NDArray[np.float64]
+    octave: NDArray[np.int64]
+    descriptors: NDArray
+
+    def __len__(self) -> int:
+        return int(self.uv.shape[0])
+
+    @property
+    def binary(self) -> bool:
+        """True for binary (Hamming) descriptors."""
+        return bool(self.descriptors.dtype == np.uint8)
+
+    def subset(self, idx: NDArray) -> Features:
+        return Features(
+            self.uv[idx],
+            self.size[idx],
+            self.angle[idx],
+            self.response[idx],
+            self.octave[idx],
+            self.descriptors[idx],
+        )
+
+
+def bucket(
+    uv: NDArray, response: NDArray, width: int, height: int, cols: int, rows: int, max_total: int
+) -> NDArray[np.int64]:
+    """Indices of at most ``max_total`` features, the strongest of each cell of a cols x rows grid first,
+    so that every textured cell contributes (round-robin by rank within its cell)."""
+    n = uv.shape[0]
+    if n <= max_total:
+        return np.argsort(-response, kind="stable").astype(np.int64)
+    cx = np.clip((uv[:, 0] + 0.5) * cols / width, 0, cols - 1).astype(np.int64)
+    cy = np.clip((uv[:, 1] + 0.5) * rows / height, 0, rows - 1).astype(np.int64)
+    cell = cy * cols + cx
+    # rank of each feature inside its cell by response (0 = strongest)
+    order = np.lexsort((-response, cell))
+    sorted_cell = cell[order]
+    first = np.searchsorted(sorted_cell, sorted_cell, side="left")
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n) - first
+    pick = np.lexsort((-response, rank))[:max_total]
+    return pick.astype(np.int64)
+
+
+def _gray(image: NDArray) -> NDArray[np.uint8]:
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim != 2:
+        raise FeatureError(f"image must be (H, W) grey or (H, W, 3) BGR; got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise FeatureError(f"image must be uint8; got {image.dtype}")
+    return image
+
+
+def intensity_centroid_angle(image: NDArray[np.uint8], uv: NDArray, radius: int = 15) -> NDArray[np.float64]:
+    """ORB's orientation: the angle [deg, 0..360) of the intensity centroid of a disc around each point."""
+    h, w = image.shape
+    r = np.arange(-radius, radius + 1)
+    dy, dx = np.meshgrid(r, r, indexing="ij")
+    disc = dx * dx + dy * dy <= radius * radius
+    dx, dy = dx[disc], dy[disc]
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64)[:, None] + dx[None], 0, w - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64)[:, None] + dy[None], 0, h - 1)
+    vals = image[v, u].astype(np.float64)
+    m10 = (vals * dx[None]).sum(axis=1)
+    m01 = (vals * dy[None]).sum(axis=1)
+    return np.degrees(np.arctan2(m01, m10)) % 360.0
+
+
+def _from_keypoints(kps: list | tuple, desc: NDArray | None, dim: int, dtype: type) -> Features:
+    if not kps or desc is None:
+        return Features(
+            np.zeros((0, 2)),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0),
+            np.zeros(0, np.int64),
+            np.zeros((0, dim), dtype),
+        )
+    uv = np.array([k.pt for k in kps], np.float64)
+    size = np.array([k.size for k in kps], np.float64)
+    angle = np.array([k.angle for k in kps], np.float64)
+    response = np.array([k.response for k in kps], np.float64)
+    octave = np.array([k.octave & 0xFF if k.octave >= 0 else 0 for k in kps], np.int64)
+    return Features(uv, size, angle, response, octave, np.ascontiguousarray(desc))
+
+
+class FeatureDetector:
+    """Detects and describes features in uint8 images according to a :class:`DetectorConfig`."""
+
+    def __init__(self, config: DetectorConfig | None = None) -> None:
+        self.config = config or DetectorConfig()
+        c = self.config
+        if c.max_features < 1:
+            raise FeatureError(f"max_features must be >= 1; got {c.max_features}")
+        if c.grid_cols < 1 or c.grid_rows < 1:
+            raise FeatureError(f"grid must be at least 1x1; got {c.grid_cols}x{c.grid_rows}")
+        # Detect more than needed, then bucket down to max_features.
+        oversample = 2
+        self._orb = cv2.ORB_create(
+            nfeatures=c.max_features * oversample,
+            scaleFactor=c.orb_scale_factor,
+            nlevels=c.orb_levels,
+            fastThreshold=c.orb_fast_threshold,
+        )
+        self._orb_describer = cv2.ORB_create()
+        self._sift = cv2.SIFT.create(nfeatures=c.max_features * oversample) if c.name == "sift" else None
+        self._sift_describer = cv2.SIFT.create() if c.descriptor == "sift" else None
+
+    def detect(self, image: NDArray) -> Features:
+        """Detect, bucket and describe; deterministic for the same image."""
+        img = _gray(image)
+        c = self.config
+        if c.name == "orb":
+            kps, desc = self._orb.detectAndCompute(img, None)
+            feats = _from_keypoints(kps, desc, 32, np.uint8)
+        elif c.name == "sift":
+            assert self._sift is not None
+            kps, desc = self._sift.detectAndCompute(img, None)
+            feats = _from_keypoints(kps, desc, 128, np.float32)
+        elif c.name in ("harris", "harris-multiscale"):
+            feats = self._describe_corners(img, self._harris(img))
+        else:
+            raise FeatureError(f"unknown detector {c.name!r}; use harris, harris-multiscale, sift or orb")
+        h, w = img.shape
+        keep = bucket(feats.uv, feats.response, w, h, c.grid_cols, c.grid_rows, c.max_features)
+        return feats.subset(keep)
+
+    def _harris(self, img: NDArray[np.uint8]) -> Corners:
+        c = self.config
+        n = c.max_features * 3
+        if c.name == "harris":
+            return harris_corners(
+                img, k=c.harris_k, relative_threshold=c.harris_threshold, max_corners=n, border=16
+            )
+        return multiscale_harris_corners(
+            img, k=c.harris_k, relative_threshold=c.harris_threshold, max_corners=n, border=16
+        )
+
+    def _describe_corners(self, img: NDArray[np.uint8], corners: Corners) -> Features:
+        c = self.config
+        angle = intensity_centroid_angle(img, corners.uv)
+        # ORB's patch is 31 px at sigma_D = 1; larger Harris scales get proportionally larger patches.
+        size = 31.0 * corners.scale
+        kps = [
+            cv2.KeyPoint(float(u), float(v), float(s), float(a), float(r), 0, i)
+            for i, ((u, v), s, a, r) in enumerate(zip(corners.uv, size, angle, corners.response, strict=True))
+        ]
+        describer = self._sift_describer if c.descriptor == "sift" else self._orb_describer
+        if describer is None:
+            raise FeatureError(f"unknown descriptor {c.descriptor!r}; use orb or sift")
+        kept, desc = describer.compute(img, kps)
+        if not kept or desc is None:
+            sift = c.descriptor == "sift"
+            return _from_keypoints([], None, 128 if sift else 32, np.float32 if sift else np.uint8)
+        idx = np.array([k.class_id for k in kept], np.int64)  # OpenCV drops points near the border
+        return Features(
+            corners.uv[idx],
+            size[idx],
+            angle[idx],
+            corners.response[idx],
+            np.zeros(len(idx), np.int64),
+            np.ascontiguousarray(desc),
+        )

@@ -1,0 +1,94 @@
+"""Feature detectors: coverage, determinism, and repeatability under a known homography (OpenCV oracle)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from slam_service.frontend.features import (
+    DetectorConfig,
+    FeatureDetector,
+    FeatureError,
+    bucket,
+    intensity_centroid_angle,
+)
+
+DETECTORS = ["orb", "sift", "harris", "harris-multiscale"]
+
+
+def _texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for octave in range(1, 5):
+        s = 2**octave
+        noise = rng.random((h // s + 2, w // s + 2)).astype(np.float32)
+        img += cv2.resize(noise, (w, h), interpolation=cv2.INTER_CUBIC)[:h, :w] / octave
+    img = (img - img.min()) / (img.max() - img.min())
+    return (img * 255).astype(np.uint8)
+
+
+def _rotate(img: np.ndarray, deg: float) -> tuple[np.ndarray, np.ndarray]:
+    h, w = img.shape
+    A = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)
+    return cv2.warpAffine(img, A, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT), A
+
+
+@pytest.mark.parametrize("name", DETECTORS)
+def test_detects_bucketed_and_deterministic(name: str) -> None:
+    img = _texture(480, 640)
+    det = FeatureDetector(DetectorConfig(name=name, max_features=300))
+    f1 = det.detect(img)
+    f2 = FeatureDetector(DetectorConfig(name=name, max_features=300)).detect(img)
+    assert 100 <= len(f1) <= 300
+    np.testing.assert_array_equal(f1.uv, f2.uv)
+    np.testing.assert_array_equal(f1.descriptors, f2.descriptors)
+    assert f1.descriptors.shape == (len(f1), 128 if name == "sift" else 32)
+    # coverage: at least 80 % of the 8x6 grid cells hold a feature
+    cells = {(int(u * 8 / 640), int(v * 6 / 480)) for u, v in f1.uv}
+    assert len(cells) >= 0.8 * 48
+
+
+@pytest.mark.parametrize("name", DETECTORS)
+def test_matches_survive_rotation(name: str) -> None:
+    img = _texture(seed=2)
+    rot, A = _rotate(img, 20.0)
+    det = FeatureDetector(DetectorConfig(name=name, max_features=500))
+    fa, fb = det.detect(img), det.detect(rot)
+    norm = cv2.NORM_HAMMING if fa.binary else cv2.NORM_L2
+    matches = cv2.BFMatcher(norm, crossCheck=True).match(fa.descriptors, fb.descriptors)
+    ia = np.array([m.queryIdx for m in matches])
+    ib = np.array([m.trainIdx for m in matches])
+    pred = fa.uv[ia] @ A[:, :2].T + A[:, 2]
+    err = np.linalg.norm(pred - fb.uv[ib], axis=1)
+    correct = int((err < 3.0).sum())
+    # rotation invariance: a healthy number of matches land where the known rotation puts them
+    assert correct >= 40, f"{name}: only {correct} correct matches of {len(matches)}"
+
+
+def test_bucket_round_robin_over_cells() -> None:
+    rng = np.random.default_rng(0)
+    # 1000 strong points crowded in one corner cell, 40 weak ones spread out
+    crowd = rng.uniform(0, 20, (1000, 2))
+    spread = rng.uniform(0, 320, (40, 2)) * [1, 0.75]
+    uv = np.vstack([crowd, spread])
+    resp = np.concatenate([np.full(1000, 10.0), np.full(40, 1.0)])
+    keep = bucket(uv, resp, 320, 240, 8, 6, 100)
+    assert len(keep) == 100
+    assert set(range(1000, 1040)) <= set(keep.tolist())  # every spread point kept before the crowd
+
+
+def test_intensity_centroid_angle_of_a_ramp() -> None:
+    # brightness increasing to the right: centroid to the right, angle 0; downwards: 90 deg
+    ramp = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
+    a = intensity_centroid_angle(ramp, np.array([[32.0, 32.0]]))
+    assert abs(((a[0] + 180) % 360) - 180) < 1.0
+    a = intensity_centroid_angle(np.ascontiguousarray(ramp.T), np.array([[32.0, 32.0]]))
+    assert abs(a[0] - 90.0) < 1.0
+
+
+def test_bad_config_and_image() -> None:
+    with pytest.raises(FeatureError, match="max_features"):
+        FeatureDetector(DetectorConfig(max_features=0))
+    with pytest.raises(FeatureError, match="uint8"):
+        FeatureDetector().detect(np.zeros((50, 50), np.float32))
