@@ -8,6 +8,7 @@ the intensity-centroid angle of ORB, so the descriptor is rotation invariant lik
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -118,7 +119,7 @@ def intensity_centroid_angle(image: NDArray[np.uint8], uv: NDArray, radius: int 
     return np.degrees(np.arctan2(m01, m10)) % 360.0
 
 
-def _from_keypoints(kps: list | tuple, desc: NDArray | None, dim: int, dtype: type) -> Features:
+def _from_keypoints(kps: Sequence[cv2.KeyPoint], desc: NDArray | None, dim: int, dtype: type) -> Features:
     if not kps or desc is None:
         return Features(
             np.zeros((0, 2)),
@@ -148,13 +149,13 @@ class FeatureDetector:
             raise FeatureError(f"grid must be at least 1x1; got {c.grid_cols}x{c.grid_rows}")
         # Detect more than needed, then bucket down to max_features.
         oversample = 2
-        self._orb = cv2.ORB_create(
+        self._orb = cv2.ORB.create(
             nfeatures=c.max_features * oversample,
             scaleFactor=c.orb_scale_factor,
             nlevels=c.orb_levels,
             fastThreshold=c.orb_fast_threshold,
         )
-        self._orb_describer = cv2.ORB_create()
+        self._orb_describer = cv2.ORB.create()
         self._sift = cv2.SIFT.create(nfeatures=c.max_features * oversample) if c.name == "sift" else None
         self._sift_describer = cv2.SIFT.create() if c.descriptor == "sift" else None
 
