@@ -10,36 +10,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.config import DetectorConfig
 from slam_service.frontend.harris import Corners, harris_corners, multiscale_harris_corners
-
-DetectorName = Literal["harris", "harris-multiscale", "sift", "orb"]
-DescriptorName = Literal["orb", "sift"]
 
 
 class FeatureError(ValueError):
     """Invalid detector configuration or image."""
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """What to detect and how many (defaults measured in benchmarks/RESULTS.md)."""
-
-    name: DetectorName = "orb"
-    max_features: int = 1000
-    grid_cols: int = 8
-    grid_rows: int = 6
-    descriptor: DescriptorName = "orb"  # for the Harris detectors
-    harris_k: float = 0.04
-    harris_threshold: float = 0.001  # relative to the strongest response
-    orb_levels: int = 8
-    orb_scale_factor: float = 1.2
-    orb_fast_threshold: int = 12
 
 
 @dataclass(frozen=True)

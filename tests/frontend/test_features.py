@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
+from slam_service.config import DetectorConfig
 from slam_service.frontend.features import (
-    DetectorConfig,
     FeatureDetector,
     FeatureError,
     bucket,
@@ -88,7 +88,7 @@ def test_intensity_centroid_angle_of_a_ramp() -> None:
 
 
 def test_bad_config_and_image() -> None:
-    with pytest.raises(FeatureError, match="max_features"):
+    with pytest.raises(ValueError, match="max_features"):
         FeatureDetector(DetectorConfig(max_features=0))
     with pytest.raises(FeatureError, match="uint8"):
         FeatureDetector().detect(np.zeros((50, 50), np.float32))
