@@ -111,3 +111,64 @@ class Trajectory:
     def t_s(self) -> FloatArray:
         """(N,) timestamps in float seconds."""
         return self.t_ns.astype(np.float64) * 1e-9
+
+
+# --- frontend <-> backend (DESIGN.md, "Data flow") -------------------------------------------------
+
+TrackingState = Literal["ok", "weak", "lost"]
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """What the backend needs to know about the cameras, fixed for a run.
+
+    ``kind`` says which factor the observations get: "mono" (a projection factor through ``camera``,
+    distortion included), or "stereo" (rectified, distortion-free pair with ``baseline`` [m]: a stereo
+    factor on (u_left, u_right, v)). RGB-D runs as "stereo" with a virtual baseline: a depth d becomes
+    u_right = u_left - fu * baseline / d, as ORB-SLAM does, so depth is weighed in pixels like disparity.
+    """
+
+    kind: Literal["mono", "stereo"]
+    width: int
+    height: int
+    fu: float
+    fv: float
+    cu: float
+    cv: float
+    skew: float = 0.0
+    distortion: tuple[float, ...] = ()  # radtan (k1, k2, p1, p2[, k3]) or equidistant (k1..k4)
+    distortion_model: Literal["none", "radtan", "equidistant"] = "none"
+    baseline: float = 0.0
+
+
+@dataclass(frozen=True)
+class KeyframeMsg:
+    """A new keyframe: its pose guess, what it observes, and guesses of landmarks it creates.
+
+    ``uv`` are left-image pixels; ``u_right`` is the right-image column of a stereo / virtual-stereo
+    measurement or NaN when the landmark has none (then the observation is monocular).
+    """
+
+    kf_id: int
+    t_ns: int
+    T_w_c: FloatArray  # (4, 4) guess from tracking
+    landmark_ids: IntArray  # (N,)
+    uv: FloatArray  # (N, 2)
+    u_right: FloatArray  # (N,)
+    new_landmark_ids: IntArray  # (M,) subset of landmark_ids first seen by this keyframe set
+    new_landmark_p_w: FloatArray  # (M, 3) initial guesses
+    earlier_observations: tuple[tuple[int, IntArray, FloatArray, FloatArray], ...] = ()
+    """(kf_id, ids, uv, u_right) observations of the new landmarks in earlier keyframes (triangulation)."""
+
+
+@dataclass(frozen=True)
+class BackendUpdate:
+    """What the backend changed after a keyframe: optimised poses and landmarks, and removed landmarks."""
+
+    kf_ids: IntArray  # (K,)
+    T_w_c: FloatArray  # (K, 4, 4)
+    landmark_ids: IntArray  # (L,)
+    landmark_p_w: FloatArray  # (L, 3)
+    removed_landmark_ids: IntArray  # landmarks dropped as outliers (reprojection error over threshold)
+    update_ms: float
+    status: str = "ok"  # or a short reason when GTSAM raised and the update was recovered
