@@ -116,7 +116,9 @@ def so3_log(C: ArrayLike, tol: float = ROTATION_TOL) -> FloatArray:
     t2 = theta * theta
     # theta / (2 sin theta) times w = 2 sin(theta) axis.
     k = np.where(
-        small, 0.5 * (1.0 + t2 / 6.0 + 7.0 * t2 * t2 / 360.0), theta / np.where(small, 1.0, 2 * sin_t)
+        small,
+        0.5 * (1.0 + t2 / 6.0 + 7.0 * t2 * t2 / 360.0),
+        theta / np.where(small | (sin_t == 0.0), 1.0, 2.0 * sin_t),
     )
     out = w * k[..., None]
     near_pi = cos_t < _LOG_QUAT_COS

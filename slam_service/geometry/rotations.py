@@ -133,8 +133,9 @@ def is_rotation_matrix(C: ArrayLike, tol: float = ROTATION_TOL) -> BoolArray:
     R = np.asarray(C, dtype=np.float64)
     if R.ndim < 2 or R.shape[-2:] != (3, 3):
         raise RotationError(f"C must have shape (..., 3, 3), got {R.shape}")
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
-    det = np.linalg.det(R)
+    with np.errstate(invalid="ignore"):  # NaN input: comparisons below give False
+        err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(-2, -1))
+        det = np.linalg.det(R)
     return np.asarray((err <= tol) & (np.abs(det - 1.0) <= tol))
 
 
