@@ -127,8 +127,9 @@ def quat_from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> FloatArray:
     zero = n == 0.0
     if np.any(zero):
         raise QuaternionError(f"axis has zero norm at index {_first_bad(zero)}")
-    unit = ax / n[..., None]
-    half = 0.5 * ang
+    lead = np.broadcast_shapes(ax.shape[:-1], ang.shape)
+    unit = np.broadcast_to(ax / n[..., None], (*lead, 3))
+    half = np.broadcast_to(0.5 * ang, lead)
     return np.concatenate([np.cos(half)[..., None], unit * np.sin(half)[..., None]], axis=-1)
 
 

@@ -214,6 +214,11 @@ def test_axis_angle_errata_2_and_edges() -> None:
     axis, angle = quat_to_axis_angle(quat_from_axis_angle([1, 2, 3], 1e-9))
     np.testing.assert_allclose(axis, np.array([1, 2, 3]) / np.sqrt(14), atol=1e-7)
     assert abs(angle - 1e-9) < 1e-22
+    # axis and angle broadcast: many angles about one axis, one angle about many axes
+    many = quat_from_axis_angle([0, 0, 1], np.array([0.1, 0.2]))
+    np.testing.assert_allclose(many[1], quat_from_axis_angle([0, 0, 1], 0.2), atol=0)
+    assert quat_from_axis_angle(np.eye(3), 0.3).shape == (3, 4)
+    assert quat_from_axis_angle(np.eye(3)[:, None], np.ones(4)).shape == (3, 4, 4)
     axes, angles = quat_to_axis_angle(np.stack([quat_identity(), [0.0, 1.0, 0.0, 0.0]]))
     assert axes.shape == (2, 3) and angles.tolist() == [0.0, np.pi]
 
