@@ -1,0 +1,277 @@
+"""A dataset sequence as one typed, time-ordered stream of measurements (issue 2, section 3).
+
+:func:`open_sequence` opens a folder or an archive (:mod:`slam_service.io.archive`), recognises its
+layout and hands it to the reader of that format (:mod:`.tum_rgbd`, :mod:`.euroc`, :mod:`.kitti`),
+which returns a :class:`Sequence`. Images are never decoded here: frames carry lazy
+:class:`~slam_service.messages.ImageRef` s that read the encoded bytes when asked.
+
+Errors: content problems (unknown layout, a missing file, a malformed line) raise
+:class:`SequenceError` or the reader's subclass of it, naming the file (archive member) and 1-based
+line; an unsafe or corrupt archive raises :class:`~slam_service.io.archive.ArchiveError`, also from
+``ImageRef.load()``.
+"""
+
+from __future__ import annotations
+
+import decimal
+import heapq
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam_service.geometry.camera import CameraModel
+from slam_service.io.archive import ArchiveLimits, SequenceSource, open_source
+from slam_service.messages import Frame, GroundTruthPose, ImuSample, Measurement, SensorKind, Trajectory
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+SequenceFormat = Literal["tum", "euroc", "kitti"]
+GroundTruthFrame = Literal["body", "cam0"]
+
+_NS_PER_S = 1_000_000_000
+_INT64_MAX = int(np.iinfo(np.int64).max)
+_DECIMAL = decimal.Context(prec=60, traps=[decimal.InvalidOperation, decimal.Overflow])
+_ARCHIVE_SUFFIXES = (".tar.gz", ".tgz", ".tar", ".zip")
+
+
+class SequenceError(ValueError):
+    """A sequence whose layout is unknown, or with a missing or malformed file (``file:line: ...``)."""
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time IMU noise densities and random walks (EuRoC / Kalibr ``imu0/sensor.yaml``)."""
+
+    gyro_noise_density: float  # rad / s / sqrt(Hz)
+    gyro_random_walk: float  # rad / s^2 / sqrt(Hz)
+    accel_noise_density: float  # m / s^2 / sqrt(Hz)
+    accel_random_walk: float  # m / s^3 / sqrt(Hz)
+    rate_hz: float
+
+
+@dataclass(eq=False)
+class Sequence:
+    """A read sequence: calibration, ground truth and the frames / IMU samples in time order.
+
+    ``T_b_c[i]`` maps camera i to the body frame B (EuRoC: B = IMU; TUM and KITTI: B = cam0).
+    ``ground_truth`` holds ``T_w_x`` of frame ``ground_truth_frame`` ('body' for EuRoC, 'cam0' for
+    TUM and KITTI). ``warnings`` says what the reader left out (e.g. frames without a partner).
+    """
+
+    name: str
+    format: SequenceFormat
+    cameras: list[CameraModel]
+    T_b_c: list[FloatArray] = field(repr=False)
+    frame_list: list[Frame] = field(repr=False)
+    depth_scale: float | None = None
+    depth_invalid: tuple[int, ...] = ()
+    imu_noise: ImuNoise | None = None
+    ground_truth: Trajectory | None = field(default=None, repr=False)
+    ground_truth_frame: GroundTruthFrame = "cam0"
+    imu_t_ns: IntArray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    imu_gyro: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    imu_accel: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    warnings: list[str] = field(default_factory=list)
+    source: SequenceSource | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if len(self.cameras) != len(self.T_b_c):
+            raise SequenceError(f"{self.name}: {len(self.cameras)} cameras but {len(self.T_b_c)} T_b_c")
+        self.imu_t_ns = np.asarray(self.imu_t_ns, dtype=np.int64).reshape(-1)
+        self.imu_gyro = np.asarray(self.imu_gyro, dtype=np.float64).reshape(-1, 3)
+        self.imu_accel = np.asarray(self.imu_accel, dtype=np.float64).reshape(-1, 3)
+        n = self.imu_t_ns.shape[0]
+        if self.imu_gyro.shape[0] != n or self.imu_accel.shape[0] != n:
+            raise SequenceError(f"{self.name}: IMU arrays have different lengths")
+
+    def __len__(self) -> int:
+        """Number of frames."""
+        return len(self.frame_list)
+
+    @property
+    def sensor_kind(self) -> SensorKind:
+        """mono, stereo, rgbd, mono-inertial or stereo-inertial."""
+        stereo = len(self.cameras) >= 2
+        if len(self.imu_t_ns):
+            return "stereo-inertial" if stereo else "mono-inertial"
+        if stereo:
+            return "stereo"
+        return "rgbd" if self.frame_list and self.frame_list[0].depth is not None else "mono"
+
+    @property
+    def frame_t_ns(self) -> IntArray:
+        """(N,) frame timestamps [ns]."""
+        return np.array([f.t_ns for f in self.frame_list], dtype=np.int64)
+
+    def frames(self) -> Iterator[Frame]:
+        """The frames in time order."""
+        return iter(self.frame_list)
+
+    def imu(self) -> list[ImuSample]:
+        """The IMU samples in time order (empty without an IMU)."""
+        return [
+            ImuSample(t_ns=int(t), gyro=g, accel=a)
+            for t, g, a in zip(self.imu_t_ns, self.imu_gyro, self.imu_accel, strict=True)
+        ]
+
+    def ground_truth_poses(self) -> list[GroundTruthPose]:
+        """The ground truth as messages (frame = ``ground_truth_frame``)."""
+        gt = self.ground_truth
+        if gt is None:
+            return []
+        return [
+            GroundTruthPose(t_ns=int(t), T_w_x=T, frame=self.ground_truth_frame)
+            for t, T in zip(gt.t_ns, gt.poses, strict=True)
+        ]
+
+    def measurements(self) -> Iterator[Measurement]:
+        """Frames, IMU samples and ground-truth poses merged into one stream ordered by time.
+
+        At equal timestamps IMU samples come first, then the ground truth, then the frame: everything
+        measured at t is known before the frame taken at t is processed.
+        """
+        imu: Iterator[tuple[int, int, int, Measurement]] = (
+            (s.t_ns, 0, i, s) for i, s in enumerate(self.imu())
+        )
+        gt: Iterator[tuple[int, int, int, Measurement]] = (
+            (g.t_ns, 1, i, g) for i, g in enumerate(self.ground_truth_poses())
+        )
+        frames: Iterator[tuple[int, int, int, Measurement]] = (
+            (f.t_ns, 2, i, f) for i, f in enumerate(self.frame_list)
+        )
+        for _, _, _, m in heapq.merge(imu, gt, frames, key=lambda x: (x[0], x[1], x[2])):
+            yield m
+
+    def close(self) -> None:
+        """Close the underlying folder / archive (frames' ``ImageRef.load()`` fail afterwards)."""
+        if self.source is not None:
+            self.source.close()
+
+    def __enter__(self) -> Sequence:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------ text helpers for readers
+def data_lines(text: str, comment: str = "#") -> list[tuple[int, str]]:
+    """(1-based line number, stripped text) of the lines that are neither blank nor comments."""
+    out = []
+    for i, raw in enumerate(text.splitlines(), start=1):
+        s = raw.strip()
+        if s and not s.startswith(comment):
+            out.append((i, s))
+    return out
+
+
+def seconds_to_ns(token: str, where: str) -> int:
+    """Decimal seconds -> int ns exactly (no float on the way; half-even past 9 decimals)."""
+    try:
+        d = _DECIMAL.create_decimal(token)
+    except decimal.InvalidOperation:
+        raise SequenceError(f"{where}: timestamp {token!r} is not a number") from None
+    if not d.is_finite():
+        raise SequenceError(f"{where}: timestamp {token!r} is not finite")
+    ns = int(_DECIMAL.multiply(d, decimal.Decimal(_NS_PER_S)).to_integral_value(decimal.ROUND_HALF_EVEN))
+    if abs(ns) > _INT64_MAX:
+        raise SequenceError(f"{where}: timestamp {token!r} s is outside the int64 ns range")
+    return ns
+
+
+def integer_ns(token: str, where: str) -> int:
+    """An integer nanosecond timestamp (EuRoC csv)."""
+    try:
+        ns = int(token)
+    except ValueError:
+        raise SequenceError(f"{where}: timestamp {token!r} is not an integer number of ns") from None
+    if abs(ns) > _INT64_MAX:
+        raise SequenceError(f"{where}: timestamp {token!r} ns is outside the int64 range")
+    return ns
+
+
+def check_increasing(t_ns: list[int], lines: list[int], name: str) -> None:
+    """Timestamps must increase strictly (a repeated or earlier one is an error on its line)."""
+    for k in range(1, len(t_ns)):
+        if t_ns[k] <= t_ns[k - 1]:
+            raise SequenceError(
+                f"{name}:{lines[k]}: timestamp {t_ns[k]} ns is not after the previous one "
+                f"({t_ns[k - 1]} ns, line {lines[k - 1]})"
+            )
+
+
+def sequence_name(source: SequenceSource) -> str:
+    """The stripped top-level folder, else the folder / archive name without its suffix."""
+    if source.prefix:
+        return source.prefix.rstrip("/")
+    name = source.path.name
+    for suffix in _ARCHIVE_SUFFIXES:
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+# ------------------------------------------------------------------------------------ open_sequence
+def detect_format(source: SequenceSource) -> SequenceFormat:
+    """The layout of ``source``: rgb.txt -> tum; mav0/ or cam0/data.csv -> euroc; image_0/ + times.txt -> kitti."""
+    found: list[SequenceFormat] = []
+    if "rgb.txt" in source:
+        found.append("tum")
+    if source.is_dir("mav0") or "cam0/data.csv" in source:
+        found.append("euroc")
+    if source.is_dir("image_0") and "times.txt" in source:
+        found.append("kitti")
+    if len(found) == 1:
+        return found[0]
+    if found:
+        raise SequenceError(
+            f"{source.path}: ambiguous layout (looks like {' and '.join(found)}): pass format="
+        )
+    top = sorted({n.split("/", 1)[0] + ("/" if "/" in n else "") for n in source.names()})
+    listing = ", ".join(top[:12]) + (", ..." if len(top) > 12 else "") if top else "nothing"
+    raise SequenceError(
+        f"{source.path}: unknown sequence layout: expected rgb.txt (TUM RGB-D), mav0/ or cam0/data.csv "
+        f"(EuRoC/ASL) or image_0/ with times.txt (KITTI odometry); found {listing}"
+    )
+
+
+def open_sequence(
+    path: str | os.PathLike[str],
+    format: Literal["auto", "tum", "euroc", "kitti"] = "auto",
+    camera: str | os.PathLike[str] | None = None,
+    limits: ArchiveLimits | None = None,
+) -> Sequence:
+    """Open a TUM RGB-D, EuRoC/ASL or KITTI odometry sequence from a folder, .zip, .tar or .tar.gz.
+
+    ``camera`` is a camera.yaml on disk: required for TUM without its own camera.yaml (and then
+    preferred to it); for EuRoC and KITTI it replaces cam0's calibration. The returned sequence keeps
+    the archive open for its lazy images: close it (or use it as a context manager) when done.
+    """
+    from slam_service.io import euroc, kitti, tum_rgbd  # the readers import this module
+    from slam_service.io.camera_yaml import CameraYamlError, read_camera_yaml
+
+    config = None
+    if camera is not None:
+        try:
+            config = read_camera_yaml(Path(camera))
+        except CameraYamlError as e:
+            raise SequenceError(str(e)) from e
+    source = open_source(path, limits if limits is not None else ArchiveLimits())
+    try:
+        fmt = detect_format(source) if format == "auto" else format
+        name = sequence_name(source)
+        if fmt == "tum":
+            return tum_rgbd.read_tum(source, name, camera=config)
+        if fmt == "euroc":
+            return euroc.read_euroc(source, name, camera=config)
+        if fmt == "kitti":
+            return kitti.read_kitti(source, name, camera=config)
+        raise SequenceError(f"unknown format {format!r} (expected auto, tum, euroc or kitti)")
+    except BaseException:
+        source.close()
+        raise
