@@ -29,7 +29,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from slam_service.eval.alignment import Alignment, AlignMethod, align
+from slam_service.eval.alignment import Alignment, AlignMethod
+from slam_service.eval.alignment import align as align_trajectory
 from slam_service.geometry.lie import is_se3, se3_inverse, so3_log
 from slam_service.geometry.rotations import project_to_so3
 from slam_service.messages import Trajectory
@@ -196,11 +197,11 @@ def ape(
     est: Trajectory,
     ref: Trajectory,
     relation: PoseRelation = PoseRelation.translation_part,
-    align_method: AlignMethod = "none",
+    align: AlignMethod = "none",
 ) -> ErrorResult:
     """APE of associated est against ref after aligning est (``none``, ``se3`` or ``sim3``)."""
     _check_pair(est, ref)
-    aligned, alignment = align(est, ref, align_method)
+    aligned, alignment = align_trajectory(est, ref, align)
     m = APE(relation)
     m.process_data(aligned, ref)
     return ErrorResult(m.errors, m.get_all_statistics(), relation, alignment=alignment)
