@@ -261,7 +261,7 @@ def fly_ground_robot(
 ) -> VehicleTrajectory:
     """A dynamic unicycle (``dynamics.GroundRobot``) that starts at rest on waypoint 0, facing waypoint 1,
     and drives through the others in order (each within ``tolerance`` [m]) under PID control of heading
-    and speed (notes 5.1), then brakes and stands still for ``settle_s``. z is constant.
+    and speed (notes 5.1), then brakes (speed setpoint 0) for ``settle_s``. z is constant.
 
     The speed setpoint is ``speed * max(0, cos(heading error))`` (turn before driving off), capped by
     ``stop_gain * distance`` on the last leg. ``disturbance_std`` is the standard deviation of the
