@@ -127,7 +127,8 @@ class PackedWorld:
     """The planes of a world as arrays, and all MIP levels of all textures in one flat float32 atlas
     (one gather per texel look-up, whatever the plane)."""
 
-    def __init__(self, world: World | Sequence[TexturedPlane]) -> None:
+    def __init__(self, world: World | Sequence[TexturedPlane], textures: bool = True) -> None:
+        """``textures=False`` packs the geometry only (enough for :func:`cast_rays`, not for rendering)."""
         planes = list(world.planes if isinstance(world, World) else world)
         if not planes:
             raise RenderError("PackedWorld: no planes")
@@ -156,8 +157,11 @@ class PackedWorld:
         self.lvl_hmax = np.zeros(P * _MAX_LEVELS, dtype=np.float32)
         self.lvl_inv_su = np.ones(P * _MAX_LEVELS, dtype=np.float32)
         self.lvl_inv_sv = np.ones(P * _MAX_LEVELS, dtype=np.float32)
+        self.has_textures = textures
         items: list[tuple[int, F32]] = []
         for i, p in enumerate(planes):
+            if not textures:
+                continue
             levels = _pyramid(p.texture)
             self.n_levels[i] = len(levels)
             for k, lv in enumerate(levels):
@@ -166,7 +170,7 @@ class PackedWorld:
                 self.lvl_inv_sv[j] = 1.0 / (self.texel_v[i] * 2.0**k)
                 self.lvl_hmax[j], self.lvl_wmax[j] = lv.shape[0] - 1, lv.shape[1] - 1
                 items.append((j, np.pad(lv, 1, mode="edge")))
-        self.atlas = _shelf_pack(items, self.lvl_x, self.lvl_y)
+        self.atlas = _shelf_pack(items, self.lvl_x, self.lvl_y) if textures else np.zeros((1, 1), np.float32)
         # log2 of the geometric-mean texel size: the LOD is log2(footprint / texel).
         self.log2_texel = np.log2(np.sqrt(self.texel_u * self.texel_v)).astype(np.float32)
 
@@ -271,7 +275,7 @@ def cast_rays(
 ) -> tuple[FloatArray, NDArray[np.int32]]:
     """Distance (N,) along each ray (N, 3) from ``origin`` (3,) to the nearest plane (inf if none; dirs
     are normalised first) and that plane's index (-1 if none)."""
-    packed = world if isinstance(world, PackedWorld) else PackedWorld(world)
+    packed = world if isinstance(world, PackedWorld) else PackedWorld(world, textures=False)
     o = np.asarray(origin, dtype=np.float64)
     d = np.asarray(dirs, dtype=np.float64)
     if o.shape != (3,) or d.ndim != 2 or d.shape[1] != 3:
@@ -401,6 +405,8 @@ class CameraRenderer:
 
     def _pack(self, world: World | PackedWorld) -> PackedWorld:
         if isinstance(world, PackedWorld):
+            if not world.has_textures:
+                raise RenderError("render: the PackedWorld was built with textures=False")
             return world
         if self._packed is None or self._packed[0] is not world:
             self._packed = (world, PackedWorld(world))
@@ -441,10 +447,10 @@ class CameraRenderer:
         p = hits.plane[hit_idx]
         nsub = opt.supersample**2
         if colour:
-            img = np.full((hits.t.size, 3), opt.background, dtype=np.float32)
+            flat = np.full((hits.t.size, 3), opt.background, dtype=np.float32)
             lo = packed.colour_lo[p]
-            img[hit_idx] = lo + (packed.colour_hi[p] - lo) * tex[:, None]
-            img = img.reshape(H, W, nsub, 3).mean(axis=2) if nsub > 1 else img.reshape(H, W, 3)
+            flat[hit_idx] = lo + (packed.colour_hi[p] - lo) * tex[:, None]
+            img = flat.reshape(H, W, nsub, 3).mean(axis=2) if nsub > 1 else flat.reshape(H, W, 3)
             dn = img * (np.float32(255.0 * opt.gain) * self.vignette)[..., None]
         else:
             g = np.full(hits.t.size, opt.background, dtype=np.float32)

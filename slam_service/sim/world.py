@@ -359,7 +359,7 @@ def room_planes(
     L = h - l
     ex, ey, ez = np.eye(3)
     # (origin, axis_u, axis_v, size, name); the normal axis_u x axis_v points into the room.
-    faces = [
+    faces: list[tuple[ArrayLike, FloatArray, FloatArray, tuple[float, float], str]] = [
         (l, ex, ey, (L[0], L[1]), "floor"),
         ([l[0], h[1], h[2]], ex, -ey, (L[0], L[1]), "ceiling"),
         ([l[0], l[1], h[2]], ex, -ez, (L[0], L[2]), "wall -y"),
