@@ -34,7 +34,9 @@ class CameraError(ValueError):
 def _smallest_positive_root(coeffs_low_to_high: list[float]) -> float:
     """Smallest positive real root of sum_i c_i t^i (the constant term is 1), or +inf if none."""
     c = list(coeffs_low_to_high)
-    while len(c) > 1 and c[-1] == 0.0:
+    # A leading coefficient this small puts its roots beyond 1e90 (no limit in practice) and would
+    # overflow the companion matrix (1 / c_lead = inf for subnormal c_lead).
+    while len(c) > 1 and abs(c[-1]) < 1e-280:
         c.pop()
     if len(c) <= 1:
         return math.inf
@@ -280,59 +282,66 @@ class CameraModel:
     def _undistort_radtan(
         self, d: RadTan, xd: FloatArray, yd: FloatArray
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
-        """Newton on distort(x) = x_d with backtracking that keeps iterates inside r < r_max."""
-        x, y = xd.copy(), yd.copy()
+        """Newton on distort(x) = x_d with backtracking that keeps iterates inside r < r_max.
+
+        Converged means |distort(x) - x_d| <= tol at the returned x, with a positive Jacobian
+        determinant and r < r_max there (the valid region)."""
         finite = np.isfinite(xd) & np.isfinite(yd)
-        x[~finite] = 0.0
-        y[~finite] = 0.0
-        r0 = np.hypot(x, y)
+        xd0 = np.where(finite, xd, 0.0)
+        yd0 = np.where(finite, yd, 0.0)
+        # Start from one fixed-point step x = (x_d - tangential(x_d)) / radial(x_d) (OpenCV's first
+        # iteration), or from x_d where the radial factor is not positive there.
+        r2 = xd0 * xd0 + yd0 * yd0
+        radial = 1.0 + r2 * (d.k1 + r2 * (d.k2 + r2 * d.k3))
+        good = radial > 0.1
+        inv = np.where(good, 1.0 / np.where(good, radial, 1.0), 1.0)
+        tan_x = np.where(good, 2.0 * d.p1 * xd0 * yd0 + d.p2 * (r2 + 2.0 * xd0 * xd0), 0.0)
+        tan_y = np.where(good, d.p1 * (r2 + 2.0 * yd0 * yd0) + 2.0 * d.p2 * xd0 * yd0, 0.0)
+        x, y = (xd0 - tan_x) * inv, (yd0 - tan_y) * inv
         if math.isfinite(d.r_max):  # start inside the valid region
+            r0 = np.hypot(x, y)
             shrink = r0 >= 0.9 * d.r_max
             scale = np.where(shrink, 0.9 * d.r_max / np.where(shrink, r0, 1.0), 1.0)
             x, y = x * scale, y * scale
-        tol = _UNDISTORT_TOL * np.maximum(1.0, np.hypot(xd, yd))
+        tol = _UNDISTORT_TOL * np.maximum(1.0, np.hypot(xd0, yd0))
+        ok = np.zeros(xd.shape, dtype=np.bool_)
         active = np.flatnonzero(finite)
+        xa, ya, xda, yda, tola = x[active], y[active], xd0[active], yd0[active], tol[active]
+        fx, fy, a, b, c, e = _radtan_jac(d, xa, ya)
         for _ in range(_UNDISTORT_MAX_ITER):
-            if active.size == 0:
-                break
-            xa, ya, xda, yda = x[active], y[active], xd[active], yd[active]
-            fx, fy, a, b, c, e = _radtan_jac(d, xa, ya)
             ex, ey = fx - xda, fy - yda
             err = np.hypot(ex, ey)
-            done = err <= tol[active]
             det = a * e - b * c
-            stuck = ~(np.abs(det) > 1e-300)
-            keep = ~(done | stuck)
-            active, xa, ya, xda, yda = active[keep], xa[keep], ya[keep], xda[keep], yda[keep]
-            ex, ey, err, a, b, c, e, det = (
-                ex[keep],
-                ey[keep],
-                err[keep],
-                a[keep],
-                b[keep],
-                c[keep],
-                e[keep],
-                det[keep],
-            )
+            done = err <= tola
+            if done.any():
+                ok[active[done]] = (det[done] > 0.0) & (np.hypot(xa[done], ya[done]) < d.r_max)
+            keep = ~done & (np.abs(det) > 1e-300)
+            if not keep.all():
+                active = active[keep]
+                xa, ya, xda, yda, tola = (v[keep] for v in (xa, ya, xda, yda, tola))
+                ex, ey, err, a, b, c, e, det = (v[keep] for v in (ex, ey, err, a, b, c, e, det))
+            if active.size == 0:
+                break
             dx = (e * ex - b * ey) / det
             dy = (a * ey - c * ex) / det
             step = np.ones_like(dx)
             for _h in range(_MAX_HALVINGS):
                 xn, yn = xa - step * dx, ya - step * dy
-                fxn, fyn = _radtan(d, xn, yn)
-                errn = np.hypot(fxn - xda, fyn - yda)
+                fx, fy, a, b, c, e = _radtan_jac(d, xn, yn)
+                errn = np.hypot(fx - xda, fy - yda)
                 bad = ~((errn < err) & (np.hypot(xn, yn) < d.r_max))
                 if not bad.any():
                     break
                 step = np.where(bad, 0.5 * step, step)
-            # A point whose step cannot lower the residual (inside the region) is stuck: drop it, the
-            # final convergence test then decides whether it is valid.
-            x[active] = np.where(bad, xa, xn)
-            y[active] = np.where(bad, ya, yn)
-            active = active[~bad]
-        xd_chk, yd_chk, _a, _b, _c, _e, region = self._distort_jac(x, y)
-        ok = finite & region & (np.hypot(xd_chk - xd, yd_chk - yd) <= tol)
-        return x, y, np.asarray(ok, dtype=np.bool_)
+            x[active], y[active] = xn, yn
+            if bad.any():
+                # No step lowers the residual inside the region: the point is stuck and stays invalid.
+                active = active[~bad]
+                xa, ya, xda, yda, tola = (v[~bad] for v in (xn, yn, xda, yda, tola))
+                fx, fy, a, b, c, e = (v[~bad] for v in (fx, fy, a, b, c, e))
+            else:
+                xa, ya = xn, yn
+        return x, y, ok
 
     def _undistort_equidistant(
         self, d: Equidistant, xd: FloatArray, yd: FloatArray

@@ -462,3 +462,10 @@ def test_project_world_matches_opencv() -> None:
     # Broadcasting: one pose per point.
     px2, _ = project_world(EUROC_CAM0, np.broadcast_to(T_c_w, (100, 4, 4)), pts_w)
     np.testing.assert_allclose(px2, px, atol=1e-12)
+
+
+def test_tiny_coefficients_do_not_break_the_valid_region() -> None:
+    assert RadTan(k3=2.2e-311).r_max == math.inf
+    assert RadTan(k3=-2.2e-311).r_max == math.inf
+    assert Equidistant(k4=-5e-324).theta_max == pytest.approx(math.pi / 2)
+    assert math.isfinite(RadTan(k1=-1e-200).r_max)
