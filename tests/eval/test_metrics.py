@@ -1,6 +1,7 @@
 """APE / RPE / drift and association.
 
-Oracles: evo 1.38.1 itself (metrics, filters, sync) on random trajectories; the figures evo printed
+Oracles: evo 1.38.1 itself (metrics, filters, sync) on random trajectories and, run live, on every
+command of reference_trajectories/EXPECTED.md; the figures evo printed
 for the reference trajectories (every row of reference_trajectories/EXPECTED.md, one test per row,
 read from the file and compared to its 6 significant digits); evo's stored Feb 2018 archives
 (res_files/*.zip, full precision); closed forms for the KITTI drift.
@@ -24,6 +25,7 @@ from evo.core import metrics as evo_metrics
 from evo.core import sync as evo_sync
 from evo.core.trajectory import PosePath3D, PoseTrajectory3D
 from evo.core.units import Unit
+from evo.tools import file_interface as evo_file_interface
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -209,6 +211,53 @@ def test_every_table_row_is_covered(shared_data: Path) -> None:
     rows, matched = _expected(str(shared_data / REF / "EXPECTED.md"))
     assert sorted(rows) == sorted(ROW_IDS)
     assert set(matched) <= set(ROW_IDS) and len(matched) == 12
+
+
+def _evo_command(data: Path, command: str) -> evo_metrics.PE:
+    """The same command run through evo 1.38.1's API (its CLI's steps: load, sync, align, metric)."""
+    tokens = command.split()
+    tool, fmt, ref_name, est_name, flags = tokens[0], tokens[1], tokens[2], tokens[3], tokens[4:]
+    ref: Any
+    est: Any
+    if fmt == "kitti":
+        ref = evo_file_interface.read_kitti_poses_file(str(data / ref_name))
+        est = evo_file_interface.read_kitti_poses_file(str(data / est_name))
+    else:
+        read_ref = (
+            evo_file_interface.read_euroc_csv_trajectory
+            if fmt == "euroc"
+            else evo_file_interface.read_tum_trajectory_file
+        )
+        ref = read_ref(str(data / ref_name))
+        est = evo_file_interface.read_tum_trajectory_file(str(data / est_name))
+        max_diff = float(flags[flags.index("--t_max_diff") + 1]) if "--t_max_diff" in flags else 0.01
+        ref, est = evo_sync.associate_trajectories(ref, est, max_diff=max_diff)
+    relation = EVO_RELATION[
+        CLI_RELATION[flags[flags.index("-r") + 1]] if "-r" in flags else PoseRelation.translation_part
+    ]
+    metric: evo_metrics.PE
+    if tool == "evo_ape":
+        if "-a" in flags or "-as" in flags:
+            est.align(ref, correct_scale="-as" in flags)
+        metric = evo_metrics.APE(relation)
+    else:
+        unit = Unit.frames if flags[flags.index("--delta_unit") + 1] == "f" else Unit.meters
+        metric = evo_metrics.RPE(
+            relation, float(flags[flags.index("--delta") + 1]), unit, 0.1, "--all_pairs" in flags
+        )
+    metric.process_data((ref, est))
+    return metric
+
+
+@pytest.mark.parametrize("row_id", ROW_IDS)
+def test_every_error_matches_evo_run_live(shared_data: Path, row_id: str) -> None:
+    """Full precision: each row's command through evo's own API, every error value compared."""
+    rows, _ = _expected(str(shared_data / REF / "EXPECTED.md"))
+    ours, _, _ = _run_command(shared_data / REF, rows[row_id]["command"])
+    metric = _evo_command(shared_data / REF, rows[row_id]["command"])
+    np.testing.assert_allclose(ours.errors, metric.error, rtol=1e-10, atol=1e-12)
+    for key, value in metric.get_all_statistics().items():
+        assert ours.stats[key] == pytest.approx(value, rel=1e-10), key
 
 
 # ------------------------------------------------------------------------ evo's Feb 2018 archives
