@@ -96,7 +96,14 @@ def bench_model(
         proj_name, und_name = "cv2.projectPoints", "cv2.undistortPoints"
 
     def diff(a: object, b: np.ndarray) -> str:
-        return f"{np.abs(np.asarray(a).reshape(-1, 2) - b).max():.1e}"
+        return f"{np.abs(np.asarray(a).reshape(-1, 2) - b).max():.1e} px"
+
+    def diff_xy(a: object) -> str:
+        """Largest difference in normalised coordinates and as the angle between the rays."""
+        xy = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        theirs = np.column_stack([xy, np.ones(len(xy))])
+        angle = np.arctan2(np.linalg.norm(np.cross(theirs, rays), axis=1), np.sum(theirs * rays, axis=1))
+        return f"{np.abs(xy - ours_xy).max():.1e} (normalised), {angle.max():.1e} rad"
 
     def row(op: str, impl: str, t: float, t_ours: float, err: str) -> list[str]:
         return [name, op, impl, f"{t * 1e3:.0f}", f"{n / t / 1e6:.2f}", f"{t / t_ours:.2f}", err]
@@ -104,10 +111,10 @@ def bench_model(
     default_iters = "default criteria" if fisheye else "default (5 iterations)"
     return [
         row("project", "ours (CameraModel.project)", t_proj, t_proj, "-"),
-        row("project", proj_name, t_cv_proj, t_proj, f"{diff(cv_px, np.asarray(ours_px))} px"),
+        row("project", proj_name, t_cv_proj, t_proj, diff(cv_px, np.asarray(ours_px))),
         row("unproject", "ours (CameraModel.unproject, Newton)", t_unproj, t_unproj, "-"),
-        row("unproject", f"{und_name}, {default_iters}", t_cv_def, t_unproj, diff(cv_def, ours_xy)),
-        row("unproject", f"{und_name}, tight criteria", t_cv_tight, t_unproj, diff(cv_tight, ours_xy)),
+        row("unproject", f"{und_name}, {default_iters}", t_cv_def, t_unproj, diff_xy(cv_def)),
+        row("unproject", f"{und_name}, tight criteria", t_cv_tight, t_unproj, diff_xy(cv_tight)),
     ]
 
 
@@ -138,7 +145,7 @@ def main(argv: list[str] | None = None) -> str:
     env = (
         f"{args.points} points, median of {args.repeats} runs; Python {platform.python_version()}, "
         f"numpy {np.__version__}, OpenCV {cv2.__version__} (1 thread), slam-service {version('slam-service')}. "
-        "Unproject diffs are in normalised coordinates."
+        "Unproject differences: normalised coordinates and the angle between the rays."
     )
     text = "\n".join([*lines, "", env, "", f"Command: `{command}`"])
     print(text)

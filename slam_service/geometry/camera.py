@@ -347,7 +347,10 @@ class CameraModel:
         self, d: Equidistant, xd: FloatArray, yd: FloatArray
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """Safeguarded Newton on theta_d(theta) = |x_d| over [0, theta_max] (bisection when Newton
-        leaves the bracket), then r = tan(theta) and (x, y) = (r / theta_d) (x_d, y_d)."""
+        leaves the bracket), then r = tan(theta) and (x, y) = (r / theta_d) (x_d, y_d).
+
+        theta_d is increasing on [0, theta_max), so the root is unique there and the Jacobian
+        determinant of the distortion, (theta_d / r) theta_d'(theta) / (1 + r^2), is positive."""
         target = np.hypot(xd, yd)
         finite = np.isfinite(target)
         target = np.where(finite, target, 0.0)
@@ -355,34 +358,35 @@ class CameraModel:
         td_hi, _ = d.theta_d(np.array([theta_hi]))
         reachable = finite & (target < td_hi[0])
         tol = _UNDISTORT_TOL * np.maximum(1.0, target)
-        lo = np.zeros_like(target)
-        hi = np.full_like(target, theta_hi)
-        theta = np.minimum(target, 0.5 * theta_hi)
+        # theta_d(theta) = theta + O(k theta^3): theta_d itself is a close start.
+        theta = np.minimum(target, 0.999 * theta_hi)
+        ok = np.zeros(target.shape, dtype=np.bool_)
         active = np.flatnonzero(reachable)
+        th, tg, tl = theta[active], target[active], tol[active]
+        lo, hi = np.zeros_like(th), np.full_like(th, theta_hi)
         for _ in range(4 * _UNDISTORT_MAX_ITER):
-            if active.size == 0:
-                break
-            th, tg = theta[active], target[active]
             f, df = d.theta_d(th)
             res = f - tg
-            keep = np.abs(res) > tol[active]
-            active, th, res, df = active[keep], th[keep], res[keep], df[keep]
-            lo_a = np.where(res < 0.0, th, lo[active])
-            hi_a = np.where(res > 0.0, th, hi[active])
+            done = np.abs(res) <= tl
+            if done.any():
+                theta[active[done]] = th[done]
+                ok[active[done]] = th[done] < theta_hi
+                keep = ~done
+                active = active[keep]
+                th, tg, tl, lo, hi, res, df = (v[keep] for v in (th, tg, tl, lo, hi, res, df))
+            if active.size == 0:
+                break
+            lo = np.where(res < 0.0, th, lo)
+            hi = np.where(res > 0.0, th, hi)
             with np.errstate(divide="ignore", invalid="ignore"):
                 newton = th - res / df
-            inside = (newton > lo_a) & (newton < hi_a) & np.isfinite(newton)
-            theta[active] = np.where(inside, newton, 0.5 * (lo_a + hi_a))
-            lo[active], hi[active] = lo_a, hi_a
-        f_final, _ = d.theta_d(theta)
-        ok = reachable & (np.abs(f_final - target) <= tol) & (theta < theta_hi)
+            inside = (newton > lo) & (newton < hi) & np.isfinite(newton)
+            th = np.where(inside, newton, 0.5 * (lo + hi))
         with np.errstate(invalid="ignore", over="ignore"):
             r = np.tan(theta)
             positive = target > 0.0
             scale = np.where(positive, r / np.where(positive, target, 1.0), 1.0)
-        x, y = xd * scale, yd * scale
-        _xd, _yd, _a, _b, _c, _e, region = self._distort_jac(x, y)
-        return x, y, np.asarray(ok & region, dtype=np.bool_)
+        return xd * scale, yd * scale, ok
 
     # --- projection --------------------------------------------------------------------------------------
 
