@@ -269,7 +269,11 @@ def _all_pairs_by_path(dist: FloatArray, delta: float, tol: float) -> IntArray:
 
 
 def _all_pairs_by_path_2018(dist: FloatArray, delta: float, tol: float) -> IntArray:
-    """evo (Feb 2018) ``bounded_binary_search`` of ``arc_len(positions[i:x + 1])`` for every i at once."""
+    """evo (Feb 2018) ``bounded_binary_search`` of ``arc_len(positions[i:x + 1])`` for every i at once.
+
+    The arc lengths come from one cumulative sum; evo summed each slice anew, so where poses stand
+    still (equal path lengths that its sums round apart in the last bit) the chosen j can differ.
+    """
     n = dist.size
     rows = np.arange(n, dtype=np.int64)
     lower, upper = delta - tol, delta + tol

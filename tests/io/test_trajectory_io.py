@@ -38,7 +38,7 @@ REF = "reference_trajectories"
 def _random_trajectory(seed: int, n: int, t0_ns: int = 1_403_715_524_907_143_168) -> Trajectory:
     rng = np.random.default_rng(seed)
     T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    T[:, :3, :3] = Rotation.random(n, random_state=np.random.default_rng(seed)).as_matrix()
     T[:, :3, 3] = rng.normal(scale=50.0, size=(n, 3))
     T[:, 3, 3] = 1.0
     steps = rng.integers(0, 50_000_000, size=n)  # includes equal stamps (step 0) now and then
