@@ -193,7 +193,7 @@ def read_calibration(source: SequenceSource, base: str | None = None) -> EurocCa
         member = f"{b}{cam}/sensor.yaml"
         if member not in source:
             if cam == "cam0":
-                raise EurocError(f"{source.path}: not a EuRoC sequence: {member} is missing")
+                raise EurocError(f"not a EuRoC sequence: {source.describe(member)} is missing")
             break
         cameras.append(parse_camera_sensor(source.read_text(member), source.describe(member)))
     imu_member = f"{b}imu0/sensor.yaml"
@@ -264,7 +264,7 @@ def read_euroc(source: SequenceSource, name: str, camera: CameraConfig | None = 
     """Read a EuRoC/ASL sequence from ``source`` (see the module docstring)."""
     b = _base(source)
     if f"{b}cam0/data.csv" not in source:
-        raise EurocError(f"{source.path}: not a EuRoC sequence: {b}cam0/data.csv is missing")
+        raise EurocError(f"not a EuRoC sequence: {source.describe(b + 'cam0/data.csv')} is missing")
     calib = read_calibration(source, b)
     cam0 = _camera_stream(source, b, "cam0")
     stereo = f"{b}cam1/data.csv" in source
@@ -272,7 +272,10 @@ def read_euroc(source: SequenceSource, name: str, camera: CameraConfig | None = 
     sensors = calib.cameras[:1]
     if stereo:
         if len(calib.cameras) < 2:
-            raise EurocError(f"{source.path}: {b}cam1/data.csv exists but {b}cam1/sensor.yaml does not")
+            raise EurocError(
+                f"{source.describe(b + 'cam1/data.csv')} exists but {source.describe(b + 'cam1/sensor.yaml')} "
+                "does not"
+            )
         sensors = calib.cameras[:2]
         cam1 = _camera_stream(source, b, "cam1")
         times = sorted(set(cam0) & set(cam1))

@@ -206,8 +206,9 @@ def check_increasing(t_ns: list[int], lines: list[int], name: str) -> None:
 
 
 def sequence_name(source: SequenceSource) -> str:
-    """The stripped top-level folder, else the folder / archive name without its suffix."""
-    if source.prefix:
+    """The stripped top-level folder, else the folder / archive name without its suffix (EuRoC's
+    ``mav0/`` is part of the layout, not a name)."""
+    if source.prefix and source.prefix != "mav0/":
         return source.prefix.rstrip("/")
     name = source.path.name
     for suffix in _ARCHIVE_SUFFIXES:
