@@ -1,1 +1,64 @@
-"""slam_service.sim (DESIGN.md, Layers)."""
+"""slam_service.sim: seeded worlds, the ray-casting renderer, vehicles + PID, sensors and the sequence
+writer (DESIGN.md, Layers; issue 2, section 5). Imports only geometry and messages."""
+
+from slam_service.sim.observations import (
+    ObservationError,
+    ObservationModel,
+    PointObservations,
+    observe_landmarks,
+    observe_trajectory,
+    visible_landmarks,
+)
+from slam_service.sim.render import (
+    CameraRenderer,
+    PackedWorld,
+    RenderedView,
+    RenderError,
+    RenderOptions,
+    cast_rays,
+    depth_to_png16,
+    render_stereo,
+)
+from slam_service.sim.sequence import (
+    SimulationConfig,
+    SimulationError,
+    SimulationPlan,
+    SimulationSummary,
+    plan_simulation,
+    simulate_sequence,
+)
+from slam_service.sim.world import (
+    Box,
+    TexturedPlane,
+    World,
+    WorldError,
+    make_room_world,
+)
+
+__all__ = [
+    "Box",
+    "CameraRenderer",
+    "ObservationError",
+    "ObservationModel",
+    "PackedWorld",
+    "PointObservations",
+    "RenderError",
+    "RenderOptions",
+    "RenderedView",
+    "SimulationConfig",
+    "SimulationError",
+    "SimulationPlan",
+    "SimulationSummary",
+    "TexturedPlane",
+    "World",
+    "WorldError",
+    "cast_rays",
+    "depth_to_png16",
+    "make_room_world",
+    "observe_landmarks",
+    "observe_trajectory",
+    "plan_simulation",
+    "render_stereo",
+    "simulate_sequence",
+    "visible_landmarks",
+]

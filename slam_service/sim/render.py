@@ -367,9 +367,9 @@ class CameraRenderer:
         centres = np.stack([uu, vv], axis=-1).reshape(-1, 2)
         rays, valid = camera.unproject(centres)
         rays = np.where(valid[:, None], rays, 0.0)
-        self.center_rays = np.ascontiguousarray(rays.T, dtype=np.float32)  # (3, H W)
+        self.center_rays_f64 = np.ascontiguousarray(rays.T)  # (3, H W)
+        self.center_rays = self.center_rays_f64.astype(np.float32)
         self.center_valid = np.asarray(valid, dtype=bool)
-        self.center_z = self.center_rays[2].astype(np.float64)
         # Angular size of a pixel from the ray differences to the neighbours (central differences).
         grid = rays.reshape(H, W, 3)
         du = np.gradient(grid, axis=1) if W > 1 else np.zeros_like(grid)
@@ -466,9 +466,21 @@ class CameraRenderer:
             return RenderedView(image)
         if nsub > 1:
             hits, _ = self._cast(packed, T, self.center_rays, self.center_valid)
-        ok = hits.plane >= 0
-        z = np.where(ok, hits.t.astype(np.float64) * self.center_z, 0.0)
-        return RenderedView(image, z.reshape(H, W), hits.plane.reshape(H, W))
+        return RenderedView(image, self._depth(packed, T, hits.plane).reshape(H, W), hits.plane.reshape(H, W))
+
+    def _depth(self, packed: PackedWorld, T_w_c: FloatArray, plane: NDArray[np.int32]) -> FloatArray:
+        """z-depth of the pixel-centre rays on their planes, re-intersected in float64 (the float32
+        distance of the search is good to ~1e-7 relative; depth images deserve better)."""
+        ok = np.flatnonzero(plane >= 0)
+        p = plane[ok]
+        n = packed.normal[p]
+        side = np.einsum("ij,ij->i", n, T_w_c[:3, 3] - packed.origin[p])
+        d_c = self.center_rays_f64[:, ok]
+        n_c = np.einsum("ij,jk->ik", n, T_w_c[:3, :3])  # plane normals in the camera frame (no BLAS)
+        denom = np.einsum("ij,ji->i", n_c, d_c)
+        z = np.zeros(plane.shape[0])
+        z[ok] = -side / denom * d_c[2]
+        return z
 
 
 def render_stereo(

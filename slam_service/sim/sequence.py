@@ -467,13 +467,53 @@ def _tum_time(t_ns: int) -> str:
 # ------------------------------------------------------------------------------------- the writer
 
 
+@dataclass
+class SimulationPlan:
+    """The deterministic ingredients of a sequence: the vehicle trajectory at the IMU rate over the
+    sequence, the world fitted round it, the camera extrinsics T_b_c (cam0[, cam1]) and the camera."""
+
+    trajectory: VehicleTrajectory
+    world: World
+    T_b_c: list[FloatArray]
+    camera: CameraModel
+
+
+def plan_simulation(config: SimulationConfig) -> SimulationPlan:
+    """Fly the vehicle, build the world round its path and mount the cameras (what
+    :func:`simulate_sequence` renders; exposed so a test can re-render any frame)."""
+    traj = _fly(config)
+    pitch = config.camera_pitch_deg if config.camera_pitch_deg is not None else (
+        15.0 if config.vehicle == "quadrotor" else 0.0
+    )  # fmt: skip
+    T_b_c0 = body_to_camera(config.vehicle, pitch)
+    T_c0_c1 = np.eye(4)
+    T_c0_c1[0, 3] = config.stereo_baseline_m
+    T_b_c = [T_b_c0] + ([T_b_c0 @ T_c0_c1] if config.sensor == "stereo" else [])
+    # The world keeps its boxes off the path actually flown (subsampled to ~5 cm steps).
+    step = max(1, int(config.imu.rate_hz * 0.05))
+    world = make_room_world(
+        seed=config.seed,
+        room_size=config.world.room_size,
+        n_boxes=config.world.n_boxes,
+        texel_size=config.world.texel_size,
+        n_landmarks=config.world.n_landmarks,
+        keep_out_xy=traj.p_w[::step, :2],
+        clearance=config.world.box_clearance,
+    )
+    T_w_b = traj.T_w_b()
+    ground = config.vehicle == "ground"
+    _check_clearance(world, traj.p_w, "vehicle path", floor=not ground)
+    for i, T in enumerate(T_b_c):
+        _check_clearance(world, (T_w_b @ T)[:, :3, 3], f"camera {i} path", floor=not ground)
+    return SimulationPlan(traj, world, T_b_c, config.camera.model())
+
+
 def _prepare_out_dir(out_dir: Path, layout: str) -> None:
     marker = out_dir / ("mav0" if layout == "euroc" else "rgb.txt")
     if marker.exists():
         raise SimulationError(f"{marker} exists: choose an empty output folder")
     if out_dir.exists() and not out_dir.is_dir():
         raise SimulationError(f"{out_dir} exists and is not a folder")
-    out_dir.mkdir(parents=True, exist_ok=True)
 
 
 def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> SimulationSummary:
@@ -488,32 +528,11 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
         files.append(p.relative_to(out).as_posix())
         return files[-1]
 
-    traj = _fly(config)
-    pitch = config.camera_pitch_deg if config.camera_pitch_deg is not None else (
-        15.0 if config.vehicle == "quadrotor" else 0.0
-    )  # fmt: skip
-    T_b_c0 = body_to_camera(config.vehicle, pitch)
-    T_c0_c1 = np.eye(4)
-    T_c0_c1[0, 3] = config.stereo_baseline_m
-    T_b_c = [T_b_c0] + ([T_b_c0 @ T_c0_c1] if config.sensor == "stereo" else [])
-    cam = config.camera.model()
+    plan = plan_simulation(config)
+    out.mkdir(parents=True, exist_ok=True)
+    traj, world, T_b_c, cam = plan.trajectory, plan.world, plan.T_b_c, plan.camera
+    T_b_c0 = T_b_c[0]
     cameras = [cam] * len(T_b_c)
-
-    # The world keeps its boxes off the path actually flown (subsampled to ~5 cm steps).
-    step = max(1, int(config.imu.rate_hz * 0.05))
-    world = make_room_world(
-        seed=config.seed,
-        room_size=config.world.room_size,
-        n_boxes=config.world.n_boxes,
-        texel_size=config.world.texel_size,
-        n_landmarks=config.world.n_landmarks,
-        keep_out_xy=traj.p_w[::step, :2],
-        clearance=config.world.box_clearance,
-    )
-    T_w_b = traj.T_w_b()
-    _check_clearance(world, traj.p_w, "vehicle path", floor=config.vehicle != "ground")
-    for i, T in enumerate(T_b_c):
-        _check_clearance(world, (T_w_b @ T)[:, :3, 3], f"camera {i} path", floor=config.vehicle != "ground")
 
     # Sensors (independent seeded streams).
     bias_rng = np.random.default_rng([config.seed, 15])

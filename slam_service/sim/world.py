@@ -247,7 +247,7 @@ def blobs(
     r0, r1 = float(radius[0]), float(radius[1])
     if n < 0 or not 0.5 <= r0 <= r1:
         raise WorldError(f"blobs: n >= 0 and 0.5 <= radius[0] <= radius[1], got {n}, {radius}")
-    # Draw on an 8-bit canvas (OpenCV antialiases only 8-bit images) with 4 bits of sub-pixel precision.
+    # Draw on an 8-bit canvas (OpenCV antialiases only 8-bit images).
     img = np.full((h, w), round(255 * background), dtype=np.uint8)
     u = rng.random(n)
     radii = 1.0 / np.sqrt(u / r0**2 + (1.0 - u) / r1**2) if r1 > r0 else np.full(n, r0)  # p(r) ~ r^-3
@@ -257,33 +257,36 @@ def blobs(
     angles = rng.random(n) * 360.0
     aspect = 0.35 + 0.65 * rng.random(n)
     tri = rng.random((n, 3)) * 2.0 * math.pi
-    shift = 16  # 4 fractional bits
+    shift = 16  # cv2 drawing with 4 fractional bits
+    # All shape parameters are computed vectorised; the loop only calls OpenCV.
+    cxy = np.round(centres * shift).astype(np.int64).tolist()
+    r_i = np.maximum(1, np.round(radii * shift)).astype(np.int64).tolist()
+    r_minor = np.maximum(1, np.round(radii * aspect * shift)).astype(np.int64).tolist()
+    th = np.radians(angles)
+    ca, sa = np.cos(th), np.sin(th)
+    hx, hy = radii, radii * aspect
+    rect = np.stack(
+        [
+            centres + np.stack([sx * hx * ca - sy * hy * sa, sx * hx * sa + sy * hy * ca], axis=-1)
+            for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+        ],
+        axis=1,
+    )  # (n, 4, 2)
+    trig = centres[:, None, :] + radii[:, None, None] * np.stack([np.cos(tri), np.sin(tri)], axis=-1)
+    rect_i = np.round(rect * shift).astype(np.int32)
+    trig_i = np.round(trig * shift).astype(np.int32)
+    kinds_l, greys_l, angles_l = kinds.tolist(), greys.tolist(), angles.tolist()
+    aa = cv2.LINE_AA
     for i in range(n):
-        cx, cy, r, g = centres[i, 0], centres[i, 1], radii[i], int(greys[i])
-        if kinds[i] == 0:
-            cv2.circle(
-                img, (round(cx * shift), round(cy * shift)), max(1, round(r * shift)), g, -1, cv2.LINE_AA, 4
-            )
-        elif kinds[i] == 1:
-            axes = (max(1, round(r * shift)), max(1, round(r * aspect[i] * shift)))
-            cv2.ellipse(
-                img,
-                (round(cx * shift), round(cy * shift)),
-                axes,
-                float(angles[i]),
-                0.0,
-                360.0,
-                g,
-                -1,
-                cv2.LINE_AA,
-                4,
-            )
-        elif kinds[i] == 2:
-            box = cv2.boxPoints(((cx, cy), (2 * r, 2 * r * aspect[i]), float(angles[i])))
-            cv2.fillPoly(img, [np.round(box * shift).astype(np.int32)], g, cv2.LINE_AA, 4)
+        g, kind = greys_l[i], kinds_l[i]
+        if kind == 0:
+            cv2.circle(img, cxy[i], r_i[i], g, -1, aa, 4)
+        elif kind == 1:
+            cv2.ellipse(img, cxy[i], (r_i[i], r_minor[i]), angles_l[i], 0.0, 360.0, g, -1, aa, 4)
+        elif kind == 2:
+            cv2.fillPoly(img, [rect_i[i]], g, aa, 4)
         else:
-            pts = np.stack([cx + r * np.cos(tri[i]), cy + r * np.sin(tri[i])], axis=-1)
-            cv2.fillPoly(img, [np.round(pts * shift).astype(np.int32)], g, cv2.LINE_AA, 4)
+            cv2.fillPoly(img, [trig_i[i]], g, aa, 4)
     return np.asarray(img, dtype=np.float32) / np.float32(255.0)
 
 
