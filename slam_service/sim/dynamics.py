@@ -268,6 +268,21 @@ def _hat(v: FloatArray) -> FloatArray:
     return H
 
 
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a x b over the last axis (np.cross is slow for small arrays)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _quat_z(q: FloatArray) -> FloatArray:
+    """R(q) e3 in the homogeneous form (valid for unit q; the form whose Jacobian is used in F)."""
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), qw**2 - qx**2 - qy**2 + qz**2], axis=-1
+    )
+
+
 def _quat_z_axis(q: FloatArray) -> tuple[FloatArray, FloatArray]:
     """R(q) e3 (homogeneous form, valid for unit q) and its Jacobian d(R e3)/dq, (..., 3), (..., 3, 4)."""
     qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -304,18 +319,55 @@ class Quadrotor(ContinuousSystem):
 
     def accel_w(self, x: FloatArray) -> FloatArray:
         """dv/dt in W, (..., 3)."""
-        z, _ = _quat_z_axis(x[..., 6:10])
+        z = _quat_z(x[..., 6:10])
         g = np.array([0.0, 0.0, self.p.gravity])
         return np.asarray(z * x[..., 13:14] - g - self.p.drag * x[..., 3:6])
 
     def alpha_b(self, x: FloatArray) -> FloatArray:
         """d omega_b / dt (Euler's equation), (..., 3)."""
         om = x[..., 10:13]
-        return np.asarray((x[..., 14:17] - np.cross(om, om * self.J)) / self.J)
+        return np.asarray((x[..., 14:17] - _cross(om, om * self.J)) / self.J)
+
+    def _f_single(self, x: FloatArray, u: FloatArray, w: FloatArray) -> FloatArray:
+        """``_f`` for one state with Python floats: the closed loop calls f ~1e5 times per minute of
+        flight, where numpy's per-call overhead dominates. Tests check it equals the batched form."""
+        _, _, _, vx, vy, vz, qw, qx, qy, qz, ox, oy, oz, T, t1, t2, t3 = x.tolist()
+        uT, u1, u2, u3 = (u + w).tolist()
+        Jx, Jy, Jz = self.J.tolist()
+        c, g, Tm = self.p.drag, self.p.gravity, self.p.motor_tau
+        zx, zy, zz = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), qw * qw - qx * qx - qy * qy + qz * qz
+        hx, hy, hz = Jx * ox, Jy * oy, Jz * oz  # angular momentum J omega
+        return np.array(
+            [
+                vx,
+                vy,
+                vz,
+                zx * T - c * vx,
+                zy * T - c * vy,
+                zz * T - g - c * vz,
+                0.5 * (-qx * ox - qy * oy - qz * oz),
+                0.5 * (qw * ox + qy * oz - qz * oy),
+                0.5 * (qw * oy + qz * ox - qx * oz),
+                0.5 * (qw * oz + qx * oy - qy * ox),
+                (t1 - (oy * hz - oz * hy)) / Jx,
+                (t2 - (oz * hx - ox * hz)) / Jy,
+                (t3 - (ox * hy - oy * hx)) / Jz,
+                (uT - T) / Tm,
+                (u1 - t1) / Tm,
+                (u2 - t2) / Tm,
+                (u3 - t3) / Tm,
+            ]
+        )
 
     def _f(self, x: FloatArray, u: FloatArray, w: FloatArray) -> FloatArray:
-        Oq, _ = quat_rate_matrices(x[..., 6:10], x[..., 10:13])
-        qdot = np.einsum("...ij,...j->...i", Oq, x[..., 6:10])
+        if x.ndim == 1 and u.ndim == 1 and w.ndim == 1:
+            return self._f_single(x, u, w)
+        q, om = x[..., 6:10], x[..., 10:13]
+        # q' = 1/2 q (x) [0, omega] = 1/2 [-q_v . omega, q_w omega + q_v x omega]
+        qdot = 0.5 * np.concatenate(
+            [-np.sum(q[..., 1:] * om, axis=-1, keepdims=True), q[..., :1] * om + _cross(q[..., 1:], om)],
+            axis=-1,
+        )
         Tm = self.p.motor_tau
         return np.concatenate(
             [

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from slam_service.geometry.lie import so3_exp, so3_left_jacobian_inv, so3_log, vee
+from slam_service.geometry.lie import hat, so3_exp, so3_left_jacobian_inv, so3_log, vee
 from slam_service.geometry.quaternion import quat_from_matrix, quat_normalize, quat_to_matrix
 from slam_service.geometry.rotations import C_z
 from slam_service.messages import Trajectory
@@ -360,9 +360,9 @@ class QuadrotorGains:
 def _attitude_from_thrust(z_d: FloatArray, yaw: float) -> FloatArray:
     """R_w_b with body z along z_d and the body x axis in the vertical plane of the heading yaw."""
     x_c = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    y_d = np.cross(z_d, x_c)
+    y_d = hat(z_d) @ x_c
     y_d /= np.linalg.norm(y_d)
-    x_d = np.cross(y_d, z_d)
+    x_d = hat(y_d) @ z_d
     return np.stack([x_d, y_d, z_d], axis=-1)
 
 
@@ -467,7 +467,7 @@ def fly_quadrotor(
         om_sp[2] = g.yaw_kp * float(wrap_angle(yaw_sp - yaw_now)) * R[2, 2]
         om_sp = np.clip(om_sp, -max_rate, max_rate)
         alpha_cmd = rate_pid.update(om_sp, om, dt_c, measurement_rate=system.alpha_b(x))
-        tau = system.J * alpha_cmd + np.cross(om, system.J * om)
+        tau = system.J * alpha_cmd + hat(om) @ (system.J * om)
         return np.concatenate([[T_cmd], tau])
 
     def step(x: FloatArray, u: FloatArray, w: FloatArray, h: float) -> FloatArray:

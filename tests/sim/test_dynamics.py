@@ -62,6 +62,14 @@ def test_jacobians_match_central_differences(sys: ContinuousSystem) -> None:
     np.testing.assert_allclose(sys.G(x[3], u[3], w[3]), lin.G[3], rtol=1e-14, atol=1e-14)
 
 
+def test_quadrotor_single_state_path_equals_the_batched_form() -> None:
+    sys = Quadrotor()
+    x, u, w = _random_point(sys, np.random.default_rng(2), batch=10)
+    batched = sys.f(x, u, w)
+    for i in range(10):
+        np.testing.assert_allclose(sys.f(x[i], u[i], w[i]), batched[i], rtol=1e-14, atol=1e-14)
+
+
 def test_notes_example_linearisation_closed_form() -> None:
     """Notes 3.1.1 with errata 8: F = [[0, 1], [0, k1 cos x2]], G = [0, 1]^T."""
     sys = NotesExample(k1=0.8)

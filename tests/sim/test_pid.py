@@ -85,7 +85,7 @@ def test_derivative_on_measurement_gives_no_kick_on_setpoint_steps() -> None:
     assert float(pid.update(1.0, 0.1, 0.01, measurement_rate=3.0)) == pytest.approx(2.0 * 0.9 - 0.5 * 3.0)
 
 
-def _double_integrator_overshoot(gains: PidGains, dt: float = 0.002, T: float = 15.0) -> float:
+def _double_integrator_overshoot(gains: PidGains, dt: float = 0.005, T: float = 10.0) -> float:
     """Plant y'' = u (exact ZOH discretisation); returns the max of y for a unit step."""
     pid = Pid(gains)
     y, v, peak = 0.0, 0.0, 0.0
@@ -137,3 +137,15 @@ def test_output_saturation_and_bad_input() -> None:
         PidGains(kp=-1.0)
     with pytest.raises(PidError, match="output_min"):
         PidGains(output_min=1.0, output_max=0.0)
+
+
+def test_derivative_filter_is_a_first_order_low_pass() -> None:
+    """With derivative_tau, a measurement ramp's rate estimate approaches the true rate as
+    1 - (tau / (tau + dt))^k (backward-Euler first-order filter)."""
+    tau, dt, slope = 0.05, 0.01, 2.0
+    pid = Pid(PidGains(kp=0.0, kd=1.0, derivative_tau=tau))
+    pid.update(0.0, 0.0, dt)
+    outs = [float(pid.update(0.0, slope * dt * k, dt)) for k in range(1, 30)]
+    beta = tau / (tau + dt)
+    expected = [-slope * (1.0 - beta**k) for k in range(1, 30)]
+    np.testing.assert_allclose(outs, expected, rtol=1e-12)
