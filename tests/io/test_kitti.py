@@ -32,7 +32,7 @@ def _png(width: int, height: int, value: int = 0) -> bytes:
 
 
 def _decode(data: bytes) -> np.ndarray:
-    img = _decode(data)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert img is not None
     return img
 
