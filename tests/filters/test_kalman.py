@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slam_service.filters.kalman import KalmanError, KalmanFilter, kalman_predict, kalman_update
 from slam_service.filters.models import gps_commanded_motion
@@ -112,6 +114,20 @@ def test_repeated_updates_stay_symmetric_positive_definite() -> None:
         x, P = res.x, res.P
         assert np.array_equal(P, P.T)
         assert np.linalg.eigvalsh(P).min() > 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 6), m=st.integers(1, 4), log_r=st.floats(-8, 2))
+def test_update_is_spd_and_never_increases_the_covariance(seed: int, n: int, m: int, log_r: float) -> None:
+    """Property: P' is symmetric positive definite and P - P' is positive semi-definite."""
+    rng = np.random.default_rng(seed)
+    P = _random_spd(rng, n, 10 ** rng.uniform(-3, 3))
+    H = rng.normal(size=(m, n))
+    res = kalman_update(rng.normal(size=n), P, rng.normal(size=m), H, np.eye(m) * 10**log_r)
+    assert np.array_equal(res.P, res.P.T)
+    assert np.linalg.eigvalsh(res.P).min() > 0
+    assert np.linalg.eigvalsh(P - res.P).min() > -1e-9 * np.abs(P).max()
+    assert float(res.nis) >= 0
 
 
 def test_bad_input_raises() -> None:
