@@ -264,7 +264,24 @@ def _ascii_element(
             j += 1
         if j != len(words):
             raise PlyError(f"{name}:{line_no}: expected {j} values, got {len(words)}")
-    return {p.name: np.array(cols[p.name], dtype=p.dtype) for p in e.properties if p.count_dtype is None}
+    out: dict[str, NDArray[np.generic]] = {}
+    for p in e.properties:
+        if p.count_dtype is not None:
+            continue
+        if p.dtype[0] == "f":
+            out[p.name] = np.array(cols[p.name], dtype=p.dtype)
+            continue
+        values = np.array(cols[p.name], dtype=np.int64)
+        info = np.iinfo(np.dtype(p.dtype))
+        bad = np.flatnonzero((values < info.min) | (values > info.max))
+        if bad.size:
+            k = int(bad[0])
+            raise PlyError(
+                f"{name}:{n_header + start + k + 1}: value {values[k]} of property {p.name!r} is out of "
+                f"range for its type {p.dtype}"
+            )
+        out[p.name] = values.astype(p.dtype)
+    return out
 
 
 def _binary_element(
