@@ -25,6 +25,7 @@ BoolArray = NDArray[np.bool_]
 _UNDISTORT_TOL = 1e-12
 _UNDISTORT_MAX_ITER = 60
 _MAX_HALVINGS = 30
+_UNDISTORT_CHUNK = 65536
 
 
 class CameraError(ValueError):
@@ -272,11 +273,18 @@ class CameraModel:
         if d is None:
             ok = np.all(np.isfinite(flat), axis=-1)
             return arr.copy(), ok.reshape(shape)
-        if isinstance(d, RadTan):
-            x, y, ok = self._undistort_radtan(d, flat[:, 0], flat[:, 1])
-        else:
-            x, y, ok = self._undistort_equidistant(d, flat[:, 0], flat[:, 1])
-        out = np.stack([np.where(ok, x, np.nan), np.where(ok, y, np.nan)], axis=-1)
+        out = np.empty_like(flat)
+        ok = np.empty(flat.shape[0], dtype=np.bool_)
+        # Chunks that stay in cache: the Newton loop makes a dozen temporaries per iteration.
+        for i in range(0, flat.shape[0], _UNDISTORT_CHUNK):
+            chunk = flat[i : i + _UNDISTORT_CHUNK]
+            if isinstance(d, RadTan):
+                x, y, ok_c = self._undistort_radtan(d, chunk[:, 0], chunk[:, 1])
+            else:
+                x, y, ok_c = self._undistort_equidistant(d, chunk[:, 0], chunk[:, 1])
+            out[i : i + _UNDISTORT_CHUNK, 0] = np.where(ok_c, x, np.nan)
+            out[i : i + _UNDISTORT_CHUNK, 1] = np.where(ok_c, y, np.nan)
+            ok[i : i + _UNDISTORT_CHUNK] = ok_c
         return out.reshape((*shape, 2)), ok.reshape(shape)
 
     def _undistort_radtan(
