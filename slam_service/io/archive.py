@@ -11,8 +11,9 @@ with an :class:`ArchiveError` naming the member and the limit (:class:`ArchiveLi
   (the "overlapping files" zip bomb) are refused.
 
 A sequence may sit at the root of the archive or inside one top-level folder; that folder is detected
-and stripped (``prefix``), so ``rgb.txt`` names the same file in ``seq.zip`` and in ``seq/`` zipped as
-``seq.zip:seq/rgb.txt``. ``__MACOSX/`` resource-fork members are ignored.
+and stripped (``prefix``): ``rgb.txt`` names the same file whether the zip holds ``rgb.txt`` or
+``seq/rgb.txt``; error messages name the full member (``/path/seq.zip/seq/rgb.txt``). ``__MACOSX/``
+resource-fork members are ignored.
 
 Thread safety: Python's ``zipfile`` and ``tarfile`` readers keep one file position per handle and are
 not safe to use from several threads at once. Every read of a zip or tar member therefore holds a
@@ -138,6 +139,7 @@ class SequenceSource(ABC):
         self.prefix = ""  # the stripped top-level folder ("" or "name/")
         self._members: dict[str, _Member] = {}
         self._dirs: dict[str, list[str]] = {}
+        self.closed = False
 
     # -- index --------------------------------------------------------------------------------------
     def _set_index(self, members: list[_Member]) -> None:
@@ -221,6 +223,8 @@ class SequenceSource(ABC):
     def read_bytes(self, name: str) -> bytes:
         """The bytes of member ``name`` (checked against its listed size)."""
         m = self._member(name)
+        if self.closed:
+            raise ArchiveError(f"{self.describe(name)}: the sequence source has been closed")
         data = self._read(m)
         if len(data) != m.size:
             raise ArchiveError(
@@ -291,7 +295,7 @@ class FolderSource(SequenceSource):
         return str(self.path / (self.prefix + name))
 
     def close(self) -> None:
-        pass
+        self.closed = True
 
     def _read(self, m: _Member) -> bytes:
         # O_NOFOLLOW + fstat: the file read is the regular file that was listed, not a link swapped in.
@@ -389,6 +393,7 @@ class ZipSource(SequenceSource):
 
     def close(self) -> None:
         with self._lock:
+            self.closed = True
             self._zf.close()
 
 
@@ -581,6 +586,7 @@ class TarSource(SequenceSource):
 
     def close(self) -> None:
         with self._lock:
+            self.closed = True
             self._raw.close()
 
 

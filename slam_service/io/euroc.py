@@ -64,7 +64,7 @@ class CameraSensor:
 
     camera: CameraModel
     T_b_c: FloatArray
-    rate_hz: float
+    rate_hz: float  # 0.0 when sensor.yaml gives none
 
 
 @dataclass(frozen=True, eq=False)

@@ -102,6 +102,8 @@ def test_every_kind_lists_and_reads_the_same_files(
         assert ref.name.endswith("rgb/1.png") and str(path) in ref.name
         with pytest.raises(ArchiveError, match="no such file"):
             src.read_bytes("nope.txt")
+    with pytest.raises(ArchiveError, match="has been closed"):
+        ref.load()  # an ImageRef outliving its source fails clearly
 
 
 def test_kind_is_recognised_by_content_not_by_name(
