@@ -52,6 +52,7 @@ class Status(StrEnum):
 
     OK = "ok"  # the optimiser's convergence test passed
     MAX_ITERATIONS = "max_iterations"  # stopped by the iteration limit
+    TIME_LIMIT = "time_limit"  # iSAM2 stopped adding poses at time_limit_s; final error not computed
     DIVERGED = "diverged"  # the final error is above the initial one (Gauss-Newton can)
     INIT_FAILED = "init_failed"  # chordal / LAGO raised inside GTSAM; see message
     OPTIMIZER_FAILED = "optimizer_failed"  # the optimiser raised inside GTSAM; see message
@@ -168,7 +169,9 @@ def optimize_pose_graph(
     relative_error_tol: float = 1e-5,
     absolute_error_tol: float = 1e-5,
     relinearize_threshold: float = 0.1,
+    relinearize_skip: int = 1,
     isam2_extra_updates: int = 5,
+    time_limit_s: float | None = None,
 ) -> PoseGraphResult:
     """Optimise ``pg`` with ``method`` from ``init`` values (gtsam's default parameters otherwise).
 
@@ -176,7 +179,10 @@ def optimize_pose_graph(
     absolute tolerance. iSAM2 adds the poses one by one in key order, each with the edges whose larger
     key it is (the gauge prior with the lowest); a new pose starts from the current estimate of its
     earlier neighbour composed with the first such edge (``init='odometry'``) or from the chordal /
-    LAGO values; then ``isam2_extra_updates`` more ``update()`` calls. Never raises a gtsam error.
+    LAGO values; then ``isam2_extra_updates`` more ``update()`` calls. ``relinearize_threshold`` and
+    ``relinearize_skip`` are iSAM2's (the defaults are EXPECTED.md's reference run; gtsam's own skip is
+    10, faster). ``time_limit_s`` (iSAM2 only) stops adding poses once exceeded (``Status.TIME_LIMIT``).
+    Never raises a gtsam error.
     """
     method = _method(pg, method)
     init = _init(pg, init)
@@ -184,6 +190,10 @@ def optimize_pose_graph(
         raise PoseGraphOptionsError(pg.path, f"max_iterations must be >= 1, not {max_iterations}")
     if isam2_extra_updates < 0:
         raise PoseGraphOptionsError(pg.path, f"isam2_extra_updates must be >= 0, not {isam2_extra_updates}")
+    if relinearize_skip < 1:
+        raise PoseGraphOptionsError(pg.path, f"relinearize_skip must be >= 1, not {relinearize_skip}")
+    if time_limit_s is not None and not time_limit_s > 0.0:
+        raise PoseGraphOptionsError(pg.path, f"time_limit_s must be > 0, not {time_limit_s}")
     for name, tol in (
         ("relative_error_tol", relative_error_tol),
         ("absolute_error_tol", absolute_error_tol),
@@ -215,8 +225,23 @@ def optimize_pose_graph(
     t1 = time.perf_counter()
     try:
         if method is Method.ISAM2:
-            values, iterations, elapsed = _isam2(pg, start, init, relinearize_threshold, isam2_extra_updates)
+            values, iterations, elapsed, added = _isam2(
+                pg, start, init, relinearize_threshold, relinearize_skip, isam2_extra_updates, time_limit_s
+            )
             hit_limit = False
+            if added < pg.num_poses:
+                return PoseGraphResult(
+                    values=values,
+                    initial_error=initial_error,
+                    final_error=math.nan,
+                    iterations=iterations,
+                    time_s=elapsed,
+                    status=Status.TIME_LIMIT,
+                    method=method,
+                    init=init,
+                    init_time_s=init_time,
+                    message=f"stopped after {added} of {pg.num_poses} poses (time_limit_s={time_limit_s})",
+                )
         else:
             values, iterations, elapsed = _batch(
                 graph, start, method, max_iterations, relative_error_tol, absolute_error_tol
@@ -295,12 +320,15 @@ def _isam2(
     start: gtsam.Values,
     init: Init,
     relinearize_threshold: float,
+    relinearize_skip: int,
     extra_updates: int,
-) -> tuple[gtsam.Values, int, float]:
-    """Incremental iSAM2 in key order (``optimize_pose_graph``): (values, update calls, seconds)."""
+    time_limit_s: float | None,
+) -> tuple[gtsam.Values, int, float, int]:
+    """Incremental iSAM2 in key order (``optimize_pose_graph``): (values, update calls, seconds, poses
+    added). Stopped by the time limit, the values are ``start`` with the estimates of the poses added."""
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)  # not assignable in gtsam 4.3 (DESIGN, Measured)
-    params.relinearizeSkip = 1  # consider relinearising at every update, as EXPECTED.md's reference run
+    params.relinearizeSkip = relinearize_skip
     isam = gtsam.ISAM2(params)
 
     # Each edge joins the graph with its later pose, so that every factor's keys are known on arrival.
@@ -311,8 +339,13 @@ def _isam2(
     prior = gauge_prior(pg)
 
     t0 = time.perf_counter()
+    deadline = math.inf if time_limit_s is None else t0 + time_limit_s
     updates = 0
     for key in keys:
+        if time.perf_counter() > deadline:
+            partial = gtsam.Values(start)
+            partial.update(isam.calculateEstimate())
+            return partial, updates, time.perf_counter() - t0, updates
         factors = gtsam.NonlinearFactorGraph()
         if key == keys[0]:
             factors.add(prior)  # the gauge comes first: without it the first pose is unconstrained
@@ -329,7 +362,7 @@ def _isam2(
         isam.update()
         updates += 1
     values = isam.calculateEstimate()
-    return values, updates, time.perf_counter() - t0
+    return values, updates, time.perf_counter() - t0, len(keys)
 
 
 def _dead_reckon(isam: gtsam.ISAM2, pg: PoseGraph, edge: int, key: int) -> Pose:

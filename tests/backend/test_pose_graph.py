@@ -269,3 +269,24 @@ def test_bad_options(graphs: dict[str, PoseGraph]) -> None:
         optimize_pose_graph(pg3, max_iterations=0)
     with pytest.raises(ValueError, match="relative_error_tol"):  # PoseGraphOptionsError is a ValueError
         optimize_pose_graph(pg3, relative_error_tol=math.nan)
+
+
+def test_isam2_time_limit_stops_adding_poses(graphs: dict[str, PoseGraph]) -> None:
+    pg = graphs["factrs/M3500.g2o"]
+    r = optimize_pose_graph(pg, Method.ISAM2, time_limit_s=0.05)  # the whole run takes seconds
+    assert r.status is Status.TIME_LIMIT and "of 3500 poses" in r.message
+    assert 0 < r.iterations < pg.num_poses
+    assert math.isnan(r.final_error) and r.values.size() == pg.num_poses
+
+
+def test_isam2_relinearize_skip(graphs: dict[str, PoseGraph]) -> None:
+    """gtsam's default skip (10) relinearises less often; on w100 it still reaches LM's minimum."""
+    pg = graphs["gtsam/w100.graph"]
+    lm = optimize_pose_graph(pg, Method.LM)
+    r = optimize_pose_graph(pg, Method.ISAM2, relinearize_skip=10)
+    assert r.status is Status.OK
+    assert r.final_error == pytest.approx(lm.final_error, rel=1e-3)
+    with pytest.raises(PoseGraphOptionsError, match="relinearize_skip must be >= 1"):
+        optimize_pose_graph(pg, Method.ISAM2, relinearize_skip=0)
+    with pytest.raises(PoseGraphOptionsError, match="time_limit_s must be > 0"):
+        optimize_pose_graph(pg, Method.ISAM2, time_limit_s=0.0)
