@@ -1,0 +1,114 @@
+"""`make demo`: simulate, estimate, evaluate, end to end, with figures that are measured, not quoted.
+
+Today (before the SLAM pipeline and the service land) the demo is the notes' filtering example at full
+scale: a ground robot drives a waypoint loop under PID control (notes 5.1) in the simulator, its wheel
+odometry and GPS are simulated with noise, an EKF fuses them (notes 4, errata 11), and the evaluation
+scores dead reckoning and the EKF against the simulator's exact ground truth (ATE/RPE, a plot).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from slam_service.eval import evaluate
+from slam_service.filters.ekf import ExtendedKalmanFilter
+from slam_service.filters.models import GpsPosition, UnicycleOdometry, wrap_heading
+from slam_service.geometry.rotations import C_z
+from slam_service.io.trajectory_io import write_tum
+from slam_service.messages import Trajectory
+from slam_service.sim.sensors import simulate_gps, simulate_odometry
+from slam_service.sim.vehicle import fly_ground_robot
+
+WAYPOINTS = np.array(
+    [[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0], [0.0, 1.0], [6.0, 1.0], [6.0, 4.0], [2.0, 4.0]]
+)
+
+
+def _planar_trajectory(t_ns: np.ndarray, xyyaw: np.ndarray) -> Trajectory:
+    poses = np.tile(np.eye(4), (len(t_ns), 1, 1))
+    poses[:, :3, :3] = C_z(xyyaw[:, 2])
+    poses[:, 0, 3] = xyyaw[:, 0]
+    poses[:, 1, 3] = xyyaw[:, 1]
+    return Trajectory(t_ns, poses)
+
+
+def run_demo(out: Path, seed: int = 0) -> dict:
+    """Run the demo and write its outputs under ``out``; returns the summary printed by ``main``."""
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    truth = fly_ground_robot(WAYPOINTS, rate_hz=200.0, speed=1.0, seed=seed)
+    sigma_v, sigma_w, sigma_gps = 0.1, 0.1, 0.5
+    odo = simulate_odometry(truth, 50.0, sigma_v, sigma_w, rng)
+    gps = simulate_gps(truth, 1.0, sigma_gps, rng)
+
+    yaw0 = float(np.arctan2(truth.R_w_b[0, 1, 0], truth.R_w_b[0, 0, 0]))
+    x0 = np.array([truth.p_w[0, 0], truth.p_w[0, 1], yaw0])
+    P0 = np.diag([0.01, 0.01, 0.001])
+    motion = UnicycleOdometry(sigma_v, sigma_w)
+    ekf = ExtendedKalmanFilter(motion, x0, P0, normalise=wrap_heading)
+    gps_model = GpsPosition(sigma_gps)
+    dead = x0.copy()
+    gi = 0
+    t_prev = odo[0].t_ns
+    est_t, est_x, dr_x = [], [], []
+    for s in odo:
+        dt = (s.t_ns - t_prev) * 1e-9
+        t_prev = s.t_ns
+        u = np.array([s.v, s.omega])
+        if dt > 0:
+            ekf.predict(u, dt)
+            dead = wrap_heading(motion.f(dead, u, dt))
+        while gi < len(gps) and gps[gi].t_ns <= s.t_ns:
+            ekf.update(gps[gi].p_w[:2], gps_model)
+            gi += 1
+        est_t.append(s.t_ns)
+        est_x.append(ekf.x.copy())
+        dr_x.append(dead.copy())
+    t = np.array(est_t, np.int64)
+    ref = truth.to_trajectory()
+    ekf_traj = _planar_trajectory(t, np.array(est_x))
+    dr_traj = _planar_trajectory(t, np.array(dr_x))
+    write_tum(out / "ground_truth.tum", ref)
+    write_tum(out / "ekf.tum", ekf_traj)
+    write_tum(out / "dead_reckoning.tum", dr_traj)
+    # The estimates share the ground truth's world frame (they start at its first pose): no alignment.
+    r_ekf = evaluate(ekf_traj, ref, align="none", max_dt_s=0.003, plot_path=out / "ekf.png").to_dict()
+    r_dr = evaluate(
+        dr_traj, ref, align="none", max_dt_s=0.003, plot_path=out / "dead_reckoning.png"
+    ).to_dict()
+    summary = {
+        "path_length_m": float(np.linalg.norm(np.diff(truth.p_w, axis=0), axis=1).sum()),
+        "duration_s": float((truth.t_ns[-1] - truth.t_ns[0]) * 1e-9),
+        "odometry_samples": len(odo),
+        "gps_fixes": len(gps),
+        "ekf": r_ekf,
+        "dead_reckoning": r_dr,
+    }
+    (out / "report.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m slam_service.demo", description=__doc__)
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    s = run_demo(args.out, args.seed)
+    print(
+        f"simulated a ground robot: {s['path_length_m']:.1f} m in {s['duration_s']:.1f} s, "
+        f"{s['odometry_samples']} odometry samples (50 Hz), {s['gps_fixes']} GPS fixes (1 Hz, sigma 0.5 m)"
+    )
+    for name in ("dead_reckoning", "ekf"):
+        a = s[name]["ate"]
+        print(f"{name:15s} ATE rmse {a['rmse']:.3f} m  max {a['max']:.3f} m  ({s[name]['matched']} poses)")
+    print(f"outputs in {args.out}/ (trajectories in TUM format, plots, report.json)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
