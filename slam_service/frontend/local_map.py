@@ -1,0 +1,125 @@
+"""The frontend's map: landmarks (position, descriptor, colour, statistics) and keyframes (pose, what they
+observe), stored as growable numpy arrays so that projecting the local map is one vectorised call.
+
+The backend owns the optimised estimates; ``apply_update`` copies its corrections in (DESIGN.md, data
+flow: ``frontend.apply(update)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam_service.messages import BackendUpdate
+
+
+@dataclass
+class KeyframeRecord:
+    """A keyframe as the frontend sees it."""
+
+    kf_id: int
+    frame_seq: int
+    t_ns: int
+    T_w_c: NDArray[np.float64]
+    landmark_ids: NDArray[np.int64]
+    uv: NDArray[np.float64]
+    # unmatched features, kept for triangulating new landmarks with later keyframes (mono)
+    free_uv: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
+    free_descriptors: NDArray | None = None
+
+
+class LocalMap:
+    """Landmarks and keyframes with ids; landmark ids are dense row indices of the arrays."""
+
+    def __init__(
+        self, descriptor_dim: int = 32, descriptor_dtype: type = np.uint8, capacity: int = 4096
+    ) -> None:
+        self._n = 0
+        self.p_w = np.zeros((capacity, 3))
+        self.descriptors: NDArray = np.zeros((capacity, descriptor_dim), descriptor_dtype)
+        self.colour = np.zeros((capacity, 3), np.uint8)
+        self.alive = np.zeros(capacity, bool)
+        self.num_obs = np.zeros(capacity, np.int64)  # keyframe observations
+        self.last_seen = np.full(capacity, -1, np.int64)  # frame seq last matched
+        self.times_visible = np.zeros(capacity, np.int64)  # predicted in view
+        self.times_found = np.zeros(capacity, np.int64)  # matched when in view
+        self.first_kf = np.full(capacity, -1, np.int64)
+        self.keyframes: dict[int, KeyframeRecord] = {}
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def num_alive(self) -> int:
+        return int(self.alive[: self._n].sum())
+
+    def _grow(self, need: int) -> None:
+        cap = self.p_w.shape[0]
+        if need <= cap:
+            return
+        new = max(need, 2 * cap)
+        for name in (
+            "p_w",
+            "descriptors",
+            "colour",
+            "alive",
+            "num_obs",
+            "last_seen",
+            "times_visible",
+            "times_found",
+            "first_kf",
+        ):
+            old = getattr(self, name)
+            arr = np.zeros((new, *old.shape[1:]), old.dtype)
+            if name in ("last_seen", "first_kf"):
+                arr[:] = -1
+            arr[:cap] = old
+            setattr(self, name, arr)
+
+    def add_landmarks(
+        self, p_w: NDArray, descriptors: NDArray, kf_id: int, frame_seq: int, colour: NDArray | None = None
+    ) -> NDArray[np.int64]:
+        """Append landmarks; returns their ids."""
+        m = p_w.shape[0]
+        self._grow(self._n + m)
+        ids = np.arange(self._n, self._n + m, dtype=np.int64)
+        self.p_w[ids] = p_w
+        self.descriptors[ids] = descriptors
+        if colour is not None:
+            self.colour[ids] = colour
+        self.alive[ids] = True
+        self.num_obs[ids] = 1
+        self.last_seen[ids] = frame_seq
+        self.first_kf[ids] = kf_id
+        self._n += m
+        return ids
+
+    def ids_alive(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.alive[: self._n]).astype(np.int64)
+
+    def local_ids(self, kf_ids: list[int]) -> NDArray[np.int64]:
+        """Alive landmarks observed by the given keyframes (the local map)."""
+        if not kf_ids:
+            return np.zeros(0, np.int64)
+        ids = np.unique(
+            np.concatenate([self.keyframes[k].landmark_ids for k in kf_ids if k in self.keyframes])
+        )
+        return ids[self.alive[ids]]
+
+    def remove(self, ids: NDArray) -> None:
+        ids = np.asarray(ids, np.int64)
+        ids = ids[(ids >= 0) & (ids < self._n)]
+        self.alive[ids] = False
+
+    def apply_update(self, update: BackendUpdate) -> None:
+        """Copy the backend's optimised keyframe poses and landmark positions in; drop its outliers."""
+        for kf_id, T in zip(update.kf_ids.tolist(), update.T_w_c, strict=True):
+            if kf_id in self.keyframes:
+                self.keyframes[kf_id].T_w_c = np.array(T)
+        ids = update.landmark_ids
+        if len(ids):
+            ok = (ids >= 0) & (ids < self._n)
+            self.p_w[ids[ok]] = update.landmark_p_w[ok]
+        self.remove(update.removed_landmark_ids)

@@ -1,0 +1,357 @@
+"""Frame-to-local-map tracking with depth (stereo, RGB-D): predict with a constant-velocity motion model,
+match the projected local map in a window, estimate the pose with RANSAC PnP (notes 7.2, 7.2.1), decide
+keyframes and create landmarks from depth. Mono runs through the same loop once
+``frontend/mono.py`` has initialised a map.
+
+The tracker never calls the backend: it returns a :class:`TrackingResult` whose ``keyframe`` the pipeline
+hands to the backend, and the pipeline hands the backend's update back through :meth:`apply_update`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from slam_service.config import TrackingConfig
+from slam_service.frontend.features import Features
+from slam_service.frontend.local_map import KeyframeRecord, LocalMap
+from slam_service.geometry.camera import CameraModel
+from slam_service.geometry.estimators import estimate_pnp
+from slam_service.geometry.lie import se3_inverse
+from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FrameObservation:
+    """What the tracker sees of one frame: features, and per feature the depth [m] and the (virtual)
+    right-image column, NaN where unknown. ``colour`` (N, 3) BGR is used to colour new landmarks."""
+
+    seq: int
+    t_ns: int
+    features: Features
+    depth: FloatArray
+    u_right: FloatArray
+    colour: NDArray[np.uint8] | None = None
+
+
+@dataclass
+class TrackingResult:
+    """The outcome of tracking one frame (DESIGN.md data flow)."""
+
+    seq: int
+    t_ns: int
+    state: TrackingState
+    reason: str
+    T_w_c: FloatArray
+    ref_kf_id: int
+    T_kf_c: FloatArray
+    num_matches: int = 0
+    num_inliers: int = 0
+    keyframe: KeyframeMsg | None = None
+    new_segment: bool = False
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def hamming_rows(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.int64]:
+    """Hamming distance between corresponding rows (..., D) of two uint8 descriptor arrays."""
+    if a.shape[-1] % 8 == 0:
+        a = np.ascontiguousarray(a).view(np.uint64)
+        b = np.ascontiguousarray(b).view(np.uint64)
+    return np.bitwise_count(np.bitwise_xor(a, b)).sum(axis=-1, dtype=np.int64)
+
+
+def descriptor_rows_distance(a: NDArray, b: NDArray) -> FloatArray:
+    """Row-wise distance: Hamming for binary descriptors, L2 for float ones."""
+    if a.dtype == np.uint8:
+        return hamming_rows(a, b).astype(np.float64)
+    return np.linalg.norm(a.astype(np.float64) - b.astype(np.float64), axis=-1)
+
+
+class Tracker:
+    """Tracks frames against the local map for a camera with per-feature depth (stereo or RGB-D)."""
+
+    def __init__(
+        self, camera: CameraModel, config: TrackingConfig | None = None, binary: bool = True
+    ) -> None:
+        self.camera = camera
+        self.config = config or TrackingConfig()
+        self.binary = binary
+        self.map = LocalMap(
+            descriptor_dim=32 if binary else 128, descriptor_dtype=np.uint8 if binary else np.float32
+        )
+        self._next_kf = 0
+        self._last_T_w_c: FloatArray | None = None
+        self._velocity = np.eye(4)  # T_prev_curr of the last two frames
+        self._last_kf: KeyframeRecord | None = None
+        self._ref_inliers = 0
+        self._frames_since_kf = 0
+        self._lost_frames = 0
+        self._last_matched_ids = np.zeros(0, np.int64)
+        self._last_T_kf_c = np.eye(4)
+        self._keyframe_msg: KeyframeMsg | None = None
+        self.segments = 0
+        self.losses = 0
+
+    # --- public -------------------------------------------------------------------------------------
+
+    @property
+    def initialised(self) -> bool:
+        return self._last_T_w_c is not None
+
+    def track(self, obs: FrameObservation) -> TrackingResult:
+        """Track one frame; the first frame (or a frame after a loss) initialises a map from depth."""
+        if self._last_T_w_c is None:
+            return self._initialise(obs, np.eye(4), new_segment=True)
+        pred = self._last_T_w_c @ self._velocity
+        res = self._track_local_map(obs, pred)
+        if res.state == "lost":
+            self._lost_frames += 1
+            if self._lost_frames >= self.config.max_lost_frames:
+                # Keep the world frame: re-initialise at the motion model's prediction.
+                self.losses += 1
+                self._velocity = np.eye(4)
+                return self._initialise(obs, pred, new_segment=False, reason="re-initialised after loss")
+            return res
+        self._lost_frames = 0
+        return res
+
+    def apply_update(self, update: BackendUpdate) -> None:
+        """Take the backend's corrections: keyframe poses, landmark positions, removed landmarks."""
+        self.map.apply_update(update)
+        if self._last_kf is not None and self._last_T_w_c is not None:
+            # the latest frame is the latest keyframe when the update arrives: follow its correction
+            kf = self.map.keyframes.get(self._last_kf.kf_id)
+            if kf is not None:
+                self._last_T_w_c = kf.T_w_c @ self._last_T_kf_c
+
+    # --- steps --------------------------------------------------------------------------------------
+
+    def _initialise(
+        self, obs: FrameObservation, T_w_c: FloatArray, new_segment: bool, reason: str = "initialised"
+    ) -> TrackingResult:
+        good = (
+            np.isfinite(obs.depth)
+            & (obs.depth > self.config.min_depth_m)
+            & (obs.depth < self.config.max_depth_m)
+        )
+        if good.sum() < self.config.min_inliers_weak:
+            self._last_T_w_c = None if new_segment else self._last_T_w_c
+            return TrackingResult(
+                obs.seq,
+                obs.t_ns,
+                "lost",
+                f"initialisation needs depth: {int(good.sum())} features with depth",
+                T_w_c,
+                -1,
+                np.eye(4),
+            )
+        if new_segment:
+            self.segments += 1
+        idx = np.flatnonzero(good)
+        kf = self._make_keyframe(
+            obs, T_w_c, matched_feat=np.zeros(0, np.int64), matched_ids=np.zeros(0, np.int64), new_feat=idx
+        )
+        self._last_T_w_c = T_w_c
+        self._last_T_kf_c = np.eye(4)
+        self._lost_frames = 0
+        return TrackingResult(
+            obs.seq,
+            obs.t_ns,
+            "ok",
+            reason,
+            T_w_c,
+            kf.kf_id,
+            np.eye(4),
+            num_matches=len(idx),
+            num_inliers=len(idx),
+            keyframe=self._keyframe_msg,
+            new_segment=new_segment,
+        )
+
+    def _local_landmarks(self) -> NDArray[np.int64]:
+        kf_ids = sorted(self.map.keyframes)[-self.config.local_keyframes :]
+        ids = self.map.local_ids(kf_ids)
+        if len(self._last_matched_ids):
+            ids = np.union1d(ids, self._last_matched_ids[self.map.alive[self._last_matched_ids]])
+        return ids
+
+    def _match_by_projection(
+        self, obs: FrameObservation, T_w_c: FloatArray, ids: NDArray[np.int64], radius: float
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Landmark ids and feature indices matched by projecting ``ids`` with the pose ``T_w_c``."""
+        feats = obs.features
+        if len(ids) == 0 or len(feats) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        T_c_w = se3_inverse(T_w_c)
+        p_c = self.map.p_w[ids] @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+        uv, valid = self.camera.project(p_c)
+        ids, uv = ids[valid], uv[valid]
+        self.map.times_visible[ids] += 1
+        if len(ids) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        k = min(8, len(feats))
+        dist, cand = cKDTree(feats.uv).query(uv, k=k, distance_upper_bound=radius)
+        if k == 1:
+            dist, cand = dist[:, None], cand[:, None]
+        has = np.isfinite(dist)
+        cand_safe = np.where(has, cand, 0)
+        d = descriptor_rows_distance(self.map.descriptors[ids][:, None, :], feats.descriptors[cand_safe])
+        d = np.where(has, d, np.inf)
+        order = np.argsort(d, axis=1)
+        best = np.take_along_axis(d, order[:, :1], axis=1)[:, 0]
+        second = np.take_along_axis(d, order[:, 1:2], axis=1)[:, 0] if k > 1 else np.full(len(ids), np.inf)
+        best_feat = np.take_along_axis(cand_safe, order[:, :1], axis=1)[:, 0]
+        bound = self.config.max_descriptor_distance * (1.0 if self.binary else 4.0)
+        ok = (
+            np.isfinite(best) & (best <= bound) & ((best < self.config.ratio * second) | ~np.isfinite(second))
+        )
+        ids, best_feat, best = ids[ok], best_feat[ok], best[ok]
+        # one landmark per feature: keep the closest descriptor
+        order = np.lexsort((best, best_feat))
+        ids, best_feat = ids[order], best_feat[order]
+        first = np.ones(len(best_feat), bool)
+        first[1:] = best_feat[1:] != best_feat[:-1]
+        return ids[first], best_feat[first]
+
+    def _pnp(
+        self, obs: FrameObservation, ids: NDArray[np.int64], feat: NDArray[np.int64]
+    ) -> tuple[FloatArray | None, NDArray[np.bool_]]:
+        if len(ids) < 6:
+            return None, np.zeros(len(ids), bool)
+        r = estimate_pnp(
+            self.map.p_w[ids],
+            obs.features.uv[feat],
+            self.camera,
+            threshold_px=self.config.pnp_threshold_px,
+            confidence=self.config.pnp_confidence,
+            seed=self.config.seed,
+        )
+        if not r.success:
+            return None, np.zeros(len(ids), bool)
+        return r.T_w_c, np.asarray(r.inlier_mask, bool)
+
+    def _track_local_map(self, obs: FrameObservation, pred: FloatArray) -> TrackingResult:
+        cfg = self.config
+        local = self._local_landmarks()
+        ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_px)
+        if len(ids) < 2 * cfg.min_inliers_weak:
+            ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_wide_px)
+        T, inl = self._pnp(obs, ids, feat)
+        if T is None or inl.sum() < cfg.min_inliers_weak:
+            return TrackingResult(
+                obs.seq,
+                obs.t_ns,
+                "lost",
+                f"PnP failed: {int(inl.sum())} inliers of {len(ids)} matches",
+                pred,
+                -1,
+                np.eye(4),
+                num_matches=len(ids),
+                num_inliers=int(inl.sum()),
+            )
+        # second pass: with the pose known, search a small window for more matches, then re-estimate
+        ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px)
+        if len(ids2) > inl.sum():
+            T2, inl2 = self._pnp(obs, ids2, feat2)
+            if T2 is not None and inl2.sum() >= inl.sum():
+                T, inl, ids, feat = T2, inl2, ids2, feat2
+        ids_in, feat_in = ids[inl], feat[inl]
+        n_in = len(ids_in)
+        self.map.times_found[ids_in] += 1
+        self.map.last_seen[ids_in] = obs.seq
+        self._last_matched_ids = ids_in
+        state: TrackingState = "ok" if n_in >= cfg.min_inliers_ok else "weak"
+        assert self._last_T_w_c is not None
+        self._velocity = se3_inverse(self._last_T_w_c) @ T
+        self._last_T_w_c = T
+        self._frames_since_kf += 1
+        res = TrackingResult(
+            obs.seq, obs.t_ns, state, "tracked", T, -1, np.eye(4), num_matches=len(ids), num_inliers=n_in
+        )
+        if self._need_keyframe(obs, n_in, state):
+            used = np.zeros(len(obs.features), bool)
+            used[feat_in] = True
+            good = np.isfinite(obs.depth) & (obs.depth > cfg.min_depth_m) & (obs.depth < cfg.max_depth_m)
+            new_feat = np.flatnonzero(good & ~used)
+            kf = self._make_keyframe(obs, T, feat_in, ids_in, new_feat)
+            self._ref_inliers = n_in
+            res.keyframe = self._keyframe_msg
+            res.ref_kf_id = kf.kf_id
+            self._last_T_kf_c = np.eye(4)
+        else:
+            assert self._last_kf is not None
+            res.ref_kf_id = self._last_kf.kf_id
+            self._last_T_kf_c = se3_inverse(self._last_kf.T_w_c) @ T
+        res.T_kf_c = self._last_T_kf_c
+        return res
+
+    def _need_keyframe(self, obs: FrameObservation, n_inliers: int, state: TrackingState) -> bool:
+        cfg = self.config
+        if self._last_kf is None:
+            return True
+        if self._frames_since_kf < cfg.kf_min_frames:
+            return False
+        if (obs.t_ns - self._last_kf.t_ns) * 1e-9 >= cfg.kf_max_interval_s:
+            return True
+        if state == "weak":
+            return True
+        return n_inliers < cfg.kf_tracked_ratio * self._ref_inliers
+
+    def _make_keyframe(
+        self,
+        obs: FrameObservation,
+        T_w_c: FloatArray,
+        matched_feat: NDArray[np.int64],
+        matched_ids: NDArray[np.int64],
+        new_feat: NDArray[np.int64],
+    ) -> KeyframeRecord:
+        cfg = self.config
+        feats = obs.features
+        kf_id = self._next_kf
+        self._next_kf += 1
+        # new landmarks: closest first (their depth is the most accurate), at most max_new_landmarks
+        if len(new_feat) > cfg.max_new_landmarks:
+            new_feat = new_feat[np.argsort(obs.depth[new_feat], kind="stable")[: cfg.max_new_landmarks]]
+        rays, ok = self.camera.unproject(feats.uv[new_feat])
+        new_feat, rays = new_feat[ok], rays[ok]
+        p_c = rays * (obs.depth[new_feat] / rays[:, 2])[:, None]
+        p_w = p_c @ T_w_c[:3, :3].T + T_w_c[:3, 3]
+        colour = obs.colour[new_feat] if obs.colour is not None else None
+        new_ids = self.map.add_landmarks(p_w, feats.descriptors[new_feat], kf_id, obs.seq, colour)
+        # matched landmarks take this view's descriptor (the most recent appearance matches best next)
+        if len(matched_ids):
+            self.map.descriptors[matched_ids] = feats.descriptors[matched_feat]
+            self.map.num_obs[matched_ids] += 1
+        all_ids = np.concatenate([matched_ids, new_ids])
+        all_feat = np.concatenate([matched_feat, new_feat])
+        kf = KeyframeRecord(kf_id, obs.seq, obs.t_ns, T_w_c.copy(), all_ids, feats.uv[all_feat].copy())
+        self.map.keyframes[kf_id] = kf
+        self._cull()
+        self._last_kf = kf
+        self._frames_since_kf = 0
+        if self._ref_inliers == 0:
+            self._ref_inliers = len(all_ids)
+        self._keyframe_msg = KeyframeMsg(
+            kf_id=kf_id,
+            t_ns=obs.t_ns,
+            T_w_c=T_w_c.copy(),
+            landmark_ids=all_ids,
+            uv=feats.uv[all_feat].copy(),
+            u_right=obs.u_right[all_feat].copy(),
+            new_landmark_ids=new_ids,
+            new_landmark_p_w=p_w.copy(),
+        )
+        return kf
+
+    def _cull(self) -> None:
+        """Drop landmarks that are rarely found where they should be visible (ORB-SLAM's culling)."""
+        ids = self.map.ids_alive()
+        seen = self.map.times_visible[ids]
+        ratio = self.map.times_found[ids] / np.maximum(seen, 1)
+        bad = (seen >= 8) & (ratio < self.config.cull_min_found_ratio)
+        self.map.remove(ids[bad])
