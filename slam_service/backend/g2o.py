@@ -172,14 +172,14 @@ def _numbers(path: Path, lines: list[_Line], start: int, stop: int) -> FloatArra
     """Fields [start, stop) of every line as floats (N, stop - start); names the first bad line."""
     try:
         values = np.array([ln.fields[start:stop] for ln in lines], dtype=np.float64)
-    except ValueError:
-        values = np.empty((0, 0))
+    except ValueError as e:
         for ln in lines:  # slow path, only to name the offending line and field
             for tok in ln.fields[start:stop]:
                 try:
                     float(tok)
                 except ValueError:
                     raise PoseGraphError(path, f"{ln.tag}: {tok!r} is not a number", ln.line) from None
+        raise PoseGraphError(path, f"numbers that numpy cannot read: {e}", lines[0].line) from e
     values = values.reshape(len(lines), stop - start)
     bad = ~np.isfinite(values).all(axis=1)
     if bad.any():
@@ -194,7 +194,9 @@ def _ids(path: Path, lines: list[_Line], count: int) -> NDArray[np.int64]:
         for tok in ln.fields[:count]:
             if not (tok.isascii() and tok.isdigit()) or len(tok) > 18:
                 raise PoseGraphError(
-                    path, f"{ln.tag}: vertex id {tok!r} is not a non-negative integer", ln.line
+                    path,
+                    f"{ln.tag}: vertex id {tok!r} is not a non-negative integer (at most 18 digits)",
+                    ln.line,
                 )
     return np.array([[int(t) for t in ln.fields[:count]] for ln in lines], dtype=np.int64).reshape(-1, count)
 
