@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_inverse, transform_points
-from slam_service.sim.render import PackedWorld, cast_rays
+from slam_service.sim.render import PackedWorld, Scene, cast_rays
 from slam_service.sim.world import World
 
 FloatArray = NDArray[np.float64]
@@ -91,7 +91,7 @@ def visible_landmarks(
     T_w_c: ArrayLike,
     points_w: ArrayLike,
     model: ObservationModel,
-    world: World | PackedWorld | None = None,
+    world: Scene | None = None,
 ) -> tuple[BoolArray, FloatArray, FloatArray]:
     """(visible (N,), true pixels (N, 2), camera-frame points (N, 3)) of world points (N, 3)."""
     T = np.asarray(T_w_c, dtype=np.float64)
@@ -124,7 +124,7 @@ def observe_landmarks(
     """Observe the world's landmarks from one camera pose (module docstring). ``packed`` (geometry of
     the same world) saves re-packing the planes on every call."""
     T = np.asarray(T_w_c, dtype=np.float64)
-    geometry: World | PackedWorld = packed if packed is not None else world
+    geometry: Scene = packed if packed is not None else world
     vis, px_all, p_c = visible_landmarks(camera, T, world.landmarks, model, geometry)
     idx = np.flatnonzero(vis)
     true_px = px_all[idx]

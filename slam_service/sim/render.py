@@ -175,6 +175,10 @@ class PackedWorld:
         self.log2_texel = np.log2(np.sqrt(self.texel_u * self.texel_v)).astype(np.float32)
 
 
+# What the renderer and cast_rays accept: a world, its packed form (reuse it across frames), or planes.
+Scene = World | PackedWorld | Sequence[TexturedPlane]
+
+
 @dataclass
 class _Hits:
     t: F32  # distance along the (unit) ray, inf where nothing is hit
@@ -270,9 +274,7 @@ def _intersect(
     return _Hits(t_best, plane, a_best, b_best, cos_best)
 
 
-def cast_rays(
-    world: World | PackedWorld, origin: ArrayLike, dirs: ArrayLike
-) -> tuple[FloatArray, NDArray[np.int32]]:
+def cast_rays(world: Scene, origin: ArrayLike, dirs: ArrayLike) -> tuple[FloatArray, NDArray[np.int32]]:
     """Distance (N,) along each ray (N, 3) from ``origin`` (3,) to the nearest plane (inf if none; dirs
     are normalised first) and that plane's index (-1 if none)."""
     packed = world if isinstance(world, PackedWorld) else PackedWorld(world, textures=False)
@@ -403,7 +405,7 @@ class CameraRenderer:
         self.vignette = (1.0 - self.options.vignetting * r2).astype(np.float32)
         self._packed: tuple[World | Sequence[TexturedPlane], PackedWorld] | None = None
 
-    def _pack(self, world: World | PackedWorld) -> PackedWorld:
+    def _pack(self, world: Scene) -> PackedWorld:
         if isinstance(world, PackedWorld):
             if not world.has_textures:
                 raise RenderError("render: the PackedWorld was built with textures=False")
@@ -426,7 +428,7 @@ class CameraRenderer:
 
     def render(
         self,
-        world: World | PackedWorld,
+        world: Scene,
         T_w_c: ArrayLike,
         *,
         colour: bool = False,
@@ -460,7 +462,7 @@ class CameraRenderer:
             dn = g2 * (np.float32(255.0 * opt.gain) * self.vignette)
         if opt.noise_sigma > 0.0:
             assert rng is not None
-            dn = dn + rng.normal(0.0, opt.noise_sigma, dn.shape).astype(np.float32)
+            dn = dn + np.float32(opt.noise_sigma) * rng.standard_normal(dn.shape, dtype=np.float32)
         image = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
         if not depth:
             return RenderedView(image)
@@ -486,7 +488,7 @@ class CameraRenderer:
 def render_stereo(
     left: CameraRenderer,
     right: CameraRenderer,
-    world: World | PackedWorld,
+    world: Scene,
     T_w_b: ArrayLike,
     T_b_c0: ArrayLike,
     T_b_c1: ArrayLike,

@@ -302,16 +302,18 @@ def _loop_waypoints(config: SimulationConfig, laps: int) -> FloatArray:
 
 
 def _fly(config: SimulationConfig) -> VehicleTrajectory:
-    """The vehicle's trajectory over [t0, t0 + duration] at the IMU rate."""
+    """The vehicle's trajectory over [t0, t0 + duration] at the IMU rate: the loop's waypoints up to
+    a little past the distance the duration needs (more if the vehicle turned out slower)."""
     speed = (
         config.speed_m_s if config.speed_m_s is not None else (1.0 if config.vehicle == "quadrotor" else 0.6)
     )
     ax, ay = _loop_axes(config)
-    lap = math.pi * (ax + ay)  # about the ellipse's perimeter
-    laps = max(1, math.ceil(config.duration_s * speed / lap) + 1)
+    segment = math.pi * (ax + ay) / 12.0  # about the distance between waypoints
+    n_wp = math.ceil(config.duration_s * speed / segment) + 3
     end_ns = config.t0_ns + round(config.duration_s * 1e9)
-    for _ in range(4):
-        wp = _loop_waypoints(config, laps)
+    for _ in range(6):
+        laps = math.ceil(n_wp / 12) + 1
+        wp = _loop_waypoints(config, laps)[:n_wp]
         if config.vehicle == "quadrotor":
             traj = fly_quadrotor(wp, config.imu.rate_hz, seed=config.seed, speed=speed, t0_ns=config.t0_ns)
         else:
@@ -322,7 +324,7 @@ def _fly(config: SimulationConfig) -> VehicleTrajectory:
                 traj.t_ns[:n], traj.p_w[:n], traj.v_w[:n], traj.a_w[:n], traj.R_w_b[:n],
                 traj.omega_b[:n], traj.alpha_b[:n],
             )  # fmt: skip
-        laps *= 2
+        n_wp *= 2
     raise SimulationError(f"the vehicle trajectory is shorter than duration_s = {config.duration_s} s")
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -55,7 +56,7 @@ class TexturedPlane:
     axis_u: FloatArray
     axis_v: FloatArray
     size: tuple[float, float]
-    texture: TextureArray
+    texture: NDArray[np.floating[Any]]  # stored as read-only float32
     colour_lo: FloatArray = field(default_factory=lambda: np.zeros(3))
     colour_hi: FloatArray = field(default_factory=lambda: np.ones(3))
     two_sided: bool = False

@@ -137,6 +137,6 @@ def test_model_validation():
     plane = TexturedPlane(
         np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (1.0, 1.0), np.zeros((2, 2))
     )
-    tiny = World((plane,), np.zeros((1, 3)), np.zeros(1))
+    tiny = World((plane,), np.zeros((1, 3)), np.zeros(1, dtype=np.int64))
     with pytest.raises(ObservationError, match="T_w_c"):
         observe_trajectory(CAM, np.eye(4), [0], tiny, ObservationModel(), np.random.default_rng(0))

@@ -12,6 +12,7 @@ import pytest
 from slam_service.sim.world import (
     Box,
     TexturedPlane,
+    World,
     WorldError,
     blobs,
     box_planes,
@@ -21,7 +22,12 @@ from slam_service.sim.world import (
     value_noise,
 )
 
-SMALL = dict(room_size=(6.0, 5.0, 3.0), n_boxes=4, texel_size=0.02, n_landmarks=300)
+
+def small_world(seed: int, path: np.ndarray) -> World:
+    return make_room_world(
+        seed=seed, room_size=(6.0, 5.0, 3.0), n_boxes=4, texel_size=0.02, n_landmarks=300, keep_out_xy=path,
+        clearance=0.7,
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -29,13 +35,13 @@ def world():
     path = np.stack(
         [2.0 * np.cos(np.linspace(0, 2 * np.pi, 200)), 1.5 * np.sin(np.linspace(0, 2 * np.pi, 200))], 1
     )
-    return make_room_world(seed=7, keep_out_xy=path, clearance=0.7, **SMALL), path
+    return small_world(7, path), path
 
 
 def test_same_seed_same_world_and_different_seed_different(world):
     w, path = world
-    again = make_room_world(seed=7, keep_out_xy=path, clearance=0.7, **SMALL)
-    other = make_room_world(seed=8, keep_out_xy=path, clearance=0.7, **SMALL)
+    again = small_world(7, path)
+    other = small_world(8, path)
     assert len(w.planes) == len(again.planes) == 6 + 5 * 4
     for p, q in zip(w.planes, again.planes, strict=True):
         assert np.array_equal(p.texture, q.texture)
