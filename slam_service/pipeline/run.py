@@ -1,0 +1,211 @@
+"""`slam-service run`: the whole pipeline over a sequence on disk, and everything it writes (issue 4).
+
+DIR/trajectory.tum   every tracked frame, T_w_c of the left camera, the input's timestamps
+DIR/keyframes.tum    the keyframes
+DIR/map.ply          the landmarks (coloured when the images have colour)
+DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
+DIR/config.yaml      the resolved configuration
+DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth
+DIR/trajectory.png   the evaluation plot (with ground truth)
+
+Frames are observed (decoded, features, depth) one frame ahead in a worker thread while the main thread
+tracks: OpenCV releases the GIL, so the two overlap on two cores; the output does not depend on it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+
+from slam_service.eval import evaluate
+from slam_service.io.colmap_model import keyframe_model, write_colmap_model
+from slam_service.io.ply import write_ply
+from slam_service.io.sequence import Sequence, open_sequence
+from slam_service.io.trajectory_io import write_tum
+from slam_service.messages import Frame, Trajectory
+from slam_service.pipeline.slam import (
+    FrameObservation,
+    PipelineConfig,
+    PipelineError,
+    SensorSetup,
+    SlamPipeline,
+)
+
+Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
+
+
+def sensor_setup(seq: Sequence, sensor: Literal["mono", "stereo", "rgbd"]) -> SensorSetup:
+    """Check that the sequence has what the sensor needs and describe its cameras."""
+    if sensor == "stereo" and len(seq.cameras) < 2:
+        raise PipelineError(
+            f"{seq.name}: --sensor stereo needs two cameras; the sequence has {len(seq.cameras)}"
+        )
+    if sensor == "rgbd":
+        if not seq.frame_list or seq.frame_list[0].depth is None:
+            raise PipelineError(f"{seq.name}: --sensor rgbd needs depth images; the sequence has none")
+        if seq.depth_scale is None:
+            raise PipelineError(f"{seq.name}: --sensor rgbd needs depth_scale in camera.yaml")
+    n = 2 if sensor == "stereo" else 1
+    return SensorSetup(
+        mode=sensor,
+        cameras=tuple(seq.cameras[:n]),
+        T_b_c=tuple(np.asarray(T) for T in seq.T_b_c[:n]),
+        depth_scale=float(seq.depth_scale or 1000.0),
+        depth_invalid=tuple(float(x) for x in seq.depth_invalid) or (0.0,),
+    )
+
+
+def ground_truth_cam0(seq: Sequence) -> Trajectory | None:
+    """Ground truth of the left camera: T_w_c0 = T_w_b T_b_c0 when it is given for the body."""
+    gt = seq.ground_truth
+    if gt is None or len(gt) == 0:
+        return None
+    if seq.ground_truth_frame == "body":
+        return Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
+    return gt
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"median": 0.0, "p95": 0.0, "mean": 0.0, "count": 0}
+    a = np.asarray(values)
+    return {
+        "median": float(np.median(a)),
+        "p95": float(np.percentile(a, 95)),
+        "mean": float(a.mean()),
+        "count": len(a),
+    }
+
+
+def _observed(pipeline: SlamPipeline, frames: list[Frame]) -> Iterator[FrameObservation]:
+    """Observations in frame order, computed one frame ahead in a worker thread."""
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as pool:
+        pending: Future[FrameObservation] | None = None
+        for frame in frames:
+            nxt = pool.submit(pipeline.observe, frame)
+            if pending is not None:
+                yield pending.result()
+            pending = nxt
+        if pending is not None:
+            yield pending.result()
+
+
+def peak_memory_mb() -> float:
+    """Peak resident set size of this process [MB] (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: PipelineConfig) -> dict[str, Any]:
+    """Write trajectory, keyframes, map, COLMAP model and config; returns the file list."""
+    out.mkdir(parents=True, exist_ok=True)
+    traj = pipeline.trajectory()
+    kfs = pipeline.keyframe_trajectory()
+    write_tum(out / "trajectory.tum", traj)
+    write_tum(out / "keyframes.tum", kfs)
+    ids, p_w, colour = pipeline.landmarks()
+    write_ply(out / "map.ply", p_w, colour if pipeline.setup.mode == "rgbd" else None)
+    # COLMAP: the keyframes in the camera the observations are measured in (rectified / pinhole left)
+    m = pipeline.tracker.map
+    kf_list = sorted(m.keyframes.values(), key=lambda k: k.kf_id)
+    index_of_point = {int(i): j for j, i in enumerate(ids.tolist())}
+    obs_img, obs_pt, obs_uv = [], [], []
+    for img_index, k in enumerate(kf_list):
+        for lm, uv in zip(k.landmark_ids.tolist(), k.uv, strict=True):
+            j = index_of_point.get(lm)
+            if j is not None:
+                obs_img.append(img_index)
+                obs_pt.append(j)
+                obs_uv.append(uv)
+    model = keyframe_model(
+        [pipeline.camera],
+        np.stack([k.T_w_c for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
+        p_w,
+        image_names=[f"kf_{k.kf_id:06d}_{k.t_ns}.png" for k in kf_list],
+        colors=colour if pipeline.setup.mode == "rgbd" else None,
+        obs_image=np.asarray(obs_img, np.int64),
+        obs_point=np.asarray(obs_pt, np.int64),
+        obs_uv=np.asarray(obs_uv, np.float64).reshape(-1, 2),
+    )
+    (out / "colmap").mkdir(exist_ok=True)
+    write_colmap_model(out / "colmap", model)
+    (out / "config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+    return {"trajectory": len(traj), "keyframes": len(kfs), "landmarks": len(ids)}
+
+
+def run_sequence(
+    path: str | os.PathLike[str],
+    sensor: Literal["mono", "stereo", "rgbd"],
+    out: str | os.PathLike[str],
+    *,
+    format: Literal["auto", "tum", "euroc", "kitti"] = "auto",
+    camera: str | os.PathLike[str] | None = None,
+    config: PipelineConfig | None = None,
+    final_ba: bool = False,
+    progress: Progress | None = None,
+    max_frames: int | None = None,
+) -> dict[str, Any]:
+    """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json)."""
+    cfg = config or PipelineConfig()
+    out_dir = Path(out)
+    t_start = time.perf_counter()
+    with open_sequence(path, format=format, camera=Path(camera) if camera else None) as seq:
+        setup = sensor_setup(seq, sensor)
+        pipeline = SlamPipeline(setup, cfg)
+        frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
+        total = len(frames)
+        t_loop = time.perf_counter()
+        for i, obs in enumerate(_observed(pipeline, frames)):
+            pipeline.track(obs)
+            if progress is not None:
+                progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
+        loop_s = time.perf_counter() - t_loop
+        ba_report: dict[str, Any] | None = None
+        if final_ba and pipeline.stats.keyframes >= 2:
+            r = pipeline.final_bundle_adjustment()
+            ba_report = {
+                "method": r.method,
+                "cost_before": r.cost_before,
+                "cost_after": r.cost_after,
+                "rms_px_before": r.rms_px_before,
+                "rms_px_after": r.rms_px_after,
+                "iterations": r.iterations,
+                "time_s": r.time_s,
+                "status": r.status,
+            }
+        files = write_outputs(pipeline, seq, out_dir, cfg)
+        st = pipeline.stats
+        report: dict[str, Any] = {
+            "sequence": str(path),
+            "format": seq.format,
+            "sensor": sensor,
+            "frames_in": st.frames_in,
+            "frames_tracked": st.frames_tracked,
+            "tracked_ratio": st.frames_tracked / max(st.frames_in, 1),
+            "losses": st.losses,
+            "segments": st.segments,
+            "keyframes": st.keyframes,
+            "landmarks": files["landmarks"],
+            "stage_ms": {k: _stats(v) for k, v in sorted(st.stage_ms.items())},
+            "backend_status": dict(st.backend_status),
+            "wall_time_s": time.perf_counter() - t_start,
+            "loop_time_s": loop_s,
+            "fps": st.frames_in / max(loop_s, 1e-9),
+            "peak_memory_mb": peak_memory_mb(),
+            "final_ba": ba_report,
+        }
+        gt = ground_truth_cam0(seq)
+        if gt is not None and files["trajectory"] >= 3:
+            align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
+            ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")
+            report["evaluation"] = ev.to_dict()
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+    return report
