@@ -83,7 +83,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         )
         if d.get("drift"):
             print(
-                f"drift         : {d['drift']['trans_percent']:.3f} %  {d['drift']['rot_deg_per_m']:.5f} deg/m"
+                f"drift         : {d['drift']['mean_trans_pct']:.3f} %  {d['drift']['mean_rot_deg_per_m']:.5f} deg/m "
+                f"over {d['drift']['n_segments']} segments of {d['drift']['lengths_m']} m"
             )
         if args.plot:
             print(f"plot          : {args.plot}")
