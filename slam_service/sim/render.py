@@ -396,7 +396,8 @@ class CameraRenderer:
             self.sample_rays = np.ascontiguousarray(srays.T, dtype=np.float32)
             self.sample_valid = np.asarray(svalid, dtype=bool)
             self.sample_angle = np.repeat(self.center_angle / np.float32(n), n * n)
-        cz = self.center_rays[2, self.center_valid]
+        # Half-angle of the view cone (for culling planes): the widest of the rays actually cast.
+        cz = np.concatenate([self.center_rays[2, self.center_valid], self.sample_rays[2, self.sample_valid]])
         self.cos_fov = float(cz.min()) if cz.size else 1.0
         # Vignetting factor per pixel: r = 1 at the farthest image corner from the principal point.
         corners = np.array([[-0.5, -0.5], [W - 0.5, -0.5], [-0.5, H - 0.5], [W - 0.5, H - 0.5]])
