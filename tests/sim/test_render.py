@@ -6,6 +6,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import so3_exp
@@ -210,6 +212,41 @@ def test_cast_rays_matches_the_slab_method_in_an_empty_room():
     normals = np.array([p.normal for p in world.planes])
     axis = slab.argmin(axis=1)
     assert np.all(np.abs(normals[plane][np.arange(len(d)), axis]) == 1.0)  # the face crossed
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    rotvec=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+    centre=st.lists(st.floats(-2.0, 2.0), min_size=3, max_size=3),
+    size=st.tuples(st.floats(0.1, 3.0), st.floats(0.1, 3.0)),
+    origin=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+    seed=st.integers(0, 2**16),
+)
+def test_cast_rays_agrees_with_the_closed_form_ray_rectangle_intersection(rotvec, centre, size, origin, seed):
+    """t = n . (p0 - o) / (n . d) when the hit lies inside the rectangle and in front (float64 oracle);
+    rays near an edge (1e-4 m) or grazing the plane are left out of the comparison."""
+    R = so3_exp(np.array(rotvec))
+    u, v, n = R[:, 0], R[:, 1], R[:, 2]
+    p0 = np.array(centre)
+    plane = TexturedPlane(p0, u, v, size, np.zeros((2, 2)), two_sided=True)
+    o = np.array(origin)
+    d = np.random.default_rng(seed).normal(size=(64, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # aim half of the rays at the rectangle
+    aim = p0 + np.random.default_rng(seed + 1).random((32, 2)) @ np.stack([size[0] * u, size[1] * v])
+    d[:32] = (aim - o) / np.linalg.norm(aim - o, axis=1, keepdims=True)
+    t, pid = cast_rays([plane], o, d)
+    denom = d @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ref = ((p0 - o) @ n) / denom
+    hit = o + t_ref[:, None] * d
+    a, b = (hit - p0) @ u, (hit - p0) @ v
+    inside = (t_ref > 0) & (a >= 0) & (a <= size[0]) & (b >= 0) & (b <= size[1])
+    margin = np.minimum.reduce([np.abs(a), np.abs(a - size[0]), np.abs(b), np.abs(b - size[1])])
+    clear = (margin > 1e-4) & (np.abs(denom) > 1e-3) & (np.abs(t_ref) > 1e-4)
+    np.testing.assert_array_equal(pid[clear] == 0, inside[clear])
+    ok = clear & inside
+    np.testing.assert_allclose(t[ok], t_ref[ok], rtol=2e-5, atol=1e-6)
 
 
 def test_one_sided_planes_are_invisible_from_behind():
