@@ -91,7 +91,7 @@ class _Model(BaseModel):
 
 
 class CameraSettings(_Model):
-    """Camera intrinsics (defaults: EuRoC cam0, scaled to the image width when that differs)."""
+    """Camera intrinsics (defaults: EuRoC cam0, scaled to the image size when that differs)."""
 
     width: int = Field(752, ge=16, le=4096, description="image width [px]")
     height: int = Field(480, ge=16, le=4096, description="image height [px]")
@@ -99,15 +99,18 @@ class CameraSettings(_Model):
     fu: float | None = Field(None, gt=0.0, description="focal length [px]; default EuRoC's, scaled to width")
     fv: float | None = Field(None, gt=0.0, description="focal length [px]; default EuRoC's, scaled to width")
     cu: float | None = Field(None, description="principal point [px]; default EuRoC's, scaled to width")
-    cv: float | None = Field(None, description="principal point [px]; default EuRoC's, scaled to width")
+    cv: float | None = Field(None, description="principal point [px]; default EuRoC's, scaled to height")
     distortion_model: Literal["none", "radtan", "equidistant"] = Field("radtan", description="lens model")
-    distortion: list[float] = Field(
-        default_factory=lambda: list(_EUROC_RADTAN),
-        description="radtan: k1 k2 p1 p2 [k3]; equidistant: k1 k2 k3 k4; none: []",
+    distortion: list[float] | None = Field(
+        None,
+        description="radtan: k1 k2 p1 p2 [k3] (default EuRoC cam0's); equidistant: k1 k2 k3 k4 (default 0); "
+        "none: []",
     )
 
     @model_validator(mode="after")
     def _check(self) -> CameraSettings:
+        if self.distortion is None:
+            return self
         n = len(self.distortion)
         expected = {"none": (0,), "radtan": (4, 5), "equidistant": (4,)}[self.distortion_model]
         if n not in expected:
@@ -120,18 +123,18 @@ class CameraSettings(_Model):
         return self
 
     def model(self) -> CameraModel:
-        """The CameraModel of these settings."""
-        s = self.width / 752.0
-        fu = self.fu if self.fu is not None else _EUROC_INTRINSICS[0] * s
-        fv = self.fv if self.fv is not None else _EUROC_INTRINSICS[1] * s
-        cu = self.cu if self.cu is not None else s * (_EUROC_INTRINSICS[2] + 0.5) - 0.5
-        cv = self.cv if self.cv is not None else s * (_EUROC_INTRINSICS[3] + 0.5) - 0.5
-        d = self.distortion
+        """The CameraModel of these settings. Default intrinsics: EuRoC cam0's, with the focal lengths
+        and cu scaled by width / 752 and cv by height / 480 (pixel-centre convention)."""
+        su, sv = self.width / 752.0, self.height / 480.0
+        fu = self.fu if self.fu is not None else _EUROC_INTRINSICS[0] * su
+        fv = self.fv if self.fv is not None else _EUROC_INTRINSICS[1] * su
+        cu = self.cu if self.cu is not None else su * (_EUROC_INTRINSICS[2] + 0.5) - 0.5
+        cv = self.cv if self.cv is not None else sv * (_EUROC_INTRINSICS[3] + 0.5) - 0.5
         distortion: RadTan | Equidistant | None
         if self.distortion_model == "radtan":
-            distortion = RadTan(*d)
+            distortion = RadTan(*(self.distortion if self.distortion is not None else _EUROC_RADTAN))
         elif self.distortion_model == "equidistant":
-            distortion = Equidistant(*d)
+            distortion = Equidistant(*(self.distortion or []))
         else:
             distortion = None
         return CameraModel(self.width, self.height, fu, fv, cu, cv, 0.0, distortion)

@@ -231,6 +231,20 @@ def test_same_config_same_bytes_and_another_seed_differs(tmp_path):
     assert not (tmp_path / "a" / "mav0" / "cam1").exists()
 
 
+def test_camera_settings_defaults():
+    default = SimulationConfig().camera.model()
+    assert (default.fu, default.fv, default.cu, default.cv) == (458.654, 457.296, 367.215, 248.375)
+    assert default.distortion == RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)
+    vga = SimulationConfig.model_validate(
+        {"camera": {"width": 640, "height": 480, "distortion_model": "none"}}
+    )
+    cam = vga.camera.model()
+    assert cam.distortion is None and abs(cam.cu - 319.5) < 15 and abs(cam.cv - 239.5) < 15
+    assert cam.fu == pytest.approx(458.654 * 640 / 752)
+    fish = SimulationConfig.model_validate({"camera": {"distortion_model": "equidistant"}}).camera.model()
+    assert fish.distortion == Equidistant(0.0, 0.0, 0.0, 0.0)
+
+
 def test_bad_configs_and_output_folders_are_refused(tmp_path):
     with pytest.raises(ValidationError, match="rgbd"):
         SimulationConfig(layout="euroc", sensor="rgbd")
