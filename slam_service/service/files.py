@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
 import secrets
 import shutil
 from collections.abc import Mapping
@@ -31,6 +30,7 @@ from typing import Final, get_args
 from slam_service.messages import Frame, ImageRef, SensorKind
 from slam_service.service.store import (
     ANY_OWNER,
+    SESSION_ID_PATTERN,
     FramePart,
     FrameRecord,
     OwnerFilter,
@@ -45,7 +45,6 @@ from slam_service.service.store import (
 
 DB_NAME: Final = "slam.db"
 _TMP_MARK: Final = ".tmp-"
-_SESSION_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _SEQ_DIGITS: Final = 10
 
 # The parts a frame of each sensor carries (issue 3: `image`, plus `right` or `depth` by sensor).
@@ -161,8 +160,8 @@ class DataDir:
         return self.root / "sessions"
 
     def session_dir(self, session_id: str) -> Path:
-        if not _SESSION_ID.fullmatch(session_id):
-            raise StoreError(f"session id must match {_SESSION_ID.pattern}, got {session_id!r}")
+        if not SESSION_ID_PATTERN.fullmatch(session_id):
+            raise StoreError(f"session id must match {SESSION_ID_PATTERN.pattern}, got {session_id!r}")
         return self.sessions_dir / session_id
 
     def frames_dir(self, session_id: str) -> Path:
@@ -325,6 +324,7 @@ class FrameStore:
 
     def put_snapshot(self, session_id: str, upto_seq: int, data: bytes) -> SnapshotRecord:
         """Store an engine snapshot covering frames up to ``upto_seq``, file first, then its row."""
+        upto_seq = check_int(upto_seq, "snapshot upto_seq", -1)
         snap_dir = self.data_dir.snapshots_dir(session_id)
         self.store.get_session(session_id, owner=ANY_OWNER)
         ensure_dir(snap_dir)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import enum
 import json
+import re
 import sqlite3
 import threading
 import time
@@ -79,6 +80,7 @@ SAMPLE_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = {
     "gps": ("x", "y", "z", "sigma"),  # p_w [m], sigma [m] (messages.GpsSample)
 }
 _INT64_MAX: Final = 2**63 - 1
+SESSION_ID_PATTERN: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")  # also a directory name (files.DataDir)
 
 # Each migration is a list of statements applied in one transaction; never edit a released one, append.
 _V1: Final = (
@@ -496,6 +498,8 @@ class Store:
         if sensor not in get_args(SensorKind):
             raise StoreError(f"sensor must be one of {', '.join(get_args(SensorKind))}, got {sensor!r}")
         sid = uuid.uuid4().hex if session_id is None else session_id
+        if not SESSION_ID_PATTERN.fullmatch(sid):
+            raise StoreError(f"session id must match {SESSION_ID_PATTERN.pattern}, got {sid!r}")
         setup_json = _json_dump(setup, "session setup")
         now = self._clock()
         with self.write() as conn:
@@ -551,12 +555,17 @@ class Store:
             self._holder().conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,))
         return record
 
-    def _require_open(self, conn: sqlite3.Connection, session_id: str, what: str) -> None:
+    def _require_session(self, conn: sqlite3.Connection, session_id: str) -> str:
+        """The session's state, or :class:`NotFoundError`."""
         row = conn.execute("SELECT state FROM sessions WHERE id = ?", (session_id,)).fetchone()
         if row is None:
             raise NotFoundError(f"session {session_id!r} not found")
-        if row[0] != "open":
-            raise ConflictError(f"session {session_id!r} is {row[0]}: it accepts no more {what}")
+        return str(row[0])
+
+    def _require_open(self, conn: sqlite3.Connection, session_id: str, what: str) -> None:
+        state = self._require_session(conn, session_id)
+        if state != "open":
+            raise ConflictError(f"session {session_id!r} is {state}: it accepts no more {what}")
 
     # -- frames ------------------------------------------------------------------------------------------
 
@@ -649,6 +658,8 @@ class Store:
                 f"{stream} t_ns must be a 1-D integer array, got shape {t.shape} dtype {t.dtype}"
             )
         t = t.astype(np.int64)
+        if t.size == 0 and v.size == 0:
+            v = v.reshape(0, len(cols))
         if v.shape != (t.size, len(cols)):
             raise StoreError(
                 f"{stream} values must have shape ({t.size}, {len(cols)}) ({', '.join(cols)}), got {v.shape}"
@@ -738,8 +749,7 @@ class Store:
         """
         check_int(upto_seq, "snapshot upto_seq", -1)
         with self.write() as conn:
-            if conn.execute("SELECT 1 FROM sessions WHERE id = ?", (session_id,)).fetchone() is None:
-                raise NotFoundError(f"session {session_id!r} not found")
+            self._require_session(conn, session_id)
             old = conn.execute(
                 "SELECT * FROM snapshots WHERE session_id = ? AND upto_seq = ?", (session_id, upto_seq)
             ).fetchone()
@@ -831,7 +841,7 @@ class Store:
                         )
                     return self.get_operation(row[1], owner=ANY_OWNER), False
             if session_id is not None:
-                self._require_open(conn, session_id, "operations")
+                self._require_session(conn, session_id)
             conn.execute(
                 "INSERT INTO operations VALUES (?, ?, ?, ?, 'pending', ?, NULL, NULL, 0, ?, ?)",
                 (op_id, kind, owner_key_id, session_id, metadata_json, now, now),
@@ -887,6 +897,8 @@ class Store:
                 params.append(value)
         with self.write() as conn:
             self._require_unfinished(op_id)
+            if session_id is not None:
+                self._require_session(conn, session_id)
             conn.execute(f"UPDATE operations SET {', '.join(sets)} WHERE id = ?", (*params, op_id))
         return self.get_operation(op_id, owner=ANY_OWNER)
 
