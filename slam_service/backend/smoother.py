@@ -1,0 +1,697 @@
+"""The online visual backend: iSAM2 over keyframe poses and landmarks in a fixed lag (issue 4, "Backend").
+
+The graph, in the words of gtsam's VisualISAM2Example: X(k) is keyframe k's pose ``T_w_c``, L(j) landmark
+j; each observation is a projection or stereo factor (``factors.py``). Three kinds of prior fix what the
+images cannot:
+
+- the gauge: a tight prior on the first keyframe (it is the world frame); for mono also the scale: a
+  prior on the distance between the first keyframe and the first one that moved away from it, at the
+  frontend's value (its initialisation fixed the scale, we keep it);
+- a weak prior on each landmark's guess (sigma = ``landmark_prior_depth_ratio`` x depth): a low-parallax
+  point's depth is then determinate, instead of stopping gtsam's Cholesky (measured: without it a mono
+  run raises IndeterminantLinearSystem at its third keyframe, with Huber weights and 1-2 degree rays);
+- a weak prior on a keyframe's tracking guess when it sees fewer than ``keyframe_prior_min_observations``
+  landmarks of the graph, so that the pose is determinate.
+
+Bounded cost: gtsam's ``IncrementalFixedLagSmoother`` (iSAM2 inside) marginalises every variable whose
+timestamp falls out of the lag. A keyframe's timestamp is its index (lag in keyframes) or its time (lag
+in seconds); a landmark's is that of its newest observing keyframe, refreshed on each observation, so it
+is marginalised only after its last observer left the window. The active problem is then the window's
+keyframes, the landmarks they see and the marginal factors on them, whatever the length of the run.
+
+A landmark enters the graph once it is constrained: one stereo observation, or (mono) two observations
+whose rays differ by ``min_parallax_deg`` -- with one ray its depth is free. It is removed when its mean
+chi2 / bound over its observations in the window stays over 1 for ``outlier_patience`` updates (or at
+once when it falls behind a camera): its factors go through the smoother's ``factorsToRemove`` and a
+loose prior keeps the now isolated variable determinate until the window drops it.
+
+A RuntimeError from gtsam in an update is caught there and recovered from by rebuilding the smoother
+from the current estimate, anchored at the window's oldest keyframe(s); if that fails too, without the
+landmarks that entered with this keyframe; and last with poses only. It never ends a run; the status of
+the BackendUpdate says what happened.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+from numpy.typing import NDArray
+
+from slam_service.backend.bundle_adjustment import MapProblem
+from slam_service.backend.config_models import BackendConfig
+from slam_service.backend.factors import MAX_ID, FactorBuilder, max_parallax_deg
+from slam_service.geometry.gtsam_interop import pose_to_gtsam
+from slam_service.messages import BackendUpdate, KeyframeMsg, StereoRig
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+_L_CHR = ord("l")
+# A keyframe pose given to the backend must be rigid to this tolerance (as gtsam_interop checks).
+_RIGID_TOL = 1e-6
+
+FactorName = tuple[str, int, int]
+# Rebuilds tried after a RuntimeError before the window is kept with its poses only.
+_MAX_REBUILDS = 6
+_NEAR_VARIABLE = re.compile(r"near variable (\d+)")
+
+
+class BackendError(ValueError):
+    """A keyframe message the backend cannot take (the message names the field)."""
+
+
+@dataclass
+class _Keyframe:
+    t_ns: int
+    time: float  # smoother timestamp
+    T_w_c: FloatArray  # latest estimate (the guess until the first update)
+    active: bool = True  # still in the smoother's window
+    landmarks: dict[int, None] = field(default_factory=dict)  # landmarks with a factor on this keyframe
+
+
+@dataclass
+class _Landmark:
+    p_w: FloatArray  # latest estimate (the guess while pending)
+    state: str = "pending"  # pending | active | dormant (marginalised) | removed
+    obs: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # kf -> (u, v, u_right)
+    in_graph: dict[int, None] = field(default_factory=dict)  # keyframes whose factor is in the smoother
+    time: float = 0.0
+    strikes: int = 0
+    priors: list[tuple[FloatArray, float]] = field(default_factory=list)  # weak priors given on entering
+
+
+@dataclass
+class _Batch:
+    """Factors, values and timestamps of one smoother update, with the names of the factors."""
+
+    graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    names: list[FactorName | None] = field(default_factory=list)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+    timestamps: dict[Any, float] = field(default_factory=dict)  # gtsam key -> time
+    remove: list[int] = field(default_factory=list)
+
+    def add(self, name: FactorName | None, factor: gtsam.NonlinearFactor) -> None:
+        self.graph.add(factor)
+        self.names.append(name)
+
+
+def _reason(error: RuntimeError) -> str:
+    """The first line of a gtsam exception's message (and the variable it names, if any)."""
+    lines = [ln.strip() for ln in str(error).strip().splitlines() if ln.strip()]
+    if not lines:
+        return type(error).__name__
+    if len(lines) > 1 and lines[0].endswith("variable"):
+        return f"{lines[0]} {lines[1]}"
+    return lines[0]
+
+
+def _culprit(error: RuntimeError) -> int | None:
+    """The gtsam key an IndeterminantLinearSystem message names ("near variable <key>"), if any."""
+    m = _NEAR_VARIABLE.search(" ".join(str(error).split()))
+    return int(m.group(1)) if m else None
+
+
+def _as(arr: object, dtype: type, shape: tuple[int | None, ...], name: str) -> np.ndarray:
+    a = np.asarray(arr)
+    if dtype is np.int64 and a.size and not np.issubdtype(a.dtype, np.integer):
+        raise BackendError(f"KeyframeMsg.{name} must be integers, got dtype {a.dtype}")
+    a = a.astype(dtype, copy=False)
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
+        want = ", ".join("N" if s is None else str(s) for s in shape)
+        raise BackendError(f"KeyframeMsg.{name} must have shape ({want}), got {a.shape}")
+    return a
+
+
+class VisualBackend:
+    """iSAM2 in a fixed-lag smoother over keyframes and landmarks; one instance per map (module docstring)."""
+
+    def __init__(self, rig: StereoRig, config: BackendConfig | None = None) -> None:
+        self.rig = rig
+        self.config = config if config is not None else BackendConfig()
+        self.builder = FactorBuilder(rig, self.config)
+        c = self.config
+        # Keys with a timestamp below (newest - lag) are marginalised; with integer keyframe times, a lag
+        # of n - 0.5 keeps exactly the n newest keyframes.
+        self._lag = c.lag - 0.5 if c.lag_unit == "keyframes" else c.lag
+        self._smoother = self._new_smoother()
+        self._kfs: dict[int, _Keyframe] = {}
+        self._lms: dict[int, _Landmark] = {}
+        self._active_kfs: dict[int, None] = {}
+        self._active_lms: dict[int, None] = {}
+        self._index: dict[FactorName, int] = {}  # smoother factor index of each named factor
+        self._kf_priors: dict[int, tuple[FloatArray, FloatArray]] = {}  # kf -> (T_w_c, sigmas)
+        self._anchors: dict[int, FloatArray] = {}  # rebuild anchors (not part of the map problem)
+        self._range: tuple[int, int, float, float] | None = None  # mono scale prior (a, b, d, sigma)
+        self._first_kf: int | None = None
+        self._t0_ns = 0
+        self._last_t_ns: int | None = None
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        params.relinearizeSkip = self.config.relinearize_skip
+        return gtsam.IncrementalFixedLagSmoother(self._lag, params)
+
+    # --- input checks ------------------------------------------------------------------------------------
+
+    def _check(self, msg: KeyframeMsg) -> None:
+        kf = msg.kf_id
+        if isinstance(kf, bool) or not isinstance(kf, int | np.integer) or not 0 <= int(kf) <= MAX_ID:
+            raise BackendError(f"KeyframeMsg.kf_id must be an int in [0, {MAX_ID}], got {kf!r}")
+        if int(kf) in self._kfs:
+            raise BackendError(f"KeyframeMsg.kf_id {kf} was already added (duplicate keyframe)")
+        if self._last_t_ns is not None and int(msg.t_ns) <= self._last_t_ns:
+            raise BackendError(
+                f"KeyframeMsg.t_ns {msg.t_ns} must be after the previous keyframe's {self._last_t_ns}"
+            )
+        T = _as(msg.T_w_c, np.float64, (4, 4), "T_w_c")
+        if not np.all(np.isfinite(T)):
+            raise BackendError(f"KeyframeMsg.T_w_c of keyframe {kf} has non-finite entries")
+        R = T[:3, :3]
+        if (
+            np.abs(R.T @ R - np.eye(3)).max() > _RIGID_TOL
+            or abs(np.linalg.det(R) - 1.0) > _RIGID_TOL
+            or np.any(T[3] != [0.0, 0.0, 0.0, 1.0])
+        ):
+            raise BackendError(
+                f"KeyframeMsg.T_w_c of keyframe {kf} is not a rigid transform (tol {_RIGID_TOL})"
+            )
+        ids = _as(msg.landmark_ids, np.int64, (None,), "landmark_ids")
+        n = ids.shape[0]
+        uv = _as(msg.uv, np.float64, (n, 2), "uv")
+        ur = _as(msg.u_right, np.float64, (n,), "u_right")
+        self._check_observations(f"keyframe {kf}", ids, uv, ur, "landmark_ids", "uv", "u_right")
+        new = _as(msg.new_landmark_ids, np.int64, (None,), "new_landmark_ids")
+        p_new = _as(msg.new_landmark_p_w, np.float64, (new.shape[0], 3), "new_landmark_p_w")
+        if np.unique(new).size != new.size:
+            raise BackendError(f"KeyframeMsg.new_landmark_ids of keyframe {kf} has duplicates")
+        if not np.all(np.isfinite(p_new)):
+            raise BackendError(f"KeyframeMsg.new_landmark_p_w of keyframe {kf} has non-finite entries")
+        if np.setdiff1d(new, ids).size:
+            raise BackendError(
+                f"KeyframeMsg.new_landmark_ids of keyframe {kf} must be a subset of landmark_ids"
+            )
+        new_set = set(new.tolist())
+        known = [j for j in new_set if j in self._lms]
+        if known:
+            raise BackendError(
+                f"KeyframeMsg.new_landmark_ids: landmark {min(known)} already exists (duplicate)"
+            )
+        unknown = [j for j in ids.tolist() if j not in self._lms and j not in new_set]
+        if unknown:
+            raise BackendError(
+                f"KeyframeMsg.landmark_ids: landmark {unknown[0]} is neither known nor in new_landmark_ids"
+            )
+        for i, entry in enumerate(msg.earlier_observations):
+            if len(entry) != 4:
+                raise BackendError(f"KeyframeMsg.earlier_observations[{i}] must be (kf_id, ids, uv, u_right)")
+            ekf, eids, euv, eur = entry
+            if int(ekf) not in self._kfs:
+                raise BackendError(f"KeyframeMsg.earlier_observations[{i}]: keyframe {ekf} is unknown")
+            e_ids = _as(eids, np.int64, (None,), f"earlier_observations[{i}].ids")
+            e_uv = _as(euv, np.float64, (e_ids.shape[0], 2), f"earlier_observations[{i}].uv")
+            e_ur = _as(eur, np.float64, (e_ids.shape[0],), f"earlier_observations[{i}].u_right")
+            where = f"earlier_observations[{i}]"
+            self._check_observations(
+                where, e_ids, e_uv, e_ur, f"{where}.ids", f"{where}.uv", f"{where}.u_right"
+            )
+            stray = [j for j in e_ids.tolist() if j not in new_set]
+            if stray:
+                raise BackendError(f"KeyframeMsg.{where}: landmark {stray[0]} is not in new_landmark_ids")
+
+    def _check_observations(
+        self, where: str, ids: IntArray, uv: FloatArray, ur: FloatArray, f_ids: str, f_uv: str, f_ur: str
+    ) -> None:
+        if ids.size and (ids.min() < 0 or ids.max() > MAX_ID):
+            raise BackendError(f"KeyframeMsg.{f_ids} of {where} must lie in [0, {MAX_ID}]")
+        if np.unique(ids).size != ids.size:
+            raise BackendError(f"KeyframeMsg.{f_ids} of {where} has duplicates")
+        if not np.all(np.isfinite(uv)):
+            raise BackendError(f"KeyframeMsg.{f_uv} of {where} has non-finite entries")
+        if np.any(np.isinf(ur)):
+            raise BackendError(f"KeyframeMsg.{f_ur} of {where} must be finite or NaN")
+        if self.rig.kind == "mono" and not np.all(np.isnan(ur)):
+            raise BackendError(f"KeyframeMsg.{f_ur} of {where} must be NaN for a mono rig")
+
+    # --- the update ----------------------------------------------------------------------------------------
+
+    def add_keyframe(self, msg: KeyframeMsg) -> BackendUpdate:
+        """Add a keyframe, its observations and new landmarks; one smoother update (module docstring)."""
+        t_start = time.perf_counter()
+        self._check(msg)
+        c, b = self.config, self.builder
+        kf = int(msg.kf_id)
+        if self._first_kf is None:
+            self._t0_ns = int(msg.t_ns)
+        self._last_t_ns = int(msg.t_ns)
+        t = float(len(self._kfs)) if c.lag_unit == "keyframes" else (int(msg.t_ns) - self._t0_ns) * 1e-9
+        horizon = t - self._lag  # a variable older than this leaves the window in this update
+        T_guess = np.array(msg.T_w_c, dtype=np.float64)
+        batch = _Batch()
+        removed: list[int] = []
+
+        self._kfs[kf] = _Keyframe(t_ns=int(msg.t_ns), time=t, T_w_c=T_guess)
+        self._active_kfs[kf] = None
+        batch.values.insert(X(kf), pose_to_gtsam(T_guess))
+        batch.timestamps[X(kf)] = t
+        if self._first_kf is None:
+            # The first keyframe is the world frame: a tight prior on it fixes the gauge.
+            self._first_kf = kf
+            self._add_pose_prior(batch, kf, T_guess, b.gauge_sigmas)
+        elif self.rig.kind == "mono" and self._range is None:
+            # Mono: the images fix the map only up to scale; keep the frontend's scale as the length of the
+            # first baseline (between the first keyframe and the first one that moved away from it).
+            first = self._kfs[self._first_kf]
+            d = float(np.linalg.norm(T_guess[:3, 3] - first.T_w_c[:3, 3]))
+            if d > 1e-9 and first.active and first.time >= horizon:
+                self._range = (self._first_kf, kf, d, c.scale_sigma_ratio * d)
+                batch.add(("range", self._first_kf, kf), b.scale_prior(*self._range))
+
+        ids = np.asarray(msg.landmark_ids, dtype=np.int64).tolist()
+        uv = np.asarray(msg.uv, dtype=np.float64).reshape(-1, 2)
+        ur = np.asarray(msg.u_right, dtype=np.float64).reshape(-1)
+        p_new = np.asarray(msg.new_landmark_p_w, dtype=np.float64).reshape(-1, 3)
+        for j, p in zip(np.asarray(msg.new_landmark_ids, dtype=np.int64).tolist(), p_new, strict=True):
+            self._lms[j] = _Landmark(p_w=p.copy())
+        for ekf, eids, euv, eur in msg.earlier_observations:
+            e_uv = np.asarray(euv, dtype=np.float64).reshape(-1, 2)
+            e_ur = np.asarray(eur, dtype=np.float64).reshape(-1)
+            for j, (u, v), r in zip(
+                np.asarray(eids, dtype=np.int64).tolist(), e_uv.tolist(), e_ur.tolist(), strict=True
+            ):
+                self._lms[j].obs[int(ekf)] = (u, v, r)
+
+        observed_active: list[int] = []
+        observed_other: list[int] = []
+        for j, (u, v), r in zip(ids, uv.tolist(), ur.tolist(), strict=True):
+            lm = self._lms[j]
+            if lm.state == "removed":
+                continue  # the frontend has not yet applied our removal
+            lm.obs[kf] = (u, v, r)
+            (observed_active if lm.state == "active" else observed_other).append(j)
+
+        # Landmarks already in the graph: one behind the new camera is a mismatch (errata 5), and its factor
+        # would have zero Jacobians; it is removed instead.
+        if observed_active:
+            P = np.stack([self._lms[j].p_w for j in observed_active])
+            depth = ((P - T_guess[:3, 3]) @ T_guess[:3, :3])[:, 2]
+            for j, z in zip(observed_active, depth.tolist(), strict=True):
+                if z < c.min_depth:
+                    self._remove_landmark(batch, j)
+                    removed.append(j)
+                    continue
+                lm = self._lms[j]
+                batch.add(("obs", kf, j), b.observation(kf, j, *lm.obs[kf]))
+                lm.in_graph[kf] = None
+                self._kfs[kf].landmarks[j] = None
+                lm.time = t
+                batch.timestamps[L(j)] = t
+
+        # Pending (new or re-observed) landmarks enter once they are constrained.
+        for j in observed_other:
+            verdict, kfs = self._admission(j, horizon)
+            if verdict == "enter":
+                self._enter(batch, j, kfs, t)
+            elif verdict == "reject":
+                self._lms[j].state = "removed"
+                removed.append(j)
+
+        if kf != self._first_kf and len(self._kfs[kf].landmarks) < c.keyframe_prior_min_observations:
+            self._add_pose_prior(batch, kf, T_guess, b.keyframe_prior_sigmas)
+
+        statuses = [self._commit(batch, c.iterations_per_keyframe, horizon, removed)]
+        self._after_update()
+
+        outliers = self._outliers()
+        if outliers:
+            batch = _Batch()
+            for j in outliers:
+                self._remove_landmark(batch, j)
+            removed.extend(outliers)
+            statuses.append(self._commit(batch, 1, horizon, removed))
+            self._after_update()
+
+        status = "; ".join(s for s in statuses if s != "ok") or "ok"
+        kf_ids = np.array(list(self._active_kfs), dtype=np.int64)
+        lm_ids = np.array(sorted(self._active_lms), dtype=np.int64)
+        return BackendUpdate(
+            kf_ids=kf_ids,
+            T_w_c=np.array([self._kfs[k].T_w_c for k in kf_ids.tolist()]).reshape(-1, 4, 4),
+            landmark_ids=lm_ids,
+            landmark_p_w=np.array([self._lms[j].p_w for j in lm_ids.tolist()]).reshape(-1, 3),
+            removed_landmark_ids=np.array(removed, dtype=np.int64),
+            update_ms=(time.perf_counter() - t_start) * 1e3,
+            status=status,
+        )
+
+    def _add_pose_prior(self, batch: _Batch, kf: int, T_w_c: FloatArray, sigmas: FloatArray) -> None:
+        self._kf_priors[kf] = (T_w_c.copy(), sigmas.copy())
+        batch.add(("prior", kf, 0), self.builder.pose_prior(kf, T_w_c, sigmas))
+
+    def _admission(self, j: int, horizon: float) -> tuple[str, list[int]]:
+        """("enter" | "wait" | "reject", keyframes of the window that observe landmark j)."""
+        lm, c = self._lms[j], self.config
+        kfs = [k for k in lm.obs if self._kfs[k].active and self._kfs[k].time >= horizon]
+        if not kfs:
+            return "wait", kfs
+        T = np.stack([self._kfs[k].T_w_c for k in kfs])
+        depth = np.einsum("kji,kj->ki", T[:, :3, :3], lm.p_w - T[:, :3, 3])[:, 2]
+        if np.any(depth < c.min_depth):
+            return "reject", kfs  # the guess lies behind a camera that sees it (errata 5)
+        obs = np.array([lm.obs[k] for k in kfs], dtype=np.float64)
+        if np.any(self.builder.is_stereo(obs[:, :2], obs[:, 2])):
+            return "enter", kfs  # one stereo observation fixes the point
+        rays, ok = self.builder.bearings_w(T, obs[:, :2])
+        if np.count_nonzero(ok) >= 2 and max_parallax_deg(rays[ok]) >= c.min_parallax_deg:
+            return "enter", kfs  # two rays that differ enough fix its depth
+        return "wait", kfs
+
+    def _enter(self, batch: _Batch, j: int, kfs: list[int], t: float) -> None:
+        lm, b, c = self._lms[j], self.builder, self.config
+        batch.values.insert(L(j), lm.p_w.copy())
+        if c.landmark_prior_depth_ratio > 0.0:
+            T = self._kfs[kfs[-1]].T_w_c
+            depth = float(((lm.p_w - T[:3, 3]) @ T[:3, :3])[2])
+            sigma = c.landmark_prior_depth_ratio * depth
+            lm.priors.append((lm.p_w.copy(), sigma))
+            batch.add(("lmprior", j, 0), b.landmark_prior(j, lm.p_w, sigma))
+        for k in kfs:
+            batch.add(("obs", k, j), b.observation(k, j, *lm.obs[k]))
+            lm.in_graph[k] = None
+            self._kfs[k].landmarks[j] = None
+        lm.state, lm.time, lm.strikes = "active", max(self._kfs[k].time for k in kfs), 0
+        batch.timestamps[L(j)] = lm.time
+        self._active_lms[j] = None
+
+    def _drop_factors(self, j: int) -> list[int]:
+        """Forget landmark j's factors (bookkeeping); the smoother indices of those it had."""
+        lm = self._lms[j]
+        idx = [self._index.pop(("obs", k, j)) for k in lm.in_graph if ("obs", k, j) in self._index]
+        for k in lm.in_graph:
+            self._kfs[k].landmarks.pop(j, None)
+        lm.in_graph.clear()
+        if ("lmprior", j, 0) in self._index:
+            idx.append(self._index.pop(("lmprior", j, 0)))
+        self._active_lms.pop(j, None)
+        return idx
+
+    def _remove_landmark(self, batch: _Batch, j: int) -> None:
+        lm = self._lms[j]
+        batch.remove.extend(self._drop_factors(j))
+        # The variable stays in the smoother until the window drops it: keep it determinate.
+        batch.add(None, self.builder.tombstone(j, lm.p_w))
+        lm.state = "removed"
+
+    def _commit(self, batch: _Batch, iterations: int, horizon: float, removed: list[int]) -> str:
+        """One smoother update (and iterations - 1 more); on a RuntimeError, recover (module docstring)."""
+        try:
+            self._smoother.update(batch.graph, batch.values, batch.timestamps, batch.remove)
+            indices = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+            for name, i in zip(batch.names, indices, strict=True):
+                if name is not None:
+                    self._index[name] = int(i)
+            for _ in range(iterations - 1):
+                self._smoother.update()
+            return "ok"
+        except RuntimeError as e:
+            return self._recover(e, horizon, removed)
+
+    # --- recovery ------------------------------------------------------------------------------------------
+
+    def _recover(self, error: RuntimeError, horizon: float, removed: list[int]) -> str:
+        """Rebuild the smoother; while gtsam still raises, drop the landmark it names (reported as removed)
+        or hold the keyframe it names with a weak prior; last, keep only the window's poses."""
+        # Variables the failed update would have marginalised leave the window now.
+        for k in [k for k in self._active_kfs if self._kfs[k].time < horizon]:
+            self._deactivate_kf(k)
+        for j in [j for j in self._active_lms if self._lms[j].time < horizon]:
+            self._drop_factors(j)
+            self._lms[j].state = "dormant"
+        first = _reason(error)
+        actions: list[str] = []
+        for _attempt in range(_MAX_REBUILDS):
+            try:
+                self._rebuild(poses_only=False)
+                return f"gtsam raised '{first}'; rebuilt from the current estimate" + "".join(actions)
+            except RuntimeError as e:
+                error = e
+            key = _culprit(error)
+            if (
+                key is not None
+                and gtsam.Symbol(key).chr() == _L_CHR
+                and gtsam.Symbol(key).index() in self._active_lms
+            ):
+                j = int(gtsam.Symbol(key).index())
+                self._drop_factors(j)
+                self._lms[j].state = "removed"
+                removed.append(j)
+                actions.append(f", without landmark {j}")
+            elif (
+                key is not None
+                and gtsam.Symbol(key).chr() == ord("x")
+                and gtsam.Symbol(key).index() in self._active_kfs
+            ):
+                k = int(gtsam.Symbol(key).index())
+                if k in self._kf_priors:
+                    break  # a prior did not help: give up on the landmarks
+                self._kf_priors[k] = (self._kfs[k].T_w_c.copy(), self.builder.keyframe_prior_sigmas.copy())
+                actions.append(f", keyframe {k} held by a weak prior")
+            else:
+                break
+        self._rebuild(poses_only=True)
+        return f"gtsam raised '{first}'; rebuilt with the window's poses only"
+
+    def _rebuild(self, poses_only: bool) -> None:
+        """A new smoother over the window's keyframes and landmarks at their current estimates, anchored at
+        the oldest keyframe(s): they stand for the marginal information the old smoother had."""
+        c, b = self.config, self.builder
+        if poses_only:
+            for j in list(self._active_lms):
+                self._drop_factors(j)
+                self._lms[j].state = "dormant"
+        # Landmarks left with too few constraints in the window wait for new observations.
+        for j in list(self._active_lms):
+            lm = self._lms[j]
+            obs = np.array([lm.obs[k] for k in lm.in_graph], dtype=np.float64).reshape(-1, 3)
+            T = np.array([self._kfs[k].T_w_c for k in lm.in_graph]).reshape(-1, 4, 4)
+            rays, ok = b.bearings_w(T, obs[:, :2])
+            stereo = np.any(b.is_stereo(obs[:, :2], obs[:, 2]))
+            if not (
+                stereo or (np.count_nonzero(ok) >= 2 and max_parallax_deg(rays[ok]) >= c.min_parallax_deg)
+            ):
+                self._drop_factors(j)
+                lm.state = "dormant"
+        kfs = list(self._active_kfs)
+        # Anchor the oldest keyframe (mono: the two oldest, which also keeps the scale) at its estimate, in
+        # place of the marginal information the old smoother had; never the new keyframe, whose pose is a
+        # guess (unless it is alone).
+        # With poses only, every keyframe but the new one keeps its estimate: the window's past is kept.
+        n_anchor = max(
+            1, len(kfs) - 1 if poses_only else min(len(kfs) - 1, 2 if self.rig.kind == "mono" else 1)
+        )
+        for k in kfs[:n_anchor]:
+            if k != self._first_kf:
+                self._anchors[k] = self._kfs[k].T_w_c.copy()
+        # A keyframe left with too few landmarks (with poses only: the new one) keeps its estimate, loosely.
+        for k in kfs:
+            few = len(self._kfs[k].landmarks) < c.keyframe_prior_min_observations
+            if (
+                k != self._first_kf
+                and k not in self._anchors
+                and k not in self._kf_priors
+                and (few or poses_only)
+            ):
+                self._kf_priors[k] = (self._kfs[k].T_w_c.copy(), b.keyframe_prior_sigmas.copy())
+        batch = _Batch()
+        for k in kfs:
+            kf = self._kfs[k]
+            batch.values.insert(X(k), pose_to_gtsam(kf.T_w_c))
+            batch.timestamps[X(k)] = kf.time
+            if k in self._kf_priors:
+                T, sig = self._kf_priors[k]
+                batch.add(("prior", k, 0), b.pose_prior(k, T, sig))
+            if k in self._anchors:
+                batch.add(("anchor", k, 0), b.pose_prior(k, self._anchors[k], b.gauge_sigmas))
+        if self._range is not None and all(k in self._active_kfs for k in self._range[:2]):
+            batch.add(("range", self._range[0], self._range[1]), b.scale_prior(*self._range))
+        for j in self._active_lms:
+            lm = self._lms[j]
+            batch.values.insert(L(j), lm.p_w.copy())
+            batch.timestamps[L(j)] = lm.time
+            if lm.priors:
+                batch.add(("lmprior", j, 0), b.landmark_prior(j, *lm.priors[-1]))
+            for k in lm.in_graph:
+                batch.add(("obs", k, j), b.observation(k, j, *lm.obs[k]))
+        self._smoother = self._new_smoother()
+        self._index = {}
+        self._smoother.update(batch.graph, batch.values, batch.timestamps)
+        indices = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+        for name, i in zip(batch.names, indices, strict=True):
+            if name is not None:
+                self._index[name] = int(i)
+        for _ in range(self.config.iterations_per_keyframe - 1):
+            self._smoother.update()
+
+    # --- after an update -------------------------------------------------------------------------------------
+
+    def _deactivate_kf(self, k: int) -> None:
+        kf = self._kfs[k]
+        for j in kf.landmarks:
+            self._index.pop(("obs", k, j), None)
+            self._lms[j].in_graph.pop(k, None)
+        kf.landmarks.clear()
+        for name in (("prior", k, 0), ("anchor", k, 0)):
+            self._index.pop(name, None)
+        self._anchors.pop(k, None)
+        if self._range is not None and k in self._range[:2]:
+            self._index.pop(("range", self._range[0], self._range[1]), None)
+        kf.active = False
+        self._active_kfs.pop(k, None)
+
+    def _after_update(self) -> None:
+        """Forget what the smoother marginalised (its factor slots get reused) and read the estimate."""
+        in_window = self._smoother.timestamps()
+        for k in [k for k in self._active_kfs if X(k) not in in_window]:
+            self._deactivate_kf(k)
+        for j in [j for j in self._active_lms if L(j) not in in_window]:
+            self._drop_factors(j)
+            self._lms[j].state = "dormant"
+        est = self._smoother.calculateEstimate()
+        keys = np.array(est.keys(), dtype=np.uint64)
+        is_l = (keys >> np.uint64(56)) == np.uint64(_L_CHR)
+        l_keys = keys[is_l]
+        if l_keys.size:
+            points = gtsam.utilities.extractPoint3(est)
+            for key, p in zip((l_keys - np.uint64(L(0))).tolist(), points, strict=True):
+                lm = self._lms[key]
+                if lm.state == "active":
+                    lm.p_w = p.copy()
+        poses = gtsam.utilities.extractPose3(est)
+        for key, row in zip((keys[~is_l] - np.uint64(X(0))).tolist(), poses, strict=True):
+            T = np.eye(4)
+            T[:3, :3] = row[:9].reshape(3, 3)
+            T[:3, 3] = row[9:]
+            self._kfs[key].T_w_c = T
+
+    def _outliers(self) -> list[int]:
+        """Landmarks whose mean chi2 / bound over their observations in the window stayed over 1 for
+        ``outlier_patience`` updates, or that lie behind one of their cameras now."""
+        c = self.config
+        pairs = [(k, j) for k in self._active_kfs for j in self._kfs[k].landmarks]
+        if not pairs:
+            return []
+        T = np.array([self._kfs[k].T_w_c for k, _ in pairs])
+        P = np.array([self._lms[j].p_w for _, j in pairs])
+        obs = np.array([self._lms[j].obs[k] for k, j in pairs], dtype=np.float64)
+        chi2, bound, depth = self.builder.chi2(T, P, obs[:, :2], obs[:, 2])
+        lm_ids = list(self._active_lms)
+        pos = {j: i for i, j in enumerate(lm_ids)}
+        li = np.array([pos[j] for _, j in pairs], dtype=np.int64)
+        ratio = np.minimum(chi2 / bound, 1e12)  # +inf (behind) stays huge but summable
+        mean = np.bincount(li, weights=ratio, minlength=len(lm_ids)) / np.maximum(
+            np.bincount(li, minlength=len(lm_ids)), 1
+        )
+        behind = np.bincount(li, weights=(depth < c.min_depth).astype(np.float64), minlength=len(lm_ids)) > 0
+        out: list[int] = []
+        for j, m, bh in zip(lm_ids, mean.tolist(), behind.tolist(), strict=True):
+            lm = self._lms[j]
+            lm.strikes = lm.strikes + 1 if m > 1.0 else 0
+            if bh or lm.strikes >= c.outlier_patience:
+                out.append(j)
+        return out
+
+    # --- queries ---------------------------------------------------------------------------------------------
+
+    def keyframe_poses(self) -> tuple[IntArray, FloatArray]:
+        """(kf_ids (K,), T_w_c (K, 4, 4)) of every keyframe: the window's current estimate, older ones as
+        they were when they left the window."""
+        ids = list(self._kfs)
+        return np.array(ids, dtype=np.int64), np.array([self._kfs[k].T_w_c for k in ids]).reshape(-1, 4, 4)
+
+    def landmarks(self) -> tuple[IntArray, FloatArray]:
+        """(ids (L,), p_w (L, 3)) of the map: every landmark that entered the graph and was not removed."""
+        ids = sorted(j for j, lm in self._lms.items() if lm.state in ("active", "dormant"))
+        return np.array(ids, dtype=np.int64), np.array([self._lms[j].p_w for j in ids]).reshape(-1, 3)
+
+    def removed_landmark_ids(self) -> IntArray:
+        """Every landmark removed so far (outliers and rejected guesses), sorted."""
+        return np.array(sorted(j for j, lm in self._lms.items() if lm.state == "removed"), dtype=np.int64)
+
+    def estimate(self) -> BackendUpdate:
+        """The whole map as a BackendUpdate: all keyframes, all map landmarks, all removed landmarks."""
+        kf_ids, T = self.keyframe_poses()
+        lm_ids, P = self.landmarks()
+        return BackendUpdate(
+            kf_ids=kf_ids,
+            T_w_c=T,
+            landmark_ids=lm_ids,
+            landmark_p_w=P,
+            removed_landmark_ids=self.removed_landmark_ids(),
+            update_ms=0.0,
+        )
+
+    def window_size(self) -> tuple[int, int]:
+        """(variables, factors) in the smoother's active problem (marginal factors included)."""
+        return int(self._smoother.getLinearizationPoint().size()), int(
+            self._smoother.getFactors().nrFactors()
+        )
+
+    def window_error(self) -> float:
+        """gtsam's error (0.5 sum of robust whitened squares) of the active graph at the current estimate."""
+        return float(self._smoother.getFactors().error(self._smoother.calculateEstimate()))
+
+    def map_problem(self) -> MapProblem:
+        """The whole map as a bundle-adjustment problem with the graph's factors and priors, at the current
+        estimate: every observation of every map landmark, also those whose keyframe left the window
+        before the landmark entered (observations behind their camera are left out)."""
+        kf_ids, T = self.keyframe_poses()
+        lm_ids, P = self.landmarks()
+        kf_pos = {k: i for i, k in enumerate(kf_ids.tolist())}
+        o_kf: list[int] = []
+        o_lm: list[int] = []
+        o_val: list[tuple[float, float, float]] = []
+        lp_ids: list[int] = []
+        lp_p: list[FloatArray] = []
+        lp_s: list[float] = []
+        for j in lm_ids.tolist():
+            lm = self._lms[j]
+            for k, o in lm.obs.items():
+                o_kf.append(k)
+                o_lm.append(j)
+                o_val.append(o)
+            for p, s in lm.priors:
+                lp_ids.append(j)
+                lp_p.append(p)
+                lp_s.append(s)
+        obs = np.array(o_val, dtype=np.float64).reshape(-1, 3)
+        ki = np.array([kf_pos[k] for k in o_kf], dtype=np.int64)
+        li = np.searchsorted(lm_ids, np.array(o_lm, dtype=np.int64))
+        depth = np.einsum("nji,nj->ni", T[ki, :3, :3], P[li] - T[ki, :3, 3])[:, 2] if ki.size else np.zeros(0)
+        keep = depth >= self.config.min_depth
+        priors = list(self._kf_priors.items())
+        rng = [self._range] if self._range is not None else []
+        return MapProblem(
+            kf_ids=kf_ids,
+            T_w_c=T,
+            landmark_ids=lm_ids,
+            landmark_p_w=P,
+            obs_kf_ids=np.array(o_kf, dtype=np.int64)[keep],
+            obs_landmark_ids=np.array(o_lm, dtype=np.int64)[keep],
+            obs_uv=obs[keep, :2],
+            obs_u_right=obs[keep, 2],
+            prior_kf_ids=np.array([k for k, _ in priors], dtype=np.int64),
+            prior_T_w_c=np.array([T_ for _, (T_, _s) in priors]).reshape(-1, 4, 4),
+            prior_sigmas=np.array([s for _, (_T, s) in priors]).reshape(-1, 6),
+            range_kf_ids=np.array([r[:2] for r in rng], dtype=np.int64).reshape(-1, 2),
+            range_m=np.array([r[2] for r in rng], dtype=np.float64),
+            range_sigma=np.array([r[3] for r in rng], dtype=np.float64),
+            landmark_prior_ids=np.array(lp_ids, dtype=np.int64),
+            landmark_prior_p_w=np.array(lp_p).reshape(-1, 3),
+            landmark_prior_sigma=np.array(lp_s, dtype=np.float64),
+        )
