@@ -48,7 +48,11 @@ class PipelineConfig(BaseModel):
     features: DetectorConfig = Field(default_factory=DetectorConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
-    rgbd_virtual_baseline_m: float = Field(0.08, gt=0, description="virtual stereo baseline of RGB-D depth")
+    rgbd_depth_noise: float = Field(
+        0.008,
+        gt=0,
+        description="RGB-D depth noise model sigma_z = k z^2 [1/m]: sets the weight of depth in the backend",
+    )
 
 
 class PipelineError(ValueError):
@@ -122,12 +126,15 @@ class SlamPipeline:
             rig = self.stereo.to_stereo_rig()
             self.stereo_options = StereoMatchOptions(scale_factor=cfg.features.orb_scale_factor)
         elif setup.mode == "rgbd":
-            self.camera = setup.cameras[0]
-            c = self.camera
+            c = setup.cameras[0]
+            # Depth d enters the backend as a virtual stereo column u_right = u - fu b / d with the pixel
+            # noise sigma_px on both columns, so sigma_d = d^2 sqrt(2) sigma_px / (fu b). Choosing
+            # b = sqrt(2) sigma_px / (fu k) makes that the depth noise model sigma_d = k d^2.
+            baseline = float(np.sqrt(2.0) * cfg.backend.pixel_sigma / (c.fu * cfg.rgbd_depth_noise))
             self.depth_options = DepthOptions(
                 depth_scale=setup.depth_scale,
                 depth_invalid=setup.depth_invalid,
-                virtual_baseline=cfg.rgbd_virtual_baseline_m,
+                virtual_baseline=baseline,
                 max_depth=cfg.tracking.max_depth_m,
                 min_depth=cfg.tracking.min_depth_m,
             )
@@ -142,7 +149,7 @@ class SlamPipeline:
                 c.cu,
                 c.cv,
                 c.skew,
-                baseline=cfg.rgbd_virtual_baseline_m,
+                baseline=baseline,
             )
         else:
             raise PipelineError("monocular tracking is not built yet; use --sensor stereo or rgbd")
