@@ -95,9 +95,7 @@ class Trajectory:
         self.t_ns = np.asarray(self.t_ns, dtype=np.int64).reshape(-1)
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
         if self.t_ns.shape[0] != self.poses.shape[0]:
-            raise ValueError(
-                f"Trajectory: {self.t_ns.shape[0]} timestamps but {self.poses.shape[0]} poses"
-            )
+            raise ValueError(f"Trajectory: {self.t_ns.shape[0]} timestamps but {self.poses.shape[0]} poses")
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
