@@ -541,14 +541,16 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
 
     # Sensors (independent seeded streams).
     bias_rng = np.random.default_rng([config.seed, 15])
+    bg = bias_rng.normal(0.0, config.imu.gyro_bias_sigma, 3)
+    ba = bias_rng.normal(0.0, config.imu.accel_bias_sigma, 3)
     noise = ImuNoise(
         config.imu.gyro_noise_density,
         config.imu.gyro_random_walk,
         config.imu.accel_noise_density,
         config.imu.accel_random_walk,
         config.imu.rate_hz,
-        tuple(bias_rng.normal(0.0, config.imu.gyro_bias_sigma, 3).tolist()),  # type: ignore[arg-type]
-        tuple(bias_rng.normal(0.0, config.imu.accel_bias_sigma, 3).tolist()),  # type: ignore[arg-type]
+        (float(bg[0]), float(bg[1]), float(bg[2])),
+        (float(ba[0]), float(ba[1]), float(ba[2])),
     )
     imu, biases = simulate_imu(traj, noise, np.random.default_rng([config.seed, 11]))
     odometry: list[OdometrySample] = []
