@@ -1,0 +1,65 @@
+"""Settings of the HTTP service, passed to :func:`api.app.create_app` (issue 3, "Embedded default",
+"Security and bad input").
+
+Only ``cli.py`` and ``service/`` read environment variables (DESIGN.md, Layers): they build a
+:class:`Settings` and hand it over; nothing here reads the environment. Invalid values raise pydantic's
+``ValidationError`` naming the field and the bound.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Final
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+KiB: Final = 1024
+MiB: Final = 1024 * KiB
+GiB: Final = 1024 * MiB
+
+
+class Settings(BaseModel):
+    """Where the service keeps its data, where it listens, and the limits it enforces."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    data_dir: Path = Field(description="SQLite database, frame files, sample logs, snapshots and exports")
+    host: str = Field("127.0.0.1", min_length=1, description="address to bind (loopback by default)")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    max_body_bytes: int = Field(
+        64 * MiB, ge=1 * KiB, description="request body limit of every route but uploads (413 over it)"
+    )
+    max_upload_bytes: int = Field(8 * GiB, ge=1 * KiB, description="request body limit of POST /v1/uploads")
+    max_image_pixels: int = Field(
+        40_000_000,
+        ge=1,
+        le=2**30,
+        description="largest decoded image (width x height); also OPENCV_IO_MAX_IMAGE_PIXELS of the workers",
+    )
+    rate_limit_per_s: float = Field(100.0, gt=0.0, description="sustained requests per second per API key")
+    rate_limit_burst: int = Field(
+        400, ge=1, description="requests a key may send at once (token bucket size)"
+    )
+    max_live_sessions: int | None = Field(
+        None, ge=1, description="sessions with a running worker (None: the number of cores)"
+    )
+    idle_evict_s: float = Field(
+        300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
+    )
+    # Archive bounds of uploads (io.archive.ArchiveLimits; the defaults are its defaults).
+    max_archive_member_bytes: int = Field(512 * MiB, ge=1, description="one archive member, uncompressed")
+    max_archive_total_bytes: int = Field(
+        16 * GiB, ge=1, description="all members of an archive, uncompressed"
+    )
+    max_archive_members: int = Field(200_000, ge=1, description="regular files in an archive")
+    max_archive_compression_ratio: float = Field(
+        100.0, ge=1.0, description="uncompressed / compressed size of an archive (zip bombs)"
+    )
+
+    @model_validator(mode="after")
+    def _limits(self) -> Settings:
+        if self.max_upload_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_upload_bytes ({self.max_upload_bytes}) must be at least max_body_bytes ({self.max_body_bytes})"
+            )
+        return self
