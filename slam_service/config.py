@@ -54,5 +54,7 @@ class TrackingConfig(_Strict):
     max_new_landmarks: int = Field(400, ge=0, description="new landmarks per keyframe at most")
     min_depth_m: float = Field(0.1, gt=0, description="depth range of new landmarks")
     max_depth_m: float = Field(40.0, gt=0, description="depth range of new landmarks")
-    cull_min_found_ratio: float = Field(0.25, ge=0, le=1, description="landmark culled when found/visible below")
+    cull_min_found_ratio: float = Field(
+        0.25, ge=0, le=1, description="landmark culled when found/visible below"
+    )
     seed: int = Field(0, description="seed of the RANSAC estimators")
