@@ -52,7 +52,7 @@ IMU = {
 RIGHT = transform(np.eye(3), [0.11, 0.0, 0.0])
 
 
-def errors_of(model: Any, data: Any) -> list[dict[str, Any]]:
+def errors_of(model: Any, data: Any) -> list[Any]:
     with pytest.raises(ValidationError) as info:
         model.model_validate(data)
     return info.value.errors()
@@ -241,7 +241,7 @@ def test_transform_last_row_and_translation_limit() -> None:
 
 
 def test_requests_are_strict() -> None:
-    body = {"sensor": "mono", "cameras": [pinhole()]}
+    body: dict[str, Any] = {"sensor": "mono", "cameras": [pinhole()]}
     bad = copy.deepcopy(body)
     bad["cameras"][0]["intrinsics"]["fu"] = "500"
     errs = errors_of(S.SessionCreate, bad)
