@@ -120,7 +120,7 @@ class FactorBuilder:
         except CameraError as e:
             raise FactorError(f"StereoRig.distortion: {e}") from e
         # The projection factor of the calibration in use (gtsam has one class per calibration).
-        self._projection_factor: Callable[..., gtsam.NonlinearFactor]
+        self._projection_factor: Callable[..., gtsam.NoiseModelFactor]
         if isinstance(self.cal, gtsam.Cal3DS2):
             self._projection_factor = gtsam.GenericProjectionFactorCal3DS2
         elif isinstance(self.cal, gtsam.Cal3Fisheye):
@@ -159,7 +159,7 @@ class FactorBuilder:
 
     def observation(
         self, kf_id: int, landmark_id: int, u: float, v: float, u_right: float
-    ) -> gtsam.NonlinearFactor:
+    ) -> gtsam.NoiseModelFactor:
         """The factor of one observation of L(landmark_id) in X(kf_id) (stereo when ``is_stereo``)."""
         if self.stereo and math.isfinite(u_right) and u - u_right >= self.config.min_disparity_px:
             return gtsam.GenericStereoFactor3D(
