@@ -1,0 +1,109 @@
+"""The offline pipeline end to end on simulated sequences with exact ground truth (issue 4, Tests)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from slam_service.io.ply import read_ply
+from slam_service.io.sequence import open_sequence
+from slam_service.io.trajectory_io import read_trajectory
+from slam_service.pipeline.run import run_sequence
+from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def rgbd_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim_rgbd") / "seq"
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "tum",
+            "sensor": "rgbd",
+            "duration_s": 2.0,
+            "seed": 3,
+            "camera": {"width": 320, "height": 240},
+        }
+    )
+    simulate_sequence(cfg, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def stereo_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim_stereo") / "seq"
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "euroc",
+            "sensor": "stereo",
+            "duration_s": 2.0,
+            "seed": 4,
+            "camera": {"width": 376, "height": 240},
+        }
+    )
+    simulate_sequence(cfg, out)
+    return out
+
+
+def _check_outputs(out: Path, seq_path: Path, report: dict) -> None:
+    traj = read_trajectory(out / "trajectory.tum", "tum")
+    with open_sequence(seq_path) as seq:
+        frame_t = seq.frame_t_ns
+    # one line per tracked frame, timestamps exactly those of the input
+    assert len(traj) == report["frames_tracked"]
+    assert set(traj.t_ns.tolist()) <= set(frame_t.tolist())
+    kfs = read_trajectory(out / "keyframes.tum", "tum")
+    assert len(kfs) == report["keyframes"]
+    cloud = read_ply(out / "map.ply")
+    assert len(cloud.points) == report["landmarks"] > 100
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert rec.num_reg_images() == report["keyframes"]
+    assert rec.num_points3D() > 100
+    assert (out / "config.yaml").is_file()
+    saved = json.loads((out / "report.json").read_text())
+    for key in (
+        "frames_in",
+        "frames_tracked",
+        "losses",
+        "segments",
+        "keyframes",
+        "landmarks",
+        "stage_ms",
+        "fps",
+    ):
+        assert key in saved
+    for stage in ("decode", "detect", "track", "backend"):
+        assert {"median", "p95"} <= set(saved["stage_ms"][stage])
+
+
+def test_rgbd_simulated_sequence_is_tracked_accurately(rgbd_sequence: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    report = run_sequence(rgbd_sequence, "rgbd", out)
+    assert report["frames_tracked"] == report["frames_in"] == 41
+    assert report["evaluation"]["ate"]["rmse"] < 0.02
+    _check_outputs(out, rgbd_sequence, report)
+    assert (out / "trajectory.png").is_file()
+
+
+def test_stereo_simulated_sequence_is_tracked_accurately(stereo_sequence: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    report = run_sequence(stereo_sequence, "stereo", out, final_ba=True)
+    assert report["frames_tracked"] == report["frames_in"] == 41
+    assert report["evaluation"]["ate"]["rmse"] < 0.02
+    assert report["final_ba"]["cost_after"] <= report["final_ba"]["cost_before"]
+    _check_outputs(out, stereo_sequence, report)
+
+
+def test_run_is_deterministic(rgbd_sequence: Path, tmp_path: Path) -> None:
+    a = run_sequence(rgbd_sequence, "rgbd", tmp_path / "a", max_frames=15)
+    b = run_sequence(rgbd_sequence, "rgbd", tmp_path / "b", max_frames=15)
+    assert a["frames_tracked"] == b["frames_tracked"]
+    ta = (tmp_path / "a" / "trajectory.tum").read_bytes()
+    tb = (tmp_path / "b" / "trajectory.tum").read_bytes()
+    assert ta == tb
+    assert np.isfinite(a["evaluation"]["ate"]["rmse"])
