@@ -535,7 +535,7 @@ class SampleBatchAck(_Response):
     """202 of a sample batch: committed all-or-nothing; samples already stored with equal values are no-ops."""
 
     session_id: Id
-    stream: SampleStream
+    stream: SampleStream = Field(description="imu | odometry | gps")
     appended: int = Field(ge=0, description="new samples stored")
     duplicates: int = Field(ge=0, description="samples already stored with the same values (a retried batch)")
     t_first: float = Field(description="timestamp of the batch's first sample [s]")
@@ -734,7 +734,7 @@ class _Event(_Response):
 class PoseEvent(_Event):
     """A tracked frame's pose."""
 
-    type: Literal["pose"] = "pose"
+    type: Literal["pose"] = Field("pose", description="event type (also the SSE `event:` line)")
     seq: int = Field(ge=0, description="frame sequence number")
     t: float = Field(description="timestamp [s]")
     tracking: Literal["ok", "weak", "lost"] = Field(description="tracking state of this frame")
@@ -744,7 +744,7 @@ class PoseEvent(_Event):
 class KeyframeEvent(_Event):
     """A new keyframe, or the optimised pose of an existing one."""
 
-    type: Literal["keyframe"] = "keyframe"
+    type: Literal["keyframe"] = Field("keyframe", description="event type (also the SSE `event:` line)")
     kf_id: int = Field(ge=0, description="keyframe id")
     seq: int = Field(ge=0, description="frame the keyframe was made from")
     t: float = Field(description="timestamp [s]")
@@ -755,8 +755,8 @@ class KeyframeEvent(_Event):
 class TrackingEvent(_Event):
     """A change of tracking state."""
 
-    type: Literal["tracking"] = "tracking"
-    state: TrackingState
+    type: Literal["tracking"] = Field("tracking", description="event type (also the SSE `event:` line)")
+    state: TrackingState = Field(description="the new tracking state")
     reason: str | None = Field(None, description="why (for weak / lost)")
     seq: int | None = Field(None, ge=0, description="frame at which the state changed")
 
@@ -764,8 +764,8 @@ class TrackingEvent(_Event):
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
-    type: Literal["session"] = "session"
-    state: SessionState
+    type: Literal["session"] = Field("session", description="event type (also the SSE `event:` line)")
+    state: SessionState = Field(description="the new session state")
     detail: str | None = Field(None, description="why a session failed")
 
 
@@ -785,12 +785,12 @@ class GroundTruthAck(_Response):
 class ErrorStats(_Response):
     """Statistics of an error array (``eval.metrics.Statistic``)."""
 
-    rmse: float = Field(ge=0.0)
-    mean: float = Field(ge=0.0)
-    median: float = Field(ge=0.0)
+    rmse: float = Field(ge=0.0, description="root mean square")
+    mean: float = Field(ge=0.0, description="mean")
+    median: float = Field(ge=0.0, description="median")
     std: float = Field(ge=0.0, description="population standard deviation")
-    min: float = Field(ge=0.0)
-    max: float = Field(ge=0.0)
+    min: float = Field(ge=0.0, description="smallest error")
+    max: float = Field(ge=0.0, description="largest error")
     sse: float = Field(ge=0.0, description="sum of squares")
 
 
@@ -798,8 +798,8 @@ class RpeResult(_Response):
     """Relative pose error over pairs ``delta`` apart."""
 
     delta: float = Field(gt=0.0, description="pair distance, in frames (f) or metres of path (m)")
-    unit: Literal["f", "m"]
-    pairs: int = Field(ge=0)
+    unit: Literal["f", "m"] = Field(description="f (frames) | m (metres of path)")
+    pairs: int = Field(ge=0, description="pose pairs measured")
     trans: ErrorStats = Field(description="translation error [m]")
     rot_deg: ErrorStats = Field(description="rotation angle error [deg]")
 
@@ -807,13 +807,13 @@ class RpeResult(_Response):
 class DriftResult(_Response):
     """KITTI devkit segment drift."""
 
-    lengths_m: list[float]
-    trans_pct: list[float]
-    rot_deg_per_m: list[float]
-    segments: list[int]
-    mean_trans_pct: float
-    mean_rot_deg_per_m: float
-    n_segments: int = Field(ge=0)
+    lengths_m: list[float] = Field(description="segment lengths [m]")
+    trans_pct: list[float] = Field(description="mean translation drift per length [% of the length]")
+    rot_deg_per_m: list[float] = Field(description="mean rotation drift per length [deg/m]")
+    segments: list[int] = Field(description="segments measured per length")
+    mean_trans_pct: float = Field(description="translation drift over all segments [%]")
+    mean_rot_deg_per_m: float = Field(description="rotation drift over all segments [deg/m]")
+    n_segments: int = Field(ge=0, description="segments measured in all")
 
 
 class MetricsResponse(_Response):
@@ -821,12 +821,12 @@ class MetricsResponse(_Response):
 
     session_id: Id
     ate: ErrorStats = Field(description="absolute trajectory error of the translation [m], after alignment")
-    rpe: RpeResult
+    rpe: RpeResult = Field(description="relative pose error, after alignment")
     drift: DriftResult | None = Field(None, description="null when no KITTI segment fits the path")
     matched: int = Field(ge=0, description="estimate poses associated with a ground-truth pose")
-    reference_poses: int = Field(ge=0)
-    estimate_poses: int = Field(ge=0)
-    association: Literal["time", "index"]
+    reference_poses: int = Field(ge=0, description="poses in the ground truth")
+    estimate_poses: int = Field(ge=0, description="poses in the estimate")
+    association: Literal["time", "index"] = Field(description="how poses were paired: nearest time or index")
     max_dt_s: float = Field(ge=0.0, description="largest timestamp difference accepted in association [s]")
     alignment: Literal["se3", "sim3", "none"] = Field(description="se3, or sim3 for monocular estimates")
     scale: float = Field(gt=0.0, description="scale of the alignment (1 unless sim3)")
@@ -883,7 +883,7 @@ class OperationMetadata(_Response):
     """Progress of a long-running operation."""
 
     kind: Literal["upload"] = Field("upload", description="what the operation does")
-    state: OperationState
+    state: OperationState = Field(description="pending | running | succeeded | failed | cancelled")
     stage: OperationStage = Field(
         description="queued | unpacking | tracking | optimizing | exporting | finished"
     )
@@ -893,13 +893,13 @@ class OperationMetadata(_Response):
     session_id: Id | None = Field(
         None, description="the session being built, once created (its events are live)"
     )
-    sensor: SensorKind
+    sensor: SensorKind = Field(description="the sensor setup the sequence is run with")
     format: Literal["tum", "euroc", "kitti"] | None = Field(
         None, description="sequence format, once detected"
     )
-    cancel_requested: bool = False
-    create_time: datetime
-    update_time: datetime
+    cancel_requested: bool = Field(False, description="POST :cancel was received; the operation stops soon")
+    create_time: datetime = Field(description="when the operation was created (UTC)")
+    update_time: datetime = Field(description="when the metadata last changed (UTC)")
 
     @model_validator(mode="after")
     def _progress(self) -> OperationMetadata:
@@ -928,9 +928,11 @@ class Operation(_Response):
 
     name: str = Field(pattern=r"^operations/[A-Za-z0-9_-]{1,64}$", description="operations/{id}")
     done: bool = Field(description="false while running; then exactly one of response and error is set")
-    metadata: OperationMetadata
-    response: OperationResult | None = None
-    error: OperationError | None = None
+    metadata: OperationMetadata = Field(description="progress")
+    response: OperationResult | None = Field(None, description="the result, once succeeded")
+    error: OperationError | None = Field(
+        None, description="why it failed or that it was cancelled, once done"
+    )
 
     @model_validator(mode="after")
     def _outcome(self) -> Operation:
@@ -958,40 +960,40 @@ class ApiKeyCreated(_Response):
     """A new API key: ``key`` is shown this once (only its hash is stored); send it as ``X-API-Key``."""
 
     id: Id
-    name: str
+    name: str = Field(description="who or what the key is for")
     key: str = Field(min_length=16, description="the secret; store it now, it cannot be shown again")
-    created_at: datetime
+    created_at: datetime = Field(description="creation time (UTC)")
 
 
 class ApiKey(_Response):
     """An API key without its secret."""
 
     id: Id
-    name: str
-    created_at: datetime
-    revoked_at: datetime | None = None
+    name: str = Field(description="who or what the key is for")
+    created_at: datetime = Field(description="creation time (UTC)")
+    revoked_at: datetime | None = Field(None, description="revocation time (UTC); a revoked key is refused")
 
 
 class Health(_Response):
     """``GET /healthz``: the process answers."""
 
-    status: Literal["ok"] = "ok"
+    status: Literal["ok"] = Field("ok", description="always ok when the process answers")
     version: str = Field(description="slam-service version")
 
 
 class Check(_Response):
     """One readiness check."""
 
-    name: str
-    ok: bool
+    name: str = Field(description="what was checked (data_dir, store, workers...)")
+    ok: bool = Field(description="true when usable")
     detail: str | None = Field(None, description="why the check failed")
 
 
 class Readiness(_Response):
     """``GET /readyz`` when every check passes."""
 
-    status: Literal["ready"] = "ready"
-    checks: list[Check]
+    status: Literal["ready"] = Field("ready", description="always ready with status 200")
+    checks: list[Check] = Field(description="every check, all passed")
 
 
 # ------------------------------------------------------------------------------------------ problems
@@ -1019,4 +1021,4 @@ class Problem(BaseModel):
 class NotReadyProblem(Problem):
     """``GET /readyz`` when a check fails (503)."""
 
-    checks: list[Check]
+    checks: list[Check] = Field(description="every check; at least one failed")

@@ -375,3 +375,39 @@ def test_the_api_never_imports_gtsam() -> None:
         [sys.executable, "-c", "import json; " + code], cwd=REPO, capture_output=True, text=True, check=True
     )
     assert json.loads(out.stdout) == []
+
+
+# -------------------------------------------------------------------------------------- settings
+def test_settings_defaults_and_bounds(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from slam_service.io.archive import ArchiveLimits
+
+    s = Settings(data_dir=tmp_path)
+    assert (s.host, s.port) == ("127.0.0.1", 8000)  # loopback by default (issue 3)
+    limits = ArchiveLimits()
+    assert (s.max_archive_member_bytes, s.max_archive_total_bytes, s.max_archive_members) == (
+        limits.max_member_bytes,
+        limits.max_total_bytes,
+        limits.max_members,
+    )
+    assert s.max_archive_compression_ratio == limits.max_compression_ratio
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"port": 70000}, "port"),
+        ({"max_body_bytes": 10}, "max_body_bytes"),
+        ({"max_image_pixels": 2**31}, "max_image_pixels"),
+        ({"rate_limit_per_s": 0}, "rate_limit_per_s"),
+        ({"hots": "0.0.0.0"}, "hots"),
+    ]
+    for bad, field in cases:
+        with pytest.raises(ValidationError) as info:
+            Settings(data_dir=tmp_path, **bad)
+        assert info.value.errors()[0]["loc"] == (field,)
+    with pytest.raises(
+        ValidationError, match=r"max_upload_bytes \(2048\) must be at least max_body_bytes \(4096\)"
+    ):
+        Settings(data_dir=tmp_path, max_body_bytes=4096, max_upload_bytes=2048)
+    with pytest.raises(ValidationError, match="frozen"):
+        s.port = 1  # type: ignore[misc]
+    app = create_app(s)
+    assert app.state.settings is s and app.max_body_size == s.max_body_bytes

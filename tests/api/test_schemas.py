@@ -14,7 +14,7 @@ import pytest
 import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from pydantic import TypeAdapter, ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 from scipy.spatial.transform import Rotation
 
 from api import schemas as S
@@ -597,3 +597,18 @@ def test_upload_options_and_idempotency_key() -> None:
     for bad in ("", "has space", "x" * 256, "é"):
         with pytest.raises(ValidationError):
             ta.validate_python(bad)
+
+
+def test_every_field_has_a_description_for_the_openapi_docs() -> None:
+    missing = []
+    for name, obj in vars(S).items():
+        # (pydantic also registers parametrised generics such as "RootModel[...]" in the module)
+        public = name.isidentifier() and not name.startswith("_")
+        if public and isinstance(obj, type) and issubclass(obj, BaseModel) and obj.__module__ == S.__name__:
+            schema = obj.model_json_schema()
+            if not schema.get("description"):
+                missing.append(name)
+            missing += [
+                f"{name}.{f}" for f, p in schema.get("properties", {}).items() if "description" not in p
+            ]
+    assert missing == []
