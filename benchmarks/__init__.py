@@ -1,0 +1,1 @@
+"""Speed, accuracy and memory measurements; figures go to benchmarks/RESULTS.md with their command."""
