@@ -8,8 +8,11 @@ images cannot:
   prior on the distance between the first keyframe and the first one that moved away from it, at the
   frontend's value (its initialisation fixed the scale, we keep it);
 - a weak prior on each landmark's guess (sigma = ``landmark_prior_depth_ratio`` x depth): a low-parallax
-  point's depth is then determinate, instead of stopping gtsam's Cholesky (measured: without it a mono
-  run raises IndeterminantLinearSystem at its third keyframe, with Huber weights and 1-2 degree rays);
+  point's depth is then determinate, instead of stopping gtsam's Cholesky. Measured on synthetic mono
+  runs: without it iSAM2 raised IndeterminantLinearSystem at the third keyframe (Huber weights, two-view
+  landmarks of 1-2 degrees, pose guesses ~2 degrees off); with it no 200-keyframe run raised, and the
+  mono test scene's mean position error fell from 0.050 to 0.024 m (the prior damps the first
+  Gauss-Newton steps of weak landmarks; at sigma = depth it barely moves the optimum);
 - a weak prior on a keyframe's tracking guess when it sees fewer than ``keyframe_prior_min_observations``
   landmarks of the graph, so that the pose is determinate.
 
@@ -25,10 +28,12 @@ chi2 / bound over its observations in the window stays over 1 for ``outlier_pati
 once when it falls behind a camera): its factors go through the smoother's ``factorsToRemove`` and a
 loose prior keeps the now isolated variable determinate until the window drops it.
 
-A RuntimeError from gtsam in an update is caught there and recovered from by rebuilding the smoother
-from the current estimate, anchored at the window's oldest keyframe(s); if that fails too, without the
-landmarks that entered with this keyframe; and last with poses only. It never ends a run; the status of
-the BackendUpdate says what happened.
+A RuntimeError from gtsam in an update (IndeterminantLinearSystem, say) is caught there and recovered
+from: the smoother is rebuilt from the current estimate, anchored at the window's oldest keyframe(s) in
+place of the marginal information it had; while gtsam still raises, the landmark it names is dropped
+(and reported as removed) or the keyframe it names is held by a weak prior; last, the window is kept
+with its poses only and the landmarks re-enter with their next observations. It never ends a run; the
+BackendUpdate's status says what happened.
 """
 
 from __future__ import annotations
