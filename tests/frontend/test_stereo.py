@@ -1,0 +1,273 @@
+"""Stereo rectification against the scene geometry and our camera model, sparse matching against rendered
+and exactly shifted images (oracles: the simulator's ray casting, cv2.warpAffine, analytic plane depth)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from slam_service.config import DetectorConfig
+from slam_service.frontend.features import FeatureDetector, Features
+from slam_service.frontend.stereo import (
+    RectifiedStereo,
+    StereoError,
+    StereoMatchOptions,
+    left_right_check,
+    match_stereo,
+    stereo_rectify,
+    stereo_rectify_from_body,
+)
+from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.lie import make_se3, se3_inverse, so3_exp, transform_points
+from slam_service.sim.render import CameraRenderer
+from slam_service.sim.world import TexturedPlane, World, surface_texture
+
+
+def _euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
+    """CameraModel and T_b_c (EuRoC T_BS) of one ../shared/data/euroc_v102/camX/sensor.yaml."""
+    y = yaml.safe_load(path.read_text())
+    fu, fv, cu, cv = y["intrinsics"]
+    w, h = y["resolution"]
+    assert y["distortion_model"] == "radial-tangential"
+    cam = CameraModel(w, h, fu, fv, cu, cv, distortion=RadTan(*y["distortion_coefficients"]))
+    T = np.asarray(y["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
+    return cam, T
+
+
+@pytest.fixture(scope="module")
+def euroc(shared_data: Path) -> tuple[CameraModel, np.ndarray, CameraModel, np.ndarray, RectifiedStereo]:
+    cam0, T_b_c0 = _euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
+    cam1, T_b_c1 = _euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
+    return cam0, T_b_c0, cam1, T_b_c1, stereo_rectify_from_body(cam0, T_b_c0, cam1, T_b_c1)
+
+
+def _bilinear(table: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Sample a remap table at (sub-pixel) rectified pixels with cv2.remap (an independent lookup)."""
+    mx = uv[:, 0].astype(np.float32).reshape(1, -1)
+    my = uv[:, 1].astype(np.float32).reshape(1, -1)
+    return cv2.remap(table, mx, my, cv2.INTER_LINEAR).reshape(-1).astype(np.float64)
+
+
+def _scene_points(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Points in cam0 coordinates, 1-10 m in front, inside the field of view."""
+    z = rng.uniform(1.0, 10.0, n)
+    return np.column_stack([rng.uniform(-0.6, 0.6, n) * z, rng.uniform(-0.4, 0.4, n) * z, z])
+
+
+@pytest.mark.shared_data
+def test_euroc_rectification_puts_correspondences_on_one_row(euroc) -> None:  # type: ignore[no-untyped-def]
+    cam0, T_b_c0, cam1, T_b_c1, rs = euroc
+    T_c1_c0 = se3_inverse(T_b_c1) @ T_b_c0
+    # Rectification only rotates the cameras about their centres: the baseline is the centre distance.
+    assert rs.baseline == pytest.approx(np.linalg.norm(T_c1_c0[:3, 3]), rel=1e-9)
+    assert rs.baseline == pytest.approx(0.110, abs=0.001)
+    assert rs.camera.distortion is None and rs.camera.width == 752 and rs.camera.height == 480
+    rng = np.random.default_rng(3)
+    p_c0 = _scene_points(rng, 2000)
+    raw0, ok0 = cam0.project(p_c0)
+    raw1, ok1 = cam1.project(transform_points(T_c1_c0, p_c0))
+    ok = ok0 & ok1
+    left, vl = rs.rectify_points(raw0[ok], 0)
+    right, vr = rs.rectify_points(raw1[ok], 1)
+    inside = vl & vr & rs.camera.in_image(left) & rs.camera.in_image(right)
+    assert inside.sum() > 500
+    left, right = left[inside], right[inside]
+    np.testing.assert_array_less(np.abs(left[:, 1] - right[:, 1]), 0.1)
+    # The rectified left frame is R_rect_c0 p_c0; depth from disparity is its z.
+    p_rect = p_c0[ok][inside] @ rs.R_rect_c0.T
+    z = rs.bf / (left[:, 0] - right[:, 0])
+    np.testing.assert_allclose(z, p_rect[:, 2], rtol=1e-6)
+    # The right rectified camera is the left one moved by +baseline along x.
+    proj_r, _ = rs.camera.project(p_rect - np.array([rs.baseline, 0.0, 0.0]))
+    np.testing.assert_allclose(proj_r, right, atol=1e-6)
+    # T_w_c0 = T_w_rect @ [R_rect_c0 | 0].
+    T_w_rect = make_se3(so3_exp(np.array([0.1, -0.2, 0.3])), np.array([1.0, 2.0, 3.0]))
+    T_w_c0 = T_w_rect @ rs.T_rect_c0
+    np.testing.assert_allclose(
+        transform_points(T_w_c0, p_c0[:5]), transform_points(T_w_rect, p_c0[:5] @ rs.R_rect_c0.T)
+    )
+    # OpenCV's remap tables (its own distortion code) send rectified pixels to our model's raw pixels.
+    for table_x, table_y, rect, raw in (
+        (rs.map0_x, rs.map0_y, left, raw0[ok][inside]),
+        (rs.map1_x, rs.map1_y, right, raw1[ok][inside]),
+    ):
+        got = np.column_stack([_bilinear(table_x, rect), _bilinear(table_y, rect)])
+        np.testing.assert_array_less(np.linalg.norm(got - raw, axis=1), 0.05)
+
+
+def test_fisheye_pair_rectifies_to_rows() -> None:
+    cam0 = CameraModel(640, 480, 280.0, 280.0, 320.0, 240.0, distortion=Equidistant(0.01, -0.005, 0.001, 0.0))
+    cam1 = CameraModel(640, 480, 282.0, 281.0, 318.0, 243.0, distortion=Equidistant(0.012, -0.004, 0.0, 0.0))
+    T_c1_c0 = make_se3(so3_exp(np.array([0.01, -0.02, 0.005])), np.array([-0.12, 0.003, 0.002]))
+    rs = stereo_rectify(cam0, cam1, T_c1_c0)
+    assert rs.baseline == pytest.approx(np.linalg.norm(T_c1_c0[:3, 3]), rel=1e-6)
+    p_c0 = _scene_points(np.random.default_rng(4), 1000)
+    raw0, ok0 = cam0.project(p_c0)
+    raw1, ok1 = cam1.project(transform_points(T_c1_c0, p_c0))
+    left, vl = rs.rectify_points(raw0[ok0 & ok1], 0)
+    right, vr = rs.rectify_points(raw1[ok0 & ok1], 1)
+    sel = vl & vr
+    assert sel.sum() > 500
+    np.testing.assert_array_less(np.abs(left[sel, 1] - right[sel, 1]), 1e-6)
+
+
+def test_rectification_rejects_bad_pairs() -> None:
+    cam = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0)
+    right_of = make_se3(np.eye(3), np.array([-0.1, 0.0, 0.0]))  # cam1 at +x of cam0
+    assert stereo_rectify(cam, cam, right_of).baseline == pytest.approx(0.1)
+    with pytest.raises(StereoError, match="left of cam0"):
+        stereo_rectify(cam, cam, se3_inverse(right_of))
+    with pytest.raises(StereoError, match="vertically"):
+        stereo_rectify(cam, cam, make_se3(np.eye(3), np.array([0.0, -0.1, 0.0])))
+    with pytest.raises(StereoError, match="zero translation"):
+        stereo_rectify(cam, cam, np.eye(4))
+    with pytest.raises(StereoError, match="image size"):
+        stereo_rectify(cam, CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0), right_of)
+    with pytest.raises(StereoError, match="4x4"):
+        stereo_rectify(cam, cam, np.eye(3))
+    rs = stereo_rectify(cam, cam, right_of)
+    with pytest.raises(StereoError, match="480x640"):
+        rs.rectify(np.zeros((10, 10), np.uint8), np.zeros((480, 640), np.uint8))
+    rig = rs.to_stereo_rig()
+    assert rig.kind == "stereo" and rig.baseline == rs.baseline and rig.fu == rs.camera.fu
+
+
+def _detector() -> FeatureDetector:
+    return FeatureDetector(DetectorConfig(max_features=1000))
+
+
+def _textured(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    tex = surface_texture(shape, rng, 0.01)
+    return np.asarray(cv2.GaussianBlur(np.rint(tex * 255).astype(np.uint8), (0, 0), 0.8))
+
+
+def test_subpixel_disparity_of_an_exact_shift() -> None:
+    """right(u, v) = left(u + d, v): every point has disparity d (cv2.warpAffine is the oracle)."""
+    rng = np.random.default_rng(5)
+    left = _textured(rng, (480, 640))
+    for d in (7.3, 12.75):
+        right = cv2.warpAffine(
+            left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
+        )
+        fl, fr = _detector().detect(left), _detector().detect(right)
+        m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+        ok = m.valid & (fl.uv[:, 0] > 40) & (fl.uv[:, 0] < 600)
+        assert ok.sum() > 300
+        err = m.disparity[ok] - d
+        assert np.median(np.abs(err)) < 0.12
+        assert np.mean(np.abs(err) > 1.0) < 0.02
+        np.testing.assert_allclose(m.depth[ok], 500.0 * 0.1 / m.disparity[ok])
+        np.testing.assert_allclose(m.u_right[ok], fl.uv[ok, 0] - m.disparity[ok])
+        assert np.all(m.right_index[~m.valid] == -1) and np.all(np.isnan(m.depth[~m.valid]))
+
+
+def test_rows_outside_the_tolerance_do_not_match() -> None:
+    rng = np.random.default_rng(6)
+    left = _textured(rng, (480, 640))
+    right = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 4.5]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    fl, fr = _detector().detect(left), _detector().detect(right)
+    m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+    # Every match obeys |v_l - v_r| <= 2 px x 1.2^octave of the right keypoint ...
+    ri = m.right_index[m.valid]
+    dv = np.abs(fl.uv[m.valid, 1] - fr.uv[ri, 1])
+    assert np.all(dv <= 2.0 * 1.2 ** fr.octave[ri] + 1e-9)
+    level = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    m_level = match_stereo(left, level, fl, _detector().detect(level), fu=500.0, baseline=0.1)
+    # ... so rows 4.5 px apart lose the fine octaves, which a level pair matches.
+    assert np.count_nonzero(m_level.valid & (fl.octave == 0)) > 50
+    assert np.count_nonzero(m.valid & (fl.octave == 0)) < 0.1 * np.count_nonzero(
+        m_level.valid & (fl.octave == 0)
+    )
+
+
+def test_left_right_check_rejects_a_wrong_disparity() -> None:
+    rng = np.random.default_rng(7)
+    left = _textured(rng, (480, 640))
+    d = 10.4
+    right = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    uv = np.column_stack([rng.uniform(60, 580, 200), rng.uniform(30, 450, 200)])
+    octave = np.zeros(200, np.int64)
+    good = left_right_check(left, right, uv, uv[:, 0] - d, octave)
+    bad = left_right_check(left, right, uv, uv[:, 0] - d - 3.0, octave)
+    assert good.mean() > 0.9
+    assert bad.mean() < 0.1
+
+
+def _plane_world(
+    rng: np.random.Generator, centre: np.ndarray, normal_tilt_deg: float
+) -> tuple[World, np.ndarray]:
+    a = np.radians(normal_tilt_deg)
+    axis_u = np.array([np.cos(a), 0.0, np.sin(a)])
+    axis_v = np.array([0.0, -1.0, 0.0])
+    size = (12.0, 9.0)
+    tex = surface_texture((900, 1200), rng, 0.01)
+    origin = centre - 0.5 * size[0] * axis_u - 0.5 * size[1] * axis_v
+    plane = TexturedPlane(origin, axis_u, axis_v, size, tex)
+    return World((plane,), np.zeros((0, 3)), np.zeros(0, np.int64)), np.cross(axis_u, axis_v)
+
+
+@pytest.mark.shared_data
+def test_matching_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # type: ignore[no-untyped-def]
+    """Render the raw (distorted) EuRoC pair of a slanted textured plane, rectify with our tables,
+    match, and compare with the ray-plane intersection of each left keypoint."""
+    cam0, T_b_c0, cam1, T_b_c1, rs = euroc
+    rng = np.random.default_rng(8)
+    centre = np.array([0.0, 0.0, 3.0])
+    world, normal = _plane_world(rng, centre, 25.0)
+    T_w_c0 = np.eye(4)  # world = cam0 frame
+    T_w_c1 = se3_inverse(T_b_c0) @ T_b_c1
+    img0 = CameraRenderer(cam0).render(world, T_w_c0).image
+    img1 = CameraRenderer(cam1).render(world, T_w_c1).image
+    left, right = rs.rectify(img0, img1)
+    fl, fr = _detector().detect(left), _detector().detect(right)
+    m = match_stereo(left, right, fl, fr, rs.camera.fu, rs.baseline)
+    assert m.valid.sum() > 300
+    uv = fl.uv[m.valid]
+    rays_rect = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(rs.camera.K).T
+    rays_c0 = rays_rect @ rs.R_rect_c0  # R_rect_c0^T applied to each ray
+    s = float(normal @ centre) / (rays_c0 @ normal)
+    z_true = ((rays_c0 * s[:, None]) @ rs.R_rect_c0.T)[:, 2]
+    rel = np.abs(m.depth[m.valid] / z_true - 1.0)
+    assert np.median(rel) < 0.02
+    assert np.mean(rel > 0.05) < 0.02
+
+
+def test_matching_inputs_are_checked() -> None:
+    img = np.zeros((100, 100), np.uint8)
+    empty = Features(
+        np.zeros((0, 2)),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0, np.int64),
+        np.zeros((0, 32), np.uint8),
+    )
+    assert len(match_stereo(img, img, empty, empty, 500.0, 0.1)) == 0
+    with pytest.raises(StereoError, match="baseline"):
+        match_stereo(img, img, empty, empty, 500.0, -0.1)
+    with pytest.raises(StereoError, match="differ in size"):
+        match_stereo(img, np.zeros((50, 100), np.uint8), empty, empty, 500.0, 0.1)
+    sift = Features(
+        np.zeros((0, 2)),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0),
+        np.zeros(0, np.int64),
+        np.zeros((0, 128), np.float32),
+    )
+    with pytest.raises(StereoError, match="binary"):
+        match_stereo(img, img, sift, sift, 500.0, 0.1)
+    with pytest.raises(StereoError, match="ratio"):
+        StereoMatchOptions(ratio=0.0)
+    with pytest.raises(StereoError, match="uint8"):
+        match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1)
