@@ -332,7 +332,7 @@ def _ba_residuals(
 def _huber_weights(r: FloatArray, k: float) -> FloatArray:
     """Huber weights (n, 2) of the per-view residual norms (IRLS)."""
     norm = np.linalg.norm(r, axis=-1)
-    return np.where(norm <= k, 1.0, k / np.maximum(norm, 1e-300))
+    return np.where(norm <= k, 1.0, k / np.maximum(norm, k))
 
 
 def _robust_cost(r: FloatArray, k: float) -> float:
