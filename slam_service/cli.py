@@ -113,7 +113,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 def _load_pipeline_config(path: Path | None, detector: str | None):  # type: ignore[no-untyped-def]
     import yaml
 
-    from slam_service.pipeline.slam import PipelineConfig
+    from slam_service.config import PipelineConfig
 
     data: dict = {}
     if path is not None:

@@ -17,8 +17,8 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import NDArray
 
-from slam_service.backend.config_models import BackendConfig
 from slam_service.backend.factors import MAX_ID, FactorBuilder
+from slam_service.config import BackendConfig
 from slam_service.geometry.gtsam_interop import pose_from_gtsam, pose_to_gtsam
 from slam_service.messages import StereoRig
 

@@ -28,7 +28,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
-from slam_service.backend.config_models import BackendConfig
+from slam_service.config import BackendConfig
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan
 from slam_service.geometry.gtsam_interop import pose_to_gtsam, to_gtsam_cal
 from slam_service.messages import StereoRig

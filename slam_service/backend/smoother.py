@@ -49,8 +49,8 @@ from gtsam.symbol_shorthand import L, X
 from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import MapProblem
-from slam_service.backend.config_models import BackendConfig
 from slam_service.backend.factors import MAX_ID, FactorBuilder, max_parallax_deg
+from slam_service.config import BackendConfig
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
 from slam_service.messages import BackendUpdate, KeyframeMsg, StereoRig
 

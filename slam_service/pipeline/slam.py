@@ -19,12 +19,10 @@ from typing import Literal
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
 
-from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, MapProblem, bundle_adjust
-from slam_service.backend.config_models import BackendConfig
+from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
-from slam_service.config import DetectorConfig, TrackingConfig
+from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector, Features
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.stereo import (
@@ -38,21 +36,6 @@ from slam_service.geometry.camera import CameraModel
 from slam_service.messages import Frame, StereoRig, Trajectory
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
-
-
-class PipelineConfig(BaseModel):
-    """The resolved configuration of a run (written to DIR/config.yaml)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    features: DetectorConfig = Field(default_factory=DetectorConfig)
-    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
-    backend: BackendConfig = Field(default_factory=BackendConfig)
-    rgbd_depth_noise: float = Field(
-        0.008,
-        gt=0,
-        description="RGB-D depth noise model sigma_z = k z^2 [1/m]: sets the weight of depth in the backend",
-    )
 
 
 class PipelineError(ValueError):
@@ -162,7 +145,6 @@ class SlamPipeline:
         self.backend = VisualBackend(rig, cfg.backend)
         self.records: list[FrameRecord] = []
         self.stats = PipelineStats()
-        self._u_right_kf: dict[int, NDArray[np.float64]] = {}
 
     # --- per frame ----------------------------------------------------------------------------------
 
@@ -229,7 +211,6 @@ class SlamPipeline:
         res = self.tracker.track(obs)
         t0 = self._timed("track", t0)
         if res.keyframe is not None:
-            self._u_right_kf[res.keyframe.kf_id] = res.keyframe.u_right
             update = self.backend.add_keyframe(res.keyframe)
             self.stats.backend_status[update.status] += 1
             self.tracker.apply_update(update)
@@ -271,44 +252,10 @@ class SlamPipeline:
         ids = m.ids_alive()
         return ids, m.p_w[ids].copy(), m.colour[ids].copy()
 
-    def map_problem(self) -> MapProblem:
-        """The whole map as a bundle-adjustment problem (for the final global BA)."""
-        m = self.tracker.map
-        kfs = sorted(m.keyframes.values(), key=lambda k: k.kf_id)
-        alive = m.alive
-        obs_kf, obs_lm, obs_uv, obs_ur = [], [], [], []
-        for k in kfs:
-            keep = alive[k.landmark_ids]
-            obs_kf.append(np.full(int(keep.sum()), k.kf_id, np.int64))
-            obs_lm.append(k.landmark_ids[keep])
-            obs_uv.append(k.uv[keep])
-            obs_ur.append(self._u_right_kf.get(k.kf_id, np.full(len(k.landmark_ids), np.nan))[keep])
-        lm_ids = m.ids_alive()
-        first = kfs[0]
-        e = np.zeros(0, np.int64)
-        return MapProblem(
-            kf_ids=np.array([k.kf_id for k in kfs], np.int64),
-            T_w_c=np.stack([k.T_w_c for k in kfs]),
-            landmark_ids=lm_ids,
-            landmark_p_w=m.p_w[lm_ids].copy(),
-            obs_kf_ids=np.concatenate(obs_kf),
-            obs_landmark_ids=np.concatenate(obs_lm),
-            obs_uv=np.concatenate(obs_uv),
-            obs_u_right=np.concatenate(obs_ur),
-            prior_kf_ids=np.array([first.kf_id], np.int64),
-            prior_T_w_c=first.T_w_c[None].copy(),
-            prior_sigmas=np.array([[1e-4] * 3 + [1e-4] * 3]),
-            range_kf_ids=np.zeros((0, 2), np.int64),
-            range_m=np.zeros(0),
-            range_sigma=np.zeros(0),
-            landmark_prior_ids=e,
-            landmark_prior_p_w=np.zeros((0, 3)),
-            landmark_prior_sigma=np.zeros(0),
-        )
-
     def final_bundle_adjustment(self) -> BundleAdjustmentResult:
         """Global BA over all keyframes and landmarks; the map takes its result."""
-        result = bundle_adjust(self.map_problem(), self.rig, self.config.backend)
+        # the backend's own problem: every keyframe and admitted landmark, with its factors and priors
+        result = bundle_adjust(self.backend.map_problem(), self.rig, self.config.backend)
         m = self.tracker.map
         for kf_id, T in zip(result.kf_ids.tolist(), result.T_w_c, strict=True):
             m.keyframes[kf_id].T_w_c = np.array(T)

@@ -16,8 +16,8 @@ from slam_service.backend.bundle_adjustment import (
     build_graph,
     bundle_adjust,
 )
-from slam_service.backend.config_models import BackendConfig, BundleAdjustmentConfig
 from slam_service.backend.factors import FactorBuilder, rig_camera
+from slam_service.config import BackendConfig, BundleAdjustmentConfig
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
 from slam_service.messages import StereoRig
 

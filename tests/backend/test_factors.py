@@ -11,8 +11,8 @@ from gtsam.symbol_shorthand import L, X
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from slam_service.backend.config_models import BackendConfig
 from slam_service.backend.factors import FactorBuilder, FactorError, max_parallax_deg, pose_sigmas, rig_camera
+from slam_service.config import BackendConfig
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
 from slam_service.messages import StereoRig

@@ -19,8 +19,8 @@ import pytest
 from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import bundle_adjust
-from slam_service.backend.config_models import BackendConfig, BundleAdjustmentConfig
 from slam_service.backend.smoother import BackendError, VisualBackend
+from slam_service.config import BackendConfig, BundleAdjustmentConfig
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
 from slam_service.messages import KeyframeMsg, StereoRig
