@@ -26,6 +26,7 @@ from typing import Any, Literal
 import numpy as np
 import yaml
 
+from slam_service.config import PipelineConfig
 from slam_service.eval import evaluate
 from slam_service.io.colmap_model import keyframe_model, write_colmap_model
 from slam_service.io.ply import write_ply
@@ -34,7 +35,6 @@ from slam_service.io.trajectory_io import write_tum
 from slam_service.messages import Frame, Trajectory
 from slam_service.pipeline.slam import (
     FrameObservation,
-    PipelineConfig,
     PipelineError,
     SensorSetup,
     SlamPipeline,
