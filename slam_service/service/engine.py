@@ -1,0 +1,604 @@
+"""The ``SessionEngine`` protocol and the small typed messages that cross its process boundary (issue 3,
+"Process model"; DESIGN.md, "Process model" and "Scale-out").
+
+An engine runs one session's pipeline somewhere else than the API process (gtsam holds the GIL: DESIGN.md,
+"Measured"): a local worker process today (``worker.LocalProcessEngine``), a Ray actor later. What crosses
+the boundary is small: a frame is named by its ``seq`` (its bytes are already durable under the data dir
+and the engine reads them itself, ``files.FrameStore.read_frame``), and what comes back are poses, events,
+trajectories and landmark arrays, never image bytes.
+
+Sample streams (IMU, odometry, GPS) need no message: they are durable rows of the store, and an engine whose
+pipeline uses them reads the time range up to a frame's ``t_ns`` itself (``store.Store.read_samples``).
+
+Snapshots (``ReplaySnapshot``): the pipeline is deterministic (the same frames give the same trajectory,
+bit for bit, DESIGN.md "Layers"), and iSAM2 cannot be pickled (gtsam 4.3: ``IncrementalFixedLagSmoother``,
+``ISAM2`` and ``ISAM2Params`` raise TypeError, and unpickling a ``Cal3_S2Stereo`` aborts the process), so a
+snapshot records *what was processed* -- the last seq, a running sha256 digest of every frame's outcome,
+the event counter and the latest estimate -- and a restore replays the logged frames. The digest proves
+the replay reproduced the same state (``EngineStatus.restore_check``). The measurements behind this choice
+are in ``benchmarks/RESULTS.md`` / the service report.
+
+This module imports neither gtsam nor OpenCV: the API process imports it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Final, Literal, Protocol, get_args, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan
+from slam_service.messages import SensorKind, Trajectory
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+EstimateState = Literal["initializing", "ok", "weak", "lost"]
+RestoreCheck = Literal["none", "pending", "identical", "diverged"]
+
+SNAPSHOT_FORMAT: Final = "slam-service/replay-snapshot"
+SNAPSHOT_VERSION: Final = 1
+_RIGID_TOL: Final = 1e-6
+
+
+class EngineError(Exception):
+    """An engine cannot do what was asked; the message names the session, field or worker."""
+
+
+class EngineTimeout(EngineError):
+    """A request to the engine got no answer within its timeout."""
+
+
+class WorkerDied(EngineError):
+    """The engine's worker is gone (killed, crashed or closed); its session is restorable."""
+
+
+# --- the sensor setup of a session ---------------------------------------------------------------------
+
+
+def _field(doc: Mapping[str, Any], key: str, where: str) -> Any:
+    if not isinstance(doc, Mapping):
+        raise EngineError(f"{where} must be an object, got {type(doc).__name__}")
+    if key not in doc:
+        raise EngineError(f"{where}.{key} is missing")
+    return doc[key]
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise EngineError(f"{where} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _rigid(value: Any, where: str) -> FloatArray:
+    try:
+        T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EngineError(f"{where} must be 4 rows of 4 numbers") from None
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise EngineError(f"{where} must be 4 rows of 4 finite numbers, got shape {T.shape}")
+    R = T[:3, :3]
+    if (
+        np.abs(R.T @ R - np.eye(3)).max() > _RIGID_TOL
+        or abs(np.linalg.det(R) - 1.0) > _RIGID_TOL
+        or np.any(T[3] != [0.0, 0.0, 0.0, 1.0])
+    ):
+        raise EngineError(f"{where} is not a rigid transform (tolerance {_RIGID_TOL})")
+    return T
+
+
+def camera_from_document(doc: Mapping[str, Any], where: str = "camera") -> tuple[CameraModel, FloatArray]:
+    """A camera of the issue-3 session JSON (model, width, height, intrinsics, distortion, T_b_c)."""
+    model = _field(doc, "model", where)
+    if model not in ("pinhole", "fisheye"):
+        raise EngineError(f"{where}.model must be 'pinhole' or 'fisheye', got {model!r}")
+    k = _field(doc, "intrinsics", where)
+    fu, fv, cu, cv = (
+        _number(_field(k, n, f"{where}.intrinsics"), f"{where}.intrinsics.{n}") for n in "fu fv cu cv".split()
+    )
+    skew = _number(k.get("skew", 0.0), f"{where}.intrinsics.skew")
+    dist = doc.get("distortion") or {"model": "none", "coefficients": []}
+    d_model = _field(dist, "model", f"{where}.distortion")
+    coeffs = [
+        _number(c, f"{where}.distortion.coefficients[{i}]")
+        for i, c in enumerate(dist.get("coefficients", []))
+    ]
+    distortion: RadTan | Equidistant | None
+    allowed: dict[str, tuple[int, ...]] = (
+        {"none": (0,), "radtan": (4, 5)} if model == "pinhole" else {"equidistant": (4,)}
+    )
+    if d_model not in allowed or len(coeffs) not in allowed[d_model]:
+        counts = "; ".join(f"{m}: {' or '.join(map(str, n))}" for m, n in allowed.items())
+        raise EngineError(
+            f"{where}.distortion: a {model} camera takes model and coefficient count {counts}, "
+            f"got {d_model!r} with {len(coeffs)}"
+        )
+    if d_model == "radtan":
+        distortion = RadTan(*coeffs)
+    elif d_model == "equidistant":
+        distortion = Equidistant(*coeffs)
+    else:
+        distortion = None
+    width, height = _field(doc, "width", where), _field(doc, "height", where)
+    try:
+        cam = CameraModel(width, height, fu, fv, cu, cv, skew, distortion)
+    except CameraError as e:
+        raise EngineError(f"{where}: {e}") from None
+    T = doc.get("T_b_c")
+    return cam, (np.eye(4) if T is None else _rigid(T, f"{where}.T_b_c"))
+
+
+def camera_to_document(camera: CameraModel, T_b_c: FloatArray) -> dict[str, Any]:
+    """The issue-3 JSON of a camera (the inverse of :func:`camera_from_document`)."""
+    d = camera.distortion
+    if isinstance(d, RadTan):
+        dist: dict[str, Any] = {"model": "radtan", "coefficients": [d.k1, d.k2, d.p1, d.p2, d.k3]}
+        if d.k3 == 0.0:
+            dist["coefficients"] = dist["coefficients"][:4]
+    elif isinstance(d, Equidistant):
+        dist = {"model": "equidistant", "coefficients": [d.k1, d.k2, d.k3, d.k4]}
+    else:
+        dist = {"model": "none", "coefficients": []}
+    return {
+        "model": "fisheye" if isinstance(d, Equidistant) else "pinhole",
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "intrinsics": {
+            "fu": float(camera.fu),
+            "fv": float(camera.fv),
+            "cu": float(camera.cu),
+            "cv": float(camera.cv),
+            "skew": float(camera.skew),
+        },
+        "distortion": dist,
+        "T_b_c": np.asarray(T_b_c, dtype=np.float64).tolist(),
+    }
+
+
+@dataclass(frozen=True)
+class SessionSetup:
+    """The cameras of a session (what ``pipeline.slam.SensorSetup`` needs, without importing gtsam).
+
+    ``pipeline_mode`` is the visual mode the pipeline runs: an inertial sensor runs its visual part (the
+    pipeline takes no IMU yet; ``warnings`` says so)."""
+
+    sensor: SensorKind
+    cameras: tuple[CameraModel, ...]
+    T_b_c: tuple[FloatArray, ...]
+    depth_scale: float = 1000.0
+    depth_invalid: tuple[float, ...] = (0.0,)
+
+    def __post_init__(self) -> None:
+        if self.sensor not in get_args(SensorKind):
+            raise EngineError(f"sensor must be one of {', '.join(get_args(SensorKind))}, got {self.sensor!r}")
+        n = 2 if self.sensor.startswith("stereo") else 1
+        if len(self.cameras) != n or len(self.T_b_c) != n:
+            raise EngineError(
+                f"sensor {self.sensor!r} takes {n} camera(s) with T_b_c, got {len(self.cameras)} cameras "
+                f"and {len(self.T_b_c)} transforms"
+            )
+        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise EngineError(f"depth scale must be a positive number, got {self.depth_scale!r}")
+
+    @property
+    def pipeline_mode(self) -> Literal["mono", "stereo", "rgbd"]:
+        return "stereo" if self.sensor.startswith("stereo") else "rgbd" if self.sensor == "rgbd" else "mono"
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        if self.sensor.endswith("-inertial"):
+            return (
+                f"sensor {self.sensor!r}: the pipeline takes no IMU yet; it runs {self.pipeline_mode} only",
+            )
+        return ()
+
+    @classmethod
+    def from_document(cls, doc: Mapping[str, Any]) -> SessionSetup:
+        """Parse the setup JSON of ``POST /v1/sessions`` (as the store keeps it in ``SessionRecord.setup``)."""
+        sensor = _field(doc, "sensor", "setup")
+        cams = _field(doc, "cameras", "setup")
+        if not isinstance(cams, Sequence) or isinstance(cams, str) or not cams:
+            raise EngineError("setup.cameras must be a non-empty list")
+        parsed = [camera_from_document(c, f"setup.cameras[{i}]") for i, c in enumerate(cams)]
+        depth = doc.get("depth") or {}
+        if sensor == "rgbd" and not depth:
+            raise EngineError("setup.depth is missing (sensor 'rgbd' needs its scale)")
+        invalid = depth.get("invalid", [0])
+        return cls(
+            sensor=sensor,
+            cameras=tuple(c for c, _ in parsed),
+            T_b_c=tuple(T for _, T in parsed),
+            depth_scale=_number(depth.get("scale", 1000.0), "setup.depth.scale"),
+            depth_invalid=tuple(_number(v, f"setup.depth.invalid[{i}]") for i, v in enumerate(invalid))
+            or (0.0,),
+        )
+
+    def to_document(self) -> dict[str, Any]:
+        """The setup JSON (``from_document(to_document())`` gives the same setup)."""
+        doc: dict[str, Any] = {
+            "sensor": self.sensor,
+            "cameras": [camera_to_document(c, T) for c, T in zip(self.cameras, self.T_b_c, strict=True)],
+        }
+        if self.sensor == "rgbd":
+            doc["depth"] = {"scale": self.depth_scale, "invalid": [int(v) for v in self.depth_invalid]}
+        return doc
+
+
+# --- what comes back ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """The latest estimate of a session: the left camera's ``T_w_c`` (camera to world) of frame ``seq``.
+
+    ``state`` is ``initializing`` until the first frame is tracked (then seq, t_ns and T_w_c are None); a
+    lost frame carries the motion model's prediction. ``covariance`` (6x6, tangent order rx ry rz tx ty tz)
+    is None: the pipeline exposes no marginals yet."""
+
+    session_id: str
+    state: EstimateState
+    reason: str | None = None
+    seq: int | None = None
+    t_ns: int | None = None
+    T_w_c: FloatArray | None = None
+    covariance: FloatArray | None = None
+    frames_processed: int = 0
+    keyframes: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "session_id": self.session_id,
+            "state": self.state,
+            "reason": self.reason,
+            "seq": self.seq,
+            "t_ns": self.t_ns,
+            "T_w_c": None if self.T_w_c is None else np.asarray(self.T_w_c).tolist(),
+            "covariance": None if self.covariance is None else np.asarray(self.covariance).tolist(),
+            "frames_processed": self.frames_processed,
+            "keyframes": self.keyframes,
+        }
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any]) -> Estimate:
+        T, C = doc.get("T_w_c"), doc.get("covariance")
+        return cls(
+            session_id=str(doc["session_id"]),
+            state=doc["state"],
+            reason=doc.get("reason"),
+            seq=doc.get("seq"),
+            t_ns=doc.get("t_ns"),
+            T_w_c=None if T is None else np.asarray(T, dtype=np.float64),
+            covariance=None if C is None else np.asarray(C, dtype=np.float64),
+            frames_processed=int(doc.get("frames_processed", 0)),
+            keyframes=int(doc.get("keyframes", 0)),
+        )
+
+
+@dataclass(frozen=True)
+class EngineStatus:
+    """Where a session's engine is: what it was told, what it did, whether a restore checked out."""
+
+    session_id: str
+    pid: int | None
+    alive: bool
+    last_ingested_seq: int | None  # the largest seq the engine was told about
+    last_processed_seq: int | None  # the largest seq it has processed (tracked or failed)
+    frames_processed: int
+    frames_failed: int  # frames that raised (undecodable, missing file...): skipped, reported as events
+    frames_late: (
+        int  # ingests whose seq was not after the last one (ignored: frames are processed in seq order)
+    )
+    pending: int  # frames queued, not processed yet
+    last_event_id: int
+    restoring: bool  # replaying the frames of a snapshot
+    restore_check: RestoreCheck  # does the replay reproduce the snapshot's digest?
+    restored_upto_seq: int | None = None
+
+
+@dataclass(frozen=True)
+class EngineInfo:
+    """What ``open`` answers: the worker, the mode the pipeline runs, warnings, the snapshot it restores."""
+
+    session_id: str
+    pid: int | None
+    pipeline_mode: str
+    warnings: tuple[str, ...] = ()
+    restored_upto_seq: int | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class MapPoints:
+    """Alive landmarks: ids (N,), positions ``p_w`` (N, 3) in W [m], colours (N, 3) uint8 (BGR, RGB-D only)."""
+
+    ids: IntArray
+    p_w: FloatArray
+    colour: NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """An engine snapshot covering the frames up to ``upto_seq`` (-1: none), stored by ``files.put_snapshot``."""
+
+    upto_seq: int
+    data: bytes
+
+
+# --- events (ids increase by one from 1 per session; a replay produces the same ids) ------------------
+
+
+@dataclass(frozen=True, eq=False)
+class PoseEvent:
+    """A frame was processed: its tracking state and pose (``T_w_c`` of the left camera; None if lost
+    before any map existed)."""
+
+    kind: ClassVar[str] = "pose"
+    id: int
+    seq: int
+    t_ns: int
+    state: Literal["ok", "weak", "lost"]
+    reason: str
+    T_w_c: FloatArray | None
+    num_inliers: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "seq": self.seq,
+            "t_ns": self.t_ns,
+            "state": self.state,
+            "reason": self.reason,
+            "T_w_c": None if self.T_w_c is None else np.asarray(self.T_w_c).tolist(),
+            "num_inliers": self.num_inliers,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeEvent:
+    """A frame became keyframe ``kf_id``; ``updated_*`` are the keyframes whose pose changed since the last
+    keyframe event (the backend's corrections, the new keyframe included), ``T_w_c`` of the left camera."""
+
+    kind: ClassVar[str] = "keyframe"
+    id: int
+    seq: int
+    t_ns: int
+    kf_id: int
+    updated_kf_ids: IntArray
+    updated_T_w_c: FloatArray  # (K, 4, 4)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "seq": self.seq,
+            "t_ns": self.t_ns,
+            "kf_id": self.kf_id,
+            "updated": [
+                {"kf_id": int(k), "T_w_c": T.tolist()}
+                for k, T in zip(self.updated_kf_ids.tolist(), self.updated_T_w_c, strict=True)
+            ],
+        }
+
+
+@dataclass(frozen=True)
+class TrackingEvent:
+    """The tracking state changed (the first frame changes it from ``initializing``)."""
+
+    kind: ClassVar[str] = "tracking"
+    id: int
+    seq: int
+    state: Literal["ok", "weak", "lost"]
+    previous: EstimateState
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "seq": self.seq,
+            "state": self.state,
+            "previous": self.previous,
+            "reason": self.reason,
+        }
+
+
+@dataclass(frozen=True)
+class FrameErrorEvent:
+    """A frame could not be processed (the message says why); the session goes on without it."""
+
+    kind: ClassVar[str] = "frame_error"
+    id: int
+    seq: int
+    message: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"id": self.id, "seq": self.seq, "message": self.message}
+
+
+Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent
+EventSink = Callable[[Event], object]  # its return value is ignored
+
+
+# --- requests and replies (what an engine's transport carries: a pipe today, an actor call later) ------
+
+QueryKind = Literal["estimate", "status", "trajectory", "keyframes", "landmarks", "snapshot"]
+
+
+@dataclass(frozen=True)
+class OpenRequest:
+    """Start the session's pipeline; restore ``snapshot`` (bytes of a :class:`ReplaySnapshot`) if given."""
+
+    rid: int
+    session_id: str
+    data_dir: str
+    setup: SessionSetup
+    config: dict[str, Any] | None
+    snapshot: bytes | None
+
+
+@dataclass(frozen=True)
+class IngestRequest:
+    """Frame ``seq`` is durable: process it (no reply; frames are processed in seq order)."""
+
+    seq: int
+
+
+@dataclass(frozen=True)
+class QueryRequest:
+    rid: int
+    what: QueryKind
+
+
+@dataclass(frozen=True)
+class WaitRequest:
+    """Reply (with the status) once every frame ingested before this request with seq <= ``seq`` is done."""
+
+    rid: int
+    seq: int
+
+
+@dataclass(frozen=True)
+class CloseRequest:
+    rid: int
+
+
+Request = OpenRequest | IngestRequest | QueryRequest | WaitRequest | CloseRequest
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The answer to request ``rid``: ``value``, or ``error`` (a message) raised on the caller's side."""
+
+    rid: int
+    value: Any = None
+    error: str | None = None
+
+
+# --- snapshots ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplaySnapshot:
+    """Option B snapshot (module docstring): the frames processed, their digest, the event counter and the
+    latest estimate. JSON on disk: small, safe to read, readable by people."""
+
+    session_id: str
+    upto_seq: int  # the largest seq processed (-1: none)
+    frames_processed: int
+    digest: str  # ProcessDigest.hexdigest() after frame upto_seq
+    last_event_id: int
+    estimate: Estimate
+    pipeline_mode: str = ""
+    versions: dict[str, str] = field(default_factory=dict)  # library versions the digest was made with
+
+    def encode(self) -> bytes:
+        return json.dumps(
+            {
+                "format": SNAPSHOT_FORMAT,
+                "version": SNAPSHOT_VERSION,
+                "session_id": self.session_id,
+                "upto_seq": self.upto_seq,
+                "frames_processed": self.frames_processed,
+                "digest": self.digest,
+                "last_event_id": self.last_event_id,
+                "estimate": self.estimate.to_json(),
+                "pipeline_mode": self.pipeline_mode,
+                "versions": self.versions,
+            },
+            sort_keys=True,
+            allow_nan=False,
+        ).encode()
+
+    @classmethod
+    def decode(cls, data: bytes, session_id: str | None = None) -> ReplaySnapshot:
+        """Read a snapshot; a foreign, newer or corrupt one raises :class:`EngineError` saying which."""
+        try:
+            doc = json.loads(data)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise EngineError(f"snapshot is not JSON: {e}") from None
+        if not isinstance(doc, dict) or doc.get("format") != SNAPSHOT_FORMAT:
+            raise EngineError(f"snapshot format must be {SNAPSHOT_FORMAT!r}")
+        if doc.get("version") != SNAPSHOT_VERSION:
+            raise EngineError(f"snapshot version {doc.get('version')!r} is not {SNAPSHOT_VERSION}")
+        try:
+            snap = cls(
+                session_id=str(doc["session_id"]),
+                upto_seq=int(doc["upto_seq"]),
+                frames_processed=int(doc["frames_processed"]),
+                digest=str(doc["digest"]),
+                last_event_id=int(doc["last_event_id"]),
+                estimate=Estimate.from_json(doc["estimate"]),
+                pipeline_mode=str(doc.get("pipeline_mode", "")),
+                versions={str(k): str(v) for k, v in doc.get("versions", {}).items()},
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise EngineError(f"snapshot field missing or invalid: {e!r}") from None
+        if session_id is not None and snap.session_id != session_id:
+            raise EngineError(f"snapshot is of session {snap.session_id!r}, not {session_id!r}")
+        if snap.upto_seq < -1 or snap.frames_processed < 0 or snap.last_event_id < 0:
+            raise EngineError("snapshot counters must be >= 0 (upto_seq >= -1)")
+        return snap
+
+
+class ProcessDigest:
+    """Running sha256 over each processed frame's outcome (seq, state, pose bytes or error message), in
+    processing order: two runs with the same digest processed the same frames with the same results."""
+
+    def __init__(self) -> None:
+        self._h = hashlib.sha256(b"slam-service process digest v1\0")
+
+    def frame(self, seq: int, state: str, T_w_c: FloatArray | None) -> None:
+        self._h.update(int(seq).to_bytes(8, "little", signed=True) + state.encode() + b"\0")
+        if T_w_c is not None:
+            self._h.update(np.ascontiguousarray(T_w_c, dtype="<f8").tobytes())
+
+    def error(self, seq: int, message: str) -> None:
+        self._h.update(int(seq).to_bytes(8, "little", signed=True) + b"error\0" + message.encode() + b"\0")
+
+    def hexdigest(self) -> str:
+        return self._h.hexdigest()
+
+
+# --- the protocol ------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class SessionEngine(Protocol):
+    """One session's pipeline, run out of the API process (issue 3, "Process model").
+
+    ``open`` starts it (restoring ``snapshot`` if given: the frames up to its ``upto_seq`` are replayed
+    from the store, then the caller ingests the frames logged after it); ``ingest`` tells it that frame
+    ``seq`` is durable (it returns at once: processing is asynchronous, in seq order); events go to
+    ``on_event`` as they happen. Calls block (the API calls them from threads, not the event loop)."""
+
+    def open(
+        self,
+        session_id: str,
+        setup: SessionSetup,
+        config: Mapping[str, Any] | None = None,
+        *,
+        snapshot: bytes | None = None,
+        on_event: EventSink | None = None,
+    ) -> EngineInfo: ...
+
+    def ingest(self, seq: int) -> None: ...
+
+    def estimate(self) -> Estimate: ...
+
+    def status(self) -> EngineStatus: ...
+
+    def wait_processed(self, seq: int, timeout: float) -> EngineStatus: ...
+
+    def trajectory(self, *, keyframes: bool = False) -> Trajectory: ...
+
+    def landmarks(self) -> MapPoints: ...
+
+    def snapshot(self) -> Snapshot: ...
+
+    def close(self) -> None: ...
+
+    @property
+    def alive(self) -> bool: ...

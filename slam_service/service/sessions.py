@@ -1,0 +1,521 @@
+"""``SessionManager``: the live sessions of the API process and their engines (issue 3, "Process model").
+
+- Live sessions are capped (default ``os.cpu_count()``). Opening one more evicts the least recently used
+  idle session (no frame pending); when every live session is busy, :class:`CapacityError` (HTTP 503).
+- Idle sessions (no call for ``idle_timeout_s`` and nothing pending) are snapshotted and their worker stopped.
+- A worker that died (killed, crashed) is restarted and its session restored: the latest snapshot, then the
+  frames logged after it (``store.list_frames(after_seq=...)``). Snapshots are replay snapshots
+  (``engine.ReplaySnapshot``): the engine re-processes the snapshot's frames and checks that it reproduced
+  the snapshot's digest, so a restored session's trajectory is the uninterrupted one, bit for bit. A
+  session whose worker dies ``max_restarts`` times within ``restart_window_s`` (a frame that crashes the
+  pipeline would crash every replay) is marked ``failed``.
+- Frames are processed in seq order, live and in a replay, so both give the same result: :meth:`put_frame`
+  stores a frame and ingests it under the session's lock, and refuses a new seq below the last stored one
+  (:class:`FrameOrderError`, HTTP 409).
+- Events (``engine.Event``) go to a per-session :class:`EventLog` that outlives engine restarts; a restored
+  engine re-emits the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID``
+  sees every event once.
+
+Calls block (engine round trips, fsync): the asyncio API calls them through ``asyncio.to_thread``.
+``maintain()`` does the periodic work (restarts, evictions, snapshots); ``start()`` runs it in a thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from slam_service.messages import Trajectory
+from slam_service.service.engine import (
+    EngineError,
+    EngineInfo,
+    EngineStatus,
+    Estimate,
+    Event,
+    MapPoints,
+    SessionEngine,
+    SessionSetup,
+    WorkerDied,
+)
+from slam_service.service.files import FrameStore, PutResult
+from slam_service.service.store import ANY_OWNER, SnapshotRecord, StoreError, check_int
+from slam_service.service.worker import LocalProcessEngine
+
+log = logging.getLogger(__name__)
+
+EngineFactory = Callable[[], SessionEngine]
+
+
+class SessionError(Exception):
+    """The manager cannot do what was asked for a session; the message names the session and the reason."""
+
+
+class CapacityError(SessionError):
+    """Every live session is busy and the cap is reached (retry later)."""
+
+
+class FrameOrderError(SessionError):
+    """A frame's seq is below the last one stored: frames are processed in seq order."""
+
+
+class SessionFailedError(SessionError):
+    """The session's worker kept dying; the session is marked failed."""
+
+
+class EventLog:
+    """The latest ``maxlen`` events of a session, in id order; ids at or below the last one are dropped."""
+
+    def __init__(self, maxlen: int = 10_000) -> None:
+        self._events: collections.deque[Event] = collections.deque(maxlen=check_int(maxlen, "maxlen", 1))
+        self._cond = threading.Condition()
+        self._closed = False
+
+    @property
+    def last_id(self) -> int:
+        with self._cond:
+            return self._events[-1].id if self._events else 0
+
+    @property
+    def first_id(self) -> int | None:
+        """The oldest id still held (an older Last-Event-ID has lost events in between)."""
+        with self._cond:
+            return self._events[0].id if self._events else None
+
+    def append(self, event: Event) -> bool:
+        """Add ``event`` unless its id was seen (a replay); returns whether it was added."""
+        with self._cond:
+            if self._events and event.id <= self._events[-1].id:
+                return False
+            self._events.append(event)
+            self._cond.notify_all()
+            return True
+
+    def after(self, after_id: int = 0, *, timeout: float = 0.0, limit: int | None = None) -> list[Event]:
+        """Events with id > ``after_id`` (at most ``limit``), waiting up to ``timeout`` s for one."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                if self._events and self._events[-1].id > after_id:
+                    out = [e for e in self._events if e.id > after_id]
+                    return out if limit is None else out[:limit]
+                left = deadline - time.monotonic()
+                if left <= 0 or self._closed:
+                    return []
+                self._cond.wait(left)
+
+    def close(self) -> None:
+        """Wake every waiter (the session is gone)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+@dataclass
+class _Live:
+    """A live session: its engine and what the manager knows about it."""
+
+    session_id: str
+    engine: SessionEngine
+    info: EngineInfo
+    last_used: float
+    last_ingested: int | None
+    frames_at_snapshot: int = 0
+
+
+@dataclass
+class MaintenanceReport:
+    """What one :meth:`SessionManager.maintain` pass did."""
+
+    restarted: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+    evicted: list[str] = field(default_factory=list)
+    snapshotted: list[str] = field(default_factory=list)
+
+
+class SessionManager:
+    """Live sessions over a :class:`~.files.FrameStore` (module docstring)."""
+
+    def __init__(
+        self,
+        frames: FrameStore,
+        *,
+        engine_factory: EngineFactory | None = None,
+        max_live: int | None = None,
+        idle_timeout_s: float = 300.0,
+        snapshot_every: int = 200,
+        keep_snapshots: int = 2,
+        max_restarts: int = 3,
+        restart_window_s: float = 600.0,
+        event_log_size: int = 10_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.frames = frames
+        self.store = frames.store
+        self.engine_factory: EngineFactory = engine_factory or (
+            lambda: LocalProcessEngine(self.frames.data_dir.root)
+        )
+        self.max_live = check_int(max_live if max_live is not None else (os.cpu_count() or 1), "max_live", 1)
+        self.idle_timeout_s = idle_timeout_s
+        self.snapshot_every = check_int(snapshot_every, "snapshot_every", 1)
+        self.keep_snapshots = check_int(keep_snapshots, "keep_snapshots", 1)
+        self.max_restarts = check_int(max_restarts, "max_restarts", 0)
+        self.restart_window_s = restart_window_s
+        self.event_log_size = event_log_size
+        self.clock = clock
+        self._lock = threading.Lock()  # guards the dicts below (never held during an engine call)
+        self._live: dict[str, _Live] = {}
+        self._opening: set[str] = set()  # sessions starting: they hold a slot under the cap
+        self._session_locks: dict[str, threading.RLock] = collections.defaultdict(threading.RLock)
+        self._logs: dict[str, EventLog] = {}
+        self._deaths: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
+        self._monitor: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # --- lifecycle -------------------------------------------------------------------------------------
+
+    def start(self, poll_interval_s: float = 0.5) -> None:
+        """Run :meth:`maintain` every ``poll_interval_s`` in a daemon thread."""
+        if self._monitor is not None:
+            return
+        self._stop.clear()
+
+        def loop() -> None:
+            while not self._stop.wait(poll_interval_s):
+                try:
+                    self.maintain()
+                except Exception:  # the monitor must outlive any one failure
+                    log.exception("session maintenance failed")
+
+        self._monitor = threading.Thread(target=loop, name="session-monitor", daemon=True)
+        self._monitor.start()
+
+    def shutdown(self) -> None:
+        """Stop the monitor, snapshot and close every live session."""
+        self._stop.set()
+        if self._monitor is not None:
+            self._monitor.join()
+            self._monitor = None
+        for sid in self.live_sessions():
+            try:
+                self.evict(sid)
+            except Exception:
+                log.exception("session %s: stopping on shutdown failed", sid)
+                self.forget(sid, delete_log=False)
+
+    def __enter__(self) -> SessionManager:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+    def live_sessions(self) -> list[str]:
+        with self._lock:
+            return list(self._live)
+
+    def events(self, session_id: str) -> EventLog:
+        """The session's event log (created on first use; kept across restarts and evictions)."""
+        with self._lock:
+            ev = self._logs.get(session_id)
+            if ev is None:
+                ev = self._logs[session_id] = EventLog(self.event_log_size)
+            return ev
+
+    # --- opening and restoring ---------------------------------------------------------------------------
+
+    def open(self, session_id: str) -> EngineInfo:
+        """Make the session live (restoring it if it was evicted or its worker died); returns its engine info."""
+        return self._live_session(session_id).info
+
+    def _live_session(self, session_id: str) -> _Live:
+        with self._lock:
+            live = self._live.get(session_id)
+        if live is not None and live.engine.alive:
+            live.last_used = self.clock()
+            return live
+        with self._session_locks[session_id]:
+            with self._lock:
+                live = self._live.get(session_id)
+            if live is not None and live.engine.alive:
+                live.last_used = self.clock()
+                return live
+            if live is not None:  # its worker died
+                return self._restart(live)
+            self._reserve(session_id)
+            try:
+                return self._start(session_id)
+            finally:
+                with self._lock:
+                    self._opening.discard(session_id)
+
+    def _reserve(self, session_id: str) -> None:
+        """Take a slot under the cap for ``session_id``, evicting least recently used idle sessions."""
+        while True:
+            with self._lock:
+                if len(self._live) + len(self._opening) < self.max_live:
+                    self._opening.add(session_id)
+                    return
+                candidates = sorted(self._live.values(), key=lambda s: s.last_used)
+            for victim in candidates:
+                if victim.session_id == session_id:
+                    continue
+                try:
+                    busy = victim.engine.alive and victim.engine.status().pending > 0
+                except EngineError:
+                    busy = False
+                if not busy and self.evict(victim.session_id):
+                    break
+            else:
+                raise CapacityError(
+                    f"session {session_id!r} cannot open: {self.max_live} live sessions (the cap), all "
+                    "processing frames or starting; retry later"
+                )
+
+    def _start(self, session_id: str) -> _Live:
+        """Open an engine for the session from the store: setup, latest snapshot, then the later frames."""
+        record = self.store.get_session(session_id, owner=ANY_OWNER)
+        if record.state == "failed":
+            raise SessionFailedError(f"session {session_id!r} failed (its worker kept dying); it cannot run")
+        try:
+            setup = SessionSetup.from_document(record.setup)
+        except EngineError as e:
+            raise SessionError(f"session {session_id!r}: stored setup is invalid: {e}") from e
+        config = record.setup.get("config")
+        if config is not None and not isinstance(config, Mapping):
+            raise SessionError(f"session {session_id!r}: stored config must be an object")
+        sink = self.events(session_id).append
+        engine: SessionEngine | None = None
+        info: EngineInfo | None = None
+        upto = -1
+        for snap in self._snapshots_newest_first(session_id):
+            try:
+                data = self.frames.read_snapshot(snap)
+                engine = self.engine_factory()
+                info = engine.open(session_id, setup, config, snapshot=data, on_event=sink)
+                upto = snap.upto_seq
+                break
+            except (StoreError, EngineError) as e:
+                log.warning(
+                    "session %s: snapshot %s unusable (%s); trying an older one", session_id, snap.path, e
+                )
+                if engine is not None:
+                    engine.close()
+                engine = None
+        if engine is None or info is None:  # no (usable) snapshot: replay every frame
+            engine = self.engine_factory()
+            try:
+                info = engine.open(session_id, setup, config, on_event=sink)
+            except EngineError as e:
+                engine.close()
+                raise SessionError(f"session {session_id!r} cannot open: {e}") from e
+        last: int | None = upto if upto >= 0 else None
+        try:
+            for rec in self.store.list_frames(session_id, after_seq=upto):
+                engine.ingest(rec.seq)
+                last = rec.seq
+        except EngineError:
+            engine.close()
+            raise
+        live = _Live(session_id, engine, info, self.clock(), last)
+        with self._lock:
+            self._live[session_id] = live
+        log.info("session %s live (worker %s, restored up to seq %s)", session_id, info.pid, upto)
+        return live
+
+    def _snapshots_newest_first(self, session_id: str) -> list[SnapshotRecord]:
+        return sorted(self.store.list_snapshots(session_id), key=lambda s: s.upto_seq, reverse=True)
+
+    def _restart(self, live: _Live) -> _Live:
+        """Replace a dead engine (called with the session lock held)."""
+        sid = live.session_id
+        why = getattr(live.engine, "exitcode", None)
+        now = self.clock()
+        deaths = self._deaths[sid]
+        deaths.append(now)
+        while deaths and deaths[0] < now - self.restart_window_s:
+            deaths.popleft()
+        live.engine.close()
+        with self._lock:
+            self._live.pop(sid, None)
+        if len(deaths) > self.max_restarts:
+            self.store.set_session_state(sid, "failed", owner=ANY_OWNER)
+            raise SessionFailedError(
+                f"session {sid!r}: its worker died {len(deaths)} times within {self.restart_window_s:g} s "
+                f"(last exit code {why}); the session is marked failed"
+            )
+        log.warning("session %s: worker died (exit code %s); restarting", sid, why)
+        return self._start(sid)
+
+    # --- frames ------------------------------------------------------------------------------------------
+
+    def put_frame(self, session_id: str, seq: int, t_ns: int, parts: Mapping[str, bytes]) -> PutResult:
+        """Store a frame durably (``FrameStore.put_frame``) and ingest it; a re-send is a no-op.
+
+        The session is made live first (a :class:`CapacityError` stores nothing). A new seq below the last
+        stored one raises :class:`FrameOrderError`: it would be processed out of order."""
+        seq = check_int(seq, "frame seq")
+        with self._session_locks[session_id]:
+            live = self._live_session(session_id)
+            if self.store.find_frame(session_id, seq) is None:
+                last = self.store.last_frame_seq(session_id)
+                if last is not None and seq < last:
+                    raise FrameOrderError(
+                        f"frame seq {seq} of session {session_id!r} arrives after seq {last}: frames are "
+                        "processed in seq order; send them in increasing seq"
+                    )
+            result = self.frames.put_frame(session_id, seq, t_ns, parts)
+            if result.status == "created":
+                self._ingest(live, seq)
+            return result
+
+    def ingest(self, session_id: str, seq: int) -> bool:
+        """Process frame ``seq``, already stored; False when it was already ingested (e.g. by a restore)."""
+        seq = check_int(seq, "frame seq")
+        self.store.get_frame(session_id, seq)
+        with self._session_locks[session_id]:
+            live = self._live_session(session_id)
+            if live.last_ingested is not None and seq <= live.last_ingested:
+                return False
+            self._ingest(live, seq)
+            return True
+
+    def _ingest(self, live: _Live, seq: int) -> None:
+        try:
+            live.engine.ingest(seq)
+        except WorkerDied:
+            # the restart ingests every stored frame after the snapshot, this one included
+            self._restart(live)
+            return
+        live.last_ingested = seq
+        live.last_used = self.clock()
+
+    # --- reads -------------------------------------------------------------------------------------------
+
+    def _call(self, session_id: str, fn: Callable[[SessionEngine], Any]) -> Any:
+        """``fn(engine)``; if the worker died meanwhile, restart it once and retry."""
+        live = self._live_session(session_id)
+        try:
+            return fn(live.engine)
+        except WorkerDied:
+            with self._session_locks[session_id]:
+                with self._lock:
+                    current = self._live.get(session_id)
+                if current is live:
+                    self._restart(live)
+            return fn(self._live_session(session_id).engine)
+
+    def estimate(self, session_id: str) -> Estimate:
+        value: Estimate = self._call(session_id, lambda e: e.estimate())
+        return value
+
+    def status(self, session_id: str) -> EngineStatus:
+        value: EngineStatus = self._call(session_id, lambda e: e.status())
+        return value
+
+    def wait_processed(self, session_id: str, seq: int | None = None, timeout: float = 60.0) -> EngineStatus:
+        """Wait until the frames up to ``seq`` (default: the last ingested) are processed."""
+        live = self._live_session(session_id)
+        target = live.last_ingested if seq is None else seq
+        value: EngineStatus = self._call(
+            session_id, lambda e: e.wait_processed(-1 if target is None else target, timeout)
+        )
+        return value
+
+    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory:
+        value: Trajectory = self._call(session_id, lambda e: e.trajectory(keyframes=keyframes))
+        return value
+
+    def landmarks(self, session_id: str) -> MapPoints:
+        value: MapPoints = self._call(session_id, lambda e: e.landmarks())
+        return value
+
+    # --- snapshots, eviction -----------------------------------------------------------------------------
+
+    def snapshot(self, session_id: str) -> SnapshotRecord:
+        """Snapshot the live session into the store (older snapshots beyond ``keep_snapshots`` are removed)."""
+        with self._session_locks[session_id]:
+            return self._snapshot(self._live_session(session_id))
+
+    def _snapshot(self, live: _Live) -> SnapshotRecord:
+        """(Called with the session lock held.)"""
+        sid = live.session_id
+        snap = live.engine.snapshot()
+        status = live.engine.status()
+        record = self.frames.put_snapshot(sid, snap.upto_seq, snap.data)
+        live.frames_at_snapshot = status.frames_processed
+        for old in self._snapshots_newest_first(sid)[self.keep_snapshots :]:
+            self.store.delete_snapshot(sid, old.upto_seq)
+            self.frames.data_dir.resolve(old.path).unlink(missing_ok=True)
+        return record
+
+    def evict(self, session_id: str) -> bool:
+        """Snapshot the session and stop its worker; False if it was not live. A failed snapshot is logged
+        (the session restores from an older one, replaying more frames): the worker stops anyway."""
+        with self._session_locks[session_id]:
+            with self._lock:
+                live = self._live.get(session_id)
+            if live is None:
+                return False
+            if live.engine.alive:
+                try:
+                    self._snapshot(live)
+                except (EngineError, StoreError) as e:
+                    log.warning("session %s: snapshot before eviction failed: %s", session_id, e)
+            live.engine.close()
+            with self._lock:
+                self._live.pop(session_id, None)
+        log.info("session %s evicted", session_id)
+        return True
+
+    def forget(self, session_id: str, *, delete_log: bool = True) -> None:
+        """Stop the session's worker without a snapshot (before the session is deleted)."""
+        with self._session_locks[session_id]:
+            with self._lock:
+                live = self._live.pop(session_id, None)
+                ev = self._logs.pop(session_id, None) if delete_log else None
+            if live is not None:
+                live.engine.close()
+            if ev is not None:
+                ev.close()
+
+    # --- maintenance ------------------------------------------------------------------------------------
+
+    def maintain(self) -> MaintenanceReport:
+        """Restart dead workers, evict idle sessions, take periodic snapshots (every ``snapshot_every`` frames)."""
+        report = MaintenanceReport()
+        now = self.clock()
+        with self._lock:
+            lives = list(self._live.values())
+        for live in lives:
+            sid = live.session_id
+            try:
+                if not live.engine.alive:
+                    with self._session_locks[sid]:
+                        with self._lock:
+                            current = self._live.get(sid)
+                        if current is live:
+                            self._restart(live)
+                            report.restarted.append(sid)
+                    continue
+                status = live.engine.status()
+                if status.restoring:
+                    continue
+                if status.pending == 0 and now - live.last_used >= self.idle_timeout_s:
+                    if self.evict(sid):
+                        report.evicted.append(sid)
+                    continue
+                if status.frames_processed - live.frames_at_snapshot >= self.snapshot_every:
+                    with self._session_locks[sid]:
+                        self._snapshot(live)
+                    report.snapshotted.append(sid)
+            except SessionFailedError as e:
+                log.error("%s", e)
+                report.failed.append(sid)
+            except (EngineError, SessionError, StoreError) as e:
+                log.warning("session %s: maintenance: %s", sid, e)
+        return report

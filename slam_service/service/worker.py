@@ -1,0 +1,810 @@
+"""``LocalProcessEngine``: one worker process per live session (issue 3, "Process model"; DESIGN.md).
+
+The API side holds a spawned process and one duplex pipe. Requests (``engine.Request``) go down the pipe;
+replies and events come back on it and a reader thread sorts them: a reply resolves the caller waiting on
+its ``rid`` (with a timeout), an event goes to the session's ``on_event``. A frame is named by its seq only;
+the worker reads the bytes from the data dir (``files.FrameStore.read_frame``, content digest checked).
+
+The worker has two threads. The main one answers the pipe at once: estimates and status from the state
+published after each frame, trajectories and landmarks between two frames (under the pipeline lock).
+The processing one takes queued seqs in order and runs ``SlamPipeline``; when the next frame is already
+queued (a batch, a replay) it is observed (decoded, features, depth) one frame ahead in a helper thread
+while the current one is tracked -- OpenCV releases the GIL, so the two overlap, and ``observe`` is a pure
+function of the frame, so the output does not depend on it (as ``pipeline.run``).
+
+gtsam is imported only in the worker process: ``worker_main`` imports the pipeline; this module's top level
+imports neither gtsam nor OpenCV (an import-linter contract and a test check it). The worker's stdout and
+stderr (including gtsam's C++ aborts) go to ``sessions/<id>/logs/worker.log``; when a worker dies, the error
+quotes the log's tail. A worker whose parent dies sees the pipe close and exits.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib.metadata
+import itertools
+import logging
+import multiprocessing
+import os
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+
+from slam_service.messages import Frame, ImageRef, Trajectory
+from slam_service.service.engine import (
+    CloseRequest,
+    EngineError,
+    EngineInfo,
+    EngineStatus,
+    EngineTimeout,
+    Estimate,
+    EstimateState,
+    Event,
+    EventSink,
+    FloatArray,
+    FrameErrorEvent,
+    IngestRequest,
+    KeyframeEvent,
+    MapPoints,
+    OpenRequest,
+    PoseEvent,
+    ProcessDigest,
+    QueryKind,
+    QueryRequest,
+    ReplaySnapshot,
+    Reply,
+    Request,
+    RestoreCheck,
+    SessionSetup,
+    Snapshot,
+    TrackingEvent,
+    WaitRequest,
+    WorkerDied,
+)
+from slam_service.service.files import DataDir, FrameStore, ensure_dir
+from slam_service.service.store import check_int
+
+if TYPE_CHECKING:  # the worker side only; see worker_main
+    from slam_service.frontend.tracker import FrameObservation, TrackingResult
+    from slam_service.pipeline.slam import SlamPipeline
+
+LOG_NAME: Final = "worker.log"
+_LOG_TAIL_BYTES: Final = 2000
+_VERSIONED: Final = ("slam-service", "gtsam", "opencv-python-headless", "numpy", "scipy", "pycolmap")
+
+log = logging.getLogger(__name__)
+
+
+def library_versions() -> dict[str, str]:
+    """Versions of the libraries a trajectory depends on (recorded in snapshots)."""
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+# ======================================================================================================
+# worker side
+# ======================================================================================================
+
+
+class _ReplayCheck:
+    """Queue marker: the replay of a snapshot's frames ends here; compare the digest."""
+
+
+_Item = int | _ReplayCheck
+
+
+@dataclass
+class _Restore:
+    snapshot: ReplaySnapshot
+    data: bytes
+
+
+class _WorkerSession:
+    """The session inside the worker: the pipeline, its queue, and the state published after each frame."""
+
+    def __init__(self, conn: Connection, request: OpenRequest, pipeline: SlamPipeline) -> None:
+        self.conn = conn
+        self.session_id = request.session_id
+        self.pipeline = pipeline
+        self.frames = FrameStore.open(request.data_dir)
+        self.send_lock = threading.Lock()
+        self.pipeline_lock = threading.Lock()
+        self.cond = threading.Condition()
+        # everything below is guarded by self.cond
+        self.queue: collections.deque[_Item] = collections.deque()
+        self.in_progress: int | None = None
+        self.last_ingested: int | None = None
+        self.last_processed: int | None = None
+        self.frames_processed = 0
+        self.frames_failed = 0
+        self.frames_late = 0
+        self.event_id = 0
+        self.digest = ProcessDigest()
+        self.estimate = Estimate(self.session_id, "initializing", "no frame yet")
+        self.waiters: list[WaitRequest] = []
+        self.restore: _Restore | None = None
+        self.restoring = False
+        self.restore_check: RestoreCheck = "none"
+        self.stopping = False
+        self._kf_sent: dict[int, FloatArray] = {}
+        self.versions = library_versions()
+        self.thread = threading.Thread(target=self._process_loop, name="process", daemon=True)
+
+    # --- pipe ------------------------------------------------------------------------------------------
+
+    def send(self, message: Reply | Event) -> None:
+        with self.send_lock:
+            try:
+                self.conn.send(message)
+            except (OSError, EOFError):  # the parent is gone: nothing to tell
+                pass
+
+    def reply(self, rid: int, value: Any = None, error: str | None = None) -> None:
+        self.send(Reply(rid, value, error))
+
+    # --- restore ---------------------------------------------------------------------------------------
+
+    def start(self, snapshot: bytes | None) -> int | None:
+        """Queue the replay of a snapshot's frames (Option B: they are re-processed) and start processing."""
+        upto: int | None = None
+        if snapshot is not None:
+            snap = ReplaySnapshot.decode(snapshot, self.session_id)
+            self.restore = _Restore(snap, snapshot)
+            upto = snap.upto_seq
+            seqs = [r.seq for r in self.frames.store.list_frames(self.session_id) if r.seq <= snap.upto_seq]
+            with self.cond:
+                self.restoring = True
+                self.restore_check = "pending"
+                self.queue.extend(seqs)
+                self.queue.append(_ReplayCheck())
+                self.last_ingested = upto if upto >= 0 else None
+            log.info("restoring %d frames up to seq %d from a snapshot", len(seqs), upto)
+        self.thread.start()
+        return upto
+
+    def _check_replay(self) -> None:
+        assert self.restore is not None
+        snap = self.restore.snapshot
+        with self.cond:
+            same = (
+                self.digest.hexdigest() == snap.digest
+                and self.frames_processed == snap.frames_processed
+                and self.event_id == snap.last_event_id
+            )
+            self.restore_check = "identical" if same else "diverged"
+            self.restoring = False
+        if same:
+            log.info("replay reproduced the snapshot (seq %d, digest %s)", snap.upto_seq, snap.digest[:16])
+        else:
+            log.warning(
+                "replay diverged from the snapshot at seq %d: %d frames / event %d / digest %s here, "
+                "%d / %d / %s in the snapshot (made with %s, now %s)",
+                snap.upto_seq,
+                self.frames_processed,
+                self.event_id,
+                self.digest.hexdigest()[:16],
+                snap.frames_processed,
+                snap.last_event_id,
+                snap.digest[:16],
+                snap.versions,
+                self.versions,
+            )
+
+    # --- requests --------------------------------------------------------------------------------------
+
+    def ingest(self, seq: int) -> None:
+        with self.cond:
+            if self.last_ingested is not None and seq <= self.last_ingested:
+                self.frames_late += 1
+                log.warning("frame seq %d ingested after seq %d: ignored", seq, self.last_ingested)
+                return
+            self.last_ingested = seq
+            self.queue.append(seq)
+            self.cond.notify_all()
+
+    def status(self) -> EngineStatus:
+        with self.cond:
+            return EngineStatus(
+                session_id=self.session_id,
+                pid=os.getpid(),
+                alive=True,
+                last_ingested_seq=self.last_ingested,
+                last_processed_seq=self.last_processed,
+                frames_processed=self.frames_processed,
+                frames_failed=self.frames_failed,
+                frames_late=self.frames_late,
+                pending=sum(isinstance(i, int) for i in self.queue) + (self.in_progress is not None),
+                last_event_id=self.event_id,
+                restoring=self.restoring,
+                restore_check=self.restore_check,
+                restored_upto_seq=None if self.restore is None else self.restore.snapshot.upto_seq,
+            )
+
+    def query(self, what: QueryKind) -> Any:
+        if what == "estimate":
+            with self.cond:
+                if self.restoring and self.restore is not None:
+                    return self.restore.snapshot.estimate  # the replay has not caught up yet
+                return self.estimate
+        if what == "status":
+            return self.status()
+        if what == "snapshot":
+            return self.snapshot()
+        with self.pipeline_lock:
+            if what == "trajectory":
+                t = self.pipeline.trajectory()
+                return Trajectory(t.t_ns.copy(), t.poses.copy())
+            if what == "keyframes":
+                t = self.pipeline.keyframe_trajectory()
+                return Trajectory(t.t_ns.copy(), t.poses.copy())
+            if what == "landmarks":
+                ids, p_w, colour = self.pipeline.landmarks()
+                return MapPoints(ids, p_w, colour)
+        raise EngineError(f"unknown query {what!r}")
+
+    def snapshot(self) -> Snapshot:
+        with self.cond:
+            if self.restoring and self.restore is not None:
+                # the replay is behind the restored snapshot: that one is still the latest truth
+                return Snapshot(self.restore.snapshot.upto_seq, self.restore.data)
+            snap = ReplaySnapshot(
+                session_id=self.session_id,
+                upto_seq=-1 if self.last_processed is None else self.last_processed,
+                frames_processed=self.frames_processed,
+                digest=self.digest.hexdigest(),
+                last_event_id=self.event_id,
+                estimate=self.estimate,
+                pipeline_mode=self.pipeline.setup.mode,
+                versions=self.versions,
+            )
+        return Snapshot(snap.upto_seq, snap.encode())
+
+    def wait(self, request: WaitRequest) -> None:
+        with self.cond:
+            self.waiters.append(request)
+            self._release_waiters()
+
+    def _release_waiters(self) -> None:
+        """Reply to the waiters whose frames are all done (called with self.cond held)."""
+        if not self.waiters:
+            return
+        head = next((i for i in self.queue if isinstance(i, int)), None)
+        busy = self.in_progress
+        done = [
+            w
+            for w in self.waiters
+            if (head is None or head > w.seq) and (busy is None or busy > w.seq) and not self.restoring
+        ]
+        if not done:
+            return
+        self.waiters = [w for w in self.waiters if w not in done]
+        st = self.status()
+        for w in done:
+            self.reply(w.rid, st)
+
+    def stop(self) -> None:
+        with self.cond:
+            self.stopping = True
+            self.cond.notify_all()
+        self.thread.join()
+        with self.cond:
+            for w in self.waiters:
+                self.reply(w.rid, error=f"session {self.session_id!r}: the engine closed before seq {w.seq}")
+            self.waiters = []
+        self.frames.close()
+
+    # --- processing ------------------------------------------------------------------------------------
+
+    def _next(self) -> _Item | None:
+        with self.cond:
+            while not self.queue and not self.stopping:
+                self.cond.wait()
+            if self.stopping:
+                return None
+            item = self.queue.popleft()
+            if isinstance(item, int):
+                self.in_progress = item
+            return item
+
+    def _peek(self) -> int | None:
+        with self.cond:
+            return self.queue[0] if self.queue and isinstance(self.queue[0], int) else None
+
+    def _observe(self, seq: int) -> FrameObservation:
+        data = self.frames.read_frame(self.session_id, seq)  # sizes and content digest checked
+        parts = data.parts
+
+        def ref(name: str) -> ImageRef | None:
+            if name not in parts:
+                return None
+            blob = parts[name]
+            return ImageRef(data.record.parts[name].path, lambda: blob)
+
+        image = ref("image")
+        assert image is not None
+        frame = Frame(data.record.t_ns, seq, image, right=ref("right"), depth=ref("depth"))
+        return self.pipeline.observe(frame)
+
+    def _process_loop(self) -> None:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as pool:
+            ahead: tuple[int, Future[FrameObservation]] | None = None
+            while True:
+                item = self._next()
+                if item is None:
+                    return
+                if isinstance(item, _ReplayCheck):
+                    self._check_replay()
+                    with self.cond:
+                        self._release_waiters()
+                    continue
+                seq = item
+                fut = ahead[1] if ahead is not None and ahead[0] == seq else pool.submit(self._observe, seq)
+                nxt = self._peek()
+                ahead = (nxt, pool.submit(self._observe, nxt)) if nxt is not None else None
+                try:
+                    obs = fut.result()
+                    with self.pipeline_lock:
+                        res = self.pipeline.track(obs)
+                        events = self._frame_done(res)
+                except (
+                    Exception
+                ) as e:  # a bad frame never ends the session (issue 3, "Security and bad input")
+                    message = f"frame seq {seq}: {type(e).__name__}: {e}"
+                    log.warning("%s\n%s", message, traceback.format_exc())
+                    events = self._frame_failed(seq, message)
+                for ev in events:
+                    self.send(ev)
+
+    def _next_id(self) -> int:
+        self.event_id += 1
+        return self.event_id
+
+    def _frame_failed(self, seq: int, message: str) -> list[Event]:
+        with self.cond:
+            self.digest.error(seq, message)
+            self.frames_processed += 1
+            self.frames_failed += 1
+            self.last_processed = seq
+            self.in_progress = None
+            events: list[Event] = [FrameErrorEvent(self._next_id(), seq, message)]
+            self._release_waiters()
+        return events
+
+    def _frame_done(self, res: TrackingResult) -> list[Event]:
+        """Publish a tracked frame: estimate, digest, events (called with the pipeline lock held)."""
+        p = self.pipeline
+        T_rect_c0 = p.T_rect_c0
+        T: FloatArray | None
+        if res.state != "lost":
+            rec = p.records[-1]
+            assert rec.seq == res.seq
+            T = p.tracker.map.keyframes[rec.ref_kf_id].T_w_c @ rec.T_kf_c @ T_rect_c0
+        elif p.tracker.initialised:
+            T = np.asarray(res.T_w_c) @ T_rect_c0  # the motion model's prediction
+        else:
+            T = None  # no map yet (initialisation failed)
+        updated: list[tuple[int, FloatArray]] = []
+        if res.keyframe is not None:
+            for kf_id, kf in p.tracker.map.keyframes.items():
+                T_kf = kf.T_w_c @ T_rect_c0
+                old = self._kf_sent.get(kf_id)
+                if old is None or not np.array_equal(old, T_kf):
+                    self._kf_sent[kf_id] = T_kf
+                    updated.append((kf_id, T_kf))
+        with self.cond:
+            previous: EstimateState = self.estimate.state
+            state: EstimateState = res.state if T is not None else "initializing"
+            self.estimate = Estimate(
+                self.session_id,
+                state,
+                res.reason,
+                None if T is None else res.seq,
+                None if T is None else res.t_ns,
+                T,
+                None,
+                self.frames_processed + 1,
+                p.stats.keyframes,
+            )
+            self.digest.frame(res.seq, res.state, T)
+            self.frames_processed += 1
+            self.last_processed = res.seq
+            self.in_progress = None
+            events: list[Event] = [
+                PoseEvent(self._next_id(), res.seq, res.t_ns, res.state, res.reason, T, res.num_inliers)
+            ]
+            if previous != state and state != "initializing":
+                events.append(TrackingEvent(self._next_id(), res.seq, res.state, previous, res.reason))
+            if res.keyframe is not None:
+                updated.sort(key=lambda u: u[0])
+                events.append(
+                    KeyframeEvent(
+                        self._next_id(),
+                        res.seq,
+                        res.t_ns,
+                        int(res.keyframe.kf_id),
+                        np.array([u[0] for u in updated], np.int64),
+                        np.stack([u[1] for u in updated]) if updated else np.zeros((0, 4, 4)),
+                    )
+                )
+            self._release_waiters()
+        return events
+
+
+def _redirect_output(log_path: str | None) -> None:
+    """Send fds 1 and 2 (Python's and C++'s output) to the session's worker log."""
+    if log_path is None:
+        return
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    # line-buffered text streams on the new fds, for as long as the process lives
+    sys.stdout = open(1, "w", buffering=1, closefd=False)
+    sys.stderr = open(2, "w", buffering=1, closefd=False)
+
+
+def _open_session(conn: Connection, request: OpenRequest) -> _WorkerSession:
+    from pydantic import ValidationError
+
+    from slam_service.pipeline.slam import PipelineConfig, PipelineError, SensorSetup, SlamPipeline
+
+    setup = request.setup
+    try:
+        config = PipelineConfig.model_validate(request.config or {})
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise EngineError(f"session {request.session_id!r}: config.{where}: {first['msg']}") from None
+    sensor_setup = SensorSetup(
+        mode=setup.pipeline_mode,
+        cameras=setup.cameras,
+        T_b_c=setup.T_b_c,
+        depth_scale=setup.depth_scale,
+        depth_invalid=setup.depth_invalid,
+    )
+    try:
+        pipeline = SlamPipeline(sensor_setup, config)
+    except PipelineError as e:
+        raise EngineError(f"session {request.session_id!r}: {e}") from None
+    return _WorkerSession(conn, request, pipeline)
+
+
+def worker_main(conn: Connection, log_path: str | None, max_image_pixels: int | None) -> None:
+    """Entry point of a worker process (spawn): open the session, then serve the pipe until closed."""
+    _redirect_output(log_path)
+    logging.basicConfig(
+        stream=sys.stderr,
+        level=logging.INFO,
+        format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s",
+        force=True,
+    )
+    if max_image_pixels is not None:
+        os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(int(max_image_pixels))  # read once, at import cv2
+    session: _WorkerSession | None = None
+    try:
+        first = conn.recv()
+    except (EOFError, OSError):
+        return
+    if not isinstance(first, OpenRequest):
+        conn.send(Reply(getattr(first, "rid", -1), error=f"the first request must be open, got {first!r}"))
+        return
+    try:
+        session = _open_session(conn, first)
+        upto = session.start(first.snapshot)
+    except Exception as e:
+        msg = str(e) if isinstance(e, EngineError) else f"{type(e).__name__}: {e}"
+        log.error("open failed: %s\n%s", msg, traceback.format_exc())
+        conn.send(Reply(first.rid, error=msg))
+        return
+    log.info("session %s open (%s)", first.session_id, session.pipeline.setup.mode)
+    conn.send(
+        Reply(
+            first.rid,
+            EngineInfo(
+                first.session_id, os.getpid(), session.pipeline.setup.mode, first.setup.warnings, upto
+            ),
+        )
+    )
+    while True:
+        try:
+            req = conn.recv()
+        except (EOFError, OSError):
+            log.info("the parent closed the pipe: exiting")
+            os._exit(0)  # do not wait for a frame in flight: the session is restorable
+        if isinstance(req, IngestRequest):
+            session.ingest(req.seq)
+        elif isinstance(req, QueryRequest):
+            try:
+                session.reply(req.rid, session.query(req.what))
+            except Exception as e:
+                session.reply(req.rid, error=f"{req.what}: {type(e).__name__}: {e}")
+        elif isinstance(req, WaitRequest):
+            session.wait(req)
+        elif isinstance(req, CloseRequest):
+            session.stop()
+            session.reply(req.rid, None)
+            log.info("closed")
+            return
+        else:
+            session.reply(getattr(req, "rid", -1), error=f"unexpected request {type(req).__name__}")
+
+
+# ======================================================================================================
+# API side
+# ======================================================================================================
+
+
+def _log_tail(path: Path | None) -> str:
+    if path is None or not path.is_file():
+        return ""
+    with open(path, "rb") as f:
+        f.seek(max(0, path.stat().st_size - _LOG_TAIL_BYTES))
+        return f.read().decode(errors="replace").strip()
+
+
+class LocalProcessEngine:
+    """A :class:`~.engine.SessionEngine` running the session in a spawned worker process (module docstring).
+
+    ``data_dir`` is the service's data directory (the worker opens its own store on it). Timeouts [s]:
+    ``open_timeout`` covers the spawn and the import of gtsam / OpenCV (2-4 s here); ``request_timeout``
+    every query; ``close_timeout`` the worker's clean exit before it is terminated."""
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike[str],
+        *,
+        open_timeout: float = 120.0,
+        request_timeout: float = 30.0,
+        close_timeout: float = 10.0,
+        max_image_pixels: int | None = None,
+    ) -> None:
+        self.data_dir = DataDir(Path(data_dir))
+        self.open_timeout = open_timeout
+        self.request_timeout = request_timeout
+        self.close_timeout = close_timeout
+        self.max_image_pixels = max_image_pixels
+        self.session_id: str | None = None
+        self._proc: BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._reader: threading.Thread | None = None
+        self._send_lock = threading.Lock()
+        self._lock = threading.Lock()
+        self._pending: dict[int, Future[Any]] = {}
+        self._rids = itertools.count(1)
+        self._on_event: EventSink | None = None
+        self._dead: str | None = None  # why the worker is gone
+        self._log_path: Path | None = None
+        self._closing = False
+
+    # --- process ---------------------------------------------------------------------------------------
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    @property
+    def sentinel(self) -> int | None:
+        """A handle that becomes ready when the worker exits (``multiprocessing.connection.wait``)."""
+        return None if self._proc is None else self._proc.sentinel
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self._proc is None else self._proc.exitcode
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._dead is None and self._proc.is_alive()
+
+    def _what(self) -> str:
+        return f"session {self.session_id!r} (worker {self.pid})"
+
+    def _death(self) -> WorkerDied:
+        if self._dead is None:
+            return WorkerDied(f"{self._what()} has no worker (not open)")
+        return WorkerDied(self._dead)
+
+    def _mark_dead(self) -> None:
+        """The pipe closed: say why (exit code, log tail) and fail every waiting call."""
+        proc = self._proc
+        if proc is not None:
+            proc.join(timeout=2.0)
+        code = None if proc is None else proc.exitcode
+        tail = _log_tail(self._log_path)
+        how = "closed" if self._closing and code == 0 else f"died (exit code {code})"
+        msg = f"{self._what()} {how}" + (
+            f"; its log ends:\n{tail[-600:]}" if tail and not self._closing else ""
+        )
+        with self._lock:
+            if self._dead is None:
+                self._dead = msg
+            pending, self._pending = self._pending, {}
+        for fut in pending.values():
+            if not fut.done():
+                fut.set_exception(WorkerDied(msg))
+
+    def _read_loop(self) -> None:
+        conn = self._conn
+        assert conn is not None
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break
+            except Exception:  # an unpicklable message: a bug; keep reading
+                log.exception("%s: unreadable message from the worker", self._what())
+                continue
+            if isinstance(msg, Reply):
+                with self._lock:
+                    fut = self._pending.pop(msg.rid, None)
+                if fut is None or fut.done():
+                    continue  # its caller timed out
+                if msg.error is not None:
+                    fut.set_exception(EngineError(msg.error))
+                else:
+                    fut.set_result(msg.value)
+            elif self._on_event is not None:
+                try:
+                    self._on_event(msg)
+                except Exception:
+                    log.exception("%s: the event sink raised", self._what())
+        self._mark_dead()
+
+    def _send(self, request: Request) -> None:
+        if self._conn is None or self._dead is not None:
+            raise self._death()
+        with self._send_lock:
+            try:
+                self._conn.send(request)
+            except (OSError, EOFError, ValueError):
+                # the reader thread sees the same broken pipe and records why
+                if self._reader is not None:
+                    self._reader.join(timeout=5.0)
+                raise self._death() from None
+
+    def _call(self, make: Callable[[int], Request], what: str, timeout: float | None = None) -> Any:
+        rid = next(self._rids)
+        fut: Future[Any] = Future()
+        with self._lock:
+            if self._dead is not None:
+                raise WorkerDied(self._dead)
+            self._pending[rid] = fut
+        self._send(make(rid))
+        limit = self.request_timeout if timeout is None else timeout
+        try:
+            return fut.result(timeout=limit)
+        except FutureTimeout:
+            with self._lock:
+                self._pending.pop(rid, None)
+            raise EngineTimeout(f"{self._what()}: no answer to {what} within {limit:g} s") from None
+
+    # --- SessionEngine -------------------------------------------------------------------------------
+
+    def open(
+        self,
+        session_id: str,
+        setup: SessionSetup,
+        config: Mapping[str, Any] | None = None,
+        *,
+        snapshot: bytes | None = None,
+        on_event: EventSink | None = None,
+    ) -> EngineInfo:
+        """Spawn the worker and open the session in it; raises :class:`EngineError` with the worker's reason
+        (bad setup or config, unsupported sensor, unreadable snapshot) or :class:`EngineTimeout`."""
+        if self._proc is not None:
+            raise EngineError(f"engine of {self._what()} is already open; use a new engine per session")
+        if not isinstance(setup, SessionSetup):
+            raise EngineError(f"setup must be a SessionSetup, got {type(setup).__name__}")
+        self.session_id = session_id
+        logs = self.data_dir.logs_dir(session_id)  # checks the session id
+        ensure_dir(logs)
+        self._log_path = logs / LOG_NAME
+        self._on_event = on_event
+        ctx = multiprocessing.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=True)
+        self._conn = parent
+        self._proc = ctx.Process(
+            target=worker_main,
+            args=(child, str(self._log_path), self.max_image_pixels),
+            name=f"slam-worker-{session_id}",
+            daemon=True,  # terminated if the API process exits; a killed parent closes the pipe
+        )
+        self._proc.start()
+        child.close()
+        self._reader = threading.Thread(target=self._read_loop, name=f"engine-{session_id}", daemon=True)
+        self._reader.start()
+        cfg = None if config is None else dict(config)
+        try:
+            info: EngineInfo = self._call(
+                lambda rid: OpenRequest(rid, session_id, str(self.data_dir.root), setup, cfg, snapshot),
+                "open",
+                self.open_timeout,
+            )
+        except EngineError:
+            self._terminate()
+            raise
+        return info
+
+    def ingest(self, seq: int) -> None:
+        """Tell the worker that frame ``seq`` is durable; returns at once (no reply)."""
+        self._send(IngestRequest(check_int(seq, "frame seq")))
+
+    def _query(self, what: QueryKind) -> Any:
+        return self._call(lambda rid: QueryRequest(rid, what), what)
+
+    def estimate(self) -> Estimate:
+        value: Estimate = self._query("estimate")
+        return value
+
+    def status(self) -> EngineStatus:
+        if not self.alive:
+            raise self._death()
+        value: EngineStatus = self._query("status")
+        return value
+
+    def wait_processed(self, seq: int, timeout: float) -> EngineStatus:
+        """Block until every frame ingested so far with seq <= ``seq`` is processed (and a restore replay is
+        done); :class:`EngineTimeout` after ``timeout`` seconds."""
+        seq = check_int(seq, "seq", -1)
+        value: EngineStatus = self._call(lambda rid: WaitRequest(rid, seq), f"wait for seq {seq}", timeout)
+        return value
+
+    def trajectory(self, *, keyframes: bool = False) -> Trajectory:
+        value: Trajectory = self._query("keyframes" if keyframes else "trajectory")
+        return value
+
+    def landmarks(self) -> MapPoints:
+        value: MapPoints = self._query("landmarks")
+        return value
+
+    def snapshot(self) -> Snapshot:
+        value: Snapshot = self._query("snapshot")
+        return value
+
+    def close(self) -> None:
+        """Stop the worker (after the frame in flight; queued frames stay durable for a later replay)."""
+        if self._proc is None:
+            return
+        self._closing = True
+        if self.alive:
+            try:
+                self._call(lambda rid: CloseRequest(rid), "close", self.close_timeout)
+            except EngineError as e:
+                log.warning("%s: clean close failed (%s); terminating", self._what(), e)
+        self._terminate()
+
+    def _terminate(self) -> None:
+        proc = self._proc
+        if proc is None:
+            return
+        proc.join(timeout=self.close_timeout if proc.is_alive() and self._closing else 0.1)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5.0)
+        if self._conn is not None:
+            self._conn.close()
+        if self._reader is not None and self._reader is not threading.current_thread():
+            self._reader.join(timeout=5.0)
+        if self._dead is None:
+            self._dead = f"{self._what()} closed"
+
+    def __repr__(self) -> str:
+        state = "alive" if self.alive else (self._dead or "not open")
+        return f"LocalProcessEngine({self.session_id!r}, pid={self.pid}, {state.splitlines()[0]})"
