@@ -12,7 +12,7 @@ Pixels use the pixel-centre convention of OpenCV throughout, pyramid levels incl
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import cv2
@@ -28,6 +28,7 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
 
 # A rectified pair must be horizontal: the baseline's y and z components (after rectification) are
 # zero to rounding; more than this fraction of |b| means stereoRectify chose a vertical layout.
@@ -101,10 +102,9 @@ class RectifiedStereo:
         R = self.R_rect_c0 if which == 0 else self.R_rect_c1
         rays, ok = raw.unproject(uv)
         p = np.einsum("ij,...j->...i", R, rays)
-        pix, in_front = self.camera.project(np.where(ok[..., None], p, np.nan))
-        valid = np.asarray(ok & (p[..., 2] > 0.0), dtype=np.bool_)
-        del in_front  # a rectified point may fall outside the (cropped) rectified image
-        return pix, valid
+        # Valid = unprojected and in front; the pixel may still lie outside the (cropped) rectified image.
+        pix, _in_image = self.camera.project(np.where(ok[..., None], p, np.nan))
+        return pix, np.asarray(ok & (p[..., 2] > 0.0), dtype=np.bool_)
 
     def to_stereo_rig(self) -> StereoRig:
         """The backend's view of this pair: a rectified, distortion-free stereo rig."""
@@ -304,14 +304,14 @@ def _grey(image: NDArray, name: str) -> NDArray[np.uint8]:
     return image
 
 
-def image_pyramid(image: NDArray[np.uint8], levels: int, scale_factor: float) -> list[F32]:
-    """Level l is the image resized by 1 / scale_factor^l (as the ORB pyramid), as float32."""
+def image_pyramid(image: NDArray[np.uint8], levels: int, scale_factor: float) -> list[U8]:
+    """Level l is the image resized by 1 / scale_factor^l (as the ORB pyramid), bilinear."""
     h, w = image.shape
-    out = [image.astype(np.float32)]
+    out = [image]
     for level in range(1, levels):
         s = scale_factor**level
         size = (max(1, round(w / s)), max(1, round(h / s)))
-        out.append(cv2.resize(image, size, interpolation=cv2.INTER_LINEAR).astype(np.float32))
+        out.append(np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_LINEAR), dtype=np.uint8))
     return out
 
 
@@ -321,8 +321,8 @@ def _to_level(x: FloatArray, s: float) -> FloatArray:
 
 
 def _sad_search(
-    ref: F32,
-    tgt: F32,
+    ref: U8,
+    tgt: U8,
     ref_u: IntArray,
     ref_v: IntArray,
     tgt_u0: IntArray,
@@ -352,19 +352,34 @@ def _sad_search(
     idx = np.flatnonzero(inside)
     if idx.size == 0:
         return centre, best_cost
+    width = 2 * half + 1
     d = np.arange(-half, half + 1)
-    rows = ref_v[idx, None, None] + d[None, :, None]  # (n, 2h+1, 1)
-    patch = ref[rows, ref_u[idx, None, None] + d[None, None, :]]  # (n, 2h+1, 2h+1)
     ds = np.arange(-half - search, half + search + 1)
-    strip = tgt[rows, tgt_u0[idx, None, None] + ds[None, None, :]]  # (n, 2h+1, 2h+1+2s)
-    windows = np.lib.stride_tricks.sliding_window_view(strip, 2 * half + 1, axis=2)  # (n, 2h+1, 2s+1, 2h+1)
+    # Gather through flat indices (about twice as fast as 2-D fancy indexing).
+    ref_flat, tgt_flat = np.ascontiguousarray(ref).ravel(), np.ascontiguousarray(tgt).ravel()
+    off_ref = (d[:, None] * w_ref + d[None, :]).ravel()
+    off_tgt = (d[:, None] * w_tgt + ds[None, :]).ravel()
+    base_ref = ref_v[idx] * w_ref + ref_u[idx]
+    base_tgt = ref_v[idx] * w_tgt + tgt_u0[idx]
+    patch = ref_flat[base_ref[:, None] + off_ref].reshape(-1, width, width).astype(np.float32)
+    strip = tgt_flat[base_tgt[:, None] + off_tgt].reshape(-1, width, ds.size).astype(np.float32)
     if opt.patch_normalisation == "mean":
-        patch = patch - patch.mean(axis=(1, 2), keepdims=True)
-        windows = windows - windows.mean(axis=(1, 3), keepdims=True)
+        patch -= patch.mean(axis=(1, 2), keepdims=True)
+        # Window means from running column sums: window k spans strip columns k .. k + 2h.
+        col = np.concatenate(
+            [np.zeros((idx.size, 1), np.float32), np.cumsum(strip.sum(axis=1), axis=1)], axis=1
+        )
+        offset = (col[:, width:] - col[:, :-width]) / np.float32(width * width)  # (n, 2s+1)
     else:
-        patch = patch - patch[:, half : half + 1, half : half + 1]
-        windows = windows - windows[:, half : half + 1, :, half : half + 1]
-    cost = np.abs(windows - patch[:, :, None, :]).sum(axis=(1, 3), dtype=np.float64)  # (n, 2s+1)
+        patch -= patch[:, half : half + 1, half : half + 1]
+        offset = strip[:, half, half : half + 2 * search + 1]  # the centre pixel of each window
+    # One offset at a time keeps the temporaries at (n, 2h+1, 2h+1) (cache-sized), 2s+1 numpy passes.
+    cost = np.empty((idx.size, 2 * search + 1), dtype=np.float64)
+    for k in range(2 * search + 1):
+        diff = strip[:, :, k : k + width] - patch
+        diff -= offset[:, k, None, None]
+        np.abs(diff, out=diff)
+        cost[:, k] = diff.sum(axis=(1, 2))
     best = np.argmin(cost, axis=1)
     interior = (best > 0) & (best < 2 * search)
     b = np.clip(best, 1, 2 * search - 1)
@@ -447,9 +462,9 @@ def match_stereo(
 ) -> StereoMatches:
     """Sparse stereo matching of left keypoints on a rectified pair (ORB-SLAM2 ComputeStereoMatches):
     row candidates (|dv| <= tolerance x octave scale, octave +-1, 0 <= disparity <= max), best binary
-    descriptor distance with a ratio test, SAD block matching along the row at the keypoint's octave
-    with a parabola fit for sub-pixel disparity, then SAD-median outlier rejection, a mutual check and
-    a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair)."""
+    descriptor distance with a ratio test and a mutual check, SAD block matching along the row at the
+    keypoint's octave with a parabola (or equiangular) fit for sub-pixel disparity, then SAD-median
+    outlier rejection and a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair)."""
     opt = options or StereoMatchOptions()
     if not (math.isfinite(fu) and fu > 0.0 and math.isfinite(baseline) and baseline > 0.0):
         raise StereoError(f"match_stereo: fu and baseline must be > 0, got fu={fu}, baseline={baseline}")
@@ -523,7 +538,7 @@ def left_right_check(
     octave: ArrayLike,
     options: StereoMatchOptions | None = None,
     *,
-    pyramids: tuple[list[F32], list[F32]] | None = None,
+    pyramids: tuple[list[U8], list[U8]] | None = None,
 ) -> BoolArray:
     """Left-right consistency without a dense disparity map: block-match the right patch at
     (u_right, v) back along the row of the left image (same SAD + parabola as the forward search) and
@@ -541,6 +556,8 @@ def left_right_check(
         levels = int(octv.max(initial=0)) + 1
         pyramids = (image_pyramid(L, levels, opt.scale_factor), image_pyramid(R, levels, opt.scale_factor))
     pyr_l, pyr_r = pyramids
+    # The round trip only has to land within a pixel or so of its target: +-2 px of search suffice.
+    back = replace(opt, sad_search=2)
     ok = np.zeros(uv.shape[0], bool)
     finite = np.isfinite(ur) & np.all(np.isfinite(uv), axis=1)
     for o in np.unique(octv[finite]):
@@ -551,6 +568,6 @@ def left_right_check(
         cr = np.rint(ur_l).astype(np.int64)
         v = np.rint(_to_level(uv[sel, 1], s)).astype(np.int64)
         expected = cr + (ul_l - ur_l)  # where the right patch centre should land in the left image
-        found, _cost = _sad_search(pyr_r[o], pyr_l[o], cr, v, np.rint(expected).astype(np.int64), opt)
+        found, _cost = _sad_search(pyr_r[o], pyr_l[o], cr, v, np.rint(expected).astype(np.int64), back)
         ok[sel] = np.abs(found - expected) * s <= opt.left_right_check_px
     return np.asarray(ok, dtype=np.bool_)
