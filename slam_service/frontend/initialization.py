@@ -7,8 +7,9 @@ transfer-error score (Mur-Artal et al. 2015, IV.A): for every match and each ima
 over sigma^2, chi2, adds ``T_H - chi2`` when chi2 <= T (T_H = 5.991, chi-square 95 % with 2 dof, for
 both; T_F = 3.841, 1 dof, is the epipolar-distance inlier bound). With R_H = S_H / (S_H + S_F) > 0.45
 the homography explains the scene (planar or low parallax) and is decomposed
-(``cv2.decomposeHomographyMat``); otherwise (R, t) comes from the essential matrix (cheirality in
-``recoverPose``). The model's inliers are triangulated (DLT then Levenberg-Marquardt,
+(``cv2.decomposeHomographyMat``, the solution keeping the most points, refused when the runner-up is
+close: the twofold planar ambiguity); otherwise (R, t) comes from the essential matrix (cheirality in
+the estimator: pycolmap's relative pose or OpenCV's recoverPose). The model's inliers are triangulated (DLT then Levenberg-Marquardt,
 ``geometry.triangulation.triangulate``); a two-view bundle adjustment (``refine_two_view``) refines the
 pose and points, and the points are kept when they are in front of both cameras, see the pair with at
 least ``min_parallax_deg`` and reproject within ``max_reprojection_px``.
