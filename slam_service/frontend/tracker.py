@@ -55,6 +55,10 @@ class TrackingResult:
     keyframe: KeyframeMsg | None = None
     new_segment: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # keyframes to hand to the backend before ``keyframe`` (mono initialisation creates two at once)
+    earlier_keyframes: tuple[KeyframeMsg, ...] = ()
+    # frames tracked after the fact: (seq, t_ns, ref_kf_id, T_kf_c), e.g. the initialisation's first view
+    recovered_frames: tuple[tuple[int, int, int, FloatArray], ...] = ()
 
 
 def hamming_rows(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.int64]:

@@ -24,6 +24,7 @@ from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundl
 from slam_service.backend.smoother import VisualBackend
 from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector, Features
+from slam_service.frontend.mono import MonoTracker
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.stereo import (
     RectifiedStereo,
@@ -32,7 +33,7 @@ from slam_service.frontend.stereo import (
     stereo_rectify_from_body,
 )
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
-from slam_service.geometry.camera import CameraModel
+from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.messages import Frame, StereoRig, Trajectory
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
@@ -135,12 +136,31 @@ class SlamPipeline:
                 baseline=baseline,
             )
         else:
-            raise PipelineError("monocular tracking is not built yet; use --sensor stereo or rgbd")
+            c = setup.cameras[0]
+            self.camera = c
+            model, coeffs = "none", ()
+            if isinstance(c.distortion, RadTan):
+                model, coeffs = "radtan", c.distortion.as_array().tolist()
+            elif isinstance(c.distortion, Equidistant):
+                model, coeffs = "equidistant", c.distortion.as_array().tolist()
+            rig = StereoRig(
+                "mono",
+                c.width,
+                c.height,
+                c.fu,
+                c.fv,
+                c.cu,
+                c.cv,
+                c.skew,
+                tuple(coeffs),
+                model,  # type: ignore[arg-type]
+            )
         self.rig = rig
-        self.tracker = Tracker(
-            self.camera,
-            cfg.tracking,
-            binary=cfg.features.name != "sift" and cfg.features.descriptor != "sift",
+        binary = cfg.features.name != "sift" and cfg.features.descriptor != "sift"
+        self.tracker: Tracker = (
+            MonoTracker(self.camera, cfg.tracking, binary=binary)
+            if setup.mode == "mono"
+            else Tracker(self.camera, cfg.tracking, binary=binary)
         )
         self.backend = VisualBackend(rig, cfg.backend)
         self.records: list[FrameRecord] = []
@@ -157,6 +177,14 @@ class SlamPipeline:
         """Decode a frame and measure its features (detect + depth)."""
         t0 = time.perf_counter()
         colour = None
+        if self.setup.mode == "mono":
+            img = _decode(frame.image.load(), cv2.IMREAD_COLOR, frame.image.name)
+            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+            t0 = self._timed("decode", t0)
+            feats = self.detector.detect(gray)
+            self._timed("detect", t0)
+            nan = np.full(len(feats), np.nan)
+            return FrameObservation(frame.seq, frame.t_ns, feats, nan, nan.copy())
         if self.setup.mode == "stereo":
             if frame.right is None:
                 raise PipelineError(
@@ -211,11 +239,15 @@ class SlamPipeline:
         res = self.tracker.track(obs)
         t0 = self._timed("track", t0)
         if res.keyframe is not None:
-            update = self.backend.add_keyframe(res.keyframe)
-            self.stats.backend_status[update.status] += 1
-            self.tracker.apply_update(update)
-            self.stats.keyframes += 1
+            for msg in (*res.earlier_keyframes, res.keyframe):
+                update = self.backend.add_keyframe(msg)
+                self.stats.backend_status[update.status] += 1
+                self.tracker.apply_update(update)
+                self.stats.keyframes += 1
             self._timed("backend", t0)
+        for seq, t_ns, kf_id, T_kf_c in res.recovered_frames:
+            self.stats.frames_tracked += 1
+            self.records.append(FrameRecord(seq, t_ns, kf_id, T_kf_c.copy(), "ok"))
         if res.state != "lost":
             self.stats.frames_tracked += 1
             self.records.append(FrameRecord(res.seq, res.t_ns, res.ref_kf_id, res.T_kf_c.copy(), res.state))
@@ -236,7 +268,7 @@ class SlamPipeline:
         """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_rect_c0), with the latest keyframe estimates."""
         kfs = self.tracker.map.keyframes
         t, poses = [], []
-        for r in self.records:
+        for r in sorted(self.records, key=lambda r: r.t_ns):
             kf = kfs.get(r.ref_kf_id)
             if kf is None:
                 continue
