@@ -1,0 +1,348 @@
+"""``PUT /v1/sessions/{id}/frames/{seq}``: a frame, acknowledged (202) once durable (issue 3, "API",
+"Security and bad input"; DESIGN.md, "Durability").
+
+The body is ``multipart/form-data`` with the file parts of the session's sensor (``api.schemas.FRAME_PARTS``:
+``image``, plus ``right`` for stereo or ``depth`` for RGB-D) and the field ``timestamp`` in decimal seconds.
+The answer comes after :meth:`~slam_service.service.files.FrameStore.put_frame` returned (bytes fsynced,
+row committed). The same seq with the same bytes and timestamp again is a 202 with ``duplicate: true``
+and no effect; other content for a taken seq is a 409 problem saying what differs.
+
+The API process never decodes an image (DESIGN.md, "Process model"): :func:`image_header` reads width,
+height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` segment, so the pixel limit
+(``settings.max_image_pixels``, 413) is enforced before a worker sees the bytes (the workers also run with
+``OPENCV_IO_MAX_IMAGE_PIXELS``). A part must match its camera's size (``depth`` the colour camera's) and a
+depth image is a 16-bit single-channel PNG (``api.schemas.Depth``), else 422 naming the part.
+"""
+
+import asyncio
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
+
+from fastapi import APIRouter, Depends, Path, Request
+from starlette.datastructures import FormData, UploadFile
+
+from api.problems import ApiError, problem_responses
+from api.routes_sessions import SessionId
+from api.schemas import FRAME_PARTS, FrameAck, SchemaError, SessionCreate, ns_to_seconds, parse_timestamp
+from slam_service.service.keys import Principal
+
+if TYPE_CHECKING:
+    from api.service_app import ServiceState
+
+MAX_SEQ: Final = 2**63 - 1
+PART_NAMES: Final = ("image", "right", "depth")
+_FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}
+_MULTIPART: Final = "multipart/form-data"
+
+
+# ------------------------------------------------------------------------------------ image headers
+class ImageHeaderError(ValueError):
+    """Bytes that are not a PNG or JPEG image with a readable header (the message says where it broke)."""
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an encoded image declares about itself, read without decoding it."""
+
+    format: Literal["png", "jpeg"]
+    width: int
+    height: int
+    channels: int  # as decoded by OpenCV's IMREAD_UNCHANGED (a palette PNG decodes to 3)
+    bit_depth: int  # bits per sample (a JPEG's precision)
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+
+PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
+# PNG colour type -> (allowed bit depths, channels): PNG specification, 11.2.2 (IHDR).
+_PNG_COLOUR: Final = {
+    0: ((1, 2, 4, 8, 16), 1),  # greyscale
+    2: ((8, 16), 3),  # truecolour
+    3: ((1, 2, 4, 8), 3),  # indexed (decoded to colour)
+    4: ((8, 16), 2),  # greyscale with alpha
+    6: ((8, 16), 4),  # truecolour with alpha
+}
+_PNG_MAX_SIDE: Final = 2**31 - 1
+# JPEG start-of-frame markers (ITU T.81, Table B.1): every SOFn except DHT (C4), JPG (C8), DAC (CC).
+_JPEG_SOF: Final = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+# Markers without a length field: TEM, RST0-7, SOI (T.81, B.1.1.3).
+_JPEG_STANDALONE: Final = frozenset({0x01, *range(0xD0, 0xD9)})
+
+
+def png_header(data: bytes) -> ImageHeader:
+    """The IHDR chunk of a PNG (the first chunk, 13 bytes, CRC checked)."""
+    if not data.startswith(PNG_SIGNATURE):
+        raise ImageHeaderError("not a PNG (bad signature)")
+    if len(data) < 33:
+        raise ImageHeaderError(f"PNG truncated in its IHDR chunk ({len(data)} bytes)")
+    length, ctype = struct.unpack(">I4s", data[8:16])
+    if ctype != b"IHDR" or length != 13:
+        raise ImageHeaderError(
+            f"PNG does not start with a 13-byte IHDR chunk (found {ctype!r}, {length} bytes)"
+        )
+    width, height, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", data[16:29])
+    (crc,) = struct.unpack(">I", data[29:33])
+    if zlib.crc32(data[12:29]) != crc:
+        raise ImageHeaderError("PNG IHDR chunk fails its CRC check")
+    if not (1 <= width <= _PNG_MAX_SIDE and 1 <= height <= _PNG_MAX_SIDE):
+        raise ImageHeaderError(f"PNG size {width}x{height} is invalid (sides are 1 to 2^31-1)")
+    if colour not in _PNG_COLOUR or depth not in _PNG_COLOUR[colour][0]:
+        raise ImageHeaderError(f"PNG colour type {colour} with bit depth {depth} is invalid")
+    if compression != 0 or filtering != 0 or interlace not in (0, 1):
+        raise ImageHeaderError(
+            f"PNG compression {compression} / filter {filtering} / interlace {interlace} method is invalid"
+        )
+    return ImageHeader("png", width, height, _PNG_COLOUR[colour][1], depth)
+
+
+def jpeg_header(data: bytes) -> ImageHeader:
+    """The first SOFn segment of a JPEG, walking the marker segments from SOI (T.81, Annex B)."""
+    if not data.startswith(b"\xff\xd8"):
+        raise ImageHeaderError("not a JPEG (no SOI marker)")
+    n, i = len(data), 2
+    while True:
+        if i >= n:
+            raise ImageHeaderError(f"JPEG ends at byte {n} before a start-of-frame segment")
+        if data[i] != 0xFF:
+            raise ImageHeaderError(f"JPEG: expected a marker at byte {i}, found 0x{data[i]:02x}")
+        while i < n and data[i] == 0xFF:  # fill bytes
+            i += 1
+        if i >= n:
+            raise ImageHeaderError(f"JPEG ends at byte {n} inside a marker")
+        marker = data[i]
+        i += 1
+        if marker in _JPEG_STANDALONE:
+            continue
+        if marker == 0xD9:
+            raise ImageHeaderError("JPEG ends (EOI) before a start-of-frame segment")
+        if marker == 0xDA:
+            raise ImageHeaderError("JPEG: start of scan before any start-of-frame segment")
+        if i + 2 > n:
+            raise ImageHeaderError(f"JPEG truncated in the length of marker 0x{marker:02x} at byte {i}")
+        (length,) = struct.unpack(">H", data[i : i + 2])
+        if length < 2:
+            raise ImageHeaderError(f"JPEG segment 0x{marker:02x} at byte {i} has an invalid length {length}")
+        if marker in _JPEG_SOF:
+            if length < 8 or i + 8 > n:
+                raise ImageHeaderError(f"JPEG start-of-frame segment at byte {i} is truncated")
+            precision, height, width, components = struct.unpack(">BHHB", data[i + 2 : i + 8])
+            if height == 0:
+                raise ImageHeaderError("JPEG height 0 (defined later by a DNL marker) is not supported")
+            if width == 0:
+                raise ImageHeaderError("JPEG width is 0")
+            if components not in (1, 3, 4):
+                raise ImageHeaderError(f"JPEG has {components} components (1, 3 or 4 are decodable)")
+            return ImageHeader("jpeg", width, height, 1 if components == 1 else 3, precision)
+        i += length
+
+
+def image_header(data: bytes) -> ImageHeader:
+    """The header of a PNG or JPEG image, by its magic number (anything else: :class:`ImageHeaderError`)."""
+    if data.startswith(PNG_SIGNATURE):
+        return png_header(data)
+    if data.startswith(b"\xff\xd8"):
+        return jpeg_header(data)
+    raise ImageHeaderError("not a PNG or JPEG image (unknown signature)")
+
+
+# ----------------------------------------------------------------------------------------- the form
+def _media_type(request: Request) -> str | None:
+    value = request.headers.get("content-type")
+    return None if value is None else value.split(";", 1)[0].strip().lower()
+
+
+@dataclass(frozen=True)
+class FrameForm:
+    t_ns: int
+    parts: dict[str, bytes]
+
+
+async def read_frame_form(form: FormData, sensor: str) -> FrameForm:
+    """The parts and timestamp of a frame form for ``sensor``; every problem at once as one 422."""
+    wanted = FRAME_PARTS[sensor]
+    errors: list[dict[str, Any]] = []
+    parts: dict[str, bytes] = {}
+    timestamps: list[str] = []
+    seen: set[str] = set()
+    for name, value in form.multi_items():
+        loc = ["body", name]
+        if name in seen:
+            errors.append({"loc": loc, "msg": f"part {name!r} is given more than once"})
+            continue
+        seen.add(name)
+        if name == "timestamp":
+            if isinstance(value, UploadFile):
+                errors.append({"loc": loc, "msg": "'timestamp' must be a plain form field, not a file"})
+            else:
+                timestamps.append(value)
+        elif name in PART_NAMES and name not in wanted:
+            errors.append(
+                {
+                    "loc": loc,
+                    "msg": f"part {name!r} is not for a {sensor} session (it takes {', '.join(wanted)})",
+                }
+            )
+        elif name not in PART_NAMES:
+            errors.append(
+                {
+                    "loc": loc,
+                    "msg": f"unknown part {name!r}: a {sensor} frame takes {', '.join(wanted)} and timestamp",
+                }
+            )
+        elif not isinstance(value, UploadFile):
+            errors.append({"loc": loc, "msg": f"part {name!r} must be a file (an encoded PNG or JPEG image)"})
+        else:
+            data = await value.read()
+            if not data:
+                errors.append({"loc": loc, "msg": f"part {name!r} is empty"})
+            parts[name] = data
+    for name in wanted:
+        if name not in seen:
+            errors.append({"loc": ["body", name], "msg": f"part {name!r} is required for a {sensor} session"})
+    t_ns = 0
+    if "timestamp" not in seen:
+        errors.append({"loc": ["body", "timestamp"], "msg": "field 'timestamp' (seconds) is required"})
+    elif timestamps:
+        try:
+            t_ns = parse_timestamp(timestamps[0])
+        except SchemaError as e:
+            errors.append({"loc": ["body", "timestamp"], "msg": str(e)})
+    if errors:
+        raise ApiError.unprocessable(_summary(errors), errors)
+    return FrameForm(t_ns, parts)
+
+
+def _summary(errors: list[dict[str, Any]]) -> str:
+    first = f"{errors[0]['loc'][-1]}: {errors[0]['msg']}"
+    return first if len(errors) == 1 else f"{first} (and {len(errors) - 1} more problems)"
+
+
+def check_images(parts: dict[str, bytes], setup: SessionCreate, max_image_pixels: int) -> None:
+    """Headers of the parts against the pixel limit (413) and the session's cameras (422)."""
+    errors: list[dict[str, Any]] = []
+    for name, data in parts.items():
+        loc = ["body", name]
+        try:
+            header = image_header(data)
+        except ImageHeaderError as e:
+            errors.append({"loc": loc, "msg": f"part {name!r}: {e}"})
+            continue
+        if header.pixels > max_image_pixels:
+            raise ApiError(
+                413,
+                f"part {name!r} is a {header.width}x{header.height} image ({header.pixels} pixels), over the "
+                f"server's image pixel limit of {max_image_pixels} pixels",
+                type_slug="image-too-large",
+                extensions={"part": name, "limit_pixels": max_image_pixels, "pixels": header.pixels},
+            )
+        cam_index = 1 if name == "right" else 0
+        cam = setup.cameras[cam_index]
+        if (header.width, header.height) != (cam.width, cam.height):
+            errors.append(
+                {
+                    "loc": loc,
+                    "msg": f"part {name!r} is {header.width}x{header.height} but cameras[{cam_index}] of the "
+                    f"session is {cam.width}x{cam.height}",
+                }
+            )
+        if name == "depth" and (header.format, header.channels, header.bit_depth) != ("png", 1, 16):
+            errors.append(
+                {
+                    "loc": loc,
+                    "msg": f"part 'depth' must be a 16-bit single-channel PNG, got a {header.bit_depth}-bit "
+                    f"{header.channels}-channel {header.format.upper()}",
+                }
+            )
+    if errors:
+        raise ApiError.unprocessable(_summary(errors), errors)
+
+
+_BODY_DOC: Final = {
+    "requestBody": {
+        "required": True,
+        "description": "the encoded images of the sensor's cameras and the frame's timestamp",
+        "content": {
+            _MULTIPART: {
+                "schema": {
+                    "type": "object",
+                    "required": ["image", "timestamp"],
+                    "properties": {
+                        "image": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "left / only camera: PNG or JPEG of the camera's size",
+                        },
+                        "right": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "right camera (stereo sensors only; required there)",
+                        },
+                        "depth": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "16-bit single-channel PNG registered to image (rgbd only; required there)",
+                        },
+                        "timestamp": {
+                            "type": "string",
+                            "pattern": r"^[+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$",
+                            "description": "timestamp [s], decimal seconds (kept exactly to the nanosecond)",
+                        },
+                    },
+                },
+                "encoding": {
+                    "image": {"contentType": "image/png, image/jpeg"},
+                    "right": {"contentType": "image/png, image/jpeg"},
+                    "depth": {"contentType": "image/png"},
+                },
+            }
+        },
+    }
+}
+
+
+def frames_router(state: "ServiceState") -> APIRouter:
+    """The frame route over ``state``'s frame store (mounted under /v1)."""
+    router = APIRouter(tags=["frames"])
+    Caller = Annotated[Principal, Depends(state.principal)]
+    Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
+
+    @router.put(
+        "/sessions/{session_id}/frames/{seq}",
+        status_code=202,
+        response_model=FrameAck,
+        summary="Store a frame; 202 once its bytes are fsynced and its row committed",
+        openapi_extra=_BODY_DOC,
+        responses=problem_responses(404, 409, 415),
+    )
+    async def put_frame(request: Request, session_id: SessionId, seq: Seq, caller: Caller) -> FrameAck:
+        media = _media_type(request)
+        if media != _MULTIPART:
+            raise ApiError.unsupported_media_type(media, [_MULTIPART])
+        record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+        form = await request.form(**_FORM_LIMITS)
+        try:
+            frame = await read_frame_form(form, record.sensor)
+        finally:
+            await form.close()
+        setup = SessionCreate.model_validate(record.setup)
+        check_images(frame.parts, setup, state.settings.max_image_pixels)
+        result = await asyncio.to_thread(state.frames.put_frame, session_id, seq, frame.t_ns, frame.parts)
+        state.counters.frame(result)
+        if result.status == "created":
+            await asyncio.to_thread(state.frame_committed, session_id, seq)
+        stored = result.record
+        return FrameAck(
+            session_id=session_id,
+            seq=seq,
+            t=ns_to_seconds(stored.t_ns),
+            t_ns=stored.t_ns,
+            sha256=stored.sha256,
+            parts={name: part.size for name, part in stored.parts.items()},
+            duplicate=result.status == "duplicate",
+        )
+
+    return router

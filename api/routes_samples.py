@@ -1,0 +1,173 @@
+"""``POST /v1/sessions/{id}/imu``, ``/odometry``, ``/gps``: batches of timestamped samples (issue 3, "API").
+
+Bodies are JSON arrays (``api.schemas.ImuBatch`` / ``OdometryBatch`` / ``GpsBatch``: finite values, sane
+magnitudes, timestamps strictly increasing), or for IMU a ``text/csv`` body in EuRoC column order
+(``timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z``, ``api.schemas.parse_imu_csv``). A 422 names the sample
+index (or CSV line) and the field. A batch is committed all-or-nothing (202); timestamps also increase
+across batches of one stream: a sample not after the last stored one is a 409, except a re-sent batch
+whose samples are stored with the same values, which is counted as duplicates (store module docstring).
+
+Parsing a large batch (up to ``MAX_BATCH_SAMPLES``) takes a while, so it runs in a worker thread, as the
+store calls do. No ``from __future__ import annotations``: see ``routes_sessions``.
+"""
+
+import asyncio
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Annotated, Any, Final
+
+from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel, ValidationError
+
+from api.problems import ApiError, problem_responses
+from api.routes_sessions import SessionId
+from api.schemas import (
+    GpsBatch,
+    ImuBatch,
+    OdometryBatch,
+    SampleBatchAck,
+    SampleColumns,
+    SampleStream,
+    SchemaError,
+    ns_to_seconds,
+    parse_imu_csv,
+)
+from slam_service.service.keys import Principal
+
+if TYPE_CHECKING:
+    from api.service_app import ServiceState
+
+JSON: Final = "application/json"
+CSV: Final = "text/csv"
+BATCH_MODELS: Final[dict[str, type[ImuBatch] | type[OdometryBatch] | type[GpsBatch]]] = {
+    "imu": ImuBatch,
+    "odometry": OdometryBatch,
+    "gps": GpsBatch,
+}
+BODY_MODELS: Final[tuple[type[BaseModel], ...]] = tuple(BATCH_MODELS.values())
+"""Request bodies parsed by these routes themselves: ``service_app`` adds them to the OpenAPI components."""
+
+_CSV_EXAMPLE: Final = (
+    "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+    "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n"
+    "1403636579758555392,-0.0991,0.1445,0.0286,8.1477,-0.3759,-2.3973\n"
+    "1403636579763555584,-0.0991,0.1424,0.0293,8.0333,-0.4085,-2.3973\n"
+)
+
+
+def _media_type(request: Request) -> str | None:
+    value = request.headers.get("content-type")
+    return None if value is None else value.split(";", 1)[0].strip().lower()
+
+
+def _is_json(media: str | None) -> bool:
+    return media is not None and (
+        media == JSON or (media.startswith("application/") and media.endswith("+json"))
+    )
+
+
+def parse_json_batch(stream: SampleStream, body: bytes) -> SampleColumns:
+    """A JSON batch of ``stream`` as columns; 422 naming each invalid sample index and field."""
+    try:
+        return BATCH_MODELS[stream].model_validate_json(body).columns()
+    except ValidationError as e:
+        raise ApiError.from_validation_error(e, ("body",)) from None
+
+
+def parse_csv_batch(body: bytes) -> SampleColumns:
+    """An IMU CSV body (EuRoC column order) as columns; 422 naming the line."""
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ApiError.unprocessable(
+            f"the CSV body is not UTF-8 text (byte {e.start})", [{"loc": ["body"], "msg": str(e)}]
+        ) from None
+    try:
+        return parse_imu_csv(text)
+    except SchemaError as e:
+        raise ApiError.from_schema_error(e) from None
+
+
+def _body_doc(stream: SampleStream) -> dict[str, Any]:
+    content: dict[str, Any] = {
+        JSON: {"schema": {"$ref": f"#/components/schemas/{BATCH_MODELS[stream].__name__}"}}
+    }
+    if stream == "imu":
+        content[CSV] = {
+            "schema": {
+                "type": "string",
+                "description": "EuRoC imu0/data.csv rows: timestamp [ns], gyro x y z [rad/s], accel x y z "
+                "[m/s^2]; '#' lines are skipped",
+            },
+            "example": _CSV_EXAMPLE,
+        }
+    return {"requestBody": {"required": True, "content": content}}
+
+
+def samples_router(state: "ServiceState") -> APIRouter:
+    """The sample-batch routes over ``state``'s store (mounted under /v1)."""
+    router = APIRouter(tags=["samples"])
+    Caller = Annotated[Principal, Depends(state.principal)]
+
+    async def ingest(
+        request: Request, session_id: str, caller: Principal, stream: SampleStream
+    ) -> SampleBatchAck:
+        media = _media_type(request)
+        accepted = [JSON, CSV] if stream == "imu" else [JSON]
+        parse: Callable[[bytes], SampleColumns]
+        if _is_json(media):
+            parse = lambda body: parse_json_batch(stream, body)
+        elif stream == "imu" and media == CSV:
+            parse = parse_csv_batch
+        else:
+            raise ApiError.unsupported_media_type(media, accepted)
+        await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+        columns = await asyncio.to_thread(parse, await request.body())
+        result = await asyncio.to_thread(
+            state.store.append_samples, session_id, stream, columns.t_ns, columns.values
+        )
+        state.counters.batch(stream, result.appended, result.duplicates)
+        return SampleBatchAck(
+            session_id=session_id,
+            stream=stream,
+            appended=result.appended,
+            duplicates=result.duplicates,
+            t_first=ns_to_seconds(int(columns.t_ns[0])),
+            t_last=ns_to_seconds(int(columns.t_ns[-1])),
+        )
+
+    responses = problem_responses(404, 409, 415)
+
+    @router.post(
+        "/sessions/{session_id}/imu",
+        status_code=202,
+        response_model=SampleBatchAck,
+        summary="Append IMU samples (JSON, or CSV in EuRoC column order)",
+        openapi_extra=_body_doc("imu"),
+        responses=responses,
+    )
+    async def post_imu(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
+        return await ingest(request, session_id, caller, "imu")
+
+    @router.post(
+        "/sessions/{session_id}/odometry",
+        status_code=202,
+        response_model=SampleBatchAck,
+        summary="Append wheel odometry samples",
+        openapi_extra=_body_doc("odometry"),
+        responses=responses,
+    )
+    async def post_odometry(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
+        return await ingest(request, session_id, caller, "odometry")
+
+    @router.post(
+        "/sessions/{session_id}/gps",
+        status_code=202,
+        response_model=SampleBatchAck,
+        summary="Append GPS fixes",
+        openapi_extra=_body_doc("gps"),
+        responses=responses,
+    )
+    async def post_gps(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
+        return await ingest(request, session_id, caller, "gps")
+
+    return router

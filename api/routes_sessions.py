@@ -1,0 +1,124 @@
+"""``/v1/sessions``: create, list, read and delete sessions (issue 3, "API"; "Security and bad input": a key
+sees only its own sessions).
+
+Every route is scoped to the caller: the store is asked with ``owner=principal.owner_key_id``, so another
+key's session is a 404, exactly like one that does not exist (its existence is not revealed). A session is
+created ``open`` with its validated setup stored with defaults resolved; 201 carries ``Location``.
+
+No ``from __future__ import annotations`` here: FastAPI evaluates the route signatures, whose
+``Depends(state.principal)`` refers to the router factory's local ``state``.
+"""
+
+import asyncio
+from typing import TYPE_CHECKING, Annotated, Final
+
+from fastapi import APIRouter, Depends, Path, Query, Response
+
+from api.problems import ApiError, problem_responses
+from api.schemas import ID_PATTERN, Session, SessionCreate, SessionList, SessionListQuery, utc_from_ns
+from slam_service.service.keys import Principal
+from slam_service.service.store import SessionRecord, Store
+
+if TYPE_CHECKING:
+    from api.service_app import ServiceState
+
+SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id (from POST /v1/sessions)")]
+
+_LOCATION_HEADER: Final = {
+    "Location": {"description": "path of the new session, /v1/sessions/{id}", "schema": {"type": "string"}}
+}
+
+
+def session_location(session_id: str) -> str:
+    return f"/v1/sessions/{session_id}"
+
+
+def session_resource(record: SessionRecord, frames: int) -> Session:
+    """The API resource of a stored session (its setup is the validated body it was created with)."""
+    return Session(
+        id=record.id,
+        state=record.state,
+        setup=SessionCreate.model_validate(record.setup),
+        frames=frames,
+        created_at=utc_from_ns(record.created_ns),
+        updated_at=utc_from_ns(record.updated_ns),
+    )
+
+
+def check_pixel_limit(body: SessionCreate, max_image_pixels: int) -> None:
+    """422 when a camera's images would be over the server's pixel limit (no frame could be accepted)."""
+    errors = [
+        {
+            "loc": ["body", "cameras", i],
+            "msg": f"{cam.width}x{cam.height} = {cam.width * cam.height} pixels is over the server's image "
+            f"pixel limit of {max_image_pixels}",
+        }
+        for i, cam in enumerate(body.cameras)
+        if cam.width * cam.height > max_image_pixels
+    ]
+    if errors:
+        raise ApiError.unprocessable(f"cameras[{errors[0]['loc'][2]}]: {errors[0]['msg']}", errors)
+
+
+def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
+    record = store.get_session(session_id, owner=owner)
+    return session_resource(record, store.frame_count(session_id))
+
+
+def sessions_router(state: "ServiceState") -> APIRouter:
+    """The session routes over ``state``'s store (mounted under /v1)."""
+    router = APIRouter(tags=["sessions"])
+    Caller = Annotated[Principal, Depends(state.principal)]
+
+    @router.post(
+        "/sessions",
+        status_code=201,
+        response_model=Session,
+        summary="Create a live session with its sensor setup",
+        responses={201: {"description": "Created", "headers": _LOCATION_HEADER}},
+    )
+    async def create_session(body: SessionCreate, response: Response, caller: Caller) -> Session:
+        check_pixel_limit(body, state.settings.max_image_pixels)
+        setup = body.model_dump(mode="json")
+        record = await asyncio.to_thread(
+            state.store.create_session, body.sensor, setup, owner_key_id=caller.owner_key_id
+        )
+        await asyncio.to_thread(state.session_created, record)
+        response.headers["Location"] = session_location(record.id)
+        return session_resource(record, 0)
+
+    @router.get("/sessions", response_model=SessionList, summary="The caller's sessions, oldest first")
+    async def list_sessions(query: Annotated[SessionListQuery, Query()], caller: Caller) -> SessionList:
+        def read() -> SessionList:
+            store = state.store
+            records = store.list_sessions(owner=caller.owner_key_id, state=query.state, limit=query.limit)
+            return SessionList(sessions=[session_resource(r, store.frame_count(r.id)) for r in records])
+
+        return await asyncio.to_thread(read)
+
+    @router.get(
+        "/sessions/{session_id}",
+        response_model=Session,
+        summary="One session",
+        responses=problem_responses(404),
+    )
+    async def get_session(session_id: SessionId, caller: Caller) -> Session:
+        return await asyncio.to_thread(_read_session, state.store, session_id, caller.owner_key_id)
+
+    @router.delete(
+        "/sessions/{session_id}",
+        status_code=204,
+        response_class=Response,
+        summary="Delete a session with its frames, samples and snapshots",
+        responses={204: {"description": "Deleted"}, **problem_responses(404)},
+    )
+    async def delete_session(session_id: SessionId, caller: Caller) -> Response:
+        def delete() -> None:
+            state.store.get_session(session_id, owner=caller.owner_key_id)  # 404 before telling anyone
+            state.session_deleted(session_id)
+            state.frames.delete_session(session_id, owner=caller.owner_key_id)
+
+        await asyncio.to_thread(delete)
+        return Response(status_code=204)
+
+    return router
