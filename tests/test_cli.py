@@ -139,3 +139,19 @@ def test_simulate_then_eval_round_trip(tmp_path: Path) -> None:
     d = json.loads(_run("eval", gt, gt, "--json", check_rc=0).stdout)
     assert d["ate"]["rmse"] < 1e-9
     _one_line_error(_run("simulate", "--out", out, "--sensor", "rgbd"), "not empty")
+
+
+def test_optimize_reproduces_gtsam_and_writes_g2o(shared_data: Path, tmp_path: Path) -> None:
+    g = shared_data / "pose_graphs" / "gtsam" / "pose3example-grid.txt"
+    out = tmp_path / "opt.g2o"
+    d = json.loads(_run("optimize", g, "--method", "lm", "--out", out, "--json", check_rc=0).stdout)
+    # EXPECTED.md: pose3example-grid, LM from odometry, 127.941 -> 43.4987 in 3 iterations
+    assert d["initial_error"] == pytest.approx(127.941, rel=1e-5)
+    assert d["final_error"] == pytest.approx(43.4987, rel=1e-5)
+    assert d["iterations"] == 3
+    # the written graph is already optimal: optimising it again changes (almost) nothing
+    again = json.loads(_run("optimize", out, "--json", check_rc=0).stdout)
+    assert again["initial_error"] == pytest.approx(43.4987, rel=1e-4)
+    bad = tmp_path / "bad.g2o"
+    bad.write_text("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1 1 0 zero 1 0 0 1 0 1\n")
+    _one_line_error(_run("optimize", bad), "bad.g2o:2")
