@@ -10,13 +10,22 @@ trajectories and landmark arrays, never image bytes.
 Sample streams (IMU, odometry, GPS) need no message: they are durable rows of the store, and an engine whose
 pipeline uses them reads the time range up to a frame's ``t_ns`` itself (``store.Store.read_samples``).
 
-Snapshots (``ReplaySnapshot``): the pipeline is deterministic (the same frames give the same trajectory,
-bit for bit, DESIGN.md "Layers"), and iSAM2 cannot be pickled (gtsam 4.3: ``IncrementalFixedLagSmoother``,
-``ISAM2`` and ``ISAM2Params`` raise TypeError, and unpickling a ``Cal3_S2Stereo`` aborts the process), so a
-snapshot records *what was processed* -- the last seq, a running sha256 digest of every frame's outcome,
-the event counter and the latest estimate -- and a restore replays the logged frames. The digest proves
-the replay reproduced the same state (``EngineStatus.restore_check``). The measurements behind this choice
-are in ``benchmarks/RESULTS.md`` / the service report.
+Snapshots (``ReplaySnapshot``, "Option B"): the pipeline is deterministic (the same frames give the same
+trajectory, bit for bit, DESIGN.md "Layers"), so a snapshot records *what was processed* -- the last seq, a
+running sha256 digest of every frame's outcome, the event counter and the latest estimate (about 850 bytes
+of JSON) -- and a restore replays the logged frames; the digest proves that the replay reproduced the
+snapshot (``EngineStatus.restore_check``). Measured on 2026-12-14 (gtsam 4.3.0, 2 shared cores):
+
+- pickling the pipeline ("Option A") is not possible: ``NonlinearFactorGraph``, ``Values`` and ``Pose3``
+  pickle, but ``IncrementalFixedLagSmoother``, ``ISAM2``, ``ISAM2Params`` and ``cv2.ORB`` raise TypeError,
+  and unpickling a ``Cal3_S2Stereo`` aborts the process (SIGABRT in pybind11);
+- pickling all but those and rebuilding the smoother from its factors, linearisation point and timestamps
+  (0.2 s, 1.7-2.6 MB) is not the same state (iSAM2's Bayes tree and partial relinearisation are lost): on
+  7-Scenes (640x480 RGB-D), cut at frame 30 of 60 the trajectory moves by up to 1.8 mm, cut at 50 of 150
+  by up to 26 mm (6.1 mm RMS), beyond the 1 cm the service promises;
+- the replay runs at the pipeline's own speed: 150 7-Scenes frames replay in 6.9 s (21.7 fps; 22.3 fps live
+  in the worker, 20.7 fps offline in one process, same load) and give the identical trajectory. The cost
+  of a restore is therefore the session's length / ~20 fps (a worker start is ~1 s more).
 
 This module imports neither gtsam nor OpenCV: the API process imports it.
 """

@@ -271,6 +271,9 @@ class SessionManager:
                 if not busy and self.evict(victim.session_id):
                     break
             else:
+                with self._lock:
+                    if len(self._live) < len(candidates):  # a session left meanwhile: try again
+                        continue
                 raise CapacityError(
                     f"session {session_id!r} cannot open: {self.max_live} live sessions (the cap), all "
                     "processing frames or starting; retry later"

@@ -369,6 +369,9 @@ class _WorkerSession:
                     events = self._frame_failed(seq, message)
                 for ev in events:
                     self.send(ev)
+                with self.cond:  # only now: a waiter's reply must follow the frame's events down the pipe
+                    self.in_progress = None
+                    self._release_waiters()
 
     def _next_id(self) -> int:
         self.event_id += 1
@@ -380,10 +383,7 @@ class _WorkerSession:
             self.frames_processed += 1
             self.frames_failed += 1
             self.last_processed = seq
-            self.in_progress = None
-            events: list[Event] = [FrameErrorEvent(self._next_id(), seq, message)]
-            self._release_waiters()
-        return events
+            return [FrameErrorEvent(self._next_id(), seq, message)]
 
     def _frame_done(self, res: TrackingResult) -> list[Event]:
         """Publish a tracked frame: estimate, digest, events (called with the pipeline lock held)."""
@@ -423,7 +423,6 @@ class _WorkerSession:
             self.digest.frame(res.seq, res.state, T)
             self.frames_processed += 1
             self.last_processed = res.seq
-            self.in_progress = None
             events: list[Event] = [
                 PoseEvent(self._next_id(), res.seq, res.t_ns, res.state, res.reason, T, res.num_inliers)
             ]
@@ -441,7 +440,6 @@ class _WorkerSession:
                         np.stack([u[1] for u in updated]) if updated else np.zeros((0, 4, 4)),
                     )
                 )
-            self._release_waiters()
         return events
 
 

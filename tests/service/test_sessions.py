@@ -1,0 +1,441 @@
+"""service.sessions: the cap, idle eviction, restarts and restores, frame order, event logs.
+
+The policy tests run the manager over an in-process fake engine (a deterministic stand-in for the
+SessionEngine protocol, so they need no worker); the crash test kills a real worker with SIGKILL and
+compares the restored session's trajectory with the same pipeline run uninterrupted in this process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from slam_service.geometry.camera import CameraModel
+from slam_service.io.sequence import open_sequence
+from slam_service.messages import Trajectory
+from slam_service.pipeline.run import sensor_setup
+from slam_service.pipeline.slam import SlamPipeline
+from slam_service.service.engine import (
+    EngineInfo,
+    EngineStatus,
+    Estimate,
+    Event,
+    EventSink,
+    MapPoints,
+    PoseEvent,
+    SessionEngine,
+    SessionSetup,
+    Snapshot,
+    WorkerDied,
+)
+from slam_service.service.files import FrameStore
+from slam_service.service.sessions import (
+    CapacityError,
+    EventLog,
+    FrameOrderError,
+    SessionFailedError,
+    SessionManager,
+)
+from slam_service.service.store import ConflictError, NotFoundError
+from slam_service.service.worker import LocalProcessEngine
+from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+SETUP = SessionSetup("rgbd", (CameraModel(64, 48, 50.0, 50.0, 31.5, 23.5),), (np.eye(4),), 1000.0)
+
+
+class FakeEngine:
+    """Processes a frame by reading its record from the store; a snapshot lists the seqs processed, and a
+    restore re-processes them (as the replay snapshots do). ``hold`` keeps ingests pending."""
+
+    def __init__(self, frames: FrameStore, made: list[FakeEngine]) -> None:
+        self.frames = frames
+        self.processed: list[int] = []
+        self.queue: list[int] = []
+        self.hold = False
+        self.opened_with: bytes | None = None
+        self.session_id = ""
+        self._alive = False
+        self._event_id = 0
+        self._sink: EventSink | None = None
+        made.append(self)
+
+    def open(
+        self,
+        session_id: str,
+        setup: SessionSetup,
+        config: Mapping[str, Any] | None = None,
+        *,
+        snapshot: bytes | None = None,
+        on_event: EventSink | None = None,
+    ) -> EngineInfo:
+        assert setup.cameras == SETUP.cameras
+        self.session_id, self._sink, self.opened_with, self._alive = session_id, on_event, snapshot, True
+        upto = None
+        if snapshot is not None:
+            doc = json.loads(snapshot)
+            upto = doc["upto"]
+            for seq in doc["seqs"]:
+                self._process(seq)
+        return EngineInfo(session_id, 1234, "rgbd", (), upto)
+
+    def _process(self, seq: int) -> None:
+        rec = self.frames.store.get_frame(self.session_id, seq)
+        self.processed.append(seq)
+        self._event_id += 1
+        if self._sink is not None:
+            self._sink(PoseEvent(self._event_id, seq, rec.t_ns, "ok", "fake", None, 0))
+
+    def _check(self) -> None:
+        if not self._alive:
+            raise WorkerDied(f"fake engine of {self.session_id!r} is dead")
+
+    def ingest(self, seq: int) -> None:
+        self._check()
+        self.queue.append(seq)
+        if not self.hold:
+            self.drain()
+
+    def drain(self) -> None:
+        while self.queue:
+            self._process(self.queue.pop(0))
+
+    def estimate(self) -> Estimate:
+        self._check()
+        return Estimate(self.session_id, "ok", None, self.processed[-1] if self.processed else None)
+
+    def status(self) -> EngineStatus:
+        self._check()
+        last = self.processed[-1] if self.processed else None
+        return EngineStatus(
+            self.session_id, 1234, True, last, last, len(self.processed), 0, 0, len(self.queue),
+            self._event_id, False, "none",
+        )  # fmt: skip
+
+    def wait_processed(self, seq: int, timeout: float) -> EngineStatus:
+        self.drain()
+        return self.status()
+
+    def trajectory(self, *, keyframes: bool = False) -> Trajectory:
+        self._check()
+        t = [self.frames.store.get_frame(self.session_id, s).t_ns for s in self.processed]
+        return Trajectory(np.array(t, np.int64), np.tile(np.eye(4), (len(t), 1, 1)))
+
+    def landmarks(self) -> MapPoints:
+        return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+    def snapshot(self) -> Snapshot:
+        self._check()
+        upto = self.processed[-1] if self.processed else -1
+        return Snapshot(upto, json.dumps({"upto": upto, "seqs": self.processed}).encode())
+
+    def close(self) -> None:
+        self._alive = False
+
+    def kill(self) -> None:
+        self._alive = False
+
+    @property
+    def alive(self) -> bool:
+        return self._alive
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def frames(tmp_path: Path) -> Iterator[FrameStore]:
+    fs = FrameStore.open(tmp_path / "data")
+    for sid in "abc":
+        fs.store.create_session("rgbd", SETUP.to_document(), owner_key_id=None, session_id=sid)
+    yield fs
+    fs.close()
+
+
+def _manager(frames: FrameStore, made: list[FakeEngine], **kw: Any) -> tuple[SessionManager, Clock]:
+    clock = Clock()
+    return SessionManager(frames, engine_factory=lambda: FakeEngine(frames, made), clock=clock, **kw), clock
+
+
+def _parts(seq: int, tag: str = "") -> dict[str, bytes]:
+    return {"image": f"image {seq}{tag}".encode(), "depth": f"depth {seq}".encode()}
+
+
+def _put(m: SessionManager, sid: str, *seqs: int) -> None:
+    for s in seqs:
+        assert m.put_frame(sid, s, 1_000_000 * (s + 1), _parts(s)).status == "created"
+
+
+def test_the_fake_is_a_session_engine(frames: FrameStore) -> None:
+    assert isinstance(FakeEngine(frames, []), SessionEngine)
+
+
+def test_frames_are_stored_then_ingested_in_seq_order(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0, 1, 2, 5)
+    assert made[0].processed == [0, 1, 2, 5]
+    assert m.put_frame("a", 2, 3_000_000, _parts(2)).status == "duplicate"  # a re-send: no effect
+    with pytest.raises(ConflictError):
+        m.put_frame("a", 2, 3_000_000, _parts(2, "other bytes"))
+    with pytest.raises(FrameOrderError, match="frame seq 3 of session 'a' arrives after seq 5"):
+        m.put_frame("a", 3, 4_000_000, _parts(3))
+    assert frames.store.find_frame("a", 3) is None  # refused before anything was stored
+    assert m.ingest("a", 5) is False
+    with pytest.raises(NotFoundError):
+        m.ingest("a", 9)
+    assert made[0].processed == [0, 1, 2, 5] and len(made) == 1
+    np.testing.assert_array_equal(m.trajectory("a").t_ns, [1_000_000, 2_000_000, 3_000_000, 6_000_000])
+
+
+def test_the_cap_evicts_the_least_recently_used_idle_session(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, clock = _manager(frames, made, max_live=2)
+    _put(m, "a", 0)
+    clock.t += 1
+    _put(m, "b", 0)
+    clock.t += 1
+    m.open("c")
+    assert sorted(m.live_sessions()) == ["b", "c"]
+    snap = frames.store.latest_snapshot("a")
+    assert snap is not None and snap.upto_seq == 0
+    clock.t += 1
+    _put(m, "a", 1)  # a comes back: b is now the least recently used
+    assert sorted(m.live_sessions()) == ["a", "c"]
+    restored = made[-1]
+    assert restored.opened_with == frames.read_snapshot(snap)
+    assert restored.processed == [0, 1]
+    assert [e.id for e in m.events("a").after(0)] == [1, 2]  # the replayed event 1 is not repeated
+
+
+def test_no_room_when_every_live_session_is_busy(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made, max_live=1)
+    m.open("a")
+    made[0].hold = True
+    _put(m, "a", 0)
+    with pytest.raises(CapacityError, match="1 live sessions"):
+        m.put_frame("b", 0, 1, _parts(0))
+    assert frames.store.find_frame("b", 0) is None
+    made[0].drain()
+    _put(m, "b", 0)  # a is idle now: evicted
+    assert m.live_sessions() == ["b"]
+
+
+def test_idle_sessions_are_snapshotted_and_stopped(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, clock = _manager(frames, made, idle_timeout_s=10.0)
+    _put(m, "a", 0, 1)
+    clock.t += 5
+    assert m.maintain().evicted == []
+    made[0].hold = True
+    _put(m, "a", 2)
+    clock.t += 11
+    assert m.maintain().evicted == []  # a frame is pending: not idle
+    made[0].drain()
+    report = m.maintain()
+    assert report.evicted == ["a"] and m.live_sessions() == [] and not made[0].alive
+    snap = frames.store.latest_snapshot("a")
+    assert snap is not None and snap.upto_seq == 2
+
+
+def test_a_dead_worker_is_restored_from_its_snapshot_and_the_later_frames(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0, 1, 2, 3, 4)
+    assert m.snapshot("a").upto_seq == 4
+    _put(m, "a", 5, 6, 7)
+    made[0].kill()
+    assert m.maintain().restarted == ["a"]
+    second = made[1]
+    assert json.loads(second.opened_with or b"")["upto"] == 4
+    assert second.processed == list(range(8))
+    # found dead on demand: the frame that found it is processed by the restored engine
+    second.kill()
+    _put(m, "a", 8)
+    assert made[2].processed == list(range(9))
+    ids = [e.id for e in m.events("a").after(0)]
+    assert ids == list(range(1, 10))  # every event exactly once across three engines
+
+
+def test_a_session_whose_worker_keeps_dying_fails(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, clock = _manager(frames, made, max_restarts=2, restart_window_s=100.0)
+    _put(m, "a", 0)
+    for _ in range(2):
+        made[-1].kill()
+        clock.t += 1
+        assert m.maintain().restarted == ["a"]
+    made[-1].kill()
+    assert m.maintain().failed == ["a"]
+    assert frames.store.get_session("a", owner=None).state == "failed"
+    with pytest.raises(SessionFailedError, match="failed"):
+        m.estimate("a")
+    # deaths spread out beyond the window do not count
+    m2, clock2 = _manager(frames, made, max_restarts=1, restart_window_s=10.0)
+    _put(m2, "b", 0)
+    for _ in range(3):
+        made[-1].kill()
+        clock2.t += 11
+        assert m2.maintain().restarted == ["b"]
+
+
+def test_periodic_snapshots_keep_the_latest_two(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made, snapshot_every=3, keep_snapshots=2)
+    taken = []
+    for s in range(10):
+        _put(m, "a", s)
+        if m.maintain().snapshotted:
+            taken.append(s)
+    assert taken == [2, 5, 8]
+    kept = frames.store.list_snapshots("a")
+    assert [k.upto_seq for k in kept] == [5, 8]
+    on_disk = sorted(p.name for p in frames.data_dir.snapshots_dir("a").iterdir())
+    assert on_disk == sorted(Path(k.path).name for k in kept)
+
+
+def test_a_corrupt_snapshot_falls_back_to_the_previous_one(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0, 1)
+    older = m.snapshot("a")
+    _put(m, "a", 2, 3)
+    newer = m.snapshot("a")
+    frames.data_dir.resolve(newer.path).write_bytes(b"flipped bits")
+    made[0].kill()
+    m.maintain()
+    assert made[1].opened_with == frames.read_snapshot(older)
+    assert made[1].processed == [0, 1, 2, 3]
+
+
+def test_shutdown_snapshots_every_live_session(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    with SessionManager(frames, engine_factory=lambda: FakeEngine(frames, made)) as m:
+        _put(m, "a", 0)
+        _put(m, "b", 0, 1)
+    assert m.live_sessions() == [] and not any(e.alive for e in made)
+    assert [frames.store.latest_snapshot(s).upto_seq for s in "ab"] == [0, 1]  # type: ignore[union-attr]
+
+
+def _pose_event(i: int) -> PoseEvent:
+    return PoseEvent(i, i, i, "ok", "", None, 0)
+
+
+def test_event_log_drops_replays_and_keeps_the_latest() -> None:
+    log = EventLog(maxlen=3)
+    assert [log.append(_pose_event(i)) for i in (1, 2, 2, 1, 3, 4)] == [True, True, False, False, True, True]
+    assert [e.id for e in log.after(0)] == [2, 3, 4]
+    assert log.first_id == 2 and log.last_id == 4
+    assert [e.id for e in log.after(2, limit=1)] == [3]
+    assert log.after(4, timeout=0.01) == []
+
+
+def test_event_log_wakes_a_waiter() -> None:
+    log = EventLog()
+    got: list[list[Event]] = []
+    t = threading.Thread(target=lambda: got.append(log.after(0, timeout=60)))
+    t.start()
+    log.append(_pose_event(1))
+    t.join(60)
+    assert [[e.id for e in g] for g in got] == [[1]]
+
+
+# --- a real worker killed with SIGKILL ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Trajectory]:
+    out = tmp_path_factory.mktemp("sim") / "seq"
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "tum",
+            "sensor": "rgbd",
+            "duration_s": 1.5,
+            "seed": 5,
+            "camera": {"width": 320, "height": 240},
+        }
+    )
+    simulate_sequence(cfg, out)
+    with open_sequence(out) as seq:
+        pipeline = SlamPipeline(sensor_setup(seq, "rgbd"))
+        for f in seq.frame_list:
+            pipeline.process(f)
+    return out, pipeline.trajectory()
+
+
+def _wait_dead(engine: SessionEngine) -> None:
+    deadline = time.monotonic() + 30
+    while engine.alive and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_sigkill_mid_stream_restores_the_uninterrupted_trajectory(
+    tmp_path: Path, sequence: tuple[Path, Trajectory]
+) -> None:
+    seq_dir, reference = sequence
+    fs = FrameStore.open(tmp_path / "data")
+    made: list[LocalProcessEngine] = []
+
+    def factory() -> LocalProcessEngine:
+        made.append(LocalProcessEngine(fs.data_dir.root))
+        return made[-1]
+
+    with open_sequence(seq_dir) as seq:
+        setup = SessionSetup(
+            "rgbd", tuple(seq.cameras[:1]), (np.asarray(seq.T_b_c[0]),), float(seq.depth_scale or 1000.0)
+        )
+        fs.store.create_session("rgbd", setup.to_document(), owner_key_id=None, session_id="live")
+        stream = [(f.seq, f.t_ns, {"image": f.image.load(), "depth": f.depth.load()}) for f in seq.frame_list]  # type: ignore[union-attr]
+    n = len(stream)
+    m = SessionManager(fs, engine_factory=factory)
+    try:
+        for s, t, parts in stream[:12]:
+            m.put_frame("live", s, t, parts)
+        m.wait_processed("live", 11, timeout=120)
+        assert m.snapshot("live").upto_seq == 11
+        for s, t, parts in stream[12:24]:
+            m.put_frame("live", s, t, parts)
+        first = made[0]
+        assert first.pid is not None
+        os.kill(first.pid, signal.SIGKILL)  # frames 12..23 are acknowledged, some not processed yet
+        _wait_dead(first)
+        for s, t, parts in stream[24:]:
+            m.put_frame("live", s, t, parts)  # the first one finds the worker dead and restores the session
+        status = m.wait_processed("live", n - 1, timeout=120)
+        assert len(made) == 2 and made[1].pid != first.pid
+        assert status.restore_check == "identical" and status.restored_upto_seq == 11
+        got = m.trajectory("live")
+        np.testing.assert_array_equal(got.t_ns, reference.t_ns)
+        np.testing.assert_array_equal(got.poses, reference.poses)  # bit for bit (<< the 1 cm ATE bound)
+        events = m.events("live").after(0)
+        assert [e.id for e in events] == list(range(1, len(events) + 1))
+        assert [e.seq for e in events if isinstance(e, PoseEvent)] == list(range(n))
+        last_id = events[-1].id
+        # now the whole server dies (no shutdown): a new manager restores from the store alone
+        assert made[1].pid is not None
+        os.kill(made[1].pid, signal.SIGKILL)
+        _wait_dead(made[1])
+    finally:
+        for e in made:
+            e.close()
+    m2 = SessionManager(fs, engine_factory=factory)
+    try:
+        m2.wait_processed("live", timeout=120)
+        np.testing.assert_array_equal(m2.trajectory("live").poses, reference.poses)
+        assert m2.events("live").last_id == last_id  # the same ids, so Last-Event-ID still means the same
+    finally:
+        m2.shutdown()
+        fs.close()

@@ -1,0 +1,278 @@
+"""service.worker: a spawned worker runs the pipeline on durable frames; the oracle is the same pipeline
+run in this process (the pipeline is deterministic: the results must be identical, bit for bit)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_service.io.sequence import open_sequence
+from slam_service.messages import Trajectory
+from slam_service.pipeline.run import sensor_setup
+from slam_service.pipeline.slam import SlamPipeline
+from slam_service.service.engine import (
+    EngineError,
+    Event,
+    FrameErrorEvent,
+    KeyframeEvent,
+    PoseEvent,
+    ReplaySnapshot,
+    SessionSetup,
+    Snapshot,
+    TrackingEvent,
+    WorkerDied,
+)
+from slam_service.service.files import FrameStore
+from slam_service.service.worker import LOG_NAME, LocalProcessEngine
+from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+SNAP_EARLY = 2  # snapshots after these seqs
+SNAP_MID = 15
+
+
+@dataclass
+class Reference:
+    """The in-process run: per-frame states, final trajectories and map."""
+
+    states: list[str]
+    trajectory: Trajectory
+    keyframes: Trajectory
+    landmarks: tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+@dataclass
+class Setting:
+    root: Path
+    frames: FrameStore
+    setup: SessionSetup
+    n: int
+    t_ns: list[int]
+    ref: Reference
+
+
+@pytest.fixture(scope="module")
+def setting(tmp_path_factory: pytest.TempPathFactory) -> Setting:
+    seq_dir = tmp_path_factory.mktemp("sim") / "seq"
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "tum",
+            "sensor": "rgbd",
+            "duration_s": 1.5,
+            "seed": 3,
+            "camera": {"width": 320, "height": 240},
+        }
+    )
+    simulate_sequence(cfg, seq_dir)
+    root = tmp_path_factory.mktemp("data")
+    frames = FrameStore.open(root)
+    with open_sequence(seq_dir) as seq:
+        # the reference: the offline path (pipeline.run.sensor_setup), not the session JSON
+        pipeline = SlamPipeline(sensor_setup(seq, "rgbd"))
+        states: list[str] = [pipeline.process(f).state for f in seq.frame_list]
+        ref = Reference(states, pipeline.trajectory(), pipeline.keyframe_trajectory(), pipeline.landmarks())
+        setup = SessionSetup(
+            "rgbd",
+            tuple(seq.cameras[:1]),
+            tuple(np.asarray(T) for T in seq.T_b_c[:1]),
+            float(seq.depth_scale or 1000.0),
+            tuple(float(v) for v in seq.depth_invalid) or (0.0,),
+        )
+        for sid in ("w1", "w2"):
+            frames.store.create_session("rgbd", setup.to_document(), owner_key_id=None, session_id=sid)
+        for f in seq.frame_list:
+            assert f.depth is not None
+            frames.put_frame("w1", f.seq, f.t_ns, {"image": f.image.load(), "depth": f.depth.load()})
+        t_ns = [f.t_ns for f in seq.frame_list]
+    assert states.count("ok") == len(states)  # the scene tracks: the comparison below means something
+    return Setting(root, frames, SessionSetup.from_document(setup.to_document()), len(t_ns), t_ns, ref)
+
+
+@dataclass
+class Run:
+    events: list[Event]
+    snapshots: dict[int, Snapshot]
+    trajectory: Trajectory
+    keyframes: Trajectory
+    landmarks: tuple[np.ndarray, np.ndarray, np.ndarray]
+    estimate_T: np.ndarray | None
+    estimate_seq: int | None
+    frames_processed: int
+    pid: int | None
+
+
+@pytest.fixture(scope="module")
+def run(setting: Setting) -> Run:
+    """One worker over all frames, snapshotted twice on the way."""
+    events: list[Event] = []
+    engine = LocalProcessEngine(setting.root)
+    info = engine.open("w1", setting.setup, None, on_event=events.append)
+    assert info.pipeline_mode == "rgbd" and info.pid == engine.pid and info.restored_upto_seq is None
+    snapshots = {}
+    try:
+        for seq in range(setting.n):
+            engine.ingest(seq)
+            if seq in (SNAP_EARLY, SNAP_MID):
+                engine.wait_processed(seq, timeout=120)
+                snapshots[seq] = engine.snapshot()
+        status = engine.wait_processed(setting.n - 1, timeout=120)
+        est = engine.estimate()
+        lm = engine.landmarks()
+        return Run(
+            events,
+            snapshots,
+            engine.trajectory(),
+            engine.trajectory(keyframes=True),
+            (lm.ids, lm.p_w, lm.colour),
+            est.T_w_c,
+            est.seq,
+            status.frames_processed,
+            engine.pid,
+        )
+    finally:
+        engine.close()
+
+
+def test_worker_reproduces_the_in_process_pipeline(setting: Setting, run: Run) -> None:
+    ref = setting.ref
+    np.testing.assert_array_equal(run.trajectory.t_ns, ref.trajectory.t_ns)
+    np.testing.assert_array_equal(run.trajectory.poses, ref.trajectory.poses)
+    np.testing.assert_array_equal(run.keyframes.poses, ref.keyframes.poses)
+    for got, want in zip(run.landmarks, ref.landmarks, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert run.frames_processed == setting.n
+    assert run.estimate_seq == setting.n - 1
+    assert run.estimate_T is not None
+    np.testing.assert_array_equal(run.estimate_T, ref.trajectory.poses[-1])
+    assert run.pid is not None and run.pid != os.getpid()
+
+
+def test_events_have_increasing_ids_and_rebuild_the_results(setting: Setting, run: Run) -> None:
+    ids = [e.id for e in run.events]
+    assert ids == list(range(1, len(ids) + 1))
+    poses = [e for e in run.events if isinstance(e, PoseEvent)]
+    assert [e.seq for e in poses] == list(range(setting.n))
+    assert [e.t_ns for e in poses] == setting.t_ns
+    assert [e.state for e in poses] == setting.ref.states
+    # the last frame's pose is final (nothing corrects it after its event)
+    np.testing.assert_array_equal(poses[-1].T_w_c, setting.ref.trajectory.poses[-1])
+    # applying the keyframe events in order gives the final keyframe poses
+    kf_events = [e for e in run.events if isinstance(e, KeyframeEvent)]
+    assert len(kf_events) == len(setting.ref.keyframes)
+    latest: dict[int, np.ndarray] = {}
+    for e in kf_events:
+        assert e.kf_id in e.updated_kf_ids.tolist()
+        latest.update(zip(e.updated_kf_ids.tolist(), e.updated_T_w_c, strict=True))
+    np.testing.assert_array_equal(np.stack([latest[k] for k in sorted(latest)]), setting.ref.keyframes.poses)
+    tracking = [e for e in run.events if isinstance(e, TrackingEvent)]
+    assert [(e.seq, e.previous, e.state) for e in tracking] == [(0, "initializing", "ok")]
+    assert not any(isinstance(e, FrameErrorEvent) for e in run.events)
+
+
+def test_snapshots_are_small_replay_records(run: Run) -> None:
+    snap = ReplaySnapshot.decode(run.snapshots[SNAP_MID].data, "w1")
+    assert run.snapshots[SNAP_MID].upto_seq == snap.upto_seq == SNAP_MID
+    assert snap.frames_processed == SNAP_MID + 1
+    assert snap.estimate.seq == SNAP_MID and snap.estimate.state == "ok"
+    assert snap.last_event_id == max(e.id for e in run.events if e.id and getattr(e, "seq", -1) <= SNAP_MID)
+    assert snap.versions["gtsam"].startswith("4.3")
+    assert len(run.snapshots[SNAP_MID].data) < 4096
+
+
+def test_restore_replays_to_the_same_state_and_events(setting: Setting, run: Run) -> None:
+    events: list[Event] = []
+    engine = LocalProcessEngine(setting.root)
+    try:
+        info = engine.open(
+            "w1", setting.setup, None, snapshot=run.snapshots[SNAP_MID].data, on_event=events.append
+        )
+        assert info.restored_upto_seq == SNAP_MID
+        for seq in range(SNAP_MID + 1, setting.n):  # the frames logged after the snapshot
+            engine.ingest(seq)
+        status = engine.wait_processed(setting.n - 1, timeout=120)
+        assert status.restore_check == "identical" and not status.restoring
+        assert status.restored_upto_seq == SNAP_MID
+        np.testing.assert_array_equal(engine.trajectory().poses, setting.ref.trajectory.poses)
+    finally:
+        engine.close()
+    # the replay re-emits the same events with the same ids (the session manager drops the known ones)
+    assert [json.dumps(e.to_json()) for e in events] == [json.dumps(e.to_json()) for e in run.events]
+
+
+def test_a_snapshot_the_replay_does_not_reproduce_is_reported(setting: Setting, run: Run) -> None:
+    doc = json.loads(run.snapshots[SNAP_EARLY].data)
+    doc["digest"] = "0" * 64  # as if the frames had given other results when it was taken
+    engine = LocalProcessEngine(setting.root)
+    try:
+        engine.open("w1", setting.setup, None, snapshot=json.dumps(doc).encode())
+        status = engine.wait_processed(SNAP_EARLY, timeout=120)
+        assert status.restore_check == "diverged"
+        assert status.frames_processed == SNAP_EARLY + 1
+    finally:
+        engine.close()
+    log = (setting.root / "sessions" / "w1" / "logs" / LOG_NAME).read_text()
+    assert "replay diverged from the snapshot at seq 2" in log
+
+
+def _wait_dead(engine: LocalProcessEngine) -> None:
+    deadline = time.monotonic() + 30
+    while engine.alive and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def test_bad_frames_are_reported_and_sigkill_is_detected(setting: Setting) -> None:
+    frames = setting.frames
+    good = frames.read_frame("w1", 0).parts
+    frames.put_frame("w2", 0, setting.t_ns[0], good)
+    frames.put_frame("w2", 1, setting.t_ns[1], {"image": b"not an image", "depth": good["depth"]})
+    frames.put_frame("w2", 2, setting.t_ns[2], frames.read_frame("w1", 1).parts)
+    events: list[Event] = []
+    engine = LocalProcessEngine(setting.root)
+    try:
+        engine.open("w2", setting.setup, None, on_event=events.append)
+        for seq in (0, 1, 2, 7, 2):  # 7 was never stored; the second 2 is late
+            engine.ingest(seq)
+        status = engine.wait_processed(7, timeout=120)
+        assert (status.frames_processed, status.frames_failed, status.frames_late) == (4, 2, 1)
+        errors = {e.seq: e.message for e in events if isinstance(e, FrameErrorEvent)}
+        assert set(errors) == {1, 7}
+        assert "not a decodable image" in errors[1]
+        assert "frame seq 7 of session 'w2' not found" in errors[7]
+        est = engine.estimate()
+        assert est.seq == 2 and est.state in ("ok", "weak")  # 7 failed: frame 2 is the latest estimate
+        pid = engine.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        _wait_dead(engine)
+        assert not engine.alive
+        with pytest.raises(WorkerDied, match="died \\(exit code -9\\)"):
+            engine.estimate()
+        with pytest.raises(WorkerDied):
+            engine.ingest(3)
+    finally:
+        engine.close()
+
+
+@pytest.mark.parametrize(
+    ("config", "snapshot_of", "message"),
+    [
+        ({"tracking": {"ratio": 5.0}}, None, "session 'w2': config.tracking.ratio"),
+        (None, "w1", "snapshot is of session 'w1', not 'w2'"),
+    ],
+)
+def test_open_errors_come_back_from_the_worker(
+    setting: Setting, run: Run, config: dict | None, snapshot_of: str | None, message: str
+) -> None:
+    snapshot = None if snapshot_of is None else run.snapshots[SNAP_EARLY].data
+    engine = LocalProcessEngine(setting.root)
+    with pytest.raises(EngineError) as e:
+        engine.open("w2", setting.setup, config, snapshot=snapshot)
+    assert message in str(e.value)
+    assert not engine.alive
+    engine.close()
