@@ -40,9 +40,9 @@ from slam_service.io.sequence import (
     Sequence,
     SequenceError,
     check_increasing,
-    data_lines,
     integer_ns,
 )
+from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_euroc_csv
 from slam_service.messages import Frame
 

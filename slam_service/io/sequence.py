@@ -26,6 +26,9 @@ from numpy.typing import NDArray
 
 from slam_service.geometry.camera import CameraModel
 from slam_service.io.archive import ArchiveLimits, SequenceSource, open_source
+from slam_service.io.timestamps import TimestampError
+from slam_service.io.timestamps import integer_ns as _integer_ns
+from slam_service.io.timestamps import seconds_to_ns as _seconds_to_ns
 from slam_service.messages import Frame, GroundTruthPose, ImuSample, Measurement, SensorKind, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -160,39 +163,20 @@ class Sequence:
 
 
 # ------------------------------------------------------------------------ text helpers for readers
-def data_lines(text: str, comment: str = "#") -> list[tuple[int, str]]:
-    """(1-based line number, stripped text) of the lines that are neither blank nor comments."""
-    out = []
-    for i, raw in enumerate(text.splitlines(), start=1):
-        s = raw.strip()
-        if s and not s.startswith(comment):
-            out.append((i, s))
-    return out
-
-
 def seconds_to_ns(token: str, where: str) -> int:
-    """Decimal seconds -> int ns exactly (no float on the way; half-even past 9 decimals)."""
+    """Decimal seconds -> int ns exactly (``io/timestamps.py``), as a SequenceError."""
     try:
-        d = _DECIMAL.create_decimal(token)
-    except decimal.InvalidOperation:
-        raise SequenceError(f"{where}: timestamp {token!r} is not a number") from None
-    if not d.is_finite():
-        raise SequenceError(f"{where}: timestamp {token!r} is not finite")
-    ns = int(_DECIMAL.multiply(d, decimal.Decimal(_NS_PER_S)).to_integral_value(decimal.ROUND_HALF_EVEN))
-    if abs(ns) > _INT64_MAX:
-        raise SequenceError(f"{where}: timestamp {token!r} s is outside the int64 ns range")
-    return ns
+        return _seconds_to_ns(token, where)
+    except TimestampError as e:
+        raise SequenceError(str(e)) from None
 
 
 def integer_ns(token: str, where: str) -> int:
-    """An integer nanosecond timestamp (EuRoC csv)."""
+    """An integer nanosecond timestamp (EuRoC csv), as a SequenceError."""
     try:
-        ns = int(token)
-    except ValueError:
-        raise SequenceError(f"{where}: timestamp {token!r} is not an integer number of ns") from None
-    if abs(ns) > _INT64_MAX:
-        raise SequenceError(f"{where}: timestamp {token!r} ns is outside the int64 range")
-    return ns
+        return _integer_ns(token, where)
+    except TimestampError as e:
+        raise SequenceError(str(e)) from None
 
 
 def check_increasing(t_ns: list[int], lines: list[int], name: str) -> None:

@@ -24,7 +24,6 @@ Writers validate the poses and write atomically (temporary file + ``os.replace``
 from __future__ import annotations
 
 import contextlib
-import decimal
 import os
 import tempfile
 from collections.abc import Sequence
@@ -41,6 +40,7 @@ from slam_service.geometry.quaternion import (
     quat_xyzw_to_wxyz,
 )
 from slam_service.geometry.rotations import is_rotation_matrix
+from slam_service.io.timestamps import TimestampError, data_lines, format_seconds, integer_ns, seconds_to_ns
 from slam_service.messages import Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -54,8 +54,6 @@ ROTATION_TOL = 1e-4
 
 _NS_PER_S = 1_000_000_000
 _INT64_MAX = int(np.iinfo(np.int64).max)
-_DECIMAL = decimal.Context(prec=60, traps=[decimal.InvalidOperation, decimal.Overflow])
-_NS_DECIMAL = decimal.Decimal(_NS_PER_S)
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 EUROC_HEADER = "#timestamp [ns],p_x,p_y,p_z,q_w,q_x,q_y,q_z"
 
@@ -70,52 +68,21 @@ def _where(name: str, line: int) -> str:
 
 
 def _data_lines(text: str, comment: str = "#") -> list[tuple[int, str]]:
-    """(1-based line number, stripped content) of the non-blank, non-comment lines."""
-    if text.startswith("\ufeff"):
-        text = text[1:]
-    out = []
-    for i, raw in enumerate(text.splitlines(), start=1):
-        s = raw.strip()
-        if s and not s.startswith(comment):
-            out.append((i, s))
-    return out
+    return data_lines(text, comment)
 
 
 def _seconds_to_ns(token: str, name: str, line: int) -> int:
-    """Decimal seconds -> int ns without going through float (round half-even past 9 decimals)."""
     try:
-        d = _DECIMAL.create_decimal(token)
-        if not d.is_finite():
-            raise TrajectoryFormatError(f"{_where(name, line)}: timestamp {token!r} is not finite")
-        ns = int(_DECIMAL.multiply(d, _NS_DECIMAL).to_integral_value(decimal.ROUND_HALF_EVEN))
-    except decimal.DecimalException:
-        raise TrajectoryFormatError(f"{_where(name, line)}: timestamp {token!r} is not a number") from None
-    if abs(ns) > _INT64_MAX:
-        raise TrajectoryFormatError(
-            f"{_where(name, line)}: timestamp {token!r} s is out of the int64 ns range"
-        )
-    return ns
+        return seconds_to_ns(token, _where(name, line))
+    except TimestampError as e:
+        raise TrajectoryFormatError(str(e)) from None
 
 
 def _integer_ns(token: str, name: str, line: int) -> int:
-    """An integer nanosecond timestamp (EuRoC); '1.4e18'-style integers are accepted if integral."""
     try:
-        ns = int(token)
-    except ValueError:
-        try:
-            d = _DECIMAL.create_decimal(token)
-        except decimal.DecimalException:
-            raise TrajectoryFormatError(
-                f"{_where(name, line)}: timestamp {token!r} is not a number"
-            ) from None
-        if not d.is_finite() or d != d.to_integral_value():
-            raise TrajectoryFormatError(
-                f"{_where(name, line)}: timestamp {token!r} is not an integer number of nanoseconds"
-            ) from None
-        ns = int(d)
-    if abs(ns) > _INT64_MAX:
-        raise TrajectoryFormatError(f"{_where(name, line)}: timestamp {token!r} ns is out of the int64 range")
-    return ns
+        return integer_ns(token, _where(name, line))
+    except TimestampError as e:
+        raise TrajectoryFormatError(str(e)) from None
 
 
 def _split(
@@ -344,10 +311,7 @@ def read_trajectory(
 
 # --------------------------------------------------------------------------------------- writing
 def _format_seconds(ns: int) -> str:
-    """int ns -> seconds with exactly 9 decimals (exact, no float)."""
-    sign = "-" if ns < 0 else ""
-    a = abs(ns)
-    return f"{sign}{a // _NS_PER_S}.{a % _NS_PER_S:09d}"
+    return format_seconds(ns)
 
 
 def _num(v: float) -> str:
