@@ -40,7 +40,9 @@ def integer_ns(token: str, where: str) -> int:
     try:
         ns = int(token)
     except ValueError:
-        raise TimestampError(f"{where}: timestamp {token!r} is not an integer number of nanoseconds") from None
+        raise TimestampError(
+            f"{where}: timestamp {token!r} is not an integer number of nanoseconds"
+        ) from None
     if abs(ns) > _INT64_MAX:
         raise TimestampError(f"{where}: timestamp {token!r} ns is outside the int64 range")
     return ns
