@@ -44,7 +44,7 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore, PutResult
-from slam_service.service.store import ANY_OWNER, SnapshotRecord, StoreError, check_int
+from slam_service.service.store import ANY_OWNER, SessionRecord, SnapshotRecord, StoreError, check_int
 from slam_service.service.worker import LocalProcessEngine
 
 log = logging.getLogger(__name__)
@@ -125,6 +125,8 @@ class _Live:
     info: EngineInfo
     last_used: float
     last_ingested: int | None
+    covered_upto: int = -1  # frames up to this seq came with the snapshot the engine restored
+    ingested: set[int] = field(default_factory=set)  # seqs after covered_upto told to this engine
     frames_at_snapshot: int = 0
 
 
@@ -316,15 +318,15 @@ class SessionManager:
             except EngineError as e:
                 engine.close()
                 raise SessionError(f"session {session_id!r} cannot open: {e}") from e
-        last: int | None = upto if upto >= 0 else None
+        live = _Live(session_id, engine, info, self.clock(), upto if upto >= 0 else None, upto)
         try:
             for rec in self.store.list_frames(session_id, after_seq=upto):
                 engine.ingest(rec.seq)
-                last = rec.seq
+                live.last_ingested = rec.seq
+                live.ingested.add(rec.seq)
         except EngineError:
             engine.close()
             raise
-        live = _Live(session_id, engine, info, self.clock(), last)
         with self._lock:
             self._live[session_id] = live
         log.info("session %s live (worker %s, restored up to seq %s)", session_id, info.pid, upto)
@@ -377,13 +379,22 @@ class SessionManager:
             return result
 
     def ingest(self, session_id: str, seq: int) -> bool:
-        """Process frame ``seq``, already stored; False when it was already ingested (e.g. by a restore)."""
+        """Process frame ``seq``, already stored; False when it was already ingested (e.g. by a restore).
+
+        A stored frame below the last ingested seq that was never ingested raises :class:`FrameOrderError`:
+        it stays durable, but processing it now would break the seq order (store frames through
+        :meth:`put_frame`, which refuses such a frame before storing it)."""
         seq = check_int(seq, "frame seq")
         self.store.get_frame(session_id, seq)
         with self._session_locks[session_id]:
             live = self._live_session(session_id)
             if live.last_ingested is not None and seq <= live.last_ingested:
-                return False
+                if seq <= live.covered_upto or seq in live.ingested:
+                    return False
+                raise FrameOrderError(
+                    f"frame seq {seq} of session {session_id!r} was stored after seq {live.last_ingested} was "
+                    "ingested: frames are processed in seq order; it is not processed live"
+                )
             self._ingest(live, seq)
             return True
 
@@ -395,6 +406,7 @@ class SessionManager:
             self._restart(live)
             return
         live.last_ingested = seq
+        live.ingested.add(seq)
         live.last_used = self.clock()
 
     # --- reads -------------------------------------------------------------------------------------------
@@ -485,6 +497,22 @@ class SessionManager:
                 live.engine.close()
             if ev is not None:
                 ev.close()
+
+    # --- the API's session hooks (api.service_app.SessionHooks) -----------------------------------------
+
+    def session_created(self, session: SessionRecord) -> None:
+        """A new session: open it now, so that a setup or config the pipeline refuses fails the creation."""
+        self.open(session.id)
+
+    def frame_committed(self, session_id: str, seq: int) -> None:
+        """A frame the route stored: ingest it (see :meth:`ingest` for frames out of seq order)."""
+        self.ingest(session_id, seq)
+
+    def session_deleted(self, session_id: str) -> None:
+        self.forget(session_id)
+
+    def close(self) -> None:
+        self.shutdown()
 
     # --- maintenance ------------------------------------------------------------------------------------
 

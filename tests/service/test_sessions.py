@@ -200,6 +200,28 @@ def test_frames_are_stored_then_ingested_in_seq_order(frames: FrameStore) -> Non
     np.testing.assert_array_equal(m.trajectory("a").t_ns, [1_000_000, 2_000_000, 3_000_000, 6_000_000])
 
 
+def test_the_api_hooks_open_ingest_and_forget(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    m.session_created(frames.store.get_session("a", owner=None))
+    assert m.live_sessions() == ["a"] and made[0].processed == []
+    for s in (0, 4):  # the route stores, then tells the manager
+        frames.put_frame("a", s, s + 1, _parts(s))
+        m.frame_committed("a", s)
+    frames.put_frame("a", 2, 3, _parts(2))  # stored by the route after seq 4: out of order
+    with pytest.raises(FrameOrderError, match="frame seq 2 of session 'a' was stored after seq 4"):
+        m.frame_committed("a", 2)
+    m.frame_committed("a", 4)  # told twice: no effect
+    assert made[0].processed == [0, 4]
+    log = m.events("a")
+    m.session_deleted("a")
+    assert m.live_sessions() == [] and not made[0].alive
+    assert m.events("a") is not log  # a deleted session's log is gone
+    m.session_created(frames.store.get_session("b", owner=None))
+    m.close()
+    assert m.live_sessions() == [] and frames.store.latest_snapshot("b") is not None
+
+
 def test_the_cap_evicts_the_least_recently_used_idle_session(frames: FrameStore) -> None:
     made: list[FakeEngine] = []
     m, clock = _manager(frames, made, max_live=2)
