@@ -12,15 +12,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from api.app import create_app
+from api.service_app import build_service_app
 from api.settings import Settings
 
 REGENERATE = ".venv/bin/python -m api.export_openapi > api/openapi.json"
 
 
 def openapi_document() -> dict[str, Any]:
-    """The OpenAPI document of ``create_app`` (it does not depend on the settings' values)."""
-    return create_app(Settings(data_dir=Path("data"))).openapi()
+    """The OpenAPI document of the service app (building it touches no file; the document does not
+    depend on the settings' values)."""
+    return build_service_app(Settings(data_dir=Path("data"))).openapi()
 
 
 def dumps(document: dict[str, Any]) -> str:

@@ -49,7 +49,7 @@ class ImageHeader:
     format: Literal["png", "jpeg"]
     width: int
     height: int
-    channels: int  # as decoded by OpenCV's IMREAD_UNCHANGED (a palette PNG decodes to 3)
+    channels: int  # samples per pixel in the file: PNG channels (a palette index is 1), JPEG components
     bit_depth: int  # bits per sample (a JPEG's precision)
 
     @property
@@ -62,7 +62,7 @@ PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOUR: Final = {
     0: ((1, 2, 4, 8, 16), 1),  # greyscale
     2: ((8, 16), 3),  # truecolour
-    3: ((1, 2, 4, 8), 3),  # indexed (decoded to colour)
+    3: ((1, 2, 4, 8), 1),  # indexed: one palette index per pixel
     4: ((8, 16), 2),  # greyscale with alpha
     6: ((8, 16), 4),  # truecolour with alpha
 }
@@ -136,7 +136,7 @@ def jpeg_header(data: bytes) -> ImageHeader:
                 raise ImageHeaderError("JPEG width is 0")
             if components not in (1, 3, 4):
                 raise ImageHeaderError(f"JPEG has {components} components (1, 3 or 4 are decodable)")
-            return ImageHeader("jpeg", width, height, 1 if components == 1 else 3, precision)
+            return ImageHeader("jpeg", width, height, components, precision)
         i += length
 
 
@@ -306,7 +306,7 @@ _BODY_DOC: Final = {
 
 def frames_router(state: "ServiceState") -> APIRouter:
     """The frame route over ``state``'s frame store (mounted under /v1)."""
-    router = APIRouter(tags=["frames"])
+    router = APIRouter(tags=["frames"], responses=problem_responses(503))
     Caller = Annotated[Principal, Depends(state.principal)]
     Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
 

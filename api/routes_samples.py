@@ -105,7 +105,7 @@ def _body_doc(stream: SampleStream) -> dict[str, Any]:
 
 def samples_router(state: "ServiceState") -> APIRouter:
     """The sample-batch routes over ``state``'s store (mounted under /v1)."""
-    router = APIRouter(tags=["samples"])
+    router = APIRouter(tags=["samples"], responses=problem_responses(503))
     Caller = Annotated[Principal, Depends(state.principal)]
 
     async def ingest(

@@ -67,7 +67,7 @@ def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
 
 def sessions_router(state: "ServiceState") -> APIRouter:
     """The session routes over ``state``'s store (mounted under /v1)."""
-    router = APIRouter(tags=["sessions"])
+    router = APIRouter(tags=["sessions"], responses=problem_responses(503))
     Caller = Annotated[Principal, Depends(state.principal)]
 
     @router.post(

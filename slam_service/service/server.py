@@ -14,10 +14,11 @@ SIGINT / SIGTERM in the main thread: in-flight requests finish, then the app's l
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import threading
 from collections.abc import Callable
-from types import TracebackType
+from types import FrameType, TracebackType
 from typing import Any, Final, Protocol
 
 import uvicorn
@@ -123,6 +124,11 @@ def serve(
     os.environ[PIXEL_LIMIT_ENV] = str(settings.max_image_pixels)
     sock = bind_socket(settings.host, settings.port)
     server = make_server(app, sock, log_level=log_level, on_ready=on_ready)
+    # Once shut down, uvicorn re-raises the signal that stopped it to the handler it found: for SIGTERM
+    # that is this no-op, so a stop request returns from serve() (exit status 0); SIGINT keeps Python's
+    # KeyboardInterrupt.
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _stopped) if in_main else None
     try:
         server.run(sockets=[sock])
     except SystemExit as e:  # uvicorn exits this way when the app's start-up fails (logged above)
@@ -133,6 +139,12 @@ def serve(
         raise
     finally:
         sock.close()
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _stopped(signum: int, frame: FrameType | None) -> None:
+    """SIGTERM after uvicorn's graceful shutdown: nothing is left to do."""
 
 
 class ThreadedServer:
