@@ -91,9 +91,14 @@ class RateLimiter:
             return (1.0 - tokens) / self.rate_per_s
 
     def _forget_full(self, now: float) -> None:
-        # A full bucket carries no information (a new bucket starts full): drop those first.
+        # A full bucket carries no information (a new bucket starts full): drop those first, then the
+        # least recently used down to 90 % of the cap, so that the next scans are far apart.
         for k in [k for k in self._buckets if self._tokens(k, now) >= self.burst]:
             del self._buckets[k]
+        excess = len(self._buckets) - (self.max_buckets * 9) // 10
+        if excess > 0:
+            for k in sorted(self._buckets, key=lambda k: self._buckets[k][1])[:excess]:
+                del self._buckets[k]
 
     def tokens(self, key: str) -> float:
         """Tokens ``key`` has now (``burst`` for a key never seen)."""

@@ -15,6 +15,7 @@ depth image is a 16-bit single-channel PNG (``api.schemas.Depth``), else 422 nam
 """
 
 import asyncio
+import re
 import struct
 import zlib
 from dataclasses import dataclass
@@ -71,6 +72,9 @@ _PNG_MAX_SIDE: Final = 2**31 - 1
 _JPEG_SOF: Final = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
 # Markers without a length field: TEM, RST0-7, SOI (T.81, B.1.1.3).
 _JPEG_STANDALONE: Final = frozenset({0x01, *range(0xD0, 0xD9)})
+# Bounds the walk (this runs on the event loop): real files have a few dozen segments before SOFn.
+_JPEG_MAX_SEGMENTS: Final = 4096
+_NOT_FILL: Final = re.compile(rb"[^\xff]")
 
 
 def png_header(data: bytes) -> ImageHeader:
@@ -103,16 +107,21 @@ def jpeg_header(data: bytes) -> ImageHeader:
     """The first SOFn segment of a JPEG, walking the marker segments from SOI (T.81, Annex B)."""
     if not data.startswith(b"\xff\xd8"):
         raise ImageHeaderError("not a JPEG (no SOI marker)")
-    n, i = len(data), 2
+    n, i, segments = len(data), 2, 0
     while True:
         if i >= n:
             raise ImageHeaderError(f"JPEG ends at byte {n} before a start-of-frame segment")
         if data[i] != 0xFF:
             raise ImageHeaderError(f"JPEG: expected a marker at byte {i}, found 0x{data[i]:02x}")
-        while i < n and data[i] == 0xFF:  # fill bytes
-            i += 1
-        if i >= n:
+        segments += 1
+        if segments > _JPEG_MAX_SEGMENTS:
+            raise ImageHeaderError(
+                f"JPEG has more than {_JPEG_MAX_SEGMENTS} segments before its frame header"
+            )
+        fill_end = _NOT_FILL.search(data, i)  # any number of 0xFF fill bytes (B.1.1.2), skipped at C speed
+        if fill_end is None:
             raise ImageHeaderError(f"JPEG ends at byte {n} inside a marker")
+        i = fill_end.start()
         marker = data[i]
         i += 1
         if marker in _JPEG_STANDALONE:

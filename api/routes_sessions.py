@@ -12,7 +12,7 @@ No ``from __future__ import annotations`` here: FastAPI evaluates the route sign
 import asyncio
 from typing import TYPE_CHECKING, Annotated, Final
 
-from fastapi import APIRouter, Depends, Path, Query, Response
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
 
 from api.problems import ApiError, problem_responses
 from api.schemas import ID_PATTERN, Session, SessionCreate, SessionList, SessionListQuery, utc_from_ns
@@ -60,6 +60,16 @@ def check_pixel_limit(body: SessionCreate, max_image_pixels: int) -> None:
         raise ApiError.unprocessable(f"cameras[{errors[0]['loc'][2]}]: {errors[0]['msg']}", errors)
 
 
+def require_json(request: Request) -> None:
+    """415 unless the body is JSON (``application/json`` or ``application/*+json``)."""
+    value = request.headers.get("content-type")
+    media = None if value is None else value.split(";", 1)[0].strip().lower()
+    if media is None or not (
+        media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+    ):
+        raise ApiError.unsupported_media_type(media, ["application/json"])
+
+
 def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
     record = store.get_session(session_id, owner=owner)
     return session_resource(record, store.frame_count(session_id))
@@ -75,7 +85,8 @@ def sessions_router(state: "ServiceState") -> APIRouter:
         status_code=201,
         response_model=Session,
         summary="Create a live session with its sensor setup",
-        responses={201: {"description": "Created", "headers": _LOCATION_HEADER}},
+        responses={201: {"description": "Created", "headers": _LOCATION_HEADER}, **problem_responses(415)},
+        dependencies=[Depends(state.principal), Depends(require_json)],  # 401 / 429 before 415
     )
     async def create_session(body: SessionCreate, response: Response, caller: Caller) -> Session:
         check_pixel_limit(body, state.settings.max_image_pixels)

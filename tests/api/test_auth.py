@@ -98,6 +98,17 @@ def test_full_buckets_are_forgotten_past_the_bucket_cap() -> None:
     limiter.acquire("d")
     limiter.acquire("e")
     assert len(limiter._buckets) <= 3
+    assert limiter.tokens("d") == limiter.tokens("e") == 1.0  # the live buckets were kept
+
+
+def test_past_the_cap_the_least_recently_used_bucket_goes() -> None:
+    clock = Clock()
+    limiter = RateLimiter(1.0, 5, clock=clock, max_buckets=10)
+    for i in range(11):  # none refills in between: every bucket is in use
+        clock.t += 0.01
+        limiter.acquire(f"k{i}")
+    assert len(limiter._buckets) == 9
+    assert "k0" not in limiter._buckets and "k1" not in limiter._buckets and "k10" in limiter._buckets
 
 
 @pytest.mark.parametrize(
@@ -161,6 +172,15 @@ def test_a_bad_key_is_a_401_with_a_challenge(client: TestClient, presented: str 
     body = problem(r, 401)
     assert needle in body["detail"]
     assert r.headers["www-authenticate"] == 'ApiKey header="X-API-Key"'
+
+
+def test_authentication_comes_before_the_media_type_and_runs_once(client: TestClient) -> None:
+    key = service(client).keyring.create("someone")
+    assert problem(client.post("/v1/sessions", content=b"x", headers={"content-type": "text/plain"}), 401)
+    before = service(client).limiter.tokens(key.record.id)
+    headers = {"X-API-Key": key.plaintext, "content-type": "text/plain"}
+    problem(client.post("/v1/sessions", content=b"x", headers=headers), 415)
+    assert service(client).limiter.tokens(key.record.id) == before - 1.0  # one token per request
 
 
 def test_a_revoked_key_is_refused_at_once(client: TestClient) -> None:

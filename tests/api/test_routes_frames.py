@@ -475,6 +475,16 @@ def test_pillow_jpegs_with_exif_icc_and_comments(mode: str) -> None:
     assert header.channels == PIL_CHANNELS[mode]
 
 
+def test_a_jpeg_walk_is_bounded() -> None:
+    many = b"\xff\xe1\x00\x02" * 5000  # empty APP1 segments
+    with pytest.raises(ImageHeaderError, match="more than 4096 segments"):
+        jpeg_header(crafted_jpeg(10, 10, prefix=many))
+    long_fill = crafted_jpeg(10, 10).replace(b"\xff\xc0", b"\xff" * 1_000_000 + b"\xc0")
+    assert (jpeg_header(long_fill).width, jpeg_header(long_fill).height) == (10, 10)
+    with pytest.raises(ImageHeaderError, match="inside a marker"):
+        jpeg_header(b"\xff\xd8" + b"\xff" * 1000)
+
+
 def test_jpeg_fill_bytes_before_a_marker_are_skipped() -> None:
     data = crafted_jpeg(640, 480, prefix=b"\xff\xe0\x00\x04ab")
     filled = data.replace(b"\xff\xc0", b"\xff\xff\xff\xc0")

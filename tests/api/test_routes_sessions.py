@@ -167,6 +167,13 @@ def test_a_body_that_is_not_json_is_a_422(client: TestClient) -> None:
     assert "JSON" in p["detail"]
 
 
+@pytest.mark.parametrize("content_type", [None, "text/plain", "multipart/form-data; boundary=x"])
+def test_a_body_that_is_not_json_is_a_415(client: TestClient, content_type: str | None) -> None:
+    headers = {} if content_type is None else {"content-type": content_type}
+    p = problem(client.post("/v1/sessions", content=b'{"sensor": "mono"}', headers=headers), 415)
+    assert p["detail"].endswith("send one of application/json")
+
+
 def test_a_camera_over_the_pixel_limit_is_refused_at_creation(tmp_path: Path) -> None:
     with make_client(tmp_path, max_image_pixels=3000) as c:
         body = {
