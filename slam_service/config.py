@@ -59,6 +59,24 @@ class TrackingConfig(_Strict):
         0.25, ge=0, le=1, description="landmark culled when found/visible below"
     )
     seed: int = Field(0, description="seed of the RANSAC estimators")
+    # --- monocular: KLT tracks and triangulation (frontend/mono.py) -------------------------------------
+    klt_window_px: int = Field(15, ge=5, le=61, description="mono: KLT window side [px]")
+    klt_levels: int = Field(3, ge=0, le=8, description="mono: KLT pyramid levels above the image")
+    klt_fb_threshold_px: float = Field(
+        1.0, gt=0, description="mono: a KLT track is kept when tracking it back lands this close [px]"
+    )
+    mono_track_spacing_px: float = Field(
+        10.0, gt=0, description="mono: new tracks start at features at least this far from a track [px]"
+    )
+    mono_min_parallax_deg: float = Field(
+        1.0, gt=0, lt=90, description="mono: a track becomes a landmark once its rays differ this much"
+    )
+    mono_octave_factor: float = Field(
+        1.2, ge=1.0, le=2.0, description="mono: projection search radius x factor^octave of the feature"
+    )
+    mono_max_init_frames: int = Field(
+        90, ge=2, description="mono: frames tracked from one reference before initialisation restarts"
+    )
 
 
 # --- backend (issue 4, Backend) ---------------------------------------------------------------------

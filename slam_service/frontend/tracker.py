@@ -29,7 +29,8 @@ FloatArray = NDArray[np.float64]
 @dataclass(frozen=True)
 class FrameObservation:
     """What the tracker sees of one frame: features, and per feature the depth [m] and the (virtual)
-    right-image column, NaN where unknown. ``colour`` (N, 3) BGR is used to colour new landmarks."""
+    right-image column, NaN where unknown. ``colour`` (N, 3) BGR is used to colour new landmarks;
+    ``image`` is the grey image, which monocular tracking needs for its KLT tracks."""
 
     seq: int
     t_ns: int
@@ -37,6 +38,8 @@ class FrameObservation:
     depth: FloatArray
     u_right: FloatArray
     colour: NDArray[np.uint8] | None = None
+    # the grey image (mono: KLT tracks follow features from frame to frame on it)
+    image: NDArray[np.uint8] | None = None
 
 
 @dataclass
@@ -185,9 +188,21 @@ class Tracker:
         return ids
 
     def _match_by_projection(
-        self, obs: FrameObservation, T_w_c: FloatArray, ids: NDArray[np.int64], radius: float
+        self,
+        obs: FrameObservation,
+        T_w_c: FloatArray,
+        ids: NDArray[np.int64],
+        radius: float,
+        *,
+        octave_factor: float = 1.0,
+        exclude: NDArray[np.bool_] | None = None,
+        tree: cKDTree | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """Landmark ids and feature indices matched by projecting ``ids`` with the pose ``T_w_c``."""
+        """Landmark ids and feature indices matched by projecting ``ids`` with the pose ``T_w_c``.
+
+        A feature of octave o is searched within ``radius * octave_factor**o`` (a coarser keypoint is
+        less precise: ORB-SLAM's scale-dependent window); features flagged in ``exclude`` are skipped;
+        ``tree`` is a cKDTree of the features' pixels when the caller has one."""
         feats = obs.features
         if len(ids) == 0 or len(feats) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -199,11 +214,16 @@ class Tracker:
         if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         k = min(8, len(feats))
-        dist, cand = cKDTree(feats.uv).query(uv, k=k, distance_upper_bound=radius)
+        max_radius = radius * octave_factor ** float(feats.octave.max(initial=0))
+        dist, cand = (tree or cKDTree(feats.uv)).query(uv, k=k, distance_upper_bound=max_radius)
         if k == 1:
             dist, cand = dist[:, None], cand[:, None]
         has = np.isfinite(dist)
         cand_safe = np.where(has, cand, 0)
+        if octave_factor != 1.0:
+            has &= dist <= radius * octave_factor ** feats.octave[cand_safe].astype(np.float64)
+        if exclude is not None:
+            has &= ~exclude[cand_safe]
         d = descriptor_rows_distance(self.map.descriptors[ids][:, None, :], feats.descriptors[cand_safe])
         d = np.where(has, d, np.inf)
         order = np.argsort(d, axis=1)
@@ -225,11 +245,15 @@ class Tracker:
     def _pnp(
         self, obs: FrameObservation, ids: NDArray[np.int64], feat: NDArray[np.int64]
     ) -> tuple[FloatArray | None, NDArray[np.bool_]]:
+        return self._pnp_uv(ids, obs.features.uv[feat])
+
+    def _pnp_uv(self, ids: NDArray[np.int64], uv: FloatArray) -> tuple[FloatArray | None, NDArray[np.bool_]]:
+        """RANSAC PnP of landmarks ``ids`` seen at pixels ``uv``: (T_w_c or None, inlier mask)."""
         if len(ids) < 6:
             return None, np.zeros(len(ids), bool)
         r = estimate_pnp(
             self.map.p_w[ids],
-            obs.features.uv[feat],
+            uv,
             self.camera,
             threshold_px=self.config.pnp_threshold_px,
             confidence=self.config.pnp_confidence,

@@ -184,7 +184,10 @@ class SlamPipeline:
             feats = self.detector.detect(gray)
             self._timed("detect", t0)
             nan = np.full(len(feats), np.nan)
-            return FrameObservation(frame.seq, frame.t_ns, feats, nan, nan.copy())
+            # mono tracks features from frame to frame by KLT on the grey image
+            return FrameObservation(
+                frame.seq, frame.t_ns, feats, nan, nan.copy(), image=gray.astype(np.uint8, copy=False)
+            )
         if self.setup.mode == "stereo":
             if frame.right is None:
                 raise PipelineError(
