@@ -21,7 +21,7 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator, Callable, Iterable, Sequence
+from collections.abc import AsyncIterator, Callable, Iterable, Mapping, Sequence
 from contextlib import asynccontextmanager
 from typing import Any, Final, Protocol, get_args
 
@@ -319,11 +319,13 @@ def build_service_app(
     *,
     routers: Sequence[RouterFactory] = (),
     hooks_factory: HooksFactory | None = None,
+    status_for: Mapping[type[Exception], int] | None = None,
     clock: Callable[[], float] = time.monotonic,
 ) -> FastAPI:
     """The HTTP service on ``settings.data_dir`` (module docstring). ``routers`` add route modules built
-    from the shared :class:`ServiceState`; ``hooks_factory`` plugs in a session manager; ``clock``
-    (monotonic seconds) drives the rate limiter."""
+    from the shared :class:`ServiceState`; ``hooks_factory`` plugs in a session manager, ``status_for``
+    the statuses of its errors (e.g. a capacity error -> 503); ``clock`` (monotonic seconds) drives the
+    rate limiter."""
     state = ServiceState(settings, hooks_factory=hooks_factory, clock=clock)
     lifecycle = APIRouter(lifespan=state.lifespan)
     collectors: list[Collector] = [state.collect]
@@ -338,7 +340,7 @@ def build_service_app(
         ),
         readiness_checks={"store": state.check_store},
         collectors=collectors,
-        status_for={NotFoundError: 404, ConflictError: 409, ServiceNotReady: 503},
+        status_for={NotFoundError: 404, ConflictError: 409, ServiceNotReady: 503, **(status_for or {})},
     )
     app.state.service = state
     _add_component_schemas(app.openapi(), BODY_MODELS)

@@ -181,6 +181,26 @@ def test_a_failing_hooks_factory_fails_start_up(tmp_path: Path) -> None:
     assert app.state.service._frames is None  # the store was closed again
 
 
+class CapacityReached(Exception):
+    pass
+
+
+def test_the_managers_errors_map_to_statuses(tmp_path: Path) -> None:
+    class Full(Hooks):
+        def session_created(self, session: SessionRecord) -> None:
+            raise CapacityReached("all 2 live-session slots are taken; retry later")
+
+    app = build_service_app(
+        Settings(data_dir=tmp_path / "data"), hooks_factory=Full, status_for={CapacityReached: 503}
+    )
+    with TestClient(app) as c:
+        r = c.post("/v1/sessions", json=SETUP)
+        assert (
+            r.status_code == 503 and r.json()["detail"] == "all 2 live-session slots are taken; retry later"
+        )
+        assert c.get("/v1/sessions").json()["sessions"] == []
+
+
 def test_extra_router_factories_share_the_state(tmp_path: Path) -> None:
     from fastapi import APIRouter
 
@@ -421,3 +441,48 @@ def test_serve_runs_until_sigterm_and_keeps_what_it_acknowledged(tmp_path: Path)
         assert frames.read_frame(sid, 0).parts == {"image": png(0)}
     finally:
         frames.close()
+
+
+def test_the_session_manager_plugs_in_as_the_hooks(tmp_path: Path, shared_data: Path) -> None:
+    """slam_service.service.sessions.SessionManager as the hooks: creating a session opens its worker,
+    acknowledged frames reach the pipeline, deleting the session stops it."""
+    from slam_service.service.sessions import SessionManager
+
+    seq_dir = shared_data / "tum_7scenes_a"
+    setup = {
+        "sensor": "rgbd",
+        "cameras": [
+            {
+                "model": "pinhole",
+                "width": 640,
+                "height": 480,
+                "intrinsics": {"fu": 585.0, "fv": 585.0, "cu": 320.0, "cv": 240.0},
+            }
+        ],
+        "depth": {"scale": 1000.0, "invalid": [0, 65535]},
+    }
+    app = build_service_app(
+        Settings(data_dir=tmp_path / "data"),
+        hooks_factory=lambda state: SessionManager(state.frames, max_live=1),
+    )
+    with TestClient(app) as c:
+        manager = service(c).hooks
+        assert isinstance(manager, SessionManager)
+        sid = c.post("/v1/sessions", json=setup).json()["id"]
+        assert manager.live_sessions() == [sid]
+        for i in range(6):
+            parts = {
+                "image": (seq_dir / f"rgb/{i:06d}.jpg").read_bytes(),
+                "depth": (seq_dir / f"depth/{i:06d}.png").read_bytes(),
+            }
+            r = c.put(
+                f"/v1/sessions/{sid}/frames/{i}",
+                files={k: (k, v) for k, v in parts.items()},
+                data={"timestamp": f"{i / 30:.6f}"},
+            )
+            assert r.status_code == 202, r.text
+        status = manager.wait_processed(sid, 5, timeout=120)
+        assert (status.last_processed_seq, status.frames_processed, status.frames_failed) == (5, 6, 0)
+        assert manager.estimate(sid).state in ("ok", "weak")
+        assert c.delete(f"/v1/sessions/{sid}").status_code == 204
+        assert manager.live_sessions() == []
