@@ -12,7 +12,7 @@ from typing import Any, get_args
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, TypeAdapter, ValidationError
 from scipy.spatial.transform import Rotation
@@ -303,6 +303,9 @@ def test_imu_magnitude_limits_agree_with_numpy_norms(
 ) -> None:
     u = np.asarray(direction) / np.linalg.norm(direction)
     g, a = (u * gyro_n).tolist(), (u * accel_n).tolist()
+    # within a few ulps of a limit the two ways of computing a norm may round differently
+    for n, limit in ((np.linalg.norm(g), S.MAX_GYRO_RAD_S), (np.linalg.norm(a), S.MAX_ACCEL_M_S2)):
+        assume(abs(n - limit) > 1e-9 * limit)
     ok = np.linalg.norm(g) < S.MAX_GYRO_RAD_S and np.linalg.norm(a) < S.MAX_ACCEL_M_S2
     try:
         S.ImuBatch.model_validate([imu(1.0, g, a)])
