@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -297,6 +298,88 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="run the HTTP service (SQLite + files under --data-dir, a worker per live session)",
+        description="Serve /v1, /docs, /healthz, /readyz, /metrics. Open mode until the first `keys create`.",
+    )
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path(os.environ.get("SLAM_SERVICE_DATA_DIR", "slam-data")),
+        help="database, frames, snapshots (created if missing; default $SLAM_SERVICE_DATA_DIR or ./slam-data)",
+    )
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 = any free port)")
+    p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"], default="info")
+    p.set_defaults(func=_cmd_serve)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import pydantic
+
+    from api.service_app import ServiceState, build_service_app
+    from api.settings import Settings
+    from slam_service.service.server import ServerError, serve
+    from slam_service.service.sessions import CapacityError, SessionManager
+
+    try:
+        settings = Settings(data_dir=args.data_dir, host=args.host, port=args.port)
+    except pydantic.ValidationError as e:
+        err = e.errors()[0]
+        raise CliError(f"{'.'.join(map(str, err['loc'])) or 'settings'}: {err['msg']}") from None
+
+    def manager(state: ServiceState) -> SessionManager:
+        m = SessionManager(
+            state.frames, max_live=settings.max_live_sessions, idle_timeout_s=settings.idle_evict_s
+        )
+        m.start()
+        return m
+
+    app = build_service_app(settings, hooks_factory=manager, status_for={CapacityError: 503})
+    try:
+        serve(
+            settings,
+            app,
+            log_level=args.log_level,
+            on_ready=lambda url: print(f"slam-service listening on {url}", flush=True),
+        )
+    except ServerError as e:
+        raise CliError(str(e)) from None
+    return EXIT_OK
+
+
+def _add_keys(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("keys", help="API keys of a service data directory")
+    ksub = p.add_subparsers(dest="keys_command", required=True, metavar="ACTION")
+    c = ksub.add_parser("create", help="create an API key; prints it once (only its hash is stored)")
+    c.add_argument("--name", default="default", help="who or what the key is for")
+    c.add_argument("--data-dir", type=Path, required=True, help="the service's data directory")
+    c.set_defaults(func=_cmd_keys_create)
+
+
+def _cmd_keys_create(args: argparse.Namespace) -> int:
+    from slam_service.service.files import FrameStore
+    from slam_service.service.keys import KeyRing
+    from slam_service.service.store import StoreError
+
+    try:
+        frames = FrameStore.open(args.data_dir)
+        try:
+            created = KeyRing(frames.store).create(args.name)
+        finally:
+            frames.close()
+    except StoreError as e:  # StoreError is not a ValueError: main() would not catch it
+        raise CliError(str(e)) from None
+    print(created.plaintext)
+    print(
+        f"key {created.record.id} ({created.record.name}): send it as X-API-Key; it is not shown again",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slam-service", description="slam-service: visual SLAM as a library, a CLI and an HTTP service"
@@ -307,6 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_simulate(sub)
     _add_optimize(sub)
+    _add_serve(sub)
+    _add_keys(sub)
     return parser
 
 

@@ -155,3 +155,35 @@ def test_optimize_reproduces_gtsam_and_writes_g2o(shared_data: Path, tmp_path: P
     bad = tmp_path / "bad.g2o"
     bad.write_text("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1 1 0 zero 1 0 0 1 0 1\n")
     _one_line_error(_run("optimize", bad), "bad.g2o:2")
+
+
+def test_serve_and_keys(tmp_path: Path) -> None:
+    import signal
+
+    import httpx
+
+    data = tmp_path / "data"
+    proc = subprocess.Popen(
+        [*CLI, "serve", "--data-dir", str(data), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "listening on http://127.0.0.1:" in line, line
+        url = line.strip().rsplit(" ", 1)[-1]
+        assert httpx.get(f"{url}/healthz", timeout=10).json()["status"] == "ok"
+        assert httpx.get(f"{url}/v1/sessions", timeout=10).status_code == 200  # open mode: no key yet
+        key = _run("keys", "create", "--data-dir", data, "--name", "ci", check_rc=0).stdout.strip()
+        assert key.startswith("sk_")
+        assert httpx.get(f"{url}/v1/sessions", timeout=10).status_code == 401
+        r = httpx.get(f"{url}/v1/sessions", headers={"X-API-Key": key}, timeout=10)
+        assert r.status_code == 200
+        # the key is stored hashed: its plaintext is nowhere in the database files
+        for f in data.glob("slam.db*"):
+            assert key.encode() not in f.read_bytes()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
