@@ -1,0 +1,32 @@
+# slam-service: the embedded service (SQLite + files under /data, one worker process per live session).
+#   docker build -t slam-service .
+#   docker run -p 8000:8000 -v slam-data:/data slam-service
+# Build stage: wheels of the project and its dependencies; runtime stage: only what runs.
+FROM python:3.11-slim-bookworm AS build
+WORKDIR /src
+RUN pip install --no-cache-dir --upgrade pip
+COPY pyproject.toml README.md ./
+COPY slam_service ./slam_service
+COPY api ./api
+RUN pip wheel --no-cache-dir --wheel-dir /wheels .
+
+FROM python:3.11-slim-bookworm
+# libgomp1: OpenMP runtime used by the OpenCV / GTSAM / pycolmap wheels
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgomp1 \
+    && rm -rf /var/lib/apt/lists/* \
+    && useradd --create-home --uid 10001 --shell /usr/sbin/nologin slam \
+    && mkdir /data && chown slam:slam /data
+COPY --from=build /wheels /wheels
+RUN pip install --no-cache-dir --no-index --find-links /wheels slam-service && rm -rf /wheels
+# OpenCV reads the pixel limit once at import (an empty value would abort): set it for the workers.
+ENV OPENCV_IO_MAX_IMAGE_PIXELS=40000000 \
+    SLAM_SERVICE_DATA_DIR=/data \
+    PYTHONUNBUFFERED=1
+USER slam
+WORKDIR /home/slam
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"]
+CMD ["slam-service", "serve", "--host", "0.0.0.0", "--port", "8000", "--data-dir", "/data"]
