@@ -1,9 +1,10 @@
-"""`make demo`: simulate, estimate, evaluate, end to end, with figures that are measured, not quoted.
+"""`make demo`: estimate and evaluate end to end, with figures that are measured, not quoted.
 
-Today (before the SLAM pipeline and the service land) the demo is the notes' filtering example at full
-scale: a ground robot drives a waypoint loop under PID control (notes 5.1) in the simulator, its wheel
-odometry and GPS are simulated with noise, an EKF fuses them (notes 4, errata 11), and the evaluation
-scores dead reckoning and the EKF against the simulator's exact ground truth (ATE/RPE, a plot).
+1. Visual SLAM on the bundled sample (``data/sample``: a 3 s RGB-D sequence from our simulator, with
+   exact ground truth): ``slam-service run`` in-process, outputs in ``out/demo/slam``, accuracy printed.
+2. The notes' filtering example at full scale: a ground robot drives a waypoint loop under PID control
+   (notes 5.1), its wheel odometry and GPS are simulated with noise, an EKF fuses them (notes 4,
+   errata 11), and dead reckoning and the EKF are scored against the exact ground truth.
 """
 
 from __future__ import annotations
@@ -93,12 +94,38 @@ def run_demo(out: Path, seed: int = 0) -> dict:
     return summary
 
 
+SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
+
+
+def run_slam_demo(sample: Path, out: Path) -> dict:
+    """The pipeline on the bundled sample, exactly as ``slam-service run`` runs it."""
+    from slam_service.pipeline.run import run_sequence
+
+    return run_sequence(sample, "rgbd", out)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m slam_service.demo", description=__doc__)
     p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument(
+        "--sample", type=Path, default=SAMPLE, help="sequence for the SLAM part (RGB-D, TUM layout)"
+    )
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    s = run_demo(args.out, args.seed)
+    if not args.sample.is_dir():
+        print(
+            f"demo: the sample {args.sample} is missing (rebuild it: python tools/make_sample.py)",
+            file=sys.stderr,
+        )
+        return 2
+    r = run_slam_demo(args.sample, args.out / "slam")
+    ate = r["evaluation"]["ate"]
+    print(
+        f"SLAM on {args.sample.name}: tracked {r['frames_tracked']}/{r['frames_in']} frames, {r['keyframes']} "
+        f"keyframes, {r['landmarks']} landmarks, {r['fps']:.1f} frames/s; ATE rmse {ate['rmse']:.4f} m "
+        f"(SE(3), max {ate['max']:.4f} m) -> {args.out / 'slam'}/"
+    )
+    s = run_demo(args.out / "ekf", args.seed)
     print(
         f"simulated a ground robot: {s['path_length_m']:.1f} m in {s['duration_s']:.1f} s, "
         f"{s['odometry_samples']} odometry samples (50 Hz), {s['gps_fixes']} GPS fixes (1 Hz, sigma 0.5 m)"
@@ -106,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("dead_reckoning", "ekf"):
         a = s[name]["ate"]
         print(f"{name:15s} ATE rmse {a['rmse']:.3f} m  max {a['max']:.3f} m  ({s[name]['matched']} poses)")
-    print(f"outputs in {args.out}/ (trajectories in TUM format, plots, report.json)")
+    print(f"EKF outputs in {args.out / 'ekf'}/ (trajectories in TUM format, plots, report.json)")
     return 0
 
 

@@ -1,0 +1,28 @@
+"""`make demo` end to end on the bundled sample (data/sample, committed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from slam_service.demo import SAMPLE, main
+
+
+def test_bundled_sample_is_small_and_complete() -> None:
+    files = [p for p in SAMPLE.rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) < 10_000_000
+    assert all(p.stat().st_size < 1_000_000 for p in files)
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt", "camera.yaml"):
+        assert (SAMPLE / name).is_file()
+
+
+def test_demo_runs_and_reports_measured_accuracy(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    assert main(["--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    report = json.loads((tmp_path / "slam" / "report.json").read_text())
+    rmse = report["evaluation"]["ate"]["rmse"]
+    assert f"ATE rmse {rmse:.4f} m" in out  # the printed figure is the measured one
+    assert rmse < 0.03
+    assert report["frames_tracked"] == report["frames_in"]
+    ekf = json.loads((tmp_path / "ekf" / "report.json").read_text())
+    assert ekf["ekf"]["ate"]["rmse"] < ekf["dead_reckoning"]["ate"]["rmse"]
