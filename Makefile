@@ -24,8 +24,8 @@ demo: $(STAMP_RUN)
 	$(PY) -m slam_service.demo --out out/demo
 
 lint: $(STAMP_DEV)
-	$(VENV)/bin/ruff check slam_service api tests benchmarks
-	$(VENV)/bin/ruff format --check slam_service api tests benchmarks
+	$(VENV)/bin/ruff check slam_service api tests benchmarks tools
+	$(VENV)/bin/ruff format --check slam_service api tests benchmarks tools
 	$(VENV)/bin/mypy
 	$(VENV)/bin/lint-imports
 
