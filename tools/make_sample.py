@@ -22,7 +22,13 @@ def main() -> int:
     if OUT.exists():
         shutil.rmtree(OUT)
     cfg = SimulationConfig.model_validate(
-        {"layout": "tum", "sensor": "rgbd", "duration_s": 3.0, "seed": 7, "camera": {"width": 320, "height": 240}}
+        {
+            "layout": "tum",
+            "sensor": "rgbd",
+            "duration_s": 3.0,
+            "seed": 7,
+            "camera": {"width": 320, "height": 240},
+        }
     )
     simulate_sequence(cfg, OUT)
     rgb_txt = OUT / "rgb.txt"
