@@ -1,0 +1,731 @@
+"""Batch uploads as long-running operations (issue 3, "API": ``POST /v1/uploads``; AIP-151).
+
+An upload is an archive (zip, tar, tar.gz of a TUM RGB-D, EuRoC or KITTI sequence) saved durably under the
+data directory, plus the sensor to run it with, an optional format and an optional camera.yaml. The
+:class:`OperationRunner` turns it into an ordinary session, in background threads (never on the event loop):
+
+- ``unpacking``: :func:`slam_service.io.sequence.open_sequence` opens the archive in place within the
+  :class:`~slam_service.io.archive.ArchiveLimits` (path traversal, links, zip bombs, sizes), detects the
+  layout and reads the calibration (the camera part, else the layout's own); the session's setup is built
+  from it as ``slam-service run`` builds its ``SensorSetup`` (``pipeline.run.sensor_setup``).
+- ``tracking``: every frame's encoded bytes go through ``SessionManager.put_frame`` (fsynced, committed,
+  then ingested by the session's worker, which decodes them: this process never does); the runner stays
+  at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
+  pipeline's rate. IMU samples of an inertial sensor are appended to the store first.
+- ``exporting``: once every frame is processed, the trajectory, keyframes and landmarks are written under
+  ``sessions/<id>/exports/`` as ``slam-service run`` writes them (``trajectory.tum``, ``keyframes.tum``,
+  ``map.ply``), then the operation finishes with ``response {session_id}`` (stage ``finished``) or
+  ``error {code, message}`` (google.rpc codes; the stage says where it stopped).
+
+Crash safety. The upload's files live in ``uploads/<op>/`` (``archive/<name>``, ``camera.yaml``), staged
+in a temporary folder, fsynced and renamed there right after the operation's row is committed; the
+session's id is the operation's id, so a restarted runner finds it. :meth:`OperationRunner.start` (at
+start-up) resumes every unfinished operation: frames already stored are not stored again (the session's
+worker replays them, ``SessionManager``), the rest follow; a crash in the instant between the row's commit
+and the rename leaves an operation without its files, which fails with ``ABORTED`` (upload again).
+Cancelling (``request_cancel``) is cooperative: checked between frames and while waiting for the worker.
+The upload's folder is removed once the operation is done.
+
+This module imports neither gtsam nor OpenCV (the API process imports it).
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import queue
+import re
+import secrets
+import shutil
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final, Literal, Protocol, TypeVar, get_args
+
+import numpy as np
+
+from slam_service.io.archive import ArchiveError, ArchiveLimits
+from slam_service.io.ply import format_ply
+from slam_service.io.sequence import Sequence, SequenceError, open_sequence
+from slam_service.io.trajectory_io import format_tum
+from slam_service.messages import Frame, SensorKind, Trajectory
+from slam_service.service.engine import (
+    EngineError,
+    EngineStatus,
+    EngineTimeout,
+    MapPoints,
+    SessionSetup,
+    camera_to_document,
+)
+from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir, write_durable
+from slam_service.service.sessions import CapacityError, SessionError
+from slam_service.service.store import (
+    ANY_OWNER,
+    NotFoundError,
+    OperationRecord,
+    OwnerFilter,
+    SessionRecord,
+    StoreError,
+)
+
+log = logging.getLogger(__name__)
+
+KIND: Final = "upload"
+UPLOADS_DIR: Final = "uploads"
+ARCHIVE_DIR: Final = "archive"
+CAMERA_NAME: Final = "camera.yaml"
+_STAGING_PREFIX: Final = ".tmp-"
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+_MAX_NAME: Final = 120
+_IMU_BATCH: Final = 50_000
+
+# google.rpc.Code values (api.schemas.RpcCode; this layer does not import the API).
+CANCELLED: Final = 1
+INVALID_ARGUMENT: Final = 3
+FAILED_PRECONDITION: Final = 9
+ABORTED: Final = 10
+INTERNAL: Final = 13
+
+_T = TypeVar("_T")
+Stage = Literal["queued", "unpacking", "tracking", "optimizing", "exporting", "finished"]
+RequestedFormat = Literal["auto", "tum", "euroc", "kitti"]
+
+
+class UploadError(Exception):
+    """An upload that cannot become a session: ``code`` (google.rpc.Code) and a message naming what was
+    wrong (the archive member, the field, the limit)."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class _Stopped(Exception):
+    """The runner is shutting down: leave the operation unfinished (it resumes at the next start)."""
+
+
+class _Cancelled(Exception):
+    """``POST :cancel`` was received."""
+
+
+class BatchSessions(Protocol):
+    """What the runner needs of the session manager (``sessions.SessionManager`` has it)."""
+
+    def session_created(self, session: SessionRecord) -> None: ...
+
+    def put_frame(self, session_id: str, seq: int, t_ns: int, parts: Mapping[str, bytes]) -> PutResult: ...
+
+    def status(self, session_id: str) -> EngineStatus: ...
+
+    def wait_processed(
+        self, session_id: str, seq: int | None = None, timeout: float = 60.0
+    ) -> EngineStatus: ...
+
+    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory: ...
+
+    def landmarks(self, session_id: str) -> MapPoints: ...
+
+    def forget(self, session_id: str, *, delete_log: bool = True) -> None: ...
+
+
+SetupValidator = Callable[[dict[str, Any]], dict[str, Any]]
+"""The session setup document -> the document to store (defaults resolved); raises :class:`UploadError`."""
+FrameCheck = Callable[[dict[str, Any], Mapping[str, bytes]], None]
+"""Checks a frame's encoded parts against the setup (image headers, pixel limit); raises :class:`UploadError`."""
+
+
+def _default_validate(doc: dict[str, Any]) -> dict[str, Any]:
+    try:
+        SessionSetup.from_document(doc)
+    except EngineError as e:
+        raise UploadError(INVALID_ARGUMENT, f"the sequence's calibration is not usable: {e}") from None
+    return doc
+
+
+def safe_filename(name: str | None) -> str:
+    """A client's file name reduced to ``[A-Za-z0-9._-]`` (no folders, no leading dot), or ``archive``."""
+    base = (name or "").replace("\\", "/").rsplit("/", 1)[-1]
+    clean = _SAFE_NAME.sub("_", base).lstrip(".")[:_MAX_NAME]
+    return clean or "archive"
+
+
+def initial_metadata(sensor: SensorKind, format: RequestedFormat) -> dict[str, Any]:
+    """The stored metadata of a new upload (``api.schemas.OperationMetadata`` without the record's fields:
+    state, cancel_requested, create_time and update_time come from the operation's row)."""
+    if sensor not in get_args(SensorKind):
+        raise UploadError(INVALID_ARGUMENT, f"sensor must be one of {', '.join(get_args(SensorKind))}")
+    if format not in get_args(RequestedFormat):
+        raise UploadError(INVALID_ARGUMENT, f"format must be one of {', '.join(get_args(RequestedFormat))}")
+    return {
+        "kind": KIND,
+        "stage": "queued",
+        "frames_total": None,
+        "frames_done": 0,
+        "fps": None,
+        "session_id": None,
+        "sensor": sensor,
+        "format": None if format == "auto" else format,
+    }
+
+
+@dataclass(frozen=True)
+class StagedUpload:
+    """An upload being received: ``uploads/.tmp-<token>/`` with ``archive/<name>`` and maybe ``camera.yaml``."""
+
+    directory: Path
+    archive_name: str
+
+    @property
+    def archive_path(self) -> Path:
+        return self.directory / ARCHIVE_DIR / self.archive_name
+
+    @property
+    def camera_path(self) -> Path:
+        return self.directory / CAMERA_NAME
+
+
+# ------------------------------------------------------------------------------------- the session setup
+def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
+    """The session setup JSON (issue 3, ``POST /v1/sessions``) of a sequence run with ``sensor``.
+
+    Cameras, ``T_b_c`` and the depth encoding are those ``pipeline.run.sensor_setup`` gives the pipeline,
+    so an upload tracks exactly as ``slam-service run`` on the same frames; an inertial sensor also needs
+    the sequence's IMU noise (EuRoC ``imu0/sensor.yaml``) and samples."""
+    stereo = sensor.startswith("stereo")
+    n = 2 if stereo else 1
+    if len(seq.cameras) < n:
+        raise UploadError(
+            INVALID_ARGUMENT,
+            f"sensor {sensor!r} needs two cameras; the {seq.format} sequence has {len(seq.cameras)}",
+        )
+    first = seq.frame_list[0] if seq.frame_list else None
+    if stereo and first is not None and first.right is None:
+        raise UploadError(INVALID_ARGUMENT, f"sensor {sensor!r} needs right images; the sequence has none")
+    doc: dict[str, Any] = {
+        "sensor": sensor,
+        "name": seq.name[:200] or None,
+        "cameras": [camera_to_document(seq.cameras[i], np.asarray(seq.T_b_c[i])) for i in range(n)],
+    }
+    if sensor == "rgbd":
+        if first is not None and first.depth is None:
+            raise UploadError(INVALID_ARGUMENT, "sensor 'rgbd' needs depth images; the sequence has none")
+        if seq.depth_scale is None:
+            raise UploadError(
+                INVALID_ARGUMENT, "sensor 'rgbd' needs depth_scale in camera.yaml (depth value per metre)"
+            )
+        doc["depth"] = {
+            "scale": float(seq.depth_scale),
+            "invalid": [int(v) for v in seq.depth_invalid] or [0],
+        }
+    if sensor.endswith("-inertial"):
+        if seq.imu_noise is None or len(seq.imu_t_ns) == 0:
+            raise UploadError(
+                INVALID_ARGUMENT,
+                f"sensor {sensor!r} needs IMU samples and noise parameters (EuRoC imu0/); the sequence has none",
+            )
+        noise = seq.imu_noise
+        doc["imu"] = {
+            "gyro_noise_density": noise.gyro_noise_density,
+            "gyro_random_walk": noise.gyro_random_walk,
+            "accel_noise_density": noise.accel_noise_density,
+            "accel_random_walk": noise.accel_random_walk,
+            "rate_hz": noise.rate_hz,
+        }
+    return doc
+
+
+def frame_parts(frame: Frame, sensor: SensorKind) -> dict[str, bytes]:
+    """The encoded parts of a frame for ``sensor`` (``image``, plus ``right`` or ``depth``), read from the
+    archive without decoding them."""
+    parts = {"image": frame.image.load()}
+    if sensor.startswith("stereo"):
+        if frame.right is None:
+            raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no right image")
+        parts["right"] = frame.right.load()
+    elif sensor == "rgbd":
+        if frame.depth is None:
+            raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no depth image")
+        parts["depth"] = frame.depth.load()
+    return parts
+
+
+# ------------------------------------------------------------------------------------------ progress
+class _Job:
+    """One running operation: its metadata (as stored) and the recent processing rate."""
+
+    def __init__(self, op: OperationRecord, clock: Callable[[], float], window_s: float = 5.0) -> None:
+        self.id = op.id
+        self.metadata = dict(op.metadata)
+        self._clock = clock
+        self._window_s = window_s
+        self._samples: collections.deque[tuple[float, int]] = collections.deque()
+        self.last_write = -float("inf")
+
+    def processed(self, frames_processed: int) -> None:
+        """Record the worker's count (monotone across restarts: a replay re-counts its frames)."""
+        total = self.metadata.get("frames_total")
+        done = max(int(self.metadata.get("frames_done") or 0), frames_processed)
+        if total is not None:
+            done = min(done, int(total))
+        now = self._clock()
+        self._samples.append((now, frames_processed))
+        while len(self._samples) > 2 and self._samples[0][0] < now - self._window_s:
+            self._samples.popleft()
+        t0, n0 = self._samples[0]
+        if now > t0 and frames_processed >= n0:
+            self.metadata["fps"] = (frames_processed - n0) / (now - t0)
+        self.metadata["frames_done"] = done
+
+
+# -------------------------------------------------------------------------------------------- runner
+class OperationRunner:
+    """Runs upload operations in ``max_parallel`` background threads (module docstring).
+
+    ``validate_setup`` and ``check_frame`` come from the API (its session schema and image header checks),
+    ``on_frame`` counts acknowledged frames; ``limits`` bound the archives. Start with :meth:`start` (which
+    resumes unfinished operations), stop with :meth:`shutdown`."""
+
+    def __init__(
+        self,
+        frames: FrameStore,
+        sessions: BatchSessions,
+        *,
+        limits: ArchiveLimits | None = None,
+        validate_setup: SetupValidator | None = None,
+        check_frame: FrameCheck | None = None,
+        on_frame: Callable[[PutResult], None] | None = None,
+        max_parallel: int = 1,
+        max_ahead: int = 16,
+        poll_s: float = 0.25,
+        capacity_retry_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if max_parallel < 1 or max_ahead < 1 or not poll_s > 0:
+            raise ValueError("max_parallel and max_ahead must be >= 1 and poll_s > 0")
+        self.frames = frames
+        self.store = frames.store
+        self.sessions = sessions
+        self.limits = limits if limits is not None else ArchiveLimits()
+        self.validate_setup: SetupValidator = validate_setup or _default_validate
+        self.check_frame = check_frame
+        self.on_frame = on_frame
+        self.max_parallel = max_parallel
+        self.max_ahead = max_ahead
+        self.poll_s = poll_s
+        self.capacity_retry_s = capacity_retry_s
+        self.clock = clock
+        self.uploads_dir = frames.data_dir.root / UPLOADS_DIR
+        self._queue: queue.Queue[str | None] = queue.Queue()
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._queued: set[str] = set()
+
+    # --- lifecycle -------------------------------------------------------------------------------------
+
+    def start(self) -> list[str]:
+        """Remove leftovers, start the threads and resume every unfinished operation (oldest first);
+        returns the ids resumed."""
+        if self._threads:
+            return []
+        self._stop.clear()
+        self._cleanup()
+        for i in range(self.max_parallel):
+            t = threading.Thread(target=self._loop, name=f"upload-runner-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        resumed = [
+            op.id
+            for op in self.store.list_operations(owner=ANY_OWNER, states=("pending", "running"))
+            if op.kind == KIND
+        ]
+        for op_id in resumed:
+            self._enqueue(op_id)
+        if resumed:
+            log.info("resuming %d unfinished upload operations: %s", len(resumed), ", ".join(resumed))
+        return resumed
+
+    def shutdown(self, timeout_s: float = 60.0) -> None:
+        """Stop after the frame in flight; unfinished operations stay so and resume at the next start."""
+        self._stop.set()
+        for _ in self._threads:
+            self._queue.put(None)
+        deadline = time.monotonic() + timeout_s
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+            if t.is_alive():
+                log.warning("upload runner thread %s did not stop within %g s", t.name, timeout_s)
+        self._threads = []
+
+    def __enter__(self) -> OperationRunner:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+    def _cleanup(self) -> None:
+        """Remove staging folders (interrupted uploads) and the folders of finished or unknown operations."""
+        if not self.uploads_dir.is_dir():
+            return
+        unfinished = {
+            op.id for op in self.store.list_operations(owner=ANY_OWNER, states=("pending", "running"))
+        }
+        changed = False
+        for entry in self.uploads_dir.iterdir():
+            if entry.name in unfinished and entry.is_dir():
+                continue
+            log.info("removing leftover upload files %s", entry)
+            if entry.is_dir():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                entry.unlink(missing_ok=True)
+            changed = True
+        if changed:
+            fsync_dir(self.uploads_dir)
+
+    # --- receiving an upload (the API's request handler calls these from worker threads) --------------
+
+    def stage(self, filename: str | None) -> StagedUpload:
+        """A fresh staging folder for an upload whose archive the client calls ``filename``."""
+        ensure_dir(self.uploads_dir)
+        staged = StagedUpload(
+            self.uploads_dir / f"{_STAGING_PREFIX}{secrets.token_hex(8)}", safe_filename(filename)
+        )
+        (staged.directory / ARCHIVE_DIR).mkdir(parents=True)
+        return staged
+
+    def discard(self, staged: StagedUpload) -> None:
+        """Remove a staging folder (the request failed, or it repeated an idempotent request)."""
+        shutil.rmtree(staged.directory, ignore_errors=True)
+
+    def submit(
+        self,
+        staged: StagedUpload,
+        *,
+        sensor: SensorKind,
+        format: RequestedFormat,
+        owner_key_id: str | None,
+        idempotency_key: str | None = None,
+        request_sha256: str | None = None,
+    ) -> tuple[OperationRecord, bool]:
+        """Create the operation for a fully received upload and queue it; ``(operation, created)``.
+
+        With an idempotency key already used by this owner for the same request, the existing operation
+        is returned (``created`` False) and the staging folder is discarded; a different request under
+        the same key raises ``store.ConflictError``."""
+        if not staged.archive_path.is_file():
+            raise UploadError(INVALID_ARGUMENT, "the upload has no archive")
+        metadata = initial_metadata(sensor, format)
+        for path in (staged.archive_path, staged.camera_path):
+            if path.is_file():
+                with open(path, "rb") as f:
+                    os.fsync(f.fileno())
+        fsync_dir(staged.directory / ARCHIVE_DIR)
+        fsync_dir(staged.directory)
+        try:
+            op, created = self.store.create_operation(
+                KIND,
+                metadata,
+                owner_key_id=owner_key_id,
+                idempotency_key=idempotency_key,
+                request_sha256=request_sha256,
+            )
+        except BaseException:
+            self.discard(staged)
+            raise
+        if not created:
+            self.discard(staged)
+            return op, False
+        os.replace(staged.directory, self.upload_dir(op.id))
+        fsync_dir(self.uploads_dir)
+        self._enqueue(op.id)
+        return op, True
+
+    def upload_dir(self, op_id: str) -> Path:
+        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", op_id):
+            raise StoreError(f"operation id must match [A-Za-z0-9_-]{{1,64}}, got {op_id!r}")
+        return self.uploads_dir / op_id
+
+    def cancel(self, op_id: str, *, owner: OwnerFilter) -> OperationRecord:
+        """Ask an operation to stop (cooperative); a finished one is unchanged."""
+        return self.store.request_cancel(op_id, owner=owner)
+
+    def _enqueue(self, op_id: str) -> None:
+        with self._lock:
+            if op_id in self._queued:
+                return
+            self._queued.add(op_id)
+        self._queue.put(op_id)
+
+    def _loop(self) -> None:
+        while True:
+            op_id = self._queue.get()
+            if op_id is None or self._stop.is_set():
+                return
+            try:
+                self.run_operation(op_id)
+            except Exception:  # the runner outlives any one operation
+                log.exception("upload operation %s: the runner failed", op_id)
+            finally:
+                with self._lock:
+                    self._queued.discard(op_id)
+
+    # --- running one operation -------------------------------------------------------------------------
+
+    def run_operation(self, op_id: str) -> OperationRecord:
+        """Run (or resume) operation ``op_id`` to its end, or until :meth:`shutdown`; returns its record."""
+        op = self.store.get_operation(op_id, owner=ANY_OWNER)
+        if op.done:
+            return op
+        job = _Job(op, self.clock)
+        try:
+            if op.cancel_requested:
+                raise _Cancelled
+            self._run(op, job)
+        except _Stopped:
+            log.info("upload operation %s: stopped with the server; it resumes at the next start", op_id)
+            return self.store.get_operation(op_id, owner=ANY_OWNER)
+        except _Cancelled:
+            done = job.metadata.get("frames_done", 0)
+            total = job.metadata.get("frames_total")
+            sid = job.metadata.get("session_id")
+            where = f" after {done} of {total} frames" if total is not None else ""
+            kept = f"; session {sid} keeps the frames processed so far" if sid else ""
+            self._finish(job, "cancelled", error={"code": CANCELLED, "message": f"cancelled{where}{kept}"})
+        except UploadError as e:
+            log.info("upload operation %s failed: %s", op_id, e.message)
+            self._finish(job, "failed", error={"code": e.code, "message": e.message})
+        except Exception as e:
+            if self._stop.is_set():  # e.g. the store closed under us at shutdown: resume later
+                log.info("upload operation %s: interrupted by shutdown (%s)", op_id, e)
+                return self.store.get_operation(op_id, owner=ANY_OWNER)
+            log.exception("upload operation %s: unexpected error", op_id)
+            self._finish(job, "failed", error={"code": INTERNAL, "message": f"{type(e).__name__}: {e}"})
+        return self.store.get_operation(op_id, owner=ANY_OWNER)
+
+    def _run(self, op: OperationRecord, job: _Job) -> None:
+        directory = self.upload_dir(op.id)
+        archives = sorted((directory / ARCHIVE_DIR).iterdir()) if (directory / ARCHIVE_DIR).is_dir() else []
+        if len(archives) != 1:
+            raise UploadError(
+                ABORTED,
+                "the server stopped before the uploaded archive was stored; upload it again "
+                "(with a new Idempotency-Key)",
+            )
+        archive = archives[0]
+        camera = directory / CAMERA_NAME
+        sensor: SensorKind = job.metadata["sensor"]
+        self._update(job, stage="unpacking", state="running")
+        try:
+            seq = open_sequence(
+                archive,
+                format=job.metadata.get("format") or "auto",
+                camera=camera if camera.is_file() else None,
+                limits=self.limits,
+            )
+        except (ArchiveError, SequenceError) as e:
+            raise UploadError(INVALID_ARGUMENT, self._clean(str(e), directory)) from None
+        with seq:
+            if not seq.frame_list:
+                raise UploadError(
+                    INVALID_ARGUMENT, f"{archive.name}: the {seq.format} sequence has no frames"
+                )
+            # the JSON round trip makes the setup compare equal to the stored one when resuming
+            setup = json.loads(json.dumps(self.validate_setup(session_setup(seq, sensor))))
+            job.metadata.update(format=seq.format, frames_total=len(seq.frame_list))
+            sid = self._session(op, job, setup)
+            if sensor.endswith("-inertial"):
+                self._append_imu(job, sid, seq)
+            self._update(job, stage="tracking")
+            self._track(job, sid, seq, sensor, setup, directory)
+        self._update(job, stage="exporting", force=True)
+        self._export(sid, sensor)
+        job.metadata.update(stage="finished", frames_done=job.metadata["frames_total"])
+        self._finish(job, "succeeded", response={"session_id": sid})
+
+    def _session(self, op: OperationRecord, job: _Job, setup: dict[str, Any]) -> str:
+        """The operation's session: created (id = the operation's id) or, on resume, found again."""
+        sid = op.id
+        try:
+            record = self.store.get_session(sid, owner=ANY_OWNER)
+        except NotFoundError:
+            record = self.store.create_session(
+                setup["sensor"], setup, owner_key_id=op.owner_key_id, session_id=sid
+            )
+            try:
+                self._while_full(op.id, lambda: self.sessions.session_created(record))
+            except (SessionError, EngineError) as e:
+                self.frames.delete_session(sid, owner=ANY_OWNER)
+                raise UploadError(INVALID_ARGUMENT, f"the session cannot start: {e}") from None
+            except BaseException:
+                self.frames.delete_session(sid, owner=ANY_OWNER)
+                raise
+        else:
+            if record.owner_key_id != op.owner_key_id:
+                raise UploadError(INTERNAL, f"session {sid!r} exists with another owner")
+            if record.setup != setup:
+                raise UploadError(
+                    INTERNAL, f"session {sid!r} exists with another setup than the upload's sequence gives"
+                )
+            if record.state != "open":
+                raise UploadError(FAILED_PRECONDITION, f"session {sid!r} is {record.state}")
+        job.metadata["session_id"] = sid
+        self._update(job, force=True, session_id=sid)
+        return sid
+
+    def _append_imu(self, job: _Job, sid: str, seq: Sequence) -> None:
+        """Store the sequence's IMU samples (a re-append after a restart is a no-op: store.append_samples)."""
+        values = np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1)
+        for i in range(0, len(seq.imu_t_ns), _IMU_BATCH):
+            self._check(job.id)
+            self.store.append_samples(
+                sid, "imu", seq.imu_t_ns[i : i + _IMU_BATCH], values[i : i + _IMU_BATCH]
+            )
+
+    def _track(
+        self,
+        job: _Job,
+        sid: str,
+        seq: Sequence,
+        sensor: SensorKind,
+        setup: dict[str, Any],
+        directory: Path,
+    ) -> None:
+        frames = seq.frame_list
+        last = self.store.last_frame_seq(sid)
+        start = 0 if last is None else last + 1
+        if start:
+            log.info("upload operation %s: frames 0..%d are stored; resuming at %d", job.id, last, start)
+        for k in range(start, len(frames)):
+            self._check(job.id)
+            try:
+                parts = frame_parts(frames[k], sensor)
+            except ArchiveError as e:
+                raise UploadError(INVALID_ARGUMENT, self._clean(str(e), directory)) from None
+            if self.check_frame is not None:
+                try:
+                    self.check_frame(setup, parts)
+                except UploadError as e:
+                    raise UploadError(
+                        e.code, f"frame {k} ({self._clean(frames[k].image.name, directory)}): {e}"
+                    ) from None
+            result = self._put(job.id, sid, k, frames[k].t_ns, parts)
+            if self.on_frame is not None:
+                self.on_frame(result)
+            if k >= self.max_ahead:
+                self._wait(job, sid, k - self.max_ahead)
+            else:
+                self._progress(job, sid)
+        self._wait(job, sid, len(frames) - 1)
+
+    def _while_full(self, op_id: str, call: Callable[[], _T]) -> _T:
+        """``call()``, retried while every live session is busy (``CapacityError``: wait for a slot)."""
+        while True:
+            try:
+                return call()
+            except CapacityError as e:
+                log.info("upload operation %s: %s", op_id, e)
+                deadline = self.clock() + self.capacity_retry_s
+                while self.clock() < deadline:
+                    self._check(op_id)
+                    time.sleep(min(self.poll_s, self.capacity_retry_s))
+
+    def _put(self, op_id: str, sid: str, seq: int, t_ns: int, parts: Mapping[str, bytes]) -> PutResult:
+        try:
+            return self._while_full(op_id, lambda: self.sessions.put_frame(sid, seq, t_ns, parts))
+        except (SessionError, StoreError) as e:
+            raise UploadError(ABORTED, f"frame {seq}: {e}") from None
+
+    def _wait(self, job: _Job, sid: str, seq: int) -> None:
+        """Wait until the worker processed every frame up to ``seq``, updating progress, checking cancel."""
+        while True:
+            self._check(job.id)
+            try:
+                status = self.sessions.wait_processed(sid, seq, timeout=self.poll_s)
+            except EngineTimeout:
+                self._progress(job, sid)
+                continue
+            except (SessionError, EngineError) as e:
+                raise UploadError(ABORTED, f"the session's worker failed: {e}") from None
+            job.processed(status.frames_processed)
+            self._update(job)
+            return
+
+    def _progress(self, job: _Job, sid: str) -> None:
+        try:
+            job.processed(self.sessions.status(sid).frames_processed)
+        except (SessionError, EngineError) as e:
+            log.warning("upload operation %s: no status from the worker: %s", job.id, e)
+            return
+        self._update(job)
+
+    def _export(self, sid: str, sensor: SensorKind) -> None:
+        """``exports/trajectory.tum``, ``keyframes.tum`` and ``map.ply``, as ``pipeline.run.write_outputs``."""
+        exports = self.frames.data_dir.exports_dir(sid)
+        for name, keyframes in (("trajectory.tum", False), ("keyframes.tum", True)):
+            traj = self.sessions.trajectory(sid, keyframes=keyframes)
+            if len(traj):
+                write_durable(exports / name, format_tum(traj, name).encode())
+        points = self.sessions.landmarks(sid)
+        colour = points.colour if sensor == "rgbd" else None
+        write_durable(exports / "map.ply", format_ply(points.p_w, colour))
+
+    # --- store updates ---------------------------------------------------------------------------------
+
+    def _check(self, op_id: str) -> None:
+        if self._stop.is_set():
+            raise _Stopped
+        if self.store.get_operation(op_id, owner=ANY_OWNER).cancel_requested:
+            raise _Cancelled
+
+    def _update(
+        self,
+        job: _Job,
+        *,
+        stage: Stage | None = None,
+        state: Literal["running"] | None = None,
+        session_id: str | None = None,
+        force: bool = False,
+    ) -> None:
+        """Write the metadata (at most every ``poll_s`` unless the stage changes or ``force``)."""
+        now = self.clock()
+        if stage is not None and stage != job.metadata.get("stage"):
+            job.metadata["stage"] = stage
+            force = True
+        if not force and state is None and now - job.last_write < self.poll_s:
+            return
+        self.store.update_operation(job.id, state=state, metadata=job.metadata, session_id=session_id)
+        job.last_write = now
+
+    def _finish(
+        self,
+        job: _Job,
+        state: Literal["succeeded", "failed", "cancelled"],
+        *,
+        response: dict[str, Any] | None = None,
+        error: dict[str, Any] | None = None,
+    ) -> None:
+        self.store.update_operation(job.id, metadata=job.metadata)
+        self.store.finish_operation(job.id, state, response=response, error=error)
+        shutil.rmtree(self.upload_dir(job.id), ignore_errors=True)
+        if self.uploads_dir.is_dir():
+            fsync_dir(self.uploads_dir)
+        log.info("upload operation %s %s", job.id, state)
+
+    @staticmethod
+    def _clean(message: str, directory: Path) -> str:
+        """Name archive members as ``<archive name>/<member>``, not by the server's data directory."""
+        for prefix in (
+            directory / ARCHIVE_DIR,
+            directory,
+            directory.resolve() / ARCHIVE_DIR,
+            directory.resolve(),
+        ):
+            message = message.replace(f"{prefix}/", "")
+        return message
