@@ -174,7 +174,7 @@ function parseMap(body) {
 function showError(message) {
   model.errors.push(message);
   const el = $("status-error");
-  el.textContent = message;
+  el.textContent = [...new Set(model.errors)].slice(-3).join("\n"); // the latest few, one a line
   el.hidden = false;
 }
 
@@ -388,6 +388,8 @@ function onEventData(data, lastId) {
   }
   if (!model.loaded) {
     model.pending.push(ev);
+    // the stream is over: close it now, or EventSource would reconnect while the data loads
+    if (ev && ev.type === "session" && (ev.state === "closed" || ev.state === "failed")) closeStream("ended");
     return;
   }
   try {

@@ -522,7 +522,7 @@ def test_page_and_assets_are_served_with_types_and_cache_headers(client: TestCli
     r = client.get("/viewer")
     assert r.status_code == 200 and r.headers["content-type"] == "text/html; charset=utf-8"
     assert r.headers["cache-control"] == "no-cache" and r.headers["x-content-type-options"] == "nosniff"
-    assert "<canvas" not in r.text and 'id="status-frames"' in r.text
+    assert 'id="status-frames"' in r.text and 'id="view"' in r.text
     expect = {
         "viewer.js": "text/javascript; charset=utf-8",
         "viewer.css": "text/css; charset=utf-8",
