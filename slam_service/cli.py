@@ -319,6 +319,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import pydantic
 
+    from api.routes_viewer import mount_viewer
     from api.service_app import ServiceState, build_service_app
     from api.settings import Settings
     from slam_service.service.server import ServerError, serve
@@ -338,6 +339,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return m
 
     app = build_service_app(settings, hooks_factory=manager, status_for={CapacityError: 503})
+    mount_viewer(app)
     try:
         serve(
             settings,
