@@ -44,7 +44,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final, Literal, Protocol, TypeVar, get_args
+from typing import Any, Final, Literal, Protocol, TypeVar, get_args, runtime_checkable
 
 import numpy as np
 
@@ -59,6 +59,7 @@ from slam_service.service.engine import (
     EngineTimeout,
     MapPoints,
     SessionSetup,
+    WorkerDied,
     camera_to_document,
 )
 from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir, write_durable
@@ -113,6 +114,7 @@ class _Cancelled(Exception):
     """``POST :cancel`` was received."""
 
 
+@runtime_checkable
 class BatchSessions(Protocol):
     """What the runner needs of the session manager (``sessions.SessionManager`` has it)."""
 
@@ -175,14 +177,14 @@ def initial_metadata(sensor: SensorKind, format: RequestedFormat) -> dict[str, A
 
 @dataclass(frozen=True)
 class StagedUpload:
-    """An upload being received: ``uploads/.tmp-<token>/`` with ``archive/<name>`` and maybe ``camera.yaml``."""
+    """An upload being received in ``uploads/.tmp-<token>/``: the archive is spooled to ``spool_path``
+    (placed as ``archive/<name>`` by :meth:`OperationRunner.submit`), the camera part to ``camera_path``."""
 
     directory: Path
-    archive_name: str
 
     @property
-    def archive_path(self) -> Path:
-        return self.directory / ARCHIVE_DIR / self.archive_name
+    def spool_path(self) -> Path:
+        return self.directory / ".archive.part"
 
     @property
     def camera_path(self) -> Path:
@@ -391,13 +393,11 @@ class OperationRunner:
 
     # --- receiving an upload (the API's request handler calls these from worker threads) --------------
 
-    def stage(self, filename: str | None) -> StagedUpload:
-        """A fresh staging folder for an upload whose archive the client calls ``filename``."""
+    def stage(self) -> StagedUpload:
+        """A fresh staging folder for an upload being received."""
         ensure_dir(self.uploads_dir)
-        staged = StagedUpload(
-            self.uploads_dir / f"{_STAGING_PREFIX}{secrets.token_hex(8)}", safe_filename(filename)
-        )
-        (staged.directory / ARCHIVE_DIR).mkdir(parents=True)
+        staged = StagedUpload(self.uploads_dir / f"{_STAGING_PREFIX}{secrets.token_hex(8)}")
+        staged.directory.mkdir()
         return staged
 
     def discard(self, staged: StagedUpload) -> None:
@@ -408,6 +408,7 @@ class OperationRunner:
         self,
         staged: StagedUpload,
         *,
+        archive_name: str | None,
         sensor: SensorKind,
         format: RequestedFormat,
         owner_key_id: str | None,
@@ -416,18 +417,26 @@ class OperationRunner:
     ) -> tuple[OperationRecord, bool]:
         """Create the operation for a fully received upload and queue it; ``(operation, created)``.
 
-        With an idempotency key already used by this owner for the same request, the existing operation
-        is returned (``created`` False) and the staging folder is discarded; a different request under
-        the same key raises ``store.ConflictError``."""
-        if not staged.archive_path.is_file():
-            raise UploadError(INVALID_ARGUMENT, "the upload has no archive")
-        metadata = initial_metadata(sensor, format)
-        for path in (staged.archive_path, staged.camera_path):
-            if path.is_file():
-                with open(path, "rb") as f:
-                    os.fsync(f.fileno())
-        fsync_dir(staged.directory / ARCHIVE_DIR)
-        fsync_dir(staged.directory)
+        ``archive_name`` is the client's file name (reduced by :func:`safe_filename`: it names the session
+        and the archive in error messages). With an idempotency key already used by this owner for the
+        same request, the existing operation is returned (``created`` False) and the staging folder is
+        discarded; a different request under the same key raises ``store.ConflictError``."""
+        try:
+            if not staged.spool_path.is_file():
+                raise UploadError(INVALID_ARGUMENT, "the upload has no archive")
+            metadata = initial_metadata(sensor, format)
+            archive_dir = staged.directory / ARCHIVE_DIR
+            archive_dir.mkdir()
+            for path in (staged.spool_path, staged.camera_path):
+                if path.is_file():
+                    with open(path, "rb") as f:
+                        os.fsync(f.fileno())
+            os.replace(staged.spool_path, archive_dir / safe_filename(archive_name))
+            fsync_dir(archive_dir)
+            fsync_dir(staged.directory)
+        except BaseException:
+            self.discard(staged)
+            raise
         try:
             op, created = self.store.create_operation(
                 KIND,
@@ -562,7 +571,11 @@ class OperationRunner:
                 self._while_full(op.id, lambda: self.sessions.session_created(record))
             except (SessionError, EngineError) as e:
                 self.frames.delete_session(sid, owner=ANY_OWNER)
-                raise UploadError(INVALID_ARGUMENT, f"the session cannot start: {e}") from None
+                # the pipeline refusing the sequence's setup is the upload's fault; a dying worker is not
+                died = isinstance(e, WorkerDied) or isinstance(e.__cause__, WorkerDied)
+                raise UploadError(
+                    INTERNAL if died else INVALID_ARGUMENT, f"the session cannot start: {e}"
+                ) from None
             except BaseException:
                 self.frames.delete_session(sid, owner=ANY_OWNER)
                 raise

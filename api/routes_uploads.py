@@ -1,0 +1,580 @@
+"""``POST /v1/uploads``, ``GET /v1/operations/{id}``, ``POST /v1/operations/{id}:cancel``: batch uploads as
+long-running operations (issue 3, "API"; AIP-151; the runner is ``slam_service.service.operations``).
+
+The upload is ``multipart/form-data`` with the file ``archive`` (zip, tar or tar.gz of a TUM RGB-D, EuRoC or
+KITTI sequence), the fields ``sensor`` and optional ``format``, and an optional file ``camera``
+(camera.yaml). The body is parsed as it streams in and the archive is spooled straight into the data
+directory (never held in memory), hashed on the way; the route's body limit is
+``settings.max_upload_bytes`` (413). What can be known before accepting is a 422 at once: missing or
+unknown parts, an invalid sensor or format, a camera.yaml that does not parse (its line is named), an
+archive that is not a zip / tar / tar.gz by its first bytes. Everything that needs the archive opened
+(path traversal, links, zip bombs, sizes, unknown layout, missing calibration, frames that do not match
+the calibration) fails the operation with an error saying what was wrong.
+
+The answer is 202 with ``Location: /v1/operations/{id}`` and the operation. With an ``Idempotency-Key``
+header, the same request again (same key, sensor, format and archive and camera bytes) returns the same
+operation; another request under a used key is a 409.
+
+Operations run only where a session manager runs the sessions (``SessionManager`` as the app's hooks):
+without one, ``POST /v1/uploads`` answers 503. No ``from __future__ import annotations``: see
+``routes_sessions``.
+"""
+
+import asyncio
+import hashlib
+import json
+import logging
+from collections.abc import AsyncIterator, Mapping
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import IO, TYPE_CHECKING, Annotated, Any, Final
+
+from fastapi import APIRouter, Depends, Header, Path, Request, Response
+from pydantic import ValidationError
+from python_multipart.exceptions import FormParserError
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+from api.problems import ApiError, error_items, problem_responses, summarise
+from api.routes_frames import check_images
+from api.routes_sessions import check_pixel_limit
+from api.schemas import (
+    ID_PATTERN,
+    Operation,
+    OperationError,
+    OperationMetadata,
+    OperationResult,
+    SessionCreate,
+    UploadOptions,
+    utc_from_ns,
+)
+from api.settings import Settings
+from slam_service.io.archive import ArchiveLimits
+from slam_service.io.camera_yaml import CameraYamlError, parse_camera_yaml
+from slam_service.service.keys import Principal
+from slam_service.service.operations import (
+    INVALID_ARGUMENT,
+    KIND,
+    BatchSessions,
+    FrameCheck,
+    OperationRunner,
+    SetupValidator,
+    StagedUpload,
+    UploadError,
+)
+from slam_service.service.store import NotFoundError, OperationRecord
+
+if TYPE_CHECKING:
+    from api.service_app import ServiceState
+
+log = logging.getLogger("api.routes_uploads")
+
+_MULTIPART: Final = "multipart/form-data"
+_FIELDS: Final = {"sensor": 64, "format": 64, "camera": 1024 * 1024}  # in-memory parts and their limits
+_MAX_HEADER_BYTES: Final = 8 * 1024
+_MAX_PARTS: Final = 16
+_FLUSH_BYTES: Final = 1024 * 1024
+_HEAD_BYTES: Final = 512
+
+OperationId = Annotated[str, Path(pattern=ID_PATTERN, description="operation id (from POST /v1/uploads)")]
+IdempotencyHeader = Annotated[
+    str | None,
+    Header(
+        alias="Idempotency-Key",
+        pattern=r"^[\x21-\x7e]{1,255}$",
+        description="1-255 printable ASCII: the same request with the same key returns the same operation",
+    ),
+]
+
+_LOCATION_HEADER: Final = {
+    "Location": {"description": "path of the operation, /v1/operations/{id}", "schema": {"type": "string"}}
+}
+_BODY_DOC: Final = {
+    "requestBody": {
+        "required": True,
+        "description": "the sequence archive, the sensor to run it with, optional format and camera.yaml",
+        "content": {
+            _MULTIPART: {
+                "schema": {
+                    "type": "object",
+                    "required": ["archive", "sensor"],
+                    "properties": {
+                        "archive": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "zip, tar or tar.gz of a TUM RGB-D, EuRoC or KITTI sequence, at "
+                            "the root or inside one top-level folder",
+                        },
+                        "sensor": {
+                            "type": "string",
+                            "enum": ["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"],
+                            "description": "which streams of the sequence to use",
+                        },
+                        "format": {
+                            "type": "string",
+                            "enum": ["auto", "tum", "euroc", "kitti"],
+                            "default": "auto",
+                            "description": "auto (detected from the layout) | tum | euroc | kitti",
+                        },
+                        "camera": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "camera.yaml; without it the archive's camera.yaml or the "
+                            "layout's own calibration is used",
+                        },
+                    },
+                },
+                "encoding": {
+                    "archive": {"contentType": "application/zip, application/x-tar, application/gzip"}
+                },
+            }
+        },
+    }
+}
+
+
+# ----------------------------------------------------------------------------------- the resources
+def operation_location(op_id: str) -> str:
+    return f"/v1/operations/{op_id}"
+
+
+def operation_resource(record: OperationRecord) -> Operation:
+    """The API resource of a stored upload operation (metadata from its row and its stored progress)."""
+    md = record.metadata
+    metadata = OperationMetadata(
+        kind="upload",
+        state=record.state,
+        stage=md["stage"],
+        frames_total=md.get("frames_total"),
+        frames_done=md.get("frames_done", 0),
+        fps=md.get("fps"),
+        session_id=record.session_id,
+        sensor=md["sensor"],
+        format=md.get("format"),
+        cancel_requested=record.cancel_requested,
+        create_time=utc_from_ns(record.created_ns),
+        update_time=utc_from_ns(record.updated_ns),
+    )
+    return Operation(
+        name=f"operations/{record.id}",
+        done=record.done,
+        metadata=metadata,
+        response=None if record.response is None else OperationResult.model_validate(record.response),
+        error=None if record.error is None else OperationError.model_validate(record.error),
+    )
+
+
+# ------------------------------------------------------------------------------ streaming multipart
+@dataclass
+class _Part:
+    name: str = ""
+    filename: str | None = None
+    data: bytearray = field(default_factory=bytearray)
+    target: str = "drop"  # "archive" (spooled), "field" (in memory) or "drop"
+
+
+class UploadForm:
+    """A streaming ``multipart/form-data`` reader for uploads: the ``archive`` part goes to a file (in
+    ``_FLUSH_BYTES`` writes from a worker thread, hashed on the way), the small parts stay in memory within
+    their limits; every problem is collected as a 422 item."""
+
+    def __init__(self, boundary: bytes, spool: IO[bytes]) -> None:
+        self.fields: dict[str, bytes] = {}
+        self.has_archive = False
+        self.archive_filename: str | None = None
+        self.archive_bytes = 0
+        self.archive_head = bytearray()
+        self.errors: list[dict[str, Any]] = []
+        self._spool = spool
+        self._sha = hashlib.sha256()
+        self._pending: list[bytes] = []
+        self._pending_bytes = 0
+        self._seen: set[str] = set()
+        self._parts = 0
+        self._part = _Part()
+        self._header_name = b""
+        self._header_value = b""
+        self._disposition = b""
+        self._header_bytes = 0
+        self._parser = MultipartParser(
+            boundary,
+            {
+                "on_part_begin": self._on_part_begin,
+                "on_part_data": self._on_part_data,
+                "on_part_end": self._on_part_end,
+                "on_header_field": self._on_header_field,
+                "on_header_value": self._on_header_value,
+                "on_header_end": self._on_header_end,
+                "on_headers_finished": self._on_headers_finished,
+            },
+        )
+
+    @property
+    def archive_sha256(self) -> str:
+        return self._sha.hexdigest()
+
+    def _error(self, name: str, msg: str) -> None:
+        self.errors.append({"loc": ["body", name], "msg": msg})
+
+    # -- callbacks (synchronous, on the event loop: they only move bytes) ----------------------------------
+    def _on_part_begin(self) -> None:
+        self._part = _Part()
+        self._disposition = b""
+        self._header_bytes = 0
+        self._parts += 1
+        if self._parts > _MAX_PARTS:
+            raise ApiError.unprocessable(f"more than {_MAX_PARTS} parts in the upload form")
+
+    def _on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self._header_name += data[start:end]
+        self._count_header(end - start)
+
+    def _on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self._header_value += data[start:end]
+        self._count_header(end - start)
+
+    def _count_header(self, n: int) -> None:
+        self._header_bytes += n
+        if self._header_bytes > _MAX_HEADER_BYTES:
+            raise ApiError.unprocessable(f"a part's headers are longer than {_MAX_HEADER_BYTES} bytes")
+
+    def _on_header_end(self) -> None:
+        if self._header_name.lower() == b"content-disposition":
+            self._disposition = self._header_value
+        self._header_name, self._header_value = b"", b""
+
+    def _on_headers_finished(self) -> None:
+        _, options = parse_options_header(self._disposition)
+        raw_name = options.get(b"name")
+        if raw_name is None:
+            self._error("(part)", "a part has no name in its Content-Disposition header")
+            return
+        name = raw_name.decode("utf-8", "replace")
+        raw_filename = options.get(b"filename")
+        self._part.name = name
+        self._part.filename = None if raw_filename is None else raw_filename.decode("utf-8", "replace")
+        if name in self._seen:
+            self._error(name, f"part {name!r} is given more than once")
+        elif name == "archive":
+            self._part.target = "archive"
+            self.has_archive = True
+            self.archive_filename = self._part.filename
+        elif name in _FIELDS:
+            self._part.target = "field"
+        else:
+            self._error(
+                name,
+                f"unknown part {name!r}: an upload takes archive (file), sensor, format and camera (file)",
+            )
+        self._seen.add(name)
+
+    def _on_part_data(self, data: bytes, start: int, end: int) -> None:
+        chunk = data[start:end]
+        part = self._part
+        if part.target == "archive":
+            if len(self.archive_head) < _HEAD_BYTES:
+                self.archive_head += chunk[: _HEAD_BYTES - len(self.archive_head)]
+            self.archive_bytes += len(chunk)
+            self._pending.append(chunk)
+            self._pending_bytes += len(chunk)
+        elif part.target == "field":
+            limit = _FIELDS[part.name]
+            if len(part.data) + len(chunk) > limit:
+                self._error(part.name, f"part {part.name!r} is larger than {limit} bytes")
+                part.target = "drop"
+                part.data.clear()
+            else:
+                part.data += chunk
+
+    def _on_part_end(self) -> None:
+        if self._part.target == "field":
+            self.fields[self._part.name] = bytes(self._part.data)
+
+    # -- driving ------------------------------------------------------------------------------------------
+    def _write(self, chunks: list[bytes]) -> None:
+        for c in chunks:
+            self._sha.update(c)  # hashlib releases the GIL on large buffers
+            self._spool.write(c)
+
+    async def _flush(self) -> None:
+        if self._pending:
+            chunks, self._pending, self._pending_bytes = self._pending, [], 0
+            await asyncio.to_thread(self._write, chunks)
+
+    async def read(self, stream: AsyncIterator[bytes]) -> None:
+        """Parse the whole body (raises the body limiter's 413, or 400 for a malformed body)."""
+        try:
+            async for chunk in stream:
+                self._parser.write(chunk)
+                if self._pending_bytes >= _FLUSH_BYTES:
+                    await self._flush()
+            self._parser.finalize()
+        except FormParserError as e:
+            raise ApiError.bad_request(f"the multipart body is malformed: {e}") from None
+        await self._flush()
+
+
+def archive_kind(head: bytes) -> str | None:
+    """zip / tar.gz / tar by the first bytes (as ``io.archive.open_source``), else None."""
+    if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
+        return "zip"
+    if head[:2] == b"\x1f\x8b":
+        return "tar.gz"
+    if head[257:262] == b"ustar":
+        return "tar"
+    return None
+
+
+def _check_archive_head(head: bytes, size: int) -> None:
+    if size == 0:
+        raise ApiError.unprocessable(
+            "archive: the part is empty", [{"loc": ["body", "archive"], "msg": "empty"}]
+        )
+    if archive_kind(head) is None:
+        why = (
+            "bzip2 / xz compression is not supported"
+            if head[:3] == b"BZh" or head[:6] == b"\xfd7zXZ\x00"
+            else f"it starts with {head[:8]!r}"
+        )
+        msg = f"not a zip, tar or tar.gz archive ({why})"
+        raise ApiError.unprocessable(f"archive: {msg}", [{"loc": ["body", "archive"], "msg": msg}])
+
+
+def _options(fields: Mapping[str, bytes]) -> UploadOptions:
+    doc: dict[str, Any] = {}
+    for name in ("sensor", "format"):
+        if name in fields:
+            try:
+                doc[name] = fields[name].decode("utf-8")
+            except UnicodeDecodeError:
+                raise ApiError.unprocessable(
+                    f"{name}: not UTF-8 text", [{"loc": ["body", name], "msg": "not UTF-8 text"}]
+                ) from None
+    try:
+        return UploadOptions.model_validate(doc)
+    except ValidationError as e:
+        raise ApiError.from_validation_error(e, ("body",)) from None
+
+
+def _check_camera(data: bytes) -> None:
+    try:
+        parse_camera_yaml(data.decode("utf-8-sig"), "camera.yaml")
+    except UnicodeDecodeError as e:
+        msg = f"camera.yaml is not UTF-8 text ({e.reason})"
+        raise ApiError.unprocessable(msg, [{"loc": ["body", "camera"], "msg": msg}]) from None
+    except CameraYamlError as e:
+        raise ApiError.unprocessable(str(e), [{"loc": ["body", "camera"], "msg": str(e)}]) from None
+
+
+def request_sha256(options: UploadOptions, archive_sha256: str, camera: bytes | None) -> str:
+    """What an Idempotency-Key is bound to: sensor, format and the archive's and camera's bytes."""
+    doc = {
+        "sensor": options.sensor,
+        "format": options.format,
+        "archive_sha256": archive_sha256,
+        "camera_sha256": None if camera is None else hashlib.sha256(camera).hexdigest(),
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+# ---------------------------------------------------------------------------------- checks for the runner
+def setup_validator(max_image_pixels: int) -> SetupValidator:
+    """The runner's setup check: the session schema of ``POST /v1/sessions`` and the pixel limit."""
+
+    def validate(doc: dict[str, Any]) -> dict[str, Any]:
+        try:
+            body = SessionCreate.model_validate(doc)
+        except ValidationError as e:
+            items = error_items(e.errors(include_url=False, include_input=False))
+            raise UploadError(
+                INVALID_ARGUMENT,
+                f"the sequence's calibration is not a valid session setup: {summarise(items)}",
+            ) from None
+        try:
+            check_pixel_limit(body, max_image_pixels)
+        except ApiError as e:
+            raise UploadError(INVALID_ARGUMENT, e.detail) from None
+        return body.model_dump(mode="json")
+
+    return validate
+
+
+def frame_checker(max_image_pixels: int) -> FrameCheck:
+    """The runner's frame check: image headers against the cameras and the pixel limit (as PUT frames)."""
+    cache: dict[int, tuple[dict[str, Any], SessionCreate]] = {}
+
+    def check(doc: dict[str, Any], parts: Mapping[str, bytes]) -> None:
+        hit = cache.get(id(doc))
+        if hit is None or hit[0] is not doc:
+            cache.clear()
+            hit = cache[id(doc)] = (doc, SessionCreate.model_validate(doc))
+        try:
+            check_images(dict(parts), hit[1], max_image_pixels)
+        except ApiError as e:
+            raise UploadError(INVALID_ARGUMENT, e.detail) from None
+
+    return check
+
+
+def archive_limits(settings: Settings) -> ArchiveLimits:
+    """``io.archive.ArchiveLimits`` from the service settings."""
+    return ArchiveLimits(
+        max_member_bytes=settings.max_archive_member_bytes,
+        max_total_bytes=settings.max_archive_total_bytes,
+        max_members=settings.max_archive_members,
+        max_compression_ratio=settings.max_archive_compression_ratio,
+    )
+
+
+# ------------------------------------------------------------------------------------------- routes
+class _Runner:
+    """The runner once started (at the app's start-up, on the open store and the session manager)."""
+
+    def __init__(self) -> None:
+        self.runner: OperationRunner | None = None
+        self.reason = "the service is not started; retry shortly"
+
+
+def uploads_router(state: "ServiceState", *, max_parallel: int = 1, max_ahead: int = 16) -> APIRouter:
+    """The upload and operation routes over ``state`` (mounted under /v1). The runner starts with the app
+    (after the store opened, resuming unfinished operations) and stops before the store closes."""
+    settings = state.settings
+    holder = _Runner()
+
+    def start() -> None:
+        hooks = state.hooks
+        if not isinstance(hooks, BatchSessions):
+            holder.reason = "batch uploads need the session manager, and this server runs without one"
+            log.warning("uploads are disabled: the service has no session manager as its hooks")
+            return
+        runner = OperationRunner(
+            state.frames,
+            hooks,
+            limits=archive_limits(settings),
+            validate_setup=setup_validator(settings.max_image_pixels),
+            check_frame=frame_checker(settings.max_image_pixels),
+            on_frame=state.counters.frame,
+            max_parallel=max_parallel,
+            max_ahead=max_ahead,
+        )
+        runner.start()
+        holder.runner = runner
+
+    def stop() -> None:
+        runner, holder.runner = holder.runner, None
+        holder.reason = "the service is stopping"
+        if runner is not None:
+            runner.shutdown()
+
+    @asynccontextmanager
+    async def lifespan(app: Any) -> AsyncIterator[None]:
+        await asyncio.to_thread(start)
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(stop)
+
+    router = APIRouter(tags=["uploads"], lifespan=lifespan, responses=problem_responses(503))
+    Caller = Annotated[Principal, Depends(state.principal)]
+
+    @router.post(
+        "/uploads",
+        status_code=202,
+        response_model=Operation,
+        summary="Upload a sequence archive; it becomes a session in a long-running operation",
+        openapi_extra=_BODY_DOC,
+        max_body_size=settings.max_upload_bytes,
+        responses={
+            202: {"description": "Accepted: poll the operation", "headers": _LOCATION_HEADER},
+            **problem_responses(409, 415),
+        },
+    )
+    async def create_upload(
+        request: Request, response: Response, caller: Caller, idempotency_key: IdempotencyHeader = None
+    ) -> Operation:
+        value = request.headers.get("content-type")
+        media = None if value is None else value.split(";", 1)[0].strip().lower()
+        if media != _MULTIPART:
+            raise ApiError.unsupported_media_type(media, [_MULTIPART])
+        _, params = parse_options_header(value)
+        boundary = params.get(b"boundary")
+        if not boundary:
+            raise ApiError.bad_request("the multipart Content-Type has no boundary")
+        runner = holder.runner
+        if runner is None:
+            raise ApiError.unavailable(holder.reason)
+        staged: StagedUpload = await asyncio.to_thread(runner.stage)
+        submitted = False
+        try:
+            spool = await asyncio.to_thread(open, staged.spool_path, "xb")
+            try:
+                form = UploadForm(boundary, spool)
+                await form.read(request.stream())
+            finally:
+                await asyncio.to_thread(spool.close)
+            if not form.has_archive:
+                form.errors.append(
+                    {"loc": ["body", "archive"], "msg": "part 'archive' (the sequence) is required"}
+                )
+            if "sensor" not in form.fields:
+                form.errors.append({"loc": ["body", "sensor"], "msg": "field 'sensor' is required"})
+            if form.errors:
+                raise ApiError.unprocessable(summarise(form.errors), form.errors)
+            options = _options(form.fields)
+            _check_archive_head(bytes(form.archive_head), form.archive_bytes)
+            camera = form.fields.get("camera")
+            if camera is not None:
+                _check_camera(camera)
+                await asyncio.to_thread(staged.camera_path.write_bytes, camera)
+            digest = request_sha256(options, form.archive_sha256, camera)
+
+            def submit() -> tuple[OperationRecord, bool]:
+                return runner.submit(
+                    staged,
+                    archive_name=form.archive_filename,
+                    sensor=options.sensor,
+                    format=options.format,
+                    owner_key_id=caller.owner_key_id,
+                    idempotency_key=idempotency_key,
+                    request_sha256=None if idempotency_key is None else digest,
+                )
+
+            submitted = True  # submit discards the staging folder itself on any outcome but success
+            try:
+                record, _ = await asyncio.to_thread(submit)
+            except UploadError as e:
+                raise ApiError.unprocessable(e.message) from None
+        finally:
+            if not submitted:
+                await asyncio.to_thread(runner.discard, staged)
+        response.headers["Location"] = operation_location(record.id)
+        return operation_resource(record)
+
+    def _get(op_id: str, owner: str | None) -> OperationRecord:
+        record = state.store.get_operation(op_id, owner=owner)
+        if record.kind != KIND:
+            raise NotFoundError(f"operation {op_id!r} not found")
+        return record
+
+    @router.get(
+        "/operations/{operation_id}",
+        response_model=Operation,
+        summary="An operation: its progress, then its response or error once done",
+        responses=problem_responses(404),
+    )
+    async def get_operation(operation_id: OperationId, caller: Caller) -> Operation:
+        return operation_resource(await asyncio.to_thread(_get, operation_id, caller.owner_key_id))
+
+    @router.post(
+        "/operations/{operation_id}:cancel",
+        response_model=Operation,
+        summary="Ask an operation to stop (checked between frames); a finished one is unchanged",
+        responses=problem_responses(404),
+    )
+    async def cancel_operation(operation_id: OperationId, caller: Caller) -> Operation:
+        def cancel() -> OperationRecord:
+            _get(operation_id, caller.owner_key_id)
+            return state.store.request_cancel(operation_id, owner=caller.owner_key_id)
+
+        return operation_resource(await asyncio.to_thread(cancel))
+
+    return router
