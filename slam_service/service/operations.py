@@ -12,10 +12,11 @@ data directory, plus the sensor to run it with, an optional format and an option
   then ingested by the session's worker, which decodes them: this process never does); the runner stays
   at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
   pipeline's rate. IMU samples of an inertial sensor are appended to the store first.
-- ``exporting``: once every frame is processed, the trajectory, keyframes and landmarks are written under
-  ``sessions/<id>/exports/`` as ``slam-service run`` writes them (``trajectory.tum``, ``keyframes.tum``,
-  ``map.ply``), then the operation finishes with ``response {session_id}`` (stage ``finished``) or
-  ``error {code, message}`` (google.rpc codes; the stage says where it stopped).
+- once every frame is processed the operation finishes with ``response {session_id}`` (stage ``finished``;
+  the session's trajectory, map, events and metrics are served from its engine like any session's), or
+  with ``error {code, message}`` (google.rpc codes; the stage says where it stopped). The stages
+  ``optimizing`` and ``exporting`` of ``api.schemas.OperationStage`` are not used: the engine runs no
+  final optimisation and writes no files.
 
 Crash safety. The upload's files live in ``uploads/<op>/`` (``archive/<name>``, ``camera.yaml``), staged
 in a temporary folder, fsynced and renamed there right after the operation's row is committed; the
@@ -49,20 +50,17 @@ from typing import Any, Final, Literal, Protocol, TypeVar, get_args, runtime_che
 import numpy as np
 
 from slam_service.io.archive import ArchiveError, ArchiveLimits
-from slam_service.io.ply import format_ply
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
-from slam_service.io.trajectory_io import format_tum
-from slam_service.messages import Frame, SensorKind, Trajectory
+from slam_service.messages import Frame, SensorKind
 from slam_service.service.engine import (
     EngineError,
     EngineStatus,
     EngineTimeout,
-    MapPoints,
     SessionSetup,
     WorkerDied,
     camera_to_document,
 )
-from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir, write_durable
+from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir
 from slam_service.service.sessions import CapacityError, SessionError
 from slam_service.service.store import (
     ANY_OWNER,
@@ -127,12 +125,6 @@ class BatchSessions(Protocol):
     def wait_processed(
         self, session_id: str, seq: int | None = None, timeout: float = 60.0
     ) -> EngineStatus: ...
-
-    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory: ...
-
-    def landmarks(self, session_id: str) -> MapPoints: ...
-
-    def forget(self, session_id: str, *, delete_log: bool = True) -> None: ...
 
 
 SetupValidator = Callable[[dict[str, Any]], dict[str, Any]]
@@ -553,8 +545,6 @@ class OperationRunner:
                 self._append_imu(job, sid, seq)
             self._update(job, stage="tracking")
             self._track(job, sid, seq, sensor, setup, directory)
-        self._update(job, stage="exporting", force=True)
-        self._export(sid, sensor)
         job.metadata.update(stage="finished", frames_done=job.metadata["frames_total"])
         self._finish(job, "succeeded", response={"session_id": sid})
 
@@ -677,17 +667,6 @@ class OperationRunner:
             log.warning("upload operation %s: no status from the worker: %s", job.id, e)
             return
         self._update(job)
-
-    def _export(self, sid: str, sensor: SensorKind) -> None:
-        """``exports/trajectory.tum``, ``keyframes.tum`` and ``map.ply``, as ``pipeline.run.write_outputs``."""
-        exports = self.frames.data_dir.exports_dir(sid)
-        for name, keyframes in (("trajectory.tum", False), ("keyframes.tum", True)):
-            traj = self.sessions.trajectory(sid, keyframes=keyframes)
-            if len(traj):
-                write_durable(exports / name, format_tum(traj, name).encode())
-        points = self.sessions.landmarks(sid)
-        colour = points.colour if sensor == "rgbd" else None
-        write_durable(exports / "map.ply", format_ply(points.p_w, colour))
 
     # --- store updates ---------------------------------------------------------------------------------
 
