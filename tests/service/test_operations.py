@@ -1,0 +1,529 @@
+"""service.operations: an uploaded archive becomes an ordinary session (every frame stored with the archive's
+bytes, in order), progress and stages, cancel between frames, resume after a crash from the frames
+already stored, idempotency keys, and bad archives failing with an error that names the problem.
+
+The runner drives a real ``SessionManager`` and ``FrameStore`` over an in-process fake engine (the
+SessionEngine protocol without a pipeline; a gate holds it at one frame so that a test can act mid-batch).
+The oracles are the archives themselves (``zipfile`` / ``tarfile``), ``pipeline.run.sensor_setup`` for the
+session setup, and the store. The real pipeline through the service is tested in ``tests/test_client.py``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import tarfile
+import threading
+import time
+import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from api.schemas import SessionCreate
+from slam_service.io.archive import ArchiveLimits
+from slam_service.io.sequence import open_sequence
+from slam_service.messages import Trajectory
+from slam_service.pipeline.run import sensor_setup
+from slam_service.service.engine import (
+    EngineInfo,
+    EngineStatus,
+    Estimate,
+    EventSink,
+    MapPoints,
+    SessionSetup,
+    Snapshot,
+)
+from slam_service.service.files import FrameStore
+from slam_service.service.operations import (
+    ABORTED,
+    CANCELLED,
+    INVALID_ARGUMENT,
+    OperationRunner,
+    UploadError,
+    safe_filename,
+    session_setup,
+)
+from slam_service.service.sessions import SessionManager
+from slam_service.service.store import ANY_OWNER, ConflictError, OperationRecord
+from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+W, H = 64, 48
+CAMERA_YAML = f"""model: pinhole
+width: {W}
+height: {H}
+fu: 50.0
+fv: 51.0
+cu: 31.5
+cv: 23.5
+distortion: {{model: radtan, k1: 0.01, k2: 0.0, p1: 0.0, p2: 0.0}}
+depth_scale: 1000.0
+depth_invalid: [0]
+"""
+
+
+# ---------------------------------------------------------------------------------------- test data
+def png(seed: int, depth: bool = False) -> bytes:
+    rng = np.random.default_rng(seed)
+    img = (
+        rng.integers(500, 4000, (H, W), dtype=np.uint16)
+        if depth
+        else rng.integers(0, 255, (H, W, 3), np.uint8)
+    )
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return buf.tobytes()
+
+
+def tum_folder(root: Path, n: int, *, camera: bool = True, size: tuple[int, int] = (W, H)) -> Path:
+    """A TUM RGB-D sequence of ``n`` random frames (PNG colour + 16-bit depth) with ground truth."""
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    rgb, depth, gt = ["# rgb"], ["# depth"], ["# gt"]
+    for i in range(n):
+        t = f"{1.0 + i / 30:.6f}"
+        img = (
+            png(i)
+            if size == (W, H)
+            else cv2.imencode(".png", np.zeros((size[1], size[0]), np.uint8))[1].tobytes()
+        )
+        (root / f"rgb/{i:04d}.png").write_bytes(img)
+        (root / f"depth/{i:04d}.png").write_bytes(png(1000 + i, depth=True))
+        rgb.append(f"{t} rgb/{i:04d}.png")
+        depth.append(f"{t} depth/{i:04d}.png")
+        gt.append(f"{t} {i * 0.01} 0 0 0 0 0 1")
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
+        (root / name).write_text("\n".join(lines) + "\n")
+    if camera:
+        (root / "camera.yaml").write_text(CAMERA_YAML)
+    return root
+
+
+def zip_folder(folder: Path, dest: Path) -> Path:
+    with zipfile.ZipFile(dest, "w") as z:
+        for p in sorted(folder.rglob("*")):
+            if p.is_file():
+                z.write(p, f"{folder.name}/{p.relative_to(folder).as_posix()}")
+    return dest
+
+
+# ------------------------------------------------------------------------------------- a fake engine
+@dataclass
+class Gate:
+    """Holds the fake engine when it processes frame ``at`` until released."""
+
+    at: int | None = None
+    reached: threading.Event = field(default_factory=threading.Event)
+    release: threading.Event = field(default_factory=threading.Event)
+
+
+class FakeEngine:
+    """Processes a frame by reading it from the store (content digest checked), synchronously."""
+
+    def __init__(self, frames: FrameStore, made: list[FakeEngine], gate: Gate) -> None:
+        self.frames = frames
+        self.gate = gate
+        self.processed: list[int] = []
+        self.setup: SessionSetup | None = None
+        self.session_id = ""
+        self._alive = False
+        made.append(self)
+
+    def open(
+        self,
+        session_id: str,
+        setup: SessionSetup,
+        config: Mapping[str, Any] | None = None,
+        *,
+        snapshot: bytes | None = None,
+        on_event: EventSink | None = None,
+    ) -> EngineInfo:
+        self.session_id, self.setup, self._alive = session_id, setup, True
+        if snapshot is not None:
+            self.processed = list(json.loads(snapshot))
+        return EngineInfo(session_id, None, setup.pipeline_mode)
+
+    def ingest(self, seq: int) -> None:
+        if seq == self.gate.at:
+            self.gate.reached.set()
+            assert self.gate.release.wait(30)
+        self.frames.read_frame(self.session_id, seq)
+        self.processed.append(seq)
+
+    def status(self) -> EngineStatus:
+        last = self.processed[-1] if self.processed else None
+        return EngineStatus(
+            self.session_id, None, True, last, last, len(self.processed), 0, 0, 0, 0, False, "none"
+        )
+
+    def estimate(self) -> Estimate:
+        return Estimate(self.session_id, "initializing")
+
+    def wait_processed(self, seq: int, timeout: float) -> EngineStatus:
+        return self.status()
+
+    def trajectory(self, *, keyframes: bool = False) -> Trajectory:
+        return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+
+    def landmarks(self) -> MapPoints:
+        return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+    def snapshot(self) -> Snapshot:
+        return Snapshot(self.processed[-1] if self.processed else -1, json.dumps(self.processed).encode())
+
+    def close(self) -> None:
+        self._alive = False
+
+    @property
+    def alive(self) -> bool:
+        return self._alive
+
+
+@dataclass
+class Service:
+    frames: FrameStore
+    manager: SessionManager
+    runner: OperationRunner
+    made: list[FakeEngine]
+    gate: Gate
+
+
+def service(root: Path, gate: Gate | None = None, **kw: Any) -> Service:
+    frames = FrameStore.open(root)
+    made: list[FakeEngine] = []
+    g = gate or Gate()
+    manager = SessionManager(frames, engine_factory=lambda: FakeEngine(frames, made, g), max_live=2)
+    runner = OperationRunner(frames, manager, poll_s=0.02, **kw)
+    return Service(frames, manager, runner, made, g)
+
+
+@pytest.fixture
+def svc(tmp_path: Path) -> Iterator[Service]:
+    s = service(tmp_path / "data")
+    yield s
+    s.runner.shutdown()
+    s.manager.shutdown()
+    s.frames.close()
+
+
+def submit(
+    runner: OperationRunner, archive: Path, sensor: str = "rgbd", camera: str | None = None, **kw: Any
+):  # type: ignore[no-untyped-def]
+    staged = runner.stage()
+    shutil.copyfile(archive, staged.spool_path)
+    if camera is not None:
+        staged.camera_path.write_text(camera)
+    return runner.submit(
+        staged,
+        archive_name=archive.name,
+        sensor=sensor,  # type: ignore[arg-type]
+        format=kw.pop("format", "auto"),
+        owner_key_id=kw.pop("owner", None),
+        **kw,
+    )
+
+
+def wait_done(s: Service, op_id: str, timeout_s: float = 30.0) -> OperationRecord:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        op = s.frames.store.get_operation(op_id, owner=ANY_OWNER)
+        if op.done:
+            return op
+        time.sleep(0.02)
+    raise AssertionError(f"operation {op_id} not done within {timeout_s} s")
+
+
+# ------------------------------------------------------------------------------------------- tests
+def test_an_upload_becomes_a_session_with_the_archives_frames_in_order(tmp_path: Path, svc: Service) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 7), tmp_path / "seq.zip")
+    op, created = submit(svc.runner, archive, owner="key1")
+    assert created and op.state == "pending" and op.metadata["stage"] == "queued"
+    assert (svc.runner.upload_dir(op.id) / "archive" / "seq.zip").read_bytes() == archive.read_bytes()
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "succeeded", done.error
+    sid = done.response["session_id"]  # type: ignore[index]
+    assert done.session_id == sid and done.metadata["session_id"] == sid
+    md = done.metadata
+    assert (md["stage"], md["frames_total"], md["frames_done"], md["format"]) == ("finished", 7, 7, "tum")
+    assert md["fps"] is not None and md["fps"] >= 0
+    # an ordinary session of the caller: named after the folder, every frame stored with the archive's bytes
+    record = svc.frames.store.get_session(sid, owner="key1")
+    assert record.setup["name"] == "seq" and record.sensor == "rgbd"
+    with zipfile.ZipFile(archive) as z:
+        for i in range(7):
+            data = svc.frames.read_frame(sid, i)
+            assert data.parts == {
+                "image": z.read(f"seq/rgb/{i:04d}.png"),
+                "depth": z.read(f"seq/depth/{i:04d}.png"),
+            }
+            assert data.record.t_ns == 1_000_000_000 + round(i / 30 * 1e6) * 1000
+    assert svc.made[-1].processed == list(range(7))
+    assert not svc.runner.upload_dir(op.id).exists()  # the archive goes once done
+
+
+def test_the_setup_is_what_slam_service_run_gives_the_pipeline(tmp_path: Path) -> None:
+    """The session's setup parses (SessionSetup, as the worker does) into run's SensorSetup; it is also a
+    valid body of POST /v1/sessions."""
+    folder = tum_folder(tmp_path / "seq", 2)
+    cfg = SimulationConfig.model_validate(
+        {"layout": "euroc", "sensor": "stereo", "duration_s": 0.15, "camera": {"width": 64, "height": 48}}
+    )
+    simulate_sequence(cfg, tmp_path / "sim")
+    for path, sensor in (
+        (folder, "rgbd"),
+        (folder, "mono"),
+        (tmp_path / "sim", "stereo"),
+        (tmp_path / "sim", "mono"),
+    ):
+        with open_sequence(path) as seq:
+            doc = session_setup(seq, sensor)  # type: ignore[arg-type]
+            ours = SessionSetup.from_document(SessionCreate.model_validate(doc).model_dump(mode="json"))
+            run = sensor_setup(seq, sensor)  # type: ignore[arg-type]
+        assert ours.pipeline_mode == run.mode
+        assert ours.cameras == run.cameras
+        for a, b in zip(ours.T_b_c, run.T_b_c, strict=True):
+            np.testing.assert_array_equal(a, b)
+        if sensor == "rgbd":
+            assert (ours.depth_scale, ours.depth_invalid) == (run.depth_scale, run.depth_invalid)
+
+
+def test_an_inertial_upload_stores_the_imu_samples(tmp_path: Path, svc: Service) -> None:
+    cfg = SimulationConfig.model_validate(
+        {"layout": "euroc", "sensor": "stereo", "duration_s": 0.15, "camera": {"width": 64, "height": 48}}
+    )
+    simulate_sequence(cfg, tmp_path / "sim")
+    with tarfile.open(tmp_path / "sim.tar.gz", "w:gz") as t:
+        t.add(tmp_path / "sim", "sim")
+    op, _ = submit(svc.runner, tmp_path / "sim.tar.gz", sensor="stereo-inertial")
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "succeeded", done.error
+    sid = done.session_id
+    assert sid is not None
+    with open_sequence(tmp_path / "sim") as seq:
+        samples = svc.frames.store.read_samples(sid, "imu")
+        np.testing.assert_array_equal(samples.t_ns, seq.imu_t_ns)
+        np.testing.assert_array_equal(samples.values, np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1))
+        assert svc.frames.store.frame_count(sid) == len(seq)
+        right, noise = seq.frame_list[0].right, seq.imu_noise
+        assert right is not None and noise is not None
+        assert svc.frames.read_frame(sid, 0).parts["right"] == right.load()
+        assert svc.frames.store.get_session(sid, owner=ANY_OWNER).setup["imu"]["rate_hz"] == noise.rate_hz
+
+
+def test_cancel_is_checked_between_frames(tmp_path: Path) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 10), tmp_path / "seq.zip")
+    s = service(tmp_path / "data", Gate(at=3))
+    try:
+        op, _ = submit(s.runner, archive)
+        s.runner.start()
+        assert s.gate.reached.wait(30)
+        mid = s.frames.store.get_operation(op.id, owner=ANY_OWNER)
+        assert (mid.state, mid.metadata["stage"], mid.metadata["frames_total"]) == ("running", "tracking", 10)
+        assert s.runner.cancel(op.id, owner=None).cancel_requested
+        s.gate.release.set()
+        done = wait_done(s, op.id)
+        assert done.state == "cancelled" and done.error is not None and done.error["code"] == CANCELLED
+        assert "after 4 of 10 frames" in done.error["message"] and done.session_id in done.error["message"]
+        assert s.frames.store.frame_count(op.id) == 4  # the frame in flight finished; none after it
+        # cancelling what is done changes nothing
+        assert s.runner.cancel(op.id, owner=None).state == "cancelled"
+    finally:
+        s.runner.shutdown()
+        s.manager.shutdown()
+        s.frames.close()
+
+
+def test_an_operation_cancelled_before_it_starts_makes_no_session(tmp_path: Path, svc: Service) -> None:
+    op, _ = submit(svc.runner, zip_folder(tum_folder(tmp_path / "seq", 2), tmp_path / "seq.zip"))
+    svc.runner.cancel(op.id, owner=None)
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "cancelled" and done.session_id is None
+    assert svc.frames.store.list_sessions(owner=ANY_OWNER) == []
+
+
+def test_a_crash_mid_batch_resumes_from_the_stored_frames(tmp_path: Path) -> None:
+    """The first runner stops at frame 4 (as a crash would: nothing finishes); a new runner on the same
+    data directory resumes the operation: frames 0-4 are not stored again, the new engine processes every
+    frame exactly once, in order."""
+    archive = zip_folder(tum_folder(tmp_path / "seq", 9), tmp_path / "seq.zip")
+    root = tmp_path / "data"
+    first = service(root, Gate(at=4))
+    op, _ = submit(first.runner, archive)
+    first.runner.start()
+    assert first.gate.reached.wait(30)
+    first.runner._stop.set()  # the "crash": the runner leaves the operation unfinished
+    first.gate.release.set()
+    first.runner.shutdown()
+    mid = first.frames.store.get_operation(op.id, owner=ANY_OWNER)
+    assert mid.state == "running" and first.frames.store.frame_count(op.id) == 5
+    committed = {r.seq: r.committed_ns for r in first.frames.store.list_frames(op.id)}
+    first.frames.close()  # the first manager is abandoned with its engine, as after a kill
+
+    second = service(root)
+    try:
+        assert second.runner.start() == [op.id]
+        done = wait_done(second, op.id)
+        assert done.state == "succeeded", done.error
+        assert second.frames.store.frame_count(op.id) == 9
+        assert {r.seq: r.committed_ns for r in second.frames.store.list_frames(op.id, limit=5)} == committed
+        assert second.made[-1].processed == list(range(9))
+        assert done.metadata["frames_done"] == 9
+    finally:
+        second.runner.shutdown()
+        second.manager.shutdown()
+        second.frames.close()
+
+
+def test_an_operation_whose_archive_was_never_placed_is_aborted(svc: Service) -> None:
+    """A crash between the operation's commit and the rename of its files: nothing to resume."""
+    op, _ = svc.frames.store.create_operation(
+        "upload", {"stage": "queued", "sensor": "rgbd", "format": None, "frames_done": 0}, owner_key_id=None
+    )
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "failed" and done.error is not None and done.error["code"] == ABORTED
+    assert "upload it again" in done.error["message"]
+
+
+def test_the_same_idempotency_key_returns_the_same_operation(tmp_path: Path, svc: Service) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 2), tmp_path / "seq.zip")
+    a, created_a = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1")
+    b, created_b = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1")
+    assert created_a and not created_b and a.id == b.id
+    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == [a.id]  # the repeat was discarded
+    with pytest.raises(ConflictError, match="different request"):
+        submit(svc.runner, archive, idempotency_key="k1", request_sha256="r2")
+    c, created_c = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1", owner="other")
+    assert created_c and c.id != a.id  # keys are per owner
+    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == sorted([a.id, c.id])
+
+
+def _zip(members: dict[str, bytes], dest: Path, **kw: Any) -> Path:
+    with zipfile.ZipFile(dest, "w", **kw) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    return dest
+
+
+def _tar_with_symlink(dest: Path) -> Path:
+    with tarfile.open(dest, "w") as t:
+        data = b"0.0 rgb/0.png\n"
+        info = tarfile.TarInfo("seq/rgb.txt")
+        info.size = len(data)
+        t.addfile(info, io.BytesIO(data))
+        link = tarfile.TarInfo("seq/camera.yaml")
+        link.type = tarfile.SYMTYPE
+        link.linkname = "/etc/passwd"
+        t.addfile(link)
+    return dest
+
+
+def bad_archives(tmp: Path) -> list[tuple[Path, str, str, dict[str, Any]]]:
+    """(archive, sensor, what the error must say, runner options)."""
+    good = tum_folder(tmp / "good", 2)
+    return [
+        (_zip({"../evil.txt": b"x", "rgb.txt": b""}, tmp / "traversal.zip"), "rgbd", "path traversal", {}),
+        (_zip({"/etc/evil": b"x"}, tmp / "absolute.zip"), "rgbd", "absolute path", {}),
+        (_tar_with_symlink(tmp / "link.tar"), "rgbd", "symbolic link", {}),
+        (
+            _zip({"seq/rgb.txt": b"\0" * (4 << 20)}, tmp / "bomb.zip", compression=zipfile.ZIP_DEFLATED),
+            "rgbd",
+            "max_compression_ratio",
+            {},
+        ),
+        (_zip({"notes/readme.md": b"hello"}, tmp / "unknown.zip"), "rgbd", "unknown sequence layout", {}),
+        (
+            zip_folder(tum_folder(tmp / "nocal", 2, camera=False), tmp / "nocal.zip"),
+            "rgbd",
+            "no calibration",
+            {},
+        ),
+        (zip_folder(good, tmp / "stereo.zip"), "stereo", "needs two cameras", {}),
+        (zip_folder(good, tmp / "inertial.zip"), "mono-inertial", "needs IMU samples", {}),
+        (
+            zip_folder(good, tmp / "limits.zip"),
+            "rgbd",
+            "max_members",
+            {"limits": ArchiveLimits(max_members=3)},
+        ),
+        (tmp / "garbage.zip", "rgbd", "not a readable zip", {}),
+    ]
+
+
+def test_bad_archives_fail_with_an_error_naming_the_problem(tmp_path: Path) -> None:
+    (tmp_path / "garbage.zip").write_bytes(b"PK\x03\x04" + b"\0" * 100)
+    root = tmp_path / "data"
+    for archive, sensor, expected, options in bad_archives(tmp_path):
+        s = service(root, **options)
+        try:
+            op, _ = submit(s.runner, archive, sensor=sensor)
+            done = s.runner.run_operation(op.id)
+            assert done.state == "failed" and done.error is not None, archive.name
+            assert done.error["code"] == INVALID_ARGUMENT, (archive.name, done.error)
+            assert expected in done.error["message"], (archive.name, done.error)
+            assert (
+                str(root) not in done.error["message"]
+            )  # members are named by the archive, not the data dir
+            assert s.frames.store.list_sessions(owner=ANY_OWNER) == []
+        finally:
+            s.manager.shutdown()
+            s.frames.close()
+
+
+def test_a_frame_the_check_refuses_fails_the_operation_naming_it(tmp_path: Path) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 4), tmp_path / "seq.zip")
+    seen: list[dict[str, bytes]] = []
+
+    def check(setup: dict[str, Any], parts: Mapping[str, bytes]) -> None:
+        seen.append(dict(parts))
+        if len(seen) == 3:
+            raise UploadError(INVALID_ARGUMENT, "image: too big")
+
+    s = service(tmp_path / "data", check_frame=check)
+    try:
+        op, _ = submit(s.runner, archive)
+        done = s.runner.run_operation(op.id)
+        assert done.state == "failed" and done.error is not None
+        assert done.error["message"] == "frame 2 (seq.zip/seq/rgb/0002.png): image: too big"
+        assert s.frames.store.frame_count(op.id) == 2
+    finally:
+        s.manager.shutdown()
+        s.frames.close()
+
+
+def test_a_camera_part_replaces_the_archives_calibration(tmp_path: Path, svc: Service) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 2, camera=False), tmp_path / "seq.zip")
+    op, _ = submit(svc.runner, archive, camera=CAMERA_YAML.replace("fu: 50.0", "fu: 77.0"))
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "succeeded", done.error
+    setup = svc.frames.store.get_session(op.id, owner=ANY_OWNER).setup
+    assert setup["cameras"][0]["intrinsics"]["fu"] == 77.0
+    # a bad one fails naming camera.yaml and its line, not the data directory
+    op, _ = submit(svc.runner, archive, camera=CAMERA_YAML.replace("fu: 50.0", "fu: -1"))
+    done = svc.runner.run_operation(op.id)
+    assert done.error is not None and done.error["message"].startswith("camera.yaml:4:")
+
+
+def test_start_up_removes_leftovers_and_keeps_unfinished_uploads(tmp_path: Path, svc: Service) -> None:
+    archive = zip_folder(tum_folder(tmp_path / "seq", 2), tmp_path / "seq.zip")
+    pending, _ = submit(svc.runner, archive)
+    finished, _ = submit(svc.runner, archive)
+    svc.runner.run_operation(finished.id)
+    (svc.runner.uploads_dir / finished.id).mkdir()  # as if the crash came before its removal
+    staging = svc.runner.stage()  # an upload interrupted while it was received
+    staging.spool_path.write_bytes(b"partial")
+    svc.runner._cleanup()
+    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == [pending.id]
+
+
+def test_client_file_names_are_reduced_to_safe_names() -> None:
+    assert safe_filename("../../etc/passwd") == "passwd"
+    assert safe_filename("C:\\x\\my seq.zip") == "my_seq.zip"
+    assert safe_filename(".hidden.tar") == "hidden.tar"
+    assert safe_filename(None) == safe_filename("") == safe_filename("...") == "archive"
+    assert len(safe_filename("a" * 500)) == 120
