@@ -1,0 +1,1042 @@
+"""api.routes_results: pose, trajectory, map, events, ground truth and metrics.
+
+With TestClient over a fake session manager (canned estimates, trajectories, landmarks and an EventLog):
+every format against an independent oracle (scipy's quaternions, a hand-written PLY reader, pycolmap
+reading the COLMAP zip, closed-form alignments for the metrics) and every error path. Event streams also
+over a real uvicorn on loopback (incremental delivery, keep-alive, resume, bounded batches, the end on
+deletion and on server stop). End to end: a real SessionManager with worker processes, 25 frames of
+7-Scenes PUT over HTTP, compared with ``slam-service run`` (``pipeline.run.run_sequence``) on the same
+frames and with ``slam_service.eval.evaluate``."""
+
+from __future__ import annotations
+
+import functools
+import io
+import json
+import threading
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pycolmap
+import pytest
+from fastapi.testclient import TestClient
+from numpy.typing import NDArray
+from pydantic import TypeAdapter
+from scipy.spatial.transform import Rotation
+
+from api.problems import PROBLEM_JSON
+from api.routes_results import GROUND_TRUTH_FILE, results_router
+from api.schemas import (
+    Event,
+    GroundTruthAck,
+    MapResponse,
+    MetricsResponse,
+    Pose,
+    TrajectoryResponse,
+)
+from api.service_app import ServiceState, build_service_app
+from api.settings import Settings
+from slam_service.eval import evaluate
+from slam_service.io.trajectory_io import (
+    format_euroc,
+    format_kitti,
+    format_tum,
+    parse_euroc_csv,
+    parse_kitti,
+    parse_tum,
+)
+from slam_service.messages import Trajectory
+from slam_service.service import server as server_module
+from slam_service.service.engine import (
+    EngineError,
+    EngineInfo,
+    EngineStatus,
+    Estimate,
+    FrameErrorEvent,
+    KeyframeEvent,
+    MapPoints,
+    PoseEvent,
+    TrackingEvent,
+)
+from slam_service.service.engine import Event as EngineEvent
+from slam_service.service.server import ThreadedServer
+from slam_service.service.sessions import CapacityError, EventLog, SessionFailedError
+from slam_service.service.store import ANY_OWNER, SessionRecord
+
+FloatArray = NDArray[np.float64]
+EVENTS = TypeAdapter(Event)
+
+
+def camera(**kw: Any) -> dict[str, Any]:
+    cam: dict[str, Any] = {
+        "model": "pinhole",
+        "width": 64,
+        "height": 48,
+        "intrinsics": {"fu": 50.0, "fv": 52.0, "cu": 31.5, "cv": 23.5},
+    }
+    cam.update(kw)
+    return cam
+
+
+SETUPS: dict[str, dict[str, Any]] = {
+    "mono": {"sensor": "mono", "cameras": [camera()]},
+    "rgbd": {"sensor": "rgbd", "cameras": [camera()], "depth": {"scale": 1000.0}},
+    "skewed": {
+        "sensor": "mono",
+        "cameras": [camera(intrinsics={"fu": 50.0, "fv": 50.0, "cu": 31.5, "cv": 23.5, "skew": 0.5})],
+    },
+}
+
+
+# ------------------------------------------------------------------------------------ canned data
+def random_trajectory(rng: np.random.Generator, n: int, t0_ns: int = 1_000_000_000) -> Trajectory:
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, rng=rng).as_matrix()
+    T[:, :3, 3] = np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0)
+    return Trajectory(t0_ns + 33_333_333 * np.arange(n, dtype=np.int64), T)
+
+
+def canned_events(traj: Trajectory) -> list[EngineEvent]:
+    """What a worker emits: poses (one lost before any map), a tracking change, a keyframe with an
+    earlier keyframe's correction, a frame error."""
+    t, T = traj.t_ns, traj.poses
+    return [
+        PoseEvent(1, 0, int(t[0]), "lost", "initialisation needs depth", None, 0),
+        PoseEvent(2, 1, int(t[1]), "ok", "initialised", T[1], 120),
+        TrackingEvent(3, 1, "ok", "initializing", "initialised"),
+        KeyframeEvent(4, 1, int(t[1]), 7, np.array([3, 7]), np.stack([T[0], T[1]])),
+        PoseEvent(5, 2, int(t[2]), "weak", "few PnP inliers", T[2], 14),
+        TrackingEvent(6, 2, "weak", "ok", "few PnP inliers"),
+        FrameErrorEvent(7, 3, "frame seq 3: PipelineError: undecodable"),
+        PoseEvent(8, 4, int(t[4]), "ok", "tracked", T[4], 99),
+    ]
+
+
+class RecordingLog(EventLog):
+    """An EventLog that records the ``limit`` of every read (the stream must always bound it)."""
+
+    def __init__(self, maxlen: int = 10_000) -> None:
+        super().__init__(maxlen)
+        self.limits: list[int | None] = []
+        self.largest_read = 0
+
+    def after(self, after_id: int = 0, *, timeout: float = 0.0, limit: int | None = None) -> list[Any]:
+        out = super().after(after_id, timeout=timeout, limit=limit)
+        self.limits.append(limit)
+        self.largest_read = max(self.largest_read, len(out))
+        return out
+
+
+@dataclass
+class Canned:
+    estimate: Estimate
+    trajectory: Trajectory
+    keyframes: Trajectory
+    landmarks: MapPoints
+    log: RecordingLog
+    restoring: bool = False
+
+
+@dataclass
+class FakeResults:
+    """The session hooks and result source of ``sessions.SessionManager``, over canned data."""
+
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(7))
+    sessions: dict[str, Canned] = field(default_factory=dict)
+    error: Exception | None = None
+    opened: list[str] = field(default_factory=list)
+    closed: bool = False
+
+    def session_created(self, session: SessionRecord) -> None:
+        traj = random_trajectory(self.rng, 40)
+        kf = np.array([0, 9, 20, 33])
+        ids = self.rng.permutation(300)[:200].astype(np.int64) + 5  # unsorted, as a map may hold them
+        p_w = self.rng.uniform(-5.0, 5.0, size=(200, 3))
+        colour = self.rng.integers(0, 256, size=(200, 3), dtype=np.uint8)
+        est = Estimate(session.id, "initializing")
+        log = RecordingLog()
+        self.sessions[session.id] = Canned(
+            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), MapPoints(ids, p_w, colour), log
+        )
+
+    def frame_committed(self, session_id: str, seq: int) -> None:
+        pass
+
+    def session_deleted(self, session_id: str) -> None:
+        gone = self.sessions.pop(session_id, None)
+        if gone is not None:
+            gone.log.close()
+
+    def close(self) -> None:
+        self.closed = True
+
+    def _get(self, session_id: str) -> Canned:
+        if self.error is not None:
+            raise self.error
+        return self.sessions[session_id]
+
+    def open(self, session_id: str) -> EngineInfo:
+        self._get(session_id)
+        self.opened.append(session_id)
+        return EngineInfo(session_id, 1234, "rgbd")
+
+    def status(self, session_id: str) -> EngineStatus:
+        s = self._get(session_id)
+        return EngineStatus(
+            session_id, 1234, True, 39, 12 if s.restoring else 39, 40, 0, 0, 0, s.log.last_id,
+            s.restoring, "pending" if s.restoring else "none", 30 if s.restoring else None,
+        )  # fmt: skip
+
+    def estimate(self, session_id: str) -> Estimate:
+        return self._get(session_id).estimate
+
+    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory:
+        s = self._get(session_id)
+        return s.keyframes if keyframes else s.trajectory
+
+    def landmarks(self, session_id: str) -> MapPoints:
+        return self._get(session_id).landmarks
+
+    def events(self, session_id: str) -> EventLog:
+        return self._get(session_id).log
+
+
+def make_app(tmp_path: Path, fake: FakeResults | None, **router_kw: Any) -> Any:
+    router = functools.partial(results_router, **router_kw) if router_kw else results_router
+    return build_service_app(
+        Settings(data_dir=tmp_path / "data"),
+        routers=(router,),
+        hooks_factory=None if fake is None else (lambda _state: fake),
+    )
+
+
+@pytest.fixture
+def fake() -> FakeResults:
+    return FakeResults()
+
+
+@pytest.fixture
+def client(tmp_path: Path, fake: FakeResults) -> Iterator[TestClient]:
+    with TestClient(make_app(tmp_path, fake, poll_s=0.005, check_s=0.02)) as c:
+        yield c
+
+
+def service(c: TestClient) -> ServiceState:
+    state: ServiceState = c.app.state.service  # type: ignore[attr-defined]
+    return state
+
+
+def create(c: TestClient, kind: str = "mono", headers: dict[str, str] | None = None) -> str:
+    r = c.post("/v1/sessions", json=SETUPS[kind], headers=headers or {})
+    assert r.status_code == 201, r.text
+    sid: str = r.json()["id"]
+    return sid
+
+
+def problem(r: httpx.Response, status: int) -> dict[str, Any]:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith(PROBLEM_JSON)
+    body: dict[str, Any] = r.json()
+    assert body["status"] == status and body["detail"]
+    return body
+
+
+def parse_sse(text: str) -> list[dict[str, Any]]:
+    """Messages of a text/event-stream body (HTML standard, 9.2.6): fields per message; comments kept."""
+    out: list[dict[str, Any]] = []
+    msg: dict[str, Any] = {}
+    for line in text.split("\n"):
+        if line == "":
+            if msg:
+                out.append(msg)
+            msg = {}
+        elif line.startswith(":"):
+            out.append({"comment": line[1:].strip()})
+        else:
+            name, _, value = line.partition(":")
+            msg[name] = value[1:] if value.startswith(" ") else value
+    return out
+
+
+def events_of(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The data of the messages with an id, checked against ``api.schemas.Event`` and the SSE lines."""
+    out = []
+    for m in messages:
+        if "data" not in m:
+            continue
+        data = json.loads(m["data"])
+        EVENTS.validate_python(data)
+        assert m["id"] == str(data["id"]) and m["event"] == data["type"]
+        out.append(data)
+    return out
+
+
+def delete_later(c: TestClient, sid: str, delay_s: float = 0.3) -> threading.Timer:
+    """Delete the session as the DELETE route does (hooks, then rows and files), from another thread."""
+    state = service(c)
+
+    def go() -> None:
+        state.session_deleted(sid)
+        state.frames.delete_session(sid, owner=ANY_OWNER)
+
+    timer = threading.Timer(delay_s, go)
+    timer.start()
+    return timer
+
+
+# ------------------------------------------------------------------------------------------- pose
+def test_pose_while_initializing_and_once_tracked(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    r = client.get(f"/v1/sessions/{sid}/pose")
+    assert r.status_code == 200, r.text
+    assert r.json() == Pose(session_id=sid, tracking="initializing").model_dump(mode="json")
+    T = fake.sessions[sid].trajectory.poses[5]
+    fake.sessions[sid].estimate = Estimate(sid, "weak", "few PnP inliers", 5, 1_166_666_665, T, None, 6, 2)
+    body = client.get(f"/v1/sessions/{sid}/pose").json()
+    assert body["tracking"] == "weak" and body["reason"] == "few PnP inliers"
+    assert (body["seq"], body["t_ns"], body["t"]) == (5, 1_166_666_665, 1.166666665)
+    np.testing.assert_array_equal(body["T_w_c"], T)
+    assert body["covariance"] is None  # the engine has no marginals yet
+    C = np.diag([1e-4, 2e-4, 3e-4, 1e-2, 2e-2, 3e-2])
+    fake.sessions[sid].estimate = Estimate(sid, "ok", "tracked", 5, 1_166_666_665, T, C, 6, 2)
+    np.testing.assert_array_equal(client.get(f"/v1/sessions/{sid}/pose").json()["covariance"], C)
+
+
+# ------------------------------------------------------------------------------------- trajectory
+@pytest.mark.parametrize("keyframes", [False, True])
+def test_trajectory_json_against_scipy(client: TestClient, fake: FakeResults, keyframes: bool) -> None:
+    sid = create(client)
+    r = client.get(f"/v1/sessions/{sid}/trajectory", params={"keyframes": keyframes})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+    body = TrajectoryResponse.model_validate(r.json())
+    traj = fake.sessions[sid].keyframes if keyframes else fake.sessions[sid].trajectory
+    assert body.keyframes is keyframes and len(body.poses) == len(traj)
+    assert [p.t_ns for p in body.poses] == traj.t_ns.tolist()
+    assert [p.t for p in body.poses] == (traj.t_ns / 1e9).tolist()
+    np.testing.assert_array_equal([p.position for p in body.poses], traj.poses[:, :3, 3])
+    q = np.array([p.quaternion for p in body.poses])  # (w, x, y, z)
+    ref = Rotation.from_matrix(traj.poses[:, :3, :3]).as_quat(scalar_first=True)
+    ref *= np.sign(ref[:, :1])  # the same rotation with w >= 0
+    np.testing.assert_allclose(q, ref, atol=1e-12)
+    assert all(p.kf_id is None for p in body.poses)  # the engine gives no keyframe ids
+
+
+def test_trajectory_text_formats_are_the_offline_writers_bytes(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    traj, kfs = fake.sessions[sid].trajectory, fake.sessions[sid].keyframes
+    cases = [
+        ("tum", False, "text/plain", "trajectory.tum", format_tum(traj)),
+        ("tum", True, "text/plain", "keyframes.tum", format_tum(kfs)),
+        ("kitti", False, "text/plain", "trajectory.kitti.txt", format_kitti(traj)),
+        ("euroc", True, "text/csv", "keyframes.csv", format_euroc(kfs)),
+    ]
+    for fmt, kf, media, name, expected in cases:
+        r = client.get(f"/v1/sessions/{sid}/trajectory", params={"format": fmt, "keyframes": kf})
+        assert r.status_code == 200, r.text
+        assert r.headers["content-type"].split(";")[0] == media
+        assert r.headers["content-disposition"] == f'attachment; filename="{name}"'
+        assert r.text == expected
+    # and they read back (TUM: nine-decimal seconds exact, poses to the last bit of repr)
+    tum = parse_tum(client.get(f"/v1/sessions/{sid}/trajectory?format=tum").text, "tum")
+    np.testing.assert_array_equal(tum.t_ns, traj.t_ns)
+    np.testing.assert_allclose(tum.poses, traj.poses, atol=1e-12)
+    euroc = parse_euroc_csv(client.get(f"/v1/sessions/{sid}/trajectory?format=euroc").text, "csv")
+    np.testing.assert_array_equal(euroc.t_ns, traj.t_ns)
+    kitti = parse_kitti(client.get(f"/v1/sessions/{sid}/trajectory?format=kitti").text, "kitti")
+    np.testing.assert_allclose(kitti.poses, traj.poses, atol=1e-12)
+
+
+def test_a_trajectory_without_poses_yet(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    empty = Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+    fake.sessions[sid].trajectory = empty
+    assert client.get(f"/v1/sessions/{sid}/trajectory").json()["poses"] == []
+    assert (
+        client.get(f"/v1/sessions/{sid}/trajectory?format=tum").text == "# timestamp tx ty tz qx qy qz qw\n"
+    )
+    assert client.get(f"/v1/sessions/{sid}/trajectory?format=kitti").text == ""
+    assert client.get(f"/v1/sessions/{sid}/trajectory?format=euroc").text.startswith("#timestamp [ns]")
+
+
+@pytest.mark.parametrize(
+    "query, where",
+    [
+        ("format=ply", "format"),
+        ("format=TUM", "format"),
+        ("keyframes=perhaps", "keyframes"),
+        ("frames=all", "frames"),
+    ],
+)
+def test_bad_trajectory_queries_are_422(client: TestClient, query: str, where: str) -> None:
+    sid = create(client)
+    body = problem(client.get(f"/v1/sessions/{sid}/trajectory?{query}"), 422)
+    assert body["errors"][0]["loc"] == ["query", where]
+
+
+# -------------------------------------------------------------------------------------------- map
+def inside_oracle(ids: NDArray[np.int64], p: FloatArray, lo: list[float], hi: list[float]) -> list[int]:
+    """Ids of the points inside the closed box, increasing (a plain loop)."""
+    return sorted(
+        int(i) for i, x in zip(ids, p, strict=True) if all(lo[k] <= x[k] <= hi[k] for k in range(3))
+    )
+
+
+@pytest.mark.parametrize("kind", ["mono", "rgbd"])
+def test_map_json_with_limit_and_bbox(client: TestClient, fake: FakeResults, kind: str) -> None:
+    sid = create(client, kind)
+    lm = fake.sessions[sid].landmarks
+    by_id = {int(i): (p, c) for i, p, c in zip(lm.ids, lm.p_w, lm.colour, strict=True)}
+    full = MapResponse.model_validate(client.get(f"/v1/sessions/{sid}/map").json())
+    assert (full.total, full.truncated) == (200, False)
+    assert [pt.id for pt in full.points] == sorted(by_id)
+    for pt in full.points:
+        np.testing.assert_array_equal(pt.xyz, by_id[pt.id][0])
+        # RGB-D colours are sampled from BGR images: served as RGB; other sensors have none
+        assert pt.rgb == (by_id[pt.id][1][::-1].tolist() if kind == "rgbd" else None)
+    lo, hi = [-1.0, -2.0, -5.0], [3.0, 2.5, 0.5]
+    bbox = ",".join(map(str, lo + hi))
+    want = inside_oracle(lm.ids, lm.p_w, lo, hi)
+    boxed = MapResponse.model_validate(client.get(f"/v1/sessions/{sid}/map", params={"bbox": bbox}).json())
+    assert [pt.id for pt in boxed.points] == want and boxed.total == len(want) and not boxed.truncated
+    part = client.get(f"/v1/sessions/{sid}/map", params={"bbox": bbox, "limit": 5}).json()
+    part = MapResponse.model_validate(part)
+    assert [pt.id for pt in part.points] == want[:5] and part.total == len(want) and part.truncated
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"bbox": "0,0,0,1,1"},  # 5 numbers
+        {"bbox": "0,0,0,1,1,x"},
+        {"bbox": "0,0,0,1,1,nan"},
+        {"bbox": "0,0,2,1,1,1"},  # zmin above zmax
+        {"limit": "0"},
+        {"limit": "many"},
+        {"format": "obj"},
+        {"format": "ply", "limit": "10"},  # limit and bbox are for json only
+        {"format": "colmap", "bbox": "0,0,0,1,1,1"},
+    ],
+)
+def test_bad_map_queries_are_422(client: TestClient, params: dict[str, str]) -> None:
+    sid = create(client)
+    body = problem(client.get(f"/v1/sessions/{sid}/map", params=params), 422)
+    assert body["errors"] and body["errors"][0]["loc"][0] == "query"
+
+
+def read_ply_by_hand(data: bytes) -> tuple[list[str], NDArray[Any]]:
+    """Header lines and the vertex records of a binary little-endian PLY (Turk 1994), without io.ply."""
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    kinds = {"double": "<f8", "float": "<f4", "uchar": "u1"}
+    props = [(line.split()[2], kinds[line.split()[1]]) for line in header if line.startswith("property")]
+    count = int(next(line for line in header if line.startswith("element vertex")).split()[2])
+    return header, np.frombuffer(data[end:], dtype=np.dtype(props), count=count)
+
+
+@pytest.mark.parametrize("kind", ["mono", "rgbd"])
+def test_map_ply(client: TestClient, fake: FakeResults, kind: str) -> None:
+    sid = create(client, kind)
+    lm = fake.sessions[sid].landmarks
+    r = client.get(f"/v1/sessions/{sid}/map?format=ply")
+    assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
+    assert r.headers["content-disposition"] == 'attachment; filename="map.ply"'
+    header, v = read_ply_by_hand(r.content)
+    assert header[1] == "format binary_little_endian 1.0"
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], axis=1), lm.p_w)
+    if kind == "rgbd":
+        np.testing.assert_array_equal(np.stack([v["red"], v["green"], v["blue"]], axis=1), lm.colour[:, ::-1])
+    else:
+        assert v.dtype.names == ("x", "y", "z")
+
+
+def unzip_model(data: bytes, into: Path) -> pycolmap.Reconstruction:
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        names = z.namelist()
+        assert {"cameras.txt", "images.txt", "points3D.txt"} <= set(names), names
+        assert all("/" not in n for n in names)  # the model is at the zip's root
+        z.extractall(into)
+    return pycolmap.Reconstruction(str(into))
+
+
+@pytest.mark.parametrize("kind", ["mono", "rgbd"])
+def test_map_colmap_zip_reads_in_pycolmap(
+    client: TestClient, fake: FakeResults, kind: str, tmp_path: Path
+) -> None:
+    sid = create(client, kind)
+    s = fake.sessions[sid]
+    r = client.get(f"/v1/sessions/{sid}/map?format=colmap")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip"
+    assert client.get(f"/v1/sessions/{sid}/map?format=colmap").content == r.content  # reproducible bytes
+    rec = unzip_model(r.content, tmp_path / "model")
+    (cam,) = rec.cameras.values()
+    assert cam.model.name == "PINHOLE" and (cam.width, cam.height) == (64, 48)
+    np.testing.assert_allclose(cam.params, [50.0, 52.0, 32.0, 24.0])  # COLMAP's pixel centres are +0.5
+    images = [rec.images[i] for i in sorted(rec.images)]
+    assert [im.name for im in images] == [f"kf_{k:06d}_{t}.png" for k, t in enumerate(s.keyframes.t_ns)]
+    for im, T_w_c in zip(images, s.keyframes.poses, strict=True):
+        M = np.asarray(im.cam_from_world().matrix())  # T_c_w, 3x4
+        np.testing.assert_allclose(M[:, :3], T_w_c[:3, :3].T, atol=1e-9)
+        np.testing.assert_allclose(-M[:, :3].T @ M[:, 3], T_w_c[:3, 3], atol=1e-9)
+    assert len(rec.points3D) == 200
+    xyz = np.array([rec.points3D[j].xyz for j in sorted(rec.points3D)])
+    np.testing.assert_allclose(xyz, s.landmarks.p_w, atol=1e-12)
+    assert all(rec.points3D[j].track.length() == 0 for j in rec.points3D)  # no observations exposed
+    if kind == "rgbd":
+        rgb = np.array([rec.points3D[j].color for j in sorted(rec.points3D)])
+        np.testing.assert_array_equal(rgb, s.landmarks.colour[:, ::-1])
+
+
+def test_a_camera_colmap_cannot_hold_is_409(client: TestClient) -> None:
+    sid = create(client, "skewed")
+    body = problem(client.get(f"/v1/sessions/{sid}/map?format=colmap"), 409)
+    assert "skew" in body["detail"]
+    assert client.get(f"/v1/sessions/{sid}/map?format=ply").status_code == 200
+
+
+# ----------------------------------------------------------------------------------------- events
+def fill(fake: FakeResults, sid: str) -> list[EngineEvent]:
+    events = canned_events(fake.sessions[sid].trajectory)
+    for ev in events:
+        fake.sessions[sid].log.append(ev)
+    return events
+
+
+@pytest.mark.timeout(60)
+def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
+    client: TestClient, fake: FakeResults
+) -> None:
+    sid = create(client)
+    T = fake.sessions[sid].trajectory.poses
+    t = fake.sessions[sid].trajectory.t_ns
+    fill(fake, sid)
+    timer = delete_later(client, sid)
+    r = client.get(f"/v1/sessions/{sid}/events")
+    timer.join()
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
+    assert r.headers["cache-control"] == "no-cache"
+    messages = parse_sse(r.text)
+    assert messages[0] == {"retry": "2000"}
+    got = events_of(messages)
+    # the lost-before-any-map pose (1) and the frame error (7) have no schema form; ids are the engine's
+    assert [(e["id"], e["type"]) for e in got] == [
+        (2, "pose"), (3, "tracking"), (4, "keyframe"), (5, "pose"), (6, "tracking"), (8, "pose"), (9, "session"),
+    ]  # fmt: skip
+    assert got[0] == {
+        "id": 2,
+        "type": "pose",
+        "seq": 1,
+        "t": t[1] / 1e9,
+        "tracking": "ok",
+        "T_w_c": T[1].tolist(),
+    }
+    assert got[1] == {"id": 3, "type": "tracking", "state": "ok", "reason": "initialised", "seq": 1}
+    # the new keyframe with its own pose from the updates (keyframe 3's correction is not sent)
+    assert got[2] == {
+        "id": 4, "type": "keyframe", "kf_id": 7, "seq": 1, "t": t[1] / 1e9, "T_w_c": T[1].tolist(), "landmarks": 0,
+    }  # fmt: skip
+    assert got[4]["state"] == "weak" and got[4]["reason"] == "few PnP inliers"
+    assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": "the session was deleted"}
+    assert r.text.endswith("\n\n")
+
+
+@pytest.mark.timeout(60)
+def test_events_resume_after_last_event_id(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    fill(fake, sid)
+    for last, first_sent in [(0, 2), (2, 3), (4, 5), (6, 8), (8, 9), (100, 101)]:
+        timer = delete_later(client, sid) if last == 100 else None
+        if timer is None:
+            # end each stream with a state change instead of a deletion: closed, drained first
+            service(client).store.set_session_state(sid, "closed", owner=ANY_OWNER)
+        r = client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": str(last)})
+        got = events_of(parse_sse(r.text))
+        assert got[0]["id"] == first_sent and all(e["id"] > last for e in got)
+        assert got[-1]["type"] == "session"
+        if timer is not None:
+            timer.join()
+            assert got == [
+                {"id": 101, "type": "session", "state": "closed", "detail": "the session was deleted"}
+            ]
+        else:
+            assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": None}
+            service(client).store.set_session_state(sid, "open", owner=ANY_OWNER)
+
+
+@pytest.mark.timeout(60)
+def test_a_failed_session_ends_its_stream_with_a_failed_event(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    fill(fake, sid)
+    service(client).store.set_session_state(sid, "failed", owner=ANY_OWNER)
+    got = events_of(parse_sse(client.get(f"/v1/sessions/{sid}/events").text))
+    assert got[-1]["type"] == "session" and got[-1]["state"] == "failed" and got[-1]["detail"]
+    assert fake.opened == [sid]  # the stream makes the session live (its events come back after a restart)
+
+
+def test_events_too_old_to_resume_are_410(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client)
+    log = fake.sessions[sid].log = RecordingLog(maxlen=3)
+    for ev in canned_events(fake.sessions[sid].trajectory):
+        log.append(ev)
+    assert log.first_id == 6
+    body = problem(client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": "3"}), 410)
+    assert "events 4 to 5 are no longer held" in body["detail"]
+    assert body["type"].endswith("events-expired")
+
+
+@pytest.mark.parametrize("value", ["abc", "-1", "1.5", str(2**63)])
+def test_a_malformed_last_event_id_is_422(client: TestClient, value: str) -> None:
+    sid = create(client)
+    body = problem(client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": value}), 422)
+    assert body["errors"][0]["loc"] == ["header", "Last-Event-ID"]
+
+
+# --------------------------------------------------------------------------- ground truth, metrics
+def transformed(traj: Trajectory, G: FloatArray, s: float = 1.0) -> Trajectory:
+    """The trajectory seen in another world: p' = s R p + t, R' = R R_w_c (G = [R | t])."""
+    T = traj.poses.copy()
+    T[:, :3, :3] = G[:3, :3] @ T[:, :3, :3]
+    T[:, :3, 3] = s * T[:, :3, 3] @ G[:3, :3].T + G[:3, 3]
+    return Trajectory(traj.t_ns.copy(), T)
+
+
+def rigid(rng: np.random.Generator) -> FloatArray:
+    G = np.eye(4)
+    G[:3, :3] = Rotation.random(rng=rng).as_matrix()
+    G[:3, 3] = rng.normal(size=3)
+    return G
+
+
+def put_gt(
+    c: TestClient, sid: str, body: bytes | str, content_type: str | None = "text/plain"
+) -> httpx.Response:
+    headers = {} if content_type is None else {"Content-Type": content_type}
+    return c.put(f"/v1/sessions/{sid}/ground-truth", content=body, headers=headers)
+
+
+def test_ground_truth_is_stored_durably_and_replaced(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    gt = transformed(fake.sessions[sid].trajectory, rigid(np.random.default_rng(1)))
+    text = format_tum(gt)
+    r = put_gt(client, sid, text)
+    assert r.status_code == 201, r.text
+    ack = GroundTruthAck.model_validate(r.json())
+    assert (ack.session_id, ack.poses, ack.t_first, ack.t_last) == (
+        sid,
+        40,
+        gt.t_ns[0] / 1e9,
+        gt.t_ns[-1] / 1e9,
+    )
+    stored = service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE
+    assert stored.read_text() == text
+    shorter = "# a comment line\n" + "".join(text.splitlines(keepends=True)[1:11])
+    r = put_gt(client, sid, shorter.encode(), None)  # no Content-Type (curl -T) is accepted
+    assert r.status_code == 200 and r.json()["poses"] == 10
+    assert stored.read_text() == shorter
+    assert put_gt(client, sid, text, "application/octet-stream").status_code == 200
+
+
+def test_metrics_against_closed_form_alignments(client: TestClient, fake: FakeResults) -> None:
+    rng = np.random.default_rng(2)
+    for kind, scale, align in [("rgbd", 1.0, "se3"), ("mono", 2.5, "sim3")]:
+        sid = create(client, kind)
+        est = fake.sessions[sid].trajectory
+        G = rigid(rng)
+        gt = transformed(est, G, scale)
+        assert put_gt(client, sid, format_tum(gt)).status_code == 201
+        r = client.get(f"/v1/sessions/{sid}/metrics")
+        assert r.status_code == 200, r.text
+        m = MetricsResponse.model_validate(r.json())
+        # the estimate is the ground truth in another frame: the alignment recovers G (and the scale)
+        assert m.alignment == align and m.association == "time"
+        assert (m.matched, m.reference_poses, m.estimate_poses) == (40, 40, 40)
+        np.testing.assert_allclose(m.rotation, G[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(m.translation, G[:3, 3], atol=1e-9)
+        assert m.scale == pytest.approx(scale, rel=1e-9)
+        assert m.ate.rmse < 1e-9 and m.ate.max < 1e-9 and m.rpe.trans.rmse < 1e-9 and m.rpe.pairs == 39
+        # and it is eval.evaluate on the same data (the report `slam-service run` writes)
+        oracle = evaluate(est, parse_tum(format_tum(gt), "gt"), align=align, max_dt_s=0.01).to_dict()
+        oracle.pop("plot")
+        assert r.json() == json.loads(json.dumps({**oracle, "session_id": sid}))
+
+
+def test_metrics_queries(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    est = fake.sessions[sid].trajectory
+    noisy = Trajectory(est.t_ns, est.poses.copy())
+    noisy.poses[:, :3, 3] += np.random.default_rng(3).normal(scale=0.01, size=(40, 3))
+    assert put_gt(client, sid, format_tum(noisy)).status_code == 201
+    gt = parse_tum(format_tum(noisy), "gt")
+    for params, align, delta, unit in [
+        ({"align": "none"}, "none", 1, "f"),
+        ({"align": "sim3", "rpe_delta": "3"}, "sim3", 3, "f"),
+        ({"rpe_delta": "0.2", "rpe_unit": "m"}, "se3", 0.2, "m"),
+    ]:
+        r = client.get(f"/v1/sessions/{sid}/metrics", params=params)
+        assert r.status_code == 200, r.text
+        oracle = evaluate(est, gt, align=align, max_dt_s=0.01, rpe_delta=delta, rpe_unit=unit).to_dict()  # type: ignore[arg-type]
+        oracle.pop("plot")
+        assert r.json() == json.loads(json.dumps({**oracle, "session_id": sid}))
+
+
+def test_metrics_without_ground_truth_is_409(client: TestClient) -> None:
+    sid = create(client)
+    body = problem(client.get(f"/v1/sessions/{sid}/metrics"), 409)
+    assert body["type"].endswith("/no-ground-truth") and "PUT a TUM file" in body["detail"]
+
+
+def test_metrics_that_cannot_be_evaluated_are_409(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    est = fake.sessions[sid].trajectory
+    later = Trajectory(est.t_ns + 10**12, est.poses)  # no pose within 0.01 s of the estimate's
+    assert put_gt(client, sid, format_tum(later)).status_code == 201
+    body = problem(client.get(f"/v1/sessions/{sid}/metrics"), 409)
+    assert body["type"].endswith("/nothing-to-evaluate")
+    fake.sessions[sid].trajectory = Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+    assert "no tracked pose yet" in problem(client.get(f"/v1/sessions/{sid}/metrics"), 409)["detail"]
+
+
+@pytest.mark.parametrize(
+    "params, where",
+    [
+        ({"align": "affine"}, "align"),
+        ({"rpe_delta": "0"}, "rpe_delta"),
+        ({"rpe_delta": "1.5"}, "rpe_delta"),  # frames are whole
+        ({"rpe_unit": "s"}, "rpe_unit"),
+        ({"delta": "1"}, "delta"),
+    ],
+)
+def test_bad_metrics_queries_are_422(client: TestClient, params: dict[str, str], where: str) -> None:
+    sid = create(client)
+    assert put_gt(client, sid, "1.0 0 0 0 0 0 0 1\n").status_code == 201
+    body = problem(client.get(f"/v1/sessions/{sid}/metrics", params=params), 422)
+    assert body["errors"][0]["loc"] == ["query", where]
+
+
+GOOD = "# timestamp tx ty tz qx qy qz qw\n1.0 0 0 0 0 0 0 1\n"
+
+
+@pytest.mark.parametrize(
+    "body, line, words",
+    [
+        (GOOD + "1.1 0 0 0 0 0 1\n", 3, "expected 8 fields"),
+        (GOOD + "1.1 0 0 zero 0 0 0 1\n", 3, "is not a number"),
+        (GOOD + "1.1 0 0 0 0 0 0 1\n0.9 0 0 0 0 0 0 1\n", 4, "earlier than the previous one"),
+        (GOOD + "1.1 0 0 0 0 0 0 2\n", 3, "quaternion"),
+        (GOOD + "1.1 0 0 inf 0 0 0 1\n", 3, "not finite"),
+        (GOOD.encode() + b"1.1 0 0 0 0 0 0 1\xff\n", 3, "not UTF-8"),
+    ],
+)
+def test_malformed_ground_truth_is_422_naming_the_line(
+    client: TestClient, body: str | bytes, line: int, words: str
+) -> None:
+    sid = create(client)
+    p = problem(put_gt(client, sid, body), 422)
+    assert p["detail"].startswith(f"ground-truth:{line}: ") and words in p["detail"], p["detail"]
+    assert p["errors"] == [{"loc": ["body", f"line {line}"], "msg": p["detail"]}]
+    assert not (service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE).exists()
+
+
+def test_an_empty_ground_truth_is_422_and_json_is_415(client: TestClient) -> None:
+    sid = create(client)
+    p = problem(put_gt(client, sid, "# nothing but a comment\n\n"), 422)
+    assert "no poses" in p["detail"] and p["errors"][0]["loc"] == ["body"]
+    problem(put_gt(client, sid, GOOD, "application/json"), 415)
+    problem(client.put(f"/v1/sessions/{sid}/ground-truth", data={"a": "b"}), 415)  # a form
+
+
+# --------------------------------------------------------------------------- every route, 404 / 503
+def routes(sid: str) -> list[tuple[str, str, dict[str, Any]]]:
+    return [
+        ("GET", f"/v1/sessions/{sid}/pose", {}),
+        ("GET", f"/v1/sessions/{sid}/trajectory?format=tum", {}),
+        ("GET", f"/v1/sessions/{sid}/map?format=colmap", {}),
+        ("GET", f"/v1/sessions/{sid}/events", {}),
+        ("GET", f"/v1/sessions/{sid}/metrics", {}),
+        (
+            "PUT",
+            f"/v1/sessions/{sid}/ground-truth",
+            {"content": GOOD, "headers": {"Content-Type": "text/plain"}},
+        ),
+    ]
+
+
+def test_unknown_sessions_are_404_everywhere(client: TestClient) -> None:
+    for method, url, kw in routes("no-such-session"):
+        assert "not found" in problem(client.request(method, url, **kw), 404)["detail"]
+    for method, url, kw in routes("bad%20id"):
+        problem(client.request(method, url, **kw), 422)  # not an id at all
+
+
+def test_another_keys_session_is_404_everywhere(client: TestClient, fake: FakeResults) -> None:
+    ring = service(client).keyring
+    alice, bob = ring.create("alice"), ring.create("bob")
+    a, b = {"X-API-Key": alice.plaintext}, {"X-API-Key": bob.plaintext}
+    sid = create(client, "rgbd", b)
+    assert put_gt(client, sid, GOOD).status_code == 401  # no key any more
+    for method, url, kw in routes(sid):
+        headers = {**kw.get("headers", {}), **a}
+        problem(client.request(method, url, **{**kw, "headers": headers}), 404)
+    assert not (service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE).exists()
+    assert fake.opened == []  # alice's requests never reached the engine
+    assert client.get(f"/v1/sessions/{sid}/pose", headers=b).status_code == 200
+
+
+def test_without_a_session_engine_results_are_503(tmp_path: Path) -> None:
+    with TestClient(make_app(tmp_path, None)) as c:
+        sid = create(c)
+        for method, url, kw in routes(sid)[:4]:
+            assert "no session engine" in problem(c.request(method, url, **kw), 503)["detail"]
+        assert put_gt(c, sid, GOOD).status_code == 201  # the ground truth needs no engine
+    c2 = TestClient(make_app(tmp_path, FakeResults()))  # not started: no lifespan
+    problem(c2.get(f"/v1/sessions/{sid}/pose"), 503)
+
+
+def test_a_session_being_restored_is_503_with_retry_after(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    assert put_gt(client, sid, format_tum(fake.sessions[sid].trajectory)).status_code == 201
+    fake.sessions[sid].restoring = True
+    for path in ("trajectory", "map?format=ply", "metrics"):
+        r = client.get(f"/v1/sessions/{sid}/{path}")
+        assert "being restored" in problem(r, 503)["detail"] and r.headers["retry-after"] == "2"
+    assert client.get(f"/v1/sessions/{sid}/pose").status_code == 200  # the snapshot's estimate
+    fake.sessions[sid].restoring = False
+    assert client.get(f"/v1/sessions/{sid}/trajectory").status_code == 200
+
+
+@pytest.mark.parametrize(
+    "error, status, words",
+    [
+        (CapacityError("session x cannot open: 2 live sessions (the cap)"), 503, "the cap"),
+        (SessionFailedError("session x: its worker died 4 times"), 409, "died 4 times"),
+        (EngineError("worker 77 did not answer within 60 s"), 503, "its engine did not answer"),
+    ],
+)
+def test_the_managers_errors_become_problems(
+    client: TestClient, fake: FakeResults, error: Exception, status: int, words: str
+) -> None:
+    sid = create(client)
+    fake.error = error
+    for method, url, kw in routes(sid)[:4]:
+        assert words in problem(client.request(method, url, **kw), status)["detail"]
+
+
+# ------------------------------------------------------------------- event streams over real uvicorn
+class Reader(threading.Thread):
+    """Reads an event stream in a thread: messages as they arrive, and how the stream ended."""
+
+    def __init__(self, url: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(daemon=True)
+        self.url, self.headers = url, headers or {}
+        self.messages: list[dict[str, Any]] = []
+        self.arrived = threading.Condition()
+        self.ended: str | None = None
+
+    def run(self) -> None:
+        buf = ""
+        try:
+            with httpx.stream("GET", self.url, headers=self.headers, timeout=60) as r:
+                assert r.status_code == 200
+                for chunk in r.iter_text():
+                    buf += chunk
+                    *complete, buf = buf.split("\n\n")
+                    with self.arrived:
+                        for block in complete:
+                            self.messages.extend(parse_sse(block + "\n\n"))
+                        self.arrived.notify_all()
+            self.ended = "clean"
+        except httpx.HTTPError as e:
+            self.ended = type(e).__name__
+        with self.arrived:
+            self.arrived.notify_all()
+
+    def wait_for(self, pred: Any, timeout: float = 30.0) -> None:
+        with self.arrived:
+            assert self.arrived.wait_for(lambda: pred(self.messages) or self.ended is not None, timeout)
+        assert pred(self.messages), (self.messages, self.ended)
+
+
+@pytest.fixture
+def live(tmp_path: Path, fake: FakeResults) -> Iterator[tuple[ThreadedServer, FakeResults, Any]]:
+    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.3, check_s=0.05, batch=4)
+    with ThreadedServer(app) as srv:
+        yield srv, fake, app
+
+
+@pytest.mark.timeout(60)
+def test_events_arrive_live_with_keep_alives_in_bounded_batches(live: Any) -> None:
+    srv, fake, _ = live
+    sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
+    traj = fake.sessions[sid].trajectory
+    reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
+    reader.start()
+    reader.wait_for(lambda ms: any(m.get("comment") == "keep-alive" for m in ms))  # nothing yet: alive
+    log = fake.sessions[sid].log
+    for i in range(1, 31):  # events after the client connected reach it
+        log.append(PoseEvent(i, i, int(traj.t_ns[i]), "ok", "tracked", traj.poses[i], 50))
+    reader.wait_for(lambda ms: len(events_of(ms)) == 30)
+    assert [e["id"] for e in events_of(reader.messages)] == list(range(1, 31))
+    assert log.limits and set(log.limits) == {4} and log.largest_read <= 4  # never more than `batch`
+    # a second client resumes after id 25
+    resumed = Reader(f"{srv.url}/v1/sessions/{sid}/events", {"Last-Event-ID": "25"})
+    resumed.start()
+    resumed.wait_for(lambda ms: len(events_of(ms)) == 5)
+    assert [e["id"] for e in events_of(resumed.messages)] == [26, 27, 28, 29, 30]
+    assert httpx.delete(f"{srv.url}/v1/sessions/{sid}").status_code == 204
+    for r in (reader, resumed):
+        r.join(30)
+        assert r.ended == "clean" and events_of(r.messages)[-1]["type"] == "session"
+
+
+@pytest.mark.timeout(60)
+def test_a_stream_ends_when_the_server_stops(
+    tmp_path: Path, fake: FakeResults, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # uvicorn waits this long for open responses before it cancels them (then the lifespan closes)
+    monkeypatch.setattr(server_module, "GRACEFUL_SHUTDOWN_S", 1)
+    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05)
+    srv = ThreadedServer(app).start()
+    sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
+    reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
+    reader.start()
+    reader.wait_for(lambda ms: any("comment" in m for m in ms))
+    before = {t.ident for t in threading.enumerate()}
+    srv.stop()
+    reader.join(30)
+    assert not reader.is_alive() and reader.ended is not None
+    assert not srv._thread.is_alive() and fake.closed  # the server finished its shutdown, hooks closed
+    assert not {t.ident for t in threading.enumerate() if t.is_alive()} - before - {reader.ident}
+
+
+# ------------------------------------------------------------------------------------- end to end
+SEVEN_SCENES = {
+    "sensor": "rgbd",
+    "cameras": [
+        {
+            "model": "pinhole",
+            "width": 640,
+            "height": 480,
+            "intrinsics": {"fu": 585.0, "fv": 585.0, "cu": 320.0, "cv": 240.0},
+            "distortion": {"model": "radtan", "coefficients": [0.0, 0.0, 0.0, 0.0, 0.0]},
+        }
+    ],
+    "depth": {"scale": 1000.0, "invalid": [0, 65535]},
+}
+
+
+def listed(path: Path, n: int) -> list[tuple[str, str]]:
+    rows = [
+        line.split() for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")
+    ]
+    return [(t, name) for t, name in rows[:n]]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_end_to_end_workers_uvicorn_and_a_real_sequence(tmp_path: Path, shared_data: Path) -> None:
+    """25 frames of 7-Scenes over HTTP into a worker; the results equal `slam-service run`'s."""
+    from slam_service.pipeline.run import run_sequence
+    from slam_service.service.sessions import SessionManager
+
+    n = 25
+    seq = shared_data / "tum_7scenes_a"
+    app = build_service_app(
+        Settings(data_dir=tmp_path / "data"),
+        routers=(functools.partial(results_router, poll_s=0.01, keepalive_s=0.5, check_s=0.1),),
+        hooks_factory=lambda state: SessionManager(state.frames, max_live=1),
+    )
+    with ThreadedServer(app) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        manager = app.state.service.hooks
+        assert isinstance(manager, SessionManager)
+        sid = c.post("/v1/sessions", json=SEVEN_SCENES).json()["id"]
+        live = Reader(f"{srv.url}/v1/sessions/{sid}/events")
+        live.start()
+        for i, ((t, rgb), (_, depth)) in enumerate(
+            zip(listed(seq / "rgb.txt", n), listed(seq / "depth.txt", n), strict=True)
+        ):
+            files = {
+                "image": ("rgb", (seq / rgb).read_bytes()),
+                "depth": ("depth", (seq / depth).read_bytes()),
+            }
+            assert (
+                c.put(f"/v1/sessions/{sid}/frames/{i}", files=files, data={"timestamp": t}).status_code == 202
+            )
+        status = manager.wait_processed(sid, n - 1, timeout=120)
+        assert (status.frames_processed, status.frames_failed) == (n, 0)
+
+        # the same frames offline, as `slam-service run` does
+        report = run_sequence(seq, "rgbd", tmp_path / "run", max_frames=n)
+        run = tmp_path / "run"
+        tum = c.get(f"/v1/sessions/{sid}/trajectory?format=tum")
+        assert tum.headers["content-type"].startswith("text/plain")
+        assert tum.text == (run / "trajectory.tum").read_text()
+        assert (
+            c.get(f"/v1/sessions/{sid}/trajectory?format=tum&keyframes=true").text
+            == (run / "keyframes.tum").read_text()
+        )
+        traj = TrajectoryResponse.model_validate(c.get(f"/v1/sessions/{sid}/trajectory").json())
+        assert len(traj.poses) == report["frames_tracked"]
+        pose = Pose.model_validate(c.get(f"/v1/sessions/{sid}/pose").json())
+        assert pose.seq == n - 1 and pose.tracking in ("ok", "weak") and pose.covariance is None
+
+        # the map: json, ply and colmap agree with the engine's landmarks and the offline map
+        lm = manager.landmarks(sid)
+        order = np.argsort(lm.ids)
+        m = MapResponse.model_validate(c.get(f"/v1/sessions/{sid}/map").json())
+        assert m.total == report["landmarks"] == len(lm.ids) > 0
+        np.testing.assert_array_equal([p.xyz for p in m.points], lm.p_w[order])
+        assert [p.rgb for p in m.points] == lm.colour[order][:, ::-1].tolist()
+        _, v = read_ply_by_hand(c.get(f"/v1/sessions/{sid}/map?format=ply").content)
+        _, offline = read_ply_by_hand((run / "map.ply").read_bytes())
+        for axis in "xyz":
+            np.testing.assert_array_equal(v[axis], offline[axis])
+        rec = unzip_model(c.get(f"/v1/sessions/{sid}/map?format=colmap").content, tmp_path / "model")
+        kfs = parse_tum((run / "keyframes.tum").read_text(), "keyframes")
+        assert len(rec.images) == len(kfs) and len(rec.points3D) == len(lm.ids)
+        for k, T_w_c in enumerate(kfs.poses):
+            M = np.asarray(rec.images[k + 1].cam_from_world().matrix())
+            np.testing.assert_allclose(-M[:, :3].T @ M[:, 3], T_w_c[:3, 3], atol=1e-6)
+
+        # events: every frame's pose, in id order; a resume gives exactly the later ones
+        last = status.last_event_id
+        live.wait_for(lambda ms: bool(events_of(ms)) and events_of(ms)[-1]["id"] == last)
+        got = events_of(live.messages)
+        ids = [e["id"] for e in got]
+        assert ids == sorted(set(ids))
+        poses = [e for e in got if e["type"] == "pose"]
+        assert [e["seq"] for e in poses] == list(range(n))
+        assert pose.T_w_c is not None
+        np.testing.assert_allclose(poses[-1]["T_w_c"], pose.T_w_c)
+        assert sum(e["type"] == "keyframe" for e in got) == len(kfs)
+        middle = ids[len(ids) // 2]
+        resumed = Reader(f"{srv.url}/v1/sessions/{sid}/events", {"Last-Event-ID": str(middle)})
+        resumed.start()
+        resumed.wait_for(lambda ms: bool(events_of(ms)) and events_of(ms)[-1]["id"] == last)
+        assert events_of(resumed.messages) == [e for e in got if e["id"] > middle]
+
+        # ground truth and metrics: what evaluate (and the offline report) say on the same data
+        gt_text = (seq / "groundtruth.txt").read_bytes()
+        r = c.put(f"/v1/sessions/{sid}/ground-truth", content=gt_text, headers={"Content-Type": "text/plain"})
+        assert r.status_code == 201 and r.json()["poses"] == len(parse_tum(gt_text.decode(), "gt"))
+        metrics = c.get(f"/v1/sessions/{sid}/metrics").json()
+        MetricsResponse.model_validate(metrics)
+        oracle = evaluate(manager.trajectory(sid), parse_tum(gt_text.decode(), "gt"), align="se3").to_dict()
+        offline_eval = report["evaluation"]
+        for d in (oracle, offline_eval):
+            d.pop("plot")
+            assert metrics == json.loads(json.dumps({**d, "session_id": sid}))
+        assert metrics["ate"]["rmse"] < 0.1
+
+        # deleting the session ends the open streams with a session event
+        assert c.delete(f"/v1/sessions/{sid}").status_code == 204
+        for reader in (live, resumed):
+            reader.join(30)
+            assert reader.ended == "clean"
+            assert events_of(reader.messages)[-1] == {
+                "id": last + 1, "type": "session", "state": "closed", "detail": "the session was deleted",
+            }  # fmt: skip
