@@ -195,6 +195,7 @@ class UploadForm:
         self._header_value = b""
         self._disposition = b""
         self._header_bytes = 0
+        self._ended = False
         self._parser = MultipartParser(
             boundary,
             {
@@ -205,6 +206,7 @@ class UploadForm:
                 "on_header_value": self._on_header_value,
                 "on_header_end": self._on_header_end,
                 "on_headers_finished": self._on_headers_finished,
+                "on_end": self._on_end,
             },
         )
 
@@ -285,6 +287,9 @@ class UploadForm:
             else:
                 part.data += chunk
 
+    def _on_end(self) -> None:
+        self._ended = True
+
     def _on_part_end(self) -> None:
         if self._part.target == "field":
             self.fields[self._part.name] = bytes(self._part.data)
@@ -310,6 +315,8 @@ class UploadForm:
             self._parser.finalize()
         except FormParserError as e:
             raise ApiError.bad_request(f"the multipart body is malformed: {e}") from None
+        if not self._ended:
+            raise ApiError.bad_request("the multipart body ends before its closing boundary (truncated?)")
         await self._flush()
 
 
