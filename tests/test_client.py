@@ -360,6 +360,30 @@ def test_cancel_midway_idempotency_and_a_malicious_archive(
         upload_sequence(str(client.http.base_url), evil, "rgbd", tmp_path / "out")
 
 
+@pytest.mark.slow
+def test_sigkill_of_the_worker_mid_batch_is_invisible(
+    tum: Reference, tmp_path: Path, server: ThreadedServer
+) -> None:
+    """The session's worker dies mid-upload: the manager restarts it and replays the stored frames; the
+    operation goes on and the trajectory is still run's, byte for byte."""
+    app: Any = server.server.config.app
+    manager = app.state.service.hooks
+    assert isinstance(manager, SessionManager)
+    with SlamClient(server.url) as c:
+        op = c.upload(zip_folder(tum.folder, tmp_path / "seq.zip"), "rgbd")
+        deadline = time.monotonic() + 60
+        while c.get_operation(op.id).metadata.frames_done < 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        pid = manager.status(op.id).pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        done = c.wait_operation(op.id, poll_s=0.1, timeout_s=120)
+        assert done.metadata.state == "succeeded", done.error
+        assert manager.status(op.id).pid != pid
+        assert c.trajectory_text(op.id) == (tum.out / "trajectory.tum").read_text()
+
+
 # -------------------------------------------------------------------------------------- crash test
 SERVE = """
 import sys

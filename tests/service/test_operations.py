@@ -50,7 +50,7 @@ from slam_service.service.operations import (
     safe_filename,
     session_setup,
 )
-from slam_service.service.sessions import SessionManager
+from slam_service.service.sessions import CapacityError, SessionManager
 from slam_service.service.store import ANY_OWNER, ConflictError, OperationRecord
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -378,6 +378,33 @@ def test_a_crash_mid_batch_resumes_from_the_stored_frames(tmp_path: Path) -> Non
         second.runner.shutdown()
         second.manager.shutdown()
         second.frames.close()
+
+
+def test_a_full_service_makes_the_upload_wait_for_a_slot(tmp_path: Path) -> None:
+    """CapacityError (every live session busy) is retried, not a failure."""
+    archive = zip_folder(tum_folder(tmp_path / "seq", 3), tmp_path / "seq.zip")
+    s = service(tmp_path / "data", capacity_retry_s=0.01)
+    refusals = iter([True, False, True, False])
+    real_put, real_created = s.manager.put_frame, s.manager.session_created
+
+    def busy(call: Any) -> Any:
+        def wrapper(*a: Any, **kw: Any) -> Any:
+            if next(refusals, False):
+                raise CapacityError("2 live sessions (the cap), all processing frames")
+            return call(*a, **kw)
+
+        return wrapper
+
+    s.manager.session_created = busy(real_created)  # type: ignore[method-assign]
+    s.manager.put_frame = busy(real_put)  # type: ignore[method-assign]
+    try:
+        op, _ = submit(s.runner, archive)
+        done = s.runner.run_operation(op.id)
+        assert done.state == "succeeded", done.error
+        assert s.made[-1].processed == [0, 1, 2]
+    finally:
+        s.manager.shutdown()
+        s.frames.close()
 
 
 def test_an_operation_whose_archive_was_never_placed_is_aborted(svc: Service) -> None:
