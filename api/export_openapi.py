@@ -12,16 +12,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from api.service_app import build_service_app
+from api.routes_results import results_router
+from api.service_app import RouterFactory, build_service_app
 from api.settings import Settings
 
 REGENERATE = ".venv/bin/python -m api.export_openapi > api/openapi.json"
+#: The routers ``slam-service serve`` mounts besides build_service_app's own (sessions, frames, samples).
+ROUTERS: tuple[RouterFactory, ...] = (results_router,)
 
 
 def openapi_document() -> dict[str, Any]:
     """The OpenAPI document of the service app (building it touches no file; the document does not
     depend on the settings' values)."""
-    return build_service_app(Settings(data_dir=Path("data"))).openapi()
+    return build_service_app(Settings(data_dir=Path("data")), routers=ROUTERS).openapi()
 
 
 def dumps(document: dict[str, Any]) -> str:
