@@ -530,7 +530,7 @@ def uploads_router(state: "ServiceState", *, max_parallel: int = 1, max_ahead: i
             _check_archive_head(bytes(form.archive_head), form.archive_bytes)
             camera = form.fields.get("camera")
             if camera is not None:
-                _check_camera(camera)
+                await asyncio.to_thread(_check_camera, camera)  # up to 1 MiB of YAML: not on the loop
                 await asyncio.to_thread(staged.camera_path.write_bytes, camera)
             digest = request_sha256(options, form.archive_sha256, camera)
 
