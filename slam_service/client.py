@@ -52,6 +52,7 @@ from api.schemas import (
     SampleBatchAck,
     Session,
     SessionCreate,
+    SessionEvent,
     SessionList,
     TrajectoryResponse,
 )
@@ -353,10 +354,12 @@ class SlamClient:
     ) -> Iterator[Event | RawEvent]:
         """The session's events as they happen (Server-Sent Events), typed by :data:`api.schemas.Event`.
 
-        After a dropped connection the stream is resumed with ``Last-Event-ID`` (waiting the server's
-        ``retry:``), at most ``max_reconnects`` times in a row; it ends when the server ends it (after a
-        ``session`` event). ``read_timeout_s`` bounds the silence between two messages (the server sends a
-        keep-alive comment every 15 s); None waits forever."""
+        The iterator ends after a ``session`` event (the session was closed, failed or deleted: the server
+        ends the stream then). A stream that drops or ends without one (the service restarting) is resumed
+        with ``Last-Event-ID`` after the server's ``retry:`` delay, at most ``max_reconnects`` times in a
+        row without an event in between (then the transport error is raised, or the iterator ends);
+        ``reconnect=False`` never resumes. ``read_timeout_s`` bounds the silence between two messages (the
+        server sends a keep-alive comment every 15 s); None waits forever."""
         cursor = last_event_id
         retry_s = 2.0
         failures = 0
@@ -382,12 +385,17 @@ class SlamClient:
                         if message.id is not None:
                             cursor = message.id
                         yield event
-                return  # the server ended the stream
+                        if isinstance(event, SessionEvent):
+                            return  # the last event of the session's stream
             except (httpx.TransportError, httpx.StreamError):
                 failures += 1
                 if not reconnect or failures > max_reconnects:
                     raise
-                time.sleep(retry_s)
+            else:  # ended without a session event: the service stopped
+                failures += 1
+                if not reconnect or failures > max_reconnects:
+                    return
+            time.sleep(retry_s)
 
     def put_ground_truth(self, session_id: str, tum: str | bytes | os.PathLike[str]) -> GroundTruthAck:
         """Store the ground truth: TUM text (``t tx ty tz qx qy qz qw``) of the left camera, or a file."""

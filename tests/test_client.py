@@ -39,7 +39,7 @@ import pytest
 
 from api.routes_results import results_router
 from api.routes_uploads import uploads_router
-from api.schemas import KeyframeEvent, Operation, PoseEvent, TrackingEvent
+from api.schemas import KeyframeEvent, Operation, PoseEvent, SessionEvent, TrackingEvent
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.client import ClientError, RawEvent, SlamClient, format_timestamp
@@ -115,6 +115,9 @@ def test_server_sent_events_are_parsed_and_resumed_with_last_event_id() -> None:
     second = (
         f"id: 3\nevent: keyframe\ndata: {json.dumps({'id': 3, 'type': 'keyframe', 'kf_id': 0, 'seq': 1, 't': 1.0, 'T_w_c': T, 'landmarks': 5})}\n\n"
         "id: 4\nevent: novelty\ndata: {}\n\n"
+    )  # ends without a session event: the service stopped; the client resumes
+    last = (
+        'id: 5\nevent: session\ndata: {"id": 5, "type": "session", "state": "closed"}\n\nid: 6\ndata: {}\n\n'
     )
     seen: list[str | None] = []
 
@@ -127,15 +130,17 @@ def test_server_sent_events_are_parsed_and_resumed_with_last_event_id() -> None:
         seen.append(req.headers.get("last-event-id"))
         if len(seen) == 1:
             return httpx.Response(200, stream=Dropped(), headers={"content-type": "text/event-stream"})
-        return httpx.Response(200, content=second.encode(), headers={"content-type": "text/event-stream"})
+        body = second if len(seen) == 2 else last
+        return httpx.Response(200, content=body.encode(), headers={"content-type": "text/event-stream"})
 
     events = list(mock_client(handler).events("s1"))
-    assert seen == [None, "2"]  # resumed after the last event received
+    assert seen == [None, "2", "4"]  # resumed after the last event received, each time
     assert isinstance(events[0], PoseEvent) and events[0].seq == 0
     assert isinstance(events[1], TrackingEvent) and events[1].state == "weak"  # data lines joined
     assert isinstance(events[2], KeyframeEvent) and events[2].landmarks == 5
     assert events[3] == RawEvent(4, "novelty", "{}")
-    assert len(events) == 4
+    assert isinstance(events[4], SessionEvent) and events[4].state == "closed"
+    assert len(events) == 5  # nothing after the session event
 
 
 def test_timestamps_are_sent_exactly() -> None:
