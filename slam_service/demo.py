@@ -1,7 +1,9 @@
 """`make demo`: estimate and evaluate end to end, with figures that are measured, not quoted.
 
-1. Visual SLAM on the bundled sample (``data/sample``: a 3 s RGB-D sequence from our simulator, with
-   exact ground truth): ``slam-service run`` in-process, outputs in ``out/demo/slam``, accuracy printed.
+1. The service as users deploy it: start ``slam-service serve`` on a free loopback port, upload the
+   bundled sample (``data/sample``: a 3 s RGB-D sequence from our simulator, with exact ground truth) as a
+   batch with the client, show the operation's progress, download trajectory, map and metrics to
+   ``out/demo/slam``, print the measured accuracy, stop the server.
 2. The notes' filtering example at full scale: a ground robot drives a waypoint loop under PID control
    (notes 5.1), its wheel odometry and GPS are simulated with noise, an EKF fuses them (notes 4,
    errata 11), and dead reckoning and the EKF are scored against the exact ground truth.
@@ -98,10 +100,41 @@ SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 
 
 def run_slam_demo(sample: Path, out: Path) -> dict:
-    """The pipeline on the bundled sample, exactly as ``slam-service run`` runs it."""
-    from slam_service.pipeline.run import run_sequence
+    """The sample through a real ``slam-service serve`` subprocess and the upload client."""
+    import signal
+    import subprocess
+    import tempfile
 
-    return run_sequence(sample, "rgbd", out)
+    from slam_service.upload import upload_sequence
+
+    with tempfile.TemporaryDirectory(prefix="slam-demo-") as data_dir:
+        cmd = [sys.executable, "-m", "slam_service.cli", "serve", "--data-dir", data_dir, "--port", "0"]
+        cmd += ["--log-level", "warning"]
+        server = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        try:
+            assert server.stdout is not None
+            line = server.stdout.readline()
+            if "listening on" not in line:
+                raise RuntimeError(f"the server did not start: {line.strip()!r}")
+            url = line.strip().rsplit(" ", 1)[-1]
+            print(f"server: {url} (data in {data_dir})")
+            last = [-1]
+
+            def progress(op) -> None:  # type: ignore[no-untyped-def]
+                md = op.metadata
+                if md.frames_done != last[0] or op.done:
+                    last[0] = md.frames_done
+                    fps = f"{md.fps:.1f} frames/s" if md.fps is not None else ""
+                    end = "\n" if op.done else ""
+                    sys.stdout.write(
+                        f"\r  {md.stage:<9} {md.frames_done}/{md.frames_total or '?'} frames {fps}   {end}"
+                    )
+                    sys.stdout.flush()
+
+            return upload_sequence(url, sample, "rgbd", out, progress=progress)
+        finally:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=60)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,11 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     r = run_slam_demo(args.sample, args.out / "slam")
-    ate = r["evaluation"]["ate"]
+    metrics = json.loads((args.out / "slam" / "metrics.json").read_text())
     print(
-        f"SLAM on {args.sample.name}: tracked {r['frames_tracked']}/{r['frames_in']} frames, {r['keyframes']} "
-        f"keyframes, {r['landmarks']} landmarks, {r['fps']:.1f} frames/s; ATE rmse {ate['rmse']:.4f} m "
-        f"(SE(3), max {ate['max']:.4f} m) -> {args.out / 'slam'}/"
+        f"SLAM on {args.sample.name} through the service: {r['frames_done']}/{r['frames_total']} frames in "
+        f"{r['wall_time_s']:.1f} s; ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}, "
+        f"{metrics.get('matched', '?')} poses) -> {args.out / 'slam'}/"
     )
     s = run_demo(args.out / "ekf", args.seed)
     print(

@@ -1,4 +1,4 @@
-"""`make demo` end to end on the bundled sample (data/sample, committed)."""
+"""`make demo` end to end: a real `slam-service serve`, the bundled sample uploaded through the client."""
 
 from __future__ import annotations
 
@@ -19,10 +19,12 @@ def test_bundled_sample_is_small_and_complete() -> None:
 def test_demo_runs_and_reports_measured_accuracy(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    report = json.loads((tmp_path / "slam" / "report.json").read_text())
-    rmse = report["evaluation"]["ate"]["rmse"]
-    assert f"ATE rmse {rmse:.4f} m" in out  # the printed figure is the measured one
+    metrics = json.loads((tmp_path / "slam" / "metrics.json").read_text())
+    rmse = metrics["ate"]["rmse"]
+    assert f"ATE rmse {rmse:.4f} m" in out  # the printed figure is the one the service measured
     assert rmse < 0.03
-    assert report["frames_tracked"] == report["frames_in"]
+    assert "61/61 frames" in out
+    for name in ("trajectory.tum", "keyframes.tum", "map.ply"):
+        assert (tmp_path / "slam" / name).stat().st_size > 0
     ekf = json.loads((tmp_path / "ekf" / "report.json").read_text())
     assert ekf["ekf"]["ate"]["rmse"] < ekf["dead_reckoning"]["ate"]["rmse"]
