@@ -34,6 +34,7 @@ import json
 import logging
 import re
 import tempfile
+import threading
 import zipfile
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
@@ -366,6 +367,7 @@ def results_router(
     keepalive_s: float = 15.0,
     check_s: float = 1.0,
     batch: int = 256,
+    stopping: threading.Event | None = None,
 ) -> APIRouter:
     """The result routes over ``state``'s hooks (mounted under /v1).
 
@@ -374,8 +376,10 @@ def results_router(
     each ``await send`` waiting for the client (so a subscriber holds at most ``batch`` events plus the
     transport's buffer); sends a ``: keep-alive`` comment after ``keepalive_s`` of silence; and every
     ``check_s`` looks the session up: deleted, ``closed`` or ``failed``, a last ``session`` event ends the
-    stream; when the service stops (hooks closed) it ends without one (the client resumes). A stream
-    cancelled by the client or by the server's shutdown timeout leaves nothing behind."""
+    stream. Once ``stopping`` is set (by whoever stops the server, before uvicorn waits for open responses
+    to finish), or the hooks are closed, a stream ends cleanly without one (the client resumes later).
+    Otherwise uvicorn cancels an open stream at its graceful-shutdown timeout
+    (``server.GRACEFUL_SHUTDOWN_S``): the client sees a truncated body; nothing is left running either way."""
     if not (poll_s > 0 and keepalive_s > 0 and check_s > 0 and batch >= 1):
         raise ValueError(
             f"poll_s, keepalive_s and check_s must be > 0 and batch >= 1, got {poll_s}, {keepalive_s}, "
@@ -580,6 +584,9 @@ def results_router(
         yield f"retry: {RETRY_MS}\n\n"
         last_sent = last_check = loop.time()
         while True:
+            if stopping is not None and stopping.is_set():
+                yield ": the service is stopping; reconnect with Last-Event-ID to resume\n\n"
+                return
             got = events.after(cursor, limit=batch) if events.last_id > cursor else []
             if got:
                 if got[0].id > cursor + 1:  # ids are consecutive: the log dropped some before we read them

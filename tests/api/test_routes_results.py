@@ -13,6 +13,8 @@ from __future__ import annotations
 import functools
 import io
 import json
+import subprocess
+import sys
 import threading
 import zipfile
 from collections.abc import Iterator
@@ -525,7 +527,8 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
     got = events_of(messages)
     # the lost-before-any-map pose (1) and the frame error (7) have no schema form; ids are the engine's
     assert [(e["id"], e["type"]) for e in got] == [
-        (2, "pose"), (3, "tracking"), (4, "keyframe"), (5, "pose"), (6, "tracking"), (8, "pose"), (9, "session"),
+        (2, "pose"), (3, "tracking"), (4, "keyframe"), (5, "pose"),
+        (6, "tracking"), (8, "pose"), (9, "session"),
     ]  # fmt: skip
     assert got[0] == {
         "id": 2,
@@ -538,7 +541,8 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
     assert got[1] == {"id": 3, "type": "tracking", "state": "ok", "reason": "initialised", "seq": 1}
     # the new keyframe with its own pose from the updates (keyframe 3's correction is not sent)
     assert got[2] == {
-        "id": 4, "type": "keyframe", "kf_id": 7, "seq": 1, "t": t[1] / 1e9, "T_w_c": T[1].tolist(), "landmarks": 0,
+        "id": 4, "type": "keyframe", "kf_id": 7, "seq": 1, "t": t[1] / 1e9,
+        "T_w_c": T[1].tolist(), "landmarks": 0,
     }  # fmt: skip
     assert got[4]["state"] == "weak" and got[4]["reason"] == "few PnP inliers"
     assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": "the session was deleted"}
@@ -679,7 +683,15 @@ def test_metrics_queries(client: TestClient, fake: FakeResults) -> None:
     ]:
         r = client.get(f"/v1/sessions/{sid}/metrics", params=params)
         assert r.status_code == 200, r.text
-        oracle = evaluate(est, gt, align=align, max_dt_s=0.01, rpe_delta=delta, rpe_unit=unit).to_dict()  # type: ignore[arg-type]
+        report = evaluate(
+            est,
+            gt,
+            align=align,  # type: ignore[arg-type]
+            max_dt_s=0.01,
+            rpe_delta=delta,
+            rpe_unit=unit,  # type: ignore[arg-type]
+        )
+        oracle = report.to_dict()
         oracle.pop("plot")
         assert r.json() == json.loads(json.dumps({**oracle, "session_id": sid}))
 
@@ -899,18 +911,67 @@ def test_a_stream_ends_when_the_server_stops(
 ) -> None:
     # uvicorn waits this long for open responses before it cancels them (then the lifespan closes)
     monkeypatch.setattr(server_module, "GRACEFUL_SHUTDOWN_S", 1)
+    before = set(threading.enumerate())
     app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05)
     srv = ThreadedServer(app).start()
     sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
     reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
     reader.start()
     reader.wait_for(lambda ms: any("comment" in m for m in ms))
-    before = {t.ident for t in threading.enumerate()}
     srv.stop()
     reader.join(30)
     assert not reader.is_alive() and reader.ended is not None
-    assert not srv._thread.is_alive() and fake.closed  # the server finished its shutdown, hooks closed
-    assert not {t.ident for t in threading.enumerate() if t.is_alive()} - before - {reader.ident}
+    assert fake.closed  # the server got through its shutdown: the lifespan closed the hooks
+    # no thread of the server is left (uvicorn's, the event loop's executor)
+    assert [t.name for t in threading.enumerate() if t not in before] == []
+
+
+@pytest.mark.timeout(60)
+def test_a_stream_ends_cleanly_once_told_the_service_is_stopping(tmp_path: Path, fake: FakeResults) -> None:
+    stopping = threading.Event()
+    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05, stopping=stopping)
+    with ThreadedServer(app) as srv:
+        sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
+        fill(fake, sid)
+        reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
+        reader.start()
+        reader.wait_for(lambda ms: len(events_of(ms)) == 6)
+        stopping.set()  # what the server's owner does before uvicorn waits for open responses
+        reader.join(30)
+        assert reader.ended == "clean"
+        assert reader.messages[-1] == {
+            "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
+        }
+        assert [e["id"] for e in events_of(reader.messages)] == [2, 3, 4, 5, 6, 8]  # no session event
+
+
+def test_importing_the_routes_loads_no_gtsam_opencv_pycolmap_or_matplotlib() -> None:
+    """DESIGN.md, "Process model": pycolmap and matplotlib load on the first COLMAP / metrics request,
+    and neither of them, nor the API, ever loads gtsam or OpenCV."""
+    code = (
+        "import sys\n"
+        "import api.routes_results, api.export_openapi\n"
+        "heavy = ('gtsam', 'cv2', 'pycolmap', 'matplotlib')\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+        "import slam_service.io.colmap_model, slam_service.eval\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    repo = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[:2] == ["[]", "['matplotlib', 'pycolmap']"]
+
+
+def test_a_ground_truth_over_the_body_limit_is_413(tmp_path: Path, fake: FakeResults) -> None:
+    app = build_service_app(
+        Settings(data_dir=tmp_path / "data", max_body_bytes=1024),
+        routers=(results_router,),
+        hooks_factory=lambda _state: fake,
+    )
+    with TestClient(app) as c:
+        sid = create(c)
+        body = GOOD + "".join(f"{2 + i}.0 0 0 0 0 0 0 1\n" for i in range(100))
+        problem(put_gt(c, sid, body), 413)
+        assert put_gt(c, sid, GOOD).status_code == 201
 
 
 # ------------------------------------------------------------------------------------- end to end
