@@ -920,7 +920,8 @@ def test_a_stream_ends_when_the_server_stops(
     reader.wait_for(lambda ms: any("comment" in m for m in ms))
     srv.stop()
     reader.join(30)
-    assert not reader.is_alive() and reader.ended is not None
+    assert not reader.is_alive() and reader.ended is not None, reader.ended
+    assert not srv._thread.is_alive()
     assert fake.closed  # the server got through its shutdown: the lifespan closed the hooks
     # no thread of the server is left (uvicorn's, the event loop's executor)
     assert [t.name for t in threading.enumerate() if t not in before] == []
