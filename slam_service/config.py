@@ -46,6 +46,9 @@ class TrackingConfig(_Strict):
     ratio: float = Field(0.9, gt=0, le=1, description="best / second-best descriptor distance bound")
     pnp_threshold_px: float = Field(3.0, gt=0, description="RANSAC PnP inlier threshold [px]")
     pnp_confidence: float = Field(0.9999, gt=0, lt=1, description="RANSAC confidence")
+    pnp_method: Literal["pycolmap", "opencv"] = Field(
+        "pycolmap", description="RANSAC PnP: pycolmap (LO-RANSAC P3P) | opencv (SQPnP RANSAC + LM)"
+    )
     min_inliers_ok: int = Field(40, ge=6, description="PnP inliers for state ok")
     min_inliers_weak: int = Field(15, ge=6, description="PnP inliers for state weak (below: lost)")
     max_lost_frames: int = Field(3, ge=1, description="consecutive lost frames before re-initialising")
@@ -67,6 +70,15 @@ class TrackingConfig(_Strict):
     )
     mono_track_spacing_px: float = Field(
         10.0, gt=0, description="mono: new tracks start at features at least this far from a track [px]"
+    )
+    mono_max_tracks: int = Field(
+        0, ge=0, description="mono: KLT tracks at most (0: as many as the frame has features)"
+    )
+    mono_init_max_points: int = Field(
+        250,
+        ge=0,
+        description="mono: landmarks of the initial map at most (0: all the initialiser keeps); bounds the "
+        "backend's cost of marginalising the first two keyframes",
     )
     mono_min_parallax_deg: float = Field(
         1.0, gt=0, lt=90, description="mono: a track becomes a landmark once its rays differ this much"

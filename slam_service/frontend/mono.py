@@ -37,7 +37,12 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from slam_service.config import TrackingConfig
-from slam_service.frontend.initialization import InitOptions, initialize_two_view, median_ray_angle_deg
+from slam_service.frontend.initialization import (
+    InitOptions,
+    InitStatus,
+    initialize_two_view,
+    median_ray_angle_deg,
+)
 from slam_service.frontend.local_map import KeyframeRecord
 from slam_service.frontend.matching import track_klt
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
@@ -54,6 +59,8 @@ BoolArray = NDArray[np.bool_]
 _DESCRIPTOR_RADIUS_PX = 2.0
 # projection search skips features this close to a track (they are that track's point) [px]
 _TRACK_EXCLUSION_PX = 3.0
+# the pose is re-estimated after the projection search when it adds this fraction of the tracked points
+_REESTIMATE_FRACTION = 0.1
 
 
 class MonoTrackingError(ValueError):
@@ -103,6 +110,7 @@ class _InitState:
     ref: FrameObservation
     uv: FloatArray  # (N, 2) in the last frame, NaN once lost
     frames: list[tuple[int, int, FloatArray]] = field(default_factory=list)  # (seq, t_ns, uv) after ref
+    next_attempt: int = 1  # frames after ref before the next two-view attempt
 
 
 def _skew(t: FloatArray) -> FloatArray:
@@ -198,17 +206,34 @@ class MonoTracker(Tracker):
         uv0 = st.ref.features.uv[alive]
         if median_ray_angle_deg(uv0, st.uv[alive], self.camera) < opt.min_median_parallax_deg:
             return self._lost(obs, "initialising: waiting for parallax")
+        if len(st.frames) < st.next_attempt:
+            return self._lost(obs, "initialising: waiting for parallax")
         self.init_attempts += 1
         init = initialize_two_view(uv0, st.uv[alive], self.camera, opt)
         if not init.success or init.T_c1_c0 is None:
+            p = init.median_parallax_deg
+            if init.status == InitStatus.LOW_PARALLAX and p > 0.0:
+                # parallax grows about linearly with the baseline: try again when it should be enough
+                # (a two-view attempt costs ~100x a tracked frame)
+                st.next_attempt = math.ceil(
+                    len(st.frames) * min(max(opt.min_median_parallax_deg / p, 1.1), 2.0)
+                )
             return self._lost(obs, f"initialising: {init.reason}")
-        return self._create_initial_map(obs, alive[init.indices], init.points, init.T_c1_c0)
+        sel, points = alive[init.indices], init.points
+        cap = cfg.mono_init_max_points
+        if cap and len(sel) > cap:
+            # the lowest feature indices: the strongest of each image cell, so the kept points stay spread
+            keep = np.sort(np.argsort(sel, kind="stable")[:cap])
+            sel, points = sel[keep], points[keep]
+        return self._create_initial_map(obs, sel, points, init.T_c1_c0)
 
     def _new_reference(self, obs: FrameObservation, why: str = "") -> TrackingResult:
         if len(obs.features) < self.init_options.min_points:
             self._init = None
             return self._lost(obs, f"initialising: {len(obs.features)} features, too few for a reference")
-        self._init = _InitState(obs, obs.features.uv.copy())
+        # the features come strongest-per-cell first: the first ones are spread over the image
+        cap = self.config.mono_max_tracks or len(obs.features)
+        self._init = _InitState(obs, obs.features.uv[:cap].copy())
         return self._lost(obs, "initialising: reference frame" + (f" ({why})" if why else ""))
 
     def _create_initial_map(
@@ -265,18 +290,14 @@ class MonoTracker(Tracker):
                 T_prev, prev_seq = T, seq
         # the motion model: the last localised frame to this one
         self._velocity = self._step(se3_inverse(T_prev) @ T_w_c1, obs.seq - prev_seq)
-        # tracks: the landmarks, the reference's other live tracks (candidates of kf0), then new candidates
+        # tracks: the landmarks, then candidates at this frame's free features. The reference's other tracks
+        # are not kept: triangulated later, they would tie hundreds more landmarks to keyframe 0, and the
+        # fixed-lag smoother's marginalisation of keyframes 0 and 1 grows with the square of that number
+        # (measured on KITTI with a 400-point initial map: 0.86 s and 0.73 s for those two updates, 0.24 s
+        # and 0.16 s without the extra tracks)
         self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
         self._add_tracks(uv1, ids, np.full(len(ids), -1), uv1, desc)
-        rest = np.setdiff1d(np.flatnonzero(np.isfinite(st.uv[:, 0])), sel)
-        self._add_tracks(
-            st.uv[rest], np.full(len(rest), -1), np.full(len(rest), kf0_id), ref.features.uv[rest],
-            ref.features.descriptors[rest],
-        )  # fmt: skip
         self._cand_obs = {}
-        cand = self._tracks.lm < 0
-        self._cand_obs[kf0_id] = (self._tracks.uid[cand], self._tracks.uv0[cand])
-        self._cand_obs[kf1_id] = (self._tracks.uid[cand], self._tracks.uv[cand])
         self._seed_tracks(obs, kf1_id)
         self._last_kf = kf1
         self._keyframe_msg = msg1
@@ -330,7 +351,8 @@ class MonoTracker(Tracker):
         """New candidates at the features of keyframe ``kf_id`` that are far from every track, until there
         are as many tracks as features (the features come strongest-per-cell first: they stay spread)."""
         feats = obs.features
-        room = len(feats) - len(self._tracks)
+        cap = self.config.mono_max_tracks or len(feats)
+        room = min(cap, len(feats)) - len(self._tracks)
         if room <= 0 or len(feats) == 0:
             return
         free = np.ones(len(feats), bool)
@@ -492,6 +514,16 @@ class MonoTracker(Tracker):
         if len(ids) == 0:
             return T, tr
         lm_rows = np.flatnonzero(tr.lm >= 0)
+        if len(ids) < _REESTIMATE_FRACTION * len(lm_rows):
+            # a few more points barely move a pose from many: keep T, take the matches it explains
+            T_c_w = se3_inverse(T)
+            proj, valid = self.camera.project(self.map.p_w[ids] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
+            good = valid & (np.linalg.norm(proj - feats.uv[feat], axis=1) < cfg.pnp_threshold_px)
+            ids, feat = ids[good], feat[good]
+            n = len(ids)
+            self._tracks = tr
+            self._add_tracks(feats.uv[feat], ids, np.full(n, -1), feats.uv[feat], feats.descriptors[feat])
+            return T, self._tracks
         all_ids = np.concatenate([tr.lm[lm_rows], ids])
         all_uv = np.concatenate([tr.uv[lm_rows], feats.uv[feat]])
         T2, inl = self._pnp_uv(all_ids, all_uv)

@@ -257,6 +257,7 @@ class Tracker:
             self.camera,
             threshold_px=self.config.pnp_threshold_px,
             confidence=self.config.pnp_confidence,
+            method=self.config.pnp_method,
             seed=self.config.seed,
         )
         if not r.success:
