@@ -12,13 +12,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from api.routes_results import results_router
+from api.routers import SERVICE_ROUTERS
 from api.service_app import RouterFactory, build_service_app
 from api.settings import Settings
 
 REGENERATE = ".venv/bin/python -m api.export_openapi > api/openapi.json"
 #: The routers ``slam-service serve`` mounts besides build_service_app's own (sessions, frames, samples).
-ROUTERS: tuple[RouterFactory, ...] = (results_router,)
+ROUTERS: tuple[RouterFactory, ...] = SERVICE_ROUTERS
 
 
 def openapi_document() -> dict[str, Any]:

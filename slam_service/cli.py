@@ -319,8 +319,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import pydantic
 
-    from api.routes_results import results_router
-    from api.routes_uploads import uploads_router
+    from api.routers import SERVICE_ROUTERS
     from api.routes_viewer import mount_viewer
     from api.service_app import ServiceState, build_service_app
     from api.settings import Settings
@@ -342,7 +341,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     app = build_service_app(
         settings,
-        routers=(results_router, uploads_router),
+        routers=SERVICE_ROUTERS,
         hooks_factory=manager,
         status_for={CapacityError: 503},
     )

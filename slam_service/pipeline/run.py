@@ -112,7 +112,8 @@ def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: Pipe
     write_tum(out / "trajectory.tum", traj)
     write_tum(out / "keyframes.tum", kfs)
     ids, p_w, colour = pipeline.landmarks()
-    write_ply(out / "map.ply", p_w, colour if pipeline.setup.mode == "rgbd" else None)
+    rgb = colour[:, ::-1] if pipeline.setup.mode == "rgbd" else None  # the pipeline samples BGR images
+    write_ply(out / "map.ply", p_w, rgb)
     # COLMAP: the keyframes in the camera the observations are measured in (rectified / pinhole left)
     m = pipeline.tracker.map
     kf_list = sorted(m.keyframes.values(), key=lambda k: k.kf_id)
@@ -130,7 +131,7 @@ def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: Pipe
         np.stack([k.T_w_c for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
         p_w,
         image_names=[f"kf_{k.kf_id:06d}_{k.t_ns}.png" for k in kf_list],
-        colors=colour if pipeline.setup.mode == "rgbd" else None,
+        colors=rgb,
         obs_image=np.asarray(obs_img, np.int64),
         obs_point=np.asarray(obs_pt, np.int64),
         obs_uv=np.asarray(obs_uv, np.float64).reshape(-1, 2),

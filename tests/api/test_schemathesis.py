@@ -11,15 +11,27 @@ import schemathesis
 from hypothesis import HealthCheck
 from hypothesis import settings as hsettings
 
-from api.service_app import build_service_app
+from api.routers import SERVICE_ROUTERS
+from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.server import ThreadedServer
+from slam_service.service.sessions import CapacityError, SessionManager
 
 
 @pytest.fixture(scope="module")
 def server_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     data: Path = tmp_path_factory.mktemp("schemathesis")
-    app = build_service_app(Settings(data_dir=data))
+    settings = Settings(data_dir=data, max_live_sessions=8)
+
+    def manager(state: ServiceState) -> SessionManager:
+        m = SessionManager(state.frames, max_live=settings.max_live_sessions, idle_timeout_s=5.0)
+        m.start()
+        return m
+
+    # the app exactly as `slam-service serve` builds it: every router, a session manager with workers
+    app = build_service_app(
+        settings, routers=SERVICE_ROUTERS, hooks_factory=manager, status_for={CapacityError: 503}
+    )
     with ThreadedServer(app) as server:
         yield server.url
 

@@ -27,6 +27,7 @@ import yaml
 from fastapi.testclient import TestClient
 
 from api.problems import PROBLEM_JSON
+from api.routers import SERVICE_ROUTERS
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.files import FrameStore
@@ -232,7 +233,7 @@ def _refs(node: Any) -> Iterator[str]:
 
 
 def test_every_reference_of_the_openapi_document_resolves(tmp_path: Path) -> None:
-    doc = build_service_app(Settings(data_dir=tmp_path / "data")).openapi()
+    doc = build_service_app(Settings(data_dir=tmp_path / "data"), routers=SERVICE_ROUTERS).openapi()
     components = doc["components"]["schemas"]
     refs = set(_refs(doc))
     assert {
