@@ -119,6 +119,15 @@ def worker_session(pid: int) -> str | None:
     return m.group(1) if m else None
 
 
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU time of ``pid`` [s] (fields 14 and 15 of ``/proc/PID/stat``), None when gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def load1() -> float:
     return os.getloadavg()[0]
 
@@ -294,6 +303,9 @@ class LiveResult:
     worker_mem: list[tuple[str, ProcMem, int | None]] = field(default_factory=list)  # sid, mem, processed
     settle_s: float = 0.0
     settled: bool = False
+    not_ingested: int = 0  # frames acknowledged whose hand-over to a worker failed (server log)
+    api_cpu_s: float = 0.0  # CPU time of the API process while streaming
+    worker_cpu_s: float = 0.0  # CPU time of all workers while streaming
     errors: list[str] = field(default_factory=list)
 
 
@@ -321,18 +333,33 @@ def _stream(
 
 
 class _Sampler:
-    """Polls the server's children every ``interval`` s: distinct worker pids and their peak RSS."""
+    """Polls the server's children every ``interval`` s: the distinct worker pids (a worker evicted and
+    restored is a new one) and the latest CPU time of each, so a worker gone meanwhile still counts."""
 
     def __init__(self, server: Server, interval: float = 0.5) -> None:
         self.server = server
         self.interval = interval
         self.seen: dict[int, str] = {}
+        self.cpu: dict[int, float] = {}
+        self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="proc-sampler", daemon=True)
+
+    def poll(self) -> tuple[float, float]:
+        """Update; return the CPU seconds of the API process and of every worker seen so far."""
+        with self._lock:
+            workers = self.server.workers()
+            self.seen.update(workers)
+            for pid in (*workers, self.server.proc.pid):
+                c = cpu_s(pid)
+                if c is not None:
+                    self.cpu[pid] = c
+            api = self.cpu.get(self.server.proc.pid, 0.0)
+            return api, sum(c for pid, c in self.cpu.items() if pid in self.seen)
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.seen.update(self.server.workers())
+            self.poll()
             self._stop.wait(self.interval)
 
     def __enter__(self) -> _Sampler:
@@ -342,7 +369,7 @@ class _Sampler:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self.seen.update(self.server.workers())
+        self.poll()
 
 
 def _processed(client: SlamClient, sid: str) -> int | None:
@@ -368,7 +395,8 @@ def run_live(
     from slam_service.client import ClientError, SlamClient
 
     data = work / f"live-{mode}-{n}"
-    server = start_server(mode, data, work / f"live-{mode}-{n}.log", args.max_live)
+    log = work / f"live-{mode}-{n}.log"
+    server = start_server(mode, data, log, args.max_live)
     load0 = load1()
     result = LiveResult(server.label, mode, n, len(frames), [], (load0, load0), 0.0)
     try:
@@ -379,6 +407,7 @@ def run_live(
         period = 1.0 / args.rate
         per_stream: list[list[Ack]] = [[] for _ in range(n)]
         with _Sampler(server) as sampler:
+            cpu0 = sampler.poll()
             t0 = time.perf_counter() + 0.5
             threads = [
                 threading.Thread(
@@ -393,6 +422,8 @@ def run_live(
             for t in threads:
                 t.join()
             result.stream_s = time.perf_counter() - t0
+            cpu1 = sampler.poll()
+            result.api_cpu_s, result.worker_cpu_s = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
             # Workers catch up (only when every session is live: asking an evicted one restores it).
             t_settle = time.perf_counter()
             processed: dict[str, int | None] = {}
@@ -435,6 +466,9 @@ def run_live(
         result.load = (load0, load1())
         server.stop()
         shutil.rmtree(data, ignore_errors=True)
+    # ServiceState.frame_committed logs a failed hand-over (e.g. CapacityError above the cap): the frame
+    # stays durable and is processed when the session is next restored.
+    result.not_ingested = log.read_text(errors="replace").count("session hooks failed on frame")
     return result
 
 
@@ -449,6 +483,7 @@ class BatchRun:
     wall_s: float  # the CLI command, start to exit
     inner_s: float  # offline: run_sequence's wall_time_s; service: the operation, created -> finished
     loop_fps: float | None  # offline: the tracking loop's frames/s
+    open_s: float | None  # service: operation created -> its worker opened the session (unpack, spawn)
     ate_m: float | None
     load: tuple[float, float]
 
@@ -477,9 +512,25 @@ def run_offline(name: str, seq: Path, out: Path, rep: int, position: int, timeou
         wall,
         float(report["wall_time_s"]),
         float(report["fps"]),
+        None,
         ev.get("ate", {}).get("rmse"),
         (load0, load1()),
     )
+
+
+def _worker_opened(log: Path, sid: str) -> datetime | None:
+    """When the worker logged ``session <sid> open`` (worker.py's log format, local time)."""
+    try:
+        text = log.read_text(errors="replace")
+    except OSError:
+        return None
+    for line in text.splitlines():
+        if f"session {sid} open" in line:
+            try:
+                return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").astimezone()
+            except ValueError:
+                return None
+    return None
 
 
 def run_service(
@@ -494,6 +545,7 @@ def run_service(
     if m is None:
         raise BenchError(f"slam-service upload printed no session id: {stdout!r}")
     sid = m.group(1)
+    opened = _worker_opened(server.data_dir / "sessions" / sid / "logs" / "worker.log", sid)
     with SlamClient(server.url, max_retries=0) as c:
         op = c.get_operation(sid)  # the session's id is its operation's (operations.py)
         c.delete_session(sid)
@@ -509,6 +561,7 @@ def run_service(
         wall,
         (md.update_time - md.create_time).total_seconds(),
         None,
+        None if opened is None else (opened - md.create_time).total_seconds(),
         ate,
         (load0, load1()),
     )
@@ -567,8 +620,9 @@ def _load(load: tuple[float, float]) -> str:
 def latency_table(results: Sequence[LiveResult], period_s: float) -> str:
     rows = [
         "| server | sessions | frames acked / sent | errors | p50 ms | p99 ms | max ms | p99 < 50 ms | "
-        "sends > 1 period late | workers seen | load (1 min, start -> end) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "sends > 1 period late | achieved Hz per stream | API CPU ms per frame | workers CPU (cores) | "
+        "workers seen | acked, not handed to a worker | load (1 min, start -> end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ok = [a for a in r.acks if a.status == 202]
@@ -582,9 +636,13 @@ def latency_table(results: Sequence[LiveResult], period_s: float) -> str:
             stats = "- | - | - | -"
         late = sum(a.late_s > period_s for a in r.acks)
         seen = "-" if r.mode == "no-workers" else str(r.workers_seen)
+        missed = "-" if r.mode == "no-workers" else str(r.not_ingested)
+        hz = r.frames / r.stream_s if r.stream_s > 0 else float("nan")
+        api = f"{1e3 * r.api_cpu_s / max(len(r.acks), 1):.1f}"
+        cores = "-" if r.mode == "no-workers" else f"{r.worker_cpu_s / r.stream_s:.2f}"
         rows.append(
             f"| {r.server} | {r.sessions} | {len(ok)} / {r.sessions * r.frames} | {err} | {stats} | {late} | "
-            f"{seen} | {_load(r.load)} |"
+            f"{hz:.1f} | {api} | {cores} | {seen} | {missed} | {_load(r.load)} |"
         )
     return "\n".join(rows)
 
@@ -614,22 +672,24 @@ def memory_table(results: Sequence[LiveResult]) -> str:
 
 def batch_tables(runs: Sequence[BatchRun]) -> str:
     rows = [
-        "| sequence | rep | order | how | frames | command wall s | frames/s (command) | in-process s | "
-        "frames/s (in-process) | tracking-loop frames/s | ATE RMSE m | load (1 min) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| sequence | rep | order | how | frames | command wall s | frames/s (command) | inside s | "
+        "frames/s (inside) | service: until worker open s | tracking-loop frames/s | ATE RMSE m | "
+        "load (1 min) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         loop = "-" if r.loop_fps is None else f"{r.loop_fps:.1f}"
         ate = "-" if r.ate_m is None else f"{r.ate_m:.4f}"
+        opened = "-" if r.open_s is None else f"{r.open_s:.2f}"
         rows.append(
             f"| {r.sequence} | {r.rep} | {r.position} | {r.how} | {r.frames} | {r.wall_s:.2f} | "
-            f"{r.frames / r.wall_s:.2f} | {r.inner_s:.2f} | {r.frames / r.inner_s:.2f} | {loop} | {ate} | "
-            f"{_load(r.load)} |"
+            f"{r.frames / r.wall_s:.2f} | {r.inner_s:.2f} | {r.frames / r.inner_s:.2f} | {opened} | {loop} | "
+            f"{ate} | {_load(r.load)} |"
         )
     rows += [
         "",
         "| sequence | frames | offline frames/s | service frames/s | overhead % (mean wall) | overhead % per "
-        "rep | in-process: offline / service frames/s | in-process overhead % | target < 10 % |",
+        "rep | inside: offline / service frames/s | inside overhead % | target < 10 % |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in dict.fromkeys(r.sequence for r in runs):
@@ -711,6 +771,13 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
             f"\n### Batch throughput, rgbd: `slam-service upload` via `slam-service serve` vs `slam-service run` ({args.reps} repetitions, alternating)\n"
         )
         print(batch_tables(batch))
+        print(
+            "\n- command: the CLI subprocess from start to exit (`run`: read, track, write the outputs, evaluate; "
+            "`upload`: zip, POST, poll, download, ground truth and metrics); the server was already running.\n"
+            "- inside: `run`'s own wall_time_s (report.json: after interpreter start and imports) and, for the "
+            "service, the operation from created to finished (unpack, worker spawn, tracking).\n"
+            "- overhead = mean service time / mean offline time - 1; per rep: the pair run back to back."
+        )
     print(f"\ncommand: .venv/bin/python -m benchmarks.bench_service {' '.join(argv)}".rstrip())
     return 0
 
