@@ -312,6 +312,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 = any free port)")
+    p.add_argument(
+        "--max-live-sessions",
+        type=int,
+        default=None,
+        help="sessions with a running worker at once (default: the number of cores); idle ones are evicted",
+    )
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"], default="info")
     p.set_defaults(func=_cmd_serve)
 
@@ -327,7 +333,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from slam_service.service.sessions import CapacityError, SessionManager
 
     try:
-        settings = Settings(data_dir=args.data_dir, host=args.host, port=args.port)
+        settings = Settings(
+            data_dir=args.data_dir, host=args.host, port=args.port, max_live_sessions=args.max_live_sessions
+        )
     except pydantic.ValidationError as e:
         err = e.errors()[0]
         raise CliError(f"{'.'.join(map(str, err['loc'])) or 'settings'}: {err['msg']}") from None
