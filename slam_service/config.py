@@ -87,7 +87,10 @@ class TrackingConfig(_Strict):
         1.2, ge=1.0, le=2.0, description="mono: projection search radius x factor^octave of the feature"
     )
     mono_max_init_frames: int = Field(
-        90, ge=2, description="mono: frames tracked from one reference before initialisation restarts"
+        300,
+        ge=2,
+        description="mono: frames tracked from one reference before initialisation restarts (the frames in "
+        "between are localised once it succeeds; a static start of EuRoC V1_02 lasts 91 frames)",
     )
 
 

@@ -128,7 +128,10 @@ class MonoTracker(Tracker):
         init_options: InitOptions | None = None,
     ) -> None:
         super().__init__(camera, config, binary)
-        self.init_options = init_options or InitOptions(seed=self.config.seed)
+        # R_H > 0.50 chooses the homography, as ORB-SLAM3's TwoViewReconstruction does (the paper's 0.45 took
+        # H, and a wrong decomposition, for rotating views of a non-planar room in the simulator: KLT tracks
+        # are precise enough that both models explain nearly every point and R_H sits at 0.46-0.50)
+        self.init_options = init_options or InitOptions(seed=self.config.seed, rh_threshold=0.5)
         self._desc_dim = 32 if binary else 128
         self._desc_dtype: type = np.uint8 if binary else np.float32
         self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
