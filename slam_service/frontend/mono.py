@@ -47,7 +47,7 @@ from slam_service.frontend.local_map import KeyframeRecord
 from slam_service.frontend.matching import track_klt
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.lie import se3_inverse, so3_exp, so3_log
+from slam_service.geometry.lie import se3_exp, se3_inverse, se3_log
 from slam_service.geometry.triangulation import TriangulationStatus, triangulate
 from slam_service.messages import KeyframeMsg, TrackingState
 
@@ -322,14 +322,11 @@ class MonoTracker(Tracker):
 
     @staticmethod
     def _step(T_a_b: FloatArray, frames: int) -> FloatArray:
-        """The per-frame motion of a motion T_a_b over ``frames`` frames (rotation and translation
-        divided evenly: the constant-velocity model)."""
+        """The constant-velocity model's per-frame motion of a motion T_a_b over ``frames`` frames: the
+        SE(3) root exp(log(T_a_b) / frames), so that ``frames`` steps compose to T_a_b."""
         if frames <= 1:
             return T_a_b.copy()
-        T = np.eye(4)
-        T[:3, :3] = so3_exp(so3_log(T_a_b[:3, :3], tol=1e-6) / frames)
-        T[:3, 3] = T_a_b[:3, 3] / frames
-        return T
+        return se3_exp(se3_log(T_a_b, tol=1e-6) / frames)
 
     # --- tracks -----------------------------------------------------------------------------------------
 
