@@ -24,3 +24,12 @@ def shared_data() -> Path:
             pytest.fail(f"SLAM_REQUIRE_SHARED_DATA=1 but {SHARED_DATA} does not exist")
         pytest.skip(f"shared data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+# Property tests are derandomised (hypothesis draws the same examples on every run), so that the suite
+# is deterministic like the code (DESIGN.md); HYPOTHESIS_PROFILE=explore draws new examples.
+from hypothesis import settings as _hypothesis_settings  # noqa: E402
+
+_hypothesis_settings.register_profile("deterministic", derandomize=True, deadline=None)
+_hypothesis_settings.register_profile("explore", derandomize=False, deadline=None)
+_hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))

@@ -8,7 +8,7 @@ import itertools
 import gtsam
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -157,6 +157,8 @@ def test_zero_and_bad_quaternions_raise() -> None:
 @SETTINGS
 @given(nonzero_quat)
 def test_canonical_matches_scipy(q: np.ndarray) -> None:
+    # scipy normalises first: components below the norm's resolution vanish there and decide nothing
+    assume(np.all((q == 0) | (np.abs(q) > 1e-12 * np.linalg.norm(q))))
     c = quat_canonical(q)
     ref = quat_xyzw_to_wxyz(Rotation.from_quat(quat_wxyz_to_xyzw(q)).as_quat(canonical=True))
     np.testing.assert_allclose(c / np.linalg.norm(c), ref, atol=1e-14)
@@ -313,6 +315,8 @@ def _scipy_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
 @SETTINGS
 @given(unit_quat, unit_quat, st.floats(0, 1))
 def test_slerp_matches_scipy_and_gtsam(q0: np.ndarray, q1: np.ndarray, t: float) -> None:
+    # a relative rotation of (nearly) pi has two shortest arcs: the libraries may pick either
+    assume(abs(float(np.dot(q0, q1))) > 1e-3)
     out = quat_slerp(q0, q1, t)
     _same_rotation(out, _scipy_slerp(q0, q1, np.array(t)), 1e-12)
     g = gtsam.Rot3.Quaternion(*q0).slerp(t, gtsam.Rot3.Quaternion(*q1))

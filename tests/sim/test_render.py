@@ -246,7 +246,9 @@ def test_cast_rays_agrees_with_the_closed_form_ray_rectangle_intersection(rotvec
     clear = (margin > 1e-4) & (np.abs(denom) > 1e-3) & (np.abs(t_ref) > 1e-4)
     np.testing.assert_array_equal(pid[clear] == 0, inside[clear])
     ok = clear & inside
-    np.testing.assert_allclose(t[ok], t_ref[ok], rtol=2e-5, atol=1e-6)
+    # cast_rays works in float32: its error in t grows as 1 / |n . d| towards grazing incidence
+    bound = 1e-6 + 1e-5 * np.abs(t_ref[ok]) / np.maximum(np.abs(denom[ok]), 1e-3)
+    assert np.all(np.abs(t[ok] - t_ref[ok]) <= bound)
 
 
 def test_one_sided_planes_are_invisible_from_behind():
