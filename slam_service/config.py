@@ -23,7 +23,10 @@ class _Strict(BaseModel):
 class DetectorConfig(_Strict):
     """Feature detection (notes 7.1): which detector, how many features, how they are spread."""
 
-    name: DetectorName = Field("orb", description="harris | harris-multiscale | sift | orb")
+    name: DetectorName = Field(
+        "harris",
+        description="harris | harris-multiscale | sift | orb (default: measured best, benchmarks/RESULTS.md)",
+    )
     max_features: int = Field(1000, ge=1, le=100_000, description="features kept per image after bucketing")
     grid_cols: int = Field(8, ge=1, le=64, description="bucketing grid columns")
     grid_rows: int = Field(6, ge=1, le=64, description="bucketing grid rows")
