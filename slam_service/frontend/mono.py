@@ -140,6 +140,8 @@ class MonoTracker(Tracker):
         self._prev_image: NDArray[np.uint8] | None = None
         self._ref_T_w_c = np.eye(4)
         self._reinit_speed: float | None = None  # step length [map units / frame] carried over a loss
+        self._anchor: tuple[int, FloatArray, FloatArray] | None = None  # last tracked (seq, T_w_c, velocity)
+        self._last_seq = -1
         self._cand_obs: dict[int, tuple[IntArray, FloatArray]] = {}  # kf -> (uid, uv) of its candidates
         self._median_depth = 1.0
         self.init_attempts = 0
@@ -175,10 +177,11 @@ class MonoTracker(Tracker):
         return TrackingResult(obs.seq, obs.t_ns, "lost", reason, self._ref_T_w_c.copy(), -1, np.eye(4))
 
     def _restart(self) -> None:
-        """Give up the tracks and re-initialise from the motion model's prediction (same world frame)."""
+        """Give up the tracks and re-initialise; the new map starts at the motion model's prediction for
+        its reference frame (same world frame) with the baseline of the motion model's speed."""
         assert self._last_T_w_c is not None
         self.losses += 1
-        self._ref_T_w_c = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, self._lost_frames)
+        self._anchor = (self._last_seq, self._last_T_w_c.copy(), self._velocity.copy())
         self._reinit_speed = max(float(np.linalg.norm(self._velocity[:3, 3])), 1e-6)
         self._last_T_w_c = None
         self._velocity = np.eye(4)
@@ -234,6 +237,10 @@ class MonoTracker(Tracker):
         if len(obs.features) < self.init_options.min_points:
             self._init = None
             return self._lost(obs, f"initialising: {len(obs.features)} features, too few for a reference")
+        if self._anchor is not None:
+            # after a loss: where the motion model puts this frame, from the last tracked one
+            seq, T, v = self._anchor
+            self._ref_T_w_c = T @ np.linalg.matrix_power(v, max(obs.seq - seq, 0))
         # the features come strongest-per-cell first: the first ones are spread over the image
         cap = self.config.mono_max_tracks or len(obs.features)
         self._init = _InitState(obs, obs.features.uv[:cap].copy())
@@ -307,6 +314,8 @@ class MonoTracker(Tracker):
         self._ref_inliers = len(ids)
         self._frames_since_kf = 0
         self._last_T_w_c = T_w_c1
+        self._last_seq = obs.seq
+        self._anchor = None
         self._last_T_kf_c = np.eye(4)
         self._last_matched_ids = ids
         self._lost_frames = 0
@@ -428,7 +437,8 @@ class MonoTracker(Tracker):
     def _track_frame(self, obs: FrameObservation) -> TrackingResult:
         cfg = self.config
         assert self._last_T_w_c is not None and self._prev_image is not None and obs.image is not None
-        pred = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, self._lost_frames + 1)
+        gap = max(obs.seq - self._last_seq, 1)  # frames since the last tracked one
+        pred = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, gap)
         tr = self._tracks
         uv, ok = track_klt(
             self._prev_image,
@@ -580,8 +590,9 @@ class MonoTracker(Tracker):
         self._last_matched_ids = ids
         state: TrackingState = "ok" if n_in >= cfg.min_inliers_ok else "weak"
         assert self._last_T_w_c is not None
-        self._velocity = self._step(se3_inverse(self._last_T_w_c) @ T, self._lost_frames + 1)
+        self._velocity = self._step(se3_inverse(self._last_T_w_c) @ T, max(obs.seq - self._last_seq, 1))
         self._last_T_w_c = T
+        self._last_seq = obs.seq
         self._frames_since_kf += 1
         self._update_median_depth(T)
         res = TrackingResult(
