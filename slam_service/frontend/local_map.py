@@ -7,7 +7,7 @@ flow: ``frontend.apply(update)``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,9 +25,6 @@ class KeyframeRecord:
     T_w_c: NDArray[np.float64]
     landmark_ids: NDArray[np.int64]
     uv: NDArray[np.float64]
-    # unmatched features, kept for triangulating new landmarks with later keyframes (mono)
-    free_uv: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 2)))
-    free_descriptors: NDArray | None = None
 
 
 class LocalMap:

@@ -241,9 +241,8 @@ class MonoTracker(Tracker):
             # after a loss: where the motion model puts this frame, from the last tracked one
             seq, T, v = self._anchor
             self._ref_T_w_c = T @ np.linalg.matrix_power(v, max(obs.seq - seq, 0))
-        # the features come strongest-per-cell first: the first ones are spread over the image
-        cap = self.config.mono_max_tracks or len(obs.features)
-        self._init = _InitState(obs, obs.features.uv[:cap].copy())
+        # every feature is tracked until the two-view initialisation (mono_init_max_points bounds the map)
+        self._init = _InitState(obs, obs.features.uv.copy())
         return self._lost(obs, "initialising: reference frame" + (f" ({why})" if why else ""))
 
     def _create_initial_map(
@@ -382,13 +381,15 @@ class MonoTracker(Tracker):
             for a, b in pairs.tolist():
                 nbrs.setdefault(a, []).append(b)
                 nbrs.setdefault(b, []).append(a)
-            for i in range(len(idx)):
+            count = 0
+            for i in range(len(idx)):  # greedy in feature order: the stronger of two close features wins
                 if blocked[i]:
                     continue
                 taken[i] = True
+                count += 1
                 for j in nbrs.get(i, ()):
                     blocked[j] = True
-                if taken.sum() >= room:
+                if count >= room:
                     break
             keep = np.flatnonzero(taken).tolist()
         sel = idx[np.asarray(keep, np.int64)]
@@ -399,10 +400,9 @@ class MonoTracker(Tracker):
         cand = self._tracks.lm < 0
         self._cand_obs[kf_id] = (self._tracks.uid[cand], self._tracks.uv[cand])
 
-    def _predict(self, tr: _Tracks, T_w_pred: FloatArray) -> FloatArray:
-        """Where the tracks should be in the new frame: landmarks projected with the predicted pose,
-        candidates at the scene's median depth (KLT starts there)."""
-        assert self._last_T_w_c is not None
+    def _predict(self, tr: _Tracks, T_w_prev: FloatArray, T_w_pred: FloatArray) -> FloatArray:
+        """Where the tracks should be in the new frame (KLT starts there): landmarks projected with the
+        predicted pose, candidates moved as points at the scene's median depth in the previous frame."""
         guess = tr.uv.copy()
         if len(tr) == 0:
             return guess
@@ -412,8 +412,7 @@ class MonoTracker(Tracker):
         rays, ok = self.camera.unproject(tr.uv[~lm])
         with np.errstate(divide="ignore", invalid="ignore"):
             p_prev = rays * (self._median_depth / rays[:, 2:3])
-        T = self._last_T_w_c
-        p_w[~lm] = p_prev @ T[:3, :3].T + T[:3, 3]
+        p_w[~lm] = p_prev @ T_w_prev[:3, :3].T + T_w_prev[:3, 3]
         T_c_w = se3_inverse(T_w_pred)
         uv, valid = self.camera.project(p_w @ T_c_w[:3, :3].T + T_c_w[:3, 3])
         cand_ok = np.ones(len(tr), bool)
@@ -438,13 +437,15 @@ class MonoTracker(Tracker):
         cfg = self.config
         assert self._last_T_w_c is not None and self._prev_image is not None and obs.image is not None
         gap = max(obs.seq - self._last_seq, 1)  # frames since the last tracked one
-        pred = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, gap)
+        # the tracks are at their pixels in the previous image (also when that frame was lost)
+        prev = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, gap - 1)
+        pred = prev @ self._velocity
         tr = self._tracks
         uv, ok = track_klt(
             self._prev_image,
             obs.image,
             tr.uv,
-            self._predict(tr, pred),
+            self._predict(tr, prev, pred),
             window=cfg.klt_window_px,
             levels=cfg.klt_levels,
             fb_threshold=cfg.klt_fb_threshold_px,
