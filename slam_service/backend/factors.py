@@ -38,8 +38,6 @@ BoolArray = NDArray[np.bool_]
 
 # gtsam.Symbol keeps 56 bits for the index under the character.
 MAX_ID = (1 << 56) - 1
-# A removed landmark keeps a prior this loose until the window forgets it (see smoother.py).
-_TOMBSTONE_SIGMA = 1e3
 
 
 class FactorError(ValueError):
@@ -142,7 +140,6 @@ class FactorBuilder:
             config.keyframe_prior_sigma_rot, config.keyframe_prior_sigma_trans
         )
         self.keyframe_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(self.keyframe_prior_sigmas)
-        self.tombstone_noise = gtsam.noiseModel.Isotropic.Sigma(3, _TOMBSTONE_SIGMA)
 
     # --- observations ------------------------------------------------------------------------------------
 
@@ -199,12 +196,6 @@ class FactorBuilder:
         (gtsam's Cholesky stops on a near-singular landmark block otherwise) and barely moves the others."""
         return gtsam.PriorFactorPoint3(
             L(landmark_id), np.asarray(p_w, dtype=np.float64), gtsam.noiseModel.Isotropic.Sigma(3, sigma)
-        )
-
-    def tombstone(self, landmark_id: int, p_w: ArrayLike) -> gtsam.PriorFactorPoint3:
-        """A loose prior that keeps a removed landmark's variable determinate until the window drops it."""
-        return gtsam.PriorFactorPoint3(
-            L(landmark_id), np.asarray(p_w, dtype=np.float64), self.tombstone_noise
         )
 
     # --- residuals in numpy --------------------------------------------------------------------------------

@@ -16,11 +16,20 @@ images cannot:
 - a weak prior on a keyframe's tracking guess when it sees fewer than ``keyframe_prior_min_observations``
   landmarks of the graph, so that the pose is determinate.
 
-Bounded cost: gtsam's ``IncrementalFixedLagSmoother`` (iSAM2 inside) marginalises every variable whose
-timestamp falls out of the lag. A keyframe's timestamp is its index (lag in keyframes) or its time (lag
-in seconds); a landmark's is that of its newest observing keyframe, refreshed on each observation, so it
-is marginalised only after its last observer left the window. The active problem is then the window's
-keyframes, the landmarks they see and the marginal factors on them, whatever the length of the run.
+Bounded cost: one ``gtsam.ISAM2`` over a sliding window of keyframes (the last ``lag`` keyframes, or
+those of the last ``lag`` seconds). When a keyframe leaves the window its factors are removed, and a
+landmark leaves with its last observer (iSAM2 deletes a variable once no factor is left on it); the
+oldest keyframe of the window (mono: the two oldest, which also keep the scale) is then anchored at its
+current estimate by a tight prior, as ORB-SLAM's local bundle adjustment keeps the keyframes outside
+its window fixed. The active problem is the window's keyframes and the landmarks they see, whatever the
+length of the run. Each update constrains the ordering to eliminate landmarks before poses, so every
+clique is one landmark over the poses that see it and the root holds the window's poses.
+
+Why not marginalise (gtsam's ``IncrementalFixedLagSmoother``)? Its ordering eliminates a leaving
+keyframe first, and iSAM2's default ordering puts the keys of new factors last: both fill in dense
+cliques among the landmarks a keyframe sees. Measured on the rendered EuRoC V1_02 stereo sequence
+(150 new landmarks per keyframe): the largest clique held 434 variables and updates took 0.1-1.4 s,
+growing with the window; with landmarks first they take tens of milliseconds (benchmarks/RESULTS.md).
 
 A landmark enters the graph once it is constrained: one stereo observation, or (mono) two observations
 whose rays differ by ``min_parallax_deg`` -- with one ray its depth is free. It is removed when its mean
@@ -83,22 +92,20 @@ class _Keyframe:
 @dataclass
 class _Landmark:
     p_w: FloatArray  # latest estimate (the guess while pending)
-    state: str = "pending"  # pending | active | dormant (marginalised) | removed
+    state: str = "pending"  # pending | active | dormant (left the window with its last observer) | removed
     obs: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # kf -> (u, v, u_right)
     in_graph: dict[int, None] = field(default_factory=dict)  # keyframes whose factor is in the smoother
-    time: float = 0.0
     strikes: int = 0
     priors: list[tuple[FloatArray, float]] = field(default_factory=list)  # weak priors given on entering
 
 
 @dataclass
 class _Batch:
-    """Factors, values and timestamps of one smoother update, with the names of the factors."""
+    """Factors and values of one iSAM2 update, with the names of the factors, and the factors to remove."""
 
     graph: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
     names: list[FactorName | None] = field(default_factory=list)
     values: gtsam.Values = field(default_factory=gtsam.Values)
-    timestamps: dict[Any, float] = field(default_factory=dict)  # gtsam key -> time
     remove: list[int] = field(default_factory=list)
 
     def add(self, name: FactorName | None, factor: gtsam.NonlinearFactor) -> None:
@@ -134,14 +141,14 @@ def _as(arr: object, dtype: type, shape: tuple[int | None, ...], name: str) -> n
 
 
 class VisualBackend:
-    """iSAM2 in a fixed-lag smoother over keyframes and landmarks; one instance per map (module docstring)."""
+    """iSAM2 over a sliding window of keyframes and their landmarks; one instance per map (module docstring)."""
 
     def __init__(self, rig: StereoRig, config: BackendConfig | None = None) -> None:
         self.rig = rig
         self.config = config if config is not None else BackendConfig()
         self.builder = FactorBuilder(rig, self.config)
         c = self.config
-        # Keys with a timestamp below (newest - lag) are marginalised; with integer keyframe times, a lag
+        # Keyframes with a time below (newest - lag) leave the window; with integer keyframe times, a lag
         # of n - 0.5 keeps exactly the n newest keyframes.
         self._lag = c.lag - 0.5 if c.lag_unit == "keyframes" else c.lag
         self._smoother = self._new_smoother()
@@ -157,11 +164,23 @@ class VisualBackend:
         self._t0_ns = 0
         self._last_t_ns: int | None = None
 
-    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+    def _new_smoother(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
-        return gtsam.IncrementalFixedLagSmoother(self._lag, params)
+        return gtsam.ISAM2(params)
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int]) -> Any:
+        """One iSAM2 update with the ordering constrained to landmarks first, poses last (module docstring)."""
+        groups = gtsam.KeyGroupMap()
+        for j in self._active_lms:
+            groups.insert2(L(j), 0)
+        for k in self._active_kfs:
+            groups.insert2(X(k), 1)
+        params = gtsam.ISAM2UpdateParams()
+        params.constrainedKeys = groups
+        params.removeFactorIndices = remove
+        return self._smoother.update(graph, values, params)
 
     # --- input checks ------------------------------------------------------------------------------------
 
@@ -264,7 +283,6 @@ class VisualBackend:
         self._kfs[kf] = _Keyframe(t_ns=int(msg.t_ns), time=t, T_w_c=T_guess)
         self._active_kfs[kf] = None
         batch.values.insert(X(kf), pose_to_gtsam(T_guess))
-        batch.timestamps[X(kf)] = t
         if self._first_kf is None:
             # The first keyframe is the world frame: a tight prior on it fixes the gauge.
             self._first_kf = kf
@@ -315,8 +333,6 @@ class VisualBackend:
                 batch.add(("obs", kf, j), b.observation(kf, j, *lm.obs[kf]))
                 lm.in_graph[kf] = None
                 self._kfs[kf].landmarks[j] = None
-                lm.time = t
-                batch.timestamps[L(j)] = t
 
         # Pending (new or re-observed) landmarks enter once they are constrained.
         for j in observed_other:
@@ -330,7 +346,13 @@ class VisualBackend:
         if kf != self._first_kf and len(self._kfs[kf].landmarks) < c.keyframe_prior_min_observations:
             self._add_pose_prior(batch, kf, T_guess, b.keyframe_prior_sigmas)
 
-        statuses = [self._commit(batch, c.iterations_per_keyframe, horizon, removed)]
+        # Keyframes older than the lag leave the window (after the new observations went in, so that a
+        # landmark the new keyframe sees stays); the oldest ones left are anchored in their place.
+        for k in [k for k in self._active_kfs if self._kfs[k].time < horizon]:
+            batch.remove.extend(self._deactivate_kf(k))
+        self._anchor_oldest(batch)
+
+        statuses = [self._commit(batch, c.iterations_per_keyframe, removed)]
         self._after_update()
 
         outliers = self._outliers()
@@ -339,7 +361,7 @@ class VisualBackend:
             for j in outliers:
                 self._remove_landmark(batch, j)
             removed.extend(outliers)
-            statuses.append(self._commit(batch, 1, horizon, removed))
+            statuses.append(self._commit(batch, 1, removed))
             self._after_update()
 
         status = "; ".join(s for s in statuses if s != "ok") or "ok"
@@ -390,8 +412,7 @@ class VisualBackend:
             batch.add(("obs", k, j), b.observation(k, j, *lm.obs[k]))
             lm.in_graph[k] = None
             self._kfs[k].landmarks[j] = None
-        lm.state, lm.time, lm.strikes = "active", max(self._kfs[k].time for k in kfs), 0
-        batch.timestamps[L(j)] = lm.time
+        lm.state, lm.strikes = "active", 0
         self._active_lms[j] = None
 
     def _drop_factors(self, j: int) -> list[int]:
@@ -407,37 +428,44 @@ class VisualBackend:
         return idx
 
     def _remove_landmark(self, batch: _Batch, j: int) -> None:
-        lm = self._lms[j]
+        # With no factor left on it, iSAM2 deletes the variable in this update.
         batch.remove.extend(self._drop_factors(j))
-        # The variable stays in the smoother until the window drops it: keep it determinate.
-        batch.add(None, self.builder.tombstone(j, lm.p_w))
-        lm.state = "removed"
+        self._lms[j].state = "removed"
 
-    def _commit(self, batch: _Batch, iterations: int, horizon: float, removed: list[int]) -> str:
+    def _anchor_oldest(self, batch: _Batch) -> None:
+        """Once the first keyframe (the gauge) has left, hold the oldest keyframe of the window (mono: the
+        two oldest: they also keep the scale) at its estimate with the gauge's tight prior."""
+        if self._first_kf is None or self._first_kf in self._active_kfs:
+            return
+        kfs = list(self._active_kfs)
+        n_anchor = min(max(len(kfs) - 1, 1), 2 if self.rig.kind == "mono" else 1)
+        for k in kfs[:n_anchor]:
+            if k not in self._anchors:
+                self._anchors[k] = self._kfs[k].T_w_c.copy()
+                batch.add(
+                    ("anchor", k, 0), self.builder.pose_prior(k, self._anchors[k], self.builder.gauge_sigmas)
+                )
+
+    def _commit(self, batch: _Batch, iterations: int, removed: list[int]) -> str:
         """One smoother update (and iterations - 1 more); on a RuntimeError, recover (module docstring)."""
         try:
-            self._smoother.update(batch.graph, batch.values, batch.timestamps, batch.remove)
-            indices = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+            result = self._update(batch.graph, batch.values, batch.remove)
+            indices = list(result.getNewFactorsIndices())
             for name, i in zip(batch.names, indices, strict=True):
                 if name is not None:
                     self._index[name] = int(i)
             for _ in range(iterations - 1):
-                self._smoother.update()
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [])
             return "ok"
         except RuntimeError as e:
-            return self._recover(e, horizon, removed)
+            return self._recover(e, removed)
 
     # --- recovery ------------------------------------------------------------------------------------------
 
-    def _recover(self, error: RuntimeError, horizon: float, removed: list[int]) -> str:
+    def _recover(self, error: RuntimeError, removed: list[int]) -> str:
         """Rebuild the smoother; while gtsam still raises, drop the landmark it names (reported as removed)
         or hold the keyframe it names with a weak prior; last, keep only the window's poses."""
-        # Variables the failed update would have marginalised leave the window now.
-        for k in [k for k in self._active_kfs if self._kfs[k].time < horizon]:
-            self._deactivate_kf(k)
-        for j in [j for j in self._active_lms if self._lms[j].time < horizon]:
-            self._drop_factors(j)
-            self._lms[j].state = "dormant"
+        # The bookkeeping already holds the failed update (keyframes that left, factors added): rebuild it.
         first = _reason(error)
         actions: list[str] = []
         for _attempt in range(_MAX_REBUILDS):
@@ -474,7 +502,7 @@ class VisualBackend:
 
     def _rebuild(self, poses_only: bool) -> None:
         """A new smoother over the window's keyframes and landmarks at their current estimates, anchored at
-        the oldest keyframe(s): they stand for the marginal information the old smoother had."""
+        the oldest keyframe(s): they stand for what the keyframes before them held."""
         c, b = self.config, self.builder
         if poses_only:
             for j in list(self._active_lms):
@@ -494,8 +522,8 @@ class VisualBackend:
                 lm.state = "dormant"
         kfs = list(self._active_kfs)
         # Anchor the oldest keyframe (mono: the two oldest, which also keeps the scale) at its estimate, in
-        # place of the marginal information the old smoother had; never the new keyframe, whose pose is a
-        # guess (unless it is alone).
+        # place of what the old smoother held; never the new keyframe, whose pose is a guess (unless it is
+        # alone).
         # With poses only, every keyframe but the new one keeps its estimate: the window's past is kept.
         n_anchor = max(
             1, len(kfs) - 1 if poses_only else min(len(kfs) - 1, 2 if self.rig.kind == "mono" else 1)
@@ -517,7 +545,6 @@ class VisualBackend:
         for k in kfs:
             kf = self._kfs[k]
             batch.values.insert(X(k), pose_to_gtsam(kf.T_w_c))
-            batch.timestamps[X(k)] = kf.time
             if k in self._kf_priors:
                 T, sig = self._kf_priors[k]
                 batch.add(("prior", k, 0), b.pose_prior(k, T, sig))
@@ -528,45 +555,52 @@ class VisualBackend:
         for j in self._active_lms:
             lm = self._lms[j]
             batch.values.insert(L(j), lm.p_w.copy())
-            batch.timestamps[L(j)] = lm.time
             if lm.priors:
                 batch.add(("lmprior", j, 0), b.landmark_prior(j, *lm.priors[-1]))
             for k in lm.in_graph:
                 batch.add(("obs", k, j), b.observation(k, j, *lm.obs[k]))
         self._smoother = self._new_smoother()
         self._index = {}
-        self._smoother.update(batch.graph, batch.values, batch.timestamps)
-        indices = list(self._smoother.getISAM2Result().getNewFactorsIndices())
+        result = self._update(batch.graph, batch.values, [])
+        indices = list(result.getNewFactorsIndices())
         for name, i in zip(batch.names, indices, strict=True):
             if name is not None:
                 self._index[name] = int(i)
         for _ in range(self.config.iterations_per_keyframe - 1):
-            self._smoother.update()
+            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [])
 
     # --- after an update -------------------------------------------------------------------------------------
 
-    def _deactivate_kf(self, k: int) -> None:
+    def _deactivate_kf(self, k: int) -> list[int]:
+        """Keyframe k leaves the window, with the landmarks it was the last to observe; returns the smoother
+        indices of the factors that go with them."""
         kf = self._kfs[k]
+        idx: list[int] = []
+
+        def take(name: FactorName) -> None:
+            i = self._index.pop(name, None)
+            if i is not None:
+                idx.append(i)
+
         for j in kf.landmarks:
-            self._index.pop(("obs", k, j), None)
-            self._lms[j].in_graph.pop(k, None)
+            take(("obs", k, j))
+            lm = self._lms[j]
+            lm.in_graph.pop(k, None)
+            if not lm.in_graph and lm.state == "active":
+                idx.extend(self._drop_factors(j))
+                lm.state = "dormant"
         kf.landmarks.clear()
         for name in (("prior", k, 0), ("anchor", k, 0)):
-            self._index.pop(name, None)
+            take(name)
         self._anchors.pop(k, None)
         if self._range is not None and k in self._range[:2]:
-            self._index.pop(("range", self._range[0], self._range[1]), None)
+            take(("range", self._range[0], self._range[1]))
         kf.active = False
         self._active_kfs.pop(k, None)
+        return idx
 
     def _after_update(self) -> None:
-        """Forget what the smoother marginalised (its factor slots get reused) and read the estimate."""
-        in_window = self._smoother.timestamps()
-        for k in [k for k in self._active_kfs if X(k) not in in_window]:
-            self._deactivate_kf(k)
-        for j in [j for j in self._active_lms if L(j) not in in_window]:
-            self._drop_factors(j)
-            self._lms[j].state = "dormant"
+        """Read the window's estimate into the keyframes and landmarks."""
         est = self._smoother.calculateEstimate()
         keys = np.array(est.keys(), dtype=np.uint64)
         is_l = (keys >> np.uint64(56)) == np.uint64(_L_CHR)
@@ -642,14 +676,14 @@ class VisualBackend:
         )
 
     def window_size(self) -> tuple[int, int]:
-        """(variables, factors) in the smoother's active problem (marginal factors included)."""
+        """(variables, factors) in the smoother's active problem."""
         return int(self._smoother.getLinearizationPoint().size()), int(
-            self._smoother.getFactors().nrFactors()
+            self._smoother.getFactorsUnsafe().nrFactors()
         )
 
     def window_error(self) -> float:
         """gtsam's error (0.5 sum of robust whitened squares) of the active graph at the current estimate."""
-        return float(self._smoother.getFactors().error(self._smoother.calculateEstimate()))
+        return float(self._smoother.getFactorsUnsafe().error(self._smoother.calculateEstimate()))
 
     def map_problem(self) -> MapProblem:
         """The whole map as a bundle-adjustment problem with the graph's factors and priors, at the current

@@ -152,12 +152,29 @@ class FeatureDetector:
             kps, desc = self._sift.detectAndCompute(img, None)
             feats = _from_keypoints(kps, desc, 128, np.float32)
         elif c.name in ("harris", "harris-multiscale"):
-            feats = self._describe_corners(img, self._harris(img))
+            # Bucket the corners first and describe only those kept: describing is the costly part.
+            return self._describe_corners(img, self._bucketed(img, self._harris(img)))
         else:
             raise FeatureError(f"unknown detector {c.name!r}; use harris, harris-multiscale, sift or orb")
         h, w = img.shape
         keep = bucket(feats.uv, feats.response, w, h, c.grid_cols, c.grid_rows, c.max_features)
         return feats.subset(keep)
+
+    def _bucketed(self, img: NDArray[np.uint8], corners: Corners) -> Corners:
+        """The corners the descriptor can be computed at (ORB drops those within its edge threshold of
+        the border, as ``KeyPointsFilter::runByImageBorder``), bucketed to ``max_features``."""
+        c = self.config
+        h, w = img.shape
+        uv = corners.uv
+        if c.descriptor == "orb":
+            e = float(self._orb_describer.getEdgeThreshold())
+            inside = (uv[:, 0] >= e) & (uv[:, 0] < w - e) & (uv[:, 1] >= e) & (uv[:, 1] < h - e)
+            idx = np.flatnonzero(inside)
+            uv, resp, scale = uv[idx], corners.response[idx], corners.scale[idx]
+        else:
+            resp, scale = corners.response, corners.scale
+        keep = bucket(uv, resp, w, h, c.grid_cols, c.grid_rows, c.max_features)
+        return Corners(uv[keep], resp[keep], scale[keep])
 
     def _harris(self, img: NDArray[np.uint8]) -> Corners:
         c = self.config

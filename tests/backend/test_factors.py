@@ -163,7 +163,6 @@ def test_priors() -> None:
     assert b.scale_prior(1, 2, d + 0.01, 0.01).error(v) == pytest.approx(0.5, rel=1e-6)
     v.insert(L(3), np.array([1.0, 2.0, 3.0]))
     assert b.landmark_prior(3, [1.0, 2.0, 3.5], 0.5).error(v) == pytest.approx(0.5, rel=1e-9)
-    assert b.tombstone(3, [1.0, 2.0, 3.0]).error(v) == 0.0
 
 
 def test_bearings_and_parallax() -> None:
