@@ -126,8 +126,9 @@ class MonoTracker(Tracker):
         config: TrackingConfig | None = None,
         binary: bool = True,
         init_options: InitOptions | None = None,
+        pixel_sigma: float = 1.0,
     ) -> None:
-        super().__init__(camera, config, binary)
+        super().__init__(camera, config, binary, pixel_sigma)
         # R_H > 0.50 chooses the homography, as ORB-SLAM3's TwoViewReconstruction does (the paper's 0.45 took
         # H, and a wrong decomposition, for rotating views of a non-planar room in the simulator: KLT tracks
         # are precise enough that both models explain nearly every point and R_H sits at 0.46-0.50)
@@ -597,7 +598,16 @@ class MonoTracker(Tracker):
         self._frames_since_kf += 1
         self._update_median_depth(T)
         res = TrackingResult(
-            obs.seq, obs.t_ns, state, reason, T, -1, np.eye(4), num_matches=n_matches, num_inliers=n_in
+            obs.seq,
+            obs.t_ns,
+            state,
+            reason,
+            T,
+            -1,
+            np.eye(4),
+            num_matches=n_matches,
+            num_inliers=n_in,
+            covariance=self._covariance(self.map.p_w[ids], tr.uv[tr.lm >= 0], T),  # at the map's scale
         )
         if self._need_keyframe(obs, n_in, state):
             kf = self._make_mono_keyframe(obs, T, tree)

@@ -19,7 +19,7 @@ from slam_service.config import TrackingConfig
 from slam_service.frontend.features import Features
 from slam_service.frontend.local_map import KeyframeRecord, LocalMap
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.estimators import estimate_pnp
+from slam_service.geometry.estimators import EstimatorError, estimate_pnp, pose_covariance, refine_pnp
 from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
@@ -58,6 +58,9 @@ class TrackingResult:
     keyframe: KeyframeMsg | None = None
     new_segment: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # 6x6 covariance of T_w_c from the PnP inliers (rx ry rz tx ty tz, right perturbation as gtsam's
+    # Pose3; geometry.estimators.pose_covariance); None when the frame was not tracked by PnP
+    covariance: FloatArray | None = None
     # keyframes to hand to the backend before ``keyframe`` (mono initialisation creates two at once)
     earlier_keyframes: tuple[KeyframeMsg, ...] = ()
     # frames tracked after the fact: (seq, t_ns, ref_kf_id, T_kf_c), e.g. the initialisation's first view
@@ -83,11 +86,16 @@ class Tracker:
     """Tracks frames against the local map for a camera with per-feature depth (stereo or RGB-D)."""
 
     def __init__(
-        self, camera: CameraModel, config: TrackingConfig | None = None, binary: bool = True
+        self,
+        camera: CameraModel,
+        config: TrackingConfig | None = None,
+        binary: bool = True,
+        pixel_sigma: float = 1.0,
     ) -> None:
         self.camera = camera
         self.config = config or TrackingConfig()
         self.binary = binary
+        self.pixel_sigma = pixel_sigma  # the pixel noise of the pose covariance (the backend's model)
         self.map = LocalMap(
             descriptor_dim=32 if binary else 128, descriptor_dtype=np.uint8 if binary else np.float32
         )
@@ -283,12 +291,16 @@ class Tracker:
                 num_matches=len(ids),
                 num_inliers=int(inl.sum()),
             )
-        # second pass: with the pose known, search a small window for more matches, then re-estimate
+        # second pass: with the pose known, search a small window for more matches, then refine the pose
+        # on them (no second RANSAC: the first pose already tells inliers from outliers)
         ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px)
         if len(ids2) > inl.sum():
-            T2, inl2 = self._pnp(obs, ids2, feat2)
-            if T2 is not None and inl2.sum() >= inl.sum():
-                T, inl, ids, feat = T2, inl2, ids2, feat2
+            r2 = refine_pnp(
+                self.map.p_w[ids2], obs.features.uv[feat2], self.camera, T, threshold_px=cfg.pnp_threshold_px
+            )
+            if r2.success and r2.num_inliers >= inl.sum():
+                assert r2.T_w_c is not None
+                T, inl, ids, feat = r2.T_w_c, np.asarray(r2.inlier_mask, bool), ids2, feat2
         ids_in, feat_in = ids[inl], feat[inl]
         n_in = len(ids_in)
         self.map.times_found[ids_in] += 1
@@ -300,7 +312,16 @@ class Tracker:
         self._last_T_w_c = T
         self._frames_since_kf += 1
         res = TrackingResult(
-            obs.seq, obs.t_ns, state, "tracked", T, -1, np.eye(4), num_matches=len(ids), num_inliers=n_in
+            obs.seq,
+            obs.t_ns,
+            state,
+            "tracked",
+            T,
+            -1,
+            np.eye(4),
+            num_matches=len(ids),
+            num_inliers=n_in,
+            covariance=self._covariance(self.map.p_w[ids_in], obs.features.uv[feat_in], T),
         )
         if self._need_keyframe(obs, n_in, state):
             used = np.zeros(len(obs.features), bool)
@@ -318,6 +339,13 @@ class Tracker:
             self._last_T_kf_c = se3_inverse(self._last_kf.T_w_c) @ T
         res.T_kf_c = self._last_T_kf_c
         return res
+
+    def _covariance(self, p_w: FloatArray, uv: FloatArray, T_w_c: FloatArray) -> FloatArray | None:
+        """The pose covariance from the inliers at the backend's pixel noise model (None if degenerate)."""
+        try:
+            return pose_covariance(p_w, uv, self.camera, T_w_c, sigma_px=self.pixel_sigma)
+        except EstimatorError:
+            return None
 
     def _need_keyframe(self, obs: FrameObservation, n_inliers: int, state: TrackingState) -> bool:
         cfg = self.config

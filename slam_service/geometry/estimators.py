@@ -31,6 +31,12 @@ BoolArray = NDArray[np.bool_]
 Method = Literal["pycolmap", "opencv"]
 
 MIN_PNP_POINTS = 4
+# RANSAC PnP trials at least (pycolmap's default floor is 100).
+_PNP_MIN_TRIALS = 10
+# refine_pnp: COLMAP's refinement (Cauchy loss at 1 px) run to convergence; its default gradient
+# tolerance of 1 stops ~1e-4 rad short of the optimum.
+_REFINEMENT = pycolmap.AbsolutePoseRefinementOptions(gradient_tolerance=1e-10)
+_REFINE_ROUNDS = 3
 MIN_ESSENTIAL_POINTS = 5
 # OpenCV's Levenberg-Marquardt PnP refinement, run to convergence: with epsilon 1e-12 it stops with
 # ~1e-6 px left on exact data; at machine epsilon it reaches ~1e-13 px in well under a millisecond.
@@ -201,6 +207,119 @@ def estimate_pnp(
     return PnPResult(T_w_c, T_c_w, int(np.count_nonzero(mask)), mask, True, errors)
 
 
+def refine_pnp(
+    points_w: ArrayLike,
+    points2d: ArrayLike,
+    camera: CameraModel,
+    T_w_c: ArrayLike,
+    *,
+    normalised: bool = False,
+    threshold_px: float = 2.0,
+) -> PnPResult:
+    """Nonlinear refinement of a known pose (no RANSAC) on the correspondences within ``threshold_px`` of
+    it: pycolmap's ``refine_absolute_pose`` (notes 7.2.1); inliers are recomputed under the refined pose.
+    The cheap second pass once a RANSAC pose is known and more matches were found around it."""
+    if not (math.isfinite(threshold_px) and threshold_px > 0.0):
+        raise EstimatorError(f"threshold_px must be finite and > 0, got {threshold_px}")
+    X = _points(points_w, 3, "points_w")
+    pixels, cam = _observations(points2d, camera, normalised, "points2d")
+    n = X.shape[0]
+    if pixels.shape[0] != n:
+        raise EstimatorError(f"{n} world points but {pixels.shape[0]} image points")
+    T0 = np.asarray(T_w_c, dtype=np.float64)
+    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
+        raise EstimatorError(f"T_w_c must be a finite 4x4 pose, got shape {T0.shape}")
+
+    def failure(reason: str) -> PnPResult:
+        return PnPResult(None, None, 0, np.zeros(n, np.bool_), False, np.full(n, np.inf), reason)
+
+    T_c_w0 = se3_inverse(T0, tol=1e-6)
+    usable = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(pixels), axis=1)
+    idx = np.flatnonzero(usable)
+    errors = np.full(n, np.inf)
+    errors[idx] = _reprojection_errors(cam, T_c_w0, X[idx], pixels[idx])
+    mask = errors < threshold_px
+    if np.count_nonzero(mask) < MIN_PNP_POINTS:
+        return failure(f"{np.count_nonzero(mask)} correspondences within {threshold_px} px of the pose")
+    T_w_c1, T_c_w1 = T0, T_c_w0
+    # Refine on the correspondences within the threshold, again while the refined pose takes in more.
+    for _ in range(_REFINE_ROUNDS):
+        sel = np.flatnonzero(mask)
+        result = pycolmap.refine_absolute_pose(
+            pycolmap.Rigid3d(np.ascontiguousarray(T_c_w1[:3, :])),
+            _to_colmap_pixels(pixels[sel]),
+            np.ascontiguousarray(X[sel]),
+            np.ones(sel.size, dtype=bool),
+            to_pycolmap_camera(cam),
+            _REFINEMENT,
+        )
+        if result is None:
+            return failure("pycolmap's refinement did not converge")
+        M = np.asarray(result["cam_from_world"].matrix(), dtype=np.float64)
+        T_w_c1, T_c_w1 = cam_from_world_to_T_w_c(M)
+        errors = np.full(n, np.inf)
+        errors[idx] = _reprojection_errors(cam, T_c_w1, X[idx], pixels[idx])
+        new_mask = errors < threshold_px
+        if np.array_equal(new_mask, mask):
+            break
+        mask = new_mask
+        if np.count_nonzero(mask) < MIN_PNP_POINTS:
+            break
+    if np.count_nonzero(mask) < MIN_PNP_POINTS:
+        return failure(f"the refined pose has {np.count_nonzero(mask)} inliers under {threshold_px} px")
+    return PnPResult(T_w_c1, T_c_w1, int(np.count_nonzero(mask)), mask, True, errors)
+
+
+def pose_covariance(
+    points_w: ArrayLike,
+    points2d: ArrayLike,
+    camera: CameraModel,
+    T_w_c: ArrayLike,
+    *,
+    sigma_px: float | None = None,
+) -> FloatArray:
+    """6x6 covariance of a PnP pose from its inliers (notes 6.1: the Gauss-Newton normal equations),
+    Sigma = sigma^2 (J^T J)^-1 in the tangent order (rx, ry, rz, tx, ty, tz) of a right perturbation
+    T_w_c exp(xi), as gtsam's Pose3. J stacks d pixel / d xi = J_proj(p_c) [ [p_c]x | -I ] (p_c' = exp(-xi)
+    p_c to first order). sigma_px None estimates it from the residuals (sum r^2 / (2n - 6)). Raises
+    EstimatorError when the points do not determine the pose (rank < 6)."""
+    X = _points(points_w, 3, "points_w")
+    px = _points(points2d, 2, "points2d")
+    if X.shape[0] != px.shape[0] or X.shape[0] < 4:
+        raise EstimatorError(
+            f"pose_covariance needs >= 4 matching points, got {X.shape[0]} and {px.shape[0]}"
+        )
+    T = np.asarray(T_w_c, dtype=np.float64)
+    T_c_w = se3_inverse(T, tol=1e-6)
+    p_c = X @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    proj, Jp = camera.project_jacobian(p_c)
+    ok = np.all(np.isfinite(proj), axis=1) & np.all(np.isfinite(Jp), axis=(1, 2)) & (p_c[:, 2] > 0)
+    if np.count_nonzero(ok) < 4:
+        raise EstimatorError(
+            f"pose_covariance: {np.count_nonzero(ok)} points project into the camera, need 4"
+        )
+    p_c, proj, Jp, px = p_c[ok], proj[ok], Jp[ok], px[ok]
+    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
+    zero = np.zeros_like(x)
+    hat_p = np.stack(
+        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], axis=-2
+    )
+    dp = np.concatenate([hat_p, np.broadcast_to(-np.eye(3), hat_p.shape)], axis=-1)  # (n, 3, 6)
+    J = (Jp @ dp).reshape(-1, 6)
+    r = (proj - px).reshape(-1)
+    if sigma_px is None:
+        s2 = float(r @ r) / max(r.size - 6, 1)
+    else:
+        if not (math.isfinite(sigma_px) and sigma_px > 0.0):
+            raise EstimatorError(f"sigma_px must be finite and > 0, got {sigma_px}")
+        s2 = sigma_px * sigma_px
+    H = J.T @ J
+    if np.linalg.matrix_rank(H) < 6:
+        raise EstimatorError("pose_covariance: the points do not determine the pose (rank < 6)")
+    C = s2 * np.linalg.inv(H)
+    return np.asarray(0.5 * (C + C.T), dtype=np.float64)
+
+
 def _pnp_pycolmap(
     X: FloatArray,
     pixels: FloatArray,
@@ -214,8 +333,10 @@ def _pnp_pycolmap(
     options.ransac.max_error = threshold
     options.ransac.confidence = confidence
     options.ransac.max_num_trials = trials
-    options.ransac.min_num_trials = min(options.ransac.min_num_trials, trials)
     options.ransac.random_seed = seed
+    # COLMAP's floor of 100 trials costs ~5 ms per frame; the confidence bound stops RANSAC on its own
+    # (with a 50 % inlier ratio it asks for ~70 P3P trials at 0.9999, times dyn_num_trials_multiplier).
+    options.ransac.min_num_trials = min(_PNP_MIN_TRIALS, trials)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     result = pycolmap.estimate_and_refine_absolute_pose(
         _to_colmap_pixels(pixels), np.ascontiguousarray(X), to_pycolmap_camera(camera), options, refinement

@@ -248,3 +248,10 @@ def se3_adjoint(T: ArrayLike) -> FloatArray:
     A[..., 3:, 3:] = R
     A[..., 3:, :3] = hat(t) @ R
     return A
+
+
+def se3_covariance_through(C: ArrayLike, T_c_b: ArrayLike) -> FloatArray:
+    """Covariance (6x6, (omega, v), right perturbation) of T_w_b = T_w_c T_c_b given that of T_w_c: a
+    perturbation T_w_c exp(xi) is T_w_b exp(Ad(T_b_c) xi), so C_b = Ad(T_b_c) C Ad(T_b_c)^T."""
+    A = se3_adjoint(se3_inverse(T_c_b))
+    return np.asarray(A @ _arr(C, "C", (6, 6)) @ np.swapaxes(A, -1, -2), dtype=np.float64)

@@ -34,6 +34,7 @@ from slam_service.frontend.stereo import (
 )
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.lie import se3_covariance_through
 from slam_service.messages import Frame, StereoRig, Trajectory
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
@@ -158,9 +159,9 @@ class SlamPipeline:
         self.rig = rig
         binary = cfg.features.name != "sift" and cfg.features.descriptor != "sift"
         self.tracker: Tracker = (
-            MonoTracker(self.camera, cfg.tracking, binary=binary)
+            MonoTracker(self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma)
             if setup.mode == "mono"
-            else Tracker(self.camera, cfg.tracking, binary=binary)
+            else Tracker(self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma)
         )
         self.backend = VisualBackend(rig, cfg.backend)
         self.records: list[FrameRecord] = []
@@ -257,6 +258,14 @@ class SlamPipeline:
         self.stats.losses = self.tracker.losses
         self.stats.segments = self.tracker.segments
         return res
+
+    def covariance_c0(self, res: TrackingResult) -> NDArray[np.float64] | None:
+        """The covariance of a tracked frame's T_w_c0 (left camera; rx ry rz tx ty tz, right perturbation as
+        gtsam's Pose3), from the tracker's covariance of the rectified / pinhole camera's pose: with
+        T_w_c0 = T_w_c T_c_c0, a perturbation T_w_c exp(xi) is T_w_c0 exp(Ad(T_c0_c) xi)."""
+        if res.covariance is None:
+            return None
+        return se3_covariance_through(res.covariance, self.T_rect_c0)
 
     # --- results ------------------------------------------------------------------------------------
 

@@ -170,6 +170,10 @@ def test_tracks_simulated_rgbd_frames_to_the_simulators_poses(
         assert angle < 0.2, (k, angle)
         assert np.linalg.norm(res.T_w_c[:3, 3] - T_ref[:3, 3]) < 0.02, k
         assert res.num_inliers >= TrackingConfig().min_inliers_ok
+        if k > 0:  # tracked by PnP: a symmetric positive-definite pose covariance of plausible size
+            C = res.covariance
+            assert C is not None and np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0.0
+            assert 1e-5 < math.sqrt(np.trace(C[3:, 3:])) < 0.02, k
     # keyframes: the first frame, then at least every kf_max_interval_s (0.5 s = 5 frames)
     assert kf_frames[0] == 0
     assert max(np.diff(kf_frames)) <= 5

@@ -15,8 +15,11 @@ from slam_service.geometry.estimators import (
     cam_from_world_to_T_w_c,
     estimate_essential,
     estimate_pnp,
+    pose_covariance,
+    refine_pnp,
     to_pycolmap_camera,
 )
+from slam_service.geometry.lie import se3_inverse, se3_log
 
 EUROC = CameraModel(
     752,
@@ -148,6 +151,78 @@ def test_pnp_with_noise_and_normalised_input(method: Method) -> None:
     assert res_n.success and res_n.T_w_c is not None
     assert rotation_error(res_n.T_w_c[:3, :3], T_w_c[:3, :3]) < 1e-9
     np.testing.assert_array_equal(res_n.inlier_mask, is_in)
+
+
+@pytest.mark.parametrize("name", ["pinhole", "euroc", "fisheye"])
+def test_refine_pnp_from_a_nearby_pose(name: str) -> None:
+    cam = CAMERAS[name]
+    rng = np.random.default_rng(4)
+    T_w_c, points_w, pixels, is_in = pnp_scene(cam, rng, n=300)
+    # 0.2 degrees and 5 mm off: on exact pixels the refinement lands on the true pose.
+    T0 = T_w_c.copy()
+    T0[:3, :3] = T0[:3, :3] @ Rotation.from_rotvec([0.0, 0.0035, 0.0]).as_matrix()
+    T0[:3, 3] += [0.005, 0.0, 0.0]
+    res = refine_pnp(points_w, pixels, cam, T0, threshold_px=3.0)
+    assert res.success and res.T_w_c is not None
+    np.testing.assert_array_equal(res.inlier_mask, is_in)
+    assert rotation_error(res.T_w_c[:3, :3], T_w_c[:3, :3]) < 1e-8
+    np.testing.assert_allclose(res.T_w_c[:3, 3], T_w_c[:3, 3], atol=1e-8)
+    # With 0.3 px of noise its error is what the pose covariance allows: Mahalanobis distance under the
+    # chi2(6) 99.9 % bound (the covariance itself is checked against gtsam below).
+    noisy = pixels + rng.normal(scale=0.3, size=pixels.shape)
+    res = refine_pnp(points_w, noisy, cam, T0, threshold_px=3.0)
+    assert res.success and res.T_w_c is not None
+    np.testing.assert_array_equal(res.inlier_mask, is_in)
+    xi = se3_log(se3_inverse(T_w_c) @ res.T_w_c)
+    C = pose_covariance(points_w[is_in], noisy[is_in], cam, T_w_c, sigma_px=0.3)
+    assert float(xi @ np.linalg.solve(C, xi)) < 22.46
+    # Far from the pose nothing is within the threshold: a failure result, not an exception.
+    far = T_w_c.copy()
+    far[:3, 3] += [0.5, 0.5, 0.0]
+    bad = refine_pnp(points_w, noisy, cam, far, threshold_px=1.0)
+    assert not bad.success and bad.T_w_c is None and "within" in bad.reason
+    with pytest.raises(EstimatorError, match="T_w_c"):
+        refine_pnp(points_w, noisy, cam, np.eye(3))
+
+
+def test_pose_covariance_equals_gtsams_marginal() -> None:
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    cam = CAMERAS["pinhole"]
+    rng = np.random.default_rng(5)
+    T_w_c, points_w, pixels, _ = pnp_scene(cam, rng, n=80, outlier_ratio=0.0)
+    sigma = 0.7
+    C = pose_covariance(points_w, pixels, cam, T_w_c, sigma_px=sigma)
+    # The oracle: gtsam's marginal of the pose with the points held by very tight priors.
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    K = gtsam.Cal3_S2(cam.fu, cam.fv, 0.0, cam.cu, cam.cv)
+    pix_noise = gtsam.noiseModel.Isotropic.Sigma(2, sigma)
+    pt_noise = gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)
+    for j, (p, uv) in enumerate(zip(points_w, pixels, strict=True)):
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pix_noise, X(0), L(j), K))
+        graph.add(gtsam.PriorFactorPoint3(L(j), p, pt_noise))
+        values.insert(L(j), p)
+    values.insert(X(0), gtsam.Pose3(T_w_c))
+    C_gtsam = gtsam.Marginals(graph, values).marginalCovariance(X(0))
+    np.testing.assert_allclose(C, C_gtsam, rtol=1e-5, atol=1e-14)
+    # Symmetric positive definite; sigma from the residuals on noisy data is close to the true sigma.
+    assert np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
+    noisy = pixels + rng.normal(scale=sigma, size=pixels.shape)
+    C_est = pose_covariance(points_w, noisy, cam, T_w_c)
+    ratio = np.trace(C_est) / np.trace(C)
+    assert 0.6 < ratio < 1.5, ratio
+
+
+def test_pose_covariance_of_degenerate_points_raises() -> None:
+    cam = CAMERAS["pinhole"]
+    T = np.eye(4)
+    one_point = np.tile([[0.1, 0.2, 3.0]], (6, 1))
+    uv, _ = cam.project(one_point)
+    with pytest.raises(EstimatorError, match="rank"):
+        pose_covariance(one_point, uv, cam, T, sigma_px=1.0)
+    with pytest.raises(EstimatorError, match="4 matching points"):
+        pose_covariance(one_point[:3], uv[:3], cam, T)
 
 
 def test_pycolmap_without_half_pixel_shift_would_be_biased() -> None:

@@ -19,6 +19,7 @@ from slam_service.geometry.lie import (
     relative_se3,
     se3_adjoint,
     se3_compose,
+    se3_covariance_through,
     se3_exp,
     se3_inverse,
     se3_log,
@@ -255,6 +256,22 @@ def test_adjoint_property(T: np.ndarray, xi: np.ndarray) -> None:
     np.testing.assert_allclose(
         se3_exp(se3_adjoint(T) @ xi), lhs, atol=1e-10 * (1 + float(np.abs(T).max())) ** 2
     )
+
+
+def test_covariance_through_a_fixed_transform_matches_monte_carlo() -> None:
+    """Sample T_w_c exp(xi), xi ~ N(0, C); the logs of T_w_b^-1 (T_w_c exp(xi) T_c_b) have covariance C_b."""
+    rng = np.random.default_rng(11)
+    L = rng.normal(scale=0.01, size=(6, 6))
+    C = L @ L.T + 1e-6 * np.eye(6)
+    T_w_c = se3_exp(rng.normal(size=6))
+    T_c_b = se3_exp(np.array([0.3, -0.2, 0.5, 0.1, 0.05, -0.2]))
+    xi = rng.multivariate_normal(np.zeros(6), C, size=20000)
+    T_w_b = T_w_c @ T_c_b
+    samples = np.array([se3_log(se3_inverse(T_w_b) @ T_w_c @ se3_exp(x) @ T_c_b) for x in xi])
+    C_b = se3_covariance_through(C, T_c_b)
+    np.testing.assert_allclose(np.cov(samples.T), C_b, atol=0.05 * np.abs(C_b).max())
+    # through the identity nothing changes
+    np.testing.assert_allclose(se3_covariance_through(C, np.eye(4)), C, atol=1e-18)
 
 
 def test_transform_points_shapes() -> None:
