@@ -65,6 +65,13 @@ class TrackingConfig(_Strict):
         0.25, ge=0, le=1, description="landmark culled when found/visible below"
     )
     seed: int = Field(0, description="seed of the RANSAC estimators")
+    # --- stereo: matching the left keypoints in the right image (frontend/stereo.py) --------------------
+    stereo_matcher: Literal["klt", "descriptor"] = Field(
+        "descriptor",
+        description="stereo: klt (Lucas-Kanade from each left keypoint along the row) | descriptor (right "
+        "keypoints, ORB distance, SAD search: ORB-SLAM's ComputeStereoMatches); benchmarks/RESULTS.md",
+    )
+    stereo_klt_window_px: int = Field(15, ge=5, le=61, description="stereo klt: window side [px] (odd)")
     # --- monocular: KLT tracks and triangulation (frontend/mono.py) -------------------------------------
     klt_window_px: int = Field(15, ge=5, le=61, description="mono: KLT window side [px]")
     klt_levels: int = Field(3, ge=0, le=8, description="mono: KLT pyramid levels above the image")

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.frontend.features import Features
+from slam_service.frontend.matching import track_klt
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant
 from slam_service.geometry.lie import make_se3, se3_inverse
 from slam_service.messages import StereoRig
@@ -571,3 +572,85 @@ def left_right_check(
         found, _cost = _sad_search(pyr_r[o], pyr_l[o], cr, v, np.rint(expected).astype(np.int64), back)
         ok[sel] = np.abs(found - expected) * s <= opt.left_right_check_px
     return np.asarray(ok, dtype=np.bool_)
+
+
+# --- KLT along the rows --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StereoKltOptions:
+    """Parameters of :func:`match_stereo_klt`.
+
+    window / levels: Lucas-Kanade window side [px] and pyramid levels above the image: from zero
+        disparity the search reaches about window / 2 * 2^levels px (15 px and 4 levels: ~110 px, a depth of
+        0.45 m on EuRoC's 0.11 m baseline).
+    fb_threshold_px: tracking the right point back must land this close to the left keypoint [px].
+    row_tolerance_px: |v_right - v_left| at most this on the rectified pair [px].
+    min_disparity_px / max_disparity_px: accepted disparity range (min, max]; max None = fu (depths down
+        to one baseline).
+    """
+
+    window: int = 15
+    levels: int = 4
+    fb_threshold_px: float = 0.5
+    row_tolerance_px: float = 1.0
+    min_disparity_px: float = 0.0
+    max_disparity_px: float | None = None
+
+    def __post_init__(self) -> None:
+        checks: list[tuple[str, bool]] = [
+            ("window must be odd and in [5, 61]", 5 <= self.window <= 61 and self.window % 2 == 1),
+            ("levels must be in [0, 8]", 0 <= self.levels <= 8),
+            ("fb_threshold_px must be > 0", self.fb_threshold_px > 0.0),
+            ("row_tolerance_px must be > 0", self.row_tolerance_px > 0.0),
+            ("min_disparity_px must be >= 0", self.min_disparity_px >= 0.0),
+            (
+                "max_disparity_px must be None or > min_disparity_px",
+                self.max_disparity_px is None or self.max_disparity_px > self.min_disparity_px,
+            ),
+        ]
+        for message, ok in checks:
+            if not ok:
+                raise StereoError(f"StereoKltOptions: {message}")
+
+
+def match_stereo_klt(
+    left_image: NDArray,
+    right_image: NDArray,
+    uv_left: ArrayLike,
+    fu: float,
+    baseline: float,
+    options: StereoKltOptions | None = None,
+) -> StereoMatches:
+    """Sparse stereo on a rectified pair by pyramidal Lucas-Kanade from each left keypoint into the right
+    image (as VINS-Fusion does), with a forward-backward check, the row constraint of a rectified pair and
+    the disparity range; depth = fu baseline / disparity (notes 7.3). No right keypoints are detected:
+    ``right_index`` is -1 everywhere and ``sad`` NaN; ``valid`` marks the matched keypoints.
+
+    Against :func:`match_stereo` (ORB-SLAM's descriptor + SAD search) it saves the right image's detection
+    and description; the choice between them is a configuration (``TrackingConfig.stereo_matcher``)."""
+    opt = options or StereoKltOptions()
+    if not (math.isfinite(fu) and fu > 0.0 and math.isfinite(baseline) and baseline > 0.0):
+        raise StereoError(f"match_stereo_klt: fu and baseline must be > 0, got fu={fu}, baseline={baseline}")
+    L, R = _grey(left_image, "left"), _grey(right_image, "right")
+    if L.shape != R.shape:
+        raise StereoError(f"left and right images differ in size: {L.shape} vs {R.shape}")
+    uv = np.asarray(uv_left, dtype=np.float64).reshape(-1, 2)
+    n = uv.shape[0]
+    nan = np.full(n, np.nan)
+    if n == 0:
+        return StereoMatches(np.full(0, -1, np.int64), nan, nan.copy(), nan.copy(), nan.copy())
+    uv_r, ok = track_klt(
+        L, R, uv, None, window=opt.window, levels=opt.levels, fb_threshold=opt.fb_threshold_px
+    )
+    max_disp = fu if opt.max_disparity_px is None else float(opt.max_disparity_px)
+    disparity = uv[:, 0] - uv_r[:, 0]
+    good = (
+        ok
+        & (np.abs(uv_r[:, 1] - uv[:, 1]) <= opt.row_tolerance_px)
+        & (disparity > opt.min_disparity_px)
+        & (disparity <= max_disp)
+    )
+    u_right = np.where(good, uv_r[:, 0], np.nan)
+    disparity = np.where(good, disparity, np.nan)
+    return StereoMatches(np.full(n, -1, np.int64), u_right, disparity, fu * baseline / disparity, nan.copy())

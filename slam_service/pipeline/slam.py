@@ -28,8 +28,10 @@ from slam_service.frontend.mono import MonoTracker
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.stereo import (
     RectifiedStereo,
+    StereoKltOptions,
     StereoMatchOptions,
     match_stereo,
+    match_stereo_klt,
     stereo_rectify_from_body,
 )
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
@@ -99,6 +101,7 @@ class SlamPipeline:
         cfg = self.config
         self.detector = FeatureDetector(cfg.features)
         self.stereo: RectifiedStereo | None = None
+        self.stereo_klt: StereoKltOptions | None = None
         self.T_rect_c0 = np.eye(4)
         if setup.mode == "stereo":
             if len(setup.cameras) < 2:
@@ -110,6 +113,8 @@ class SlamPipeline:
             self.T_rect_c0 = self.stereo.T_rect_c0
             rig = self.stereo.to_stereo_rig()
             self.stereo_options = StereoMatchOptions(scale_factor=cfg.features.orb_scale_factor)
+            w = cfg.tracking.stereo_klt_window_px | 1  # an odd window
+            self.stereo_klt = StereoKltOptions(window=w) if cfg.tracking.stereo_matcher == "klt" else None
         elif setup.mode == "rgbd":
             c = setup.cameras[0]
             # Depth d enters the backend as a virtual stereo column u_right = u - fu b / d with the pixel
@@ -200,11 +205,23 @@ class SlamPipeline:
             t0 = self._timed("decode", t0)
             left, right = self.stereo.rectify(left, right)
             feats = self.detector.detect(left)
-            feats_r = self.detector.detect(right)
-            t0 = self._timed("detect", t0)
-            sm = match_stereo(
-                left, right, feats, feats_r, self.stereo.camera.fu, self.stereo.baseline, self.stereo_options
-            )
+            if self.stereo_klt is not None:  # no detection in the right image
+                t0 = self._timed("detect", t0)
+                sm = match_stereo_klt(
+                    left, right, feats.uv, self.stereo.camera.fu, self.stereo.baseline, self.stereo_klt
+                )
+            else:
+                feats_r = self.detector.detect(right)
+                t0 = self._timed("detect", t0)
+                sm = match_stereo(
+                    left,
+                    right,
+                    feats,
+                    feats_r,
+                    self.stereo.camera.fu,
+                    self.stereo.baseline,
+                    self.stereo_options,
+                )
             depth, u_right = sm.depth, sm.u_right
             t0 = self._timed("stereo", t0)
             return FrameObservation(frame.seq, frame.t_ns, feats, depth, u_right)

@@ -15,9 +15,11 @@ from slam_service.frontend.features import FeatureDetector, Features
 from slam_service.frontend.stereo import (
     RectifiedStereo,
     StereoError,
+    StereoKltOptions,
     StereoMatchOptions,
     left_right_check,
     match_stereo,
+    match_stereo_klt,
     stereo_rectify,
     stereo_rectify_from_body,
 )
@@ -271,3 +273,69 @@ def test_matching_inputs_are_checked() -> None:
         StereoMatchOptions(ratio=0.0)
     with pytest.raises(StereoError, match="uint8"):
         match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1)
+
+
+# --- KLT along the rows ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("d", [7.3, 12.75, 41.5])
+def test_klt_disparity_of_an_exact_shift(d: float) -> None:
+    """right(u, v) = left(u + d, v): Lucas-Kanade from each left keypoint finds disparity d (cv2.warpAffine
+    is the oracle); 41.5 px needs the pyramid (the window alone reaches ~7 px)."""
+    rng = np.random.default_rng(5)
+    left = _textured(rng, (480, 640))
+    right = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    fl = _detector().detect(left)
+    m = match_stereo_klt(left, right, fl.uv, fu=500.0, baseline=0.1)
+    ok = m.valid & (fl.uv[:, 0] > d + 20) & (fl.uv[:, 0] < 620)
+    assert ok.sum() > 0.8 * np.count_nonzero((fl.uv[:, 0] > d + 20) & (fl.uv[:, 0] < 620))
+    err = m.disparity[ok] - d
+    assert np.median(np.abs(err)) < 0.05
+    assert np.mean(np.abs(err) > 0.5) < 0.01
+    np.testing.assert_allclose(m.depth[m.valid], 500.0 * 0.1 / m.disparity[m.valid])
+    np.testing.assert_allclose(m.u_right[m.valid], fl.uv[m.valid, 0] - m.disparity[m.valid])
+    assert np.all(m.right_index == -1) and np.all(np.isnan(m.depth[~m.valid]))
+
+
+def test_klt_rejects_rows_outside_the_tolerance_and_negative_disparity() -> None:
+    rng = np.random.default_rng(6)
+    left = _textured(rng, (480, 640))
+    fl = _detector().detect(left)
+    off_row = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 2.5]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    assert match_stereo_klt(left, off_row, fl.uv, 500.0, 0.1).valid.mean() < 0.02
+    # the right camera sees points to the left: a shift the other way is no stereo pair
+    wrong_way = cv2.warpAffine(
+        left, np.array([[1.0, 0.0, 9.0], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
+    )
+    assert match_stereo_klt(left, wrong_way, fl.uv, 500.0, 0.1).valid.mean() < 0.02
+    with pytest.raises(StereoError, match="baseline"):
+        match_stereo_klt(left, left, fl.uv, 500.0, 0.0)
+    with pytest.raises(StereoError, match="window"):
+        StereoKltOptions(window=4)
+    assert len(match_stereo_klt(left, left, np.zeros((0, 2)), 500.0, 0.1)) == 0
+
+
+@pytest.mark.shared_data
+def test_klt_on_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # type: ignore[no-untyped-def]
+    """As the descriptor matcher's test: raw EuRoC pair of a slanted plane, rectified, ray-plane depth."""
+    cam0, T_b_c0, cam1, T_b_c1, rs = euroc
+    rng = np.random.default_rng(8)
+    centre = np.array([0.0, 0.0, 3.0])
+    world, normal = _plane_world(rng, centre, 25.0)
+    img0 = CameraRenderer(cam0).render(world, np.eye(4)).image
+    img1 = CameraRenderer(cam1).render(world, se3_inverse(T_b_c0) @ T_b_c1).image
+    left, right = rs.rectify(img0, img1)
+    fl = _detector().detect(left)
+    m = match_stereo_klt(left, right, fl.uv, rs.camera.fu, rs.baseline)
+    assert m.valid.sum() > 500
+    uv = fl.uv[m.valid]
+    rays_c0 = (np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(rs.camera.K).T) @ rs.R_rect_c0
+    s = float(normal @ centre) / (rays_c0 @ normal)
+    z_true = ((rays_c0 * s[:, None]) @ rs.R_rect_c0.T)[:, 2]
+    rel = np.abs(m.depth[m.valid] / z_true - 1.0)
+    assert np.median(rel) < 0.01
+    assert np.mean(rel > 0.05) < 0.01
