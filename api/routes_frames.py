@@ -5,7 +5,18 @@ The body is ``multipart/form-data`` with the file parts of the session's sensor 
 ``image``, plus ``right`` for stereo or ``depth`` for RGB-D) and the field ``timestamp`` in decimal seconds.
 The answer comes after :meth:`~slam_service.service.files.FrameStore.put_frame` returned (bytes fsynced,
 row committed). The same seq with the same bytes and timestamp again is a 202 with ``duplicate: true``
-and no effect; other content for a taken seq is a 409 problem saying what differs.
+and no effect; other content for a taken seq is a 409 problem saying what differs. Live frames are
+processed in seq order, so a new frame whose seq is below the session's latest stored seq is refused with
+a 409 ``frame-out-of-order`` problem (``seq``, ``latest_seq``) and nothing is stored: acknowledging it
+would promise a frame that can never be processed live. Gaps are fine (seq 0, 1, 5 ...). The order is
+checked under the database write lock, so two concurrent PUTs of one session commit in seq order.
+
+The answer carries a ``Server-Timing`` header (W3C) with the handler's phases [ms]: ``session``,
+``form`` (receiving and parsing the multipart body), ``check``, ``store`` (with its steps
+``store.prepare``, ``store.write`` (parts written and fsynced), ``store.lock`` (waiting for the database
+write lock), ``store.publish`` (renames, directory fsync), ``store.commit`` (row, WAL fsync), and the
+storing thread's ``store.cpu`` time and ``store.runqueue`` wait for a CPU), ``handoff`` (queueing the
+frame for its worker: never a wait on the worker) and ``app``, the whole handler.
 
 The API process never decodes an image (DESIGN.md, "Process model"): :func:`image_header` reads width,
 height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` segment, so the pixel limit
@@ -17,17 +28,20 @@ depth image is a 16-bit single-channel PNG (``api.schemas.Depth``), else 422 nam
 import asyncio
 import re
 import struct
+import time
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
 
-from fastapi import APIRouter, Depends, Path, Request
+from fastapi import APIRouter, Depends, Path, Request, Response
 from starlette.datastructures import FormData, UploadFile
 
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
 from api.schemas import FRAME_PARTS, FrameAck, SchemaError, SessionCreate, ns_to_seconds, parse_timestamp
 from slam_service.service.keys import Principal
+from slam_service.service.store import FrameOrderConflict
 
 if TYPE_CHECKING:
     from api.service_app import ServiceState
@@ -156,6 +170,28 @@ def image_header(data: bytes) -> ImageHeader:
     if data.startswith(b"\xff\xd8"):
         return jpeg_header(data)
     raise ImageHeaderError("not a PNG or JPEG image (unknown signature)")
+
+
+# ------------------------------------------------------------------------------------ server timing
+class ServerTiming:
+    """Wall time of a request's phases for the ``Server-Timing`` response header (W3C Server Timing):
+    ``mark(name)`` ends the phase ``name`` begun at the previous mark (or at creation)."""
+
+    def __init__(self) -> None:
+        self._t0 = self._last = time.perf_counter()
+        self._phases: list[tuple[str, float]] = []
+
+    def mark(self, name: str, details: Mapping[str, float] | None = None) -> None:
+        """End phase ``name``; ``details`` are more entries [s] measured inside it (e.g. ``store.commit``)."""
+        now = time.perf_counter()
+        self._phases.append((name, now - self._last))
+        self._phases.extend((details or {}).items())
+        self._last = now
+
+    def header(self) -> str:
+        """``name;dur=ms, ...`` with a final ``app`` entry for the whole handler [ms]."""
+        items = [*self._phases, ("app", self._last - self._t0)]
+        return ", ".join(f"{name};dur={1e3 * s:.2f}" for name, s in items)
 
 
 # ----------------------------------------------------------------------------------------- the form
@@ -324,25 +360,53 @@ def frames_router(state: "ServiceState") -> APIRouter:
         status_code=202,
         response_model=FrameAck,
         summary="Store a frame; 202 once its bytes are fsynced and its row committed",
+        description=(
+            "Idempotent: the same seq with the same bytes and timestamp again is a 202 with "
+            "`duplicate: true` and no effect; other content for a stored seq is a 409. Live frames are "
+            "processed in seq order: a new frame whose seq is below the session's latest stored seq is "
+            "refused with a 409 `frame-out-of-order` problem naming both (`seq`, `latest_seq`), and "
+            "nothing is stored; gaps in seq are allowed. The `Server-Timing` header of a 202 gives the "
+            "time [ms] of the request's phases (`store.*`: write + fsync, database lock wait, publish, "
+            "commit)."
+        ),
         openapi_extra=_BODY_DOC,
         responses=problem_responses(404, 409, 415),
     )
-    async def put_frame(request: Request, session_id: SessionId, seq: Seq, caller: Caller) -> FrameAck:
+    async def put_frame(
+        request: Request, response: Response, session_id: SessionId, seq: Seq, caller: Caller
+    ) -> FrameAck:
+        timing = ServerTiming()
         media = _media_type(request)
         if media != _MULTIPART:
             raise ApiError.unsupported_media_type(media, [_MULTIPART])
         record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+        timing.mark("session")
         form = await request.form(**_FORM_LIMITS)
         try:
             frame = await read_frame_form(form, record.sensor)
         finally:
             await form.close()
+        timing.mark("form")
         setup = SessionCreate.model_validate(record.setup)
         check_images(frame.parts, setup, state.settings.max_image_pixels)
-        result = await asyncio.to_thread(state.frames.put_frame, session_id, seq, frame.t_ns, frame.parts)
+        timing.mark("check")
+        try:
+            result = await asyncio.to_thread(
+                state.frames.put_frame, session_id, seq, frame.t_ns, frame.parts, in_order=True
+            )
+        except FrameOrderConflict as e:
+            raise ApiError(
+                409,
+                str(e),
+                type_slug="frame-out-of-order",
+                extensions={"seq": e.seq, "latest_seq": e.latest_seq},
+            ) from None
+        timing.mark("store", {f"store.{k}": v for k, v in result.timings_s.items()})
         state.counters.frame(result)
         if result.status == "created":
             await asyncio.to_thread(state.frame_committed, session_id, seq)
+            timing.mark("handoff")
+        response.headers["Server-Timing"] = timing.header()
         stored = result.record
         return FrameAck(
             session_id=session_id,

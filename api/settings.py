@@ -43,6 +43,13 @@ class Settings(BaseModel):
     max_live_sessions: int | None = Field(
         None, ge=1, description="sessions with a running worker (None: the number of cores)"
     )
+    worker_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="niceness added to each SLAM worker process over the API's (0: same CPU priority); "
+        "keeps acknowledgements fast while workers use every core",
+    )
     idle_evict_s: float = Field(
         300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
     )

@@ -18,9 +18,10 @@ Everything runs against real server subprocesses on loopback, never in this proc
    all sessions are live), and the distinct worker processes seen while streaming (evictions and restores
    above the cap spawn new ones).
 3. Batch throughput: ``slam-service upload`` through a ``slam-service serve`` against the offline
-   ``slam-service run`` on the same sequence, both as the CLI subprocesses a user runs, alternating which
-   goes first, ``--reps`` times each; the overhead is the ratio of the mean wall times (DESIGN.md, "Tests
-   and benchmarks": compare as a ratio measured in one run).
+   ``slam-service run`` on the same sequence, both as the CLI subprocesses a user runs, in ``--reps``
+   interleaved pairs (the two commands back to back, alternating which goes first); the overhead is the
+   median over pairs of service / offline - 1, with its spread (DESIGN.md, "Tests and benchmarks":
+   compare as a ratio measured in one run; a pair shares the machine's load).
 
 Timings are not asserted anywhere: the tables go to the lead for ``benchmarks/RESULTS.md``. The machine is
 shared, so each row carries the 1-minute load average when it started and ended.
@@ -48,6 +49,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
+
+from slam_service.service.worker import DEFAULT_WORKER_NICE
 
 if TYPE_CHECKING:
     from slam_service.client import SlamClient
@@ -128,6 +131,22 @@ def cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def run_delay_s(pid: int) -> float | None:
+    """Time the threads of ``pid`` spent runnable but waiting for a CPU [s]: the sum over its live threads
+    of field 2 of ``/proc/PID/task/TID/schedstat`` (the kernel's run-queue delay), None when gone."""
+    total = 0
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return None
+    for t in tasks:
+        try:
+            total += int((t / "schedstat").read_text().split()[1])
+        except (OSError, IndexError, ValueError):
+            continue  # a thread that ended meanwhile
+    return total / 1e9
+
+
 def load1() -> float:
     return os.getloadavg()[0]
 
@@ -142,13 +161,15 @@ class Server:
     data_dir: Path
     mode: ServerMode
     cap: int | None  # live sessions with a worker (None: no workers at all)
+    nice: int | None = None  # workers' niceness over the API's (None: the default of the CLI)
 
     @property
     def label(self) -> str:
+        nice = f"workers nice +{DEFAULT_WORKER_NICE if self.nice is None else self.nice}"
         if self.mode == "cli":
-            return f"`slam-service serve` (cap {self.cap})"
+            return f"`slam-service serve` (cap {self.cap}, {nice})"
         if self.mode == "max-live":
-            return f"serve app, cap {self.cap}"
+            return f"serve app, cap {self.cap}, {nice}"
         return "serve app, no workers"
 
     def workers(self) -> dict[int, str]:
@@ -175,16 +196,23 @@ class Server:
 
 
 def start_server(
-    mode: ServerMode, data_dir: Path, log: Path, max_live: int, timeout_s: float = 90.0
+    mode: ServerMode,
+    data_dir: Path,
+    log: Path,
+    max_live: int,
+    nice: int | None = None,
+    timeout_s: float = 90.0,
 ) -> Server:
     """``slam-service serve`` (mode cli), or this module's :func:`serve_main` (max-live, no-workers), on
-    port 0; waits for its ``listening on URL`` line."""
+    port 0; waits for its ``listening on URL`` line. ``nice``: the workers' niceness (max-live only)."""
     base = ["--data-dir", str(data_dir), "--port", "0", "--log-level", "warning"]
     if mode == "cli":
         cmd = [sys.executable, "-m", "slam_service.cli", "serve", *base]
         cap: int | None = CPUS
     elif mode == "max-live":
         cmd = [sys.executable, "-m", "benchmarks.bench_service", "serve", *base, "--max-live", str(max_live)]
+        if nice is not None:
+            cmd += ["--worker-nice", str(nice)]
         cap = max_live
     else:
         cmd = [sys.executable, "-m", "benchmarks.bench_service", "serve", *base, "--no-workers"]
@@ -212,7 +240,7 @@ def start_server(
             raise BenchError(f"{' '.join(cmd)}: exited with {proc.wait()} before listening (log: {log})")
         m = READY.search(line)
         if m:
-            return Server(proc, m.group(1), data_dir, mode, cap)
+            return Server(proc, m.group(1), data_dir, mode, cap, nice if mode == "max-live" else None)
 
 
 def serve_main(args: argparse.Namespace) -> int:
@@ -226,7 +254,11 @@ def serve_main(args: argparse.Namespace) -> int:
     from slam_service.service.sessions import CapacityError, SessionManager
 
     settings = Settings(
-        data_dir=args.data_dir, host="127.0.0.1", port=args.port, max_live_sessions=args.max_live
+        data_dir=args.data_dir,
+        host="127.0.0.1",
+        port=args.port,
+        max_live_sessions=args.max_live,
+        **({} if args.worker_nice is None else {"worker_nice": args.worker_nice}),
     )
     if args.no_workers:
         app = build_service_app(settings)
@@ -234,7 +266,10 @@ def serve_main(args: argparse.Namespace) -> int:
 
         def manager(state: ServiceState) -> SessionManager:
             m = SessionManager(
-                state.frames, max_live=settings.max_live_sessions, idle_timeout_s=settings.idle_evict_s
+                state.frames,
+                max_live=settings.max_live_sessions,
+                idle_timeout_s=settings.idle_evict_s,
+                worker_nice=settings.worker_nice,
             )
             m.start()
             return m
@@ -286,6 +321,20 @@ class Ack:
     late_s: float  # send start minus its scheduled time
     latency_s: float
     status: int  # 202, an HTTP error status, or -1 for a transport error
+    phases_s: dict[str, float] = field(default_factory=dict)  # the answer's Server-Timing (routes_frames)
+
+
+def parse_server_timing(value: str | None) -> dict[str, float]:
+    """``name;dur=ms, ...`` (W3C Server Timing) -> {name: seconds}; entries without a duration are skipped."""
+    out: dict[str, float] = {}
+    for item in (value or "").split(","):
+        name, *params = (x.strip() for x in item.split(";"))
+        for p in params:
+            key, _, dur = p.partition("=")
+            if key == "dur" and name:
+                with contextlib.suppress(ValueError):
+                    out[name] = float(dur) / 1e3
+    return out
 
 
 @dataclass
@@ -303,33 +352,59 @@ class LiveResult:
     worker_mem: list[tuple[str, ProcMem, int | None]] = field(default_factory=list)  # sid, mem, processed
     settle_s: float = 0.0
     settled: bool = False
-    not_ingested: int = 0  # frames acknowledged whose hand-over to a worker failed (server log)
+    not_ingested: int = 0  # times a session's acknowledged frames waited without a worker (server log)
     api_cpu_s: float = 0.0  # CPU time of the API process while streaming
     worker_cpu_s: float = 0.0  # CPU time of all workers while streaming
+    api_wait_s: float = 0.0  # run-queue wait of the API process's threads while streaming
     errors: list[str] = field(default_factory=list)
 
 
+def stream_client(url: str) -> tuple[SlamClient, list[str | None]]:
+    """A client whose answers' ``Server-Timing`` header is appended to the returned list."""
+    import httpx
+
+    from slam_service.client import SlamClient
+
+    timings: list[str | None] = []
+
+    def hook(response: httpx.Response) -> None:
+        timings.append(response.headers.get("server-timing"))
+
+    http = httpx.Client(base_url=url, timeout=60.0, event_hooks={"response": [hook]})
+    return SlamClient(url, max_retries=0, timeout=60.0, http=http), timings
+
+
 def _stream(
-    client: SlamClient, sid: str, k: int, frames: list[LiveFrame], t0: float, period: float, out: list[Ack]
+    client: tuple[SlamClient, list[str | None]],
+    sid: str,
+    k: int,
+    frames: list[LiveFrame],
+    t0: float,
+    period: float,
+    out: list[Ack],
 ) -> None:
     import httpx
 
     from slam_service.client import ClientError
 
+    c, timings = client
     for i, fr in enumerate(frames):
         due = t0 + i * period
         wait = due - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
         start = time.perf_counter()
+        timings.clear()
         try:
-            client.put_frame(sid, i, fr.image, t_ns=fr.t_ns, depth=fr.depth)
+            c.put_frame(sid, i, fr.image, t_ns=fr.t_ns, depth=fr.depth)
             status = 202
         except ClientError as e:
             status = e.status
         except httpx.HTTPError:
             status = -1
-        out.append(Ack(k, i, start - due, time.perf_counter() - start, status))
+        latency = time.perf_counter() - start
+        phases = parse_server_timing(timings[-1] if timings else None)
+        out.append(Ack(k, i, start - due, latency, status, phases))
 
 
 class _Sampler:
@@ -341,12 +416,14 @@ class _Sampler:
         self.interval = interval
         self.seen: dict[int, str] = {}
         self.cpu: dict[int, float] = {}
+        self.api_wait = 0.0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="proc-sampler", daemon=True)
 
-    def poll(self) -> tuple[float, float]:
-        """Update; return the CPU seconds of the API process and of every worker seen so far."""
+    def poll(self) -> tuple[float, float, float]:
+        """Update; return the CPU seconds of the API process and of every worker seen so far, and the
+        run-queue wait of the API process's threads [s]."""
         with self._lock:
             workers = self.server.workers()
             self.seen.update(workers)
@@ -354,8 +431,11 @@ class _Sampler:
                 c = cpu_s(pid)
                 if c is not None:
                     self.cpu[pid] = c
+            wait = run_delay_s(self.server.proc.pid)
+            if wait is not None:
+                self.api_wait = wait
             api = self.cpu.get(self.server.proc.pid, 0.0)
-            return api, sum(c for pid, c in self.cpu.items() if pid in self.seen)
+            return api, sum(c for pid, c in self.cpu.items() if pid in self.seen), self.api_wait
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -386,6 +466,8 @@ def _processed(client: SlamClient, sid: str) -> int | None:
 def run_live(
     mode: ServerMode,
     n: int,
+    cap: int,
+    nice: int | None,
     setup: dict[str, Any],
     frames: list[LiveFrame],
     args: argparse.Namespace,
@@ -394,16 +476,17 @@ def run_live(
     """One live configuration on a fresh server (module docstring, 1 and 2)."""
     from slam_service.client import ClientError, SlamClient
 
-    data = work / f"live-{mode}-{n}"
-    log = work / f"live-{mode}-{n}.log"
-    server = start_server(mode, data, log, args.max_live)
+    tag = f"{mode}-{n}" + ("" if nice is None else f"-nice{nice}")
+    data = work / f"live-{tag}"
+    log = work / f"live-{tag}.log"
+    server = start_server(mode, data, log, cap, nice)
     load0 = load1()
     result = LiveResult(server.label, mode, n, len(frames), [], (load0, load0), 0.0)
     try:
         result.api_idle = server.api_mem()
         admin = SlamClient(server.url, max_retries=0, timeout=120.0)
         sids = [admin.create_session({**setup, "name": f"bench live {k + 1}/{n}"}).id for k in range(n)]
-        clients = [SlamClient(server.url, max_retries=0, timeout=60.0) for _ in range(n)]
+        clients = [stream_client(server.url) for _ in range(n)]
         period = 1.0 / args.rate
         per_stream: list[list[Ack]] = [[] for _ in range(n)]
         with _Sampler(server) as sampler:
@@ -424,6 +507,7 @@ def run_live(
             result.stream_s = time.perf_counter() - t0
             cpu1 = sampler.poll()
             result.api_cpu_s, result.worker_cpu_s = cpu1[0] - cpu0[0], cpu1[1] - cpu0[1]
+            result.api_wait_s = cpu1[2] - cpu0[2]
             # Workers catch up (only when every session is live: asking an evicted one restores it).
             t_settle = time.perf_counter()
             processed: dict[str, int | None] = {}
@@ -454,8 +538,8 @@ def run_live(
         result.workers_seen = len(sampler.seen)
         result.api_end = server.api_mem()
         result.acks = [a for s in per_stream for a in s]
-        for c in clients:
-            c.close()
+        for c, _ in clients:
+            c.http.close()
         for sid in sids:
             try:
                 admin.delete_session(sid)
@@ -466,9 +550,9 @@ def run_live(
         result.load = (load0, load1())
         server.stop()
         shutil.rmtree(data, ignore_errors=True)
-    # ServiceState.frame_committed logs a failed hand-over (e.g. CapacityError above the cap): the frame
-    # stays durable and is processed when the session is next restored.
-    result.not_ingested = log.read_text(errors="replace").count("session hooks failed on frame")
+    # SessionManager logs once per episode a frame it could not hand over (e.g. the cap is reached: the
+    # session is evicted): the frames stay durable and are processed when the session is next live.
+    result.not_ingested = log.read_text(errors="replace").count("is stored but not processed now")
     return result
 
 
@@ -620,9 +704,10 @@ def _load(load: tuple[float, float]) -> str:
 def latency_table(results: Sequence[LiveResult], period_s: float) -> str:
     rows = [
         "| server | sessions | frames acked / sent | errors | p50 ms | p99 ms | max ms | p99 < 50 ms | "
-        "sends > 1 period late | achieved Hz per stream | API CPU ms per frame | workers CPU (cores) | "
-        "workers seen | acked, not handed to a worker | load (1 min, start -> end) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "sends > 1 period late | achieved Hz per stream | API CPU ms per frame | API run-queue wait ms per "
+        "frame | workers CPU (cores) | "
+        "workers seen | times frames waited without a worker | load (1 min, start -> end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ok = [a for a in r.acks if a.status == 202]
@@ -639,11 +724,60 @@ def latency_table(results: Sequence[LiveResult], period_s: float) -> str:
         missed = "-" if r.mode == "no-workers" else str(r.not_ingested)
         hz = r.frames / r.stream_s if r.stream_s > 0 else float("nan")
         api = f"{1e3 * r.api_cpu_s / max(len(r.acks), 1):.1f}"
+        api_wait = f"{1e3 * r.api_wait_s / max(len(r.acks), 1):.2f}"
         cores = "-" if r.mode == "no-workers" else f"{r.worker_cpu_s / r.stream_s:.2f}"
         rows.append(
             f"| {r.server} | {r.sessions} | {len(ok)} / {r.sessions * r.frames} | {err} | {stats} | {late} | "
-            f"{hz:.1f} | {api} | {cores} | {seen} | {missed} | {_load(r.load)} |"
+            f"{hz:.1f} | {api} | {api_wait} | {cores} | {seen} | {missed} | {_load(r.load)} |"
         )
+    return "\n".join(rows)
+
+
+PHASES: Final = ("session", "form", "check", "store", "handoff")
+STORE_STEPS: Final = ("prepare", "write", "lock", "publish", "commit")
+STORE_CLOCKS: Final = ("cpu", "runqueue")
+
+
+def _phase(a: Ack, name: str) -> float:
+    """A Server-Timing entry of ``a`` [s]; ``store.thread`` is the store phase outside put_frame's own
+    steps (hand-over to a thread and back to the event loop)."""
+    if name == "store.thread":
+        return a.phases_s.get("store", 0.0) - sum(a.phases_s.get(f"store.{k}", 0.0) for k in STORE_STEPS)
+    return a.phases_s.get(name, 0.0)
+
+
+def phase_table(results: Sequence[LiveResult]) -> str:
+    """Where an acknowledgement's time goes: the handler's phases (its Server-Timing header: session lookup,
+    multipart receive + parse, header checks, the store's steps -- prepare, write + fsync the parts, wait
+    for the database write lock, rename + directory fsync, insert + WAL commit, the hand-over to a thread
+    and back, and over the whole store call the thread's CPU time and its wait for a CPU --, the hand-over
+    to the session manager) and the rest (HTTP parsing, the event loop, the client), as medians over all
+    acks and means over the slowest 1 %."""
+    names = [
+        *PHASES[:3],
+        *(f"store.{k}" for k in (*STORE_STEPS, "thread", *STORE_CLOCKS)),
+        *PHASES[4:],
+    ]
+    rows = [
+        "| server | sessions | acks | which | "
+        + " | ".join(f"{p} ms" for p in names)
+        + " | outside the handler ms | total ms |",
+        "|---|---|---|---|" + "---|" * (len(names) + 2),
+    ]
+    for r in results:
+        ok = [a for a in r.acks if a.status == 202 and "app" in a.phases_s]
+        if not ok:
+            continue
+        lat = np.array([a.latency_s for a in ok])
+        slow = [a for a in ok if a.latency_s >= np.percentile(lat, 99)]
+        for which, acks, stat in (("all (median)", ok, np.median), ("slowest 1 % (mean)", slow, np.mean)):
+            cols = [_ms(float(stat([_phase(a, p) for a in acks]))) for p in names]
+            outside = _ms(float(stat([a.latency_s - a.phases_s["app"] for a in acks])))
+            total = _ms(float(stat([a.latency_s for a in acks])))
+            rows.append(
+                f"| {r.server} | {r.sessions} | {len(acks)} | {which} | {' | '.join(cols)} | {outside} | "
+                f"{total} |"
+            )
     return "\n".join(rows)
 
 
@@ -670,6 +804,15 @@ def memory_table(results: Sequence[LiveResult]) -> str:
     return "\n".join(rows)
 
 
+def batch_pairs(runs: Sequence[BatchRun]) -> list[tuple[BatchRun, BatchRun]]:
+    """(offline, service) of each repetition: the two commands run back to back, so a pair shares the
+    machine's load and its ratio cancels most of it (DESIGN.md: compare as a ratio in one run)."""
+    by_rep: dict[int, dict[str, BatchRun]] = {}
+    for r in runs:
+        by_rep.setdefault(r.rep, {})[r.how] = r
+    return [(d["offline"], d["service"]) for _, d in sorted(by_rep.items()) if len(d) == 2]
+
+
 def batch_tables(runs: Sequence[BatchRun]) -> str:
     rows = [
         "| sequence | rep | order | how | frames | command wall s | frames/s (command) | inside s | "
@@ -688,27 +831,27 @@ def batch_tables(runs: Sequence[BatchRun]) -> str:
         )
     rows += [
         "",
-        "| sequence | frames | offline frames/s | service frames/s | overhead % (mean wall) | overhead % per "
-        "rep | inside: offline / service frames/s | inside overhead % | target < 10 % |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| sequence | frames | pairs | offline frames/s (median) | service frames/s (median) | overhead % per "
+        "pair: median | min .. max | overhead % (mean wall) | inside overhead % per pair: median | "
+        "min .. max | target < 10 % (median pair) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in dict.fromkeys(r.sequence for r in runs):
-        off = [r for r in runs if r.sequence == name and r.how == "offline"]
-        svc = [r for r in runs if r.sequence == name and r.how == "service"]
-        if not off or not svc:
+        pairs = batch_pairs([r for r in runs if r.sequence == name])
+        if not pairs:
             continue
-        frames = off[0].frames
-        w_off, w_svc = np.mean([r.wall_s for r in off]), np.mean([r.wall_s for r in svc])
-        i_off, i_svc = np.mean([r.inner_s for r in off]), np.mean([r.inner_s for r in svc])
-        over = 100.0 * (w_svc / w_off - 1.0)
-        per_rep = ", ".join(
-            f"{100.0 * (s.wall_s / o.wall_s - 1.0):+.1f}" for o, s in zip(off, svc, strict=False)
-        )
-        inner = 100.0 * (i_svc / i_off - 1.0)
+        off = [o for o, _ in pairs]
+        svc = [s for _, s in pairs]
+        ratio = np.array([100.0 * (s.wall_s / o.wall_s - 1.0) for o, s in pairs])
+        inner = np.array([100.0 * (s.inner_s / o.inner_s - 1.0) for o, s in pairs])
+        mean = 100.0 * (np.mean([s.wall_s for s in svc]) / np.mean([o.wall_s for o in off]) - 1.0)
+        med = float(np.median(ratio))
         rows.append(
-            f"| {name} | {frames} | {frames / w_off:.2f} | {svc[0].frames / w_svc:.2f} | {over:+.1f} | "
-            f"{per_rep} | {frames / i_off:.2f} / {svc[0].frames / i_svc:.2f} | {inner:+.1f} | "
-            f"{'met' if over < 10.0 else 'not met'} |"
+            f"| {name} | {off[0].frames} | {len(pairs)} | "
+            f"{np.median([o.frames / o.wall_s for o in off]):.2f} | "
+            f"{np.median([s.frames / s.wall_s for s in svc]):.2f} | {med:+.1f} | "
+            f"{ratio.min():+.1f} .. {ratio.max():+.1f} | {mean:+.1f} | {float(np.median(inner)):+.1f} | "
+            f"{inner.min():+.1f} .. {inner.max():+.1f} | {'met' if med < 10.0 else 'not met'} |"
         )
     return "\n".join(rows)
 
@@ -725,13 +868,24 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         if "live" in args.only:
             setup, frames = load_live_frames(Path(args.live_sequence), args.frames)
-            plan: list[tuple[ServerMode, int]] = [("cli", n) for n in args.sessions]
+            plan: list[tuple[ServerMode, int, int, int | None]] = [
+                ("cli", n, CPUS, None) for n in args.sessions
+            ]
             if args.max_live > 0:
-                plan += [("max-live", n) for n in args.sessions if CPUS < n <= args.max_live]
-            plan += [("no-workers", n) for n in args.sessions]
-            for mode, n in plan:
-                print(f"live: {mode}, {n} session(s) ...", file=sys.stderr, flush=True)
-                live.append(run_live(mode, n, setup, frames, args, work))
+                plan += [
+                    ("max-live", n, args.max_live, None) for n in args.sessions if CPUS < n <= args.max_live
+                ]
+            for nice in args.compare_nice:
+                plan += [
+                    ("max-live", n, max(n, CPUS), nice)
+                    for n in args.sessions
+                    if n <= max(CPUS, args.max_live)
+                ]
+            plan += [("no-workers", n, 0, None) for n in args.sessions]
+            for mode, n, cap, nice in plan:
+                what = "" if nice is None else f", workers nice +{nice}"
+                print(f"live: {mode}, {n} session(s){what} ...", file=sys.stderr, flush=True)
+                live.append(run_live(mode, n, cap, nice, setup, frames, args, work))
         if "batch" in args.only:
             print("batch ...", file=sys.stderr, flush=True)
             batch = run_batch(args, work)
@@ -752,6 +906,8 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
             f"per stream ({Path(args.live_sequence).name}, rgbd)\n"
         )
         print(latency_table(live, 1.0 / args.rate))
+        print("\n### Where the acknowledgement time goes (Server-Timing of the answers)\n")
+        print(phase_table(live))
         print("\n### Memory per live session (after the streams)\n")
         print(
             memory_table(
@@ -776,7 +932,9 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
             "`upload`: zip, POST, poll, download, ground truth and metrics); the server was already running.\n"
             "- inside: `run`'s own wall_time_s (report.json: after interpreter start and imports) and, for the "
             "service, the operation from created to finished (unpack, worker spawn, tracking).\n"
-            "- overhead = mean service time / mean offline time - 1; per rep: the pair run back to back."
+            "- overhead per pair = service time / offline time - 1 of the two commands run back to back "
+            "(the order alternates between pairs); the target is judged on the median pair. The mean-wall "
+            "figure (mean service / mean offline - 1) is shown for comparison with earlier runs."
         )
     print(f"\ncommand: .venv/bin/python -m benchmarks.bench_service {' '.join(argv)}".rstrip())
     return 0
@@ -798,6 +956,14 @@ def build_parser() -> argparse.ArgumentParser:
         "this cap; 0: do not",
     )
     ap.add_argument(
+        "--compare-nice",
+        nargs="*",
+        type=int,
+        default=[0],
+        help="also run every session count (up to the caps) with the workers at these niceness increments "
+        f"(0: the API's priority), beside the default +{DEFAULT_WORKER_NICE}",
+    )
+    ap.add_argument(
         "--settle-timeout", type=float, default=120.0, help="wait at most this for the workers [s]"
     )
     ap.add_argument(
@@ -809,7 +975,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=[f"tum_7scenes_a={SHARED / 'tum_7scenes_a'}", f"sample={REPO / 'data' / 'sample'}"],
         help="NAME=PATH of rgbd sequences for the batch comparison",
     )
-    ap.add_argument("--reps", type=int, default=2, help="repetitions of each batch command")
+    ap.add_argument(
+        "--reps", type=int, default=5, help="interleaved (offline, service) pairs per batch sequence"
+    )
     ap.add_argument("--command-timeout", type=float, default=900.0, help="per batch command [s]")
     ap.add_argument("--work-dir", default=str(REPO / "data" / "bench"), help="data dirs and outputs go here")
     ap.add_argument("--keep", action="store_true", help="keep the work folder (server logs)")
@@ -820,6 +988,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = s.add_mutually_exclusive_group(required=True)
     g.add_argument("--max-live", type=int, help="live-session cap")
     g.add_argument("--no-workers", action="store_true", help="no session manager")
+    s.add_argument("--worker-nice", type=int, help="workers' niceness increment (default: the settings')")
     return ap
 
 

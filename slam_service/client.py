@@ -475,7 +475,7 @@ class SlamClient:
         operation_id: str,
         *,
         progress: Progress | None = None,
-        poll_s: float = 0.5,
+        poll_s: float = 0.2,
         timeout_s: float | None = None,
     ) -> Operation:
         """Poll the operation until it is done (``progress`` sees each poll); returns it done, whether it

@@ -247,8 +247,11 @@ class Estimate:
     """The latest estimate of a session: the left camera's ``T_w_c`` (camera to world) of frame ``seq``.
 
     ``state`` is ``initializing`` until the first frame is tracked (then seq, t_ns and T_w_c are None); a
-    lost frame carries the motion model's prediction. ``covariance`` (6x6, tangent order rx ry rz tx ty tz)
-    is None: the pipeline exposes no marginals yet."""
+    lost frame carries the motion model's prediction. ``covariance`` (6x6, tangent order rx ry rz tx ty tz,
+    right perturbation ``T_w_c Exp(xi)`` as gtsam's Pose3) is the tracker's covariance of the frame's pose
+    (``frontend.tracker.TrackingResult.covariance`` of the PnP pose, carried over to the left camera by
+    ``pipeline.slam.SlamPipeline.covariance_c0``); None for a lost frame and whenever the tracker gives
+    none (a frame not tracked by PnP)."""
 
     session_id: str
     state: EstimateState
@@ -370,7 +373,8 @@ class PoseEvent:
 @dataclass(frozen=True, eq=False)
 class KeyframeEvent:
     """A frame became keyframe ``kf_id``; ``updated_*`` are the keyframes whose pose changed since the last
-    keyframe event (the backend's corrections, the new keyframe included), ``T_w_c`` of the left camera."""
+    keyframe event (the backend's corrections, the new keyframe included), ``T_w_c`` of the left camera;
+    ``landmarks`` is how many landmarks the new keyframe observes (``KeyframeMsg.landmark_ids``)."""
 
     kind: ClassVar[str] = "keyframe"
     id: int
@@ -379,6 +383,7 @@ class KeyframeEvent:
     kf_id: int
     updated_kf_ids: IntArray
     updated_T_w_c: FloatArray  # (K, 4, 4)
+    landmarks: int
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -386,6 +391,7 @@ class KeyframeEvent:
             "seq": self.seq,
             "t_ns": self.t_ns,
             "kf_id": self.kf_id,
+            "landmarks": self.landmarks,
             "updated": [
                 {"kf_id": int(k), "T_w_c": T.tolist()}
                 for k, T in zip(self.updated_kf_ids.tolist(), self.updated_T_w_c, strict=True)

@@ -22,6 +22,7 @@ import hashlib
 import os
 import secrets
 import shutil
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,7 @@ from slam_service.messages import Frame, ImageRef, SensorKind
 from slam_service.service.store import (
     ANY_OWNER,
     SESSION_ID_PATTERN,
+    FrameOrderConflict,
     FramePart,
     FrameRecord,
     OwnerFilter,
@@ -194,6 +196,37 @@ class DataDir:
 class PutResult:
     status: PutStatus  # "created" or "duplicate" (conflicts raise store.ConflictError)
     record: FrameRecord
+    # Where put_frame's time went [s]: prepare (session row, digest, re-send check), write (parts written
+    # and fsynced), lock (waiting for the database
+    # write lock), publish (renames + directory fsync), commit (row insert + WAL fsync); cpu and runqueue
+    # are the calling thread's CPU time and its wait for a CPU over the whole call (see ThreadClock).
+    timings_s: Mapping[str, float] = field(default_factory=dict)
+
+
+def _run_delay_ns() -> int | None:
+    """The calling thread's run-queue wait so far [ns] (Linux ``/proc/thread-self/schedstat``), else None."""
+    try:
+        with open("/proc/thread-self/schedstat", "rb") as f:
+            return int(f.read().split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class ThreadClock:
+    """Wall time, CPU time and run-queue wait of the calling thread since creation: wall minus both is
+    time blocked (disk, locks, the GIL)."""
+
+    def __init__(self) -> None:
+        self.wall0 = time.perf_counter()
+        self.cpu0 = time.thread_time()
+        self.runq0 = _run_delay_ns()
+
+    def totals(self) -> dict[str, float]:
+        out = {"cpu": time.thread_time() - self.cpu0}
+        runq = _run_delay_ns()
+        if runq is not None and self.runq0 is not None:
+            out["runqueue"] = (runq - self.runq0) / 1e9
+        return out
 
 
 @dataclass(frozen=True)
@@ -242,12 +275,17 @@ class FrameStore:
             if not isinstance(data, bytes | bytearray | memoryview) or len(data) == 0:
                 raise StoreError(f"frame part {name!r} must be non-empty bytes")
 
-    def put_frame(self, session_id: str, seq: int, t_ns: int, parts: Mapping[str, bytes]) -> PutResult:
+    def put_frame(
+        self, session_id: str, seq: int, t_ns: int, parts: Mapping[str, bytes], *, in_order: bool = False
+    ) -> PutResult:
         """Store a frame durably; idempotent per seq (module docstring).
 
         Returns ``created`` or ``duplicate`` (same seq, same t_ns and bytes again: no effect); a seq taken by
-        other content raises :class:`~.store.ConflictError` naming the session and seq.
+        other content raises :class:`~.store.ConflictError` naming the session and seq. With ``in_order`` a
+        new seq below the session's largest stored one raises :class:`~.store.FrameOrderConflict` (and
+        stores nothing): what a live stream must follow.
         """
+        clock = ThreadClock()
         seq = check_int(seq, "frame seq")
         t_ns = check_int(t_ns, "frame t_ns")
         session = self.store.get_session(session_id, owner=ANY_OWNER)
@@ -268,25 +306,39 @@ class FrameStore:
         if stored is not None:  # a re-send: answer without writing anything
             check_resend(stored, record)
             return PutResult("duplicate", stored)
+        if in_order:  # refuse before writing anything; checked again under the write lock
+            latest = self.store.last_frame_seq(session_id)
+            if latest is not None and seq < latest:
+                raise FrameOrderConflict(session_id, seq, latest)
         frames_dir = self.data_dir.frames_dir(session_id)
         ensure_dir(frames_dir)
         staged: list[Path] = []
+        marks = [clock.wall0, time.perf_counter()]
         try:
             for name, path in paths.items():
                 staged.append(_stage(path, data[name]))
+            marks.append(time.perf_counter())
 
             def publish() -> None:
+                marks.append(time.perf_counter())
                 for tmp, path in zip(staged, paths.values(), strict=True):
                     os.replace(tmp, path)
                 staged.clear()
                 fsync_dir(frames_dir)
+                marks.append(time.perf_counter())
 
-            status, stored = self.store.commit_frame(record, publish)
+            status, stored = self.store.commit_frame(record, publish, in_order=in_order)
+            marks.append(time.perf_counter())
         except OSError as e:
             raise StoreError(f"cannot write frame seq {seq} of session {session_id!r}: {e}") from e
         finally:
             _unlink_quietly(staged)  # the loser of a race (duplicate / conflict) or a failed write
-        return PutResult(status, stored)
+        timings = clock.totals()
+        if len(marks) == 6:  # published (not a duplicate that lost a race)
+            steps = ("prepare", "write", "lock", "publish", "commit")
+            for name, a, b in zip(steps, marks[:-1], marks[1:], strict=True):
+                timings[name] = b - a
+        return PutResult(status, stored, timings)
 
     def read_frame(self, session_id: str, seq: int, *, verify: bool = True) -> FrameData:
         """The stored parts of a frame; with ``verify`` their sizes and content digest are checked."""

@@ -16,6 +16,12 @@
   engine re-emits the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID``
   sees every event once.
 
+- The API's hook :meth:`frame_committed` only queues the frame: the hand-over to the worker (which may open,
+  restore or evict sessions, seconds of work) runs in background threads, in seq order per session, so an
+  acknowledgement never waits on a worker. A frame that cannot be handed over now (the cap is reached,
+  the session failed) stays durable and is processed when the session is next live; that is logged in
+  one line per session until it is live again, not per frame.
+
 Calls block (engine round trips, fsync): the asyncio API calls them through ``asyncio.to_thread``.
 ``maintain()`` does the periodic work (restarts, evictions, snapshots); ``start()`` runs it in a thread.
 """
@@ -28,6 +34,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,8 +51,15 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore, PutResult
-from slam_service.service.store import ANY_OWNER, SessionRecord, SnapshotRecord, StoreError, check_int
-from slam_service.service.worker import LocalProcessEngine
+from slam_service.service.store import (
+    ANY_OWNER,
+    NotFoundError,
+    SessionRecord,
+    SnapshotRecord,
+    StoreError,
+    check_int,
+)
+from slam_service.service.worker import DEFAULT_WORKER_NICE, MAX_NICE, LocalProcessEngine
 
 log = logging.getLogger(__name__)
 
@@ -155,12 +169,14 @@ class SessionManager:
         max_restarts: int = 3,
         restart_window_s: float = 600.0,
         event_log_size: int = 10_000,
+        worker_nice: int = DEFAULT_WORKER_NICE,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.frames = frames
         self.store = frames.store
+        self.worker_nice = check_int(worker_nice, "worker_nice", 0, MAX_NICE)
         self.engine_factory: EngineFactory = engine_factory or (
-            lambda: LocalProcessEngine(self.frames.data_dir.root)
+            lambda: LocalProcessEngine(self.frames.data_dir.root, nice=self.worker_nice)
         )
         self.max_live = check_int(max_live if max_live is not None else (os.cpu_count() or 1), "max_live", 1)
         self.idle_timeout_s = idle_timeout_s
@@ -178,6 +194,13 @@ class SessionManager:
         self._deaths: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
         self._monitor: threading.Thread | None = None
         self._stop = threading.Event()
+        # frame hand-over (module docstring): seqs queued per session, drained by one task at a time
+        self._handoff_done = threading.Condition(self._lock)
+        self._handoff_queue: dict[str, collections.deque[int]] = {}
+        self._handoff_pool = ThreadPoolExecutor(
+            max_workers=max(2, self.max_live), thread_name_prefix="handoff"
+        )
+        self._deferred: dict[str, int] = {}  # session -> frames not handed over since it was last live
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
@@ -198,11 +221,16 @@ class SessionManager:
         self._monitor.start()
 
     def shutdown(self) -> None:
-        """Stop the monitor, snapshot and close every live session."""
+        """Stop the monitor and the hand-over (queued frames stay durable), snapshot and close every live
+        session."""
         self._stop.set()
         if self._monitor is not None:
             self._monitor.join()
             self._monitor = None
+        self._handoff_pool.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            self._handoff_queue.clear()
+            self._handoff_done.notify_all()
         for sid in self.live_sessions():
             try:
                 self.evict(sid)
@@ -373,7 +401,7 @@ class SessionManager:
                         f"frame seq {seq} of session {session_id!r} arrives after seq {last}: frames are "
                         "processed in seq order; send them in increasing seq"
                     )
-            result = self.frames.put_frame(session_id, seq, t_ns, parts)
+            result = self.frames.put_frame(session_id, seq, t_ns, parts, in_order=True)
             if result.status == "created":
                 self._ingest(live, seq)
             return result
@@ -433,7 +461,9 @@ class SessionManager:
         return value
 
     def wait_processed(self, session_id: str, seq: int | None = None, timeout: float = 60.0) -> EngineStatus:
-        """Wait until the frames up to ``seq`` (default: the last ingested) are processed."""
+        """Wait until the frames up to ``seq`` (default: the last ingested) are processed (frames queued by
+        :meth:`frame_committed` are handed over first)."""
+        self.wait_handed_over(session_id, timeout)
         live = self._live_session(session_id)
         target = live.last_ingested if seq is None else seq
         value: EngineStatus = self._call(
@@ -505,10 +535,81 @@ class SessionManager:
         self.open(session.id)
 
     def frame_committed(self, session_id: str, seq: int) -> None:
-        """A frame the route stored: ingest it (see :meth:`ingest` for frames out of seq order)."""
-        self.ingest(session_id, seq)
+        """A frame the route stored: queue its hand-over (module docstring) and return at once."""
+        seq = check_int(seq, "frame seq")
+        with self._lock:
+            if self._stop.is_set():
+                return  # shutting down: the frame is durable, a restore replays it
+            queue = self._handoff_queue.get(session_id)
+            if queue is not None:  # a drain of this session is running: it takes this seq after the others
+                queue.append(seq)
+                return
+            self._handoff_queue[session_id] = collections.deque([seq])
+        try:
+            self._handoff_pool.submit(self._drain, session_id)
+        except RuntimeError:  # the pool shut down meanwhile
+            with self._lock:
+                self._handoff_queue.pop(session_id, None)
+                self._handoff_done.notify_all()
+
+    def wait_handed_over(self, session_id: str, timeout: float = 60.0) -> bool:
+        """Wait until the frames queued by :meth:`frame_committed` for the session were handed over (or
+        failed to be); False after ``timeout`` seconds."""
+        with self._lock:
+            return self._handoff_done.wait_for(lambda: session_id not in self._handoff_queue, timeout)
+
+    def _drain(self, session_id: str) -> None:
+        """Hand the session's queued seqs to its engine, in order (one drain per session at a time)."""
+        while True:
+            with self._lock:
+                queue = self._handoff_queue.get(session_id)
+                if not queue or self._stop.is_set():
+                    self._handoff_queue.pop(session_id, None)
+                    self._handoff_done.notify_all()
+                    return
+                seq = queue[0]
+            try:
+                self._hand_over(session_id, seq)
+            finally:
+                with self._lock:
+                    queue.popleft()
+
+    def _hand_over(self, session_id: str, seq: int) -> None:
+        """Ingest one queued frame; a frame that cannot be processed now is logged once per episode."""
+        try:
+            self.ingest(session_id, seq)
+        except NotFoundError:
+            return  # the session (or the frame with it) was deleted meanwhile
+        except (SessionError, EngineError, StoreError) as e:
+            with self._lock:
+                first = session_id not in self._deferred
+                self._deferred[session_id] = self._deferred.get(session_id, 0) + 1
+            if first:
+                log.warning(
+                    "session %s: frame %d is stored but not processed now (%s); stored frames are processed "
+                    "when the session is next live (logged once until then)",
+                    session_id,
+                    seq,
+                    e,
+                )
+            return
+        except Exception:
+            log.exception(
+                "session %s: handing frame %d to its worker failed (it stays stored)", session_id, seq
+            )
+            return
+        with self._lock:
+            deferred = self._deferred.pop(session_id, 0)
+        if deferred:
+            log.info(
+                "session %s is live again; %d frames were stored meanwhile without a worker",
+                session_id,
+                deferred,
+            )
 
     def session_deleted(self, session_id: str) -> None:
+        with self._lock:
+            self._deferred.pop(session_id, None)
         self.forget(session_id)
 
     def close(self) -> None:

@@ -57,6 +57,20 @@ class ConflictError(StoreError):
     """The request contradicts what is stored (a frame seq taken by other bytes, a finished operation...)."""
 
 
+class FrameOrderConflict(ConflictError):
+    """A new frame whose seq is below the session's latest stored seq, put with ``in_order`` (live frames
+    are processed in seq order, so it could never be processed live)."""
+
+    def __init__(self, session_id: str, seq: int, latest_seq: int) -> None:
+        super().__init__(
+            f"frame seq {seq} of session {session_id!r} arrives after seq {latest_seq}: live frames must "
+            "arrive in increasing seq order (frames are processed in seq order); nothing was stored"
+        )
+        self.session_id = session_id
+        self.seq = seq
+        self.latest_seq = latest_seq
+
+
 class _Any(enum.Enum):
     ANY = "any"
 
@@ -590,12 +604,16 @@ class Store:
             raise NotFoundError(f"frame seq {seq} of session {session_id!r} not found")
         return record
 
-    def commit_frame(self, frame: FrameRecord, publish: Callable[[], None]) -> tuple[PutStatus, FrameRecord]:
+    def commit_frame(
+        self, frame: FrameRecord, publish: Callable[[], None], *, in_order: bool = False
+    ) -> tuple[PutStatus, FrameRecord]:
         """Insert ``frame`` unless its seq is taken: ``publish()`` runs inside the write transaction first.
 
         Same content at a taken seq -> ``("duplicate", stored)``, without calling ``publish``; other content
         -> :class:`ConflictError`. ``publish`` moves the already fsynced files into place, so a row is only
-        ever committed after its files (files.FrameStore.put_frame).
+        ever committed after its files (files.FrameStore.put_frame). With ``in_order`` a new seq below the
+        session's largest stored seq raises :class:`FrameOrderConflict` (checked under the write lock, so
+        concurrent puts of one session commit in increasing seq order).
         """
         check_int(frame.seq, "frame seq")
         check_int(frame.t_ns, "frame t_ns")
@@ -609,6 +627,10 @@ class Store:
                 check_resend(stored, frame)
                 return "duplicate", stored
             self._require_open(conn, frame.session_id, "frames")
+            if in_order:
+                latest = self.last_frame_seq(frame.session_id)
+                if latest is not None and frame.seq < latest:
+                    raise FrameOrderConflict(frame.session_id, frame.seq, latest)
             publish()
             now = self._clock()
             cols = [frame.parts.get(p) for p in FRAME_PARTS]

@@ -16,6 +16,13 @@ gtsam is imported only in the worker process: ``worker_main`` imports the pipeli
 imports neither gtsam nor OpenCV (an import-linter contract and a test check it). The worker's stdout and
 stderr (including gtsam's C++ aborts) go to ``sessions/<id>/logs/worker.log``; when a worker dies, the error
 quotes the log's tail. A worker whose parent dies sees the pipe close and exits.
+
+Priority. A worker lowers its CPU priority first thing (``nice``, default +10 over the API process):
+SLAM is throughput work, while the API's acknowledgements are latency work that must not queue behind
+it for a CPU. Measured with ``benchmarks/bench_service.py`` on 2 cores (``benchmarks/RESULTS.md``): at
+the same priority the API's threads waited for a CPU about twice as long per frame with two workers
+running, which is what pushed the p99 acknowledgement over 50 ms. Niceness only weighs processes that
+want a CPU at the same time: on an idle machine a nice worker runs as fast as any.
 """
 
 from __future__ import annotations
@@ -79,6 +86,9 @@ if TYPE_CHECKING:  # the worker side only; see worker_main
     from slam_service.pipeline.slam import SlamPipeline
 
 LOG_NAME: Final = "worker.log"
+MAX_NICE: Final = 19
+# Workers run this much nicer than the API process (module docstring, "Priority").
+DEFAULT_WORKER_NICE: Final = 10
 _LOG_TAIL_BYTES: Final = 2000
 _VERSIONED: Final = ("slam-service", "gtsam", "opencv-python-headless", "numpy", "scipy", "pycolmap")
 
@@ -406,6 +416,8 @@ class _WorkerSession:
                 if old is None or not np.array_equal(old, T_kf):
                     self._kf_sent[kf_id] = T_kf
                     updated.append((kf_id, T_kf))
+        # the PnP pose's covariance carried to the left camera; a lost frame's pose is a prediction: none
+        covariance = p.covariance_c0(res) if T is not None and res.state != "lost" else None
         with self.cond:
             previous: EstimateState = self.estimate.state
             state: EstimateState = res.state if T is not None else "initializing"
@@ -416,7 +428,7 @@ class _WorkerSession:
                 None if T is None else res.seq,
                 None if T is None else res.t_ns,
                 T,
-                None,
+                covariance,
                 self.frames_processed + 1,
                 p.stats.keyframes,
             )
@@ -438,6 +450,7 @@ class _WorkerSession:
                         int(res.keyframe.kf_id),
                         np.array([u[0] for u in updated], np.int64),
                         np.stack([u[1] for u in updated]) if updated else np.zeros((0, 4, 4)),
+                        len(res.keyframe.landmark_ids),
                     )
                 )
         return events
@@ -482,8 +495,32 @@ def _open_session(conn: Connection, request: OpenRequest) -> _WorkerSession:
     return _WorkerSession(conn, request, pipeline)
 
 
-def worker_main(conn: Connection, log_path: str | None, max_image_pixels: int | None) -> None:
-    """Entry point of a worker process (spawn): open the session, then serve the pipe until closed."""
+def lower_priority(increment: int) -> int:
+    """Add ``increment`` (0..19) to this process's niceness (at most 19); returns the new niceness.
+
+    On Linux a niceness belongs to a thread and a new thread inherits its creator's: the threads that
+    exist already (numpy's OpenBLAS pool starts when this module is imported, before ``worker_main``
+    runs) are set one by one from ``/proc/self/task``, and every thread started later (the pipeline's,
+    OpenCV's and gtsam's pools) inherits the main thread's."""
+    increment = check_int(increment, "worker niceness increment", 0, MAX_NICE)
+    target = min(os.getpriority(os.PRIO_PROCESS, 0) + increment, MAX_NICE)
+    tasks = Path("/proc/self/task")
+    if not tasks.is_dir():  # not Linux: the niceness is the process's
+        return os.nice(target - os.getpriority(os.PRIO_PROCESS, 0))
+    for task in tasks.iterdir():
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(task.name), target)
+        except ProcessLookupError:  # a thread that ended meanwhile
+            continue
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
+def worker_main(
+    conn: Connection, log_path: str | None, max_image_pixels: int | None, nice_increment: int = 0
+) -> None:
+    """Entry point of a worker process (spawn): lower its CPU priority, open the session, then serve the
+    pipe until closed."""
+    niceness = lower_priority(nice_increment)
     _redirect_output(log_path)
     logging.basicConfig(
         stream=sys.stderr,
@@ -509,7 +546,7 @@ def worker_main(conn: Connection, log_path: str | None, max_image_pixels: int | 
         log.error("open failed: %s\n%s", msg, traceback.format_exc())
         conn.send(Reply(first.rid, error=msg))
         return
-    log.info("session %s open (%s)", first.session_id, session.pipeline.setup.mode)
+    log.info("session %s open (%s, niceness %d)", first.session_id, session.pipeline.setup.mode, niceness)
     conn.send(
         Reply(
             first.rid,
@@ -560,7 +597,8 @@ class LocalProcessEngine:
 
     ``data_dir`` is the service's data directory (the worker opens its own store on it). Timeouts [s]:
     ``open_timeout`` covers the spawn and the import of gtsam / OpenCV (2-4 s here); ``request_timeout``
-    every query; ``close_timeout`` the worker's clean exit before it is terminated."""
+    every query; ``close_timeout`` the worker's clean exit before it is terminated. ``nice`` (0..19) is
+    added to the worker's niceness (module docstring, "Priority")."""
 
     def __init__(
         self,
@@ -570,7 +608,9 @@ class LocalProcessEngine:
         request_timeout: float = 30.0,
         close_timeout: float = 10.0,
         max_image_pixels: int | None = None,
+        nice: int = DEFAULT_WORKER_NICE,
     ) -> None:
+        self.nice = check_int(nice, "worker niceness increment", 0, MAX_NICE)
         self.data_dir = DataDir(Path(data_dir))
         self.open_timeout = open_timeout
         self.request_timeout = request_timeout
@@ -717,7 +757,7 @@ class LocalProcessEngine:
         self._conn = parent
         self._proc = ctx.Process(
             target=worker_main,
-            args=(child, str(self._log_path), self.max_image_pixels),
+            args=(child, str(self._log_path), self.max_image_pixels, self.nice),
             name=f"slam-worker-{session_id}",
             daemon=True,  # terminated if the API process exits; a killed parent closes the pipe
         )

@@ -225,6 +225,49 @@ def test_other_content_for_a_taken_seq_is_a_conflict(
     assert again.status_code == 202 and again.json()["duplicate"] is True
 
 
+def test_a_new_frame_below_the_latest_seq_is_a_409_naming_both(tmp_path: Path) -> None:
+    hooks = RecordingHooks()
+    with make_client(tmp_path, hooks) as c:
+        sid = new_session(c)
+        for seq in (0, 1, 5):  # gaps are fine
+            assert put(c, sid, seq, {"image": png(seed=seq)}).status_code == 202
+        body = problem(put(c, sid, 3, {"image": png(seed=3)}), 409)
+        assert body["type"].endswith("/frame-out-of-order")
+        assert (body["seq"], body["latest_seq"]) == (3, 5)
+        assert "seq 3" in body["detail"] and "after seq 5" in body["detail"]
+        assert "increasing seq order" in body["detail"]
+        # nothing stored, nothing told to the manager; re-sends of stored seqs stay idempotent
+        assert c.get(f"/v1/sessions/{sid}").json()["frames"] == 3
+        again = put(c, sid, 1, {"image": png(seed=1)})
+        assert again.status_code == 202 and again.json()["duplicate"] is True
+        assert problem(put(c, sid, 1, {"image": png(seed=9)}), 409)["type"] == "about:blank"
+        assert put(c, sid, 6, {"image": png(seed=6)}).status_code == 202
+    other = FrameStore.open(tmp_path / "data")
+    try:
+        assert [r.seq for r in other.store.list_frames(sid)] == [0, 1, 5, 6]
+    finally:
+        other.close()
+    assert [x[1][1] for x in hooks.calls if x[0] == "frame"] == [0, 1, 5, 6]
+
+
+def test_an_ack_says_where_its_time_went(client: TestClient) -> None:
+    sid = new_session(client, "rgbd")
+    r = put(client, sid, 0, parts_for("rgbd"))
+    assert r.status_code == 202
+    entries = {}
+    for item in r.headers["server-timing"].split(","):
+        name, dur = item.strip().split(";dur=")
+        entries[name] = float(dur)
+    steps = ("store.prepare", "store.write", "store.lock", "store.publish", "store.commit")
+    assert {"session", "form", "check", "store", *steps, "store.cpu", "app"} <= set(entries)
+    assert all(v >= 0 for v in entries.values())
+    phases = sum(entries[k] for k in ("session", "form", "check", "store", "handoff") if k in entries)
+    assert phases <= entries["app"] + 0.05  # the phases partition the handler (rounded to 0.01 ms)
+    assert sum(entries[k] for k in steps) <= entries["store"] + 0.05
+    dup = put(client, sid, 0, parts_for("rgbd"))  # a duplicate writes nothing: no store steps
+    assert "store.write" not in dup.headers["server-timing"]
+
+
 # ---------------------------------------------------------------------------------- error paths
 BAD_FORMS: list[tuple[str, dict[str, Any], str | None, str, str]] = [
     # sensor, parts (bytes or "field:" text), timestamp, loc, needle in the message

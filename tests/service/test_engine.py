@@ -248,7 +248,7 @@ def test_events_and_estimates_are_plain_json() -> None:
         PoseEvent(1, 0, 10, "ok", "initialised", T, 300),
         PoseEvent(2, 1, 20, "lost", "PnP failed", None, 3),
         TrackingEvent(3, 1, "lost", "ok", "PnP failed"),
-        KeyframeEvent(4, 2, 30, 1, np.array([0, 1]), np.stack([T, T])),
+        KeyframeEvent(4, 2, 30, 1, np.array([0, 1]), np.stack([T, T]), 12),
         FrameErrorEvent(5, 3, "frame seq 3: not decodable"),
     ]
     for ev in events:

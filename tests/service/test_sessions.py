@@ -7,6 +7,7 @@ compares the restored session's trajectory with the same pipeline run uninterrup
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import threading
@@ -44,7 +45,7 @@ from slam_service.service.sessions import (
     SessionFailedError,
     SessionManager,
 )
-from slam_service.service.store import ConflictError, NotFoundError
+from slam_service.service.store import ConflictError, FrameOrderConflict, NotFoundError
 from slam_service.service.worker import LocalProcessEngine
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -205,13 +206,15 @@ def test_the_api_hooks_open_ingest_and_forget(frames: FrameStore) -> None:
     m, _ = _manager(frames, made)
     m.session_created(frames.store.get_session("a", owner=None))
     assert m.live_sessions() == ["a"] and made[0].processed == []
-    for s in (0, 4):  # the route stores, then tells the manager
+    for s in (0, 4):  # the route stores, then tells the manager (which only queues the hand-over)
         frames.put_frame("a", s, s + 1, _parts(s))
         m.frame_committed("a", s)
-    frames.put_frame("a", 2, 3, _parts(2))  # stored by the route after seq 4: out of order
+    frames.put_frame("a", 2, 3, _parts(2))  # stored after seq 4 without the in-order check
     with pytest.raises(FrameOrderError, match="frame seq 2 of session 'a' was stored after seq 4"):
-        m.frame_committed("a", 2)
+        m.ingest("a", 2)
+    m.frame_committed("a", 2)  # queued: refused in the background (logged), the ack is not affected
     m.frame_committed("a", 4)  # told twice: no effect
+    assert m.wait_handed_over("a", timeout=10)
     assert made[0].processed == [0, 4]
     log = m.events("a")
     m.session_deleted("a")
@@ -254,6 +257,66 @@ def test_no_room_when_every_live_session_is_busy(frames: FrameStore) -> None:
     made[0].drain()
     _put(m, "b", 0)  # a is idle now: evicted
     assert m.live_sessions() == ["b"]
+
+
+def test_a_frame_that_cannot_be_handed_over_stays_stored_and_is_logged_once(
+    frames: FrameStore, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="slam_service.service.sessions")
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made, max_live=1)
+    m.open("a")
+    made[0].hold = True
+    _put(m, "a", 0)  # a is busy: b cannot open
+    for s in range(3):  # what the route does: store, then queue the hand-over; never raises
+        frames.put_frame("b", s, s + 1, _parts(s), in_order=True)
+        m.frame_committed("b", s)
+    assert m.wait_handed_over("b", timeout=10)
+    deferred = [r for r in caplog.records if "is stored but not processed now" in r.getMessage()]
+    assert len(deferred) == 1 and "frame 0" in deferred[0].getMessage()  # one line, not one per frame
+    assert "1 live sessions" in deferred[0].getMessage() and deferred[0].exc_info is None
+    assert [r.seq for r in frames.store.list_frames("b")] == [0, 1, 2]  # durable all the same
+    made[0].drain()  # a is idle now: b's next frame evicts it and b's restore ingests every stored frame
+    frames.put_frame("b", 3, 4, _parts(3), in_order=True)
+    m.frame_committed("b", 3)
+    assert m.wait_handed_over("b", timeout=10)
+    assert m.live_sessions() == ["b"] and made[-1].processed == [0, 1, 2, 3]
+    assert any("is live again; 3 frames" in r.getMessage() for r in caplog.records)
+    m.close()
+
+
+def test_in_order_puts_refuse_a_new_seq_below_the_latest(frames: FrameStore) -> None:
+    for s in (0, 5):
+        assert frames.put_frame("a", s, s + 1, _parts(s), in_order=True).status == "created"
+    assert frames.put_frame("a", 0, 1, _parts(0), in_order=True).status == "duplicate"  # a re-send
+    with pytest.raises(FrameOrderConflict, match="seq 3 of session 'a' arrives after seq 5") as e:
+        frames.put_frame("a", 3, 4, _parts(3), in_order=True)
+    assert (e.value.seq, e.value.latest_seq) == (3, 5)
+    assert frames.store.find_frame("a", 3) is None
+    assert not list(frames.data_dir.frames_dir("a").glob("0000000003.*"))  # nothing written either
+    assert frames.put_frame("a", 6, 7, _parts(6), in_order=True).status == "created"  # gaps are fine
+
+
+def test_concurrent_in_order_puts_commit_in_seq_order(frames: FrameStore) -> None:
+    """Many threads put seqs of one session at once: whatever wins, the stored seqs only ever grow, so
+    the order in which they were committed is the seq order (what the workers process)."""
+    errors: list[Exception] = []
+
+    def put(seq: int) -> None:
+        try:
+            frames.put_frame("a", seq, seq + 1, _parts(seq), in_order=True)
+        except FrameOrderConflict as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=put, args=(s,)) for s in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rows = frames.store.list_frames("a")  # in seq order
+    committed = [r.committed_ns for r in rows]
+    assert committed == sorted(committed)  # commit order is seq order
+    assert len(rows) + len(errors) == 12 and rows[-1].seq == 11 and len(rows) >= 1
 
 
 def test_idle_sessions_are_snapshotted_and_stopped(frames: FrameStore) -> None:

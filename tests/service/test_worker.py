@@ -3,9 +3,11 @@ run in this process (the pipeline is deterministic: the results must be identica
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +32,7 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore
+from slam_service.service.store import StoreError
 from slam_service.service.worker import LOG_NAME, LocalProcessEngine
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -55,6 +58,7 @@ class Setting:
     n: int
     t_ns: list[int]
     ref: Reference
+    seq_dir: Path
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +95,9 @@ def setting(tmp_path_factory: pytest.TempPathFactory) -> Setting:
             frames.put_frame("w1", f.seq, f.t_ns, {"image": f.image.load(), "depth": f.depth.load()})
         t_ns = [f.t_ns for f in seq.frame_list]
     assert states.count("ok") == len(states)  # the scene tracks: the comparison below means something
-    return Setting(root, frames, SessionSetup.from_document(setup.to_document()), len(t_ns), t_ns, ref)
+    return Setting(
+        root, frames, SessionSetup.from_document(setup.to_document()), len(t_ns), t_ns, ref, seq_dir
+    )
 
 
 @dataclass
@@ -224,6 +230,60 @@ def _wait_dead(engine: LocalProcessEngine) -> None:
     deadline = time.monotonic() + 30
     while engine.alive and time.monotonic() < deadline:
         time.sleep(0.05)
+
+
+def _thread_niceness(pid: int) -> dict[int, int]:
+    """Niceness of every thread of ``pid``: field 19 of ``/proc/PID/task/TID/stat`` (proc(5))."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            out[int(task.name)] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[16])
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_a_worker_and_all_its_threads_run_at_the_configured_niceness(setting: Setting) -> None:
+    own = os.nice(0)
+    engine = LocalProcessEngine(setting.root, nice=7)
+    try:
+        engine.open("w1", setting.setup, None)
+        for seq in range(3):  # the pipeline's own threads (OpenCV, the look-ahead observer) start now
+            engine.ingest(seq)
+        engine.wait_processed(2, timeout=120)
+        assert engine.pid is not None
+        nice = _thread_niceness(engine.pid)
+        assert len(nice) >= 3  # the pipe thread, the processing thread and the observer at least
+        assert set(nice.values()) == {min(own + 7, 19)}, nice  # tid -> niceness
+        assert _thread_niceness(os.getpid())[threading.get_native_id()] == own  # the caller is untouched
+    finally:
+        engine.close()
+    for bad in (-1, 20):
+        with pytest.raises(StoreError, match="niceness"):
+            LocalProcessEngine(setting.root, nice=bad)
+
+
+def test_a_tracked_frame_serves_a_positive_definite_pose_covariance(setting: Setting) -> None:
+    engine = LocalProcessEngine(setting.root)
+    try:
+        engine.open("w1", setting.setup, None)
+        for seq in range(6):
+            engine.ingest(seq)
+        engine.wait_processed(5, timeout=120)
+        est = engine.estimate()
+    finally:
+        engine.close()
+    assert est.state in ("ok", "weak") and est.covariance is not None
+    C = np.asarray(est.covariance)
+    assert C.shape == (6, 6) and np.array_equal(C, C.T)
+    assert np.linalg.eigvalsh(C).min() > 0
+    assert est.to_json()["covariance"] == C.tolist()
+    # the same frame in this process: what the pipeline itself gives for the served pose
+    with open_sequence(setting.seq_dir) as seq:
+        pipeline = SlamPipeline(sensor_setup(seq, "rgbd"))
+        res = [pipeline.process(f) for f in seq.frame_list[:6]][-1]
+    expected = pipeline.covariance_c0(res)
+    assert expected is not None
+    np.testing.assert_array_equal(C, expected)
 
 
 def test_bad_frames_are_reported_and_sigkill_is_detected(setting: Setting) -> None:
