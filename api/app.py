@@ -306,10 +306,14 @@ def data_dir_check(settings: Settings) -> ReadinessCheck:
 def _ops_router(checks: Mapping[str, ReadinessCheck], metrics: RequestMetrics) -> APIRouter:
     router = APIRouter(tags=["health"])
 
+    # Every probe also answers HEAD (load balancers, `curl -I`): the GET's status and headers, no body.
+    # HEAD twins stay out of the OpenAPI document (one operation per path and method there).
+    @router.head("/healthz", include_in_schema=False)
     @router.get("/healthz", response_model=Health, summary="Liveness: the process answers")
     async def healthz() -> Health:
         return Health(version=VERSION)
 
+    @router.head("/readyz", include_in_schema=False)
     @router.get(
         "/readyz",
         response_model=Readiness,

@@ -7,8 +7,8 @@ runs in a worker thread. A session being restored (its snapshot's frames replayi
 ``Retry-After`` for trajectory, map and metrics: the replayed part would be served as if it were the whole.
 Another key's session is a 404, as in ``routes_sessions``.
 
-- pose: the engine's latest estimate. ``covariance`` is null: the pipeline exposes no marginals yet
-  (``engine.Estimate``).
+- pose: the engine's latest estimate. ``covariance`` is the tracker's covariance of that frame's pose
+  (``engine.Estimate``), null for a lost frame or when the tracker gives none.
 - trajectory: ``T_w_c`` of the left camera; tum / kitti / euroc are ``io.trajectory_io``'s writers, so the
   text is byte for byte what ``slam-service run`` writes (``trajectory.tum``, ``keyframes.tum``). KITTI
   text has no time (``format_kitti``). The engine gives keyframe poses without their ids: ``kf_id`` is null.
@@ -237,7 +237,7 @@ def sse_message(ev: EngineEvent) -> str | None:
       ``num_inliers`` have no field);
     - keyframe -> ``KeyframeEvent`` of the new keyframe with its pose after the backend's update. The
       engine's corrections of earlier keyframes (in the same event) have no id of their own: re-read
-      ``trajectory?keyframes=true``. ``landmarks`` is 0: the engine does not report the count;
+      ``trajectory?keyframes=true``. ``landmarks``: those the keyframe observed when it was made;
     - tracking -> ``TrackingEvent``; frame_error -> not sent (no schema type; the frame is skipped)."""
     model: PoseEvent | KeyframeEvent | TrackingEvent
     if isinstance(ev, EnginePoseEvent):
@@ -257,7 +257,7 @@ def sse_message(ev: EngineEvent) -> str | None:
             seq=ev.seq,
             t=ns_to_seconds(ev.t_ns),
             T_w_c=np.asarray(ev.updated_T_w_c[int(mine[0])]).tolist(),
-            landmarks=0,
+            landmarks=ev.landmarks,
         )
     elif isinstance(ev, EngineTrackingEvent):
         model = TrackingEvent(id=ev.id, state=ev.state, reason=ev.reason or None, seq=ev.seq)
@@ -376,8 +376,10 @@ def results_router(
     each ``await send`` waiting for the client (so a subscriber holds at most ``batch`` events plus the
     transport's buffer); sends a ``: keep-alive`` comment after ``keepalive_s`` of silence; and every
     ``check_s`` looks the session up: deleted, ``closed`` or ``failed``, a last ``session`` event ends the
-    stream. Once ``stopping`` is set (by whoever stops the server, before uvicorn waits for open responses
-    to finish), or the hooks are closed, a stream ends cleanly without one (the client resumes later).
+    stream. Once ``stopping`` is set (default: ``state.stopping``, which the server of
+    ``slam_service.service.server`` sets when its shutdown begins, before uvicorn waits for open
+    responses to finish), or the hooks are closed, a stream ends cleanly without one (the client
+    resumes later).
     Otherwise uvicorn cancels an open stream at its graceful-shutdown timeout
     (``server.GRACEFUL_SHUTDOWN_S``): the client sees a truncated body; nothing is left running either way."""
     if not (poll_s > 0 and keepalive_s > 0 and check_s > 0 and batch >= 1):
@@ -387,6 +389,8 @@ def results_router(
         )
     router = APIRouter(tags=["results"], responses=problem_responses(404, 503))
     Caller = Annotated[Principal, Depends(state.principal)]
+    if stopping is None:
+        stopping = state.stopping
 
     def source() -> ResultSource:
         hooks = state.hooks
@@ -435,7 +439,10 @@ def results_router(
         "/sessions/{session_id}/pose",
         response_model=Pose,
         summary="The latest pose estimate of the left camera with its tracking state",
-        description="`covariance` is null: the pipeline exposes no marginals yet.",
+        description=(
+            "`covariance`: the tracker's 6x6 covariance of the pose (rx ry rz tx ty tz, right perturbation "
+            "as gtsam's Pose3), null for a lost frame or when the tracker gives none."
+        ),
         responses=problem_responses(409),
     )
     async def get_pose(session_id: SessionId, caller: Caller) -> Pose:
@@ -532,7 +539,7 @@ def results_router(
             "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
             "failed), or when the service stops (reconnect and resume). Not sent: poses of frames lost "
             "before any map exists, frame errors, and the engine's corrections of earlier keyframes (re-read "
-            "trajectory?keyframes=true); keyframe `landmarks` is 0 (the engine does not report it yet)."
+            "trajectory?keyframes=true); keyframe `landmarks`: those the keyframe observed when it was made."
         ),
         responses={
             200: {

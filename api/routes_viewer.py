@@ -208,7 +208,8 @@ def viewer_router(root: Path = VIEWER_DIR) -> APIRouter:
     page_headers = {"Content-Security-Policy": page_csp(index.body), "Referrer-Policy": "no-referrer"}
     router = APIRouter(tags=["viewer"], include_in_schema=False)
 
-    @router.get(PAGE_PATH, summary="The web viewer")
+    # HEAD as well as GET: load balancers and `curl -I` probe with it (same headers, no body)
+    @router.api_route(PAGE_PATH, methods=["GET", "HEAD"], summary="The web viewer")
     async def viewer_page(
         request: Request,
         session: Annotated[
@@ -225,7 +226,9 @@ def viewer_router(root: Path = VIEWER_DIR) -> APIRouter:
         # naming it rather than a page that fails later.
         return _serve(index, request, page_headers)
 
-    @router.get(ASSETS_PATH + "/{path:path}", summary="A static file of the web viewer")
+    @router.api_route(
+        ASSETS_PATH + "/{path:path}", methods=["GET", "HEAD"], summary="A static file of the web viewer"
+    )
     async def viewer_asset(path: str, request: Request) -> Response:
         asset = assets.get(path)
         if asset is None:

@@ -749,7 +749,7 @@ class KeyframeEvent(_Event):
     seq: int = Field(ge=0, description="frame the keyframe was made from")
     t: float = Field(description="timestamp [s]")
     T_w_c: Matrix4 = Field(description="camera -> world after the latest optimisation")
-    landmarks: int = Field(ge=0, description="landmarks the keyframe observes")
+    landmarks: int = Field(ge=0, description="landmarks the keyframe observed when it was made")
 
 
 class TrackingEvent(_Event):

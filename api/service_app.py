@@ -59,7 +59,8 @@ class ServiceNotReady(Exception):
 class SessionHooks(Protocol):
     """What the routes tell the session manager (``slam_service.service.sessions``) about sessions.
 
-    Calls block; the routes make them from worker threads. ``session_created`` raising undoes the
+    Calls may block; the routes make them from worker threads. ``frame_committed`` runs before the
+    frame's 202, so it must only queue the frame (the manager hands it to the worker in the background). ``session_created`` raising undoes the
     creation (the error goes to the client); ``frame_committed`` and ``session_deleted`` raising is
     logged: the frame is durable and acknowledged anyway (a restarted worker replays it from the store),
     and a deletion goes ahead."""
@@ -152,6 +153,9 @@ class ServiceState:
         self._frames: FrameStore | None = None
         self._keyring: KeyRing | None = None
         self.principal: PrincipalDependency = principal_dependency(lambda: self.keyring, self.limiter)
+        # Set when the server starts shutting down, before it waits for open responses (the server of
+        # slam_service.service.server sets ``app.state.stopping``): long responses (event streams) end.
+        self.stopping = threading.Event()
 
     # -- lifecycle -------------------------------------------------------------------------------------
 
@@ -159,6 +163,7 @@ class ServiceState:
         """Open the data directory (created if missing), recover after a crash, build the hooks."""
         if self._frames is not None:
             raise ServiceNotReady("the service state is already open")
+        self.stopping.clear()
         frames = FrameStore.open(self.settings.data_dir)
         try:
             report = frames.recover()
@@ -343,5 +348,6 @@ def build_service_app(
         status_for={NotFoundError: 404, ConflictError: 409, ServiceNotReady: 503, **(status_for or {})},
     )
     app.state.service = state
+    app.state.stopping = state.stopping  # slam_service.service.server sets it when shutdown begins
     _add_component_schemas(app.openapi(), BODY_MODELS)
     return app

@@ -8,6 +8,9 @@ gtsam: the API process never does (DESIGN.md, "Process model").
 The listening socket is bound here, before uvicorn starts, so that port 0 ("any free port") yields a real
 address to report (``on_ready``) and a bind failure is one clear :class:`ServerError`. uvicorn handles
 SIGINT / SIGTERM in the main thread: in-flight requests finish, then the app's lifespan closes the store.
+When the shutdown begins the server sets the app's ``app.state.stopping`` (a ``threading.Event``, if it
+has one: ``api.service_app`` does), so that long responses -- event streams -- end cleanly at once
+instead of being cut at the graceful-shutdown timeout.
 :class:`ThreadedServer` runs the same server in a background thread (end-to-end tests, benchmarks, demo).
 """
 
@@ -84,6 +87,13 @@ class _Server(uvicorn.Server):
         await super().startup(sockets)
         if self.started and self._on_ready is not None:
             self._on_ready(self.url)
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        """Tell the app that shutdown begins (module docstring) before uvicorn waits for open responses."""
+        stopping = getattr(getattr(self.config.app, "state", None), "stopping", None)
+        if isinstance(stopping, threading.Event):
+            stopping.set()
+        await super().shutdown(sockets)
 
 
 def make_server(

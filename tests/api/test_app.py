@@ -125,6 +125,21 @@ def test_readyz(tmp_path: Path) -> None:
     assert "store (sqlite: database is locked)" in body["detail"]
 
 
+@pytest.mark.parametrize("path", ["/healthz", "/readyz", "/viewer", "/viewer?session=abc", "/viewer?limit=0"])
+def test_probes_and_the_viewer_answer_head_like_get(tmp_path: Path, path: str) -> None:
+    """Load balancers and `curl -I` probe with HEAD: the GET's status and headers (not a 405)."""
+    from api.routes_viewer import mount_viewer
+
+    app = create_app(Settings(data_dir=tmp_path))
+    mount_viewer(app)
+    with TestClient(app) as c:
+        get, head = c.get(path), c.head(path)
+    assert head.status_code == get.status_code != 405
+    assert head.content == b""
+    for h in ("content-type", "content-length"):
+        assert head.headers[h] == get.headers[h]
+
+
 # --------------------------------------------------------------------------------------- metrics
 def _label_pairs(text: str) -> dict[str, str]:
     """Parse `a="x",b="y\\"z"` by the exposition format's escaping rules (\\\\, \\", \\n)."""

@@ -111,7 +111,7 @@ def canned_events(traj: Trajectory) -> list[EngineEvent]:
         PoseEvent(1, 0, int(t[0]), "lost", "initialisation needs depth", None, 0),
         PoseEvent(2, 1, int(t[1]), "ok", "initialised", T[1], 120),
         TrackingEvent(3, 1, "ok", "initializing", "initialised"),
-        KeyframeEvent(4, 1, int(t[1]), 7, np.array([3, 7]), np.stack([T[0], T[1]])),
+        KeyframeEvent(4, 1, int(t[1]), 7, np.array([3, 7]), np.stack([T[0], T[1]]), 57),
         PoseEvent(5, 2, int(t[2]), "weak", "few PnP inliers", T[2], 14),
         TrackingEvent(6, 2, "weak", "ok", "few PnP inliers"),
         FrameErrorEvent(7, 3, "frame seq 3: PipelineError: undecodable"),
@@ -542,7 +542,7 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
     # the new keyframe with its own pose from the updates (keyframe 3's correction is not sent)
     assert got[2] == {
         "id": 4, "type": "keyframe", "kf_id": 7, "seq": 1, "t": t[1] / 1e9,
-        "T_w_c": T[1].tolist(), "landmarks": 0,
+        "T_w_c": T[1].tolist(), "landmarks": 57,
     }  # fmt: skip
     assert got[4]["state"] == "weak" and got[4]["reason"] == "few PnP inliers"
     assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": "the session was deleted"}
@@ -921,6 +921,12 @@ def test_a_stream_ends_when_the_server_stops(
     srv.stop()
     reader.join(30)
     assert not reader.is_alive() and reader.ended is not None, reader.ended
+    # the server told the app that shutdown began (app.state.stopping): the stream ended with a word,
+    # not cut by uvicorn at its graceful-shutdown timeout
+    assert reader.ended == "clean", reader.ended
+    assert reader.messages[-1] == {
+        "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
+    }
     assert not srv._thread.is_alive()
     assert fake.closed  # the server got through its shutdown: the lifespan closed the hooks
     # no thread of the server is left (uvicorn's, the event loop's executor)
@@ -1044,7 +1050,8 @@ def test_end_to_end_workers_uvicorn_and_a_real_sequence(tmp_path: Path, shared_d
         traj = TrajectoryResponse.model_validate(c.get(f"/v1/sessions/{sid}/trajectory").json())
         assert len(traj.poses) == report["frames_tracked"]
         pose = Pose.model_validate(c.get(f"/v1/sessions/{sid}/pose").json())
-        assert pose.seq == n - 1 and pose.tracking in ("ok", "weak") and pose.covariance is None
+        assert pose.seq == n - 1 and pose.tracking in ("ok", "weak")
+        assert pose.covariance is not None  # validated by the schema (symmetric, PSD: api.schemas)
 
         # the map: json, ply and colmap agree with the engine's landmarks and the offline map
         lm = manager.landmarks(sid)
