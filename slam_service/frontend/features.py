@@ -86,18 +86,40 @@ def _gray(image: NDArray) -> NDArray[np.uint8]:
 
 
 def intensity_centroid_angle(image: NDArray[np.uint8], uv: NDArray, radius: int = 15) -> NDArray[np.float64]:
-    """ORB's orientation: the angle [deg, 0..360) of the intensity centroid of a disc around each point."""
-    h, w = image.shape
-    r = np.arange(-radius, radius + 1)
-    dy, dx = np.meshgrid(r, r, indexing="ij")
-    disc = dx * dx + dy * dy <= radius * radius
-    dx, dy = dx[disc], dy[disc]
-    u = np.clip(np.rint(uv[:, 0]).astype(np.int64)[:, None] + dx[None], 0, w - 1)
-    v = np.clip(np.rint(uv[:, 1]).astype(np.int64)[:, None] + dy[None], 0, h - 1)
-    vals = image[v, u].astype(np.float64)
-    m10 = (vals * dx[None]).sum(axis=1)
-    m01 = (vals * dy[None]).sum(axis=1)
-    return np.degrees(np.arctan2(m01, m10)) % 360.0
+    """ORB's orientation: the angle [deg, 0..360) of the intensity centroid (m10, m01) of a disc around each
+    point (pixels beyond the border repeat the edge).
+
+    Row prefix sums make each of the disc's 2r+1 rows two lookups: over the row's segment
+    [u - a, u + a], S0 = sum I and S1 = sum x I, so m10 = sum (S1 - u S0) and m01 = sum dy S0 (exact
+    integers: the same angles as summing the disc's pixels, at a fraction of the cost)."""
+    img = np.ascontiguousarray(image)
+    h, w = img.shape
+    u = np.rint(uv[:, 0]).astype(np.int64)
+    v = np.rint(uv[:, 1]).astype(np.int64)
+    # pad by replication far enough that every point's disc lies inside
+    beyond = max(0, -int(u.min(initial=0)), int(u.max(initial=0)) - (w - 1))
+    beyond = max(beyond, -int(v.min(initial=0)), int(v.max(initial=0)) - (h - 1))
+    pad = radius + beyond
+    padded = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE).astype(np.int32)
+    width = padded.shape[1]
+    # int32 sums are exact while sum x I < 2^31 (numpy's int32 cumsum is ~20x faster than int64's)
+    dtype = np.int32 if width * width * 255 // 2 < 2**31 - 1 else np.int64
+    x = np.arange(-pad, w + pad, dtype=dtype)
+    p0 = np.zeros((padded.shape[0], width + 1), dtype)
+    p1 = np.zeros((padded.shape[0], width + 1), dtype)
+    np.cumsum(padded, axis=1, dtype=dtype, out=p0[:, 1:])
+    np.cumsum(padded * x, axis=1, dtype=dtype, out=p1[:, 1:])
+    dy = np.arange(-radius, radius + 1)
+    half = np.floor(np.sqrt(radius * radius - dy * dy) + 1e-9).astype(np.int64)  # the disc's half-width
+    base = (v[:, None] + dy[None] + pad) * (width + 1)
+    lo = base + u[:, None] - half[None] + pad
+    hi = base + u[:, None] + half[None] + pad + 1
+    f0, f1 = p0.ravel(), p1.ravel()
+    s0 = f0[hi].astype(np.int64) - f0[lo]
+    s1 = f1[hi].astype(np.int64) - f1[lo]
+    m10 = (s1.sum(axis=1) - u * s0.sum(axis=1)).astype(np.float64)
+    m01 = (s0 @ dy).astype(np.float64)
+    return np.asarray(np.degrees(np.arctan2(m01, m10)) % 360.0, dtype=np.float64)
 
 
 def _from_keypoints(kps: Sequence[cv2.KeyPoint], desc: NDArray | None, dim: int, dtype: type) -> Features:

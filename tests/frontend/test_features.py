@@ -78,6 +78,24 @@ def test_bucket_round_robin_over_cells() -> None:
     assert set(range(1000, 1040)) <= set(keep.tolist())  # every spread point kept before the crowd
 
 
+def test_intensity_centroid_angle_equals_the_sum_over_the_disc() -> None:
+    """The oracle: the moments summed pixel by pixel over the disc (edge pixels repeated beyond the
+    border), for points inside, at and beyond the border."""
+    rng = np.random.default_rng(12)
+    img = rng.integers(0, 256, (120, 160), dtype=np.uint8)
+    uv = rng.uniform([-20.0, -20.0], [180.0, 140.0], (400, 2))
+    r = 15
+    dy, dx = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+    disc = dx * dx + dy * dy <= r * r
+    dx, dy = dx[disc], dy[disc]
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64)[:, None] + dx[None], 0, 159)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64)[:, None] + dy[None], 0, 119)
+    vals = img[v, u].astype(np.float64)
+    expected = np.degrees(np.arctan2(vals @ dy, vals @ dx)) % 360.0
+    got = intensity_centroid_angle(img, uv, radius=r)
+    np.testing.assert_allclose((got - expected + 180.0) % 360.0 - 180.0, 0.0, atol=1e-9)
+
+
 def test_intensity_centroid_angle_of_a_ramp() -> None:
     # brightness increasing to the right: centroid to the right, angle 0; downwards: 90 deg
     ramp = np.tile(np.arange(64, dtype=np.uint8) * 4, (64, 1))
