@@ -39,6 +39,7 @@ from slam_service.pipeline.slam import (
     SensorSetup,
     SlamPipeline,
 )
+from slam_service.pipeline.threads import single_threaded_libraries
 
 Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
 
@@ -164,10 +165,11 @@ def run_sequence(
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
         t_loop = time.perf_counter()
-        for i, obs in enumerate(_observed(pipeline, frames)):
-            pipeline.track(obs)
-            if progress is not None:
-                progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
+        with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
+            for i, obs in enumerate(_observed(pipeline, frames)):
+                pipeline.track(obs)
+                if progress is not None:
+                    progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
         loop_s = time.perf_counter() - t_loop
         ba_report: dict[str, Any] | None = None
         if final_ba and pipeline.stats.keyframes >= 2:
