@@ -13,10 +13,17 @@ checked under the database write lock, so two concurrent PUTs of one session com
 
 The answer carries a ``Server-Timing`` header (W3C) with the handler's phases [ms]: ``session``,
 ``form`` (receiving and parsing the multipart body), ``check``, ``store`` (with its steps
-``store.prepare``, ``store.write`` (parts written and fsynced), ``store.lock`` (waiting for the database
-write lock), ``store.publish`` (renames, directory fsync), ``store.commit`` (row, WAL fsync), and the
-storing thread's ``store.cpu`` time and ``store.runqueue`` wait for a CPU), ``handoff`` (queueing the
-frame for its worker: never a wait on the worker) and ``app``, the whole handler.
+``store.prepare``, ``store.write`` (parts written and fsynced), ``store.publish`` (renames to the
+content-named files, directory fsync), ``store.lock`` (waiting for the process's database writer gate),
+``store.commit`` (the row's insert + WAL fsync), and the storing thread's ``store.cpu`` time and
+``store.runqueue`` wait for a CPU), ``handoff`` (inside ``store``: queueing the frame for its worker,
+never a wait on the worker) and ``app``, the whole handler.
+
+Each request crosses to a thread once (storing and the hand-over run in one ``asyncio.to_thread`` call)
+and the session's sensor and setup are looked up once per session and caller, not per frame: every
+crossing is a wake-up that can wait for a CPU and for the GIL, which is what the slowest
+acknowledgements wait for when SLAM workers share the cores (``benchmarks/bench_service.py``). A
+session deleted meanwhile is still a 404 (the insert finds no open session) and a closed one a 409.
 
 The API process never decodes an image (DESIGN.md, "Process model"): :func:`image_header` reads width,
 height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` segment, so the pixel limit
@@ -40,8 +47,9 @@ from starlette.datastructures import FormData, UploadFile
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
 from api.schemas import FRAME_PARTS, FrameAck, SchemaError, SessionCreate, ns_to_seconds, parse_timestamp
+from slam_service.service.files import PutResult
 from slam_service.service.keys import Principal
-from slam_service.service.store import FrameOrderConflict
+from slam_service.service.store import FrameOrderConflict, NotFoundError
 
 if TYPE_CHECKING:
     from api.service_app import ServiceState
@@ -50,6 +58,7 @@ MAX_SEQ: Final = 2**63 - 1
 PART_NAMES: Final = ("image", "right", "depth")
 _FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}
 _MULTIPART: Final = "multipart/form-data"
+_SESSION_CACHE: Final = 4096  # sessions whose setup a frame route remembers (oldest dropped first)
 
 
 # ------------------------------------------------------------------------------------ image headers
@@ -352,6 +361,8 @@ _BODY_DOC: Final = {
 def frames_router(state: "ServiceState") -> APIRouter:
     """The frame route over ``state``'s frame store (mounted under /v1)."""
     router = APIRouter(tags=["frames"], responses=problem_responses(503))
+    # (session id, caller's key id) -> the session's sensor and validated setup (module docstring)
+    sessions: dict[tuple[str, str | None], tuple[str, SessionCreate]] = {}
     Caller = Annotated[Principal, Depends(state.principal)]
     Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
 
@@ -379,21 +390,38 @@ def frames_router(state: "ServiceState") -> APIRouter:
         media = _media_type(request)
         if media != _MULTIPART:
             raise ApiError.unsupported_media_type(media, [_MULTIPART])
-        record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+        session = sessions.get((session_id, caller.owner_key_id))
+        if session is None:  # a session's sensor and setup never change: looked up once per caller
+            record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+            session = (record.sensor, SessionCreate.model_validate(record.setup))
+            if len(sessions) >= _SESSION_CACHE:
+                sessions.pop(next(iter(sessions)))
+            sessions[(session_id, caller.owner_key_id)] = session
+        sensor, setup = session
         timing.mark("session")
         form = await request.form(**_FORM_LIMITS)
         try:
-            frame = await read_frame_form(form, record.sensor)
+            frame = await read_frame_form(form, sensor)
         finally:
             await form.close()
         timing.mark("form")
-        setup = SessionCreate.model_validate(record.setup)
         check_images(frame.parts, setup, state.settings.max_image_pixels)
         timing.mark("check")
+
+        def store_and_hand_over() -> tuple[PutResult, float | None]:
+            """One thread hop: store the frame durably, then queue it for its worker (never waits on it)."""
+            result = state.frames.put_frame(session_id, seq, frame.t_ns, frame.parts, in_order=True)
+            if result.status != "created":
+                return result, None
+            t0 = time.perf_counter()
+            state.frame_committed(session_id, seq)
+            return result, time.perf_counter() - t0
+
         try:
-            result = await asyncio.to_thread(
-                state.frames.put_frame, session_id, seq, frame.t_ns, frame.parts, in_order=True
-            )
+            result, handoff_s = await asyncio.to_thread(store_and_hand_over)
+        except NotFoundError:
+            sessions.pop((session_id, caller.owner_key_id), None)  # deleted meanwhile
+            raise
         except FrameOrderConflict as e:
             raise ApiError(
                 409,
@@ -401,11 +429,11 @@ def frames_router(state: "ServiceState") -> APIRouter:
                 type_slug="frame-out-of-order",
                 extensions={"seq": e.seq, "latest_seq": e.latest_seq},
             ) from None
-        timing.mark("store", {f"store.{k}": v for k, v in result.timings_s.items()})
+        steps = {f"store.{k}": v for k, v in result.timings_s.items()}
+        if handoff_s is not None:
+            steps["handoff"] = handoff_s
+        timing.mark("store", steps)
         state.counters.frame(result)
-        if result.status == "created":
-            await asyncio.to_thread(state.frame_committed, session_id, seq)
-            timing.mark("handoff")
         response.headers["Server-Timing"] = timing.header()
         stored = result.record
         return FrameAck(

@@ -50,6 +50,12 @@ class Settings(BaseModel):
         description="niceness added to each SLAM worker process over the API's (0: same CPU priority); "
         "keeps acknowledgements fast while workers use every core",
     )
+    worker_background: bool = Field(
+        True,
+        description="run the SLAM workers as background work (Linux): a CPU scheduling group of their own "
+        "(a new session's autogroup, at worker_nice) and the SCHED_IDLE class, so that API threads take a "
+        "CPU first",
+    )
     idle_evict_s: float = Field(
         300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
     )

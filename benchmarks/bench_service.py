@@ -50,7 +50,7 @@ from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
 
-from slam_service.service.worker import DEFAULT_WORKER_NICE
+from slam_service.service.worker import DEFAULT_WORKER_BACKGROUND, DEFAULT_WORKER_NICE, MAX_NICE
 
 if TYPE_CHECKING:
     from slam_service.client import SlamClient
@@ -62,6 +62,7 @@ WORKER_LOG: Final = re.compile(r"/sessions/([^/]+)/logs/")
 UPLOAD_DONE: Final = re.compile(r"in session (\S+), ")
 CPUS: Final = os.cpu_count() or 1
 ServerMode = Literal["cli", "max-live", "no-workers"]
+Priority = tuple[int, str]  # workers' niceness increment, "normal" | "background" (worker.lower_priority)
 
 
 class BenchError(RuntimeError):
@@ -161,11 +162,15 @@ class Server:
     data_dir: Path
     mode: ServerMode
     cap: int | None  # live sessions with a worker (None: no workers at all)
-    nice: int | None = None  # workers' niceness over the API's (None: the default of the CLI)
+    prio: Priority | None = None  # workers' niceness over the API's and class (None: the CLI's default)
 
     @property
     def label(self) -> str:
-        nice = f"workers nice +{DEFAULT_WORKER_NICE if self.nice is None else self.nice}"
+        n_inc, sched = self.prio or (
+            DEFAULT_WORKER_NICE,
+            "background" if DEFAULT_WORKER_BACKGROUND else "normal",
+        )
+        nice = f"workers nice +{n_inc}" + (", background" if sched == "background" else "")
         if self.mode == "cli":
             return f"`slam-service serve` (cap {self.cap}, {nice})"
         if self.mode == "max-live":
@@ -200,19 +205,20 @@ def start_server(
     data_dir: Path,
     log: Path,
     max_live: int,
-    nice: int | None = None,
+    prio: Priority | None = None,
     timeout_s: float = 90.0,
 ) -> Server:
     """``slam-service serve`` (mode cli), or this module's :func:`serve_main` (max-live, no-workers), on
-    port 0; waits for its ``listening on URL`` line. ``nice``: the workers' niceness (max-live only)."""
+    port 0; waits for its ``listening on URL`` line. ``prio``: the workers' niceness and scheduling
+    (max-live only)."""
     base = ["--data-dir", str(data_dir), "--port", "0", "--log-level", "warning"]
     if mode == "cli":
         cmd = [sys.executable, "-m", "slam_service.cli", "serve", *base]
         cap: int | None = CPUS
     elif mode == "max-live":
         cmd = [sys.executable, "-m", "benchmarks.bench_service", "serve", *base, "--max-live", str(max_live)]
-        if nice is not None:
-            cmd += ["--worker-nice", str(nice)]
+        if prio is not None:
+            cmd += ["--worker-nice", str(prio[0]), "--worker-sched", prio[1]]
         cap = max_live
     else:
         cmd = [sys.executable, "-m", "benchmarks.bench_service", "serve", *base, "--no-workers"]
@@ -240,7 +246,7 @@ def start_server(
             raise BenchError(f"{' '.join(cmd)}: exited with {proc.wait()} before listening (log: {log})")
         m = READY.search(line)
         if m:
-            return Server(proc, m.group(1), data_dir, mode, cap, nice if mode == "max-live" else None)
+            return Server(proc, m.group(1), data_dir, mode, cap, prio if mode == "max-live" else None)
 
 
 def serve_main(args: argparse.Namespace) -> int:
@@ -259,6 +265,7 @@ def serve_main(args: argparse.Namespace) -> int:
         port=args.port,
         max_live_sessions=args.max_live,
         **({} if args.worker_nice is None else {"worker_nice": args.worker_nice}),
+        **({} if args.worker_sched is None else {"worker_background": args.worker_sched == "background"}),
     )
     if args.no_workers:
         app = build_service_app(settings)
@@ -270,6 +277,7 @@ def serve_main(args: argparse.Namespace) -> int:
                 max_live=settings.max_live_sessions,
                 idle_timeout_s=settings.idle_evict_s,
                 worker_nice=settings.worker_nice,
+                worker_background=settings.worker_background,
             )
             m.start()
             return m
@@ -467,7 +475,7 @@ def run_live(
     mode: ServerMode,
     n: int,
     cap: int,
-    nice: int | None,
+    prio: Priority | None,
     setup: dict[str, Any],
     frames: list[LiveFrame],
     args: argparse.Namespace,
@@ -476,10 +484,10 @@ def run_live(
     """One live configuration on a fresh server (module docstring, 1 and 2)."""
     from slam_service.client import ClientError, SlamClient
 
-    tag = f"{mode}-{n}" + ("" if nice is None else f"-nice{nice}")
+    tag = f"{mode}-{n}" + ("" if prio is None else f"-nice{prio[0]}-{prio[1]}")
     data = work / f"live-{tag}"
     log = work / f"live-{tag}.log"
-    server = start_server(mode, data, log, cap, nice)
+    server = start_server(mode, data, log, cap, prio)
     load0 = load1()
     result = LiveResult(server.label, mode, n, len(frames), [], (load0, load0), 0.0)
     try:
@@ -740,9 +748,10 @@ STORE_CLOCKS: Final = ("cpu", "runqueue")
 
 def _phase(a: Ack, name: str) -> float:
     """A Server-Timing entry of ``a`` [s]; ``store.thread`` is the store phase outside put_frame's own
-    steps (hand-over to a thread and back to the event loop)."""
+    steps and the hand-over to the session manager (the crossing to a thread and back to the event loop)."""
     if name == "store.thread":
-        return a.phases_s.get("store", 0.0) - sum(a.phases_s.get(f"store.{k}", 0.0) for k in STORE_STEPS)
+        inside = sum(a.phases_s.get(f"store.{k}", 0.0) for k in STORE_STEPS) + a.phases_s.get("handoff", 0.0)
+        return a.phases_s.get("store", 0.0) - inside
     return a.phases_s.get(name, 0.0)
 
 
@@ -751,7 +760,7 @@ def phase_table(results: Sequence[LiveResult]) -> str:
     multipart receive + parse, header checks, the store's steps -- prepare, write + fsync the parts, wait
     for the database write lock, rename + directory fsync, insert + WAL commit, the hand-over to a thread
     and back, and over the whole store call the thread's CPU time and its wait for a CPU --, the hand-over
-    to the session manager) and the rest (HTTP parsing, the event loop, the client), as medians over all
+    to the session manager, inside the store phase since it runs in the same thread) and the rest (HTTP parsing, the event loop, the client), as medians over all
     acks and means over the slowest 1 %."""
     names = [
         *PHASES[:3],
@@ -868,24 +877,25 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
     try:
         if "live" in args.only:
             setup, frames = load_live_frames(Path(args.live_sequence), args.frames)
-            plan: list[tuple[ServerMode, int, int, int | None]] = [
+            plan: list[tuple[ServerMode, int, int, Priority | None]] = [
                 ("cli", n, CPUS, None) for n in args.sessions
             ]
             if args.max_live > 0:
                 plan += [
                     ("max-live", n, args.max_live, None) for n in args.sessions if CPUS < n <= args.max_live
                 ]
-            for nice in args.compare_nice:
+            for prio in args.compare_priority:
                 plan += [
-                    ("max-live", n, max(n, CPUS), nice)
+                    ("max-live", n, max(n, CPUS), prio)
                     for n in args.sessions
                     if n <= max(CPUS, args.max_live)
                 ]
             plan += [("no-workers", n, 0, None) for n in args.sessions]
-            for mode, n, cap, nice in plan:
-                what = "" if nice is None else f", workers nice +{nice}"
+            plan = [p for p in plan if p[0] in args.modes]
+            for mode, n, cap, prio in plan:
+                what = "" if prio is None else f", workers nice +{prio[0]} {prio[1]}"
                 print(f"live: {mode}, {n} session(s){what} ...", file=sys.stderr, flush=True)
-                live.append(run_live(mode, n, cap, nice, setup, frames, args, work))
+                live.append(run_live(mode, n, cap, prio, setup, frames, args, work))
         if "batch" in args.only:
             print("batch ...", file=sys.stderr, flush=True)
             batch = run_batch(args, work)
@@ -940,11 +950,28 @@ def bench_main(args: argparse.Namespace, argv: Sequence[str]) -> int:
     return 0
 
 
+def _priority(text: str) -> Priority:
+    """``NICE:normal|background`` (a --compare-priority value)."""
+    nice, _, sched = text.partition(":")
+    if not nice.isdigit() or not 0 <= int(nice) <= MAX_NICE or sched not in ("normal", "background"):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected NICE:normal or NICE:background, NICE 0..{MAX_NICE}"
+        )
+    return int(nice), sched
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     sub = ap.add_subparsers(dest="command")
     ap.add_argument("--only", nargs="+", choices=["live", "batch"], default=["live", "batch"])
     ap.add_argument("--sessions", nargs="+", type=int, default=[1, 2, 4], help="live streams at once")
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        choices=["cli", "max-live", "no-workers"],
+        default=["cli", "max-live", "no-workers"],
+        help="live servers to run (module docstring, 1)",
+    )
     ap.add_argument("--frames", type=int, default=200, help="frames per live stream")
     ap.add_argument("--rate", type=float, default=20.0, help="frames/s per live stream")
     ap.add_argument("--live-sequence", default=str(SHARED / "tum_7scenes_a"), help="rgbd TUM sequence")
@@ -956,12 +983,13 @@ def build_parser() -> argparse.ArgumentParser:
         "this cap; 0: do not",
     )
     ap.add_argument(
-        "--compare-nice",
+        "--compare-priority",
         nargs="*",
-        type=int,
-        default=[0],
-        help="also run every session count (up to the caps) with the workers at these niceness increments "
-        f"(0: the API's priority), beside the default +{DEFAULT_WORKER_NICE}",
+        type=_priority,
+        default=[(0, "normal")],
+        help="also run every session count (up to the caps) with the workers at these priorities, "
+        "NICE:normal|background (0:normal: the API's priority), beside the default "
+        f"+{DEFAULT_WORKER_NICE}:{'background' if DEFAULT_WORKER_BACKGROUND else 'normal'}",
     )
     ap.add_argument(
         "--settle-timeout", type=float, default=120.0, help="wait at most this for the workers [s]"
@@ -989,6 +1017,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-live", type=int, help="live-session cap")
     g.add_argument("--no-workers", action="store_true", help="no session manager")
     s.add_argument("--worker-nice", type=int, help="workers' niceness increment (default: the settings')")
+    s.add_argument(
+        "--worker-sched", choices=["normal", "background"], help="workers' scheduling (worker.lower_priority)"
+    )
     return ap
 
 

@@ -3,17 +3,22 @@
 Layout under ``DATA_DIR``::
 
     slam.db (+ -wal, -shm)                  the SQLite index (store.Store)
-    sessions/<id>/frames/<seq>.<part>.<ext>  frame parts: image | right | depth; ext sniffed (png, jpg, ...)
+    sessions/<id>/frames/<seq>.<part>.<digest>.<ext>   frame parts: image | right | depth; digest: the
+                                             frame's content digest (16 hex digits); ext sniffed (png, ...)
     sessions/<id>/snapshots/<upto_seq>-<token>.snap   engine snapshots (unique names: never overwritten)
     sessions/<id>/logs/                      worker process logs (text); sample logs are rows in the store
     sessions/<id>/exports/                   trajectories, maps, metrics written for download
 
 ``<seq>`` is zero-padded to 10 digits so that a listing sorts. Durability rule: a frame is acknowledged
 only after its bytes are fsynced and its row is committed. ``put_frame`` writes each part to a temporary
-file in the target directory and fsyncs it, then, inside the database write transaction, renames the
-files into place, fsyncs the directory and inserts the row: so a committed row always has its files, and
-a crash leaves at worst files without a row (or temporary files), which :meth:`FrameStore.recover`
-removes. Renaming under the write lock also orders concurrent puts of one seq: exactly one wins.
+file in the target directory and fsyncs it, renames it to its final name and fsyncs the directory, and
+only then inserts the row (one autocommit statement: write lock, insert, WAL fsync); so a committed row
+always has its files, and a crash leaves at worst files without a row (or temporary files), which
+:meth:`FrameStore.recover` removes. Because a file is named by its frame's content, two puts of one seq
+publish the same name only with the same bytes: whichever row wins, its files are the ones in place, and
+a loser removes only the files no row names. Nothing but the insert itself runs under the database write
+lock (files used to be renamed and the directory fsynced under it, which made every other put wait for
+that and for the holder's turn on a CPU).
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from slam_service.service.store import (
 DB_NAME: Final = "slam.db"
 _TMP_MARK: Final = ".tmp-"
 _SEQ_DIGITS: Final = 10
+_NAME_DIGEST: Final = 16  # hex digits of the frame's content digest in its file names
 
 # The parts a frame of each sensor carries (issue 3: `image`, plus `right` or `depth` by sensor).
 SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
@@ -169,8 +175,9 @@ class DataDir:
     def frames_dir(self, session_id: str) -> Path:
         return self.session_dir(session_id) / "frames"
 
-    def frame_path(self, session_id: str, seq: int, part: str, ext: str) -> Path:
-        return self.frames_dir(session_id) / f"{seq:0{_SEQ_DIGITS}d}.{part}.{ext}"
+    def frame_path(self, session_id: str, seq: int, part: str, ext: str, digest: str) -> Path:
+        """``<seq>.<part>.<digest[:16]>.<ext>``: named by the frame's content digest (module docstring)."""
+        return self.frames_dir(session_id) / f"{seq:0{_SEQ_DIGITS}d}.{part}.{digest[:_NAME_DIGEST]}.{ext}"
 
     def snapshots_dir(self, session_id: str) -> Path:
         return self.session_dir(session_id) / "snapshots"
@@ -291,15 +298,16 @@ class FrameStore:
         session = self.store.get_session(session_id, owner=ANY_OWNER)
         self._check_parts(session, parts)
         data = {name: bytes(b) for name, b in parts.items()}
+        digest = content_sha256(data)
         paths = {
-            name: self.data_dir.frame_path(session_id, seq, name, sniff_extension(b))
+            name: self.data_dir.frame_path(session_id, seq, name, sniff_extension(b), digest)
             for name, b in data.items()
         }
         record = FrameRecord(
             session_id,
             seq,
             t_ns,
-            content_sha256(data),
+            digest,
             {name: FramePart(self.data_dir.relative(p), len(data[name])) for name, p in paths.items()},
         )
         stored = self.store.find_frame(session_id, seq)
@@ -313,32 +321,51 @@ class FrameStore:
         frames_dir = self.data_dir.frames_dir(session_id)
         ensure_dir(frames_dir)
         staged: list[Path] = []
-        marks = [clock.wall0, time.perf_counter()]
+        published: list[Path] = []
+        timings: dict[str, float] = {}
+        t_write = time.perf_counter()
+        timings["prepare"] = t_write - clock.wall0
+        status: PutStatus | None = None
         try:
             for name, path in paths.items():
                 staged.append(_stage(path, data[name]))
-            marks.append(time.perf_counter())
+            t_publish = time.perf_counter()
+            timings["write"] = t_publish - t_write
+            for tmp, path in zip(staged, paths.values(), strict=True):
+                os.replace(tmp, path)
+                published.append(path)
+            staged.clear()
+            fsync_dir(frames_dir)
+            timings["publish"] = time.perf_counter() - t_publish
 
-            def publish() -> None:
-                marks.append(time.perf_counter())
-                for tmp, path in zip(staged, paths.values(), strict=True):
-                    os.replace(tmp, path)
-                staged.clear()
-                fsync_dir(frames_dir)
-                marks.append(time.perf_counter())
+            def files_in_place() -> None:  # recover() removes files without a row under the same gate
+                gone = [str(p) for p in published if not p.is_file()]
+                if gone:
+                    raise StoreError(f"frame seq {seq} of session {session_id!r}: {gone} removed; retry")
 
-            status, stored = self.store.commit_frame(record, publish, in_order=in_order)
-            marks.append(time.perf_counter())
+            status, stored = self.store.commit_frame(
+                record, in_order=in_order, check=files_in_place, timings=timings
+            )
         except OSError as e:
             raise StoreError(f"cannot write frame seq {seq} of session {session_id!r}: {e}") from e
         finally:
-            _unlink_quietly(staged)  # the loser of a race (duplicate / conflict) or a failed write
-        timings = clock.totals()
-        if len(marks) == 6:  # published (not a duplicate that lost a race)
-            steps = ("prepare", "write", "lock", "publish", "commit")
-            for name, a, b in zip(steps, marks[:-1], marks[1:], strict=True):
-                timings[name] = b - a
+            _unlink_quietly(staged)  # a failed write
+            if status != "created" and published:
+                self._drop_unreferenced(session_id, seq, published)
+        timings.update(clock.totals())
         return PutResult(status, stored, timings)
+
+    def _drop_unreferenced(self, session_id: str, seq: int, paths: list[Path]) -> None:
+        """Remove the files a put published but did not commit, unless the stored row of its seq names them
+        (a duplicate has the same content, hence the same names). Under the writer gate, so a concurrent put
+        of the same content cannot commit a row whose files this removes meanwhile."""
+        with self.store.write():
+            try:
+                stored = self.store.find_frame(session_id, seq)
+            except StoreError:
+                stored = None
+            keep = set() if stored is None else {p.path for p in stored.parts.values()}
+            _unlink_quietly([p for p in paths if self.data_dir.relative(p) not in keep])
 
     def read_frame(self, session_id: str, seq: int, *, verify: bool = True) -> FrameData:
         """The stored parts of a frame; with ``verify`` their sizes and content digest are checked."""

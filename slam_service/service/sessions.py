@@ -59,7 +59,12 @@ from slam_service.service.store import (
     StoreError,
     check_int,
 )
-from slam_service.service.worker import DEFAULT_WORKER_NICE, MAX_NICE, LocalProcessEngine
+from slam_service.service.worker import (
+    DEFAULT_WORKER_BACKGROUND,
+    DEFAULT_WORKER_NICE,
+    MAX_NICE,
+    LocalProcessEngine,
+)
 
 log = logging.getLogger(__name__)
 
@@ -170,13 +175,17 @@ class SessionManager:
         restart_window_s: float = 600.0,
         event_log_size: int = 10_000,
         worker_nice: int = DEFAULT_WORKER_NICE,
+        worker_background: bool = DEFAULT_WORKER_BACKGROUND,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.frames = frames
         self.store = frames.store
         self.worker_nice = check_int(worker_nice, "worker_nice", 0, MAX_NICE)
+        self.worker_background = bool(worker_background)
         self.engine_factory: EngineFactory = engine_factory or (
-            lambda: LocalProcessEngine(self.frames.data_dir.root, nice=self.worker_nice)
+            lambda: LocalProcessEngine(
+                self.frames.data_dir.root, nice=self.worker_nice, background=self.worker_background
+            )
         )
         self.max_live = check_int(max_live if max_live is not None else (os.cpu_count() or 1), "max_live", 1)
         self.idle_timeout_s = idle_timeout_s

@@ -15,9 +15,15 @@ Threads: one connection per thread (``threading.local``), so the asyncio server 
 ``asyncio.to_thread`` workers and readers never wait for one another (WAL). Writers are serialised by
 SQLite itself: every write transaction is ``BEGIN IMMEDIATE`` (it takes the write lock up front, so two
 writers never deadlock upgrading a read lock) and waits up to ``busy_timeout`` for the lock; this also
-holds across processes (workers open their own ``Store`` on the same file). ``synchronous=FULL``: a
-committed transaction survives power loss, not just a process crash. Calls block, so do not call them on
-the event loop thread itself.
+holds across processes (workers open their own ``Store`` on the same file). Inside one process the writers
+of a database file first take a process-wide gate (a ``threading.Lock`` per file): SQLite's busy handler
+polls a taken lock with sleeps of 1, 2, 5, 10, 15, 20, 25, ... 100 ms, so a writer that just missed the
+lock slept up to ~100 ms after it was free, while a gate's waiter wakes when the holder releases it
+(``benchmarks/bench_service.py``, 4 live sessions: the slowest 1 % of the acknowledgements waited
+168 ms on average for the lock before, 18-27 ms for the gate after, mostly for the holder's WAL fsync). The busy handler
+still arbitrates between processes. ``synchronous=FULL``: a committed transaction survives power loss, not
+just a process crash (a frame is acknowledged only after its row is durable, issue 3). Calls block, so do
+not call them on the event loop thread itself.
 
 Timestamps are ``int`` nanoseconds (DESIGN.md, "Conventions"): ``*_ns`` columns are Unix time from
 ``clock`` (default :func:`time.time_ns`), ``t_ns`` are sensor timestamps.
@@ -25,8 +31,10 @@ Timestamps are ``int`` nanoseconds (DESIGN.md, "Conventions"): ``*_ns`` columns 
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
+import os
 import re
 import sqlite3
 import threading
@@ -332,6 +340,17 @@ def _owner_text(owner: OwnerFilter) -> str:
     return " for open-mode requests" if owner is None else f" for API key {owner!r}"
 
 
+_GATES: Final[dict[str, threading.Lock]] = {}
+_GATES_LOCK: Final = threading.Lock()
+
+
+def _writer_gate(path: Path) -> threading.Lock:
+    """The process-wide lock of the writers of database ``path`` (module docstring, "Threads")."""
+    key = os.path.realpath(path)
+    with _GATES_LOCK:
+        return _GATES.setdefault(key, threading.Lock())
+
+
 class Store:
     """Typed access to the service database at ``path`` (created and migrated on open)."""
 
@@ -347,6 +366,7 @@ class Store:
         self._closed = False
         if not self.path.parent.is_dir():
             raise StoreError(f"database directory {self.path.parent} does not exist")
+        self._gate = _writer_gate(self.path)
         self._migrate()
 
     # -- connections and transactions -------------------------------------------------------------------
@@ -409,22 +429,23 @@ class Store:
             finally:
                 h.depth -= 1
             return
-        try:
-            h.conn.execute("BEGIN IMMEDIATE")
-        except sqlite3.Error as e:
-            raise StoreError(f"{self.path}: cannot start a write transaction: {e}") from e
-        h.depth = 1
-        try:
-            yield h.conn
-            h.conn.execute("COMMIT")
-        except BaseException as e:
-            if h.conn.in_transaction:
-                h.conn.execute("ROLLBACK")
-            if isinstance(e, sqlite3.Error):
-                raise StoreError(f"{self.path}: write failed: {e}") from e
-            raise
-        finally:
-            h.depth = 0
+        with self._gate:
+            try:
+                h.conn.execute("BEGIN IMMEDIATE")
+            except sqlite3.Error as e:
+                raise StoreError(f"{self.path}: cannot start a write transaction: {e}") from e
+            h.depth = 1
+            try:
+                yield h.conn
+                h.conn.execute("COMMIT")
+            except BaseException as e:
+                if h.conn.in_transaction:
+                    h.conn.execute("ROLLBACK")
+                if isinstance(e, sqlite3.Error):
+                    raise StoreError(f"{self.path}: write failed: {e}") from e
+                raise
+            finally:
+                h.depth = 0
 
     def _rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         try:
@@ -605,15 +626,23 @@ class Store:
         return record
 
     def commit_frame(
-        self, frame: FrameRecord, publish: Callable[[], None], *, in_order: bool = False
+        self,
+        frame: FrameRecord,
+        *,
+        in_order: bool = False,
+        check: Callable[[], None] | None = None,
+        timings: dict[str, float] | None = None,
     ) -> tuple[PutStatus, FrameRecord]:
-        """Insert ``frame`` unless its seq is taken: ``publish()`` runs inside the write transaction first.
+        """Insert ``frame`` unless its seq is taken; its files must already be durable and in place.
 
-        Same content at a taken seq -> ``("duplicate", stored)``, without calling ``publish``; other content
-        -> :class:`ConflictError`. ``publish`` moves the already fsynced files into place, so a row is only
-        ever committed after its files (files.FrameStore.put_frame). With ``in_order`` a new seq below the
-        session's largest stored seq raises :class:`FrameOrderConflict` (checked under the write lock, so
-        concurrent puts of one session commit in increasing seq order).
+        Same content at a taken seq -> ``("duplicate", stored)``; other content -> :class:`ConflictError`.
+        With ``in_order`` a new seq below the session's largest stored seq raises :class:`FrameOrderConflict`
+        (checked by the insert itself, so concurrent puts of one session commit in increasing seq order).
+        ``check()`` runs under the writer gate just before the insert (files.FrameStore.put_frame checks
+        that its files are still there). The insert is one statement in autocommit mode: SQLite takes the
+        write lock, inserts and commits (WAL fsync) inside one call that releases the GIL, so the lock is
+        never held while this thread waits for the GIL. ``timings`` receives ``lock`` (waiting for the
+        gate) and ``commit`` (the statement) [s].
         """
         check_int(frame.seq, "frame seq")
         check_int(frame.t_ns, "frame t_ns")
@@ -621,31 +650,49 @@ class Store:
             raise StoreError(
                 f"frame parts must be 'image' plus optional 'right'/'depth', got {sorted(frame.parts)}"
             )
-        with self.write() as conn:
-            stored = self.find_frame(frame.session_id, frame.seq)
-            if stored is not None:
-                check_resend(stored, frame)
-                return "duplicate", stored
-            self._require_open(conn, frame.session_id, "frames")
-            if in_order:
-                latest = self.last_frame_seq(frame.session_id)
-                if latest is not None and frame.seq < latest:
-                    raise FrameOrderConflict(frame.session_id, frame.seq, latest)
-            publish()
+        cols = [frame.parts.get(p) for p in FRAME_PARTS]
+        values = [v for c in cols for v in ((None, None) if c is None else (c.path, c.size))]
+        taken = "seq >= ?" if in_order else "seq = ?"
+        sql = (
+            "INSERT INTO frames SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ? "
+            "WHERE EXISTS (SELECT 1 FROM sessions WHERE id = ? AND state = 'open') "
+            f"AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND {taken})"
+        )
+        sid = frame.session_id
+        h = self._holder()
+        t0 = time.perf_counter()
+        with self._gate if h.depth == 0 else contextlib.nullcontext():
+            t1 = time.perf_counter()
+            if check is not None:
+                check()
             now = self._clock()
-            cols = [frame.parts.get(p) for p in FRAME_PARTS]
-            conn.execute(
-                "INSERT INTO frames VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    frame.session_id,
-                    frame.seq,
-                    frame.t_ns,
-                    frame.sha256,
-                    *[v for c in cols for v in ((None, None) if c is None else (c.path, c.size))],
-                    now,
-                ),
-            )
-        return "created", FrameRecord(frame.session_id, frame.seq, frame.t_ns, frame.sha256, frame.parts, now)
+            try:
+                cur = h.conn.execute(
+                    sql, (sid, frame.seq, frame.t_ns, frame.sha256, *values, now, sid, sid, frame.seq)
+                )
+            except sqlite3.Error as e:
+                raise StoreError(
+                    f"{self.path}: cannot insert frame seq {frame.seq} of session {sid!r}: {e}"
+                ) from e
+        if timings is not None:
+            timings["lock"] = t1 - t0
+            timings["commit"] = time.perf_counter() - t1
+        if cur.rowcount == 1:
+            return "created", FrameRecord(sid, frame.seq, frame.t_ns, frame.sha256, frame.parts, now)
+        # Nothing inserted: say why (committed state, read after the fact).
+        stored = self.find_frame(sid, frame.seq)
+        if stored is not None:
+            check_resend(stored, frame)
+            return "duplicate", stored
+        state = self._require_session(h.conn, sid)
+        if state != "open":
+            raise ConflictError(f"session {sid!r} is {state}: it accepts no more frames")
+        latest = self.last_frame_seq(sid)
+        if in_order and latest is not None and frame.seq < latest:
+            raise FrameOrderConflict(sid, frame.seq, latest)
+        raise StoreError(
+            f"frame seq {frame.seq} of session {sid!r} was not stored (a concurrent change); retry"
+        )
 
     def list_frames(
         self, session_id: str, *, after_seq: int = -1, limit: int | None = None

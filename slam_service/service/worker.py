@@ -17,12 +17,17 @@ imports neither gtsam nor OpenCV (an import-linter contract and a test check it)
 stderr (including gtsam's C++ aborts) go to ``sessions/<id>/logs/worker.log``; when a worker dies, the error
 quotes the log's tail. A worker whose parent dies sees the pipe close and exits.
 
-Priority. A worker lowers its CPU priority first thing (``nice``, default +10 over the API process):
-SLAM is throughput work, while the API's acknowledgements are latency work that must not queue behind
-it for a CPU. Measured with ``benchmarks/bench_service.py`` on 2 cores (``benchmarks/RESULTS.md``): at
-the same priority the API's threads waited for a CPU about twice as long per frame with two workers
-running, which is what pushed the p99 acknowledgement over 50 ms. Niceness only weighs processes that
-want a CPU at the same time: on an idle machine a nice worker runs as fast as any.
+Priority. A worker lowers its CPU priority first thing: SLAM is throughput work, while the API's
+acknowledgements are latency work that must not queue behind it for a CPU. By default
+(``background=True``) it (1) starts a session of its own, which on Linux with autogroup scheduling is a
+CPU scheduling group of its own, at the worker's niceness: the kernel shares the CPUs fairly between
+groups first, so a worker left in the API's group spends the API's share, and the API's threads then
+wait behind other groups of the machine even when the worker itself is niced (measured with
+``benchmarks/bench_service.py``, 4 live sessions on 2 shared cores: p99 acknowledgement 47 ms with the
+own group against 84 ms at nice +10 alone); (2) adds ``nice`` (default +10) to its niceness; (3) puts every
+thread in ``SCHED_IDLE``, so within a group a waking API thread always takes the CPU first. None of this
+needs a privilege; on an idle machine a worker runs as fast as any. A worker in its own session no longer
+gets the terminal's SIGINT: it exits when its parent's pipe closes, as before.
 """
 
 from __future__ import annotations
@@ -89,6 +94,8 @@ LOG_NAME: Final = "worker.log"
 MAX_NICE: Final = 19
 # Workers run this much nicer than the API process (module docstring, "Priority").
 DEFAULT_WORKER_NICE: Final = 10
+# ... in a scheduling group of their own and the SCHED_IDLE class (module docstring, "Priority").
+DEFAULT_WORKER_BACKGROUND: Final = True
 _LOG_TAIL_BYTES: Final = 2000
 _VERSIONED: Final = ("slam-service", "gtsam", "opencv-python-headless", "numpy", "scipy", "pycolmap")
 
@@ -495,32 +502,61 @@ def _open_session(conn: Connection, request: OpenRequest) -> _WorkerSession:
     return _WorkerSession(conn, request, pipeline)
 
 
-def lower_priority(increment: int) -> int:
-    """Add ``increment`` (0..19) to this process's niceness (at most 19); returns the new niceness.
+def lower_priority(increment: int, *, background: bool = False) -> int:
+    """Add ``increment`` (0..19) to this process's niceness (at most 19); returns the new niceness. With
+    ``background`` (Linux) the process also leaves the API's scheduling group and class (module docstring,
+    "Priority"): a new session (``setsid``) is a new autogroup, given the same niceness, and every thread
+    goes to ``SCHED_IDLE``.
 
-    On Linux a niceness belongs to a thread and a new thread inherits its creator's: the threads that
-    exist already (numpy's OpenBLAS pool starts when this module is imported, before ``worker_main``
-    runs) are set one by one from ``/proc/self/task``, and every thread started later (the pipeline's,
-    OpenCV's and gtsam's pools) inherits the main thread's."""
+    On Linux a niceness and a scheduling class belong to a thread and a new thread inherits its creator's:
+    the threads that exist already (numpy's OpenBLAS pool starts when this module is imported, before
+    ``worker_main`` runs) are set one by one from ``/proc/self/task``, and every thread started later (the
+    pipeline's, OpenCV's and gtsam's pools) inherits the main thread's. None of this needs a privilege
+    (raising a niceness, entering ``SCHED_IDLE``, a new session); what the system lacks is skipped."""
     increment = check_int(increment, "worker niceness increment", 0, MAX_NICE)
     target = min(os.getpriority(os.PRIO_PROCESS, 0) + increment, MAX_NICE)
     tasks = Path("/proc/self/task")
     if not tasks.is_dir():  # not Linux: the niceness is the process's
         return os.nice(target - os.getpriority(os.PRIO_PROCESS, 0))
+    policy = getattr(os, "SCHED_IDLE", None) if background else None
+    if background:
+        _own_autogroup(target)
     for task in tasks.iterdir():
         try:
             os.setpriority(os.PRIO_PROCESS, int(task.name), target)
+            if policy is not None:
+                os.sched_setscheduler(int(task.name), policy, os.sched_param(0))
         except ProcessLookupError:  # a thread that ended meanwhile
             continue
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
+def _own_autogroup(niceness: int) -> None:
+    """Start a new session, hence (with ``CONFIG_SCHED_AUTOGROUP``) a new CPU scheduling group, and set that
+    group's niceness: the kernel shares the CPUs fairly between groups first, so a worker in the API's group
+    would spend the API's share (module docstring, "Priority")."""
+    try:
+        os.setsid()
+    except OSError:  # already a session leader
+        pass
+    autogroup = Path("/proc/self/autogroup")
+    if autogroup.is_file():
+        try:
+            autogroup.write_text(str(niceness))
+        except OSError as e:  # autogroup disabled, or a kernel that refuses
+            log.info("cannot set the autogroup's niceness (%s)", e)
+
+
 def worker_main(
-    conn: Connection, log_path: str | None, max_image_pixels: int | None, nice_increment: int = 0
+    conn: Connection,
+    log_path: str | None,
+    max_image_pixels: int | None,
+    nice_increment: int = 0,
+    background: bool = False,
 ) -> None:
     """Entry point of a worker process (spawn): lower its CPU priority, open the session, then serve the
     pipe until closed."""
-    niceness = lower_priority(nice_increment)
+    niceness = lower_priority(nice_increment, background=background)
     _redirect_output(log_path)
     logging.basicConfig(
         stream=sys.stderr,
@@ -609,8 +645,10 @@ class LocalProcessEngine:
         close_timeout: float = 10.0,
         max_image_pixels: int | None = None,
         nice: int = DEFAULT_WORKER_NICE,
+        background: bool = DEFAULT_WORKER_BACKGROUND,
     ) -> None:
         self.nice = check_int(nice, "worker niceness increment", 0, MAX_NICE)
+        self.background = bool(background)
         self.data_dir = DataDir(Path(data_dir))
         self.open_timeout = open_timeout
         self.request_timeout = request_timeout
@@ -757,7 +795,7 @@ class LocalProcessEngine:
         self._conn = parent
         self._proc = ctx.Process(
             target=worker_main,
-            args=(child, str(self._log_path), self.max_image_pixels, self.nice),
+            args=(child, str(self._log_path), self.max_image_pixels, self.nice, self.background),
             name=f"slam-worker-{session_id}",
             daemon=True,  # terminated if the API process exits; a killed parent closes the pipe
         )

@@ -261,9 +261,10 @@ def test_an_ack_says_where_its_time_went(client: TestClient) -> None:
     steps = ("store.prepare", "store.write", "store.lock", "store.publish", "store.commit")
     assert {"session", "form", "check", "store", *steps, "store.cpu", "app"} <= set(entries)
     assert all(v >= 0 for v in entries.values())
-    phases = sum(entries[k] for k in ("session", "form", "check", "store", "handoff") if k in entries)
+    phases = sum(entries[k] for k in ("session", "form", "check", "store"))
     assert phases <= entries["app"] + 0.05  # the phases partition the handler (rounded to 0.01 ms)
-    assert sum(entries[k] for k in steps) <= entries["store"] + 0.05
+    # the hand-over runs in the storing thread, after put_frame: inside the store phase
+    assert sum(entries[k] for k in steps) + entries["handoff"] <= entries["store"] + 0.05
     dup = put(client, sid, 0, parts_for("rgbd"))  # a duplicate writes nothing: no store steps
     assert "store.write" not in dup.headers["server-timing"]
 
@@ -415,6 +416,25 @@ def test_a_closed_session_takes_no_frames(client: TestClient) -> None:
     state.store.set_session_state(sid, "closed", owner=None)
     body = problem(put(client, sid, 0, {"image": png()}), 409)
     assert "closed" in body["detail"]
+
+
+def test_a_session_closed_or_deleted_after_its_first_frame_takes_no_more(client: TestClient) -> None:
+    # The route remembers a session's setup after its first frame: the store still has the last word.
+    state: ServiceState = client.app.state.service  # type: ignore[attr-defined]
+    closed, deleted = new_session(client), new_session(client)
+    for sid in (closed, deleted):
+        assert put(client, sid, 0, {"image": png()}).status_code == 202
+    state.store.set_session_state(closed, "closed", owner=None)
+    assert "closed" in problem(put(client, closed, 1, {"image": png()}), 409)["detail"]
+    assert client.delete(f"/v1/sessions/{deleted}").status_code in (200, 204)
+    assert deleted in problem(put(client, deleted, 1, {"image": png()}), 404)["detail"]
+    assert deleted in problem(put(client, deleted, 2, {"image": png()}), 404)["detail"]
+    other = FrameStore.open(state.settings.data_dir)
+    try:
+        assert [r.seq for r in other.store.list_frames(closed)] == [0]
+        assert other.data_dir.session_dir(deleted).exists() is False  # nothing written for it again
+    finally:
+        other.close()
 
 
 # ---------------------------------------------------------------------------------------- hooks

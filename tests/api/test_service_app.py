@@ -110,7 +110,7 @@ def test_start_up_recovers_after_a_crash(tmp_path: Path) -> None:
     root = tmp_path / "data"
     frames = FrameStore.open(root)
     session = frames.store.create_session("mono", SETUP, owner_key_id=None)
-    frames.put_frame(session.id, 0, 1_000, {"image": png(0)})
+    kept = frames.put_frame(session.id, 0, 1_000, {"image": png(0)}).record.parts["image"].path
     frames.close()
     frames_dir = root / "sessions" / session.id / "frames"
     (frames_dir / ".0000000001.image.png.tmp-abcdef").write_bytes(b"half")  # a put that crashed
@@ -126,7 +126,7 @@ def test_start_up_recovers_after_a_crash(tmp_path: Path) -> None:
         for kind, n in (("temporary", 1), ("orphan", 1), ("session_dir", 1), ("missing", 0)):
             assert metric(text, f'slam_startup_recovery_files{{kind="{kind}"}}') == n
         assert c.get(f"/v1/sessions/{session.id}").json()["frames"] == 1
-    assert sorted(p.name for p in frames_dir.iterdir()) == ["0000000000.image.png"]
+    assert [p.relative_to(root).as_posix() for p in frames_dir.iterdir()] == [kept]
 
 
 def test_sessions_by_state_are_a_gauge(tmp_path: Path) -> None:

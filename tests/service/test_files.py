@@ -87,7 +87,11 @@ def test_data_dir_paths_and_session_id_check(tmp_path: Path) -> None:
     d = DataDir(tmp_path)
     root = tmp_path.resolve()
     assert d.db_path == root / "slam.db"
-    assert d.frame_path("s1", 42, "depth", "png") == root / "sessions/s1/frames/0000000042.depth.png"
+    digest = "0123456789abcdef" * 4
+    assert (
+        d.frame_path("s1", 42, "depth", "png", digest)
+        == root / "sessions/s1/frames/0000000042.depth.0123456789abcdef.png"
+    )
     assert d.snapshots_dir("s1") == root / "sessions/s1/snapshots"
     assert d.logs_dir("s1") == root / "sessions/s1/logs"
     assert d.exports_dir("s1") == root / "sessions/s1/exports"
@@ -136,8 +140,9 @@ def test_put_frame_layout_bytes_and_digest(fs: FrameStore) -> None:
     r = fs.put_frame(s.id, 3, 1_305_031_102_175_304_000, parts)
     assert r.status == "created"
     rec = r.record
-    assert rec.parts["image"].path == f"sessions/{s.id}/frames/0000000003.image.jpg"
-    assert rec.parts["depth"].path == f"sessions/{s.id}/frames/0000000003.depth.png"
+    name = oracle_sha256(parts)[:16]  # files are named by the frame's content digest
+    assert rec.parts["image"].path == f"sessions/{s.id}/frames/0000000003.image.{name}.jpg"
+    assert rec.parts["depth"].path == f"sessions/{s.id}/frames/0000000003.depth.{name}.png"
     assert {k: p.size for k, p in rec.parts.items()} == {"image": 7, "depth": 108}
     assert rec.sha256 == oracle_sha256(parts)
     root = fs.data_dir.root
@@ -203,7 +208,8 @@ def test_files_are_in_place_before_the_row_is_committed(
             raw = sqlite3.connect(fs.data_dir.db_path)
             row = raw.execute("SELECT 1 FROM frames WHERE session_id = ? AND seq = 0", (s.id,)).fetchone()
             raw.close()
-            on_disk = fs.data_dir.frame_path(s.id, 0, "image", "png").read_bytes() == parts["image"]
+            image = fs.data_dir.frame_path(s.id, 0, "image", "png", oracle_sha256(parts))
+            on_disk = image.read_bytes() == parts["image"]
             seen.append((on_disk, row is not None))
 
     monkeypatch.setattr(files_module, "fsync_dir", fsync_dir)
@@ -434,12 +440,18 @@ def test_sigkill_at_random_points_loses_no_acknowledged_frame(tmp_path: Path, se
     _check_recovered(root, sid, seed, acked)
 
 
+def _names(seed: int, seq: int) -> tuple[str, str]:
+    """The file names of frame ``seq``'s parts (image, right): named by the content digest."""
+    d = oracle_sha256(frame_parts(seed, seq))[:16]
+    return f"{seq:010d}.image.{d}.png", f"{seq:010d}.right.{d}.bin"
+
+
 @pytest.mark.parametrize(
     ("die_at", "leftovers"),
     [
-        ("staged", {".0000000003.image.png.tmp-"}),
-        ("renamed", {"0000000003.image.png", ".0000000003.right.bin.tmp-"}),
-        ("published", {"0000000003.image.png", "0000000003.right.bin"}),
+        ("staged", {".{image}.tmp-"}),
+        ("renamed", {"{image}", ".{right}.tmp-"}),
+        ("published", {"{image}", "{right}"}),
     ],
 )
 def test_sigkill_inside_a_put_commits_nothing_and_recover_cleans_up(
@@ -451,8 +463,10 @@ def test_sigkill_inside_a_put_commits_nothing_and_recover_cleans_up(
     out, err = child.communicate(timeout=120)
     assert child.returncode == -signal.SIGKILL, err
     assert [int(x) for x in out.split()] == [0, 1, 2]
+    image, right = _names(11, 3)
+    leftovers = {n.format(image=image, right=right) for n in leftovers}
     frames_dir = DataDir(root).frames_dir(sid)
-    committed = {f"{i:010d}.{n}" for i in range(3) for n in ("image.png", "right.bin")}
+    committed = {n for i in range(3) for n in _names(11, i)}
     left = {p.name for p in frames_dir.iterdir()} - committed
     assert {n[: n.index(".tmp-") + 5] if ".tmp-" in n else n for n in left} == leftovers
     report, seqs = _check_recovered(root, sid, 11, [0, 1, 2])

@@ -196,7 +196,7 @@ def test_session_round_trip_state_and_delete_cascade(store: Store) -> None:
     assert closed.state == "closed" and closed.updated_ns > s.updated_ns
     assert store.list_sessions(owner="k", state="open") == []
     store.set_session_state(s.id, "open", owner="k")
-    store.commit_frame(_frame(s.id, 0), lambda: None)
+    store.commit_frame(_frame(s.id, 0))
     store.append_samples(s.id, "imu", [1, 2], np.zeros((2, 6)))
     store.commit_snapshot(s.id, 0, "p", 1, "00", lambda: None)
     op, _ = store.create_operation("upload", {}, owner_key_id="k", session_id=s.id)
@@ -228,50 +228,97 @@ def test_session_input_errors(store: Store) -> None:
 # -- frames (the file side is tests/service/test_files.py) ----------------------------------------------
 
 
-def test_commit_frame_publishes_once_and_detects_conflicts(store: Store) -> None:
+def test_commit_frame_is_idempotent_and_detects_conflicts(store: Store) -> None:
     s = store.create_session("mono", {}, owner_key_id=None)
-    calls: list[int] = []
-    status, rec = store.commit_frame(_frame(s.id, 7), lambda: calls.append(7))
-    assert status == "created" and calls == [7] and rec.committed_ns > 0
-    status, again = store.commit_frame(_frame(s.id, 7), lambda: calls.append(8))
-    assert status == "duplicate" and calls == [7] and again == rec
+    timings: dict[str, float] = {}
+    status, rec = store.commit_frame(_frame(s.id, 7), timings=timings)
+    assert status == "created" and rec.committed_ns > 0
+    assert set(timings) == {"lock", "commit"} and all(v >= 0 for v in timings.values())
+    status, again = store.commit_frame(_frame(s.id, 7))
+    assert status == "duplicate" and again == rec
     with pytest.raises(ConflictError, match=rf"frame seq 7 of session '{s.id}' .*content sha256"):
-        store.commit_frame(_frame(s.id, 7, sha="cd" * 32), lambda: calls.append(9))
+        store.commit_frame(_frame(s.id, 7, sha="cd" * 32))
     with pytest.raises(ConflictError, match="t_ns 6 sent, 5 stored"):
-        store.commit_frame(_frame(s.id, 7, t_ns=6), lambda: calls.append(9))
-    assert calls == [7]
+        store.commit_frame(_frame(s.id, 7, t_ns=6))
     assert store.get_frame(s.id, 7) == rec
     assert store.frame_count(s.id) == 1 and store.last_frame_seq(s.id) == 7
 
 
-def test_failed_publish_commits_no_row(store: Store) -> None:
+def test_commit_frame_in_order_refuses_a_lower_seq(store: Store) -> None:
+    s = store.create_session("mono", {}, owner_key_id=None)
+    store.commit_frame(_frame(s.id, 5), in_order=True)
+    with pytest.raises(store_module.FrameOrderConflict, match=r"seq 3 .* arrives after seq 5"):
+        store.commit_frame(_frame(s.id, 3), in_order=True)
+    assert store.commit_frame(_frame(s.id, 5), in_order=True)[0] == "duplicate"  # a re-send is no conflict
+    assert store.commit_frame(_frame(s.id, 9), in_order=True)[0] == "created"  # gaps are fine
+    assert store.commit_frame(_frame(s.id, 3))[0] == "created"  # without in_order: any free seq
+    assert [f.seq for f in store.list_frames(s.id)] == [3, 5, 9]
+
+
+def test_failed_check_commits_no_row(store: Store) -> None:
     s = store.create_session("mono", {}, owner_key_id=None)
 
     def fail() -> None:
-        raise OSError("disk full")
+        raise OSError("file gone")
 
-    with pytest.raises(OSError, match="disk full"):
-        store.commit_frame(_frame(s.id, 0), fail)
+    with pytest.raises(OSError, match="file gone"):
+        store.commit_frame(_frame(s.id, 0), check=fail)
     assert store.find_frame(s.id, 0) is None
     with pytest.raises(NotFoundError, match="frame seq 0 of session"):
         store.get_frame(s.id, 0)
 
 
+def test_writers_of_one_process_queue_on_the_gate_not_on_sqlite_busy(tmp_path: Path) -> None:
+    # busy_timeout 0: a writer that met SQLite's lock would fail at once with "database is locked";
+    # one that waits on the process's gate instead goes through once the holder is done.
+    a = Store(tmp_path / "slam.db", busy_timeout_ms=0)
+    b = Store(tmp_path / "slam.db", busy_timeout_ms=0)
+    sid = a.create_session("mono", {}, owner_key_id=None).id
+    holding, release = threading.Event(), threading.Event()
+    outcome: list[object] = []
+
+    def hold() -> None:
+        with a.write() as conn:
+            conn.execute("UPDATE sessions SET updated_ns = updated_ns + 1")
+            holding.set()
+            release.wait(30)
+
+    def put() -> None:
+        try:
+            outcome.append(b.commit_frame(_frame(sid, 0))[0])
+        except StoreError as e:
+            outcome.append(e)
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    assert holding.wait(30)
+    writer = threading.Thread(target=put)
+    writer.start()
+    writer.join(0.5)
+    assert outcome == []  # still waiting for the holder
+    release.set()
+    holder.join(30)
+    writer.join(30)
+    assert outcome == ["created"]
+    a.close()
+    b.close()
+
+
 def test_frames_need_an_open_existing_session(store: Store) -> None:
     with pytest.raises(NotFoundError, match="session 'nope' not found"):
-        store.commit_frame(_frame("nope", 0), lambda: None)
+        store.commit_frame(_frame("nope", 0))
     s = store.create_session("mono", {}, owner_key_id=None)
     store.set_session_state(s.id, "closed", owner=ANY_OWNER)
     with pytest.raises(ConflictError, match="is closed: it accepts no more frames"):
-        store.commit_frame(_frame(s.id, 0), lambda: None)
+        store.commit_frame(_frame(s.id, 0))
     with pytest.raises(StoreError, match="frame seq must be an integer"):
-        store.commit_frame(_frame(s.id, -1), lambda: None)
+        store.commit_frame(_frame(s.id, -1))
 
 
 def test_list_frames_after_seq(store: Store) -> None:
     s = store.create_session("mono", {}, owner_key_id=None)
     for seq in (3, 0, 2, 10):
-        store.commit_frame(_frame(s.id, seq), lambda: None)
+        store.commit_frame(_frame(s.id, seq))
     assert [f.seq for f in store.list_frames(s.id)] == [0, 2, 3, 10]
     assert [f.seq for f in store.list_frames(s.id, after_seq=2)] == [3, 10]
     assert [f.seq for f in store.list_frames(s.id, after_seq=0, limit=2)] == [2, 3]
@@ -456,7 +503,7 @@ def test_concurrent_writers_and_readers(tmp_path: Path) -> None:
             barrier.wait()
             sid = s.create_session("mono", {"thread": i}, owner_key_id=f"k{i}").id
             for seq in range(20):
-                s.commit_frame(_frame(sid, seq), lambda: None)
+                s.commit_frame(_frame(sid, seq))
                 s.list_sessions(owner=ANY_OWNER)
         except BaseException as e:  # collected: a thread's exception would otherwise be lost
             errors.append(e)

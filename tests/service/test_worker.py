@@ -232,29 +232,58 @@ def _wait_dead(engine: LocalProcessEngine) -> None:
         time.sleep(0.05)
 
 
-def _thread_niceness(pid: int) -> dict[int, int]:
-    """Niceness of every thread of ``pid``: field 19 of ``/proc/PID/task/TID/stat`` (proc(5))."""
+def _thread_stat(pid: int, field: int) -> dict[int, int]:
+    """Field ``field`` (1-based, proc(5)) of ``/proc/PID/task/TID/stat`` for every thread of ``pid``."""
     out = {}
     for task in Path(f"/proc/{pid}/task").iterdir():
         with contextlib.suppress(OSError):  # a thread that ended meanwhile
-            out[int(task.name)] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[16])
+            out[int(task.name)] = int((task / "stat").read_text().rsplit(")", 1)[1].split()[field - 3])
     return out
 
 
+def _thread_niceness(pid: int) -> dict[int, int]:
+    """Niceness of every thread of ``pid``: field 19 of its stat."""
+    return _thread_stat(pid, 19)
+
+
+def _autogroup(pid: int) -> tuple[str, int] | None:
+    """``/proc/PID/autogroup``: (group name, its niceness), None without autogroup scheduling."""
+    try:
+        name, _, nice = Path(f"/proc/{pid}/autogroup").read_text().split()
+    except OSError:
+        return None
+    return name, int(nice)
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_a_worker_and_all_its_threads_run_at_the_configured_niceness(setting: Setting) -> None:
+@pytest.mark.parametrize("background", [True, False])
+def test_a_worker_and_all_its_threads_run_at_the_configured_priority(
+    setting: Setting, background: bool
+) -> None:
     own = os.nice(0)
-    engine = LocalProcessEngine(setting.root, nice=7)
+    engine = LocalProcessEngine(setting.root, nice=7, background=background)
     try:
         engine.open("w1", setting.setup, None)
         for seq in range(3):  # the pipeline's own threads (OpenCV, the look-ahead observer) start now
             engine.ingest(seq)
         engine.wait_processed(2, timeout=120)
-        assert engine.pid is not None
-        nice = _thread_niceness(engine.pid)
+        pid = engine.pid
+        assert pid is not None
+        nice = _thread_niceness(pid)
         assert len(nice) >= 3  # the pipe thread, the processing thread and the observer at least
         assert set(nice.values()) == {min(own + 7, 19)}, nice  # tid -> niceness
-        assert _thread_niceness(os.getpid())[threading.get_native_id()] == own  # the caller is untouched
+        policy = _thread_stat(pid, 41)  # 0 SCHED_OTHER, 5 SCHED_IDLE
+        assert set(policy.values()) == {os.SCHED_IDLE if background else os.SCHED_OTHER}, policy
+        session = _thread_stat(pid, 6)[pid]
+        group, mine = _autogroup(pid), _autogroup(os.getpid())
+        if background:  # a session, hence a scheduling group, of its own, as nice as the worker
+            assert session == pid
+            assert group is None or (group[0] != (mine or ("", 0))[0] and group[1] == min(own + 7, 19))
+        else:
+            assert session == os.getsid(0) and group == mine
+        me = threading.get_native_id()
+        assert _thread_niceness(os.getpid())[me] == own  # the caller is untouched
+        assert _thread_stat(os.getpid(), 41)[me] == os.SCHED_OTHER
     finally:
         engine.close()
     for bad in (-1, 20):
