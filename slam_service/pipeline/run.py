@@ -39,7 +39,7 @@ from slam_service.pipeline.slam import (
     SensorSetup,
     SlamPipeline,
 )
-from slam_service.pipeline.threads import single_threaded_libraries
+from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
 
@@ -164,6 +164,7 @@ def run_sequence(
         pipeline = SlamPipeline(setup, cfg)
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
+        tune_malloc()
         t_loop = time.perf_counter()
         with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
             for i, obs in enumerate(_observed(pipeline, frames)):
