@@ -11,8 +11,14 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # serve's types; the modules are imported when serve runs
+    from api.service_app import ServiceState
+    from api.settings import Settings
+    from slam_service.service.sessions import SessionManager
 
 EXIT_OK = 0
 EXIT_INPUT = 2
@@ -318,35 +324,75 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="sessions with a running worker at once (default: the number of cores); idle ones are evicted",
     )
+    p.add_argument(
+        "--worker-nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="niceness (0-19) added to each SLAM worker over the server's (default: the settings', 10)",
+    )
+    p.add_argument(
+        "--worker-background",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run the workers in a CPU scheduling group of their own and SCHED_IDLE (Linux; default: on)",
+    )
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"], default="info")
     p.set_defaults(func=_cmd_serve)
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
+def serve_settings(args: argparse.Namespace) -> Settings:
+    """The service's settings from ``serve``'s arguments (an option not given keeps the settings' default);
+    an invalid value is a :class:`CliError` naming the setting and its bound."""
     import pydantic
 
-    from api.routers import SERVICE_ROUTERS
-    from api.routes_viewer import mount_viewer
-    from api.service_app import ServiceState, build_service_app
     from api.settings import Settings
-    from slam_service.service.server import ServerError, serve
-    from slam_service.service.sessions import CapacityError, SessionManager
 
+    given = {
+        "max_live_sessions": args.max_live_sessions,
+        "worker_nice": args.worker_nice,
+        "worker_background": args.worker_background,
+    }
     try:
-        settings = Settings(
-            data_dir=args.data_dir, host=args.host, port=args.port, max_live_sessions=args.max_live_sessions
+        return Settings(
+            data_dir=args.data_dir,
+            host=args.host,
+            port=args.port,
+            **{k: v for k, v in given.items() if v is not None},
         )
     except pydantic.ValidationError as e:
         err = e.errors()[0]
         raise CliError(f"{'.'.join(map(str, err['loc'])) or 'settings'}: {err['msg']}") from None
 
+
+def session_manager_factory(settings: Settings) -> Callable[[ServiceState], SessionManager]:
+    """The hooks factory of ``serve``: a started :class:`SessionManager` with the settings' live-session cap,
+    idle eviction and worker priority."""
+    from slam_service.service.sessions import SessionManager
+
     def manager(state: ServiceState) -> SessionManager:
         m = SessionManager(
-            state.frames, max_live=settings.max_live_sessions, idle_timeout_s=settings.idle_evict_s
+            state.frames,
+            max_live=settings.max_live_sessions,
+            idle_timeout_s=settings.idle_evict_s,
+            worker_nice=settings.worker_nice,
+            worker_background=settings.worker_background,
         )
         m.start()
         return m
 
+    return manager
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from api.routers import SERVICE_ROUTERS
+    from api.routes_viewer import mount_viewer
+    from api.service_app import build_service_app
+    from slam_service.service.server import ServerError, serve
+    from slam_service.service.sessions import CapacityError
+
+    settings = serve_settings(args)
+    manager = session_manager_factory(settings)
     app = build_service_app(
         settings,
         routers=SERVICE_ROUTERS,
