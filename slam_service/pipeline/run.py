@@ -8,8 +8,8 @@ DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
-Frames are observed (decoded, features, depth) one frame ahead in a worker thread while the main thread
-tracks: OpenCV releases the GIL, so the two overlap on two cores; the output does not depend on it.
+Frames are observed (decoded, features, depth) ahead of tracking, in a second process for long runs or a
+thread (``pipeline/observe.py``); the output does not depend on it.
 """
 
 from __future__ import annotations
@@ -18,8 +18,7 @@ import json
 import os
 import resource
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -32,9 +31,9 @@ from slam_service.io.colmap_model import keyframe_model, write_colmap_model
 from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
-from slam_service.messages import Frame, Trajectory
+from slam_service.messages import Trajectory
+from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
-    FrameObservation,
     PipelineError,
     SensorSetup,
     SlamPipeline,
@@ -85,19 +84,6 @@ def _stats(values: list[float]) -> dict[str, float]:
         "mean": float(a.mean()),
         "count": len(a),
     }
-
-
-def _observed(pipeline: SlamPipeline, frames: list[Frame]) -> Iterator[FrameObservation]:
-    """Observations in frame order, computed one frame ahead in a worker thread."""
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as pool:
-        pending: Future[FrameObservation] | None = None
-        for frame in frames:
-            nxt = pool.submit(pipeline.observe, frame)
-            if pending is not None:
-                yield pending.result()
-            pending = nxt
-        if pending is not None:
-            yield pending.result()
 
 
 def peak_memory_mb() -> float:
@@ -154,8 +140,10 @@ def run_sequence(
     final_ba: bool = False,
     progress: Progress | None = None,
     max_frames: int | None = None,
+    observe: ObserveMode = "auto",
 ) -> dict[str, Any]:
-    """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json)."""
+    """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
+    ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``)."""
     cfg = config or PipelineConfig()
     out_dir = Path(out)
     t_start = time.perf_counter()
@@ -167,7 +155,7 @@ def run_sequence(
         tune_malloc()
         t_loop = time.perf_counter()
         with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
-            for i, obs in enumerate(_observed(pipeline, frames)):
+            for i, obs in enumerate(observed(pipeline, frames, observe)):
                 pipeline.track(obs)
                 if progress is not None:
                     progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))

@@ -107,3 +107,38 @@ def test_run_is_deterministic(rgbd_sequence: Path, tmp_path: Path) -> None:
     tb = (tmp_path / "b" / "trajectory.tum").read_bytes()
     assert ta == tb
     assert np.isfinite(a["evaluation"]["ate"]["rmse"])
+
+
+def test_observing_in_a_process_gives_the_same_run_as_in_a_thread(
+    stereo_sequence: Path, tmp_path: Path
+) -> None:
+    thread = run_sequence(stereo_sequence, "stereo", tmp_path / "thread", observe="thread")
+    process = run_sequence(stereo_sequence, "stereo", tmp_path / "process", observe="process")
+    assert (tmp_path / "thread" / "trajectory.tum").read_bytes() == (
+        tmp_path / "process" / "trajectory.tum"
+    ).read_bytes()
+    assert thread["keyframes"] == process["keyframes"] and thread["landmarks"] == process["landmarks"]
+    # the observer's stage timings come back with its observations
+    for stage in ("decode", "detect", "stereo"):
+        assert (
+            process["stage_ms"][stage]["count"] == thread["stage_ms"][stage]["count"] == thread["frames_in"]
+        )
+
+
+def test_a_corrupt_image_observed_in_a_process_raises_the_same_clear_error(
+    stereo_sequence: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    from slam_service.pipeline.slam import PipelineError
+
+    seq = tmp_path / "seq"
+    shutil.copytree(stereo_sequence, seq)
+    bad = sorted((seq / "mav0" / "cam1" / "data").iterdir())[5]
+    bad.write_bytes(b"not a png")
+    messages = []
+    for mode in ("thread", "process"):
+        with pytest.raises(PipelineError) as err:
+            run_sequence(seq, "stereo", tmp_path / mode, observe=mode)  # type: ignore[arg-type]
+        messages.append(str(err.value))
+    assert messages[0] == messages[1] and bad.name in messages[0]
