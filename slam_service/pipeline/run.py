@@ -87,8 +87,11 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def peak_memory_mb() -> float:
-    """Peak resident set size of this process [MB] (Linux reports ru_maxrss in KiB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """Peak resident set size [MB] of this process plus its largest finished child (the observer process,
+    ``observe.py``): an upper bound of the run's peak, as the two run at once (ru_maxrss is in KiB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + children) / 1024.0
 
 
 def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: PipelineConfig) -> dict[str, Any]:
