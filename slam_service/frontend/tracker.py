@@ -205,12 +205,15 @@ class Tracker:
         octave_factor: float = 1.0,
         exclude: NDArray[np.bool_] | None = None,
         tree: cKDTree | None = None,
+        count_visible: bool = True,
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Landmark ids and feature indices matched by projecting ``ids`` with the pose ``T_w_c``.
 
         A feature of octave o is searched within ``radius * octave_factor**o`` (a coarser keypoint is
         less precise: ORB-SLAM's scale-dependent window); features flagged in ``exclude`` are skipped;
-        ``tree`` is a cKDTree of the features' pixels when the caller has one."""
+        ``tree`` is a cKDTree of the features' pixels when the caller has one. ``count_visible`` adds one
+        to the visibility count of the landmarks that project into the image (the culling statistics);
+        retries from other guesses of the same frame do not count."""
         feats = obs.features
         if len(ids) == 0 or len(feats) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -218,7 +221,8 @@ class Tracker:
         p_c = self.map.p_w[ids] @ T_c_w[:3, :3].T + T_c_w[:3, 3]
         uv, valid = self.camera.project(p_c)
         ids, uv = ids[valid], uv[valid]
-        self.map.times_visible[ids] += 1
+        if count_visible:
+            self.map.times_visible[ids] += 1
         if len(ids) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         k = min(8, len(feats))
@@ -277,8 +281,23 @@ class Tracker:
         local = self._local_landmarks()
         ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_px)
         if len(ids) < 2 * cfg.min_inliers_weak:
-            ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_wide_px)
+            ids, feat = self._match_by_projection(
+                obs, pred, local, cfg.search_radius_wide_px, count_visible=False
+            )
         T, inl = self._pnp(obs, ids, feat)
+        if T is None or inl.sum() < cfg.min_inliers_ok:
+            # The motion model missed (a sudden change of speed or turn rate): search wide around it,
+            # then around the last pose (no motion), and keep the pose with the most inliers.
+            assert self._last_T_w_c is not None
+            for guess in (pred, self._last_T_w_c):
+                ids_g, feat_g = self._match_by_projection(
+                    obs, guess, local, cfg.search_radius_wide_px, count_visible=False
+                )
+                T_g, inl_g = self._pnp(obs, ids_g, feat_g)
+                if T_g is not None and inl_g.sum() > inl.sum():
+                    T, inl, ids, feat = T_g, inl_g, ids_g, feat_g
+                if T is not None and inl.sum() >= cfg.min_inliers_ok:
+                    break
         if T is None or inl.sum() < cfg.min_inliers_weak:
             return TrackingResult(
                 obs.seq,
