@@ -15,8 +15,9 @@ Another key's session is a 404, as in ``routes_sessions``.
 - map: landmarks in W. Colours are the RGB-D pipeline's (BGR in ``engine.MapPoints``, RGB here), null
   for the other sensors. ``colmap`` is a zip of the COLMAP text model (``io.colmap_model``, pycolmap,
   imported on the first such request: ~0.12 s and ~57 MB resident, measured 2026-12-14; writing releases
-  the GIL) with the raw left camera, the keyframe poses as images (``kf_<index>_<t_ns>.png``) and the
-  landmarks; the engine does not expose keyframe observations, so the points have empty tracks.
+  the GIL) from one engine query (``engine.KeyframeMap``): the camera the pipeline measures in (the
+  rectified left camera for stereo), the keyframes as images (``kf_<id>_<t_ns>.png``, as ``slam-service
+  run`` names them) with their observations, and the landmarks with their tracks.
 - events: Server-Sent Events mapped 1:1 from the engine's (``engine.Event``) with the same ids, so a
   client resumes with ``Last-Event-ID``. See :func:`sse_message` for what each carries and what is
   left out, and :func:`results_router` for the loop (no thread per subscriber, bounded memory).
@@ -83,8 +84,8 @@ from slam_service.service.engine import (
     EngineInfo,
     EngineStatus,
     Estimate,
+    KeyframeMap,
     MapPoints,
-    camera_from_document,
 )
 from slam_service.service.engine import Event as EngineEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
@@ -128,6 +129,8 @@ class ResultSource(Protocol):
     def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory: ...
 
     def landmarks(self, session_id: str) -> MapPoints: ...
+
+    def keyframe_map(self, session_id: str) -> KeyframeMap: ...
 
     def events(self, session_id: str) -> EventLog: ...
 
@@ -201,19 +204,26 @@ def map_json(session_id: str, points: MapPoints, sensor: str, query: MapQuery) -
     }
 
 
-def colmap_zip(record: SessionRecord, keyframes: Trajectory, points: MapPoints) -> bytes:
-    """A zip of the COLMAP text model (cameras, images = keyframes, points without tracks) at its root.
+def colmap_zip(record: SessionRecord, kmap: KeyframeMap) -> bytes:
+    """A zip of the COLMAP text model at its root: cameras (the pipeline's: rectified left for stereo),
+    images = keyframes (``kf_<id>_<t_ns>.png``, as ``slam-service run`` names them), points with their
+    tracks (the keyframes' observations).
 
     pycolmap is imported here, on the first COLMAP request only (module docstring)."""
     from slam_service.io.colmap_model import ColmapModelError, keyframe_model, write_colmap_model
 
-    camera, _ = camera_from_document(record.setup["cameras"][0], "setup.cameras[0]")
+    points = kmap.points
     model = keyframe_model(
-        [camera],
-        keyframes.poses,
+        [kmap.camera],
+        kmap.T_w_c,
         np.asarray(points.p_w, dtype=np.float64).reshape(-1, 3),
-        image_names=[f"kf_{k:06d}_{t}.png" for k, t in enumerate(keyframes.t_ns.tolist())],
+        image_names=[
+            f"kf_{k:06d}_{t}.png" for k, t in zip(kmap.kf_ids.tolist(), kmap.kf_t_ns.tolist(), strict=True)
+        ],
         colors=rgb_of(points, record.sensor),
+        obs_image=kmap.obs_image,
+        obs_point=kmap.obs_point,
+        obs_uv=kmap.obs_uv,
     )
     buf = io.BytesIO()
     with tempfile.TemporaryDirectory(prefix="slam-colmap-") as d:
@@ -494,9 +504,9 @@ def results_router(
         response_model=MapResponse,
         summary="The landmarks as JSON (with limit and bbox), binary PLY or a zipped COLMAP text model",
         description=(
-            "Colours for RGB-D sessions only. colmap: cameras.txt, images.txt (the keyframes), points3D.txt "
-            "(+ rigs.txt, frames.txt) at the zip's root; points have no tracks (the engine does not expose "
-            "keyframe observations)."
+            "Colours for RGB-D sessions only. colmap: cameras.txt (the camera the pipeline measures in: the "
+            "rectified left camera for stereo), images.txt (the keyframes, with their 2-D observations), "
+            "points3D.txt (with tracks) (+ rigs.txt, frames.txt) at the zip's root."
         ),
         responses={
             200: {
@@ -512,18 +522,18 @@ def results_router(
     async def get_map(session_id: SessionId, query: Annotated[MapQuery, Query()], caller: Caller) -> Response:
         record = await session(session_id, caller)
         src = await settled(session_id)
+        if query.format == "colmap":  # the landmarks with their observations, read in one query
+            kmap = await call(session_id, src.keyframe_map, session_id)
+            data = await asyncio.to_thread(colmap_zip, record, kmap)
+            return Response(data, media_type=ZIP_MEDIA, headers=_attachment("colmap.zip"))
         points = await call(session_id, src.landmarks, session_id)
         if query.format == "json":
             doc = await asyncio.to_thread(map_json, session_id, points, record.sensor, query)
             return Response(_json(doc), media_type="application/json")
-        if query.format == "ply":
-            data = await asyncio.to_thread(
-                format_ply, np.asarray(points.p_w).reshape(-1, 3), rgb_of(points, record.sensor)
-            )
-            return Response(data, media_type=PLY_MEDIA, headers=_attachment("map.ply"))
-        keyframes = await call(session_id, src.trajectory, session_id, keyframes=True)
-        data = await asyncio.to_thread(colmap_zip, record, keyframes, points)
-        return Response(data, media_type=ZIP_MEDIA, headers=_attachment("colmap.zip"))
+        data = await asyncio.to_thread(
+            format_ply, np.asarray(points.p_w).reshape(-1, 3), rgb_of(points, record.sensor)
+        )
+        return Response(data, media_type=PLY_MEDIA, headers=_attachment("map.ply"))
 
     # -- events ----------------------------------------------------------------------------------------
 

@@ -56,6 +56,20 @@ class Settings(BaseModel):
         "(a new session's autogroup, at worker_nice) and the SCHED_IDLE class, so that API threads take a "
         "CPU first",
     )
+    batch_worker_nice: int = Field(
+        0,
+        ge=0,
+        le=19,
+        description="niceness added to the worker of a batch upload's session (an upload is one job its "
+        "client waits for; live sessions' workers use worker_nice)",
+    )
+    warm_spare_workers: int = Field(
+        1,
+        ge=0,
+        le=64,
+        description="worker processes kept spawned ahead, pipeline imported, so that a new session or upload "
+        "starts in a ready process (0: spawn one per session)",
+    )
     idle_evict_s: float = Field(
         300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
     )

@@ -254,10 +254,11 @@ def serve_main(args: argparse.Namespace) -> int:
     without a session manager at all (no worker processes: frames are only stored and acknowledged)."""
     from api.routes_results import results_router
     from api.routes_uploads import uploads_router
-    from api.service_app import ServiceState, build_service_app
+    from api.service_app import build_service_app
     from api.settings import Settings
+    from slam_service.cli import session_manager_factory
     from slam_service.service.server import serve
-    from slam_service.service.sessions import CapacityError, SessionManager
+    from slam_service.service.sessions import CapacityError
 
     settings = Settings(
         data_dir=args.data_dir,
@@ -270,18 +271,7 @@ def serve_main(args: argparse.Namespace) -> int:
     if args.no_workers:
         app = build_service_app(settings)
     else:
-
-        def manager(state: ServiceState) -> SessionManager:
-            m = SessionManager(
-                state.frames,
-                max_live=settings.max_live_sessions,
-                idle_timeout_s=settings.idle_evict_s,
-                worker_nice=settings.worker_nice,
-                worker_background=settings.worker_background,
-            )
-            m.start()
-            return m
-
+        manager = session_manager_factory(settings)  # exactly what `slam-service serve` runs
         app = build_service_app(
             settings,
             routers=(results_router, uploads_router),

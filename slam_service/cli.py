@@ -367,7 +367,7 @@ def serve_settings(args: argparse.Namespace) -> Settings:
 
 def session_manager_factory(settings: Settings) -> Callable[[ServiceState], SessionManager]:
     """The hooks factory of ``serve``: a started :class:`SessionManager` with the settings' live-session cap,
-    idle eviction and worker priority."""
+    idle eviction, worker priorities (live and batch) and warm spare workers."""
     from slam_service.service.sessions import SessionManager
 
     def manager(state: ServiceState) -> SessionManager:
@@ -377,6 +377,8 @@ def session_manager_factory(settings: Settings) -> Callable[[ServiceState], Sess
             idle_timeout_s=settings.idle_evict_s,
             worker_nice=settings.worker_nice,
             worker_background=settings.worker_background,
+            warm_spares=settings.warm_spare_workers,
+            batch_worker_nice=settings.batch_worker_nice,
         )
         m.start()
         return m

@@ -334,6 +334,24 @@ class MapPoints:
 
 
 @dataclass(frozen=True)
+class KeyframeMap:
+    """The map with its observations, for a COLMAP model (tracks): the camera the observations are measured
+    in (the pipeline's: rectified left for stereo), the keyframes (ids, timestamps, ``T_w_c`` (K, 4, 4) of
+    that camera), the alive landmarks, and every keyframe's observation of an alive landmark: keyframe index
+    ``obs_image`` (into the keyframes), landmark index ``obs_point`` (into ``points``) and pixel ``obs_uv``
+    (OpenCV convention, (0, 0) the centre of the top-left pixel)."""
+
+    camera: CameraModel
+    kf_ids: IntArray
+    kf_t_ns: IntArray
+    T_w_c: FloatArray
+    points: MapPoints
+    obs_image: IntArray
+    obs_point: IntArray
+    obs_uv: FloatArray
+
+
+@dataclass(frozen=True)
 class Snapshot:
     """An engine snapshot covering the frames up to ``upto_seq`` (-1: none), stored by ``files.put_snapshot``."""
 
@@ -439,7 +457,7 @@ EventSink = Callable[[Event], object]  # its return value is ignored
 
 # --- requests and replies (what an engine's transport carries: a pipe today, an actor call later) ------
 
-QueryKind = Literal["estimate", "status", "trajectory", "keyframes", "landmarks", "snapshot"]
+QueryKind = Literal["estimate", "status", "trajectory", "keyframes", "landmarks", "keyframe_map", "snapshot"]
 
 
 @dataclass(frozen=True)
@@ -452,6 +470,8 @@ class OpenRequest:
     setup: SessionSetup
     config: dict[str, Any] | None
     snapshot: bytes | None
+    log_path: str | None = None  # a warm spare's output goes to the session's log from now on (worker.py)
+    priority: tuple[int, bool] | None = None  # a warm spare lowers its priority now: (nice, background)
 
 
 @dataclass(frozen=True)
@@ -610,6 +630,8 @@ class SessionEngine(Protocol):
     def trajectory(self, *, keyframes: bool = False) -> Trajectory: ...
 
     def landmarks(self) -> MapPoints: ...
+
+    def keyframe_map(self) -> KeyframeMap: ...
 
     def snapshot(self) -> Snapshot: ...
 

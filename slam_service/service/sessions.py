@@ -16,6 +16,14 @@
   engine re-emits the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID``
   sees every event once.
 
+- Workers run below the API's priority (``worker.lower_priority``: nice ``worker_nice``, a scheduling
+  group of their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. The worker of a
+  batch upload's session (its id is its operation's) runs at ``batch_worker_nice`` (default 0) in its own
+  group: an upload is one job its client waits for as a whole, and at nice +10 it yielded the CPUs to
+  every other process of the machine (benchmarks/bench_service.py on the shared 2 cores: +17 % median
+  over offline ``slam-service run``, -11..+58 % per pair, against +6.5 %, -10..+26 %, at 0). A warm spare
+  worker (``worker.SparePool``, ``warm_spares``) is kept spawned, pipeline imported, so that a session
+  starts in a ready process.
 - The API's hook :meth:`frame_committed` only queues the frame: the hand-over to the worker (which may open,
   restore or evict sessions, seconds of work) runs in background threads, in seq order per session, so an
   acknowledgement never waits on a worker. A frame that cannot be handed over now (the cap is reached,
@@ -45,6 +53,7 @@ from slam_service.service.engine import (
     EngineStatus,
     Estimate,
     Event,
+    KeyframeMap,
     MapPoints,
     SessionEngine,
     SessionSetup,
@@ -64,6 +73,7 @@ from slam_service.service.worker import (
     DEFAULT_WORKER_NICE,
     MAX_NICE,
     LocalProcessEngine,
+    SparePool,
 )
 
 log = logging.getLogger(__name__)
@@ -176,15 +186,26 @@ class SessionManager:
         event_log_size: int = 10_000,
         worker_nice: int = DEFAULT_WORKER_NICE,
         worker_background: bool = DEFAULT_WORKER_BACKGROUND,
+        warm_spares: int = 1,
+        batch_worker_nice: int = 0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.frames = frames
         self.store = frames.store
         self.worker_nice = check_int(worker_nice, "worker_nice", 0, MAX_NICE)
         self.worker_background = bool(worker_background)
+        # Workers spawned ahead for the default engines (worker.SparePool), started by start().
+        self.spares: SparePool | None = None
+        if engine_factory is None and check_int(warm_spares, "warm_spares", 0, 64) > 0:
+            self.spares = SparePool(frames.data_dir.root, size=warm_spares)
+        self.batch_worker_nice = check_int(batch_worker_nice, "batch_worker_nice", 0, MAX_NICE)
+        self._custom_factory = engine_factory is not None
         self.engine_factory: EngineFactory = engine_factory or (
             lambda: LocalProcessEngine(
-                self.frames.data_dir.root, nice=self.worker_nice, background=self.worker_background
+                self.frames.data_dir.root,
+                nice=self.worker_nice,
+                background=self.worker_background,
+                spares=self.spares,
             )
         )
         self.max_live = check_int(max_live if max_live is not None else (os.cpu_count() or 1), "max_live", 1)
@@ -213,11 +234,30 @@ class SessionManager:
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
+    def engine_for(self, session_id: str) -> SessionEngine:
+        """An engine for the session: the factory's; by default a worker process at the live priority, or,
+        for the session of a batch upload (its id is its operation's), at ``batch_worker_nice`` (module
+        docstring)."""
+        if self._custom_factory:
+            return self.engine_factory()
+        try:
+            self.store.get_operation(session_id, owner=ANY_OWNER)
+        except NotFoundError:
+            return self.engine_factory()
+        return LocalProcessEngine(
+            self.frames.data_dir.root,
+            nice=self.batch_worker_nice,
+            background=self.worker_background,
+            spares=self.spares,
+        )
+
     def start(self, poll_interval_s: float = 0.5) -> None:
-        """Run :meth:`maintain` every ``poll_interval_s`` in a daemon thread."""
+        """Run :meth:`maintain` every ``poll_interval_s`` in a daemon thread; spawn the warm spare workers."""
         if self._monitor is not None:
             return
         self._stop.clear()
+        if self.spares is not None:
+            self.spares.start()
 
         def loop() -> None:
             while not self._stop.wait(poll_interval_s):
@@ -236,6 +276,8 @@ class SessionManager:
         if self._monitor is not None:
             self._monitor.join()
             self._monitor = None
+        if self.spares is not None:
+            self.spares.close()
         self._handoff_pool.shutdown(wait=True, cancel_futures=True)
         with self._lock:
             self._handoff_queue.clear()
@@ -337,7 +379,7 @@ class SessionManager:
         for snap in self._snapshots_newest_first(session_id):
             try:
                 data = self.frames.read_snapshot(snap)
-                engine = self.engine_factory()
+                engine = self.engine_for(session_id)
                 info = engine.open(session_id, setup, config, snapshot=data, on_event=sink)
                 upto = snap.upto_seq
                 break
@@ -349,7 +391,7 @@ class SessionManager:
                     engine.close()
                 engine = None
         if engine is None or info is None:  # no (usable) snapshot: replay every frame
-            engine = self.engine_factory()
+            engine = self.engine_for(session_id)
             try:
                 info = engine.open(session_id, setup, config, on_event=sink)
             except EngineError as e:
@@ -486,6 +528,10 @@ class SessionManager:
 
     def landmarks(self, session_id: str) -> MapPoints:
         value: MapPoints = self._call(session_id, lambda e: e.landmarks())
+        return value
+
+    def keyframe_map(self, session_id: str) -> KeyframeMap:
+        value: KeyframeMap = self._call(session_id, lambda e: e.keyframe_map())
         return value
 
     # --- snapshots, eviction -----------------------------------------------------------------------------

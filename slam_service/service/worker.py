@@ -33,6 +33,7 @@ gets the terminal's SIGINT: it exits when its parent's pipe closes, as before.
 from __future__ import annotations
 
 import collections
+import contextlib
 import importlib.metadata
 import itertools
 import logging
@@ -67,6 +68,7 @@ from slam_service.service.engine import (
     FrameErrorEvent,
     IngestRequest,
     KeyframeEvent,
+    KeyframeMap,
     MapPoints,
     OpenRequest,
     PoseEvent,
@@ -272,6 +274,8 @@ class _WorkerSession:
             if what == "landmarks":
                 ids, p_w, colour = self.pipeline.landmarks()
                 return MapPoints(ids, p_w, colour)
+            if what == "keyframe_map":
+                return keyframe_map_of(self.pipeline)
         raise EngineError(f"unknown query {what!r}")
 
     def snapshot(self) -> Snapshot:
@@ -463,6 +467,39 @@ class _WorkerSession:
         return events
 
 
+_LIBRARY_SETTINGS: Final = contextlib.ExitStack()  # worker side: kept until the process exits
+
+
+def keyframe_map_of(pipeline: SlamPipeline) -> KeyframeMap:
+    """The pipeline's keyframes, alive landmarks and the keyframes' observations of them (engine.KeyframeMap).
+
+    The same model ``pipeline.run.write_outputs`` writes for the offline run's COLMAP folder (which builds
+    it inline, so it is rebuilt here from the same attributes): the tracker's keyframes
+    (``tracker.map.keyframes[k].landmark_ids`` / ``.uv``) in the pipeline's camera."""
+    ids, p_w, colour = pipeline.landmarks()
+    kfs = sorted(pipeline.tracker.map.keyframes.values(), key=lambda k: k.kf_id)
+    order = np.argsort(ids, kind="stable")
+    sorted_ids = ids[order]
+    obs_image, obs_point, obs_uv = [], [], []
+    for index, kf in enumerate(kfs):
+        lm = np.asarray(kf.landmark_ids, np.int64)
+        pos = np.minimum(np.searchsorted(sorted_ids, lm), max(sorted_ids.size - 1, 0))
+        seen = sorted_ids[pos] == lm if sorted_ids.size else np.zeros(lm.shape, bool)
+        obs_image.append(np.full(int(seen.sum()), index, np.int64))
+        obs_point.append(order[pos[seen]].astype(np.int64))
+        obs_uv.append(np.asarray(kf.uv, np.float64).reshape(-1, 2)[seen])
+    return KeyframeMap(
+        camera=pipeline.camera,
+        kf_ids=np.array([k.kf_id for k in kfs], np.int64),
+        kf_t_ns=np.array([k.t_ns for k in kfs], np.int64),
+        T_w_c=np.stack([k.T_w_c for k in kfs]) if kfs else np.zeros((0, 4, 4)),
+        points=MapPoints(ids.copy(), p_w.copy(), colour.copy()),
+        obs_image=np.concatenate(obs_image) if obs_image else np.zeros(0, np.int64),
+        obs_point=np.concatenate(obs_point) if obs_point else np.zeros(0, np.int64),
+        obs_uv=np.concatenate(obs_uv) if obs_uv else np.zeros((0, 2)),
+    )
+
+
 def _redirect_output(log_path: str | None) -> None:
     """Send fds 1 and 2 (Python's and C++'s output) to the session's worker log."""
     if log_path is None:
@@ -478,6 +515,14 @@ def _redirect_output(log_path: str | None) -> None:
 
 def _open_session(conn: Connection, request: OpenRequest) -> _WorkerSession:
     from pydantic import ValidationError
+
+    from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
+
+    # As the offline run (pipeline/threads.py): the look-ahead observer thread is the parallelism, the
+    # libraries' own pools only oversubscribe the cores; image-sized temporaries reuse freed heap blocks.
+    # The worker runs nothing else, so both hold for the process's life.
+    tune_malloc()
+    _LIBRARY_SETTINGS.enter_context(single_threaded_libraries())
 
     from slam_service.pipeline.slam import PipelineConfig, PipelineError, SensorSetup, SlamPipeline
 
@@ -531,14 +576,18 @@ def lower_priority(increment: int, *, background: bool = False) -> int:
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
+def _own_session() -> None:
+    """Become the leader of a new session (its own autogroup), unless it is one already."""
+    if os.getsid(0) != os.getpid():
+        os.setsid()
+
+
 def _own_autogroup(niceness: int) -> None:
     """Start a new session, hence (with ``CONFIG_SCHED_AUTOGROUP``) a new CPU scheduling group, and set that
     group's niceness: the kernel shares the CPUs fairly between groups first, so a worker in the API's group
-    would spend the API's share (module docstring, "Priority")."""
-    try:
-        os.setsid()
-    except OSError:  # already a session leader
-        pass
+    would spend the API's share (module docstring, "Priority"). In a session of its own already (a warm
+    spare starts one before it knows its priority) only the niceness is set."""
+    _own_session()
     autogroup = Path("/proc/self/autogroup")
     if autogroup.is_file():
         try:
@@ -547,16 +596,8 @@ def _own_autogroup(niceness: int) -> None:
             log.info("cannot set the autogroup's niceness (%s)", e)
 
 
-def worker_main(
-    conn: Connection,
-    log_path: str | None,
-    max_image_pixels: int | None,
-    nice_increment: int = 0,
-    background: bool = False,
-) -> None:
-    """Entry point of a worker process (spawn): lower its CPU priority, open the session, then serve the
-    pipe until closed."""
-    niceness = lower_priority(nice_increment, background=background)
+def _log_to(log_path: str | None) -> None:
+    """Output and logging of this worker to ``log_path`` (the session's log; None: inherited)."""
     _redirect_output(log_path)
     logging.basicConfig(
         stream=sys.stderr,
@@ -564,8 +605,40 @@ def worker_main(
         format=f"%(asctime)s worker[{os.getpid()}] %(levelname)s %(message)s",
         force=True,
     )
+
+
+def _preload() -> None:
+    """Import what opening a session imports (the pipeline: gtsam, OpenCV, pycolmap), as a warm spare
+    does before it is given a session."""
+    import pydantic  # noqa: F401
+
+    import slam_service.pipeline.slam  # noqa: F401
+
+
+def worker_main(
+    conn: Connection,
+    log_path: str | None,
+    max_image_pixels: int | None,
+    nice_increment: int = 0,
+    background: bool = False,
+    preload: bool = False,
+) -> None:
+    """Entry point of a worker process (spawn): lower its CPU priority, (a warm spare: import the pipeline
+    and wait,) open the session, then serve the pipe until closed."""
+    if preload:  # a warm spare: its priority comes with its session (it can only be lowered, not raised)
+        if Path("/proc/self/task").is_dir():
+            _own_session()  # a scheduling group of its own already: the imports do not spend the API's share
+        niceness = os.getpriority(os.PRIO_PROCESS, 0)
+    else:
+        niceness = lower_priority(nice_increment, background=background)
+    _log_to(log_path)
     if max_image_pixels is not None:
         os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(int(max_image_pixels))  # read once, at import cv2
+    if preload:
+        try:
+            _preload()
+        except Exception:  # the open below fails the same way and says so in the session's log
+            log.exception("preloading the pipeline failed")
     session: _WorkerSession | None = None
     try:
         first = conn.recv()
@@ -574,6 +647,10 @@ def worker_main(
     if not isinstance(first, OpenRequest):
         conn.send(Reply(getattr(first, "rid", -1), error=f"the first request must be open, got {first!r}"))
         return
+    if first.log_path is not None:
+        _log_to(first.log_path)
+    if first.priority is not None:
+        niceness = lower_priority(first.priority[0], background=first.priority[1])
     try:
         session = _open_session(conn, first)
         upto = session.start(first.snapshot)
@@ -628,6 +705,127 @@ def _log_tail(path: Path | None) -> str:
         return f.read().decode(errors="replace").strip()
 
 
+@dataclass
+class _Spare:
+    proc: BaseProcess
+    conn: Connection
+
+
+class SparePool:
+    """Worker processes spawned ahead ("warm spares", issue 3 batch overhead): each has lowered its
+    priority and imported the pipeline (gtsam, OpenCV, pycolmap: about 1 s of CPU here) and waits for its
+    first request, so a :class:`LocalProcessEngine` given this pool opens a session in a ready process
+    instead of spawning one. A process can lower its priority but not raise it back (unprivileged), so a
+    spare waits at the API's niceness, in a session (scheduling group) of its own, and takes the engine's
+    priority (``nice``, ``background``) with its session. :meth:`take` hands one out and starts its replacement in the background;
+    ``size`` spares are kept (started by :meth:`start`). Spares have no session: their output goes to
+    ``logs/spare-worker.log`` under the data directory until a session's log takes over. A spare whose
+    parent dies sees its pipe close and exits, like any worker."""
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike[str],
+        *,
+        size: int = 1,
+        max_image_pixels: int | None = None,
+    ) -> None:
+        self.data_dir = DataDir(Path(data_dir))
+        self.size = check_int(size, "warm spare workers", 0, 64)
+        self.max_image_pixels = max_image_pixels
+        self._ready: collections.deque[_Spare] = collections.deque()
+        self._lock = threading.Lock()
+        self._wanted = threading.Condition(self._lock)
+        self._closed = False
+        self._filler: threading.Thread | None = None
+        self.spawned = 0  # spares started so far (tests, metrics)
+
+    def fits(self, max_image_pixels: int | None) -> bool:
+        """Whether this pool's spares run as an engine with this pixel limit would (OpenCV reads it once)."""
+        return self.max_image_pixels == max_image_pixels
+
+    def start(self) -> None:
+        """Spawn spares up to ``size`` now and after every :meth:`take` (a daemon thread)."""
+        with self._lock:
+            if self._filler is not None or self._closed or self.size == 0:
+                return
+            self._filler = threading.Thread(target=self._fill, name="spare-workers", daemon=True)
+            self._filler.start()
+
+    def _fill(self) -> None:
+        while True:
+            with self._lock:
+                while not self._closed and len(self._ready) >= self.size:
+                    self._wanted.wait()
+                if self._closed:
+                    return
+            try:
+                spare = self._spawn()
+            except Exception:  # e.g. out of processes: the engines spawn their own meanwhile
+                log.exception("cannot start a warm spare worker")
+                with self._lock:
+                    self._wanted.wait(10.0)
+                continue
+            with self._lock:
+                if self._closed:
+                    _stop_spare(spare)
+                    return
+                self._ready.append(spare)
+
+    def _spawn(self) -> _Spare:
+        logs = self.data_dir.root / "logs"
+        ensure_dir(logs)
+        ctx = multiprocessing.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=True)
+        proc = ctx.Process(
+            target=worker_main,
+            args=(
+                child,
+                str(logs / "spare-worker.log"),
+                self.max_image_pixels,
+                0,
+                False,
+                True,
+            ),
+            name="slam-worker-spare",
+            daemon=True,
+        )
+        proc.start()
+        child.close()
+        self.spawned += 1
+        return _Spare(proc, parent)
+
+    def take(self) -> _Spare | None:
+        """A ready spare (its replacement is started), or None when none is ready."""
+        with self._lock:
+            while self._ready:
+                spare = self._ready.popleft()
+                self._wanted.notify_all()
+                if spare.proc.is_alive():
+                    return spare
+                spare.conn.close()  # died waiting (killed): try the next one
+        return None
+
+    def close(self) -> None:
+        """Stop refilling and end every spare (they exit when their pipe closes)."""
+        with self._lock:
+            self._closed = True
+            spares = list(self._ready)
+            self._ready.clear()
+            self._wanted.notify_all()
+        for spare in spares:
+            _stop_spare(spare)
+        if self._filler is not None:
+            self._filler.join(timeout=30.0)
+
+
+def _stop_spare(spare: _Spare) -> None:
+    spare.conn.close()
+    spare.proc.join(timeout=5.0)
+    if spare.proc.is_alive():
+        spare.proc.terminate()
+        spare.proc.join(timeout=5.0)
+
+
 class LocalProcessEngine:
     """A :class:`~.engine.SessionEngine` running the session in a spawned worker process (module docstring).
 
@@ -646,9 +844,12 @@ class LocalProcessEngine:
         max_image_pixels: int | None = None,
         nice: int = DEFAULT_WORKER_NICE,
         background: bool = DEFAULT_WORKER_BACKGROUND,
+        spares: SparePool | None = None,
     ) -> None:
         self.nice = check_int(nice, "worker niceness increment", 0, MAX_NICE)
         self.background = bool(background)
+        self.spares = spares
+        self.warm: bool | None = None  # after open: whether the session got a warm spare
         self.data_dir = DataDir(Path(data_dir))
         self.open_timeout = open_timeout
         self.request_timeout = request_timeout
@@ -790,23 +991,34 @@ class LocalProcessEngine:
         ensure_dir(logs)
         self._log_path = logs / LOG_NAME
         self._on_event = on_event
-        ctx = multiprocessing.get_context("spawn")
-        parent, child = ctx.Pipe(duplex=True)
-        self._conn = parent
-        self._proc = ctx.Process(
-            target=worker_main,
-            args=(child, str(self._log_path), self.max_image_pixels, self.nice, self.background),
-            name=f"slam-worker-{session_id}",
-            daemon=True,  # terminated if the API process exits; a killed parent closes the pipe
-        )
-        self._proc.start()
-        child.close()
+        spare = None
+        if self.spares is not None and self.spares.fits(self.max_image_pixels):
+            spare = self.spares.take()
+        self.warm = spare is not None
+        if spare is not None:
+            self._proc, self._conn = spare.proc, spare.conn
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            parent, child = ctx.Pipe(duplex=True)
+            self._conn = parent
+            self._proc = ctx.Process(
+                target=worker_main,
+                args=(child, str(self._log_path), self.max_image_pixels, self.nice, self.background),
+                name=f"slam-worker-{session_id}",
+                daemon=True,  # terminated if the API process exits; a killed parent closes the pipe
+            )
+            self._proc.start()
+            child.close()
+        log_path = str(self._log_path) if spare is not None else None
+        priority = (self.nice, self.background) if spare is not None else None
         self._reader = threading.Thread(target=self._read_loop, name=f"engine-{session_id}", daemon=True)
         self._reader.start()
         cfg = None if config is None else dict(config)
         try:
             info: EngineInfo = self._call(
-                lambda rid: OpenRequest(rid, session_id, str(self.data_dir.root), setup, cfg, snapshot),
+                lambda rid: OpenRequest(
+                    rid, session_id, str(self.data_dir.root), setup, cfg, snapshot, log_path, priority
+                ),
                 "open",
                 self.open_timeout,
             )
@@ -845,6 +1057,10 @@ class LocalProcessEngine:
 
     def landmarks(self) -> MapPoints:
         value: MapPoints = self._query("landmarks")
+        return value
+
+    def keyframe_map(self) -> KeyframeMap:
+        value: KeyframeMap = self._query("keyframe_map")
         return value
 
     def snapshot(self) -> Snapshot:

@@ -61,9 +61,11 @@ from slam_service.service.engine import (
     Estimate,
     FrameErrorEvent,
     KeyframeEvent,
+    KeyframeMap,
     MapPoints,
     PoseEvent,
     TrackingEvent,
+    camera_from_document,
 )
 from slam_service.service.engine import Event as EngineEvent
 from slam_service.service.server import ThreadedServer
@@ -134,6 +136,36 @@ class RecordingLog(EventLog):
         return out
 
 
+def observed_map(
+    session: SessionRecord,
+    kf_ids: NDArray[np.int64],
+    t_ns: NDArray[np.int64],
+    T_w_c: FloatArray,
+    points: MapPoints,
+) -> KeyframeMap:
+    """Keyframes that observe every landmark in front of them and inside the image, at its projection
+    through the session's camera (geometry.camera: the OpenCV pixel convention)."""
+    cam, _ = camera_from_document(session.setup["cameras"][0])
+    obs_image, obs_point, obs_uv = [], [], []
+    for k, T in enumerate(T_w_c):
+        p_c = (points.p_w - T[:3, 3]) @ T[:3, :3]  # R_c_w (p_w - p_w_c), row vectors
+        uv, ok = cam.project(p_c)
+        ok &= p_c[:, 2] > 0.1
+        obs_image.append(np.full(int(ok.sum()), k, np.int64))
+        obs_point.append(np.flatnonzero(ok).astype(np.int64))
+        obs_uv.append(uv[ok])
+    return KeyframeMap(
+        cam,
+        kf_ids.astype(np.int64),
+        t_ns.astype(np.int64),
+        T_w_c,
+        points,
+        np.concatenate(obs_image),
+        np.concatenate(obs_point),
+        np.concatenate(obs_uv),
+    )
+
+
 @dataclass
 class Canned:
     estimate: Estimate
@@ -141,6 +173,7 @@ class Canned:
     keyframes: Trajectory
     landmarks: MapPoints
     log: RecordingLog
+    kmap: KeyframeMap
     restoring: bool = False
 
 
@@ -162,8 +195,10 @@ class FakeResults:
         colour = self.rng.integers(0, 256, size=(200, 3), dtype=np.uint8)
         est = Estimate(session.id, "initializing")
         log = RecordingLog()
+        points = MapPoints(ids, p_w, colour)
+        kmap = observed_map(session, kf, traj.t_ns[kf], traj.poses[kf], points)
         self.sessions[session.id] = Canned(
-            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), MapPoints(ids, p_w, colour), log
+            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), points, log, kmap
         )
 
     def frame_committed(self, session_id: str, seq: int) -> None:
@@ -203,6 +238,9 @@ class FakeResults:
 
     def landmarks(self, session_id: str) -> MapPoints:
         return self._get(session_id).landmarks
+
+    def keyframe_map(self, session_id: str) -> KeyframeMap:
+        return self._get(session_id).kmap
 
     def events(self, session_id: str) -> EventLog:
         return self._get(session_id).log
@@ -480,7 +518,8 @@ def test_map_colmap_zip_reads_in_pycolmap(
     assert cam.model.name == "PINHOLE" and (cam.width, cam.height) == (64, 48)
     np.testing.assert_allclose(cam.params, [50.0, 52.0, 32.0, 24.0])  # COLMAP's pixel centres are +0.5
     images = [rec.images[i] for i in sorted(rec.images)]
-    assert [im.name for im in images] == [f"kf_{k:06d}_{t}.png" for k, t in enumerate(s.keyframes.t_ns)]
+    names = [f"kf_{k:06d}_{t}.png" for k, t in zip(s.kmap.kf_ids, s.kmap.kf_t_ns, strict=True)]
+    assert [im.name for im in images] == names and names[1] == f"kf_000009_{s.keyframes.t_ns[1]}.png"
     for im, T_w_c in zip(images, s.keyframes.poses, strict=True):
         M = np.asarray(im.cam_from_world().matrix())  # T_c_w, 3x4
         np.testing.assert_allclose(M[:, :3], T_w_c[:3, :3].T, atol=1e-9)
@@ -488,7 +527,22 @@ def test_map_colmap_zip_reads_in_pycolmap(
     assert len(rec.points3D) == 200
     xyz = np.array([rec.points3D[j].xyz for j in sorted(rec.points3D)])
     np.testing.assert_allclose(xyz, s.landmarks.p_w, atol=1e-12)
-    assert all(rec.points3D[j].track.length() == 0 for j in rec.points3D)  # no observations exposed
+    # Tracks: every observation is in its point's track, and pycolmap's own projection of the point
+    # (COLMAP's pixel convention, +0.5) lands on the stored 2-D point.
+    lengths = np.array([rec.points3D[j].track.length() for j in sorted(rec.points3D)])
+    assert lengths.sum() == s.kmap.obs_point.size > 40
+    np.testing.assert_array_equal(lengths, np.bincount(s.kmap.obs_point, minlength=200))
+    errors = []
+    for j in rec.points3D:
+        for el in rec.points3D[j].track.elements:
+            im = rec.images[el.image_id]
+            xy = cam.img_from_cam(im.cam_from_world() * rec.points3D[j].xyz)
+            errors.append(np.linalg.norm(xy - im.points2D[el.point2D_idx].xy))
+    assert len(errors) == lengths.sum() and max(errors) < 1e-6
+    first = rec.images[sorted(rec.images)[0]]  # the COLMAP pixel centre: our (u, v) + 0.5
+    k0 = s.kmap.obs_image == 0
+    got = np.array([p.xy for p in first.points2D])
+    np.testing.assert_allclose(got, s.kmap.obs_uv[k0] + 0.5, atol=1e-9)
     if kind == "rgbd":
         rgb = np.array([rec.points3D[j].color for j in sorted(rec.points3D)])
         np.testing.assert_array_equal(rgb, s.landmarks.colour[:, ::-1])

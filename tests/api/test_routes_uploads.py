@@ -31,7 +31,16 @@ from api.schemas import Operation, Problem
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.messages import Trajectory
-from slam_service.service.engine import EngineInfo, EngineStatus, Estimate, MapPoints, SessionSetup, Snapshot
+from slam_service.service.engine import (
+    EngineError,
+    EngineInfo,
+    EngineStatus,
+    Estimate,
+    KeyframeMap,
+    MapPoints,
+    SessionSetup,
+    Snapshot,
+)
 from slam_service.service.files import FrameStore
 from slam_service.service.sessions import CapacityError, SessionManager
 from slam_service.service.store import ANY_OWNER
@@ -107,6 +116,9 @@ class FakeEngine:
 
     def landmarks(self) -> MapPoints:
         return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+    def keyframe_map(self) -> KeyframeMap:
+        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
 
     def snapshot(self) -> Snapshot:
         return Snapshot(self.processed[-1] if self.processed else -1, b"[]")

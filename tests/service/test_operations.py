@@ -32,10 +32,12 @@ from slam_service.io.sequence import open_sequence
 from slam_service.messages import Trajectory
 from slam_service.pipeline.run import sensor_setup
 from slam_service.service.engine import (
+    EngineError,
     EngineInfo,
     EngineStatus,
     Estimate,
     EventSink,
+    KeyframeMap,
     MapPoints,
     SessionSetup,
     Snapshot,
@@ -173,6 +175,9 @@ class FakeEngine:
 
     def landmarks(self) -> MapPoints:
         return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+    def keyframe_map(self) -> KeyframeMap:
+        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
 
     def snapshot(self) -> Snapshot:
         return Snapshot(self.processed[-1] if self.processed else -1, json.dumps(self.processed).encode())

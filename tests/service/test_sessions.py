@@ -25,11 +25,13 @@ from slam_service.messages import Trajectory
 from slam_service.pipeline.run import sensor_setup
 from slam_service.pipeline.slam import SlamPipeline
 from slam_service.service.engine import (
+    EngineError,
     EngineInfo,
     EngineStatus,
     Estimate,
     Event,
     EventSink,
+    KeyframeMap,
     MapPoints,
     PoseEvent,
     SessionEngine,
@@ -131,6 +133,9 @@ class FakeEngine:
 
     def landmarks(self) -> MapPoints:
         return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+    def keyframe_map(self) -> KeyframeMap:
+        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
 
     def snapshot(self) -> Snapshot:
         self._check()
@@ -524,3 +529,18 @@ def test_sigkill_mid_stream_restores_the_uninterrupted_trajectory(
     finally:
         m2.shutdown()
         fs.close()
+
+
+def test_a_batch_uploads_session_gets_a_worker_at_the_batch_priority(frames: FrameStore) -> None:
+    op, _ = frames.store.create_operation("upload", {}, owner_key_id=None)
+    frames.store.create_session("rgbd", SETUP.to_document(), owner_key_id=None, session_id=op.id)
+    m = SessionManager(frames, worker_nice=12, batch_worker_nice=3, worker_background=False, warm_spares=0)
+    try:
+        live, batch = m.engine_for("a"), m.engine_for(op.id)  # engines built, no process started
+        assert isinstance(live, LocalProcessEngine) and isinstance(batch, LocalProcessEngine)
+        assert (live.nice, batch.nice) == (12, 3)
+        assert live.background is batch.background is False and m.spares is None
+        custom = SessionManager(frames, engine_factory=lambda: FakeEngine(frames, []), batch_worker_nice=3)
+        assert isinstance(custom.engine_for(op.id), FakeEngine) and custom.spares is None  # the factory's
+    finally:
+        m.shutdown()

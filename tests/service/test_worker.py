@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +34,7 @@ from slam_service.service.engine import (
 )
 from slam_service.service.files import FrameStore
 from slam_service.service.store import StoreError
-from slam_service.service.worker import LOG_NAME, LocalProcessEngine
+from slam_service.service.worker import LOG_NAME, LocalProcessEngine, SparePool
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 SNAP_EARLY = 2  # snapshots after these seqs
@@ -365,3 +366,100 @@ def test_open_errors_come_back_from_the_worker(
     assert message in str(e.value)
     assert not engine.alive
     engine.close()
+
+
+def _wait_for(predicate: Callable[[], bool], timeout: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return predicate()
+
+
+def _niceness_of(pid: int) -> int:
+    return _thread_niceness(pid)[pid]
+
+
+def test_a_warm_spare_opens_the_session_and_reproduces_the_pipeline(setting: Setting) -> None:
+    pool = SparePool(setting.root, size=1)
+    pool.start()
+    try:
+        assert _wait_for(lambda: pool.spawned == 1 and len(pool._ready) == 1)
+        spare_pid = pool._ready[0].proc.pid
+        engine = LocalProcessEngine(setting.root, spares=pool)
+        try:
+            info = engine.open("w1", setting.setup, None)
+            assert engine.warm is True and info.pid == spare_pid == engine.pid
+            assert _wait_for(lambda: pool.spawned == 2)  # taken: a replacement is on its way
+            for seq in range(setting.n):
+                engine.ingest(seq)
+            engine.wait_processed(setting.n - 1, timeout=120)
+            trajectory = engine.trajectory()
+        finally:
+            engine.close()
+        np.testing.assert_array_equal(trajectory.poses, setting.ref.trajectory.poses)
+        # from the open on, the spare's output is the session's log, not the spares' log
+        session_log = (setting.root / "sessions" / "w1" / "logs" / LOG_NAME).read_text()
+        assert f"worker[{spare_pid}]" in session_log and "session w1 open" in session_log
+        assert "session w1 open" not in (setting.root / "logs" / "spare-worker.log").read_text()
+        # the replacement waits at the caller's priority, in its own session, and takes the engine's at open
+        assert _wait_for(lambda: len(pool._ready) == 1)
+        spare = pool._ready[0].proc.pid
+        assert spare is not None and _niceness_of(spare) == os.nice(0)
+        other = LocalProcessEngine(setting.root, nice=3, background=True, spares=pool)
+        try:
+            other.open("w2", setting.setup, None)
+            assert other.warm is True and other.pid == spare
+            assert set(_thread_niceness(spare).values()) == {min(os.nice(0) + 3, 19)}
+            assert set(_thread_stat(spare, 41).values()) == {os.SCHED_IDLE}
+            assert _thread_stat(spare, 6)[spare] == spare  # its own session
+        finally:
+            other.close()
+    finally:
+        pool.close()
+    assert pool.take() is None  # closed: nothing is handed out any more
+
+
+def test_the_keyframe_map_gives_colmap_tracks_that_reproject(setting: Setting, tmp_path: Path) -> None:
+    import io
+    import zipfile
+
+    import pycolmap
+
+    from api.routes_results import colmap_zip
+
+    engine = LocalProcessEngine(setting.root)
+    try:
+        engine.open("w1", setting.setup, None)
+        for seq in range(setting.n):
+            engine.ingest(seq)
+        engine.wait_processed(setting.n - 1, timeout=120)
+        kmap = engine.keyframe_map()
+        keyframes = engine.trajectory(keyframes=True)
+        points = engine.landmarks()
+    finally:
+        engine.close()
+    # the same keyframes and landmarks as the other queries (rgbd: the pipeline's camera is cam0)
+    np.testing.assert_array_equal(kmap.kf_t_ns, keyframes.t_ns)
+    np.testing.assert_array_equal(kmap.T_w_c, keyframes.poses)
+    np.testing.assert_array_equal(kmap.points.ids, points.ids)
+    np.testing.assert_array_equal(kmap.points.p_w, setting.ref.landmarks[1])
+    record = setting.frames.store.get_session("w1", owner=None)
+    with zipfile.ZipFile(io.BytesIO(colmap_zip(record, kmap))) as z:
+        z.extractall(tmp_path / "model")
+    rec = pycolmap.Reconstruction(str(tmp_path / "model"))
+    assert rec.num_images() == kmap.kf_ids.size >= 2 and rec.num_points3D() == points.ids.size
+    lengths = np.array([p.track.length() for p in rec.points3D.values()])
+    assert lengths.sum() == kmap.obs_point.size
+    assert np.mean(lengths >= 2) > 0.5  # most landmarks are seen from several keyframes
+    errors = []
+    for p in rec.points3D.values():
+        for el in p.track.elements:
+            im = rec.images[el.image_id]
+            xy = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * p.xyz)
+            errors.append(float(np.linalg.norm(xy - im.points2D[el.point2D_idx].xy)))
+    errors_px = np.array(errors)
+    # the simulator's images are exact: tracked features sit within about a pixel of the estimates
+    assert np.median(errors_px) < 1.0 and np.percentile(errors_px, 95) < 3.0, np.percentile(
+        errors_px, [50, 95, 100]
+    )
+    assert errors_px.size == kmap.obs_point.size and errors_px.mean() < 1.0
