@@ -11,12 +11,15 @@ the command that makes the data. Nothing here is asserted: the figures go to ben
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -74,7 +77,10 @@ def run_case(case: Case, out: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     try:
         r = run_sequence(
-            case.path, case.sensor, out / case.name.replace(" ", "_").replace("(", "").replace(")", "")
+            case.path,
+            case.sensor,
+            out / case.name.replace(" ", "_").replace("(", "").replace(")", ""),
+            observe="auto",  # as the CLI
         )
     except ValueError as e:
         return {"case": case.name, "skipped": str(e).splitlines()[0]}
@@ -97,12 +103,40 @@ def row(case: Case, r: dict[str, Any]) -> str:
     )
 
 
+def memory_table(case: Case, out: Path, fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)) -> None:
+    """Peak memory against the number of frames of one sequence: the first 25/50/75/100 % of its frames
+    (the map grows with keyframes and landmarks; images must not accumulate)."""
+    with open_sequence(case.path) as seq:
+        total = len(seq.frame_list)
+    print("| frames | keyframes | landmarks | peak memory | MB per 100 frames above the first row |")
+    print("|---|---|---|---|---|")
+    first: tuple[int, float] | None = None
+    for f in fractions:
+        n = max(1, round(total * f))
+        # a fresh process per run: ru_maxrss is a peak over the process's whole life
+        run_out = out / f"memory_{n}"
+        cmd = [sys.executable, "-m", "slam_service.cli", "run", str(case.path), "--sensor", case.sensor]
+        subprocess.run([*cmd, "--max-frames", str(n), "--out", str(run_out)], check=True, capture_output=True)
+        r = json.loads((run_out / "report.json").read_text())
+        mem = float(r["peak_memory_mb"])
+        slope = "" if first is None else f"{100.0 * (mem - first[1]) / (n - first[0]):.1f}"
+        first = first or (n, mem)
+        print(f"| {n} | {r['keyframes']} | {r['landmarks']} | {mem:.0f} MB | {slope} |", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=REPO / "data", help="generated data folder")
     ap.add_argument("--out", type=Path, default=REPO / "data" / "bench", help="run outputs")
     ap.add_argument("--only", nargs="*", default=None, help="cases whose name contains one of these")
+    ap.add_argument(
+        "--memory", default=None, help="instead: peak memory against frame count for the case with this name"
+    )
     args = ap.parse_args(argv)
+    if args.memory:
+        case = next(c for c in cases(args.data) if args.memory in c.name)
+        memory_table(case, args.out)
+        return 0
     print(
         "| sequence | target | ATE RMSE | tracked | frames/s | keyframes | stage ms median/p95 | peak memory |"
     )

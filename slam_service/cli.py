@@ -173,6 +173,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         final_ba=args.final_ba,
         progress=progress,
         max_frames=args.max_frames,
+        observe="auto",  # a second process for long runs (pipeline/observe.py)
     )
     print(
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "

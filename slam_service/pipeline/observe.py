@@ -95,11 +95,12 @@ def choose_mode(mode: ObserveMode, frames: int) -> Literal["thread", "process"]:
 
 
 def observed(
-    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto"
+    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto", processes: int = 1
 ) -> Iterator[FrameObservation]:
     """The observations of ``frames`` in frame order, made ahead of the caller (module docstring). In a
     process, the stage timings are added to ``pipeline.stats`` as if observed here. An error of a frame
-    (a corrupt image, say) is raised when that frame's turn comes."""
+    (a corrupt image, say) is raised when that frame's turn comes. ``processes`` observer processes share
+    the frames (in a process pool; the order of the results is the frames' order)."""
     if choose_mode(mode, len(frames)) == "thread":
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as threads:
             pending: Future[FrameObservation] | None = None
@@ -113,13 +114,16 @@ def observed(
         return
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        max_workers=1, mp_context=ctx, initializer=_start_observer, initargs=(pipeline.setup, pipeline.config)
+        max_workers=processes,
+        mp_context=ctx,
+        initializer=_start_observer,
+        initargs=(pipeline.setup, pipeline.config),
     ) as pool:
         queue: list[Future[tuple[FrameObservation, dict[str, list[float]]]]] = []
         it = iter(frames)
         for frame in it:
             queue.append(pool.submit(_observe, _EncodedFrame.of(frame)))
-            if len(queue) >= _AHEAD:
+            if len(queue) >= _AHEAD * processes:
                 break
         while queue:
             obs, timings = queue.pop(0).result()

@@ -143,10 +143,14 @@ def run_sequence(
     final_ba: bool = False,
     progress: Progress | None = None,
     max_frames: int | None = None,
-    observe: ObserveMode = "auto",
+    observe: ObserveMode = "thread",
+    observe_processes: int = 1,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
-    ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``)."""
+    ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``thread``
+    (the default: safe from any caller), ``process`` or ``auto`` (a process for long runs), which spawn a
+    process and so need the ``if __name__ == "__main__":`` idiom in the calling script, as every spawned
+    multiprocessing program does (the CLI uses ``auto``)."""
     cfg = config or PipelineConfig()
     out_dir = Path(out)
     t_start = time.perf_counter()
@@ -158,7 +162,7 @@ def run_sequence(
         tune_malloc()
         t_loop = time.perf_counter()
         with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
-            for i, obs in enumerate(observed(pipeline, frames, observe)):
+            for i, obs in enumerate(observed(pipeline, frames, observe, observe_processes)):
                 pipeline.track(obs)
                 if progress is not None:
                     progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
