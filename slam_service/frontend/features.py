@@ -214,10 +214,16 @@ class FeatureDetector:
         angle = intensity_centroid_angle(img, corners.uv)
         # ORB's patch is 31 px at sigma_D = 1; larger Harris scales get proportionally larger patches.
         size = 31.0 * corners.scale
-        kps = [
-            cv2.KeyPoint(float(u), float(v), float(s), float(a), float(r), 0, i)
-            for i, ((u, v), s, a, r) in enumerate(zip(corners.uv, size, angle, corners.response, strict=True))
-        ]
+        # Python floats first (tolist): building KeyPoints from numpy scalars costs 3x as much
+        rows = zip(
+            corners.uv[:, 0].tolist(),
+            corners.uv[:, 1].tolist(),
+            size.tolist(),
+            angle.tolist(),
+            corners.response.tolist(),
+            strict=True,
+        )
+        kps = [cv2.KeyPoint(u, v, s, a, r, 0, i) for i, (u, v, s, a, r) in enumerate(rows)]
         describer = self._sift_describer if c.descriptor == "sift" else self._orb_describer
         if describer is None:
             raise FeatureError(f"unknown descriptor {c.descriptor!r}; use orb or sift")
