@@ -207,13 +207,14 @@ def start_server(
     max_live: int,
     prio: Priority | None = None,
     timeout_s: float = 90.0,
+    extra: Sequence[str] = (),
 ) -> Server:
     """``slam-service serve`` (mode cli), or this module's :func:`serve_main` (max-live, no-workers), on
     port 0; waits for its ``listening on URL`` line. ``prio``: the workers' niceness and scheduling
     (max-live only)."""
     base = ["--data-dir", str(data_dir), "--port", "0", "--log-level", "warning"]
     if mode == "cli":
-        cmd = [sys.executable, "-m", "slam_service.cli", "serve", *base]
+        cmd = [sys.executable, "-m", "slam_service.cli", "serve", *base, *extra]
         cap: int | None = CPUS
     elif mode == "max-live":
         cmd = [sys.executable, "-m", "benchmarks.bench_service", "serve", *base, "--max-live", str(max_live)]
@@ -652,7 +653,8 @@ def run_service(
 def run_batch(args: argparse.Namespace, work: Path) -> list[BatchRun]:
     """Module docstring, 3: alternating order, ``args.reps`` repetitions of each, one server for all."""
     data = work / "batch"
-    server = start_server("cli", data, work / "batch.log", args.max_live)
+    extra = [] if args.batch_worker_nice is None else ["--batch-worker-nice", str(args.batch_worker_nice)]
+    server = start_server("cli", data, work / "batch.log", args.max_live, extra=extra)
     runs: list[BatchRun] = []
     try:
         for spec in args.batch:
@@ -995,6 +997,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--reps", type=int, default=5, help="interleaved (offline, service) pairs per batch sequence"
+    )
+    ap.add_argument(
+        "--batch-worker-nice",
+        type=int,
+        help="the server's --batch-worker-nice for the batch comparison (default: serve's, 0)",
     )
     ap.add_argument("--command-timeout", type=float, default=900.0, help="per batch command [s]")
     ap.add_argument("--work-dir", default=str(REPO / "data" / "bench"), help="data dirs and outputs go here")

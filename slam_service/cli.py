@@ -338,6 +338,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="run the workers in a CPU scheduling group of their own and SCHED_IDLE (Linux; default: on)",
     )
+    p.add_argument(
+        "--batch-worker-nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="niceness (0-19) added to the worker of a batch upload (default: the settings', 0)",
+    )
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"], default="info")
     p.set_defaults(func=_cmd_serve)
 
@@ -353,6 +360,7 @@ def serve_settings(args: argparse.Namespace) -> Settings:
         "max_live_sessions": args.max_live_sessions,
         "worker_nice": args.worker_nice,
         "worker_background": args.worker_background,
+        "batch_worker_nice": args.batch_worker_nice,
     }
     try:
         return Settings(

@@ -32,32 +32,42 @@ def _args(tmp_path: Path, *extra: str) -> list[str]:
 def test_worker_priority_options_reach_the_settings(tmp_path: Path) -> None:
     parser = build_parser()
     default = serve_settings(parser.parse_args(_args(tmp_path)))
-    assert (default.worker_nice, default.worker_background) == (10, True)  # the Settings' defaults
-    given = serve_settings(parser.parse_args(_args(tmp_path, "--worker-nice", "3", "--no-worker-background")))
-    assert (given.worker_nice, given.worker_background) == (3, False)
+    assert (default.worker_nice, default.worker_background, default.batch_worker_nice) == (10, True, 0)
+    given = serve_settings(
+        parser.parse_args(
+            _args(tmp_path, "--worker-nice", "3", "--no-worker-background", "--batch-worker-nice", "5")
+        )
+    )
+    assert (given.worker_nice, given.worker_background, given.batch_worker_nice) == (3, False, 5)
     assert serve_settings(parser.parse_args(_args(tmp_path, "--worker-nice", "0"))).worker_nice == 0
 
 
-@pytest.mark.parametrize(("value", "bound"), [("20", "19"), ("-1", "0")])
+@pytest.mark.parametrize(
+    ("option", "value", "bound"),
+    [("worker", "20", "19"), ("worker", "-1", "0"), ("batch-worker", "20", "19")],
+)
 def test_a_worker_niceness_out_of_range_is_a_one_line_error(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], value: str, bound: str
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], option: str, value: str, bound: str
 ) -> None:
-    assert main(_args(tmp_path, "--worker-nice", value)) == 2
+    assert main(_args(tmp_path, f"--{option}-nice", value)) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "worker_nice" in err[0] and bound in err[0], err
+    setting = option.replace("-", "_") + "_nice"
+    assert len(err) == 1 and err[0].count(setting) >= 1 and bound in err[0], err
     assert not (tmp_path / "data").exists()  # refused before the data directory is opened
 
 
 def test_the_session_manager_builds_engines_with_the_settings_priority(tmp_path: Path) -> None:
     settings = serve_settings(
-        build_parser().parse_args(_args(tmp_path, "--worker-nice", "4", "--no-worker-background"))
+        build_parser().parse_args(
+            _args(tmp_path, "--worker-nice", "4", "--no-worker-background", "--batch-worker-nice", "2")
+        )
     )
     state = ServiceState(settings, hooks_factory=session_manager_factory(settings))
     state.open()
     try:
         manager = state.hooks
         assert isinstance(manager, SessionManager)
-        assert (manager.worker_nice, manager.worker_background) == (4, False)
+        assert (manager.worker_nice, manager.worker_background, manager.batch_worker_nice) == (4, False, 2)
         engine = manager.engine_factory()  # what the manager opens a session with (not started here)
         assert isinstance(engine, LocalProcessEngine)
         assert (engine.nice, engine.background) == (4, False)

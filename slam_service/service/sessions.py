@@ -19,9 +19,11 @@
 - Workers run below the API's priority (``worker.lower_priority``: nice ``worker_nice``, a scheduling
   group of their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. The worker of a
   batch upload's session (its id is its operation's) runs at ``batch_worker_nice`` (default 0) in its own
-  group: an upload is one job its client waits for as a whole, and at nice +10 it yielded the CPUs to
-  every other process of the machine (benchmarks/bench_service.py on the shared 2 cores: +17 % median
-  over offline ``slam-service run``, -11..+58 % per pair, against +6.5 %, -10..+26 %, at 0). A warm spare
+  group: an upload is one job its client waits for as a whole, the same job as an offline ``slam-service
+  run`` (nice 0), and at nice +10 its group would yield the CPUs to every other process of the machine
+  (a group at +10 weighs 110 against 1024). On the shared 2-core machine the batch comparison of
+  ``benchmarks/bench_service.py`` did not separate the two (per-pair overheads spread over -19..+52 % at
+  +10 and -6..+50 % at 0, with the other load coming and going). A warm spare
   worker (``worker.SparePool``, ``warm_spares``) is kept spawned, pipeline imported, so that a session
   starts in a ready process.
 - The API's hook :meth:`frame_committed` only queues the frame: the hand-over to the worker (which may open,

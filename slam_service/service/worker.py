@@ -23,8 +23,9 @@ acknowledgements are latency work that must not queue behind it for a CPU. By de
 CPU scheduling group of its own, at the worker's niceness: the kernel shares the CPUs fairly between
 groups first, so a worker left in the API's group spends the API's share, and the API's threads then
 wait behind other groups of the machine even when the worker itself is niced (measured with
-``benchmarks/bench_service.py``, 4 live sessions on 2 shared cores: p99 acknowledgement 47 ms with the
-own group against 84 ms at nice +10 alone); (2) adds ``nice`` (default +10) to its niceness; (3) puts every
+``benchmarks/bench_service.py``, 4 live sessions on 2 shared cores, same run: p99 acknowledgement 47 ms
+with the own group against 84 ms at nice +10 alone; the group at nice 0 instead of +10: 74 against 39 ms);
+(2) adds ``nice`` (default +10) to its niceness; (3) puts every
 thread in ``SCHED_IDLE``, so within a group a waking API thread always takes the CPU first. None of this
 needs a privilege; on an idle machine a worker runs as fast as any. A worker in its own session no longer
 gets the terminal's SIGINT: it exits when its parent's pipe closes, as before.
