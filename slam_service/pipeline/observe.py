@@ -5,20 +5,28 @@ can run ahead of tracking without changing any result: the observations arrive i
 the same, bit for bit, whichever way they were made (tested).
 
 A thread overlaps only where both sides release the GIL; the tracker and the backend are Python around
-gtsam, pycolmap and numpy calls and hold it much of the time. A spawned process does not share the GIL:
+gtsam, pycolmap and numpy calls and hold it much of the time. A second process does not share the GIL:
 it receives each frame's encoded bytes (I/O stays here, so archives work unchanged) and sends back the
-observation (features, depths: ~100 kB) and its stage timings. Starting it costs about 1.5 s (imports),
-so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with two cores or more.
+observation (features, depths: ~100 kB) and its stage timings. It is a plain subprocess
+(``observer_main.py``, pickles over its stdin / stdout), not multiprocessing: it starts from any caller
+(no ``__main__`` idiom needed) and from the service's daemonic worker processes. Starting it costs about
+1.5 s (imports), so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with
+two cores or more.
 """
 
 from __future__ import annotations
 
-import multiprocessing
+import contextlib
 import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
 from collections.abc import Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, InvalidStateError, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 from slam_service.config import PipelineConfig
 from slam_service.frontend.tracker import FrameObservation
@@ -27,6 +35,12 @@ from slam_service.pipeline.slam import SensorSetup, SlamPipeline
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 ObserveMode = Literal["auto", "thread", "process"]
+
+
+class ObserverError(RuntimeError):
+    """The observer process died (the message gives its exit status)."""
+
+
 PROCESS_MIN_FRAMES = 200
 # frames in flight in the observer process: enough to hide one slow frame, few enough to bound memory
 _AHEAD = 3
@@ -70,18 +84,112 @@ _limits: object | None = None
 
 
 def _start_observer(setup: SensorSetup, config: PipelineConfig) -> None:
+    """In the observer process: its pipeline (only ``observe`` is used) and the library settings."""
     global _observer, _limits
     tune_malloc()
-    _limits = single_threaded_libraries()
-    _limits.__enter__()  # for the life of the process
+    limits = single_threaded_libraries()
+    limits.__enter__()  # for the life of the process
+    _limits = limits
     _observer = SlamPipeline(setup, config)
 
 
-def _observe(encoded: _EncodedFrame) -> tuple[FrameObservation, dict[str, list[float]]]:
+def observe_encoded(encoded: _EncodedFrame) -> tuple[FrameObservation, dict[str, list[float]]]:
+    """In the observer process: one frame's observation and its stage timings."""
     assert _observer is not None
     _observer.stats.stage_ms.clear()
     obs = _observer.observe(encoded.frame())
     return obs, {k: list(v) for k, v in _observer.stats.stage_ms.items()}
+
+
+def _settle(fut: Future[Any], outcome: object) -> None:
+    """Complete a future once, with an exception or a result (the sender and the reader may race)."""
+    with contextlib.suppress(InvalidStateError):
+        if isinstance(outcome, BaseException):
+            fut.set_exception(outcome)
+        else:
+            fut.set_result(outcome)
+
+
+class ObserverProcess:
+    """A second process that observes frames for ``pipeline`` (module docstring): ``submit`` a frame, get
+    a Future of its observation; the futures complete in submission order. A frame's error (a corrupt
+    image) is that future's exception; a dead process fails every pending future with ObserverError."""
+
+    def __init__(self, setup: SensorSetup, config: PipelineConfig) -> None:
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "slam_service.pipeline.observer_main"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+        )
+        assert self._proc.stdin is not None and self._proc.stdout is not None
+        self._stdin, self._stdout = self._proc.stdin, self._proc.stdout
+        self._pending: queue.Queue[Future[tuple[FrameObservation, dict[str, list[float]]]] | None] = (
+            queue.Queue()
+        )
+        self._lock = threading.Lock()  # submit() may be called from several threads
+        self._send((setup, config))
+        self._reader = threading.Thread(target=self._read, name="observer-replies", daemon=True)
+        self._reader.start()
+
+    def _send(self, message: object) -> None:
+        pickle.dump(message, self._stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        self._stdin.flush()
+
+    def submit(self, frame: Frame) -> Future[tuple[FrameObservation, dict[str, list[float]]]]:
+        """Send a frame (its images are read here); its reply completes the returned future."""
+        fut: Future[tuple[FrameObservation, dict[str, list[float]]]] = Future()
+        encoded = _EncodedFrame.of(frame)
+        with self._lock:
+            self._pending.put(fut)
+            try:
+                self._send(encoded)
+            except OSError as e:  # BrokenPipeError: the process is gone
+                _settle(fut, ObserverError(f"the observer process is gone (exit {self._proc.wait()}): {e}"))
+        return fut
+
+    def _read(self) -> None:
+        while True:
+            fut = self._pending.get()
+            if fut is None:
+                return
+            if fut.done():  # failed on sending
+                continue
+            try:
+                obs, extra = pickle.load(self._stdout)
+            except (EOFError, OSError, pickle.UnpicklingError) as e:
+                err = ObserverError(f"the observer process ended (exit {self._proc.wait()}): {e}")
+                failed: list[Future[Any] | None] = [fut]
+                while True:  # everything still pending fails the same way
+                    try:
+                        failed.append(self._pending.get_nowait())
+                    except queue.Empty:
+                        break
+                for f in failed:
+                    if f is not None:
+                        _settle(f, err)
+                return
+            _settle(fut, extra if obs is None else (obs, extra))
+
+    def close(self) -> None:
+        """Stop the process (after the frames already sent) and wait for it."""
+        with self._lock:
+            with contextlib.suppress(OSError):  # a process that is gone has nothing left to stop
+                self._send(None)
+            with contextlib.suppress(OSError):
+                self._stdin.close()
+        self._pending.put(None)
+        try:
+            self._proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._reader.join(timeout=5)
+
+    def __enter__(self) -> ObserverProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # --- in order ---------------------------------------------------------------------------------------------
@@ -100,7 +208,7 @@ def observed(
     """The observations of ``frames`` in frame order, made ahead of the caller (module docstring). In a
     process, the stage timings are added to ``pipeline.stats`` as if observed here. An error of a frame
     (a corrupt image, say) is raised when that frame's turn comes. ``processes`` observer processes share
-    the frames (in a process pool; the order of the results is the frames' order)."""
+    the frames in turn; the results come in the frames' order."""
     if choose_mode(mode, len(frames)) == "thread":
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as threads:
             pending: Future[FrameObservation] | None = None
@@ -112,24 +220,24 @@ def observed(
             if pending is not None:
                 yield pending.result()
         return
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=processes,
-        mp_context=ctx,
-        initializer=_start_observer,
-        initargs=(pipeline.setup, pipeline.config),
-    ) as pool:
-        queue: list[Future[tuple[FrameObservation, dict[str, list[float]]]]] = []
+    with contextlib.ExitStack() as stack:
+        observers = [
+            stack.enter_context(ObserverProcess(pipeline.setup, pipeline.config)) for _ in range(processes)
+        ]
+        waiting: list[Future[tuple[FrameObservation, dict[str, list[float]]]]] = []
         it = iter(frames)
+        sent = 0
         for frame in it:
-            queue.append(pool.submit(_observe, _EncodedFrame.of(frame)))
-            if len(queue) >= _AHEAD * processes:
+            waiting.append(observers[sent % processes].submit(frame))
+            sent += 1
+            if len(waiting) >= _AHEAD * processes:
                 break
-        while queue:
-            obs, timings = queue.pop(0).result()
+        while waiting:
+            obs, timings = waiting.pop(0).result()
             following = next(it, None)
             if following is not None:
-                queue.append(pool.submit(_observe, _EncodedFrame.of(following)))
+                waiting.append(observers[sent % processes].submit(following))
+                sent += 1
             for stage, values in timings.items():
                 pipeline.stats.stage_ms[stage].extend(values)
             yield obs

@@ -143,14 +143,12 @@ def run_sequence(
     final_ba: bool = False,
     progress: Progress | None = None,
     max_frames: int | None = None,
-    observe: ObserveMode = "thread",
+    observe: ObserveMode = "auto",
     observe_processes: int = 1,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
-    ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``thread``
-    (the default: safe from any caller), ``process`` or ``auto`` (a process for long runs), which spawn a
-    process and so need the ``if __name__ == "__main__":`` idiom in the calling script, as every spawned
-    multiprocessing program does (the CLI uses ``auto``)."""
+    ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
+    second process for long runs, else a thread), ``thread`` or ``process``."""
     cfg = config or PipelineConfig()
     out_dir = Path(out)
     t_start = time.perf_counter()

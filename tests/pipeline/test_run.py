@@ -142,3 +142,19 @@ def test_a_corrupt_image_observed_in_a_process_raises_the_same_clear_error(
             run_sequence(seq, "stereo", tmp_path / mode, observe=mode)  # type: ignore[arg-type]
         messages.append(str(err.value))
     assert messages[0] == messages[1] and bad.name in messages[0]
+
+
+def test_a_dead_observer_process_fails_the_pending_frames_clearly(stereo_sequence: Path) -> None:
+    from slam_service.pipeline.observe import ObserverError, ObserverProcess
+    from slam_service.pipeline.run import sensor_setup
+    from slam_service.pipeline.slam import SlamPipeline
+
+    with open_sequence(stereo_sequence) as seq:
+        pipeline = SlamPipeline(sensor_setup(seq, "stereo"))
+        with ObserverProcess(pipeline.setup, pipeline.config) as observer:
+            obs, timings = observer.submit(seq.frame_list[0]).result(timeout=60)
+            assert len(obs.features) > 100 and timings["detect"]
+            observer._proc.kill()
+            observer._proc.wait()
+            with pytest.raises(ObserverError, match="observer process"):
+                observer.submit(seq.frame_list[1]).result(timeout=60)
