@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import queue
@@ -193,9 +194,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]
         m.start()
         return m
 
+    # Uploads stay at most 2 frames ahead of the worker (16 by default): with a warm spare worker the 30
+    # frames are tracked in about a second, and the cancel test needs the upload still midway.
     app = build_service_app(
         Settings(data_dir=root),
-        routers=[uploads_router, results_router],
+        routers=[functools.partial(uploads_router, max_ahead=2), results_router],
         hooks_factory=manager,
         status_for={CapacityError: 503},
     )
