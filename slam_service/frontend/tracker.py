@@ -279,10 +279,11 @@ class Tracker:
     def _track_local_map(self, obs: FrameObservation, pred: FloatArray) -> TrackingResult:
         cfg = self.config
         local = self._local_landmarks()
-        ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_px)
+        tree = cKDTree(obs.features.uv) if len(obs.features) else None  # one per frame, for every search
+        ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_px, tree=tree)
         if len(ids) < 2 * cfg.min_inliers_weak:
             ids, feat = self._match_by_projection(
-                obs, pred, local, cfg.search_radius_wide_px, count_visible=False
+                obs, pred, local, cfg.search_radius_wide_px, tree=tree, count_visible=False
             )
         T, inl = self._pnp(obs, ids, feat)
         if T is None or inl.sum() < cfg.min_inliers_ok:
@@ -291,7 +292,7 @@ class Tracker:
             assert self._last_T_w_c is not None
             for guess in (pred, self._last_T_w_c):
                 ids_g, feat_g = self._match_by_projection(
-                    obs, guess, local, cfg.search_radius_wide_px, count_visible=False
+                    obs, guess, local, cfg.search_radius_wide_px, tree=tree, count_visible=False
                 )
                 T_g, inl_g = self._pnp(obs, ids_g, feat_g)
                 if T_g is not None and inl_g.sum() > inl.sum():
@@ -312,7 +313,7 @@ class Tracker:
             )
         # second pass: with the pose known, search a small window for more matches, then refine the pose
         # on them (no second RANSAC: the first pose already tells inliers from outliers)
-        ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px)
+        ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px, tree=tree)
         if len(ids2) > inl.sum():
             r2 = refine_pnp(
                 self.map.p_w[ids2], obs.features.uv[feat2], self.camera, T, threshold_px=cfg.pnp_threshold_px
