@@ -42,8 +42,10 @@ class ObserverError(RuntimeError):
 
 
 PROCESS_MIN_FRAMES = 200
-# frames in flight in the observer process: enough to hide one slow frame, few enough to bound memory
-_AHEAD = 3
+# frames in flight in the observer process: enough to keep it busy through a keyframe's backend update
+# (0.2-0.4 s, 5-8 frames of observing), few enough to bound memory (~0.5 MB a frame)
+_AHEAD = 16
+_PIPE_BYTES = 4 << 20
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,24 @@ def observe_encoded(encoded: _EncodedFrame) -> tuple[FrameObservation, dict[str,
     return obs, {k: list(v) for k, v in _observer.stats.stage_ms.items()}
 
 
+def _widen(fd: int) -> None:
+    """Give a pipe room for a whole frame or reply (Linux: F_SETPIPE_SZ, up to pipe-max-size, 1 MB by
+    default). With the default 64 kB, a reply is read in many small reads, and each waits for the GIL
+    while the tracker holds it: the observer then blocks on writing and the two processes take turns."""
+    try:
+        import fcntl  # POSIX; F_SETPIPE_SZ is Linux's
+    except ImportError:
+        return
+    if not hasattr(fcntl, "F_SETPIPE_SZ"):
+        return
+    for size in (_PIPE_BYTES, 1 << 20, 1 << 18):
+        try:
+            fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+            return
+        except OSError:  # above /proc/sys/fs/pipe-max-size for an unprivileged process
+            continue
+
+
 def _settle(fut: Future[Any], outcome: object) -> None:
     """Complete a future once, with an exception or a result (the sender and the reader may race)."""
     with contextlib.suppress(InvalidStateError):
@@ -123,28 +143,55 @@ class ObserverProcess:
         )
         assert self._proc.stdin is not None and self._proc.stdout is not None
         self._stdin, self._stdout = self._proc.stdin, self._proc.stdout
+        for pipe in (self._stdin, self._stdout):
+            _widen(pipe.fileno())
         self._pending: queue.Queue[Future[tuple[FrameObservation, dict[str, list[float]]]] | None] = (
             queue.Queue()
         )
         self._lock = threading.Lock()  # submit() may be called from several threads
-        self._send((setup, config))
+        # A frame's bytes (~0.4 MB) do not fit the pipe's buffer: a writer thread blocks on the pipe until
+        # the process reads them, so that submit() never waits for the observer (measured: 25 ms a frame).
+        self._outbox: queue.Queue[tuple[Future[Any] | None, object]] = queue.Queue()
+        self._writer = threading.Thread(target=self._write, name="observer-frames", daemon=True)
         self._reader = threading.Thread(target=self._read, name="observer-replies", daemon=True)
+        self._outbox.put((None, (setup, config)))
+        self._writer.start()
         self._reader.start()
 
     def _send(self, message: object) -> None:
         pickle.dump(message, self._stdin, protocol=pickle.HIGHEST_PROTOCOL)
         self._stdin.flush()
 
+    def _write(self) -> None:
+        closed = False
+        while True:
+            fut, message = self._outbox.get()
+            if closed:
+                if fut is not None:
+                    _settle(fut, ObserverError(f"the observer process is gone (exit {self._proc.wait()})"))
+                if message is None:
+                    return
+                continue
+            try:
+                self._send(message)
+            except OSError as e:  # BrokenPipeError: the process is gone
+                closed = True
+                if fut is not None:
+                    _settle(
+                        fut, ObserverError(f"the observer process is gone (exit {self._proc.wait()}): {e}")
+                    )
+            if message is None:
+                with contextlib.suppress(OSError):
+                    self._stdin.close()
+                return
+
     def submit(self, frame: Frame) -> Future[tuple[FrameObservation, dict[str, list[float]]]]:
-        """Send a frame (its images are read here); its reply completes the returned future."""
+        """Queue a frame (its images are read here); its reply completes the returned future."""
         fut: Future[tuple[FrameObservation, dict[str, list[float]]]] = Future()
         encoded = _EncodedFrame.of(frame)
-        with self._lock:
+        with self._lock:  # the reader expects the replies in the order of the outbox
             self._pending.put(fut)
-            try:
-                self._send(encoded)
-            except OSError as e:  # BrokenPipeError: the process is gone
-                _settle(fut, ObserverError(f"the observer process is gone (exit {self._proc.wait()}): {e}"))
+            self._outbox.put((fut, encoded))
         return fut
 
     def _read(self) -> None:
@@ -173,10 +220,8 @@ class ObserverProcess:
     def close(self) -> None:
         """Stop the process (after the frames already sent) and wait for it."""
         with self._lock:
-            with contextlib.suppress(OSError):  # a process that is gone has nothing left to stop
-                self._send(None)
-            with contextlib.suppress(OSError):
-                self._stdin.close()
+            self._outbox.put((None, None))  # after the frames already queued
+        self._writer.join(timeout=60)
         self._pending.put(None)
         try:
             self._proc.wait(timeout=30)
