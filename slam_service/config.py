@@ -52,6 +52,13 @@ class TrackingConfig(_Strict):
     pnp_method: Literal["pycolmap", "opencv"] = Field(
         "pycolmap", description="RANSAC PnP: pycolmap (LO-RANSAC P3P) | opencv (SQPnP RANSAC + LM)"
     )
+    motion_model_inlier_ratio: float = Field(
+        0.8,
+        gt=0,
+        le=1,
+        description="the motion model's pose, refined, is kept when it explains this share of the matches "
+        "(else RANSAC PnP; 1 = always RANSAC)",
+    )
     min_inliers_ok: int = Field(40, ge=6, description="PnP inliers for state ok")
     min_inliers_weak: int = Field(15, ge=6, description="PnP inliers for state weak (below: lost)")
     max_lost_frames: int = Field(3, ge=1, description="consecutive lost frames before re-initialising")

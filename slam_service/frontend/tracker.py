@@ -24,6 +24,9 @@ from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
 FloatArray = NDArray[np.float64]
+# Gauss-Newton iterations of a pose refinement from a close start (it converges in 3-5 to far below a
+# pixel's effect)
+_REFINE_ITERATIONS = 5
 
 
 @dataclass(frozen=True)
@@ -285,7 +288,11 @@ class Tracker:
             ids, feat = self._match_by_projection(
                 obs, pred, local, cfg.search_radius_wide_px, tree=tree, count_visible=False
             )
-        T, inl = self._pnp(obs, ids, feat)
+        # ORB-SLAM's TrackWithMotionModel: refine the predicted pose on the matches (Gauss-Newton, the
+        # outliers are those it cannot explain); RANSAC only when the prediction explains too few.
+        T, inl = self._refine_prediction(obs, pred, ids, feat)
+        if T is None:
+            T, inl = self._pnp(obs, ids, feat)
         if T is None or inl.sum() < cfg.min_inliers_ok:
             # The motion model missed (a sudden change of speed or turn rate): search wide around it,
             # then around the last pose (no motion), and keep the pose with the most inliers.
@@ -316,7 +323,12 @@ class Tracker:
         ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px, tree=tree)
         if len(ids2) > inl.sum():
             r2 = refine_pnp(
-                self.map.p_w[ids2], obs.features.uv[feat2], self.camera, T, threshold_px=cfg.pnp_threshold_px
+                self.map.p_w[ids2],
+                obs.features.uv[feat2],
+                self.camera,
+                T,
+                threshold_px=cfg.pnp_threshold_px,
+                max_iterations=_REFINE_ITERATIONS,
             )
             if r2.success and r2.num_inliers >= inl.sum():
                 assert r2.T_w_c is not None
@@ -359,6 +371,28 @@ class Tracker:
             self._last_T_kf_c = se3_inverse(self._last_kf.T_w_c) @ T
         res.T_kf_c = self._last_T_kf_c
         return res
+
+    def _refine_prediction(
+        self, obs: FrameObservation, pred: FloatArray, ids: NDArray[np.int64], feat: NDArray[np.int64]
+    ) -> tuple[FloatArray | None, NDArray[np.bool_]]:
+        """The predicted pose refined on the matches when it explains ``motion_model_inlier_ratio`` of them
+        and at least ``min_inliers_ok``; else (None, no inliers) and the caller runs RANSAC PnP."""
+        cfg = self.config
+        none = (None, np.zeros(len(ids), bool))
+        if cfg.motion_model_inlier_ratio >= 1.0 or len(ids) < cfg.min_inliers_ok:
+            return none
+        r = refine_pnp(
+            self.map.p_w[ids],
+            obs.features.uv[feat],
+            self.camera,
+            pred,
+            threshold_px=cfg.pnp_threshold_px,
+            max_iterations=_REFINE_ITERATIONS,
+        )
+        if not r.success or r.num_inliers < max(cfg.min_inliers_ok, cfg.motion_model_inlier_ratio * len(ids)):
+            return none
+        assert r.T_w_c is not None
+        return r.T_w_c, np.asarray(r.inlier_mask, bool)
 
     def _covariance(self, p_w: FloatArray, uv: FloatArray, T_w_c: FloatArray) -> FloatArray | None:
         """The pose covariance from the inliers at the backend's pixel noise model (None if degenerate)."""

@@ -23,7 +23,7 @@ import pycolmap
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
-from slam_service.geometry.lie import se3_inverse, so3_exp
+from slam_service.geometry.lie import se3_exp, se3_inverse, so3_exp
 from slam_service.geometry.triangulation import triangulate_midpoint
 
 FloatArray = NDArray[np.float64]
@@ -31,12 +31,10 @@ BoolArray = NDArray[np.bool_]
 Method = Literal["pycolmap", "opencv"]
 
 MIN_PNP_POINTS = 4
-# RANSAC PnP trials at least (pycolmap's default floor is 100).
-_PNP_MIN_TRIALS = 10
-# refine_pnp: COLMAP's refinement (Cauchy loss at 1 px) run to convergence; its default gradient
-# tolerance of 1 stops ~1e-4 rad short of the optimum.
-_REFINEMENT = pycolmap.AbsolutePoseRefinementOptions(gradient_tolerance=1e-10)
-_REFINE_ROUNDS = 3
+# refine_pnp stops when a Gauss-Newton step is below this (rad and m): far under any pixel's effect.
+_GN_STEP_TOL = 1e-10
+# RANSAC PnP trials at least (pycolmap's default floor).
+_PNP_MIN_TRIALS = 100
 MIN_ESSENTIAL_POINTS = 5
 # OpenCV's Levenberg-Marquardt PnP refinement, run to convergence: with epsilon 1e-12 it stops with
 # ~1e-6 px left on exact data; at machine epsilon it reaches ~1e-13 px in well under a millisecond.
@@ -215,59 +213,80 @@ def refine_pnp(
     *,
     normalised: bool = False,
     threshold_px: float = 2.0,
+    huber_px: float = 1.0,
+    max_iterations: int = 20,
 ) -> PnPResult:
-    """Nonlinear refinement of a known pose (no RANSAC) on the correspondences within ``threshold_px`` of
-    it: pycolmap's ``refine_absolute_pose`` (notes 7.2.1); inliers are recomputed under the refined pose.
-    The cheap second pass once a RANSAC pose is known and more matches were found around it."""
+    """Nonlinear refinement of a known pose (no RANSAC): Gauss-Newton on the reprojection errors (notes
+    6.1, ours; tested against OpenCV's ``solvePnPRefineLM``), iteratively reweighted with Huber weights at
+    ``huber_px``, over the correspondences within ``threshold_px`` of the current pose (re-selected each
+    iteration); inliers are those within ``threshold_px`` of the refined pose. The cheap pass once a pose
+    is known: the motion model's prediction, or a RANSAC pose with more matches found around it."""
     if not (math.isfinite(threshold_px) and threshold_px > 0.0):
         raise EstimatorError(f"threshold_px must be finite and > 0, got {threshold_px}")
+    if not (math.isfinite(huber_px) and huber_px > 0.0):
+        raise EstimatorError(f"huber_px must be finite and > 0, got {huber_px}")
     X = _points(points_w, 3, "points_w")
     pixels, cam = _observations(points2d, camera, normalised, "points2d")
     n = X.shape[0]
     if pixels.shape[0] != n:
         raise EstimatorError(f"{n} world points but {pixels.shape[0]} image points")
-    T0 = np.asarray(T_w_c, dtype=np.float64)
-    if T0.shape != (4, 4) or not np.all(np.isfinite(T0)):
-        raise EstimatorError(f"T_w_c must be a finite 4x4 pose, got shape {T0.shape}")
+    T = np.array(T_w_c, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise EstimatorError(f"T_w_c must be a finite 4x4 pose, got shape {T.shape}")
+    # A pose composed from others (a motion model's prediction) drifts from SO(3) by rounding: take the
+    # nearest rotation (polar decomposition); anything farther off is a caller's error.
+    U, sv, Vt = np.linalg.svd(T[:3, :3])
+    if np.abs(sv - 1.0).max() > 1e-3 or np.linalg.det(U @ Vt) < 0.0:
+        raise EstimatorError(f"T_w_c: the rotation block is not a rotation (singular values {sv.tolist()})")
+    T[:3, :3] = U @ Vt
 
     def failure(reason: str) -> PnPResult:
         return PnPResult(None, None, 0, np.zeros(n, np.bool_), False, np.full(n, np.inf), reason)
 
-    T_c_w0 = se3_inverse(T0, tol=1e-6)
     usable = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(pixels), axis=1)
     idx = np.flatnonzero(usable)
+    Xu, pu = X[idx], pixels[idx]
+    for it in range(max_iterations + 1):
+        T_c_w = se3_inverse(T, tol=1e-6)
+        p_c = Xu @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+        proj, Jp = cam.project_jacobian(p_c)
+        r = proj - pu
+        e = np.linalg.norm(r, axis=1)
+        sel = np.isfinite(e) & (e < threshold_px) & (p_c[:, 2] > 0.0)
+        if np.count_nonzero(sel) < MIN_PNP_POINTS:
+            return failure(f"{np.count_nonzero(sel)} correspondences within {threshold_px} px of the pose")
+        if it == max_iterations:
+            break
+        w = np.where(e[sel] <= huber_px, 1.0, huber_px / np.maximum(e[sel], 1e-300))  # Huber IRLS weights
+        sw = np.sqrt(w)[:, None, None]
+        J = (sw * (Jp[sel] @ _pose_perturbation(p_c[sel]))).reshape(-1, 6)  # whitened (2m, 6)
+        rw = (sw[:, :, 0] * r[sel]).reshape(-1)
+        H, g = J.T @ J, J.T @ rw
+        try:
+            xi = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            return failure("the correspondences do not determine the pose (singular normal equations)")
+        T = T @ se3_exp(xi)
+        U, _sv, Vt = np.linalg.svd(T[:3, :3])
+        T[:3, :3] = U @ Vt  # products of steps drift from SO(3) by rounding
+        if float(np.linalg.norm(xi)) < _GN_STEP_TOL:
+            break
     errors = np.full(n, np.inf)
-    errors[idx] = _reprojection_errors(cam, T_c_w0, X[idx], pixels[idx])
+    errors[idx] = np.where(p_c[:, 2] > 0.0, np.where(np.isfinite(e), e, np.inf), np.inf)
     mask = errors < threshold_px
-    if np.count_nonzero(mask) < MIN_PNP_POINTS:
-        return failure(f"{np.count_nonzero(mask)} correspondences within {threshold_px} px of the pose")
-    T_w_c1, T_c_w1 = T0, T_c_w0
-    # Refine on the correspondences within the threshold, again while the refined pose takes in more.
-    for _ in range(_REFINE_ROUNDS):
-        sel = np.flatnonzero(mask)
-        result = pycolmap.refine_absolute_pose(
-            pycolmap.Rigid3d(np.ascontiguousarray(T_c_w1[:3, :])),
-            _to_colmap_pixels(pixels[sel]),
-            np.ascontiguousarray(X[sel]),
-            np.ones(sel.size, dtype=bool),
-            to_pycolmap_camera(cam),
-            _REFINEMENT,
-        )
-        if result is None:
-            return failure("pycolmap's refinement did not converge")
-        M = np.asarray(result["cam_from_world"].matrix(), dtype=np.float64)
-        T_w_c1, T_c_w1 = cam_from_world_to_T_w_c(M)
-        errors = np.full(n, np.inf)
-        errors[idx] = _reprojection_errors(cam, T_c_w1, X[idx], pixels[idx])
-        new_mask = errors < threshold_px
-        if np.array_equal(new_mask, mask):
-            break
-        mask = new_mask
-        if np.count_nonzero(mask) < MIN_PNP_POINTS:
-            break
-    if np.count_nonzero(mask) < MIN_PNP_POINTS:
-        return failure(f"the refined pose has {np.count_nonzero(mask)} inliers under {threshold_px} px")
-    return PnPResult(T_w_c1, T_c_w1, int(np.count_nonzero(mask)), mask, True, errors)
+    T_c_w = se3_inverse(T, tol=1e-6)
+    return PnPResult(T, T_c_w, int(np.count_nonzero(mask)), mask, True, errors)
+
+
+def _pose_perturbation(p_c: FloatArray) -> FloatArray:
+    """d p_c / d xi (n, 3, 6) for T_w_c exp(xi), xi = (omega, v): p_c' = exp(-xi) p_c to first order, so
+    [ [p_c]x | -I ]."""
+    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
+    zero = np.zeros_like(x)
+    hat_p = np.stack(
+        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], axis=-2
+    )
+    return np.concatenate([hat_p, np.broadcast_to(-np.eye(3), hat_p.shape)], axis=-1)
 
 
 def pose_covariance(
@@ -299,13 +318,7 @@ def pose_covariance(
             f"pose_covariance: {np.count_nonzero(ok)} points project into the camera, need 4"
         )
     p_c, proj, Jp, px = p_c[ok], proj[ok], Jp[ok], px[ok]
-    x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
-    zero = np.zeros_like(x)
-    hat_p = np.stack(
-        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], axis=-2
-    )
-    dp = np.concatenate([hat_p, np.broadcast_to(-np.eye(3), hat_p.shape)], axis=-1)  # (n, 3, 6)
-    J = (Jp @ dp).reshape(-1, 6)
+    J = (Jp @ _pose_perturbation(p_c)).reshape(-1, 6)
     r = (proj - px).reshape(-1)
     if sigma_px is None:
         s2 = float(r @ r) / max(r.size - 6, 1)
@@ -334,8 +347,7 @@ def _pnp_pycolmap(
     options.ransac.confidence = confidence
     options.ransac.max_num_trials = trials
     options.ransac.random_seed = seed
-    # COLMAP's floor of 100 trials costs ~5 ms per frame; the confidence bound stops RANSAC on its own
-    # (with a 50 % inlier ratio it asks for ~70 P3P trials at 0.9999, times dyn_num_trials_multiplier).
+    # COLMAP's floor of 100 trials: 10 saved ~1 ms a frame but moved 7-Scenes mono from 0.022 to 0.045 m
     options.ransac.min_num_trials = min(_PNP_MIN_TRIALS, trials)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     result = pycolmap.estimate_and_refine_absolute_pose(

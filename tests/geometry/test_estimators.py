@@ -185,6 +185,34 @@ def test_refine_pnp_from_a_nearby_pose(name: str) -> None:
         refine_pnp(points_w, noisy, cam, np.eye(3))
 
 
+@pytest.mark.parametrize("name", ["pinhole", "euroc"])
+def test_refine_pnp_without_huber_is_opencvs_least_squares(name: str) -> None:
+    """With the Huber threshold above every residual, our Gauss-Newton minimises the plain sum of squared
+    reprojection errors: the optimum of cv2.solvePnPRefineLM (the oracle) from the same start."""
+    import cv2
+
+    cam = CAMERAS[name]
+    rng = np.random.default_rng(9)
+    T_w_c, points_w, pixels, _ = pnp_scene(cam, rng, n=200, outlier_ratio=0.0)
+    noisy = pixels + rng.normal(scale=0.5, size=pixels.shape)
+    T0 = T_w_c.copy()
+    T0[:3, 3] += [0.003, -0.002, 0.001]
+    res = refine_pnp(points_w, noisy, cam, T0, threshold_px=10.0, huber_px=100.0)
+    assert res.success and res.T_w_c is not None and res.num_inliers == 200
+    T_c_w0 = se3_inverse(T0)
+    rvec, _ = cv2.Rodrigues(T_c_w0[:3, :3])
+    K, dist = cam.to_opencv()
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, float(np.finfo(np.float64).eps))
+    rvec, tvec = cv2.solvePnPRefineLM(
+        points_w, noisy, K, dist, rvec, T_c_w0[:3, 3].reshape(3, 1).copy(), criteria
+    )
+    T_cv = np.eye(4)
+    T_cv[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_cv[:3, 3] = tvec.ravel()
+    assert res.T_c_w is not None
+    np.testing.assert_allclose(res.T_c_w, T_cv, atol=1e-7)  # both stop within 0.1 um of the optimum
+
+
 def test_pose_covariance_equals_gtsams_marginal() -> None:
     import gtsam
     from gtsam.symbol_shorthand import L, X
