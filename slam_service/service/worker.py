@@ -8,9 +8,10 @@ the worker reads the bytes from the data dir (``files.FrameStore.read_frame``, c
 The worker has two threads. The main one answers the pipe at once: estimates and status from the state
 published after each frame, trajectories and landmarks between two frames (under the pipeline lock).
 The processing one takes queued seqs in order and runs ``SlamPipeline``; when the next frame is already
-queued (a batch, a replay) it is observed (decoded, features, depth) one frame ahead in a helper thread
-while the current one is tracked -- OpenCV releases the GIL, so the two overlap, and ``observe`` is a pure
-function of the frame, so the output does not depend on it (as ``pipeline.run``).
+queued it is observed (decoded, features, depth) one frame ahead in a helper thread while the current one
+is tracked; when a long queue waits (a batch, a replay) the frames go to an observer process instead
+(``pipeline/observe.py``, up to 16 ahead), which does not share the GIL, as the offline run does.
+``observe`` is a pure function of the frame, so the output does not depend on it (as ``pipeline.run``).
 
 gtsam is imported only in the worker process: ``worker_main`` imports the pipeline; this module's top level
 imports neither gtsam nor OpenCV (an import-linter contract and a test check it). The worker's stdout and
@@ -91,6 +92,7 @@ from slam_service.service.store import check_int
 
 if TYPE_CHECKING:  # the worker side only; see worker_main
     from slam_service.frontend.tracker import FrameObservation, TrackingResult
+    from slam_service.pipeline.observe import ObserverProcess
     from slam_service.pipeline.slam import SlamPipeline
 
 LOG_NAME: Final = "worker.log"
@@ -100,6 +102,10 @@ DEFAULT_WORKER_NICE: Final = 10
 # ... in a scheduling group of their own and the SCHED_IDLE class (module docstring, "Priority").
 DEFAULT_WORKER_BACKGROUND: Final = True
 _LOG_TAIL_BYTES: Final = 2000
+# A queue this long (a batch upload, a replay) gets an observer process, as the offline run's long runs do
+# (pipeline/observe.py); a live stream, a frame at a time, is observed in a thread. Frames in flight to it:
+_OBSERVER_MIN_QUEUE: Final = 8
+_OBSERVER_AHEAD: Final = 16
 _VERSIONED: Final = ("slam-service", "gtsam", "opencv-python-headless", "numpy", "scipy", "pycolmap")
 
 log = logging.getLogger(__name__)
@@ -347,7 +353,17 @@ class _WorkerSession:
         with self.cond:
             return self.queue[0] if self.queue and isinstance(self.queue[0], int) else None
 
-    def _observe(self, seq: int) -> FrameObservation:
+    def _peek_many(self, n: int) -> list[int]:
+        """The next (at most n) queued seqs, up to the first item that is not a frame."""
+        with self.cond:
+            out: list[int] = []
+            for item in self.queue:
+                if not isinstance(item, int) or len(out) >= n:
+                    break
+                out.append(item)
+            return out
+
+    def _frame(self, seq: int) -> Frame:
         data = self.frames.read_frame(self.session_id, seq)  # sizes and content digest checked
         parts = data.parts
 
@@ -359,41 +375,91 @@ class _WorkerSession:
 
         image = ref("image")
         assert image is not None
-        frame = Frame(data.record.t_ns, seq, image, right=ref("right"), depth=ref("depth"))
-        return self.pipeline.observe(frame)
+        return Frame(data.record.t_ns, seq, image, right=ref("right"), depth=ref("depth"))
+
+    def _observe(self, seq: int) -> FrameObservation:
+        return self.pipeline.observe(self._frame(seq))
+
+    def _start_observer(self) -> ObserverProcess | None:
+        """An observer process for a long queue (a batch, a replay), as the offline run uses one; None
+        (and the thread goes on) if it cannot start."""
+        from slam_service.pipeline.observe import ObserverProcess
+
+        try:
+            return ObserverProcess(self.pipeline.setup, self.pipeline.config)
+        except OSError as e:
+            log.warning("session %s: no observer process (%s); observing in a thread", self.session_id, e)
+            return None
+
+    def _submit(
+        self, seq: int, pool: ThreadPoolExecutor, observer: ObserverProcess | None
+    ) -> Callable[[], FrameObservation]:
+        """Start observing frame seq (in the observer process when there is one); the returned callable
+        waits for the observation (a frame's error is raised there, at its turn)."""
+        if observer is None:
+            fut = pool.submit(self._observe, seq)
+            return fut.result
+        try:
+            remote = observer.submit(self._frame(seq))
+        except Exception as e:  # raised at the frame's turn, as the thread path does
+            err = e
+
+            def fail() -> FrameObservation:
+                raise err
+
+            return fail
+
+        def result() -> FrameObservation:
+            obs, timings = remote.result()
+            for stage, values in timings.items():
+                self.pipeline.stats.stage_ms[stage].extend(values)
+            return obs
+
+        return result
 
     def _process_loop(self) -> None:
+        ahead: dict[int, Callable[[], FrameObservation]] = {}  # seq -> its observation, under way
+        observer: ObserverProcess | None = None
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as pool:
-            ahead: tuple[int, Future[FrameObservation]] | None = None
-            while True:
-                item = self._next()
-                if item is None:
-                    return
-                if isinstance(item, _ReplayCheck):
-                    self._check_replay()
-                    with self.cond:
+            try:
+                while True:
+                    item = self._next()
+                    if item is None:
+                        return
+                    if isinstance(item, _ReplayCheck):
+                        self._check_replay()
+                        with self.cond:
+                            self._release_waiters()
+                        continue
+                    seq = item
+                    queued = self._peek_many(_OBSERVER_AHEAD)
+                    if observer is None and len(queued) >= _OBSERVER_MIN_QUEUE:
+                        observer = self._start_observer()
+                    for s in [seq, *(queued if observer is not None else queued[:1])]:
+                        if s not in ahead:
+                            ahead[s] = self._submit(s, pool, observer)
+                    wait = ahead.pop(seq)
+                    for stale in [s for s in ahead if s < seq]:
+                        del ahead[stale]
+                    try:
+                        obs = wait()
+                        with self.pipeline_lock:
+                            res = self.pipeline.track(obs)
+                            events = self._frame_done(res)
+                    except (
+                        Exception
+                    ) as e:  # a bad frame never ends the session (issue 3, "Security and bad input")
+                        message = f"frame seq {seq}: {type(e).__name__}: {e}"
+                        log.warning("%s\n%s", message, traceback.format_exc())
+                        events = self._frame_failed(seq, message)
+                    for ev in events:
+                        self.send(ev)
+                    with self.cond:  # only now: a waiter's reply must follow the frame's events down the pipe
+                        self.in_progress = None
                         self._release_waiters()
-                    continue
-                seq = item
-                fut = ahead[1] if ahead is not None and ahead[0] == seq else pool.submit(self._observe, seq)
-                nxt = self._peek()
-                ahead = (nxt, pool.submit(self._observe, nxt)) if nxt is not None else None
-                try:
-                    obs = fut.result()
-                    with self.pipeline_lock:
-                        res = self.pipeline.track(obs)
-                        events = self._frame_done(res)
-                except (
-                    Exception
-                ) as e:  # a bad frame never ends the session (issue 3, "Security and bad input")
-                    message = f"frame seq {seq}: {type(e).__name__}: {e}"
-                    log.warning("%s\n%s", message, traceback.format_exc())
-                    events = self._frame_failed(seq, message)
-                for ev in events:
-                    self.send(ev)
-                with self.cond:  # only now: a waiter's reply must follow the frame's events down the pipe
-                    self.in_progress = None
-                    self._release_waiters()
+            finally:
+                if observer is not None:
+                    observer.close()
 
     def _next_id(self) -> int:
         self.event_id += 1

@@ -463,3 +463,36 @@ def test_the_keyframe_map_gives_colmap_tracks_that_reproject(setting: Setting, t
         errors_px, [50, 95, 100]
     )
     assert errors_px.size == kmap.obs_point.size and errors_px.mean() < 1.0
+
+
+def _children_cmdlines(pid: int) -> list[str]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            with contextlib.suppress(OSError):
+                out.append(Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc")
+def test_a_long_queue_is_observed_in_an_observer_process_with_the_same_results(setting: Setting) -> None:
+    """Every frame queued at once (a batch): the worker starts an observer process (pipeline/observe.py)
+    and the results are still the in-process pipeline's, bit for bit."""
+    engine = LocalProcessEngine(setting.root)
+    engine.open("w1", setting.setup, None, on_event=lambda e: None)
+    try:
+        assert engine.pid is not None
+        for seq in range(setting.n):
+            engine.ingest(seq)
+        assert _wait_for(
+            lambda: any(
+                "slam_service.pipeline.observer_main" in c for c in _children_cmdlines(engine.pid or 0)
+            ),
+            timeout=60,
+        )
+        engine.wait_processed(setting.n - 1, timeout=180)
+        traj = engine.trajectory()
+    finally:
+        engine.close()
+    np.testing.assert_array_equal(traj.t_ns, setting.ref.trajectory.t_ns)
+    np.testing.assert_array_equal(traj.poses, setting.ref.trajectory.poses)
