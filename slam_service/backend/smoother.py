@@ -334,22 +334,9 @@ class VisualBackend:
                 lm.in_graph[kf] = None
                 self._kfs[kf].landmarks[j] = None
 
-        # Pending (new or re-observed) landmarks enter once they are constrained. Those seen by this
-        # keyframe alone (most of them: the new ones) are judged at once, as _admission would one by one.
-        only_here = [j for j in observed_other if len(self._lms[j].obs) == 1]
-        quick: dict[int, str] = {}
-        if only_here:
-            P = np.stack([self._lms[j].p_w for j in only_here])
-            o = np.array([self._lms[j].obs[kf] for j in only_here], dtype=np.float64)
-            depth = ((P - T_guess[:3, 3]) @ T_guess[:3, :3])[:, 2]
-            stereo = b.is_stereo(o[:, :2], o[:, 2])
-            for j, z, st in zip(only_here, depth.tolist(), stereo.tolist(), strict=True):
-                quick[j] = "reject" if z < c.min_depth else ("enter" if st else "wait")
+        # Pending (new or re-observed) landmarks enter once they are constrained.
         for j in observed_other:
-            if j in quick:
-                verdict, kfs = quick[j], [kf]
-            else:
-                verdict, kfs = self._admission(j, horizon)
+            verdict, kfs = self._admission(j, horizon)
             if verdict == "enter":
                 self._enter(batch, j, kfs, t)
             elif verdict == "reject":

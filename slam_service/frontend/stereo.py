@@ -271,9 +271,7 @@ class StereoMatchOptions:
             ("sad_outlier_factor must be >= 0", self.sad_outlier_factor >= 0.0),
             ("left_right_check_px must be >= 0", self.left_right_check_px >= 0.0),
         ]
-        for message, ok in checks:
-            if not ok:
-                raise StereoError(f"StereoMatchOptions: {message}")
+        _raise_failed("StereoMatchOptions", checks)
 
 
 @dataclass(frozen=True)
@@ -303,6 +301,25 @@ def _grey(image: NDArray, name: str) -> NDArray[np.uint8]:
             f"{name} image must be uint8 (H, W) grey or (H, W, 3) BGR, got {image.dtype} {image.shape}"
         )
     return image
+
+
+def _rectified_pair(
+    left_image: NDArray, right_image: NDArray, fu: float, baseline: float, who: str
+) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """The grey images of a rectified pair, after checking them and the rig (the matchers' inputs)."""
+    if not (math.isfinite(fu) and fu > 0.0 and math.isfinite(baseline) and baseline > 0.0):
+        raise StereoError(f"{who}: fu and baseline must be > 0, got fu={fu}, baseline={baseline}")
+    L, R = _grey(left_image, "left"), _grey(right_image, "right")
+    if L.shape != R.shape:
+        raise StereoError(f"left and right images differ in size: {L.shape} vs {R.shape}")
+    return L, R
+
+
+def _raise_failed(what: str, checks: list[tuple[str, bool]]) -> None:
+    """StereoError naming the first failed (message, ok) check of an options class."""
+    for message, ok in checks:
+        if not ok:
+            raise StereoError(f"{what}: {message}")
 
 
 def image_pyramid(image: NDArray[np.uint8], levels: int, scale_factor: float) -> list[U8]:
@@ -467,11 +484,7 @@ def match_stereo(
     keypoint's octave with a parabola (or equiangular) fit for sub-pixel disparity, then SAD-median
     outlier rejection and a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair)."""
     opt = options or StereoMatchOptions()
-    if not (math.isfinite(fu) and fu > 0.0 and math.isfinite(baseline) and baseline > 0.0):
-        raise StereoError(f"match_stereo: fu and baseline must be > 0, got fu={fu}, baseline={baseline}")
-    L, R = _grey(left_image, "left"), _grey(right_image, "right")
-    if L.shape != R.shape:
-        raise StereoError(f"left and right images differ in size: {L.shape} vs {R.shape}")
+    L, R = _rectified_pair(left_image, right_image, fu, baseline, "match_stereo")
     if not (left.binary and right.binary):
         raise StereoError("match_stereo needs binary (ORB) descriptors on both sides")
     n = len(left)
@@ -609,9 +622,7 @@ class StereoKltOptions:
                 self.max_disparity_px is None or self.max_disparity_px > self.min_disparity_px,
             ),
         ]
-        for message, ok in checks:
-            if not ok:
-                raise StereoError(f"StereoKltOptions: {message}")
+        _raise_failed("StereoKltOptions", checks)
 
 
 def match_stereo_klt(
@@ -630,11 +641,7 @@ def match_stereo_klt(
     Against :func:`match_stereo` (ORB-SLAM's descriptor + SAD search) it saves the right image's detection
     and description; the choice between them is a configuration (``TrackingConfig.stereo_matcher``)."""
     opt = options or StereoKltOptions()
-    if not (math.isfinite(fu) and fu > 0.0 and math.isfinite(baseline) and baseline > 0.0):
-        raise StereoError(f"match_stereo_klt: fu and baseline must be > 0, got fu={fu}, baseline={baseline}")
-    L, R = _grey(left_image, "left"), _grey(right_image, "right")
-    if L.shape != R.shape:
-        raise StereoError(f"left and right images differ in size: {L.shape} vs {R.shape}")
+    L, R = _rectified_pair(left_image, right_image, fu, baseline, "match_stereo_klt")
     uv = np.asarray(uv_left, dtype=np.float64).reshape(-1, 2)
     n = uv.shape[0]
     nan = np.full(n, np.nan)

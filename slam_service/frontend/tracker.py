@@ -19,7 +19,13 @@ from slam_service.config import TrackingConfig
 from slam_service.frontend.features import Features
 from slam_service.frontend.local_map import KeyframeRecord, LocalMap
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.estimators import EstimatorError, estimate_pnp, pose_covariance, refine_pnp
+from slam_service.geometry.estimators import (
+    EstimatorError,
+    PnPResult,
+    estimate_pnp,
+    pose_covariance,
+    refine_pnp,
+)
 from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
@@ -322,14 +328,7 @@ class Tracker:
         # on them (no second RANSAC: the first pose already tells inliers from outliers)
         ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px, tree=tree)
         if len(ids2) > inl.sum():
-            r2 = refine_pnp(
-                self.map.p_w[ids2],
-                obs.features.uv[feat2],
-                self.camera,
-                T,
-                threshold_px=cfg.pnp_threshold_px,
-                max_iterations=_REFINE_ITERATIONS,
-            )
+            r2 = self._refine(obs, T, ids2, feat2)
             if r2.success and r2.num_inliers >= inl.sum():
                 assert r2.T_w_c is not None
                 T, inl, ids, feat = r2.T_w_c, np.asarray(r2.inlier_mask, bool), ids2, feat2
@@ -372,6 +371,19 @@ class Tracker:
         res.T_kf_c = self._last_T_kf_c
         return res
 
+    def _refine(
+        self, obs: FrameObservation, T_w_c: FloatArray, ids: NDArray[np.int64], feat: NDArray[np.int64]
+    ) -> PnPResult:
+        """Gauss-Newton refinement of T_w_c on the matches of landmarks ``ids`` with features ``feat``."""
+        return refine_pnp(
+            self.map.p_w[ids],
+            obs.features.uv[feat],
+            self.camera,
+            T_w_c,
+            threshold_px=self.config.pnp_threshold_px,
+            max_iterations=_REFINE_ITERATIONS,
+        )
+
     def _refine_prediction(
         self, obs: FrameObservation, pred: FloatArray, ids: NDArray[np.int64], feat: NDArray[np.int64]
     ) -> tuple[FloatArray | None, NDArray[np.bool_]]:
@@ -381,14 +393,7 @@ class Tracker:
         none = (None, np.zeros(len(ids), bool))
         if cfg.motion_model_inlier_ratio >= 1.0 or len(ids) < cfg.min_inliers_ok:
             return none
-        r = refine_pnp(
-            self.map.p_w[ids],
-            obs.features.uv[feat],
-            self.camera,
-            pred,
-            threshold_px=cfg.pnp_threshold_px,
-            max_iterations=_REFINE_ITERATIONS,
-        )
+        r = self._refine(obs, pred, ids, feat)
         if not r.success or r.num_inliers < max(cfg.min_inliers_ok, cfg.motion_model_inlier_ratio * len(ids)):
             return none
         assert r.T_w_c is not None

@@ -16,7 +16,9 @@ two cores or more.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import itertools
 import os
 import pickle
 import queue
@@ -248,12 +250,11 @@ def choose_mode(mode: ObserveMode, frames: int) -> Literal["thread", "process"]:
 
 
 def observed(
-    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto", processes: int = 1
+    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto"
 ) -> Iterator[FrameObservation]:
     """The observations of ``frames`` in frame order, made ahead of the caller (module docstring). In a
     process, the stage timings are added to ``pipeline.stats`` as if observed here. An error of a frame
-    (a corrupt image, say) is raised when that frame's turn comes. ``processes`` observer processes share
-    the frames in turn; the results come in the frames' order."""
+    (a corrupt image, say) is raised when that frame's turn comes."""
     if choose_mode(mode, len(frames)) == "thread":
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as threads:
             pending: Future[FrameObservation] | None = None
@@ -265,24 +266,14 @@ def observed(
             if pending is not None:
                 yield pending.result()
         return
-    with contextlib.ExitStack() as stack:
-        observers = [
-            stack.enter_context(ObserverProcess(pipeline.setup, pipeline.config)) for _ in range(processes)
-        ]
-        waiting: list[Future[tuple[FrameObservation, dict[str, list[float]]]]] = []
+    with ObserverProcess(pipeline.setup, pipeline.config) as observer:
         it = iter(frames)
-        sent = 0
-        for frame in it:
-            waiting.append(observers[sent % processes].submit(frame))
-            sent += 1
-            if len(waiting) >= _AHEAD * processes:
-                break
+        waiting = collections.deque(observer.submit(f) for f in itertools.islice(it, _AHEAD))
         while waiting:
-            obs, timings = waiting.pop(0).result()
+            obs, timings = waiting.popleft().result()
             following = next(it, None)
             if following is not None:
-                waiting.append(observers[sent % processes].submit(following))
-                sent += 1
+                waiting.append(observer.submit(following))
             for stage, values in timings.items():
                 pipeline.stats.stage_ms[stage].extend(values)
             yield obs

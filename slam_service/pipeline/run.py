@@ -144,7 +144,6 @@ def run_sequence(
     progress: Progress | None = None,
     max_frames: int | None = None,
     observe: ObserveMode = "auto",
-    observe_processes: int = 1,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
     ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
@@ -160,7 +159,7 @@ def run_sequence(
         tune_malloc()
         t_loop = time.perf_counter()
         with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
-            for i, obs in enumerate(observed(pipeline, frames, observe, observe_processes)):
+            for i, obs in enumerate(observed(pipeline, frames, observe)):
                 pipeline.track(obs)
                 if progress is not None:
                     progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
