@@ -394,6 +394,7 @@ def test_sigkill_of_the_worker_mid_batch_is_invisible(
 
 # -------------------------------------------------------------------------------------- crash test
 SERVE = """
+import functools
 import sys
 from pathlib import Path
 from api.routes_results import results_router
@@ -410,7 +411,9 @@ def manager(state):
 
 if __name__ == "__main__":
     settings = Settings(data_dir=Path(sys.argv[1]), port=0)
-    app = build_service_app(settings, routers=[uploads_router, results_router], hooks_factory=manager,
+    # uploads at most 2 frames ahead of the worker (as the in-process server above): the kill lands mid-batch
+    app = build_service_app(settings, routers=[functools.partial(uploads_router, max_ahead=2), results_router],
+                            hooks_factory=manager,
                             status_for={CapacityError: 503})
     serve(settings, app, log_level="warning", on_ready=lambda url: print(f"slam-service listening on {url}", flush=True))
 """
