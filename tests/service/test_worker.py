@@ -250,9 +250,12 @@ def _thread_niceness(pid: int) -> dict[int, int]:
 def _autogroup(pid: int) -> tuple[str, int] | None:
     """``/proc/PID/autogroup``: (group name, its niceness), None without autogroup scheduling."""
     try:
-        name, _, nice = Path(f"/proc/{pid}/autogroup").read_text().split()
+        fields = Path(f"/proc/{pid}/autogroup").read_text().split()
     except OSError:
         return None
+    if len(fields) != 3:  # an empty file: autogroup scheduling is off (CI's sandbox reads it so)
+        return None
+    name, _, nice = fields
     return name, int(nice)
 
 
