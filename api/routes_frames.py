@@ -13,9 +13,10 @@ checked under the database write lock, so two concurrent PUTs of one session com
 
 The answer carries a ``Server-Timing`` header (W3C) with the handler's phases [ms]: ``session``,
 ``form`` (receiving and parsing the multipart body), ``check``, ``store`` (with its steps
-``store.prepare``, ``store.write`` (parts written and fsynced), ``store.publish`` (renames to the
-content-named files, directory fsync), ``store.lock`` (waiting for the process's database writer gate),
-``store.commit`` (the row's insert + WAL fsync), and the storing thread's ``store.cpu`` time and
+``store.prepare``, ``store.queue`` (waiting for the session's segment: its puts are serialised),
+``store.write`` (the frame's record appended to the segment and flushed: the one disk flush),
+``store.lock`` (waiting for the process's database writer gate), ``store.commit`` (the row's insert,
+without a WAL fsync of its own: files.py), and the storing thread's ``store.cpu`` time and
 ``store.runqueue`` wait for a CPU), ``handoff`` (inside ``store``: queueing the frame for its worker,
 never a wait on the worker) and ``app``, the whole handler.
 
@@ -377,8 +378,8 @@ def frames_router(state: "ServiceState") -> APIRouter:
             "processed in seq order: a new frame whose seq is below the session's latest stored seq is "
             "refused with a 409 `frame-out-of-order` problem naming both (`seq`, `latest_seq`), and "
             "nothing is stored; gaps in seq are allowed. The `Server-Timing` header of a 202 gives the "
-            "time [ms] of the request's phases (`store.*`: write + fsync, database lock wait, publish, "
-            "commit)."
+            "time [ms] of the request's phases (`store.*`: wait for the session's segment, append + "
+            "flush, database lock wait, commit)."
         ),
         openapi_extra=_BODY_DOC,
         responses=problem_responses(404, 409, 415),

@@ -176,6 +176,17 @@ class ServiceState:
         )
         if removed:
             logger.warning("start-up recovery removed %d leftover files or directories: %s", removed, report)
+        if report.reindexed or report.truncated:
+            logger.warning(
+                "start-up recovery indexed %d frames from their segments again and cut %d torn tails: %s",
+                len(report.reindexed),
+                len(report.truncated),
+                report,
+            )
+        if report.unreadable:
+            logger.warning(
+                "segment records that do not match their digest (never acknowledged): %s", report.unreadable
+            )
         if report.missing:
             logger.error("files of acknowledged data are missing (data loss): %s", report.missing)
         self._frames, self._keyring, self.recovery = frames, keyring, report
@@ -294,12 +305,16 @@ class ServiceState:
                 "orphan": len(report.removed_orphans),
                 "session_dir": len(report.removed_session_dirs),
                 "missing": len(report.missing),
+                "reindexed": len(report.reindexed),
+                "truncated": len(report.truncated),
+                "unreadable": len(report.unreadable),
             }
             families.append(
                 MetricFamily(
                     "slam_startup_recovery_files",
                     "gauge",
-                    "What start-up recovery removed (temporary, orphan, session_dir) or found missing",
+                    "What start-up recovery removed (temporary, orphan, session_dir), found missing, indexed again from "
+                    "the frame segments (reindexed), cut off (truncated) or could not use (unreadable)",
                     [Sample("slam_startup_recovery_files", {"kind": k}, n) for k, n in kinds.items()],
                 )
             )

@@ -734,7 +734,7 @@ def latency_table(results: Sequence[LiveResult], period_s: float) -> str:
 
 
 PHASES: Final = ("session", "form", "check", "store", "handoff")
-STORE_STEPS: Final = ("prepare", "write", "lock", "publish", "commit")
+STORE_STEPS: Final = ("prepare", "queue", "write", "lock", "commit")
 STORE_CLOCKS: Final = ("cpu", "runqueue")
 
 
@@ -749,8 +749,8 @@ def _phase(a: Ack, name: str) -> float:
 
 def phase_table(results: Sequence[LiveResult]) -> str:
     """Where an acknowledgement's time goes: the handler's phases (its Server-Timing header: session lookup,
-    multipart receive + parse, header checks, the store's steps -- prepare, write + fsync the parts, wait
-    for the database write lock, rename + directory fsync, insert + WAL commit, the hand-over to a thread
+    multipart receive + parse, header checks, the store's steps -- prepare, wait for the session's
+    segment, append + flush the frame's record, wait for the database write lock, insert + commit, the hand-over to a thread
     and back, and over the whole store call the thread's CPU time and its wait for a CPU --, the hand-over
     to the session manager, inside the store phase since it runs in the same thread) and the rest (HTTP parsing, the event loop, the client), as medians over all
     acks and means over the slowest 1 %."""

@@ -3,26 +3,26 @@
 Layout under ``DATA_DIR``::
 
     slam.db (+ -wal, -shm)                  the SQLite index (store.Store)
-    sessions/<id>/frames/<seq>.<part>.<digest>.<ext>   frame parts: image | right | depth; digest: the
-                                             frame's content digest (16 hex digits); ext sniffed (png, ...)
+    sessions/<id>/frames/frames.seg          the session's frame segment: every frame's parts, appended
+                                             (segment.py); a frame's row names the spans of its parts
     sessions/<id>/snapshots/<upto_seq>-<token>.snap   engine snapshots (unique names: never overwritten)
     sessions/<id>/logs/                      worker process logs (text); sample logs are rows in the store
     sessions/<id>/exports/                   trajectories, maps, metrics written for download
 
-``<seq>`` is zero-padded to 10 digits so that a listing sorts. Durability rule: a frame is acknowledged
-only after its bytes are fsynced and its row is committed. ``put_frame`` writes each part to a temporary
-file in the target directory and fsyncs it, renames it to its final name and fsyncs the directory, and
-only then inserts the row (one autocommit statement: write lock, insert, WAL fsync); so a committed row
-always has its files, and a crash leaves at worst files without a row (or temporary files), which
-:meth:`FrameStore.recover` removes. Because a file is named by its frame's content, two puts of one seq
-publish the same name only with the same bytes: whichever row wins, its files are the ones in place, and
-a loser removes only the files no row names. Nothing but the insert itself runs under the database write
-lock (files used to be renamed and the directory fsynced under it, which made every other put wait for
-that and for the holder's turn on a CPU).
+Durability rule: a frame is acknowledged only after its bytes are fsynced and its row is committed.
+``put_frame`` appends the frame as one record to its session's segment and flushes it (one
+``fdatasync``), then inserts the row (one autocommit statement) without a WAL fsync of its own: the
+record holds everything the row does, and start-up recovery (:meth:`FrameStore.recover`) indexes a
+record whose row a power loss took. So an acknowledgement waits for one disk flush, not four (segment.py
+says why that count matters). Puts of one session are serialised (the segment's writer lock, held from
+the duplicate check to the row), so its records are in commit order; a put that fails after its append
+voids its record. A crash leaves at worst a torn last record, which recovery cuts off. Version-1 data
+directories (one file per part, offset 0) read as before.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import secrets
@@ -34,9 +34,11 @@ from pathlib import Path
 from typing import Final, get_args
 
 from slam_service.messages import Frame, ImageRef, SensorKind
+from slam_service.service import segment
 from slam_service.service.store import (
     ANY_OWNER,
     SESSION_ID_PATTERN,
+    ConflictError,
     FrameOrderConflict,
     FramePart,
     FrameRecord,
@@ -53,7 +55,7 @@ from slam_service.service.store import (
 DB_NAME: Final = "slam.db"
 _TMP_MARK: Final = ".tmp-"
 _SEQ_DIGITS: Final = 10
-_NAME_DIGEST: Final = 16  # hex digits of the frame's content digest in its file names
+SEGMENT_NAME: Final = "frames.seg"
 
 # The parts a frame of each sensor carries (issue 3: `image`, plus `right` or `depth` by sensor).
 SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
@@ -64,26 +66,6 @@ SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
     "rgbd": frozenset({"image", "depth"}),
 }
 assert set(SENSOR_PARTS) == set(get_args(SensorKind))
-
-# Magic numbers of the image encodings a client may send; anything else is stored as .bin.
-_MAGIC: Final = (
-    (b"\x89PNG\r\n\x1a\n", "png"),
-    (b"\xff\xd8\xff", "jpg"),
-    (b"II*\x00", "tiff"),
-    (b"MM\x00*", "tiff"),
-    (b"BM", "bmp"),
-    (b"P5", "pgm"),
-    (b"P6", "ppm"),
-    (b"RIFF", "webp"),
-)
-
-
-def sniff_extension(data: bytes) -> str:
-    """File extension for encoded image bytes, from their magic number (the bytes are not decoded)."""
-    for magic, ext in _MAGIC:
-        if data.startswith(magic):
-            return ext
-    return "bin"
 
 
 def content_sha256(parts: Mapping[str, bytes]) -> str:
@@ -175,9 +157,9 @@ class DataDir:
     def frames_dir(self, session_id: str) -> Path:
         return self.session_dir(session_id) / "frames"
 
-    def frame_path(self, session_id: str, seq: int, part: str, ext: str, digest: str) -> Path:
-        """``<seq>.<part>.<digest[:16]>.<ext>``: named by the frame's content digest (module docstring)."""
-        return self.frames_dir(session_id) / f"{seq:0{_SEQ_DIGITS}d}.{part}.{digest[:_NAME_DIGEST]}.{ext}"
+    def segment_path(self, session_id: str) -> Path:
+        """The session's frame segment (segment.py): every frame's parts, appended."""
+        return self.frames_dir(session_id) / SEGMENT_NAME
 
     def snapshots_dir(self, session_id: str) -> Path:
         return self.session_dir(session_id) / "snapshots"
@@ -250,6 +232,13 @@ class RecoveryReport:
     removed_orphans: list[str] = field(default_factory=list)
     removed_session_dirs: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
+    # Frames whose segment record was durable but whose row was not (a power loss after the acknowledgement,
+    # or a crash between flush and commit), indexed again: "<segment>: seq N".
+    reindexed: list[str] = field(default_factory=list)
+    truncated: list[str] = field(
+        default_factory=list
+    )  # torn segment tails cut off: "<segment>: N bytes at M"
+    unreadable: list[str] = field(default_factory=list)  # records whose bytes do not match their digest
 
 
 class FrameStore:
@@ -297,103 +286,111 @@ class FrameStore:
         t_ns = check_int(t_ns, "frame t_ns")
         session = self.store.get_session(session_id, owner=ANY_OWNER)
         self._check_parts(session, parts)
+        if session.state != "open":  # refused before writing anything; the insert checks it again
+            raise ConflictError(f"session {session_id!r} is {session.state}: it accepts no more frames")
         data = {name: bytes(b) for name, b in parts.items()}
         digest = content_sha256(data)
-        paths = {
-            name: self.data_dir.frame_path(session_id, seq, name, sniff_extension(b), digest)
-            for name, b in data.items()
-        }
-        record = FrameRecord(
-            session_id,
-            seq,
-            t_ns,
-            digest,
-            {name: FramePart(self.data_dir.relative(p), len(data[name])) for name, p in paths.items()},
+        path = self.data_dir.segment_path(session_id)
+        rel = self.data_dir.relative(path)
+        sent = FrameRecord(
+            session_id, seq, t_ns, digest, {n: FramePart(rel, len(b)) for n, b in data.items()}
         )
-        stored = self.store.find_frame(session_id, seq)
-        if stored is not None:  # a re-send: answer without writing anything
-            check_resend(stored, record)
-            return PutResult("duplicate", stored)
-        if in_order:  # refuse before writing anything; checked again under the write lock
-            latest = self.store.last_frame_seq(session_id)
-            if latest is not None and seq < latest:
-                raise FrameOrderConflict(session_id, seq, latest)
-        frames_dir = self.data_dir.frames_dir(session_id)
-        ensure_dir(frames_dir)
-        staged: list[Path] = []
-        published: list[Path] = []
         timings: dict[str, float] = {}
-        t_write = time.perf_counter()
-        timings["prepare"] = t_write - clock.wall0
-        status: PutStatus | None = None
-        try:
-            for name, path in paths.items():
-                staged.append(_stage(path, data[name]))
-            t_publish = time.perf_counter()
-            timings["write"] = t_publish - t_write
-            for tmp, path in zip(staged, paths.values(), strict=True):
-                os.replace(tmp, path)
-                published.append(path)
-            staged.clear()
-            fsync_dir(frames_dir)
-            timings["publish"] = time.perf_counter() - t_publish
-
-            def files_in_place() -> None:  # recover() removes files without a row under the same gate
-                gone = [str(p) for p in published if not p.is_file()]
-                if gone:
-                    raise StoreError(f"frame seq {seq} of session {session_id!r}: {gone} removed; retry")
-
-            status, stored = self.store.commit_frame(
-                record, in_order=in_order, check=files_in_place, timings=timings
-            )
-        except OSError as e:
-            raise StoreError(f"cannot write frame seq {seq} of session {session_id!r}: {e}") from e
-        finally:
-            _unlink_quietly(staged)  # a failed write
-            if status != "created" and published:
-                self._drop_unreferenced(session_id, seq, published)
+        # One writer of the session's segment at a time, append to row (segment.py): its records are in
+        # commit order, so the first live record of a seq is its committed one.
+        lock = segment.writer_lock(path)
+        t_lock = time.perf_counter()
+        with lock:
+            t_write = time.perf_counter()
+            timings["prepare"] = t_write - clock.wall0 - (t_write - t_lock)
+            timings["queue"] = t_write - t_lock
+            stored = self.store.find_frame(session_id, seq)
+            if stored is not None:  # a re-send: answer without writing anything
+                check_resend(stored, sent)
+                return PutResult("duplicate", stored, timings)
+            if in_order:  # refuse before writing anything; checked again by the insert
+                latest = self.store.last_frame_seq(session_id)
+                if latest is not None and seq < latest:
+                    raise FrameOrderConflict(session_id, seq, latest)
+            try:
+                fd = self._open_segment(session_id, path)
+            except OSError as e:
+                raise StoreError(f"cannot open the frame segment {path}: {e}") from e
+            try:
+                try:
+                    rec = segment.append(fd, seq, t_ns, digest, data, time.time_ns())
+                except OSError as e:
+                    raise StoreError(
+                        f"cannot write frame seq {seq} of session {session_id!r} to {path}: {e}"
+                    ) from e
+                timings["write"] = time.perf_counter() - t_write
+                record = FrameRecord(
+                    session_id,
+                    seq,
+                    t_ns,
+                    digest,
+                    {n: FramePart(rel, size, offset) for n, (offset, size) in rec.parts.items()},
+                    rec.written_ns,
+                )
+                status: PutStatus | None = None
+                try:
+                    # No WAL fsync of its own: the record just flushed is what makes the frame durable, and
+                    # recovery re-indexes it should the row be lost with the OS (segment.py).
+                    status, stored = self.store.commit_frame(
+                        record, in_order=in_order, timings=timings, sync=False
+                    )
+                finally:
+                    if status != "created":  # a duplicate or a failure: this record must never be indexed
+                        with contextlib.suppress(OSError):
+                            segment.void(fd, rec)
+            finally:
+                os.close(fd)
         timings.update(clock.totals())
         return PutResult(status, stored, timings)
 
-    def _drop_unreferenced(self, session_id: str, seq: int, paths: list[Path]) -> None:
-        """Remove the files a put published but did not commit, unless the stored row of its seq names them
-        (a duplicate has the same content, hence the same names). Under the writer gate, so a concurrent put
-        of the same content cannot commit a row whose files this removes meanwhile."""
-        with self.store.write():
-            try:
-                stored = self.store.find_frame(session_id, seq)
-            except StoreError:
-                stored = None
-            keep = set() if stored is None else {p.path for p in stored.parts.values()}
-            _unlink_quietly([p for p in paths if self.data_dir.relative(p) not in keep])
+    def _open_segment(self, session_id: str, path: Path) -> int:
+        """The session's segment opened for writing, created (and its name made durable) if missing."""
+        try:
+            return os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            pass
+        ensure_dir(path.parent)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fsync_dir(path.parent)
+        return fd
 
     def read_frame(self, session_id: str, seq: int, *, verify: bool = True) -> FrameData:
-        """The stored parts of a frame; with ``verify`` their sizes and content digest are checked."""
+        """The stored parts of a frame; with ``verify`` their content digest is checked."""
         record = self.store.get_frame(session_id, seq)
-        parts = {}
-        for name, part in record.parts.items():
-            path = self.data_dir.resolve(part.path)
-            try:
-                parts[name] = path.read_bytes()
-            except OSError as e:
-                raise StoreError(f"frame seq {seq} of session {session_id!r}: cannot read {path}: {e}") from e
-            if verify and len(parts[name]) != part.size:
-                raise StoreError(f"{path} has {len(parts[name])} bytes, the index says {part.size}")
+        parts = {name: self._read_part(record, name) for name in record.parts}
         if verify and content_sha256(parts) != record.sha256:
             raise StoreError(
                 f"frame seq {seq} of session {session_id!r}: content sha256 does not match the index"
             )
         return FrameData(record, parts)
 
+    def _read_part(self, record: FrameRecord, name: str) -> bytes:
+        part = record.parts[name]
+        path = self.data_dir.resolve(part.path)
+        try:
+            return segment.read_span(path, part.offset, part.size)
+        except (OSError, segment.SegmentError) as e:
+            raise StoreError(
+                f"frame seq {record.seq} of session {record.session_id!r}: cannot read its {name}: {e}"
+            ) from e
+
+    def part_name(self, record: FrameRecord, name: str) -> str:
+        """Where a frame part is, for error messages: ``path[offset:end]``."""
+        part = record.parts[name]
+        return f"{part.path}[{part.offset}:{part.offset + part.size}] (seq {record.seq} {name})"
+
     def frame_message(self, record: FrameRecord) -> Frame:
         """A :class:`~slam_service.messages.Frame` whose images are read from disk when loaded (worker side)."""
 
         def ref(name: str) -> ImageRef | None:
-            part = record.parts.get(name)
-            if part is None:
+            if name not in record.parts:
                 return None
-            path = self.data_dir.resolve(part.path)
-            return ImageRef(str(path), path.read_bytes)
+            return ImageRef(self.part_name(record, name), lambda: self._read_part(record, name))
 
         image = ref("image")
         assert image is not None  # the store requires an image part
@@ -450,14 +447,16 @@ class FrameStore:
         """Garbage-collect after a crash: temporary files, files without a row, directories of deleted
         sessions; report rows whose files are missing.
 
-        Meant for start-up. Each session is scanned under the database write lock, so it cannot delete
-        the files of a put committing concurrently (a put staged before the scan may fail and be retried).
+        Meant for start-up. Each session is scanned holding its segment's writer lock and the database
+        write lock (in put_frame's order), so no put of the session runs meanwhile; an open session's frame
+        segment is re-indexed first (``_reindex``).
         """
         report = RecoveryReport()
         if not self.data_dir.sessions_dir.is_dir():
             return report
         for d in sorted(self.data_dir.sessions_dir.iterdir()):
-            with self.store.write():
+            lock = segment.writer_lock(d / "frames" / SEGMENT_NAME)
+            with lock, self.store.write():
                 if d.name in self.store.session_ids():
                     self._recover_session(d.name, report)
                     continue
@@ -469,10 +468,55 @@ class FrameStore:
         fsync_dir(self.data_dir.sessions_dir)
         return report
 
+    def _reindex(self, session_id: str, report: RecoveryReport) -> None:
+        """Cut a torn tail off the session's segment and index its records that have no row: the first
+        live record of a seq without a row, when the session is open and the bytes match their digest. (In a
+        closed session every acknowledged row is durable: closing is a synchronous commit after them.)"""
+        path = self.data_dir.segment_path(session_id)
+        if not path.is_file():
+            return
+        rel = self.data_dir.relative(path)
+        records, end = segment.scan(path)
+        size = path.stat().st_size
+        if size > end:
+            with open(path, "r+b") as f:
+                f.truncate(end)
+                os.fsync(f.fileno())
+            report.truncated.append(f"{rel}: {size - end} bytes at {end}")
+        if self.store.get_session(session_id, owner=ANY_OWNER).state != "open":
+            return
+        indexed = {f.seq for f in self.store.list_frames(session_id)}
+        for rec in records:
+            if not rec.live or rec.seq in indexed:
+                continue
+            indexed.add(rec.seq)  # the first live record of a seq is the one that was committed
+            record = FrameRecord(
+                session_id,
+                rec.seq,
+                rec.t_ns,
+                rec.sha256,
+                {n: FramePart(rel, size, offset) for n, (offset, size) in rec.parts.items()},
+                rec.written_ns,
+            )
+            try:
+                data = {n: self._read_part(record, n) for n in record.parts}
+            except StoreError as e:
+                report.unreadable.append(f"{rel}: seq {rec.seq}: {e}")
+                continue
+            if content_sha256(data) != rec.sha256:
+                report.unreadable.append(
+                    f"{rel}: seq {rec.seq} at {rec.offset}: bytes do not match the digest"
+                )
+                continue
+            self.store.commit_frame(record)
+            report.reindexed.append(f"{rel}: seq {rec.seq}")
+
     def _recover_session(self, session_id: str, report: RecoveryReport) -> None:
+        self._reindex(session_id, report)
         referenced: dict[str, int] = {}
         for f in self.store.list_frames(session_id):
-            referenced.update({p.path: p.size for p in f.parts.values()})
+            for p in f.parts.values():
+                referenced[p.path] = max(referenced.get(p.path, 0), p.offset + p.size)
         for s in self.store.list_snapshots(session_id):
             referenced[s.path] = s.size
         session_dir = self.data_dir.session_dir(session_id)
@@ -497,5 +541,5 @@ class FrameStore:
             path = self.data_dir.resolve(rel)
             if not path.is_file():
                 report.missing.append(f"{rel}: missing")
-            elif path.stat().st_size != size:
-                report.missing.append(f"{rel}: {path.stat().st_size} bytes, the index says {size}")
+            elif path.stat().st_size < size:
+                report.missing.append(f"{rel}: {path.stat().st_size} bytes, the index needs {size}")

@@ -1,6 +1,6 @@
 """The service's durable index: SQLite in WAL mode (issue 3, "Embedded default"; DESIGN.md, "Durability").
 
-Tables: ``sessions``, ``frames`` (the index of frame files written by :mod:`.files`), ``operations``,
+Tables: ``sessions``, ``frames`` (the index of the frame segments written by :mod:`.files`), ``operations``,
 ``idempotency_keys``, ``api_keys`` (hashes only, see :mod:`.keys`), ``snapshots`` and the sample logs
 ``imu_samples`` / ``odometry_samples`` / ``gps_samples``, plus ``schema_migrations`` (one row per applied
 migration; the schema version is its largest ``version``).
@@ -22,7 +22,8 @@ lock slept up to ~100 ms after it was free, while a gate's waiter wakes when the
 (``benchmarks/bench_service.py``, 4 live sessions: the slowest 1 % of the acknowledgements waited
 168 ms on average for the lock before, 18-27 ms for the gate after, mostly for the holder's WAL fsync). The busy handler
 still arbitrates between processes. ``synchronous=FULL``: a committed transaction survives power loss, not
-just a process crash (a frame is acknowledged only after its row is durable, issue 3). Calls block, so do
+just a process crash; except a frame's row, committed at ``NORMAL`` because its segment record, flushed
+before, is what makes the frame durable (files.py, segment.py). Calls block, so do
 not call them on the event loop thread itself.
 
 Timestamps are ``int`` nanoseconds (DESIGN.md, "Conventions"): ``*_ns`` columns are Unix time from
@@ -192,7 +193,16 @@ class Migration:
     statements: tuple[str, ...]
 
 
-MIGRATIONS: Final = (Migration(1, "initial schema", _V1),)
+# A frame part is a span of a file: its session's segment (segment.py) since v2; a v1 row (a file per part)
+# reads as the whole file, offset 0.
+_V2: Final = tuple(
+    f"ALTER TABLE frames ADD COLUMN {p}_offset INTEGER NOT NULL DEFAULT 0" for p in FRAME_PARTS
+)
+
+MIGRATIONS: Final = (
+    Migration(1, "initial schema", _V1),
+    Migration(2, "frame parts as spans of a segment file", _V2),
+)
 SCHEMA_VERSION: Final = MIGRATIONS[-1].version
 
 
@@ -211,6 +221,7 @@ class SessionRecord:
 class FramePart:
     path: str  # relative to the data directory (files.DataDir)
     size: int
+    offset: int = 0  # of the part's first byte in the file (segment.py)
 
 
 @dataclass(frozen=True)
@@ -607,7 +618,7 @@ class Store:
     @staticmethod
     def _frame(row: sqlite3.Row) -> FrameRecord:
         parts = {
-            p: FramePart(row[f"{p}_path"], row[f"{p}_bytes"])
+            p: FramePart(row[f"{p}_path"], row[f"{p}_bytes"], row[f"{p}_offset"])
             for p in FRAME_PARTS
             if row[f"{p}_path"] is not None
         }
@@ -632,6 +643,7 @@ class Store:
         in_order: bool = False,
         check: Callable[[], None] | None = None,
         timings: dict[str, float] | None = None,
+        sync: bool = True,
     ) -> tuple[PutStatus, FrameRecord]:
         """Insert ``frame`` unless its seq is taken; its files must already be durable and in place.
 
@@ -642,7 +654,9 @@ class Store:
         that its files are still there). The insert is one statement in autocommit mode: SQLite takes the
         write lock, inserts and commits (WAL fsync) inside one call that releases the GIL, so the lock is
         never held while this thread waits for the GIL. ``timings`` receives ``lock`` (waiting for the
-        gate) and ``commit`` (the statement) [s].
+        gate) and ``commit`` (the statement) [s]. ``sync=False`` commits without the WAL fsync
+        (``synchronous=NORMAL`` for this statement: the row survives a process crash, not a power loss),
+        for a frame whose segment record is already durable and re-indexed by recovery (segment.py).
         """
         check_int(frame.seq, "frame seq")
         check_int(frame.t_ns, "frame t_ns")
@@ -651,10 +665,12 @@ class Store:
                 f"frame parts must be 'image' plus optional 'right'/'depth', got {sorted(frame.parts)}"
             )
         cols = [frame.parts.get(p) for p in FRAME_PARTS]
-        values = [v for c in cols for v in ((None, None) if c is None else (c.path, c.size))]
+        values = [v for c in cols for v in ((None, None, 0) if c is None else (c.path, c.size, c.offset))]
         taken = "seq >= ?" if in_order else "seq = ?"
+        names = ", ".join(f"{p}_path, {p}_bytes, {p}_offset" for p in FRAME_PARTS)
         sql = (
-            "INSERT INTO frames SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ? "
+            f"INSERT INTO frames (session_id, seq, t_ns, sha256, {names}, committed_ns) "
+            f"SELECT ?, ?, ?, ?, {', '.join('?' * 3 * len(FRAME_PARTS))}, ? "
             "WHERE EXISTS (SELECT 1 FROM sessions WHERE id = ? AND state = 'open') "
             f"AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND {taken})"
         )
@@ -665,11 +681,17 @@ class Store:
             t1 = time.perf_counter()
             if check is not None:
                 check()
-            now = self._clock()
+            now = frame.committed_ns or self._clock()
             try:
-                cur = h.conn.execute(
-                    sql, (sid, frame.seq, frame.t_ns, frame.sha256, *values, now, sid, sid, frame.seq)
-                )
+                if not sync:
+                    h.conn.execute("PRAGMA synchronous = NORMAL")
+                try:
+                    cur = h.conn.execute(
+                        sql, (sid, frame.seq, frame.t_ns, frame.sha256, *values, now, sid, sid, frame.seq)
+                    )
+                finally:
+                    if not sync:
+                        h.conn.execute("PRAGMA synchronous = FULL")
             except sqlite3.Error as e:
                 raise StoreError(
                     f"{self.path}: cannot insert frame seq {frame.seq} of session {sid!r}: {e}"

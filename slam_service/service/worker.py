@@ -371,7 +371,7 @@ class _WorkerSession:
             if name not in parts:
                 return None
             blob = parts[name]
-            return ImageRef(data.record.parts[name].path, lambda: blob)
+            return ImageRef(self.frames.part_name(data.record, name), lambda: blob)
 
         image = ref("image")
         assert image is not None

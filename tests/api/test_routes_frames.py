@@ -179,7 +179,8 @@ def test_a_frame_is_acknowledged_durable_and_read_back_byte_for_byte(tmp_path: P
         assert stored.parts == parts
         assert stored.record.t_ns == ack["t_ns"]
         for name, part in stored.record.parts.items():
-            assert (tmp_path / "data" / part.path).read_bytes() == parts[name]
+            blob = (tmp_path / "data" / part.path).read_bytes()  # the session's segment: the part's span
+            assert blob[part.offset : part.offset + part.size] == parts[name]
     finally:
         other.close()
 
@@ -258,7 +259,7 @@ def test_an_ack_says_where_its_time_went(client: TestClient) -> None:
     for item in r.headers["server-timing"].split(","):
         name, dur = item.strip().split(";dur=")
         entries[name] = float(dur)
-    steps = ("store.prepare", "store.write", "store.lock", "store.publish", "store.commit")
+    steps = ("store.prepare", "store.queue", "store.write", "store.lock", "store.commit")
     assert {"session", "form", "check", "store", *steps, "store.cpu", "app"} <= set(entries)
     assert all(v >= 0 for v in entries.values())
     phases = sum(entries[k] for k in ("session", "form", "check", "store"))

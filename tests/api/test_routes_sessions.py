@@ -240,7 +240,7 @@ def test_delete_removes_rows_and_files(tmp_path: Path) -> None:
         sid = create(c)["id"]
         assert c.put(f"/v1/sessions/{sid}/frames/0", **png_frame()).status_code == 202
         session_dir = tmp_path / "data" / "sessions" / sid
-        assert any(session_dir.rglob("*.png"))
+        assert (session_dir / "frames" / "frames.seg").stat().st_size > 0
         r = c.delete(f"/v1/sessions/{sid}")
         assert r.status_code == 204 and r.content == b""
         assert not session_dir.exists()

@@ -1,36 +1,47 @@
-"""slam_service.service.files: data directory layout, write_durable's fsync/rename order (observed through
-os), put_frame's idempotency (same bytes -> duplicate, other bytes -> ConflictError, racing threads -> one
-'created'), files-before-row (checked from an independent sqlite3 connection), recover() and crash
-tests: child processes killed with SIGKILL at random and at chosen points, then recovered."""
+"""slam_service.service.files and .segment: data directory layout, write_durable's fsync/rename order
+(observed through os), the segment's record format (parsed here independently with struct / zlib / json),
+put_frame's idempotency (same bytes -> duplicate, other bytes -> ConflictError, racing threads -> one
+'created'), record-flushed-before-row (checked from an independent sqlite3 connection), recover() (torn
+tails, lost rows indexed again, void records, closed sessions) and crash tests: child processes killed with
+SIGKILL at random and at chosen points, then recovered."""
 
 from __future__ import annotations
 
 import hashlib
 import inspect
+import json
 import os
 import signal
 import sqlite3
+import struct
 import subprocess
 import sys
 import textwrap
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from slam_service.service import files as files_module
+from slam_service.service import segment
 from slam_service.service.files import (
     DataDir,
     FrameStore,
     RecoveryReport,
     content_sha256,
-    sniff_extension,
     write_durable,
 )
-from slam_service.service.store import ANY_OWNER, ConflictError, NotFoundError, StoreError
+from slam_service.service.store import (
+    ANY_OWNER,
+    ConflictError,
+    FramePart,
+    FrameRecord,
+    NotFoundError,
+    StoreError,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -67,16 +78,35 @@ def _frame_files(fs: FrameStore) -> set[str]:
     return _files_under(fs.data_dir.root) - {"slam.db", "slam.db-wal", "slam.db-shm"}
 
 
+def parse_segment(path: Path) -> list[dict[str, object]]:
+    """The documented record format (segment.py), read independently: magic, u32-be header length, JSON
+    header, u32-be CRC-32 of the header, the parts' bytes in the header's order."""
+    blob, out, at = path.read_bytes(), [], 0
+    while at < len(blob):
+        magic, n = struct.unpack(">4sI", blob[at : at + 8])
+        header = blob[at + 8 : at + 8 + n]
+        (crc,) = struct.unpack(">I", blob[at + 8 + n : at + 12 + n])
+        assert magic in (b"SSF1", b"SSFX") and crc == zlib.crc32(header)
+        h = json.loads(header)
+        at += 12 + n
+        parts = {}
+        for name, size in h["parts"]:
+            parts[name] = blob[at : at + size]
+            at += size
+        out.append({"live": magic == b"SSF1", **h, "bytes": parts})
+    return out
+
+
+def read_part(root: Path, part: object) -> bytes:
+    """A part's bytes straight from its file span (FramePart: path, size, offset)."""
+    blob = (root / part.path).read_bytes()  # type: ignore[attr-defined]
+    return blob[part.offset : part.offset + part.size]  # type: ignore[attr-defined]
+
+
 # -- helpers and layout ------------------------------------------------------------------------------
 
 
-def test_sniff_extension_and_content_digest() -> None:
-    assert [sniff_extension(b) for b in (PNG + b"x", JPG + b"x", b"P5\n1 1\n255\n\x00", b"??")] == [
-        "png",
-        "jpg",
-        "pgm",
-        "bin",
-    ]
+def test_content_digest() -> None:
     parts = {"right": b"\x00\x01", "image": PNG}
     assert content_sha256(parts) == oracle_sha256(parts)
     # The framing keeps part boundaries: moving a byte from one part to the other changes the digest.
@@ -87,11 +117,7 @@ def test_data_dir_paths_and_session_id_check(tmp_path: Path) -> None:
     d = DataDir(tmp_path)
     root = tmp_path.resolve()
     assert d.db_path == root / "slam.db"
-    digest = "0123456789abcdef" * 4
-    assert (
-        d.frame_path("s1", 42, "depth", "png", digest)
-        == root / "sessions/s1/frames/0000000042.depth.0123456789abcdef.png"
-    )
+    assert d.segment_path("s1") == root / "sessions/s1/frames/frames.seg"
     assert d.snapshots_dir("s1") == root / "sessions/s1/snapshots"
     assert d.logs_dir("s1") == root / "sessions/s1/logs"
     assert d.exports_dir("s1") == root / "sessions/s1/exports"
@@ -140,19 +166,29 @@ def test_put_frame_layout_bytes_and_digest(fs: FrameStore) -> None:
     r = fs.put_frame(s.id, 3, 1_305_031_102_175_304_000, parts)
     assert r.status == "created"
     rec = r.record
-    name = oracle_sha256(parts)[:16]  # files are named by the frame's content digest
-    assert rec.parts["image"].path == f"sessions/{s.id}/frames/0000000003.image.{name}.jpg"
-    assert rec.parts["depth"].path == f"sessions/{s.id}/frames/0000000003.depth.{name}.png"
+    seg = f"sessions/{s.id}/frames/frames.seg"
+    assert {p.path for p in rec.parts.values()} == {seg}
     assert {k: p.size for k, p in rec.parts.items()} == {"image": 7, "depth": 108}
     assert rec.sha256 == oracle_sha256(parts)
     root = fs.data_dir.root
-    assert (root / rec.parts["image"].path).read_bytes() == parts["image"]
-    assert (root / rec.parts["depth"].path).read_bytes() == parts["depth"]
+    assert read_part(root, rec.parts["image"]) == parts["image"]
+    assert read_part(root, rec.parts["depth"]) == parts["depth"]
+    (record,) = parse_segment(root / seg)
+    assert record == {
+        "live": True,
+        "seq": 3,
+        "t_ns": 1_305_031_102_175_304_000,
+        "sha256": oracle_sha256(parts),
+        "parts": [["depth", 108], ["image", 7]],
+        "written_ns": rec.committed_ns,
+        "bytes": parts,
+    }
     assert fs.store.get_frame(s.id, 3) == rec
     assert fs.read_frame(s.id, 3).parts == parts
     msg = fs.frame_message(rec)
     assert (msg.seq, msg.t_ns, msg.right) == (3, 1_305_031_102_175_304_000, None)
     assert msg.image.load() == parts["image"]
+    assert msg.image.name.startswith(f"{seg}[") and "(seq 3 image)" in msg.image.name
     assert msg.depth is not None and msg.depth.load() == parts["depth"]
 
 
@@ -168,8 +204,9 @@ def test_put_frame_is_idempotent(fs: FrameStore) -> None:
         fs.put_frame(s.id, 5, 100, {"image": parts["image"], "right": parts["right"] + b"!"})
     with pytest.raises(ConflictError, match=rf"frame seq 5 of session '{s.id}'.*t_ns 101 sent, 100 stored"):
         fs.put_frame(s.id, 5, 101, parts)
-    # Neither the duplicate nor the conflicts touched the files.
+    # Neither the duplicate nor the conflicts touched the segment.
     assert {p: (fs.data_dir.root / p).stat().st_mtime_ns for p in _frame_files(fs)} == files_before
+    assert len(parse_segment(fs.data_dir.segment_path(s.id))) == 1
     assert fs.read_frame(s.id, 5).parts == parts
 
 
@@ -194,30 +231,30 @@ def test_put_frame_input_errors(fs: FrameStore) -> None:
     assert _frame_files(fs) == set()  # nothing was left behind by the refused puts
 
 
-def test_files_are_in_place_before_the_row_is_committed(
+def test_the_record_is_flushed_before_the_row_is_committed_without_a_wal_fsync(
     fs: FrameStore, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     s = fs.store.create_session("stereo", {}, owner_key_id=None)
     parts = frame_parts(1, 0)
     seen: list[tuple[bool, bool]] = []
-    real = files_module.fsync_dir
+    real = os.fdatasync
 
-    def fsync_dir(path: Path) -> None:
-        real(path)
-        if path.name == "frames":  # the publish step: the files are renamed into place
-            raw = sqlite3.connect(fs.data_dir.db_path)
-            row = raw.execute("SELECT 1 FROM frames WHERE session_id = ? AND seq = 0", (s.id,)).fetchone()
-            raw.close()
-            image = fs.data_dir.frame_path(s.id, 0, "image", "png", oracle_sha256(parts))
-            on_disk = image.read_bytes() == parts["image"]
-            seen.append((on_disk, row is not None))
+    def fdatasync(fd: int) -> None:
+        real(fd)
+        raw = sqlite3.connect(fs.data_dir.db_path)
+        row = raw.execute("SELECT 1 FROM frames WHERE session_id = ? AND seq = 0", (s.id,)).fetchone()
+        raw.close()
+        records = parse_segment(fs.data_dir.segment_path(s.id))
+        seen.append((records[-1]["bytes"] == parts, row is not None))
 
-    monkeypatch.setattr(files_module, "fsync_dir", fsync_dir)
+    monkeypatch.setattr(segment.os, "fdatasync", fdatasync)
     fs.put_frame(s.id, 0, 0, parts)
-    assert seen == [(True, False)]  # files durable and in place, row not yet visible
+    assert seen == [(True, False)]  # one flush: the record whole on disk, the row not yet visible
     raw = sqlite3.connect(fs.data_dir.db_path)
     assert raw.execute("SELECT sha256 FROM frames WHERE seq = 0").fetchone()[0] == oracle_sha256(parts)
     raw.close()
+    # The other writes of the store keep synchronous=FULL (the frame insert switches it back).
+    assert fs.store._holder().conn.execute("PRAGMA synchronous").fetchone()[0] == 2
 
 
 def _race(
@@ -255,21 +292,29 @@ def test_racing_puts_of_one_seq_have_one_winner(fs: FrameStore, same_bytes: bool
         outcomes = _race(fs, s.id, seq, variants)
         assert sorted(o for _, o in outcomes) == sorted(["created"] + [loser] * (n - 1))
         winner = next(i for i, o in outcomes if o == "created")
-        assert fs.read_frame(s.id, seq).parts == variants[winner]  # the files are the winner's bytes
-    assert fs.recover().removed_temporary == []
+        assert fs.read_frame(s.id, seq).parts == variants[winner]  # the stored bytes are the winner's
+    assert fs.recover() == RecoveryReport()
     assert _frame_files(fs) == {p.path for f in fs.store.list_frames(s.id) for p in f.parts.values()}
+    # The losers saw the winner's row before writing: one live record per seq, nothing else.
+    assert [(r["seq"], r["live"]) for r in parse_segment(fs.data_dir.segment_path(s.id))] == [
+        (seq, True) for seq in range(4)
+    ]
 
 
 def test_read_frame_detects_damaged_files(fs: FrameStore) -> None:
     s = fs.store.create_session("mono", {}, owner_key_id=None)
     rec = fs.put_frame(s.id, 0, 0, {"image": PNG + b"abcdef"}).record
-    path = fs.data_dir.root / rec.parts["image"].path
-    path.write_bytes(PNG + b"abcdeF")
+    part = rec.parts["image"]
+    path = fs.data_dir.root / part.path
+    blob = path.read_bytes()
+    path.write_bytes(blob[:-1] + b"F")
     with pytest.raises(StoreError, match=f"frame seq 0 of session '{s.id}': content sha256 does not match"):
         fs.read_frame(s.id, 0)
     assert fs.read_frame(s.id, 0, verify=False).parts["image"].endswith(b"F")
-    path.write_bytes(PNG)
-    with pytest.raises(StoreError, match="has 8 bytes, the index says 14"):
+    path.write_bytes(blob[: part.offset + 8])
+    with pytest.raises(
+        StoreError, match=f"cannot read its image: .*8 bytes at offset {part.offset}, the index says 14"
+    ):
         fs.read_frame(s.id, 0)
 
 
@@ -303,18 +348,29 @@ def test_delete_session_removes_rows_and_files(fs: FrameStore) -> None:
 def test_recover_removes_orphans_and_reports_missing_files(fs: FrameStore) -> None:
     s = fs.store.create_session("mono", {}, owner_key_id=None)
     kept = fs.put_frame(s.id, 0, 0, {"image": PNG + b"0"}).record
-    gone = fs.put_frame(s.id, 1, 1, {"image": PNG + b"1"}).record
+    gone = fs.put_frame(s.id, 1, 1, {"image": PNG + b"1" * 100}).record
     snap = fs.put_snapshot(s.id, 0, b"snap")
     frames = fs.data_dir.frames_dir(s.id)
-    (frames / "0000000002.image.png").write_bytes(PNG)  # published, row never committed
+    # A version-1 frame (a file per part, offset 0) with its row: still read, kept.
+    v1 = frames / "0000000005.image.0123456789abcdef.png"
+    v1.write_bytes(PNG + b"5")
+    old = FrameRecord(
+        s.id, 5, 5, content_sha256({"image": PNG + b"5"}), {"image": FramePart(fs.data_dir.relative(v1), 9)}
+    )
+    fs.store.commit_frame(old)
+    assert fs.read_frame(s.id, 5).parts == {"image": PNG + b"5"}
+    (frames / "0000000002.image.png").write_bytes(PNG)  # a version-1 file whose row was never committed
     (frames / ".0000000003.image.png.tmp-abc123").write_bytes(PNG)  # staged, never published
     (fs.data_dir.snapshots_dir(s.id) / "0000000005-dead.snap").write_bytes(b"x")
     fs.data_dir.exports_dir(s.id).mkdir()
     (fs.data_dir.exports_dir(s.id) / "trajectory.tum").write_text("kept: exports are not indexed")
     deleted = fs.data_dir.sessions_dir / "0123abcd"  # a session whose row was deleted before its files
     (deleted / "frames").mkdir(parents=True)
-    (deleted / "frames" / "0000000000.image.png").write_bytes(PNG)
-    (fs.data_dir.root / gone.parts["image"].path).unlink()  # simulated loss: must be reported
+    (deleted / "frames" / "frames.seg").write_bytes(b"SSF1")
+    seg = fs.data_dir.segment_path(s.id)
+    cut = gone.parts["image"].offset + 50
+    with open(seg, "r+b") as f:  # simulated loss of frame 1's bytes: must be reported
+        f.truncate(cut)
     report = fs.recover()
     assert report.removed_orphans == [
         f"sessions/{s.id}/frames/0000000002.image.png",
@@ -322,13 +378,88 @@ def test_recover_removes_orphans_and_reports_missing_files(fs: FrameStore) -> No
     ]
     assert report.removed_temporary == [f"sessions/{s.id}/frames/.0000000003.image.png.tmp-abc123"]
     assert report.removed_session_dirs == ["sessions/0123abcd"]
-    assert report.missing == [f"{gone.parts['image'].path}: missing"]
+    end = kept.parts["image"].offset + kept.parts["image"].size
+    assert report.truncated == [f"{gone.parts['image'].path}: {cut - end} bytes at {end}"]  # the torn record
+    assert report.missing == [
+        f"{gone.parts['image'].path}: {end} bytes, the index needs {cut - 50 + gone.parts['image'].size}"
+    ]
+    assert seg.stat().st_size == end
     assert _frame_files(fs) == {
         kept.parts["image"].path,
+        old.parts["image"].path,
         snap.path,
         f"sessions/{s.id}/exports/trajectory.tum",
     }
-    assert fs.recover().removed_orphans == []  # idempotent
+    again = fs.recover()  # idempotent
+    assert (again.removed_orphans, again.truncated, again.reindexed) == ([], [], [])
+
+
+def _drop_rows(fs: FrameStore, session_id: str, seqs: list[int]) -> None:
+    """What a power loss does to frame rows committed without their own WAL fsync: they are gone."""
+    raw = sqlite3.connect(fs.data_dir.db_path)
+    raw.executemany("DELETE FROM frames WHERE session_id = ? AND seq = ?", [(session_id, q) for q in seqs])
+    raw.commit()
+    raw.close()
+
+
+def test_recover_indexes_again_the_frames_whose_rows_were_lost(fs: FrameStore) -> None:
+    s = fs.store.create_session("stereo", {}, owner_key_id=None)
+    before = {seq: fs.put_frame(s.id, seq, 1_000 + seq, frame_parts(3, seq)).record for seq in range(5)}
+    _drop_rows(fs, s.id, [2, 4])
+    assert [f.seq for f in fs.store.list_frames(s.id)] == [0, 1, 3]
+    report = fs.recover()
+    seg = f"sessions/{s.id}/frames/frames.seg"
+    assert report.reindexed == [f"{seg}: seq 2", f"{seg}: seq 4"]
+    assert (report.missing, report.truncated, report.unreadable, report.removed_orphans) == ([], [], [], [])
+    assert fs.store.list_frames(s.id) == list(before.values())  # spans, digest, t_ns and time of writing
+    for seq in range(5):
+        assert fs.read_frame(s.id, seq).parts == frame_parts(3, seq)
+    assert fs.recover() == RecoveryReport()
+
+
+def test_recover_never_indexes_void_records_torn_tails_or_closed_sessions(
+    fs: FrameStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    s = fs.store.create_session("stereo", {}, owner_key_id=None)
+    fs.put_frame(s.id, 0, 0, frame_parts(4, 0))
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise StoreError("the disk of the database is full")
+
+    with monkeypatch.context() as m:  # a put that fails after its append voids its record
+        m.setattr(fs.store, "commit_frame", refuse)
+        with pytest.raises(StoreError, match="disk of the database is full"):
+            fs.put_frame(s.id, 1, 1, frame_parts(4, 1))
+    seg = fs.data_dir.segment_path(s.id)
+    assert [(r["seq"], r["live"]) for r in parse_segment(seg)] == [(0, True), (1, False)]
+    whole = seg.stat().st_size
+    fs.put_frame(s.id, 2, 2, frame_parts(4, 2))
+    record = seg.read_bytes()[whole:]
+    with open(seg, "ab") as f:  # a torn last record (a crash inside its write)
+        f.write(record[: len(record) // 2])
+    _drop_rows(fs, s.id, [2])
+    # A record whose bytes did not reach the disk whole (a power loss before its flush returned): its
+    # digest says so, and it is not indexed.
+    other = fs.store.create_session("mono", {}, owner_key_id=None)
+    fs.put_frame(other.id, 0, 0, {"image": PNG + b"abc"})
+    _drop_rows(fs, other.id, [0])
+    other_seg = fs.data_dir.segment_path(other.id)
+    other_seg.write_bytes(other_seg.read_bytes()[:-1] + b"X")
+    closed = fs.store.create_session("mono", {}, owner_key_id=None)
+    fs.put_frame(closed.id, 0, 0, {"image": PNG})
+    _drop_rows(fs, closed.id, [0])
+    fs.store.set_session_state(closed.id, "closed", owner=ANY_OWNER)
+    report = fs.recover()
+    assert report.truncated == [
+        f"{fs.data_dir.relative(seg)}: {len(record) // 2} bytes at {whole + len(record)}"
+    ]
+    assert report.reindexed == [f"{fs.data_dir.relative(seg)}: seq 2"]  # not the void seq 1
+    assert report.unreadable == [
+        f"{fs.data_dir.relative(other_seg)}: seq 0 at 0: bytes do not match the digest"
+    ]
+    assert [f.seq for f in fs.store.list_frames(s.id)] == [0, 2]
+    assert fs.store.list_frames(other.id) == [] and fs.store.list_frames(closed.id) == []
+    assert seg.stat().st_size == whole + len(record)
 
 
 # -- crash tests: SIGKILL in a child process, recovery in the parent ---------------------------------------
@@ -336,7 +467,7 @@ def test_recover_removes_orphans_and_reports_missing_files(fs: FrameStore) -> No
 _CHILD = """
 import os, signal, sys
 import numpy as np
-from slam_service.service import files
+from slam_service.service import segment
 from slam_service.service.files import FrameStore
 
 {frame_parts}
@@ -357,12 +488,12 @@ def dying(real, countdown):
     return wrapper
 
 current = [-1]
-if die_at == "staged":  # the first part is fsynced under its temporary name
-    files._stage = dying(files._stage, 1)
-elif die_at == "renamed":  # one part renamed into place, the other still temporary
-    files.os.replace = dying(os.replace, 1)
-elif die_at == "published":  # both parts in place and the directory fsynced, no row yet
-    files.fsync_dir = dying(files.fsync_dir, 1)
+if die_at == "written":  # the record written, not yet flushed
+    segment.os.pwritev = dying(os.pwritev, 1)
+elif die_at == "flushed":  # the record flushed, no row yet
+    segment.os.fdatasync = dying(os.fdatasync, 1)
+elif die_at == "committed":  # the row committed, not yet acknowledged
+    fs.store.commit_frame = dying(fs.store.commit_frame, 1)
 
 for seq in range(100_000):
     current[0] = seq
@@ -398,14 +529,16 @@ def _check_recovered(
         seqs = [r.seq for r in rows]
         assert seqs == list(range(len(seqs)))  # the child puts in order: committed rows are a prefix
         assert set(acked) <= set(seqs)
-        for r in rows:  # acknowledged, or committed just before the kill: either way complete and correct
+        assert len(seqs) <= len(acked) + 1  # and at most the put in flight beyond the acknowledged ones
+        for r in rows:  # acknowledged, or written just before the kill: either way complete and correct
             want = frame_parts(seed, r.seq)
             assert r.sha256 == oracle_sha256(want) and r.t_ns == 1_000_000 + r.seq
             for name, part in r.parts.items():
-                assert (root / part.path).read_bytes() == want[name]
+                assert read_part(root, part) == want[name]
         frames_dir = fs.data_dir.frames_dir(session_id)
         on_disk = {p.name for p in frames_dir.iterdir()} if frames_dir.is_dir() else set()
-        assert on_disk == {Path(p.path).name for r in rows for p in r.parts.values()}  # orphans, temps gone
+        assert on_disk <= {"frames.seg"}  # nothing else, ever
+        assert fs.recover() == RecoveryReport()  # the first recovery left nothing to do
     finally:
         fs.close()
     return report, seqs
@@ -440,22 +573,9 @@ def test_sigkill_at_random_points_loses_no_acknowledged_frame(tmp_path: Path, se
     _check_recovered(root, sid, seed, acked)
 
 
-def _names(seed: int, seq: int) -> tuple[str, str]:
-    """The file names of frame ``seq``'s parts (image, right): named by the content digest."""
-    d = oracle_sha256(frame_parts(seed, seq))[:16]
-    return f"{seq:010d}.image.{d}.png", f"{seq:010d}.right.{d}.bin"
-
-
-@pytest.mark.parametrize(
-    ("die_at", "leftovers"),
-    [
-        ("staged", {".{image}.tmp-"}),
-        ("renamed", {"{image}", ".{right}.tmp-"}),
-        ("published", {"{image}", "{right}"}),
-    ],
-)
-def test_sigkill_inside_a_put_commits_nothing_and_recover_cleans_up(
-    tmp_path: Path, die_at: str, leftovers: set[str]
+@pytest.mark.parametrize("die_at", ["written", "flushed", "committed"])
+def test_sigkill_inside_a_put_then_recover_keeps_the_frame_whole_or_not_at_all(
+    tmp_path: Path, die_at: str
 ) -> None:
     root = tmp_path / "data"
     sid = _new_session(root)
@@ -463,13 +583,10 @@ def test_sigkill_inside_a_put_commits_nothing_and_recover_cleans_up(
     out, err = child.communicate(timeout=120)
     assert child.returncode == -signal.SIGKILL, err
     assert [int(x) for x in out.split()] == [0, 1, 2]
-    image, right = _names(11, 3)
-    leftovers = {n.format(image=image, right=right) for n in leftovers}
-    frames_dir = DataDir(root).frames_dir(sid)
-    committed = {n for i in range(3) for n in _names(11, i)}
-    left = {p.name for p in frames_dir.iterdir()} - committed
-    assert {n[: n.index(".tmp-") + 5] if ".tmp-" in n else n for n in left} == leftovers
     report, seqs = _check_recovered(root, sid, 11, [0, 1, 2])
-    assert seqs == [0, 1, 2]  # the killed put committed no row
-    removed = {Path(p).name for p in report.removed_orphans + report.removed_temporary}
-    assert removed == left
+    # A killed process loses no written page: the record of seq 3 is whole, so it is indexed (never
+    # acknowledged; a client's retry of the same bytes is then a duplicate, as for any lost answer).
+    assert seqs == [0, 1, 2, 3]
+    seg = f"sessions/{sid}/frames/frames.seg"
+    assert report.reindexed == ([] if die_at == "committed" else [f"{seg}: seq 3"])
+    assert (report.truncated, report.unreadable, report.missing) == ([], [], [])

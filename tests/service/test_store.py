@@ -110,7 +110,8 @@ def test_reopening_at_current_version_is_a_no_op(tmp_path: Path) -> None:
     raw = sqlite3.connect(path)
     rows = raw.execute("SELECT version, applied_ns FROM schema_migrations").fetchall()
     raw.close()
-    assert rows == [(1, 1000 + 1)]  # applied once, by the first clock
+    assert [v for v, _ in rows] == list(range(1, SCHEMA_VERSION + 1))
+    assert all(t < 10**17 for _, t in rows)  # applied once, by the first clock
 
 
 def test_pending_migrations_are_applied_on_open(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -125,8 +126,33 @@ def test_pending_migrations_are_applied_on_open(tmp_path: Path, monkeypatch: pyt
         assert s.get_session(sid, owner=ANY_OWNER).sensor == "rgbd"
     raw = sqlite3.connect(path)
     assert raw.execute("SELECT COUNT(*) FROM extra").fetchone()[0] == 0
-    assert [r[0] for r in raw.execute("SELECT version FROM schema_migrations ORDER BY version")] == [1, 2]
+    versions = [r[0] for r in raw.execute("SELECT version FROM schema_migrations ORDER BY version")]
+    assert versions == list(range(1, v2.version + 1))
     raw.close()
+
+
+def test_a_version_1_frame_row_reads_as_a_whole_file_after_the_upgrade(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "slam.db"
+    with monkeypatch.context() as m:
+        m.setattr(store_module, "MIGRATIONS", store_module.MIGRATIONS[:1])
+        m.setattr(store_module, "SCHEMA_VERSION", 1)
+        with Store(path) as s:
+            sid = s.create_session("rgbd", {}, owner_key_id=None).id
+    raw = sqlite3.connect(path)
+    raw.execute(
+        "INSERT INTO frames VALUES (?, 0, 5, 'ab', 'f/0.image.png', 10, NULL, NULL, 'f/0.depth.png', 20, 7)",
+        (sid,),
+    )
+    raw.commit()
+    raw.close()
+    with Store(path) as s:
+        assert s.schema_version() == SCHEMA_VERSION >= 2
+        assert s.get_frame(sid, 0).parts == {
+            "image": FramePart("f/0.image.png", 10, 0),
+            "depth": FramePart("f/0.depth.png", 20, 0),
+        }
 
 
 def test_database_from_a_future_version_is_refused(tmp_path: Path) -> None:

@@ -1,0 +1,178 @@
+"""A session's frame segment: one append-only file holding every frame's parts (issue 3, "Embedded default":
+"a frame is acknowledged only after its bytes are fsynced and its row committed"; DESIGN.md, "Durability").
+
+Each frame is one record, appended by one ``pwritev`` and made durable by one ``fdatasync``::
+
+    magic  b"SSF1" (a live record) | b"SSFX" (a void one: its put failed after the append)
+    u32    header length (big endian)
+    header JSON: {"seq", "t_ns", "sha256", "parts": [[name, size], ...], "written_ns"}
+    u32    CRC-32 of the header
+    the parts' bytes, in the header's order
+
+The record carries everything the frame's row in the index holds, so the segment, not the SQLite row, is
+what makes an acknowledged frame durable: the row is committed without its own WAL fsync and, should a
+power loss take it, start-up recovery re-indexes the record (:func:`scan`). That makes an acknowledgement
+one disk flush instead of four (two part files, their directory, the WAL). Why it matters on this
+machine: with both cores busy, every blocking disk flush waited about one 4 ms scheduler tick
+(``fdatasync`` of 580 kB: 1.0 ms with a core free, 4.0 ms median with two ``SCHED_IDLE`` spinners;
+a pipe round trip stayed at 0.02 ms), so the count of flushes per acknowledgement sets its latency.
+
+Writers of one segment are serialised: by a lock per file within the process (held by the caller across
+append, flush and row commit, so a session's records are in commit order) and by ``flock`` around the
+append itself across processes (offsets never overlap). A torn record can only be the last one; the scan
+stops there and the caller truncates it away.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import struct
+import threading
+import zlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+MAGIC: Final = b"SSF1"
+VOID: Final = b"SSFX"
+_PREFIX: Final = struct.Struct(">4sI")  # magic, header length
+_CRC: Final = struct.Struct(">I")
+_MAX_HEADER: Final = 1 << 16  # a header is ~200 bytes; anything larger is a torn or foreign record
+
+
+class SegmentError(Exception):
+    """A segment cannot be written or read; the message names the file and the offset."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """One frame record: where it starts, its header and where each part's bytes are."""
+
+    offset: int  # of the magic
+    end: int  # one past the last payload byte
+    live: bool  # False: voided (its put failed after the append)
+    seq: int
+    t_ns: int
+    sha256: str
+    written_ns: int
+    parts: dict[str, tuple[int, int]]  # name -> (offset, size) in the file
+
+
+_locks: dict[str, threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+def writer_lock(path: Path) -> threading.Lock:
+    """The process-wide lock of the segment ``path`` (module docstring: writers are serialised)."""
+    key = str(path.resolve())
+    with _locks_guard:
+        return _locks.setdefault(key, threading.Lock())
+
+
+def encode_header(
+    seq: int, t_ns: int, sha256: str, sizes: Sequence[tuple[str, int]], written_ns: int
+) -> bytes:
+    header = json.dumps(
+        {
+            "seq": seq,
+            "t_ns": t_ns,
+            "sha256": sha256,
+            "parts": [list(p) for p in sizes],
+            "written_ns": written_ns,
+        },
+        separators=(",", ":"),
+    ).encode()
+    return _PREFIX.pack(MAGIC, len(header)) + header + _CRC.pack(zlib.crc32(header))
+
+
+def append(fd: int, seq: int, t_ns: int, sha256: str, parts: Mapping[str, bytes], written_ns: int) -> Record:
+    """Append one record to the open segment ``fd`` and flush it to disk (``fdatasync``); returns it.
+
+    The offset is the file's size, read under an exclusive ``flock``; a failed write leaves at worst a
+    torn tail, which :func:`scan` stops at."""
+    names = sorted(parts)
+    sizes = [(n, len(parts[n])) for n in names]
+    head = encode_header(seq, t_ns, sha256, sizes, written_ns)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        offset = os.fstat(fd).st_size
+        buffers = [head, *(parts[n] for n in names)]
+        total = sum(len(b) for b in buffers)
+        written = os.pwritev(fd, buffers, offset)
+        if written != total:  # a short write (a full disk): retry the rest, raise what the OS says
+            rest = b"".join(buffers)[written:]
+            while rest:
+                n = os.pwrite(fd, rest, offset + written)
+                written += n
+                rest = rest[n:]
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    os.fdatasync(fd)
+    at = offset + len(head)
+    spans = {}
+    for name, size in sizes:
+        spans[name] = (at, size)
+        at += size
+    return Record(offset, at, True, seq, t_ns, sha256, written_ns, spans)
+
+
+def void(fd: int, record: Record) -> None:
+    """Mark ``record`` void (its put failed after the append), so recovery never indexes it."""
+    os.pwrite(fd, VOID, record.offset)
+    os.fdatasync(fd)
+
+
+def read_span(path: Path, offset: int, size: int) -> bytes:
+    """``size`` bytes of ``path`` at ``offset``; fewer bytes there is an error naming both."""
+    with open(path, "rb") as f:
+        data = os.pread(f.fileno(), size, offset)
+    if len(data) != size:
+        raise SegmentError(f"{path}: {len(data)} bytes at offset {offset}, the index says {size}")
+    return data
+
+
+def scan(path: Path) -> tuple[list[Record], int]:
+    """Every whole record of the segment in file order, and the offset where whole records end (the
+    file's size unless its tail is torn). Payloads are not read (their digest is the caller's check)."""
+    records = list(_records(path))
+    return records, (records[-1].end if records else 0)
+
+
+def _records(path: Path) -> Iterator[Record]:
+    with open(path, "rb") as f:
+        fd = f.fileno()
+        size = os.fstat(fd).st_size
+        offset = 0
+        while offset + _PREFIX.size <= size:
+            magic, n = _PREFIX.unpack(os.pread(fd, _PREFIX.size, offset))
+            if magic not in (MAGIC, VOID) or n > _MAX_HEADER:
+                return
+            raw = os.pread(fd, n + _CRC.size, offset + _PREFIX.size)
+            if len(raw) != n + _CRC.size:
+                return
+            header, (crc,) = raw[:n], _CRC.unpack(raw[n:])
+            if zlib.crc32(header) != crc:
+                return
+            try:
+                h = json.loads(header)
+                seq, t_ns, sha, written = (
+                    int(h["seq"]),
+                    int(h["t_ns"]),
+                    str(h["sha256"]),
+                    int(h["written_ns"]),
+                )
+                sizes = [(str(name), int(sz)) for name, sz in h["parts"]]
+            except (ValueError, KeyError, TypeError):
+                return
+            at = offset + _PREFIX.size + n + _CRC.size
+            spans = {}
+            for name, sz in sizes:
+                spans[name] = (at, sz)
+                at += sz
+            if at > size:  # a torn payload
+                return
+            yield Record(offset, at, magic == MAGIC, seq, t_ns, sha, written, spans)
+            offset = at
