@@ -2,7 +2,10 @@
 #   docker build -t slam-service .
 #   docker run -p 8000:8000 -v slam-data:/data slam-service
 # Build stage: wheels of the project and its dependencies; runtime stage: only what runs.
-FROM python:3.11-slim-bookworm AS build
+# BASE_IMAGE: the official image by default; another Python 3.11 on Debian bookworm where Docker Hub is
+# out of reach (benchmarks/RESULTS.md, "The container image", says how the image was built here).
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE} AS build
 WORKDIR /src
 RUN pip install --no-cache-dir --upgrade pip
 COPY pyproject.toml README.md ./
@@ -10,7 +13,7 @@ COPY slam_service ./slam_service
 COPY api ./api
 RUN pip wheel --no-cache-dir --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 # libgomp1: OpenMP runtime used by the OpenCV / GTSAM / pycolmap wheels
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libgomp1 \

@@ -34,9 +34,10 @@ def _exec_form(rest: str) -> list[str]:
 
 def test_dockerfile_structure() -> None:
     ins = _instructions()
+    assert ins[0] == ("ARG", "BASE_IMAGE=python:3.11-slim-bookworm")  # the official image by default
     froms = [r for w, r in ins if w == "FROM"]
     assert len(froms) == 2, "multi-stage: a build stage and a runtime stage"
-    assert all(f.startswith("python:3.11-slim-bookworm") for f in froms)
+    assert all(f.startswith("${BASE_IMAGE}") for f in froms)
     users = [r for w, r in ins if w == "USER"]
     assert users and users[-1] not in ("root", "0")
     assert any(w == "VOLUME" and "/data" in r for w, r in ins)
