@@ -302,7 +302,7 @@ class FrameStore:
         t_lock = time.perf_counter()
         with lock:
             t_write = time.perf_counter()
-            timings["prepare"] = t_write - clock.wall0 - (t_write - t_lock)
+            timings["prepare"] = t_lock - clock.wall0
             timings["queue"] = t_write - t_lock
             stored = self.store.find_frame(session_id, seq)
             if stored is not None:  # a re-send: answer without writing anything
@@ -476,7 +476,9 @@ class FrameStore:
         if not path.is_file():
             return
         rel = self.data_dir.relative(path)
-        records, end = segment.scan(path)
+        records, end, gaps = segment.scan(path)
+        for offset, length in gaps:
+            report.unreadable.append(f"{rel}: {length} bytes at {offset} are not a record (skipped)")
         size = path.stat().st_size
         if size > end:
             with open(path, "r+b") as f:

@@ -25,13 +25,14 @@ stops there and the caller truncates it away.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
 import struct
 import threading
 import zlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
@@ -101,13 +102,20 @@ def append(fd: int, seq: int, t_ns: int, sha256: str, parts: Mapping[str, bytes]
         offset = os.fstat(fd).st_size
         buffers = [head, *(parts[n] for n in names)]
         total = sum(len(b) for b in buffers)
-        written = os.pwritev(fd, buffers, offset)
-        if written != total:  # a short write (a full disk): retry the rest, raise what the OS says
-            rest = b"".join(buffers)[written:]
-            while rest:
-                n = os.pwrite(fd, rest, offset + written)
-                written += n
-                rest = rest[n:]
+        try:
+            written = os.pwritev(fd, buffers, offset)
+            if written != total:  # a short write (a full disk): retry the rest, raise what the OS says
+                rest = b"".join(buffers)[written:]
+                while rest:
+                    n = os.pwrite(fd, rest, offset + written)
+                    written += n
+                    rest = rest[n:]
+        except BaseException:
+            # Take the partial record back, so that the next one does not follow garbage (scan() would
+            # skip it, but a segment of whole records is simpler to read).
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, offset)
+            raise
     finally:
         fcntl.flock(fd, fcntl.LOCK_UN)
     os.fdatasync(fd)
@@ -134,45 +142,76 @@ def read_span(path: Path, offset: int, size: int) -> bytes:
     return data
 
 
-def scan(path: Path) -> tuple[list[Record], int]:
-    """Every whole record of the segment in file order, and the offset where whole records end (the
-    file's size unless its tail is torn). Payloads are not read (their digest is the caller's check)."""
-    records = list(_records(path))
-    return records, (records[-1].end if records else 0)
-
-
-def _records(path: Path) -> Iterator[Record]:
+def scan(path: Path) -> tuple[list[Record], int, list[tuple[int, int]]]:
+    """Every whole record of the segment in file order, the offset where whole records end (the file's
+    size unless its tail is torn) and the (offset, length) of any bytes between records that are not one
+    (a write that failed and could not be taken back): the scan resumes at the next valid header there.
+    Payloads are not read (their digest is the caller's check)."""
+    records: list[Record] = []
+    gaps: list[tuple[int, int]] = []
     with open(path, "rb") as f:
         fd = f.fileno()
         size = os.fstat(fd).st_size
         offset = 0
-        while offset + _PREFIX.size <= size:
-            magic, n = _PREFIX.unpack(os.pread(fd, _PREFIX.size, offset))
-            if magic not in (MAGIC, VOID) or n > _MAX_HEADER:
-                return
-            raw = os.pread(fd, n + _CRC.size, offset + _PREFIX.size)
-            if len(raw) != n + _CRC.size:
-                return
-            header, (crc,) = raw[:n], _CRC.unpack(raw[n:])
-            if zlib.crc32(header) != crc:
-                return
-            try:
-                h = json.loads(header)
-                seq, t_ns, sha, written = (
-                    int(h["seq"]),
-                    int(h["t_ns"]),
-                    str(h["sha256"]),
-                    int(h["written_ns"]),
-                )
-                sizes = [(str(name), int(sz)) for name, sz in h["parts"]]
-            except (ValueError, KeyError, TypeError):
-                return
-            at = offset + _PREFIX.size + n + _CRC.size
-            spans = {}
-            for name, sz in sizes:
-                spans[name] = (at, sz)
-                at += sz
-            if at > size:  # a torn payload
-                return
-            yield Record(offset, at, magic == MAGIC, seq, t_ns, sha, written, spans)
-            offset = at
+        while offset < size:
+            record = _record_at(fd, offset, size)
+            if record is not None:
+                records.append(record)
+                offset = record.end
+                continue
+            resume = _next_record(fd, offset + 1, size)
+            if resume is None:
+                break  # a torn tail
+            gaps.append((offset, resume - offset))
+            offset = resume
+    return records, (records[-1].end if records else 0), gaps
+
+
+def _record_at(fd: int, offset: int, size: int) -> Record | None:
+    """The whole record starting at ``offset``, or None."""
+    if offset + _PREFIX.size > size:
+        return None
+    magic, n = _PREFIX.unpack(os.pread(fd, _PREFIX.size, offset))
+    if magic not in (MAGIC, VOID) or n > _MAX_HEADER:
+        return None
+    raw = os.pread(fd, n + _CRC.size, offset + _PREFIX.size)
+    if len(raw) != n + _CRC.size:
+        return None
+    header, (crc,) = raw[:n], _CRC.unpack(raw[n:])
+    if zlib.crc32(header) != crc:
+        return None
+    try:
+        h = json.loads(header)
+        seq, t_ns, sha, written = int(h["seq"]), int(h["t_ns"]), str(h["sha256"]), int(h["written_ns"])
+        sizes = [(str(name), int(sz)) for name, sz in h["parts"]]
+    except (ValueError, KeyError, TypeError):
+        return None
+    at = offset + _PREFIX.size + n + _CRC.size
+    spans = {}
+    for name, sz in sizes:
+        spans[name] = (at, sz)
+        at += sz
+    if at > size:  # a torn payload
+        return None
+    return Record(offset, at, magic == MAGIC, seq, t_ns, sha, written, spans)
+
+
+def _next_record(fd: int, start: int, size: int, chunk: int = 1 << 20) -> int | None:
+    """The offset of the next whole record at or after ``start`` (a header whose CRC matches), or None."""
+    at = start
+    while at < size:
+        block = os.pread(fd, chunk + len(MAGIC) - 1, at)
+        found = sorted(i for magic in (MAGIC, VOID) for i in _occurrences(block, magic) if i < chunk)
+        for i in found:
+            if _record_at(fd, at + i, size) is not None:
+                return at + i
+        at += chunk
+    return None
+
+
+def _occurrences(block: bytes, needle: bytes) -> list[int]:
+    out, i = [], block.find(needle)
+    while i != -1:
+        out.append(i)
+        i = block.find(needle, i + 1)
+    return out

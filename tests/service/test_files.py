@@ -462,6 +462,39 @@ def test_recover_never_indexes_void_records_torn_tails_or_closed_sessions(
     assert seg.stat().st_size == whole + len(record)
 
 
+def test_a_failed_append_is_taken_back_and_garbage_between_records_is_skipped(
+    fs: FrameStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    s = fs.store.create_session("stereo", {}, owner_key_id=None)
+    fs.put_frame(s.id, 0, 0, frame_parts(5, 0))
+    seg = fs.data_dir.segment_path(s.id)
+    whole = seg.stat().st_size
+    real = os.pwritev
+
+    def disk_full(fd: int, buffers: list[bytes], offset: int) -> int:
+        real(fd, [b"".join(buffers)[:1000]], offset)  # part of the record reached the file
+        raise OSError(28, "No space left on device")
+
+    with monkeypatch.context() as m:
+        m.setattr(segment.os, "pwritev", disk_full)
+        with pytest.raises(StoreError, match=rf"cannot write frame seq 1 .*{seg.name}.*No space left"):
+            fs.put_frame(s.id, 1, 1, frame_parts(5, 1))
+    assert seg.stat().st_size == whole  # taken back: the segment is whole records only
+    assert fs.store.find_frame(s.id, 1) is None
+    # Should bytes that are not a record stay (the take-back failed too), the scan resumes after them.
+    with open(seg, "ab") as f:
+        f.write(b"SSF1 not a record" * 100)
+    garbage = seg.stat().st_size - whole
+    after = fs.put_frame(s.id, 1, 1, frame_parts(5, 1)).record
+    _drop_rows(fs, s.id, [1])
+    report = fs.recover()
+    rel = fs.data_dir.relative(seg)
+    assert report.unreadable == [f"{rel}: {garbage} bytes at {whole} are not a record (skipped)"]
+    assert report.reindexed == [f"{rel}: seq 1"] and report.truncated == []
+    assert fs.store.get_frame(s.id, 1) == after
+    assert fs.read_frame(s.id, 1).parts == frame_parts(5, 1)
+
+
 # -- crash tests: SIGKILL in a child process, recovery in the parent ---------------------------------------
 
 _CHILD = """
