@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from slam_service.config import PipelineConfig
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
@@ -69,19 +70,19 @@ def _ensure_sim(path: Path) -> None:
     simulate_sequence(cfg, path)
 
 
-def run_case(case: Case, out: Path) -> dict[str, Any]:
+def run_case(case: Case, out: Path, detector: str | None = None) -> dict[str, Any]:
     if case.name.startswith("simulated"):
         _ensure_sim(case.path)
     if not case.path.exists():
         return {"case": case.name, "skipped": f"no data; make it with: {case.make}"}
     t0 = time.perf_counter()
+    config = None
+    name = case.name.replace(" ", "_").replace("(", "").replace(")", "")
+    if detector is not None:  # as `slam-service run --detector NAME`
+        config = PipelineConfig.model_validate({"features": {"name": detector}})
+        name = f"{name}_{detector}"
     try:
-        r = run_sequence(
-            case.path,
-            case.sensor,
-            out / case.name.replace(" ", "_").replace("(", "").replace(")", ""),
-            observe="auto",  # as the CLI
-        )
+        r = run_sequence(case.path, case.sensor, out / name, config=config, observe="auto")  # as the CLI
     except ValueError as e:
         return {"case": case.name, "skipped": str(e).splitlines()[0]}
     r["case"] = case.name
@@ -130,6 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "data" / "bench", help="run outputs")
     ap.add_argument("--only", nargs="*", default=None, help="cases whose name contains one of these")
     ap.add_argument(
+        "--detector",
+        choices=["harris", "harris-multiscale", "sift", "orb"],
+        default=None,
+        help="the detector of every run (default: the configuration's, harris)",
+    )
+    ap.add_argument(
         "--memory", default=None, help="instead: peak memory against frame count for the case with this name"
     )
     args = ap.parse_args(argv)
@@ -144,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     for case in cases(args.data):
         if args.only and not any(o in case.name for o in args.only):
             continue
-        print(row(case, run_case(case, args.out)), flush=True)
+        print(row(case, run_case(case, args.out, args.detector)), flush=True)
     print(f"\ncommand: .venv/bin/python -m benchmarks.bench_pipeline {' '.join(argv or sys.argv[1:])}")
     return 0
 
