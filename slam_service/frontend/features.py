@@ -8,8 +8,10 @@ the intensity-centroid angle of ORB, so the descriptor is rotation invariant lik
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
 import cv2
 import numpy as np
@@ -17,6 +19,10 @@ from numpy.typing import NDArray
 
 from slam_service.config import DetectorConfig
 from slam_service.frontend.harris import Corners, harris_corners, multiscale_harris_corners
+
+# A descriptor-distance bound is given for binary (ORB, Hamming over 256 bits) descriptors; for float (SIFT,
+# L2 over descriptors of norm 512) ones it is this many times larger.
+FLOAT_DISTANCE_FACTOR: Final = 4.0
 
 
 class FeatureError(ValueError):
@@ -122,7 +128,23 @@ def intensity_centroid_angle(image: NDArray[np.uint8], uv: NDArray, radius: int 
     return np.asarray(np.degrees(np.arctan2(m01, m10)) % 360.0, dtype=np.float64)
 
 
-def _from_keypoints(kps: Sequence[cv2.KeyPoint], desc: NDArray | None, dim: int, dtype: type) -> Features:
+def _sift_levels(packed: NDArray[np.int64], scale_factor: float) -> NDArray[np.int64]:
+    """SIFT's octave as a level of a ``scale_factor`` pyramid (ORB's sense of ``Features.octave``).
+    OpenCV packs octave + (layer << 8) + ...: the low byte is the signed octave (-1: the upsampled one),
+    octave o is a scale of 2^o, finer than the image counts as level 0."""
+    octave = ((packed & 0xFF) ^ 0x80) - 0x80  # the low byte as a signed int8
+    per_octave = math.log(2.0) / math.log(scale_factor)
+    return np.rint(np.maximum(octave, 0) * per_octave).astype(np.int64)
+
+
+def _from_keypoints(
+    kps: Sequence[cv2.KeyPoint],
+    desc: NDArray | None,
+    dim: int,
+    dtype: type,
+    *,
+    sift_scale: float | None = None,
+) -> Features:
     if not kps or desc is None:
         return Features(
             np.zeros((0, 2)),
@@ -136,7 +158,12 @@ def _from_keypoints(kps: Sequence[cv2.KeyPoint], desc: NDArray | None, dim: int,
     size = np.array([k.size for k in kps], np.float64)
     angle = np.array([k.angle for k in kps], np.float64)
     response = np.array([k.response for k in kps], np.float64)
-    octave = np.array([k.octave & 0xFF if k.octave >= 0 else 0 for k in kps], np.int64)
+    packed = np.array([k.octave for k in kps], np.int64)
+    octave = (
+        _sift_levels(packed, sift_scale)
+        if sift_scale is not None
+        else np.where(packed >= 0, packed & 0xFF, 0)
+    )
     return Features(uv, size, angle, response, octave, np.ascontiguousarray(desc))
 
 
@@ -172,7 +199,7 @@ class FeatureDetector:
         elif c.name == "sift":
             assert self._sift is not None
             kps, desc = self._sift.detectAndCompute(img, None)
-            feats = _from_keypoints(kps, desc, 128, np.float32)
+            feats = _from_keypoints(kps, desc, 128, np.float32, sift_scale=c.orb_scale_factor)
         elif c.name in ("harris", "harris-multiscale"):
             # Bucket the corners first and describe only those kept: describing is the costly part.
             return self._describe_corners(img, self._bucketed(img, self._harris(img)))

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from slam_service.frontend.features import Features
+from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.matching import track_klt
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant
 from slam_service.geometry.lie import make_se3, se3_inverse
@@ -216,7 +216,8 @@ class StereoMatchOptions:
     scale_factor: the detector's pyramid scale factor (DetectorConfig.orb_scale_factor).
     min_disparity_px / max_disparity_px: accepted disparity range (0, max]; max None = fu, i.e. depths
         down to one baseline as in ORB-SLAM.
-    max_descriptor_distance: best Hamming distance allowed (ORB-SLAM: (TH_HIGH + TH_LOW) / 2 = 75).
+    max_descriptor_distance: best Hamming distance allowed (ORB-SLAM: (TH_HIGH + TH_LOW) / 2 = 75); for float
+        (SIFT) descriptors the L2 bound is ``FLOAT_DISTANCE_FACTOR`` times it.
     ratio: best < ratio * second best among the row candidates (1 disables).
     octave_window: right keypoints within this many octaves of the left keypoint are candidates.
     sad_half_window / sad_search: 11 x 11 SAD patch, +-5 px search at the keypoint's octave.
@@ -440,9 +441,12 @@ def _row_candidates(
     return li[keep], ri[keep]
 
 
-def _hamming_pairs(a: NDArray[np.uint8], b: NDArray[np.uint8], ia: IntArray, ib: IntArray) -> FloatArray:
-    x = np.bitwise_xor(a[ia], b[ib])
-    return np.bitwise_count(x).sum(axis=1, dtype=np.int64).astype(np.float64)
+def _pair_distances(a: NDArray, b: NDArray, ia: IntArray, ib: IntArray) -> FloatArray:
+    """Descriptor distance of each candidate pair: Hamming for binary (ORB) descriptors, L2 for float (SIFT)."""
+    if a.dtype == np.uint8:
+        x = np.bitwise_xor(a[ia], b[ib])
+        return np.bitwise_count(x).sum(axis=1, dtype=np.int64).astype(np.float64)
+    return np.linalg.norm(a[ia].astype(np.float64) - b[ib].astype(np.float64), axis=1)
 
 
 def _best_per_left(
@@ -479,14 +483,18 @@ def match_stereo(
     options: StereoMatchOptions | None = None,
 ) -> StereoMatches:
     """Sparse stereo matching of left keypoints on a rectified pair (ORB-SLAM2 ComputeStereoMatches):
-    row candidates (|dv| <= tolerance x octave scale, octave +-1, 0 <= disparity <= max), best binary
-    descriptor distance with a ratio test and a mutual check, SAD block matching along the row at the
+    row candidates (|dv| <= tolerance x octave scale, octave +-1, 0 <= disparity <= max), best
+    descriptor distance (Hamming, or L2 for SIFT) with a ratio test and a mutual check, SAD block matching along the row at the
     keypoint's octave with a parabola (or equiangular) fit for sub-pixel disparity, then SAD-median
     outlier rejection and a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair)."""
     opt = options or StereoMatchOptions()
     L, R = _rectified_pair(left_image, right_image, fu, baseline, "match_stereo")
-    if not (left.binary and right.binary):
-        raise StereoError("match_stereo needs binary (ORB) descriptors on both sides")
+    if left.binary != right.binary or left.descriptors.shape[1] != right.descriptors.shape[1]:
+        raise StereoError(
+            f"match_stereo needs the same descriptors on both sides, got {left.descriptors.shape[1]} "
+            f"{'binary' if left.binary else 'float'} and {right.descriptors.shape[1]} "
+            f"{'binary' if right.binary else 'float'} columns"
+        )
     n = len(left)
     right_index = np.full(n, -1, np.int64)
     nan = np.full(n, np.nan)
@@ -494,8 +502,9 @@ def match_stereo(
         return StereoMatches(right_index, nan, nan.copy(), nan.copy(), nan.copy())
     max_disp = fu if opt.max_disparity_px is None else float(opt.max_disparity_px)
     li, ri = _row_candidates(left, right, opt, max_disp)
-    dist = _hamming_pairs(left.descriptors, right.descriptors, li, ri)
-    close = dist <= opt.max_descriptor_distance
+    dist = _pair_distances(left.descriptors, right.descriptors, li, ri)
+    # A float (SIFT, L2 on descriptors of norm 512) bound is 4x the Hamming one, as the tracker's.
+    close = dist <= opt.max_descriptor_distance * (1.0 if left.binary else FLOAT_DISTANCE_FACTOR)
     best_r, best_d = _best_per_left(n, li[close], ri[close], dist[close], opt.ratio)
     if opt.mutual:
         cand = np.flatnonzero(best_r >= 0)

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from slam_service.config import TrackingConfig
-from slam_service.frontend.features import Features
+from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.local_map import KeyframeRecord, LocalMap
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.estimators import (
@@ -251,7 +251,7 @@ class Tracker:
         best = np.take_along_axis(d, order[:, :1], axis=1)[:, 0]
         second = np.take_along_axis(d, order[:, 1:2], axis=1)[:, 0] if k > 1 else np.full(len(ids), np.inf)
         best_feat = np.take_along_axis(cand_safe, order[:, :1], axis=1)[:, 0]
-        bound = self.config.max_descriptor_distance * (1.0 if self.binary else 4.0)
+        bound = self.config.max_descriptor_distance * (1.0 if self.binary else FLOAT_DISTANCE_FACTOR)
         ok = (
             np.isfinite(best) & (best <= bound) & ((best < self.config.ratio * second) | ~np.isfinite(second))
         )

@@ -10,6 +10,7 @@ from slam_service.config import DetectorConfig
 from slam_service.frontend.features import (
     FeatureDetector,
     FeatureError,
+    _sift_levels,
     bucket,
     intensity_centroid_angle,
 )
@@ -110,3 +111,33 @@ def test_bad_config_and_image() -> None:
         FeatureDetector(DetectorConfig(max_features=0))
     with pytest.raises(FeatureError, match="uint8"):
         FeatureDetector().detect(np.zeros((50, 50), np.float32))
+
+
+def _unpack_sift_octave(packed: int) -> int:
+    """OpenCV's own unpackOctave (sift.dispatch.cpp), spelled out: the low byte as a signed octave."""
+    octave = packed & 255
+    return octave if octave < 128 else (-128 | octave)
+
+
+def test_sift_octaves_become_pyramid_levels() -> None:
+    img = _texture(480, 640, seed=7)
+    kps = cv2.SIFT.create(nfeatures=4000).detect(img, None)  # the detector asks SIFT for 2 x max_features
+    feats = FeatureDetector(DetectorConfig(name="sift", max_features=2000)).detect(img)
+    octaves = {_unpack_sift_octave(k.octave) for k in kps}
+    assert -1 in octaves and 0 in octaves  # the upsampled octave (low byte 255) occurs
+    by_uv = {(round(k.pt[0], 3), round(k.pt[1], 3)): _unpack_sift_octave(k.octave) for k in kps}
+    per_octave = np.log(2.0) / np.log(1.2)  # levels of the 1.2 pyramid per octave
+    for (u, v), level in zip(feats.uv.tolist(), feats.octave.tolist(), strict=True):
+        o = by_uv[(round(u, 3), round(v, 3))]
+        assert level == round(max(o, 0) * per_octave)  # -1 (finer than the image) is level 0
+    assert 0 <= feats.octave.min() and feats.octave.max() <= 8 * per_octave
+
+
+def test_sift_level_of_each_packed_octave() -> None:
+    # packed = octave + (layer << 8) + (round((xi + 0.5) * 255) << 16), as OpenCV's SIFT writes it
+    octaves = np.array([-1, 0, 1, 2, 3], np.int64)
+    packed = (octaves & 0xFF) + (2 << 8) + (77 << 16)
+    assert [_unpack_sift_octave(int(p)) for p in packed] == octaves.tolist()
+    levels = _sift_levels(packed, 1.2)
+    assert levels.tolist() == [0, 0, round(np.log(2) / np.log(1.2)), round(2 * np.log(2) / np.log(1.2)), 11]
+    assert 1.2 ** levels[2] == pytest.approx(2.0, rel=0.05)  # level 4 of the 1.2 pyramid ~ one octave

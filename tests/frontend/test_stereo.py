@@ -138,8 +138,8 @@ def test_rectification_rejects_bad_pairs() -> None:
     assert rig.kind == "stereo" and rig.baseline == rs.baseline and rig.fu == rs.camera.fu
 
 
-def _detector() -> FeatureDetector:
-    return FeatureDetector(DetectorConfig(max_features=1000))
+def _detector(name: str = "harris") -> FeatureDetector:
+    return FeatureDetector(DetectorConfig(name=name, max_features=1000))
 
 
 def _textured(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
@@ -147,15 +147,17 @@ def _textured(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     return np.asarray(cv2.GaussianBlur(np.rint(tex * 255).astype(np.uint8), (0, 0), 0.8))
 
 
-def test_subpixel_disparity_of_an_exact_shift() -> None:
-    """right(u, v) = left(u + d, v): every point has disparity d (cv2.warpAffine is the oracle)."""
+@pytest.mark.parametrize("detector", ["harris", "orb", "sift"])
+def test_subpixel_disparity_of_an_exact_shift(detector: str) -> None:
+    """right(u, v) = left(u + d, v): every point has disparity d (cv2.warpAffine is the oracle); binary
+    (Harris + ORB, ORB) and float (SIFT, L2) descriptors."""
     rng = np.random.default_rng(5)
     left = _textured(rng, (480, 640))
     for d in (7.3, 12.75):
         right = cv2.warpAffine(
             left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
         )
-        fl, fr = _detector().detect(left), _detector().detect(right)
+        fl, fr = _detector(detector).detect(left), _detector(detector).detect(right)
         m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
         ok = m.valid & (fl.uv[:, 0] > 40) & (fl.uv[:, 0] < 600)
         assert ok.sum() > 300
@@ -267,8 +269,9 @@ def test_matching_inputs_are_checked() -> None:
         np.zeros(0, np.int64),
         np.zeros((0, 128), np.float32),
     )
-    with pytest.raises(StereoError, match="binary"):
-        match_stereo(img, img, sift, sift, 500.0, 0.1)
+    assert len(match_stereo(img, img, sift, sift, 500.0, 0.1)) == 0  # float descriptors are matched too
+    with pytest.raises(StereoError, match="same descriptors on both sides, got 32 binary and 128 float"):
+        match_stereo(img, img, empty, sift, 500.0, 0.1)
     with pytest.raises(StereoError, match="ratio"):
         StereoMatchOptions(ratio=0.0)
     with pytest.raises(StereoError, match="uint8"):
