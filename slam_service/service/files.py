@@ -437,6 +437,7 @@ class FrameStore:
         :meth:`recover` removes)."""
         record = self.store.delete_session(session_id, owner=owner)
         shutil.rmtree(self.data_dir.session_dir(session_id), ignore_errors=True)
+        segment.forget_writer_lock(self.data_dir.segment_path(session_id))
         if self.data_dir.sessions_dir.is_dir():
             fsync_dir(self.data_dir.sessions_dir)
         return record

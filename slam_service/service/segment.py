@@ -73,6 +73,15 @@ def writer_lock(path: Path) -> threading.Lock:
         return _locks.setdefault(key, threading.Lock())
 
 
+def forget_writer_lock(path: Path) -> None:
+    """Drop the lock of a segment that is gone (its session deleted), unless a writer holds it."""
+    key = str(path.resolve())
+    with _locks_guard:
+        lock = _locks.get(key)
+        if lock is not None and not lock.locked():
+            del _locks[key]
+
+
 def encode_header(
     seq: int, t_ns: int, sha256: str, sizes: Sequence[tuple[str, int]], written_ns: int
 ) -> bytes:

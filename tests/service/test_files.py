@@ -342,6 +342,7 @@ def test_delete_session_removes_rows_and_files(fs: FrameStore) -> None:
     assert fs.data_dir.session_dir(s.id).is_dir()
     fs.delete_session(s.id, owner="k")
     assert not fs.data_dir.session_dir(s.id).exists()
+    assert str(fs.data_dir.segment_path(s.id)) not in segment._locks  # no lock kept for a deleted session
     assert fs.store.find_frame(s.id, 0) is None
 
 
