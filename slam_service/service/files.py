@@ -470,29 +470,30 @@ class FrameStore:
         return report
 
     def _reindex(self, session_id: str, report: RecoveryReport) -> None:
-        """Cut a torn tail off the session's segment and index its records that have no row: the first
-        live record of a seq without a row, when the session is open and the bytes match their digest. (In a
-        closed session every acknowledged row is durable: closing is a synchronous commit after them.)"""
+        """Index the records of the session's segment that have no row, then cut off a torn tail.
+
+        A record is indexed when it is the first live record of a seq without a row, the session is open
+        and its bytes match its digest. (In a closed session every acknowledged row is durable: closing is
+        a synchronous commit after them.) A record whose bytes do not match may be a write that failed and
+        could not be taken back, with whole records appended after its partial bytes: the scan resumes
+        just after its start. The tail is cut after the last whole record, never below a stored row's
+        bytes."""
         path = self.data_dir.segment_path(session_id)
         if not path.is_file():
             return
         rel = self.data_dir.relative(path)
-        records, end, gaps = segment.scan(path)
-        for offset, length in gaps:
-            report.unreadable.append(f"{rel}: {length} bytes at {offset} are not a record (skipped)")
-        size = path.stat().st_size
-        if size > end:
-            with open(path, "r+b") as f:
-                f.truncate(end)
-                os.fsync(f.fileno())
-            report.truncated.append(f"{rel}: {size - end} bytes at {end}")
-        if self.store.get_session(session_id, owner=ANY_OWNER).state != "open":
-            return
-        indexed = {f.seq for f in self.store.list_frames(session_id)}
-        for rec in records:
-            if not rec.live or rec.seq in indexed:
+        rows = self.store.list_frames(session_id)
+        needed = max((p.offset + p.size for f in rows for p in f.parts.values() if p.path == rel), default=0)
+        indexed = {f.seq for f in rows}
+        reindex = self.store.get_session(session_id, owner=ANY_OWNER).state == "open"
+        records, _, gaps = segment.scan(path)
+        end, i = 0, 0
+        while i < len(records):
+            rec = records[i]
+            i += 1
+            if not reindex or not rec.live or rec.seq in indexed:
+                end = max(end, rec.end)
                 continue
-            indexed.add(rec.seq)  # the first live record of a seq is the one that was committed
             record = FrameRecord(
                 session_id,
                 rec.seq,
@@ -510,9 +511,22 @@ class FrameStore:
                 report.unreadable.append(
                     f"{rel}: seq {rec.seq} at {rec.offset}: bytes do not match the digest"
                 )
+                records[i:], _, more = segment.scan(path, start=rec.offset + 1)
+                gaps += more
                 continue
+            indexed.add(rec.seq)  # the first live record of a seq is the one that was committed
             self.store.commit_frame(record)
             report.reindexed.append(f"{rel}: seq {rec.seq}")
+            end = max(end, rec.end)
+        for offset, length in sorted(set(gaps)):
+            report.unreadable.append(f"{rel}: {length} bytes at {offset} are not a record (skipped)")
+        end = max(end, needed)
+        size = path.stat().st_size
+        if size > end:
+            with open(path, "r+b") as f:
+                f.truncate(end)
+                os.fsync(f.fileno())
+            report.truncated.append(f"{rel}: {size - end} bytes at {end}")
 
     def _recover_session(self, session_id: str, report: RecoveryReport) -> None:
         self._reindex(session_id, report)

@@ -151,17 +151,17 @@ def read_span(path: Path, offset: int, size: int) -> bytes:
     return data
 
 
-def scan(path: Path) -> tuple[list[Record], int, list[tuple[int, int]]]:
+def scan(path: Path, start: int = 0) -> tuple[list[Record], int, list[tuple[int, int]]]:
     """Every whole record of the segment in file order, the offset where whole records end (the file's
     size unless its tail is torn) and the (offset, length) of any bytes between records that are not one
     (a write that failed and could not be taken back): the scan resumes at the next valid header there.
-    Payloads are not read (their digest is the caller's check)."""
+    Payloads are not read (their digest is the caller's check). ``start``: scan from this offset on."""
     records: list[Record] = []
     gaps: list[tuple[int, int]] = []
     with open(path, "rb") as f:
         fd = f.fileno()
         size = os.fstat(fd).st_size
-        offset = 0
+        offset = start
         while offset < size:
             record = _record_at(fd, offset, size)
             if record is not None:
@@ -173,7 +173,7 @@ def scan(path: Path) -> tuple[list[Record], int, list[tuple[int, int]]]:
                 break  # a torn tail
             gaps.append((offset, resume - offset))
             offset = resume
-    return records, (records[-1].end if records else 0), gaps
+    return records, (records[-1].end if records else start), gaps
 
 
 def _record_at(fd: int, offset: int, size: int) -> Record | None:

@@ -379,12 +379,12 @@ def test_recover_removes_orphans_and_reports_missing_files(fs: FrameStore) -> No
     ]
     assert report.removed_temporary == [f"sessions/{s.id}/frames/.0000000003.image.png.tmp-abc123"]
     assert report.removed_session_dirs == ["sessions/0123abcd"]
-    end = kept.parts["image"].offset + kept.parts["image"].size
-    assert report.truncated == [f"{gone.parts['image'].path}: {cut - end} bytes at {end}"]  # the torn record
+    # The torn record is a stored row's: never cut further (its bytes are reported missing, not removed).
+    assert report.truncated == []
     assert report.missing == [
-        f"{gone.parts['image'].path}: {end} bytes, the index needs {cut - 50 + gone.parts['image'].size}"
+        f"{gone.parts['image'].path}: {cut} bytes, the index needs {cut - 50 + gone.parts['image'].size}"
     ]
-    assert seg.stat().st_size == end
+    assert seg.stat().st_size == cut
     assert _frame_files(fs) == {
         kept.parts["image"].path,
         old.parts["image"].path,
@@ -446,14 +446,18 @@ def test_recover_never_indexes_void_records_torn_tails_or_closed_sessions(
     _drop_rows(fs, other.id, [0])
     other_seg = fs.data_dir.segment_path(other.id)
     other_seg.write_bytes(other_seg.read_bytes()[:-1] + b"X")
+    other_size = other_seg.stat().st_size
     closed = fs.store.create_session("mono", {}, owner_key_id=None)
     fs.put_frame(closed.id, 0, 0, {"image": PNG})
     _drop_rows(fs, closed.id, [0])
     fs.store.set_session_state(closed.id, "closed", owner=ANY_OWNER)
     report = fs.recover()
-    assert report.truncated == [
-        f"{fs.data_dir.relative(seg)}: {len(record) // 2} bytes at {whole + len(record)}"
-    ]
+    assert sorted(report.truncated) == sorted(
+        [
+            f"{fs.data_dir.relative(seg)}: {len(record) // 2} bytes at {whole + len(record)}",
+            f"{fs.data_dir.relative(other_seg)}: {other_size} bytes at 0",  # was that unusable record
+        ]
+    )
     assert report.reindexed == [f"{fs.data_dir.relative(seg)}: seq 2"]  # not the void seq 1
     assert report.unreadable == [
         f"{fs.data_dir.relative(other_seg)}: seq 0 at 0: bytes do not match the digest"
@@ -494,6 +498,31 @@ def test_a_failed_append_is_taken_back_and_garbage_between_records_is_skipped(
     assert report.reindexed == [f"{rel}: seq 1"] and report.truncated == []
     assert fs.store.get_frame(s.id, 1) == after
     assert fs.read_frame(s.id, 1).parts == frame_parts(5, 1)
+
+
+def test_a_partial_record_that_could_not_be_taken_back_does_not_hide_the_next_ones(fs: FrameStore) -> None:
+    """A failed write whose take-back failed too leaves a header promising more bytes than follow; the
+    next records are appended right after, inside the span it promises. Recovery must still find them."""
+    s = fs.store.create_session("stereo", {}, owner_key_id=None)
+    fs.put_frame(s.id, 0, 0, frame_parts(6, 0))
+    seg = fs.data_dir.segment_path(s.id)
+    parts = frame_parts(6, 1)
+    names = sorted(parts)
+    head = segment.encode_header(1, 1, content_sha256(parts), [(n, len(parts[n])) for n in names], 0)
+    whole = head + b"".join(parts[n] for n in names)
+    with open(seg, "ab") as f:
+        f.write(whole[: len(whole) // 3])  # the header and a third of the bytes
+    later = [fs.put_frame(s.id, q, q, frame_parts(6, q)).record for q in (2, 3, 4)]
+    assert later[0].parts["image"].offset < fs.data_dir.segment_path(s.id).stat().st_size
+    _drop_rows(fs, s.id, [2, 3, 4])  # and a power loss took their rows
+    report = fs.recover()
+    rel = fs.data_dir.relative(seg)
+    assert report.reindexed == [f"{rel}: seq 2", f"{rel}: seq 3", f"{rel}: seq 4"]
+    assert report.unreadable[0].startswith(f"{rel}: seq 1 at ")  # the partial record, never indexed
+    assert report.truncated == []
+    assert fs.store.list_frames(s.id)[1:] == later
+    for q in (0, 2, 3, 4):
+        assert fs.read_frame(s.id, q).parts == frame_parts(6, q)
 
 
 # -- crash tests: SIGKILL in a child process, recovery in the parent ---------------------------------------
