@@ -486,7 +486,7 @@ class FrameStore:
         needed = max((p.offset + p.size for f in rows for p in f.parts.values() if p.path == rel), default=0)
         indexed = {f.seq for f in rows}
         reindex = self.store.get_session(session_id, owner=ANY_OWNER).state == "open"
-        records, _, gaps = segment.scan(path)
+        records, gaps = segment.scan(path)
         end, i = 0, 0
         while i < len(records):
             rec = records[i]
@@ -511,7 +511,7 @@ class FrameStore:
                 report.unreadable.append(
                     f"{rel}: seq {rec.seq} at {rec.offset}: bytes do not match the digest"
                 )
-                records[i:], _, more = segment.scan(path, start=rec.offset + 1)
+                records[i:], more = segment.scan(path, start=rec.offset + 1)
                 gaps += more
                 continue
             indexed.add(rec.seq)  # the first live record of a seq is the one that was committed

@@ -67,15 +67,16 @@ _locks_guard = threading.Lock()
 
 
 def writer_lock(path: Path) -> threading.Lock:
-    """The process-wide lock of the segment ``path`` (module docstring: writers are serialised)."""
-    key = str(path.resolve())
+    """The process-wide lock of the segment ``path`` (module docstring: writers are serialised). Keyed by
+    the path as given: callers name segments under a resolved data directory (files.DataDir)."""
+    key = str(path)
     with _locks_guard:
         return _locks.setdefault(key, threading.Lock())
 
 
 def forget_writer_lock(path: Path) -> None:
     """Drop the lock of a segment that is gone (its session deleted), unless a writer holds it."""
-    key = str(path.resolve())
+    key = str(path)
     with _locks_guard:
         lock = _locks.get(key)
         if lock is not None and not lock.locked():
@@ -151,9 +152,9 @@ def read_span(path: Path, offset: int, size: int) -> bytes:
     return data
 
 
-def scan(path: Path, start: int = 0) -> tuple[list[Record], int, list[tuple[int, int]]]:
-    """Every whole record of the segment in file order, the offset where whole records end (the file's
-    size unless its tail is torn) and the (offset, length) of any bytes between records that are not one
+def scan(path: Path, start: int = 0) -> tuple[list[Record], list[tuple[int, int]]]:
+    """Every whole record of the segment in file order and the (offset, length) of any bytes between
+    records that are not one
     (a write that failed and could not be taken back): the scan resumes at the next valid header there.
     Payloads are not read (their digest is the caller's check). ``start``: scan from this offset on."""
     records: list[Record] = []
@@ -173,7 +174,7 @@ def scan(path: Path, start: int = 0) -> tuple[list[Record], int, list[tuple[int,
                 break  # a torn tail
             gaps.append((offset, resume - offset))
             offset = resume
-    return records, (records[-1].end if records else start), gaps
+    return records, gaps
 
 
 def _record_at(fd: int, offset: int, size: int) -> Record | None:

@@ -641,7 +641,6 @@ class Store:
         frame: FrameRecord,
         *,
         in_order: bool = False,
-        check: Callable[[], None] | None = None,
         timings: dict[str, float] | None = None,
         sync: bool = True,
     ) -> tuple[PutStatus, FrameRecord]:
@@ -650,8 +649,7 @@ class Store:
         Same content at a taken seq -> ``("duplicate", stored)``; other content -> :class:`ConflictError`.
         With ``in_order`` a new seq below the session's largest stored seq raises :class:`FrameOrderConflict`
         (checked by the insert itself, so concurrent puts of one session commit in increasing seq order).
-        ``check()`` runs under the writer gate just before the insert (files.FrameStore.put_frame checks
-        that its files are still there). The insert is one statement in autocommit mode: SQLite takes the
+        The insert is one statement in autocommit mode: SQLite takes the
         write lock, inserts and commits (WAL fsync) inside one call that releases the GIL, so the lock is
         never held while this thread waits for the GIL. ``timings`` receives ``lock`` (waiting for the
         gate) and ``commit`` (the statement) [s]. ``sync=False`` commits without the WAL fsync
@@ -679,8 +677,6 @@ class Store:
         t0 = time.perf_counter()
         with self._gate if h.depth == 0 else contextlib.nullcontext():
             t1 = time.perf_counter()
-            if check is not None:
-                check()
             now = frame.committed_ns or self._clock()
             try:
                 if not sync:

@@ -281,19 +281,6 @@ def test_commit_frame_in_order_refuses_a_lower_seq(store: Store) -> None:
     assert [f.seq for f in store.list_frames(s.id)] == [3, 5, 9]
 
 
-def test_failed_check_commits_no_row(store: Store) -> None:
-    s = store.create_session("mono", {}, owner_key_id=None)
-
-    def fail() -> None:
-        raise OSError("file gone")
-
-    with pytest.raises(OSError, match="file gone"):
-        store.commit_frame(_frame(s.id, 0), check=fail)
-    assert store.find_frame(s.id, 0) is None
-    with pytest.raises(NotFoundError, match="frame seq 0 of session"):
-        store.get_frame(s.id, 0)
-
-
 def test_writers_of_one_process_queue_on_the_gate_not_on_sqlite_busy(tmp_path: Path) -> None:
     # busy_timeout 0: a writer that met SQLite's lock would fail at once with "database is locked";
     # one that waits on the process's gate instead goes through once the holder is done.
