@@ -214,6 +214,7 @@ def test_the_api_hooks_open_ingest_and_forget(frames: FrameStore) -> None:
     for s in (0, 4):  # the route stores, then tells the manager (which only queues the hand-over)
         frames.put_frame("a", s, s + 1, _parts(s))
         m.frame_committed("a", s)
+    assert m.wait_handed_over("a", timeout=10)  # the drain runs in the background: let it reach seq 4
     frames.put_frame("a", 2, 3, _parts(2))  # stored after seq 4 without the in-order check
     with pytest.raises(FrameOrderError, match="frame seq 2 of session 'a' was stored after seq 4"):
         m.ingest("a", 2)
