@@ -341,20 +341,32 @@ def test_a_simulated_stereo_upload_with_progress_and_events(tmp_path: Path, clie
 
 
 def test_cancel_midway_idempotency_and_a_malicious_archive(
-    tum: Reference, tmp_path: Path, client: SlamClient
+    tum: Reference,
+    tmp_path: Path,
+    client: SlamClient,
+    server: ThreadedServer,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    manager = server.server.config.app.state.service.hooks
+    put_frame, reached, cancelled = manager.put_frame, threading.Event(), threading.Event()
+
+    def held(session_id: str, seq: int, *args: Any) -> Any:
+        if seq >= 5:  # the upload cannot finish before the cancel below lands, however slow the machine
+            reached.set()
+            assert cancelled.wait(60)
+        return put_frame(session_id, seq, *args)
+
+    monkeypatch.setattr(manager, "put_frame", held)
     archive = zip_folder(tum.folder, tmp_path / "seq.zip")
     op = client.upload(archive, "rgbd", idempotency_key="same-key")
     again = client.upload(archive, "rgbd", idempotency_key="same-key")
     assert again.id == op.id
-    deadline = time.monotonic() + 60
-    while client.get_operation(op.id).metadata.frames_done < 3:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    assert reached.wait(60)  # frames 0-4 stored, the upload midway
     assert client.cancel_operation(f"operations/{op.id}").metadata.cancel_requested
+    cancelled.set()
     done = client.wait_operation(op.id, poll_s=0.1, timeout_s=60)
     assert done.metadata.state == "cancelled" and done.error is not None and done.error.code == 1
-    assert 3 <= client.get_session(op.id).frames < N_FRAMES
+    assert 5 <= client.get_session(op.id).frames < N_FRAMES
     # a zip whose member climbs out of the archive
     evil = tmp_path / "evil.zip"
     with zipfile.ZipFile(archive) as src, zipfile.ZipFile(evil, "w") as z:
@@ -396,6 +408,7 @@ def test_sigkill_of_the_worker_mid_batch_is_invisible(
 SERVE = """
 import functools
 import sys
+import time
 from pathlib import Path
 from api.routes_results import results_router
 from api.routes_uploads import uploads_router
@@ -404,8 +417,17 @@ from api.settings import Settings
 from slam_service.service.server import serve
 from slam_service.service.sessions import CapacityError, SessionManager
 
+class SlowManager(SessionManager):
+    # frames after the fifth take 0.2 s each to store: the kill lands mid-batch on a slow machine too
+
+    def put_frame(self, session_id, seq, *args):
+        if seq >= 5:
+            time.sleep(0.2)
+        return super().put_frame(session_id, seq, *args)
+
+
 def manager(state):
-    m = SessionManager(state.frames, max_live=2)
+    m = (SlowManager if len(sys.argv) > 2 and sys.argv[2] == "slow" else SessionManager)(state.frames, max_live=2)
     m.start()
     return m
 
@@ -422,9 +444,9 @@ if __name__ == "__main__":
 class ServerProcess:
     """``serve`` in a subprocess, the way ``slam-service serve`` runs it, with the uploads and results routes."""
 
-    def __init__(self, script: Path, root: Path) -> None:
+    def __init__(self, script: Path, root: Path, *, slow: bool = False) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, str(script), str(root)],
+            [sys.executable, str(script), str(root), *(["slow"] if slow else [])],
             cwd=REPO,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -470,7 +492,7 @@ def test_sigkill_mid_batch_then_restart_resumes_and_loses_nothing(tum: Reference
     script.write_text(SERVE)
     root = tmp_path / "data"
     archive = zip_folder(tum.folder, tmp_path / "seq.zip")
-    first = ServerProcess(script, root)
+    first = ServerProcess(script, root, slow=True)
     try:
         with SlamClient(first.url) as c:
             op = c.upload(archive, "rgbd")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -49,21 +48,15 @@ def test_dockerfile_structure() -> None:
     assert _exec_form(health.split("CMD", 1)[1].strip())[0] == "python"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_cmd_and_healthcheck_run_outside_docker(tmp_path: Path) -> None:
     ins = _instructions()
     cmd = _exec_form(next(r for w, r in ins if w == "CMD"))
     health = _exec_form(next(r for w, r in ins if w == "HEALTHCHECK").split("CMD", 1)[1].strip())
-    port = _free_port()
-    # the image's command, with the data dir and port of this test (the image uses /data and 8000)
+    # the image's command, with the data dir of this test and a port the server picks (the image uses /data
+    # and 8000): a port probed free beforehand could be taken before the server binds it
     cmd = [sys.executable, "-m", "slam_service.cli", *cmd[1:]]
     cmd[cmd.index("--data-dir") + 1] = str(tmp_path / "data")
-    cmd[cmd.index("--port") + 1] = str(port)
+    cmd[cmd.index("--port") + 1] = "0"
     env = dict(os.environ, OPENCV_IO_MAX_IMAGE_PIXELS="40000000", PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -74,6 +67,7 @@ def test_cmd_and_healthcheck_run_outside_docker(tmp_path: Path) -> None:
             line = proc.stdout.readline()
             assert line or proc.poll() is None, "server exited"
         assert "listening on" in line
+        port = int(line.strip().rsplit(":", 1)[1].strip("/"))
         probe = [sys.executable, *health[1:]]
         probe[-1] = probe[-1].replace("127.0.0.1:8000", f"127.0.0.1:{port}")
         assert subprocess.run(probe, timeout=30).returncode == 0

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import importlib.metadata
 import itertools
 import logging
@@ -43,6 +44,7 @@ import multiprocessing
 import os
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -102,6 +104,9 @@ DEFAULT_WORKER_NICE: Final = 10
 # ... in a scheduling group of their own and the SCHED_IDLE class (module docstring, "Priority").
 DEFAULT_WORKER_BACKGROUND: Final = True
 _LOG_TAIL_BYTES: Final = 2000
+# the kernel's rate limit on autogroup niceness changes is 100 ms: 10 attempts span a second
+AUTOGROUP_ATTEMPTS: Final = 10
+AUTOGROUP_RETRY_S: Final = 0.11
 # A queue this long (a batch upload, a replay) gets an observer process, as the offline run's long runs do
 # (pipeline/observe.py); a live stream, a frame at a time, is observed in a thread. Frames in flight to it:
 _OBSERVER_MIN_QUEUE: Final = 8
@@ -655,12 +660,28 @@ def _own_autogroup(niceness: int) -> None:
     would spend the API's share (module docstring, "Priority"). In a session of its own already (a warm
     spare starts one before it knows its priority) only the niceness is set."""
     _own_session()
-    autogroup = Path("/proc/self/autogroup")
-    if autogroup.is_file():
+    set_autogroup_niceness(Path("/proc/self/autogroup"), niceness)
+
+
+def set_autogroup_niceness(
+    autogroup: Path, niceness: int, *, sleep: Callable[[float], object] = time.sleep
+) -> bool:
+    """Write ``niceness`` to the ``/proc/PID/autogroup`` file; False (logged) when the kernel refuses.
+
+    Without CAP_SYS_ADMIN the kernel takes one autogroup niceness change per 100 ms, system-wide, and
+    answers EAGAIN to the others (kernel/sched/autogroup.c): workers started together retry past it."""
+    if not autogroup.is_file():
+        return False
+    for attempt in range(AUTOGROUP_ATTEMPTS):
         try:
             autogroup.write_text(str(niceness))
-        except OSError as e:  # autogroup disabled, or a kernel that refuses
-            log.info("cannot set the autogroup's niceness (%s)", e)
+            return True
+        except OSError as e:
+            if e.errno != errno.EAGAIN or attempt == AUTOGROUP_ATTEMPTS - 1:
+                log.info("cannot set the autogroup's niceness (%s)", e)  # disabled, or a kernel that refuses
+                return False
+            sleep(AUTOGROUP_RETRY_S)
+    return False
 
 
 def _log_to(log_path: str | None) -> None:

@@ -186,6 +186,7 @@ class FakeResults:
     error: Exception | None = None
     opened: list[str] = field(default_factory=list)
     closed: bool = False
+    events_served: threading.Event = field(default_factory=threading.Event)  # set by events()
 
     def session_created(self, session: SessionRecord) -> None:
         traj = random_trajectory(self.rng, 40)
@@ -243,7 +244,9 @@ class FakeResults:
         return self._get(session_id).kmap
 
     def events(self, session_id: str) -> EventLog:
-        return self._get(session_id).log
+        log = self._get(session_id).log
+        self.events_served.set()
+        return log
 
 
 def make_app(tmp_path: Path, fake: FakeResults | None, **router_kw: Any) -> Any:
@@ -316,17 +319,20 @@ def events_of(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def delete_later(c: TestClient, sid: str, delay_s: float = 0.3) -> threading.Timer:
-    """Delete the session as the DELETE route does (hooks, then rows and files), from another thread."""
+def delete_later(c: TestClient, fake: FakeResults, sid: str) -> threading.Thread:
+    """Delete the session as the DELETE route does (hooks, then rows and files), from another thread, once
+    the events route holds the session's log (a deletion from then on ends the stream after its events)."""
     state = service(c)
+    fake.events_served.clear()
 
     def go() -> None:
+        assert fake.events_served.wait(30)
         state.session_deleted(sid)
         state.frames.delete_session(sid, owner=ANY_OWNER)
 
-    timer = threading.Timer(delay_s, go)
-    timer.start()
-    return timer
+    thread = threading.Thread(target=go)
+    thread.start()
+    return thread
 
 
 # ------------------------------------------------------------------------------------------- pose
@@ -571,7 +577,7 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
     T = fake.sessions[sid].trajectory.poses
     t = fake.sessions[sid].trajectory.t_ns
     fill(fake, sid)
-    timer = delete_later(client, sid)
+    timer = delete_later(client, fake, sid)
     r = client.get(f"/v1/sessions/{sid}/events")
     timer.join()
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
@@ -608,7 +614,7 @@ def test_events_resume_after_last_event_id(client: TestClient, fake: FakeResults
     sid = create(client)
     fill(fake, sid)
     for last, first_sent in [(0, 2), (2, 3), (4, 5), (6, 8), (8, 9), (100, 101)]:
-        timer = delete_later(client, sid) if last == 100 else None
+        timer = delete_later(client, fake, sid) if last == 100 else None
         if timer is None:
             # end each stream with a state change instead of a deletion: closed, drained first
             service(client).store.set_session_state(sid, "closed", owner=ANY_OWNER)
@@ -964,7 +970,7 @@ def test_a_stream_ends_when_the_server_stops(
     tmp_path: Path, fake: FakeResults, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # uvicorn waits this long for open responses before it cancels them (then the lifespan closes)
-    monkeypatch.setattr(server_module, "GRACEFUL_SHUTDOWN_S", 1)
+    monkeypatch.setattr(server_module, "GRACEFUL_SHUTDOWN_S", 5)  # a clean end takes ~0.01 s of it
     before = set(threading.enumerate())
     app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05)
     srv = ThreadedServer(app).start()

@@ -42,6 +42,7 @@ from slam_service.service.engine import (
     Snapshot,
 )
 from slam_service.service.files import FrameStore
+from slam_service.service.operations import OperationRunner
 from slam_service.service.sessions import CapacityError, SessionManager
 from slam_service.service.store import ANY_OWNER
 
@@ -411,14 +412,21 @@ def test_cancel_stops_a_running_upload(tmp_path: Path) -> None:
         assert again.status_code == 200 and again.json()["metadata"]["state"] == "cancelled"
 
 
-def test_an_app_restart_resumes_the_upload(tmp_path: Path) -> None:
+def test_an_app_restart_resumes_the_upload(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     root = tmp_path / "data"
     gate = Gate(at=3)
     archive = tum_zip(tmp_path / "seq.zip", 7).read_bytes()
+    shutdown = OperationRunner.shutdown
+
+    def stop_then_release(runner: OperationRunner, timeout_s: float = 60.0) -> None:
+        runner._stop.set()  # the app's shutdown asked the runner to stop: only now does the held frame end
+        gate.release.set()
+        shutdown(runner, timeout_s)
+
+    monkeypatch.setattr(OperationRunner, "shutdown", stop_then_release)
     with TestClient(make_app(root, gate)) as c:
         location = upload(c, archive).headers["location"]
         assert gate.reached.wait(30)
-        threading.Timer(0.3, gate.release.set).start()  # after the shutdown below asked the runner to stop
     frames = FrameStore.open(root)
     op_id = location.rsplit("/", 1)[1]
     try:  # the app stopped mid-batch: the operation is unfinished, its frames up to the gate stored

@@ -4,6 +4,7 @@ run in this process (the pipeline is deterministic: the results must be identica
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import signal
@@ -34,7 +35,14 @@ from slam_service.service.engine import (
 )
 from slam_service.service.files import FrameStore
 from slam_service.service.store import StoreError
-from slam_service.service.worker import LOG_NAME, LocalProcessEngine, SparePool
+from slam_service.service.worker import (
+    AUTOGROUP_ATTEMPTS,
+    AUTOGROUP_RETRY_S,
+    LOG_NAME,
+    LocalProcessEngine,
+    SparePool,
+    set_autogroup_niceness,
+)
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 SNAP_EARLY = 2  # snapshots after these seqs
@@ -259,6 +267,40 @@ def _autogroup(pid: int) -> tuple[str, int] | None:
     return name, int(nice)
 
 
+class _RateLimitedAutogroup:
+    """An autogroup file that answers EAGAIN ``refusals`` times (the kernel's 100 ms rate limit), then takes
+    the write; or refuses every write with ``error``."""
+
+    def __init__(self, refusals: int, error: int = errno.EAGAIN) -> None:
+        self.refusals, self.error, self.written, self.tries = refusals, error, "", 0
+
+    def is_file(self) -> bool:
+        return True
+
+    def write_text(self, text: str) -> int:
+        self.tries += 1
+        if self.tries <= self.refusals:
+            raise OSError(self.error, os.strerror(self.error))
+        self.written = text
+        return len(text)
+
+
+def test_the_autogroup_niceness_is_retried_past_the_kernels_rate_limit(tmp_path: Path) -> None:
+    slept: list[float] = []
+    f = _RateLimitedAutogroup(refusals=3)
+    assert set_autogroup_niceness(f, 17, sleep=slept.append)  # type: ignore[arg-type]
+    assert f.written == "17" and f.tries == 4 and slept == [AUTOGROUP_RETRY_S] * 3
+    assert AUTOGROUP_RETRY_S > 0.1  # the kernel's window: HZ / 10 jiffies
+    slept.clear()
+    never = _RateLimitedAutogroup(refusals=10**6)
+    assert not set_autogroup_niceness(never, 17, sleep=slept.append)  # type: ignore[arg-type]
+    assert never.tries == AUTOGROUP_ATTEMPTS and len(slept) == AUTOGROUP_ATTEMPTS - 1
+    denied = _RateLimitedAutogroup(refusals=10**6, error=errno.EACCES)  # not the rate limit: no retry
+    assert not set_autogroup_niceness(denied, 17, sleep=slept.append)  # type: ignore[arg-type]
+    assert denied.tries == 1
+    assert not set_autogroup_niceness(tmp_path / "absent", 17)  # autogroup scheduling compiled out
+
+
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 @pytest.mark.parametrize("background", [True, False])
 def test_a_worker_and_all_its_threads_run_at_the_configured_priority(
@@ -469,11 +511,15 @@ def test_the_keyframe_map_gives_colmap_tracks_that_reproject(setting: Setting, t
 
 
 def _children_cmdlines(pid: int) -> list[str]:
+    """Command lines of the child processes of ``pid``, found by their parent pid (field 4 of
+    /proc/N/stat; /proc/PID/task/TID/children needs CONFIG_PROC_CHILDREN, which a sandbox may lack)."""
     out = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            with contextlib.suppress(OSError):
-                out.append(Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ").decode())
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            if int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append((proc / "cmdline").read_bytes().replace(b"\0", b" ").decode())
     return out
 
 

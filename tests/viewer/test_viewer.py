@@ -87,7 +87,7 @@ N_POSES, KF_EVERY, N_LANDMARKS, N_GREY = 60, 10, 150, 20
 T0_NS = 1_500_000_000_000_000_000
 DT_NS = 33_333_333
 NO_RGB = 176  # viewer.js: the grey of a landmark without a colour
-TIMEOUT_MS = 15_000
+TIMEOUT_MS = 60_000  # software WebGL on a loaded 2-core machine can be slow
 
 
 # ------------------------------------------------------------------------------------- the fake world
@@ -770,13 +770,15 @@ def test_live_events_update_the_page(browser: Any, server: Server, world: World)
         sent.append(world.publish_pose(i))
         time.sleep(0.05)  # separate arrivals, so that the page measures a rate
     p.page.wait_for_function(f"() => window.viewerState.frames === {N_POSES + 6}")
+    # the rate shows within a second of the poses and decays after 5 s without any (viewer.js): read it now
+    p.page.wait_for_function("() => Number(document.getElementById('status-fps').dataset.value) > 0")
+    fps = float(status(p, "fps"))
     s = state(p)
     assert s["trajectory"][N_POSES:] == [[row[3] for row in ev.T_w_c[:3]] for ev in sent]
     assert s["lastEventId"] == sent[-1].id and s["eventsApplied"] == 6 and s["eventsIgnored"] == 0
     wait_rendered(p)
     assert status(p, "frames") == str(N_POSES + 6) and status(p, "seq") == str(N_POSES + 5)
     assert view_attr(p, "trajectory-points") == N_POSES + 6
-    fps = float(status(p, "fps"))
     assert math.isfinite(fps) and fps > 0
     # a pose that is not after the last one is not drawn twice
     world.publish(
