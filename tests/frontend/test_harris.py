@@ -8,6 +8,7 @@ import pytest
 
 from slam_service.frontend.harris import (
     HarrisError,
+    gaussian_gradient,
     harris_corners,
     harris_response,
     harris_response_from_tensor,
@@ -40,6 +41,23 @@ def test_response_equals_eigenvalue_form() -> None:
     lam = np.linalg.eigvalsh(M)
     R_eig = lam[..., 0] * lam[..., 1] - 0.05 * (lam[..., 0] + lam[..., 1]) ** 2
     np.testing.assert_allclose(R, R_eig, rtol=1e-4, atol=1e-6 * np.abs(R_eig).max())
+
+
+@pytest.mark.parametrize("sigma_d", [0.7, 1.0, 1.96, 3.2])
+def test_the_gaussian_gradient_is_opencvs_blur_then_central_difference(sigma_d: float) -> None:
+    rng = np.random.default_rng(3)
+    f = cv2.GaussianBlur(rng.random((37, 53)).astype(np.float32), (0, 0), 0.8)
+    smooth = cv2.GaussianBlur(f, (0, 0), sigma_d, borderType=cv2.BORDER_REFLECT_101)
+    ox = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT_101)
+    oy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT_101)
+    fx, fy = gaussian_gradient(f, sigma_d)
+    for ours, oracle in ((fx, ox), (fy, oy)):  # everywhere, the borders included; f in [0, 1]: float32
+        np.testing.assert_allclose(ours, oracle, rtol=0, atol=1e-6)  # rounding of ~30-term sums
+    ramp = np.tile(np.arange(30, dtype=np.float32), (20, 1))  # f = x: fx = 1, fy = 0 inside
+    gx, gy = gaussian_gradient(ramp, sigma_d)
+    inner = (slice(10, -10), slice(14, -14))
+    np.testing.assert_allclose(gx[inner], 1.0, atol=1e-5)
+    np.testing.assert_allclose(gy[inner], 0.0, atol=1e-5)
 
 
 def test_tensor_lower_right_is_fy_squared() -> None:
