@@ -76,7 +76,7 @@ def gaussian_gradient(f: NDArray[np.float32], sigma_d: float) -> tuple[NDArray, 
     the Gaussian along the axis, the Gaussian across it; the Gaussian is ``cv2.GaussianBlur``'s for float
     images (+-4 sigma), and reflecting borders commute with both steps, so this equals blur-then-difference
     to float rounding (tested), in half the time."""
-    size = int(round(sigma_d * 4 * 2 + 1)) | 1
+    size = round(sigma_d * 4 * 2 + 1) | 1  # OpenCV: cvRound (half to even, as round)
     g = cv2.getGaussianKernel(size, sigma_d, cv2.CV_32F).ravel()
     # sepFilter2D correlates: the difference f(x+1) - f(x-1) is the correlation kernel [-1/2, 0, 1/2]
     d = np.convolve(g, np.array([0.5, 0.0, -0.5], np.float32))[::-1].astype(np.float32)
