@@ -155,7 +155,13 @@ class BackendConfig(_Strict):
         description="active window: the last `lag` keyframes, or the keyframes of the last `lag` s",
     )
     relinearize_threshold: float = Field(
-        0.01, gt=0.0, description="iSAM2 relinearizes a variable whose delta exceeds this (tangent units)"
+        0.01, gt=0.0, description="iSAM2 relinearizes a pose whose delta exceeds this (tangent units)"
+    )
+    relinearize_threshold_landmark: float | None = Field(
+        None,
+        gt=0.0,
+        description="... and a landmark whose delta exceeds this [m]; None: 0.1 for stereo and RGB-D (depth "
+        "measured), the poses' threshold for mono",
     )
     relinearize_skip: int = Field(1, ge=1, le=100, description="iSAM2 checks relinearization every n updates")
     iterations_per_keyframe: int = Field(

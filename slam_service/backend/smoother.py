@@ -50,7 +50,7 @@ from __future__ import annotations
 import re
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
 import gtsam
 import numpy as np
@@ -67,6 +67,13 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 _L_CHR = ord("l")
+# A landmark seen in stereo or RGB-D is fixed by each observation (its depth measured): relinearizing it
+# whenever it moves 1 cm re-eliminated most of the window each update, 0.1 m (gtsam's default threshold)
+# made the EuRoC-class stereo backend 1.3-1.4x faster per keyframe (ATE 16 -> 23 mm there, 14 -> 16 and
+# 17 -> 15 mm on two simulated sequences, 7-Scenes RGB-D 29.5 -> 27.8 mm). A mono landmark's depth comes
+# from parallax and keeps moving as keyframes arrive: there the same threshold took 7-Scenes mono from
+# 22 to 38 mm, so mono keeps the poses' threshold. benchmarks/RESULTS.md has the measurements.
+DEPTH_LANDMARK_RELINEARIZE_M: Final = 0.1
 # A keyframe pose given to the backend must be rigid to this tolerance (as gtsam_interop checks).
 _RIGID_TOL = 1e-6
 
@@ -166,9 +173,21 @@ class VisualBackend:
 
     def _new_smoother(self) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.config.relinearize_threshold)
+        thresholds = gtsam.ISAM2ThresholdMap()  # per variable kind: the symbol's character
+        thresholds.insert(("x", np.full(6, self.config.relinearize_threshold)))
+        thresholds.insert(("l", np.full(3, self.landmark_relinearize_threshold)))
+        params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self.config.relinearize_skip
         return gtsam.ISAM2(params)
+
+    @property
+    def landmark_relinearize_threshold(self) -> float:
+        """iSAM2's relinearization threshold of a landmark [m] (``relinearize_threshold_landmark``; by default
+        ``DEPTH_LANDMARK_RELINEARIZE_M`` when every observation measures depth, else the poses')."""
+        c = self.config
+        if c.relinearize_threshold_landmark is not None:
+            return c.relinearize_threshold_landmark
+        return DEPTH_LANDMARK_RELINEARIZE_M if self.rig.kind == "stereo" else c.relinearize_threshold
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int]) -> Any:
         """One iSAM2 update with the ordering constrained to landmarks first, poses last (module docstring)."""

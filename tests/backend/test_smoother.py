@@ -19,7 +19,7 @@ import pytest
 from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import bundle_adjust
-from slam_service.backend.smoother import BackendError, VisualBackend
+from slam_service.backend.smoother import DEPTH_LANDMARK_RELINEARIZE_M, BackendError, VisualBackend
 from slam_service.config import BackendConfig, BundleAdjustmentConfig
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
@@ -332,11 +332,24 @@ def test_same_input_gives_the_same_output_bit_for_bit() -> None:
         assert ua.status == ub.status
 
 
+def test_landmarks_measured_in_depth_relinearize_at_a_coarser_threshold() -> None:
+    stereo, mono = simulate("stereo", n_kf=3, seed=1).rig, simulate("mono", n_kf=3, seed=1).rig
+    assert VisualBackend(stereo).landmark_relinearize_threshold == DEPTH_LANDMARK_RELINEARIZE_M == 0.1
+    assert (
+        VisualBackend(mono, BackendConfig(relinearize_threshold=0.02)).landmark_relinearize_threshold == 0.02
+    )
+    given = BackendConfig(relinearize_threshold_landmark=0.005)
+    assert VisualBackend(stereo, given).landmark_relinearize_threshold == 0.005
+    # what iSAM2 is given: gtsam prints its parameters, the thresholds per symbol character
+    text = str(VisualBackend(stereo, BackendConfig(relinearize_threshold=0.02))._smoother.params())
+    assert "'l' -> [0.1 0.1 0.1 ]" in text and "'x' -> [0.02 0.02 0.02 0.02 0.02 0.02 ]" in text
+
+
 @pytest.mark.parametrize("sensor", ["stereo", "mono"])
 def test_isam2_agrees_with_batch_lm_on_the_same_graph(sensor: str) -> None:
     scene = simulate(sensor, n_kf=12, max_obs=60, seed=7, n_outliers=0)
     # No marginalisation (lag > run), and relinearization tight enough for iSAM2 to reach the optimum.
-    config = BackendConfig(lag=100, relinearize_threshold=0.001)
+    config = BackendConfig(lag=100, relinearize_threshold=0.001, relinearize_threshold_landmark=0.001)
     backend, updates = run(scene, config)
     assert all(u.status == "ok" for u in updates)
     problem = backend.map_problem()
