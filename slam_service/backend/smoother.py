@@ -189,15 +189,26 @@ class VisualBackend:
             return c.relinearize_threshold_landmark
         return DEPTH_LANDMARK_RELINEARIZE_M if self.rig.kind == "stereo" else c.relinearize_threshold
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, remove: list[int]) -> Any:
-        """One iSAM2 update with the ordering constrained to landmarks first, poses last (module docstring)."""
+    def _ordering_groups(self) -> gtsam.KeyGroupMap:
+        """The ordering constraint: the window's landmarks first, its poses last (module docstring)."""
         groups = gtsam.KeyGroupMap()
         for j in self._active_lms:
             groups.insert2(L(j), 0)
         for k in self._active_kfs:
             groups.insert2(X(k), 1)
+        return groups
+
+    def _update(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        remove: list[int],
+        groups: gtsam.KeyGroupMap | None = None,
+    ) -> Any:
+        """One iSAM2 update with the ordering constrained (``groups``: the window's, built once per batch
+        of updates that do not change it)."""
         params = gtsam.ISAM2UpdateParams()
-        params.constrainedKeys = groups
+        params.constrainedKeys = self._ordering_groups() if groups is None else groups
         params.removeFactorIndices = remove
         return self._smoother.update(graph, values, params)
 
@@ -354,8 +365,7 @@ class VisualBackend:
                 self._kfs[kf].landmarks[j] = None
 
         # Pending (new or re-observed) landmarks enter once they are constrained.
-        for j in observed_other:
-            verdict, kfs = self._admission(j, horizon)
+        for j, (verdict, kfs) in zip(observed_other, self._admissions(observed_other, horizon), strict=True):
             if verdict == "enter":
                 self._enter(batch, j, kfs, t)
             elif verdict == "reject":
@@ -400,23 +410,44 @@ class VisualBackend:
         self._kf_priors[kf] = (T_w_c.copy(), sigmas.copy())
         batch.add(("prior", kf, 0), self.builder.pose_prior(kf, T_w_c, sigmas))
 
-    def _admission(self, j: int, horizon: float) -> tuple[str, list[int]]:
-        """("enter" | "wait" | "reject", keyframes of the window that observe landmark j)."""
-        lm, c = self._lms[j], self.config
-        kfs = [k for k in lm.obs if self._kfs[k].active and self._kfs[k].time >= horizon]
-        if not kfs:
-            return "wait", kfs
-        T = np.stack([self._kfs[k].T_w_c for k in kfs])
-        depth = np.einsum("kji,kj->ki", T[:, :3, :3], lm.p_w - T[:, :3, 3])[:, 2]
-        if np.any(depth < c.min_depth):
-            return "reject", kfs  # the guess lies behind a camera that sees it (errata 5)
-        obs = np.array([lm.obs[k] for k in kfs], dtype=np.float64)
-        if np.any(self.builder.is_stereo(obs[:, :2], obs[:, 2])):
-            return "enter", kfs  # one stereo observation fixes the point
-        rays, ok = self.builder.bearings_w(T, obs[:, :2])
-        if np.count_nonzero(ok) >= 2 and max_parallax_deg(rays[ok]) >= c.min_parallax_deg:
-            return "enter", kfs  # two rays that differ enough fix its depth
-        return "wait", kfs
+    def _admissions(self, js: list[int], horizon: float) -> list[tuple[str, list[int]]]:
+        """For each landmark j of ``js``: ("enter" | "wait" | "reject", keyframes of the window that observe
+        it). A landmark behind one of them is rejected (a mismatch, errata 5); one stereo observation, or two
+        rays that differ enough, let it enter. The depth and stereo tests run over all the landmarks' window
+        observations at once (a stereo keyframe brings hundreds of new landmarks)."""
+        c = self.config
+        window = {k for k, kf in self._kfs.items() if kf.active and kf.time >= horizon}
+        lms = [self._lms[j] for j in js]
+        kfs_of = [[k for k in lm.obs if k in window] for lm in lms]
+        counts = np.array([len(kfs) for kfs in kfs_of], dtype=np.int64)
+        if not counts.any():
+            return [("wait", kfs) for kfs in kfs_of]
+        owner = np.repeat(np.arange(len(js)), counts)  # the landmark of each window observation
+        T = np.stack([self._kfs[k].T_w_c for kfs in kfs_of for k in kfs])
+        P = np.stack([lm.p_w for lm in lms])[owner]
+        obs = np.array(
+            [lm.obs[k] for lm, kfs in zip(lms, kfs_of, strict=True) for k in kfs], dtype=np.float64
+        )
+        depth = np.einsum("kji,kj->ki", T[:, :3, :3], P - T[:, :3, 3])[:, 2]
+        behind = np.bincount(owner, weights=depth < c.min_depth, minlength=len(js)) > 0
+        stereo = (
+            np.bincount(owner, weights=self.builder.is_stereo(obs[:, :2], obs[:, 2]), minlength=len(js)) > 0
+        )
+        starts = np.concatenate([[0], np.cumsum(counts)]).tolist()
+        out: list[tuple[str, list[int]]] = []
+        for i, kfs in enumerate(kfs_of):
+            if not kfs:
+                out.append(("wait", kfs))
+            elif behind[i]:
+                out.append(("reject", kfs))
+            elif stereo[i]:
+                out.append(("enter", kfs))
+            else:
+                span = slice(starts[i], starts[i + 1])
+                rays, ok = self.builder.bearings_w(T[span], obs[span, :2])
+                two_rays = np.count_nonzero(ok) >= 2 and max_parallax_deg(rays[ok]) >= c.min_parallax_deg
+                out.append(("enter" if two_rays else "wait", kfs))
+        return out
 
     def _enter(self, batch: _Batch, j: int, kfs: list[int], t: float) -> None:
         lm, b, c = self._lms[j], self.builder, self.config
@@ -468,13 +499,14 @@ class VisualBackend:
     def _commit(self, batch: _Batch, iterations: int, removed: list[int]) -> str:
         """One smoother update (and iterations - 1 more); on a RuntimeError, recover (module docstring)."""
         try:
-            result = self._update(batch.graph, batch.values, batch.remove)
+            groups = self._ordering_groups()  # the iterations below change neither the window nor its keys
+            result = self._update(batch.graph, batch.values, batch.remove, groups)
             indices = list(result.getNewFactorsIndices())
             for name, i in zip(batch.names, indices, strict=True):
                 if name is not None:
                     self._index[name] = int(i)
             for _ in range(iterations - 1):
-                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [])
+                self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups)
             return "ok"
         except RuntimeError as e:
             return self._recover(e, removed)
@@ -641,16 +673,20 @@ class VisualBackend:
         """Landmarks whose mean chi2 / bound over their observations in the window stayed over 1 for
         ``outlier_patience`` updates, or that lie behind one of their cameras now."""
         c = self.config
-        pairs = [(k, j) for k in self._active_kfs for j in self._kfs[k].landmarks]
-        if not pairs:
+        kf_ids = list(self._active_kfs)
+        seen = [list(self._kfs[k].landmarks) for k in kf_ids]  # the observations in the window, by keyframe
+        counts = [len(js) for js in seen]
+        if not sum(counts):
             return []
-        T = np.array([self._kfs[k].T_w_c for k, _ in pairs])
-        P = np.array([self._lms[j].p_w for _, j in pairs])
-        obs = np.array([self._lms[j].obs[k] for k, j in pairs], dtype=np.float64)
-        chi2, bound, depth = self.builder.chi2(T, P, obs[:, :2], obs[:, 2])
         lm_ids = list(self._active_lms)
         pos = {j: i for i, j in enumerate(lm_ids)}
-        li = np.array([pos[j] for _, j in pairs], dtype=np.int64)
+        li = np.array([pos[j] for js in seen for j in js], dtype=np.int64)
+        T = np.stack([self._kfs[k].T_w_c for k in kf_ids])[np.repeat(np.arange(len(kf_ids)), counts)]
+        P = np.stack([self._lms[j].p_w for j in lm_ids])[li]
+        obs = np.array(
+            [self._lms[j].obs[k] for k, js in zip(kf_ids, seen, strict=True) for j in js], dtype=np.float64
+        )
+        chi2, bound, depth = self.builder.chi2(T, P, obs[:, :2], obs[:, 2])
         ratio = np.minimum(chi2 / bound, 1e12)  # +inf (behind) stays huge but summable
         mean = np.bincount(li, weights=ratio, minlength=len(lm_ids)) / np.maximum(
             np.bincount(li, minlength=len(lm_ids)), 1
