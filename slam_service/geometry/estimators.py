@@ -247,7 +247,7 @@ def refine_pnp(
     idx = np.flatnonzero(usable)
     Xu, pu = X[idx], pixels[idx]
     for it in range(max_iterations + 1):
-        T_c_w = se3_inverse(T, tol=1e-6)
+        T_c_w = _rigid_inverse(T)  # T's rotation block was just made orthonormal (above, and after each step)
         p_c = Xu @ T_c_w[:3, :3].T + T_c_w[:3, 3]
         proj, Jp = cam.project_jacobian(p_c)
         r = proj - pu
@@ -278,15 +278,27 @@ def refine_pnp(
     return PnPResult(T, T_c_w, int(np.count_nonzero(mask)), mask, True, errors)
 
 
+def _rigid_inverse(T: FloatArray) -> FloatArray:
+    """``[[R^T, -R^T t], [0, 1]]`` of a 4x4 pose already known to be rigid (``lie.se3_inverse`` without its
+    check, which cost as much as the refinement's own arithmetic per iteration)."""
+    Rt = T[:3, :3].T
+    out = np.zeros((4, 4))
+    out[:3, :3] = Rt
+    out[:3, 3] = -(Rt @ T[:3, 3, None])[:, 0]
+    out[3, 3] = 1.0
+    return out
+
+
 def _pose_perturbation(p_c: FloatArray) -> FloatArray:
     """d p_c / d xi (n, 3, 6) for T_w_c exp(xi), xi = (omega, v): p_c' = exp(-xi) p_c to first order, so
     [ [p_c]x | -I ]."""
     x, y, z = p_c[:, 0], p_c[:, 1], p_c[:, 2]
-    zero = np.zeros_like(x)
-    hat_p = np.stack(
-        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)], axis=-2
-    )
-    return np.concatenate([hat_p, np.broadcast_to(-np.eye(3), hat_p.shape)], axis=-1)
+    J = np.zeros((p_c.shape[0], 3, 6))
+    J[:, 0, 1], J[:, 0, 2] = -z, y
+    J[:, 1, 0], J[:, 1, 2] = z, -x
+    J[:, 2, 0], J[:, 2, 1] = -y, x
+    J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = -1.0
+    return J
 
 
 def pose_covariance(
