@@ -154,6 +154,13 @@ class BackendConfig(_Strict):
         gt=0.0,
         description="active window: the last `lag` keyframes, or the keyframes of the last `lag` s",
     )
+    mono_lag_factor: float = Field(
+        1.5,
+        ge=1.0,
+        le=10.0,
+        description="mono keeps this many times `lag` (rounded to whole keyframes): with no depth measured, "
+        "only the window carries the scale",
+    )
     relinearize_threshold: float = Field(
         0.01, gt=0.0, description="iSAM2 relinearizes a pose whose delta exceeds this (tangent units)"
     )

@@ -157,7 +157,7 @@ class VisualBackend:
         c = self.config
         # Keyframes with a time below (newest - lag) leave the window; with integer keyframe times, a lag
         # of n - 0.5 keeps exactly the n newest keyframes.
-        self._lag = c.lag - 0.5 if c.lag_unit == "keyframes" else c.lag
+        self._lag = self.window_lag - 0.5 if c.lag_unit == "keyframes" else self.window_lag
         self._smoother = self._new_smoother()
         self._kfs: dict[int, _Keyframe] = {}
         self._lms: dict[int, _Landmark] = {}
@@ -179,6 +179,21 @@ class VisualBackend:
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self.config.relinearize_skip
         return gtsam.ISAM2(params)
+
+    @property
+    def window_lag(self) -> float:
+        """The window's length in ``lag_unit``: ``lag``, times ``mono_lag_factor`` for a mono rig. Mono scale
+        lives only in the window, and it drifted less with a longer one: on 7-Scenes mono over 8 RANSAC
+        seeds, ATE 29.5-45.3 mm (mean 38.3) with 10 keyframes, 28.8-37.3 mm (mean 33.8) with 15; KITTI
+        54.8 -> 29.1 mm, at the same speed (benchmarks/RESULTS.md)."""
+        c = self.config
+        if self.rig.kind != "mono":
+            return c.lag
+        return (
+            float(round(c.lag * c.mono_lag_factor))
+            if c.lag_unit == "keyframes"
+            else c.lag * c.mono_lag_factor
+        )
 
     @property
     def landmark_relinearize_threshold(self) -> float:

@@ -293,6 +293,22 @@ def test_active_problem_stays_bounded() -> None:
     assert full.window_size()[0] > 2 * n_vars[20:30].max()
 
 
+@pytest.mark.parametrize(
+    ("sensor", "factor", "window"), [("mono", 1.5, 6), ("mono", 1.0, 4), ("stereo", 1.5, 4)]
+)
+def test_a_mono_window_is_longer_by_its_factor(sensor: str, factor: float, window: int) -> None:
+    scene = simulate(sensor, n_kf=14, max_obs=60, seed=3, n_outliers=0)
+    backend = VisualBackend(scene.rig, BackendConfig(lag=4, mono_lag_factor=factor))
+    assert backend.window_lag == window
+    for i, m in enumerate(scene.msgs):
+        u = backend.add_keyframe(m)
+        assert u.kf_ids.tolist() == [m.kf_id for m in scene.msgs[max(0, i - window + 1) : i + 1]]
+    seconds = BackendConfig(lag_unit="seconds", lag=0.9, mono_lag_factor=factor)
+    assert VisualBackend(scene.rig, seconds).window_lag == pytest.approx(
+        0.9 * (factor if sensor == "mono" else 1)
+    )
+
+
 def test_landmarks_are_marginalised_after_their_last_observer() -> None:
     scene = simulate("stereo", n_kf=25, max_obs=60, seed=4, n_outliers=0)
     lag = 4
