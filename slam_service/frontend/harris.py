@@ -72,17 +72,12 @@ def structure_tensor(
 
 def gaussian_gradient(f: NDArray[np.float32], sigma_d: float) -> tuple[NDArray, NDArray]:
     """(fx, fy): the image smoothed by a Gaussian of ``sigma_d``, then central differences (Scharr would
-    bias the scale). The two steps are one separable filter each: the difference kernel convolved with
-    the Gaussian along the axis, the Gaussian across it; the Gaussian is ``cv2.GaussianBlur``'s for float
-    images (+-4 sigma), and reflecting borders commute with both steps, so this equals blur-then-difference
-    to float rounding (tested), in half the time."""
-    size = round(sigma_d * 4 * 2 + 1) | 1  # OpenCV: cvRound (half to even, as round)
-    g = cv2.getGaussianKernel(size, sigma_d, cv2.CV_32F).ravel()
-    # sepFilter2D correlates: the difference f(x+1) - f(x-1) is the correlation kernel [-1/2, 0, 1/2]
-    d = np.convolve(g, np.array([0.5, 0.0, -0.5], np.float32))[::-1].astype(np.float32)
-    g = np.pad(g, 1)  # the same length as d
-    fx = cv2.sepFilter2D(f, cv2.CV_32F, d, g, borderType=_BORDER)
-    fy = cv2.sepFilter2D(f, cv2.CV_32F, g, d, borderType=_BORDER)
+    bias the scale); the smoothing kernel spans +-4 sigma (OpenCV's for float images). Measured: faster
+    than one separable derivative-of-Gaussian filter per axis (``cv2.sepFilter2D``), which is generic
+    where GaussianBlur is vectorised."""
+    smooth = cv2.GaussianBlur(f, (0, 0), sigma_d, borderType=_BORDER)
+    fx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=_BORDER)
+    fy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=_BORDER)
     return fx, fy
 
 

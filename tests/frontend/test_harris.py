@@ -44,20 +44,19 @@ def test_response_equals_eigenvalue_form() -> None:
 
 
 @pytest.mark.parametrize("sigma_d", [0.7, 1.0, 1.96, 3.2])
-def test_the_gaussian_gradient_is_opencvs_blur_then_central_difference(sigma_d: float) -> None:
-    rng = np.random.default_rng(3)
-    f = cv2.GaussianBlur(rng.random((37, 53)).astype(np.float32), (0, 0), 0.8)
-    smooth = cv2.GaussianBlur(f, (0, 0), sigma_d, borderType=cv2.BORDER_REFLECT_101)
-    ox = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT_101)
-    oy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=1, scale=0.5, borderType=cv2.BORDER_REFLECT_101)
-    fx, fy = gaussian_gradient(f, sigma_d)
-    for ours, oracle in ((fx, ox), (fy, oy)):  # everywhere, the borders included; f in [0, 1]: float32
-        np.testing.assert_allclose(ours, oracle, rtol=0, atol=1e-6)  # rounding of ~30-term sums
-    ramp = np.tile(np.arange(30, dtype=np.float32), (20, 1))  # f = x: fx = 1, fy = 0 inside
+def test_the_gaussian_gradient_of_closed_forms(sigma_d: float) -> None:
+    # f = x: fx = 1, fy = 0; f = x^2 + 3 y: the blur adds sigma^2 to x^2 and keeps y, the central
+    # difference of x^2 is exactly 2x: fx = 2x, fy = 3 (away from the reflected borders)
+    x = np.arange(40, dtype=np.float32)
+    ramp = np.tile(x, (30, 1))
+    quad = np.tile(x * x, (30, 1)) + 3.0 * np.arange(30, dtype=np.float32)[:, None]
+    inner = (slice(12, -12), slice(16, -16))
     gx, gy = gaussian_gradient(ramp, sigma_d)
-    inner = (slice(10, -10), slice(14, -14))
-    np.testing.assert_allclose(gx[inner], 1.0, atol=1e-5)
-    np.testing.assert_allclose(gy[inner], 0.0, atol=1e-5)
+    np.testing.assert_allclose(gx[inner], 1.0, atol=1e-4)
+    np.testing.assert_allclose(gy[inner], 0.0, atol=1e-4)
+    qx, qy = gaussian_gradient(quad, sigma_d)
+    np.testing.assert_allclose(qx[inner], np.broadcast_to(2 * x, quad.shape)[inner], atol=2e-3)  # float32
+    np.testing.assert_allclose(qy[inner], 3.0, atol=2e-3)
 
 
 def test_tensor_lower_right_is_fy_squared() -> None:
