@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -171,8 +172,20 @@ class SlamPipeline:
         self.backend = VisualBackend(rig, cfg.backend)
         self.records: list[FrameRecord] = []
         self.stats = PipelineStats()
+        self._pool: ThreadPoolExecutor | None = None  # stereo: detects the right image (observe)
+        self._right_detector = self.detector
 
     # --- per frame ----------------------------------------------------------------------------------
+
+    def _right_pool(self) -> ThreadPoolExecutor:
+        """The stereo observer's second thread (created at the first stereo frame, kept for the pipeline's
+        life). Measured on EuRoC with a core free: observe() 49 -> 35 ms a frame; in full runs, where the
+        tracking process holds the other core most of the time, 19.1 / 24.4 / 23.2 fps against 21.0 /
+        21.6 / 19.3 fps without it (three interleaved pairs, a noisy machine), trajectories identical."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="detect-right")
+            self._right_detector = FeatureDetector(self.detector.config)
+        return self._pool
 
     def _timed(self, stage: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -204,14 +217,18 @@ class SlamPipeline:
             assert self.stereo is not None
             t0 = self._timed("decode", t0)
             left, right = self.stereo.rectify(left, right)
-            feats = self.detector.detect(left)
             if self.stereo_klt is not None:  # no detection in the right image
+                feats = self.detector.detect(left)
                 t0 = self._timed("detect", t0)
                 sm = match_stereo_klt(
                     left, right, feats.uv, self.stereo.camera.fu, self.stereo.baseline, self.stereo_klt
                 )
             else:
-                feats_r = self.detector.detect(right)
+                # the right image's features in a second thread: OpenCV releases the GIL, and the
+                # two detections are independent (each its own detector, so no shared OpenCV object)
+                right_feats = self._right_pool().submit(self._right_detector.detect, right)
+                feats = self.detector.detect(left)
+                feats_r = right_feats.result()
                 t0 = self._timed("detect", t0)
                 sm = match_stereo(
                     left,
