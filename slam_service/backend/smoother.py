@@ -431,7 +431,7 @@ class VisualBackend:
         rays that differ enough, let it enter. The depth and stereo tests run over all the landmarks' window
         observations at once (a stereo keyframe brings hundreds of new landmarks)."""
         c = self.config
-        window = {k for k, kf in self._kfs.items() if kf.active and kf.time >= horizon}
+        window = {k for k in self._active_kfs if self._kfs[k].time >= horizon}
         lms = [self._lms[j] for j in js]
         kfs_of = [[k for k in lm.obs if k in window] for lm in lms]
         counts = np.array([len(kfs) for kfs in kfs_of], dtype=np.int64)

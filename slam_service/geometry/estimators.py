@@ -247,7 +247,7 @@ def refine_pnp(
     idx = np.flatnonzero(usable)
     Xu, pu = X[idx], pixels[idx]
     for it in range(max_iterations + 1):
-        T_c_w = _rigid_inverse(T)  # T's rotation block was just made orthonormal (above, and after each step)
+        T_c_w = se3_inverse(T, check=False)  # T's rotation was just made orthonormal (above, after each step)
         p_c = Xu @ T_c_w[:3, :3].T + T_c_w[:3, 3]
         proj, Jp = cam.project_jacobian(p_c)
         r = proj - pu
@@ -276,17 +276,6 @@ def refine_pnp(
     mask = errors < threshold_px
     T_c_w = se3_inverse(T, tol=1e-6)
     return PnPResult(T, T_c_w, int(np.count_nonzero(mask)), mask, True, errors)
-
-
-def _rigid_inverse(T: FloatArray) -> FloatArray:
-    """``[[R^T, -R^T t], [0, 1]]`` of a 4x4 pose already known to be rigid (``lie.se3_inverse`` without its
-    check, which cost as much as the refinement's own arithmetic per iteration)."""
-    Rt = T[:3, :3].T
-    out = np.zeros((4, 4))
-    out[:3, :3] = Rt
-    out[:3, 3] = -(Rt @ T[:3, 3, None])[:, 0]
-    out[3, 3] = 1.0
-    return out
 
 
 def _pose_perturbation(p_c: FloatArray) -> FloatArray:

@@ -178,10 +178,12 @@ def is_se3(T: ArrayLike, tol: float = ROTATION_TOL) -> BoolArray:
     return np.asarray(is_rotation_matrix(M[..., :3, :3], tol) & bottom & finite)
 
 
-def se3_inverse(T: ArrayLike, tol: float = ROTATION_TOL) -> FloatArray:
-    """Closed-form inverse ``[[R^T, -R^T t], [0, 1]]``; T must be in SE(3) (see :func:`is_se3`)."""
+def se3_inverse(T: ArrayLike, tol: float = ROTATION_TOL, *, check: bool = True) -> FloatArray:
+    """Closed-form inverse ``[[R^T, -R^T t], [0, 1]]``; T must be in SE(3) (see :func:`is_se3`).
+    ``check=False`` skips that test for a caller that just made T rigid (it costs more than the inverse)."""
     M = _arr(T, "T", (4, 4))
-    _check_se3(M, "T", tol)
+    if check:
+        _check_se3(M, "T", tol)
     Rt = np.swapaxes(M[..., :3, :3], -1, -2)
     out = np.zeros_like(M)
     out[..., :3, :3] = Rt

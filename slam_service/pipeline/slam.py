@@ -172,20 +172,22 @@ class SlamPipeline:
         self.backend = VisualBackend(rig, cfg.backend)
         self.records: list[FrameRecord] = []
         self.stats = PipelineStats()
-        self._pool: ThreadPoolExecutor | None = None  # stereo: detects the right image (observe)
-        self._right_detector = self.detector
+        self._right: tuple[ThreadPoolExecutor, FeatureDetector] | None = None  # stereo: see _right_side
 
     # --- per frame ----------------------------------------------------------------------------------
 
-    def _right_pool(self) -> ThreadPoolExecutor:
-        """The stereo observer's second thread (created at the first stereo frame, kept for the pipeline's
-        life). Measured on EuRoC with a core free: observe() 49 -> 35 ms a frame; in full runs, where the
-        tracking process holds the other core most of the time, 19.1 / 24.4 / 23.2 fps against 21.0 /
-        21.6 / 19.3 fps without it (three interleaved pairs, a noisy machine), trajectories identical."""
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="detect-right")
-            self._right_detector = FeatureDetector(self.detector.config)
-        return self._pool
+    def _right_side(self) -> tuple[ThreadPoolExecutor, FeatureDetector]:
+        """The stereo observer's second thread and its detector (created at the first stereo frame, kept
+        for the pipeline's life). Measured on EuRoC with a core free: observe() 49 -> 35 ms a frame; in
+        full runs, where the tracking process holds the other core most of the time, 19.1 / 24.4 / 23.2
+        fps against 21.0 / 21.6 / 19.3 fps without it (three interleaved pairs, a noisy machine),
+        trajectories identical."""
+        if self._right is None:  # its own detector: no OpenCV object is shared between the threads
+            self._right = (
+                ThreadPoolExecutor(1, thread_name_prefix="detect-right"),
+                FeatureDetector(self.detector.config),
+            )
+        return self._right
 
     def _timed(self, stage: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -226,7 +228,8 @@ class SlamPipeline:
             else:
                 # the right image's features in a second thread: OpenCV releases the GIL, and the
                 # two detections are independent (each its own detector, so no shared OpenCV object)
-                right_feats = self._right_pool().submit(self._right_detector.detect, right)
+                pool, right_detector = self._right_side()
+                right_feats = pool.submit(right_detector.detect, right)
                 feats = self.detector.detect(left)
                 feats_r = right_feats.result()
                 t0 = self._timed("detect", t0)
