@@ -7,11 +7,15 @@
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 FROM ${BASE_IMAGE} AS build
 WORKDIR /src
-RUN pip install --no-cache-dir --upgrade pip
-COPY pyproject.toml README.md ./
+# the same lock as `make`: uv (pinned with hashes) installs uv.lock's exact versions into /opt/venv
+COPY tools/requirements-uv.txt ./tools/
+RUN pip install --no-cache-dir --require-hashes -r tools/requirements-uv.txt
+ENV UV_PROJECT_ENVIRONMENT=/opt/venv UV_PYTHON_DOWNLOADS=never UV_COMPILE_BYTECODE=1 UV_LINK_MODE=copy
+COPY pyproject.toml uv.lock README.md ./
+RUN uv sync --frozen --no-dev --no-editable --no-install-project
 COPY slam_service ./slam_service
 COPY api ./api
-RUN pip wheel --no-cache-dir --wheel-dir /wheels .
+RUN uv sync --frozen --no-dev --no-editable
 
 FROM ${BASE_IMAGE}
 # libgomp1: OpenMP runtime used by the OpenCV / GTSAM / pycolmap wheels
@@ -20,10 +24,10 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --create-home --uid 10001 --shell /usr/sbin/nologin slam \
     && mkdir /data && chown slam:slam /data
-COPY --from=build /wheels /wheels
-RUN pip install --no-cache-dir --no-index --find-links /wheels slam-service && rm -rf /wheels
+COPY --from=build /opt/venv /opt/venv
 # OpenCV reads the pixel limit once at import (an empty value would abort): set it for the workers.
-ENV OPENCV_IO_MAX_IMAGE_PIXELS=40000000 \
+ENV PATH=/opt/venv/bin:$PATH \
+    OPENCV_IO_MAX_IMAGE_PIXELS=40000000 \
     SLAM_SERVICE_DATA_DIR=/data \
     PYTHONUNBUFFERED=1
 USER slam

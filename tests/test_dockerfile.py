@@ -37,6 +37,11 @@ def test_dockerfile_structure() -> None:
     froms = [r for w, r in ins if w == "FROM"]
     assert len(froms) == 2, "multi-stage: a build stage and a runtime stage"
     assert all(f.startswith("${BASE_IMAGE}") for f in froms)
+    runs = [r for w, r in ins if w == "RUN"]
+    # installs what `make` installs: the lock, exactly (uv pinned by hash, then uv.lock frozen)
+    assert any("--require-hashes -r tools/requirements-uv.txt" in r for r in runs)
+    assert any(r.startswith("uv sync --frozen") for r in runs)
+    assert not any("pip install" in r and "requirements-uv" not in r for r in runs)
     users = [r for w, r in ins if w == "USER"]
     assert users and users[-1] not in ("root", "0")
     assert any(w == "VOLUME" and "/data" in r for w, r in ins)

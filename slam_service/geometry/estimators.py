@@ -389,7 +389,7 @@ def _pnp_opencv(
     )
     if not ok_ransac or inliers is None or len(inliers) < MIN_PNP_POINTS:
         return None
-    sel = inliers.reshape(-1)
+    sel = np.asarray(inliers, dtype=np.intp).reshape(-1)
     rvec, tvec = cv2.solvePnPRefineLM(
         X[sel].reshape(-1, 1, 3), pixels[sel].reshape(-1, 1, 2), K, dist, rvec, tvec, _REFINE_CRITERIA
     )
