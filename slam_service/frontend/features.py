@@ -108,7 +108,7 @@ def intensity_centroid_angle(image: NDArray[np.uint8], uv: NDArray, radius: int 
     pad = radius + beyond
     padded = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE).astype(np.int32)
     width = padded.shape[1]
-    # int32 sums are exact while sum x I < 2^31 (numpy's int32 cumsum is ~20x faster than int64's)
+    # int32 sums are exact while sum x I < 2^31 (numpy's int32 cumsum is much faster than its int64 one)
     dtype = np.int32 if width * width * 255 // 2 < 2**31 - 1 else np.int64
     x = np.arange(-pad, w + pad, dtype=dtype)
     p0 = np.zeros((padded.shape[0], width + 1), dtype)

@@ -65,14 +65,14 @@ def structure_tensor(
         raise HarrisError(f"sigma_d and sigma_i must be > 0; got {sigma_d}, {sigma_i}")
     f = _as_float_image(image)
     fx, fy = gaussian_gradient(f, sigma_d)
-    # the three products as the channels of one image: one window pass instead of three (~20 % faster)
+    # the three products as the channels of one image: one window pass instead of three
     m = cv2.GaussianBlur(cv2.merge([fx * fx, fx * fy, fy * fy]), (0, 0), sigma_i, borderType=_BORDER)
     return m[..., 0], m[..., 1], m[..., 2]
 
 
 def gaussian_gradient(f: NDArray[np.float32], sigma_d: float) -> tuple[NDArray, NDArray]:
     """(fx, fy): the image smoothed by a Gaussian of ``sigma_d``, then central differences (Scharr would
-    bias the scale); the smoothing kernel spans +-4 sigma (OpenCV's for float images). Measured: faster
+    bias the scale); the smoothing kernel spans +-4 sigma (OpenCV's for float images). Faster
     than one separable derivative-of-Gaussian filter per axis (``cv2.sepFilter2D``), which is generic
     where GaussianBlur is vectorised."""
     smooth = cv2.GaussianBlur(f, (0, 0), sigma_d, borderType=_BORDER)

@@ -1,11 +1,11 @@
-"""Monocular two-view initialisation with ORB-SLAM's model selection (issue 4, Frontend,
-Initialisation; notes 7.2.1 RANSAC with errata 13, 7.3 triangulation, 6.2 refinement).
+"""Monocular two-view initialisation with ORB-SLAM's model selection (notes 7.2.1 RANSAC with errata
+13, 7.3 triangulation, 6.2 refinement); its parameters are ``config.TwoViewConfig``.
 
 Both an essential matrix (``geometry.estimators.estimate_essential``) and a homography
 (``cv2.findHomography``, RANSAC) are fitted to the matches; each is scored with ORB-SLAM's symmetric
 transfer-error score (Mur-Artal et al. 2015, IV.A): for every match and each image the squared error
 over sigma^2, chi2, adds ``T_H - chi2`` when chi2 <= T (T_H = 5.991, chi-square 95 % with 2 dof, for
-both; T_F = 3.841, 1 dof, is the epipolar-distance inlier bound). With R_H = S_H / (S_H + S_F) > 0.45
+both; T_F = 3.841, 1 dof, is the epipolar-distance inlier bound). With R_H = S_H / (S_H + S_F) over ``rh_threshold``
 the homography explains the scene (planar or low parallax) and is decomposed
 (``cv2.decomposeHomographyMat``, the solution keeping the most points, refused when the runner-up is
 close: the twofold planar ambiguity); otherwise (R, t) comes from the essential matrix (cheirality in
@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.config import TwoViewConfig
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.estimators import estimate_essential
 from slam_service.geometry.lie import make_se3, so3_exp
@@ -48,7 +49,7 @@ MIN_MATCHES = 8
 
 
 class InitializationError(ValueError):
-    """Bad inputs or options of the two-view initialisation (the message names the field)."""
+    """Bad inputs of the two-view initialisation (the message names the field)."""
 
 
 class InitStatus(Enum):
@@ -62,86 +63,22 @@ class InitStatus(Enum):
     AMBIGUOUS = "ambiguous"  # two homography decompositions explain the points about equally well
 
 
-@dataclass(frozen=True)
-class InitOptions:
-    """Parameters (defaults: ORB-SLAM's Initializer, except where noted).
+def essential_threshold(opt: TwoViewConfig) -> float:
+    """The RANSAC inlier bound of E [px]: ``essential_threshold_px``, or the 95 % 1-dof bound."""
+    t = opt.essential_threshold_px
+    return opt.sigma_px * math.sqrt(CHI2_1DOF_95) if t is None else t
 
-    sigma_px: error scale [px] of the chi-square scores and the default thresholds (ORB-SLAM: 1). The
-        transfer and epipolar errors contain the noise of both keypoints, so for a true plane R_H is
-        about 0.45 when sigma equals the keypoint noise and the 0.45 rule is a coin flip; measured on
-        synthetic planes, R_H = 0.47-0.50 at sigma = 2 x the keypoint noise (0.38-0.42 at 1 x).
-        Set sigma to about twice the keypoint noise.
-    essential_threshold_px / homography_threshold_px: RANSAC inlier bounds; None = the 95 % chi-square
-        bounds sigma sqrt(3.841) (epipolar distance) and sigma sqrt(5.991) (transfer error).
-    rh_threshold: choose the homography when S_H / (S_H + S_F) exceeds it (ORB-SLAM paper: 0.45).
-    min_parallax_deg: per-point parallax below which a triangulated point is rejected.
-    min_median_parallax_deg: the median parallax of the model's inliers must reach it.
-    max_reprojection_px: per-view reprojection error bound of a kept point (None = sigma sqrt(5.991)).
-    min_points: kept points needed for success.
-    ambiguity_ratio: a homography decomposition wins only if the runner-up keeps fewer than this
-        fraction of its points (ORB-SLAM: 0.75).
-    method: essential-matrix backend of ``estimate_essential`` ('opencv' or 'pycolmap'; pycolmap's
-        LO-RANSAC is measured more accurate at 1 px noise).
-    refine: two-view bundle adjustment of the selected model's pose and points (``refine_two_view``)
-        before the final checks, with ``refine_iterations`` LM iterations and a Huber kernel at
-        ``huber_px`` (None = the reprojection threshold).
-    """
 
-    sigma_px: float = 1.0
-    essential_threshold_px: float | None = None
-    homography_threshold_px: float | None = None
-    rh_threshold: float = 0.45
-    min_parallax_deg: float = 1.0
-    min_median_parallax_deg: float = 1.0
-    max_reprojection_px: float | None = None
-    min_points: int = 50
-    ambiguity_ratio: float = 0.75
-    confidence: float = 0.999
-    max_iterations: int = 2000
-    method: Literal["opencv", "pycolmap"] = "pycolmap"
-    seed: int = 0
-    refine: bool = True
-    refine_iterations: int = 15
-    huber_px: float | None = None
+def homography_threshold(opt: TwoViewConfig) -> float:
+    """The RANSAC inlier bound of H [px]: ``homography_threshold_px``, or the 95 % 2-dof bound."""
+    t = opt.homography_threshold_px
+    return opt.sigma_px * math.sqrt(CHI2_2DOF_95) if t is None else t
 
-    def __post_init__(self) -> None:
-        def positive_or_none(x: float | None) -> bool:
-            return x is None or (math.isfinite(x) and x > 0.0)
 
-        checks: list[tuple[str, bool]] = [
-            ("sigma_px must be finite and > 0", math.isfinite(self.sigma_px) and self.sigma_px > 0.0),
-            ("essential_threshold_px must be None or > 0", positive_or_none(self.essential_threshold_px)),
-            ("homography_threshold_px must be None or > 0", positive_or_none(self.homography_threshold_px)),
-            ("max_reprojection_px must be None or > 0", positive_or_none(self.max_reprojection_px)),
-            ("rh_threshold must be in (0, 1)", 0.0 < self.rh_threshold < 1.0),
-            ("min_parallax_deg must be in [0, 90)", 0.0 <= self.min_parallax_deg < 90.0),
-            ("min_median_parallax_deg must be in [0, 90)", 0.0 <= self.min_median_parallax_deg < 90.0),
-            ("min_points must be >= 1", self.min_points >= 1),
-            ("ambiguity_ratio must be in (0, 1]", 0.0 < self.ambiguity_ratio <= 1.0),
-            ("confidence must be in (0, 1)", 0.0 < self.confidence < 1.0),
-            ("max_iterations must be >= 1", self.max_iterations >= 1),
-            ("method must be 'opencv' or 'pycolmap'", self.method in ("opencv", "pycolmap")),
-            ("refine_iterations must be >= 1", self.refine_iterations >= 1),
-            ("huber_px must be None or > 0", positive_or_none(self.huber_px)),
-        ]
-        for message, ok in checks:
-            if not ok:
-                raise InitializationError(f"InitOptions: {message}")
-
-    @property
-    def essential_threshold(self) -> float:
-        t = self.essential_threshold_px
-        return self.sigma_px * math.sqrt(CHI2_1DOF_95) if t is None else t
-
-    @property
-    def homography_threshold(self) -> float:
-        t = self.homography_threshold_px
-        return self.sigma_px * math.sqrt(CHI2_2DOF_95) if t is None else t
-
-    @property
-    def reprojection_threshold(self) -> float:
-        t = self.max_reprojection_px
-        return self.sigma_px * math.sqrt(CHI2_2DOF_95) if t is None else t
+def reprojection_threshold(opt: TwoViewConfig) -> float:
+    """The reprojection bound of a kept point [px]: ``max_reprojection_px``, or the 95 % 2-dof bound."""
+    t = opt.max_reprojection_px
+    return opt.sigma_px * math.sqrt(CHI2_2DOF_95) if t is None else t
 
 
 @dataclass(frozen=True)
@@ -293,7 +230,7 @@ def _reconstruct(
     R: FloatArray,
     t: FloatArray,
     cand: IntArray,
-    opt: InitOptions,
+    opt: TwoViewConfig,
 ) -> _Reconstruction:
     """Triangulate candidate matches with T_c0 = I, T_c1 = [R | t] and classify them."""
     views = np.stack([np.eye(4), make_se3(R, t, tol=1e-6)])
@@ -304,7 +241,7 @@ def _reconstruct(
             views,
             pixels,
             min_parallax_rad=math.radians(opt.min_parallax_deg),
-            max_reprojection_error_px=opt.reprojection_threshold,
+            max_reprojection_error_px=reprojection_threshold(opt),
         )
     good = res.status == TriangulationStatus.OK
     return _Reconstruction(
@@ -350,14 +287,14 @@ def refine_two_view(
     R_c1_c0: ArrayLike,
     t_c1_c0: ArrayLike,
     points: ArrayLike,
-    options: InitOptions | None = None,
+    options: TwoViewConfig | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Two-view bundle adjustment (notes 6.2, Levenberg-Marquardt with errata 9 and 10) of the pose
     p_c1 = R p_c0 + t and the points (n, 3) in frame 0 on the pixel reprojection errors of both views
     (Huber kernel, IRLS). Gauge: frame 0 fixed and |t| = 1 (R <- exp(w) R, t <- normalise(t + a b1 +
     b b2): 5 pose dof). The points are eliminated by the Schur complement (3 x 3 blocks), so a step
     costs O(n). Returns the refined (R, t / |t|)."""
-    opt = options or InitOptions()
+    opt = options or TwoViewConfig()
     z0, z1 = _pixels(uv0, "uv0"), _pixels(uv1, "uv1")
     X = np.asarray(points, dtype=np.float64).copy()
     R: FloatArray = np.asarray(R_c1_c0, dtype=np.float64).copy()
@@ -367,7 +304,7 @@ def refine_two_view(
             f"refine_two_view: uv0 {z0.shape}, uv1 {z1.shape}, points {X.shape} disagree"
         )
     t = t / np.linalg.norm(t)
-    k = opt.reprojection_threshold if opt.huber_px is None else opt.huber_px
+    k = reprojection_threshold(opt) if opt.huber_px is None else opt.huber_px
     r, J, X1, _h0, _h1 = _ba_residuals(camera, z0, z1, R, t, X)
     cost = _robust_cost(r, k)
     if not math.isfinite(cost):
@@ -454,11 +391,17 @@ def _fail(
 
 
 def initialize_two_view(
-    uv0: ArrayLike, uv1: ArrayLike, camera: CameraModel, options: InitOptions | None = None
+    uv0: ArrayLike,
+    uv1: ArrayLike,
+    camera: CameraModel,
+    options: TwoViewConfig | None = None,
+    *,
+    seed: int = 0,
 ) -> InitResult:
     """Two-view map from matched pixels uv0[i] <-> uv1[i] of one camera (module docstring): model
-    selection H vs E by R_H, pose, triangulation and checks, scale fixed to median depth 1."""
-    opt = options or InitOptions()
+    selection H vs E by R_H, pose, triangulation and checks, scale fixed to median depth 1. ``seed``
+    seeds both RANSACs."""
+    opt = options or TwoViewConfig()
     p0, p1 = _pixels(uv0, "uv0"), _pixels(uv1, "uv1")
     if p0.shape != p1.shape:
         raise InitializationError(f"uv0 {p0.shape} and uv1 {p1.shape} must have the same shape")
@@ -477,10 +420,10 @@ def initialize_two_view(
         p1[usable],
         camera,
         method=opt.method,
-        threshold_px=opt.essential_threshold,
+        threshold_px=essential_threshold(opt),
         confidence=opt.confidence,
         max_iterations=opt.max_iterations,
-        seed=opt.seed,
+        seed=seed,
     )
     score_f = 0.0
     F: FloatArray | None = None
@@ -489,12 +432,12 @@ def initialize_two_view(
         F = Kinv.T @ ess.E @ Kinv
         score_f, _in_f = fundamental_score(F, x0[usable], x1[usable], opt.sigma_px)
     # Homography (4-point RANSAC, OpenCV refines it on the inliers).
-    cv2.setRNGSeed(opt.seed)  # findHomography samples with OpenCV's global RNG
+    cv2.setRNGSeed(seed)  # findHomography samples with OpenCV's global RNG
     H_cv, _mask = cv2.findHomography(
         x0[usable].reshape(-1, 1, 2),
         x1[usable].reshape(-1, 1, 2),
         cv2.RANSAC,
-        opt.homography_threshold,
+        homography_threshold(opt),
         maxIters=opt.max_iterations,
         confidence=opt.confidence,
     )
@@ -615,7 +558,7 @@ def _median_parallax(rec: _Reconstruction) -> float:
 
 
 def _low_parallax(
-    parallax: float, opt: InitOptions, model: Literal["essential", "homography"], scores: _Scores
+    parallax: float, opt: TwoViewConfig, model: Literal["essential", "homography"], scores: _Scores
 ) -> InitResult:
     return _fail(
         InitStatus.LOW_PARALLAX,

@@ -1,4 +1,4 @@
-"""Monocular tracking (issue 4, Frontend): KLT feature tracks from frame to frame, two-view
+"""Monocular tracking: KLT feature tracks from frame to frame, two-view
 initialisation, RANSAC PnP against the tracked landmarks, and new landmarks triangulated from tracks
 once their rays differ enough (notes 7.2 PnP, 7.2.1 RANSAC with errata 13, 7.3 triangulation: DLT +
 refinement in ``geometry/triangulation.py``, each point checked for parallax, cheirality and
@@ -15,7 +15,7 @@ candidate whose track leaves its epipolar line is dropped. When the tracks fail 
 tracker falls back to descriptor matching of the local map around the prediction.
 
 At a keyframe, candidates whose rays in their first keyframe and in this one differ by at least
-``mono_min_parallax_deg`` are triangulated; the landmark is observed by both keyframes and by every
+``MonoConfig.min_parallax_deg`` are triangulated; the landmark is observed by both keyframes and by every
 keyframe in between that the track passed (so the backend gets all of its rays: it admits a mono
 landmark once two of them differ by >= 1 deg). Then features far from every track start new
 candidates.
@@ -38,7 +38,6 @@ from scipy.spatial import cKDTree
 
 from slam_service.config import TrackingConfig
 from slam_service.frontend.initialization import (
-    InitOptions,
     InitStatus,
     initialize_two_view,
     median_ray_angle_deg,
@@ -54,13 +53,6 @@ from slam_service.messages import KeyframeMsg, TrackingState
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
-
-# a landmark takes the descriptor of a detected feature within this distance of its track [px]
-_DESCRIPTOR_RADIUS_PX = 2.0
-# projection search skips features this close to a track (they are that track's point) [px]
-_TRACK_EXCLUSION_PX = 3.0
-# the pose is re-estimated after the projection search when it adds this fraction of the tracked points
-_REESTIMATE_FRACTION = 0.1
 
 
 class MonoTrackingError(ValueError):
@@ -125,14 +117,10 @@ class MonoTracker(Tracker):
         camera: CameraModel,
         config: TrackingConfig | None = None,
         binary: bool = True,
-        init_options: InitOptions | None = None,
         pixel_sigma: float = 1.0,
     ) -> None:
         super().__init__(camera, config, binary, pixel_sigma)
-        # R_H > 0.50 chooses the homography, as ORB-SLAM3's TwoViewReconstruction does (the paper's 0.45 took
-        # H, and a wrong decomposition, for rotating views of a non-planar room in the simulator: KLT tracks
-        # are precise enough that both models explain nearly every point and R_H sits at 0.46-0.50)
-        self.init_options = init_options or InitOptions(seed=self.config.seed, rh_threshold=0.5)
+        self.init_options = self.config.mono.init
         self._desc_dim = 32 if binary else 128
         self._desc_dtype: type = np.uint8 if binary else np.float32
         self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
@@ -199,14 +187,14 @@ class MonoTracker(Tracker):
             self._prev_image,
             obs.image,  # type: ignore[arg-type]
             st.uv[alive],
-            window=cfg.klt_window_px,
-            levels=cfg.klt_levels,
-            fb_threshold=cfg.klt_fb_threshold_px,
+            window=cfg.mono.klt_window_px,
+            levels=cfg.mono.klt_levels,
+            fb_threshold=cfg.mono.klt_fb_threshold_px,
         )
         st.uv[:] = np.nan
         st.uv[alive[ok]] = uv1[ok]
         alive = alive[ok]
-        if len(alive) < 2 * opt.min_points or len(st.frames) >= cfg.mono_max_init_frames:
+        if len(alive) < 2 * opt.min_points or len(st.frames) >= cfg.mono.max_init_frames:
             # the view changed too much for the reference (or never gave parallax): start again here
             return self._new_reference(obs, f"{len(alive)} tracks left of the reference frame")
         st.frames.append((obs.seq, obs.t_ns, st.uv.copy()))
@@ -216,18 +204,18 @@ class MonoTracker(Tracker):
         if len(st.frames) < st.next_attempt:
             return self._lost(obs, "initialising: waiting for parallax")
         self.init_attempts += 1
-        init = initialize_two_view(uv0, st.uv[alive], self.camera, opt)
+        init = initialize_two_view(uv0, st.uv[alive], self.camera, opt, seed=cfg.seed)
         if not init.success or init.T_c1_c0 is None:
             p = init.median_parallax_deg
             if init.status == InitStatus.LOW_PARALLAX and p > 0.0:
                 # parallax grows about linearly with the baseline: try again when it should be enough
-                # (a two-view attempt costs ~100x a tracked frame)
+                # (a two-view attempt costs far more than tracking a frame)
                 st.next_attempt = math.ceil(
                     len(st.frames) * min(max(opt.min_median_parallax_deg / p, 1.1), 2.0)
                 )
             return self._lost(obs, f"initialising: {init.reason}")
         sel, points = alive[init.indices], init.points
-        cap = cfg.mono_init_max_points
+        cap = cfg.mono.init_max_points
         if cap and len(sel) > cap:
             # the lowest feature indices: the strongest of each image cell, so the kept points stay spread
             keep = np.sort(np.argsort(sel, kind="stable")[:cap])
@@ -242,7 +230,7 @@ class MonoTracker(Tracker):
             # after a loss: where the motion model puts this frame, from the last tracked one
             seq, T, v = self._anchor
             self._ref_T_w_c = T @ np.linalg.matrix_power(v, max(obs.seq - seq, 0))
-        # every feature is tracked until the two-view initialisation (mono_init_max_points bounds the map)
+        # every feature is tracked until the two-view initialisation (``init_max_points`` bounds the map)
         self._init = _InitState(obs, obs.features.uv.copy())
         return self._lost(obs, "initialising: reference frame" + (f" ({why})" if why else ""))
 
@@ -301,10 +289,9 @@ class MonoTracker(Tracker):
         # the motion model: the last localised frame to this one
         self._velocity = self._step(se3_inverse(T_prev) @ T_w_c1, obs.seq - prev_seq)
         # tracks: the landmarks, then candidates at this frame's free features. The reference's other tracks
-        # are not kept: triangulated later, they would tie hundreds more landmarks to keyframe 0, and the
-        # fixed-lag smoother's marginalisation of keyframes 0 and 1 grows with the square of that number
-        # (measured on KITTI with a 400-point initial map: 0.86 s and 0.73 s for those two updates, 0.24 s
-        # and 0.16 s without the extra tracks)
+        # are not kept: triangulated later, they would tie hundreds more landmarks to keyframe 0, each a
+        # variable of every backend update while keyframe 0 is in the window (``init_max_points`` bounds
+        # the initial map for the same reason)
         self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
         self._add_tracks(uv1, ids, np.full(len(ids), -1), uv1, desc)
         self._cand_obs = {}
@@ -350,24 +337,26 @@ class MonoTracker(Tracker):
         self._tracks = self._tracks.concat(new)
 
     def _features_at(self, obs: FrameObservation, uv: FloatArray, tree: cKDTree | None = None) -> IntArray:
-        """Index of the detected feature within _DESCRIPTOR_RADIUS_PX of each pixel, -1 where none."""
+        """Index of the detected feature within ``descriptor_radius_px`` of each pixel, -1 where none."""
         if len(uv) == 0 or len(obs.features) == 0:
             return np.full(len(uv), -1, np.int64)
-        d, i = (tree or cKDTree(obs.features.uv)).query(uv, distance_upper_bound=_DESCRIPTOR_RADIUS_PX)
+        d, i = (tree or cKDTree(obs.features.uv)).query(
+            uv, distance_upper_bound=self.config.mono.descriptor_radius_px
+        )
         return np.where(np.isfinite(d), i, -1).astype(np.int64)
 
     def _seed_tracks(self, obs: FrameObservation, kf_id: int) -> None:
         """New candidates at the features of keyframe ``kf_id`` that are far from every track, until there
         are as many tracks as features (the features come strongest-per-cell first: they stay spread)."""
         feats = obs.features
-        cap = self.config.mono_max_tracks or len(feats)
+        cap = self.config.mono.max_tracks or len(feats)
         room = min(cap, len(feats)) - len(self._tracks)
         if room <= 0 or len(feats) == 0:
             return
         free = np.ones(len(feats), bool)
         if len(self._tracks):
             d, _ = cKDTree(self._tracks.uv).query(
-                feats.uv, distance_upper_bound=self.config.mono_track_spacing_px
+                feats.uv, distance_upper_bound=self.config.mono.track_spacing_px
             )
             free = ~np.isfinite(d)
         idx = np.flatnonzero(free)
@@ -375,7 +364,7 @@ class MonoTracker(Tracker):
         keep: list[int] = []
         if len(idx):
             pts = feats.uv[idx]
-            pairs = cKDTree(pts).query_pairs(self.config.mono_track_spacing_px, output_type="ndarray")
+            pairs = cKDTree(pts).query_pairs(self.config.mono.track_spacing_px, output_type="ndarray")
             taken = np.zeros(len(idx), bool)
             blocked = np.zeros(len(idx), bool)
             nbrs: dict[int, list[int]] = {}
@@ -447,9 +436,9 @@ class MonoTracker(Tracker):
             obs.image,
             tr.uv,
             self._predict(tr, prev, pred),
-            window=cfg.klt_window_px,
-            levels=cfg.klt_levels,
-            fb_threshold=cfg.klt_fb_threshold_px,
+            window=cfg.mono.klt_window_px,
+            levels=cfg.mono.klt_levels,
+            fb_threshold=cfg.mono.klt_fb_threshold_px,
         )
         tr = tr.take(ok)
         tr.uv = uv[ok]
@@ -517,16 +506,16 @@ class MonoTracker(Tracker):
             return T, tr
         exclude = np.zeros(len(feats), bool)
         if len(tr):
-            d, _ = cKDTree(tr.uv).query(feats.uv, distance_upper_bound=_TRACK_EXCLUSION_PX)
+            d, _ = cKDTree(tr.uv).query(feats.uv, distance_upper_bound=cfg.mono.track_exclusion_px)
             exclude = np.isfinite(d)
         ids, feat = self._match_by_projection(
-            obs, T, untracked, cfg.refine_radius_px, octave_factor=cfg.mono_octave_factor, exclude=exclude,
+            obs, T, untracked, cfg.refine_radius_px, octave_factor=cfg.mono.octave_factor, exclude=exclude,
             tree=tree,
         )  # fmt: skip
         if len(ids) == 0:
             return T, tr
         lm_rows = np.flatnonzero(tr.lm >= 0)
-        if len(ids) < _REESTIMATE_FRACTION * len(lm_rows):
+        if len(ids) < cfg.mono.reestimate_fraction * len(lm_rows):
             # a few more points barely move a pose from many: keep T, take the matches it explains
             T_c_w = se3_inverse(T)
             proj, valid = self.camera.project(self.map.p_w[ids] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
@@ -672,7 +661,7 @@ class MonoTracker(Tracker):
     def _triangulate_candidates(
         self, obs: FrameObservation, kf: KeyframeRecord, tree: cKDTree | None
     ) -> tuple[IntArray, FloatArray, FloatArray, tuple[tuple[int, IntArray, FloatArray, FloatArray], ...]]:
-        """Candidates whose rays in their first keyframe and in ``kf`` differ by mono_min_parallax_deg:
+        """Candidates whose rays in their first keyframe and in ``kf`` differ by ``min_parallax_deg``:
         triangulated (checked for parallax, cheirality, reprojection); the landmarks, their pixels in kf,
         positions, and their observations in the earlier keyframes the tracks passed."""
         cfg = self.config
@@ -692,7 +681,7 @@ class MonoTracker(Tracker):
         cos = np.sum(w0 * w1, axis=1) / np.maximum(
             np.linalg.norm(w0, axis=1) * np.linalg.norm(w1, axis=1), 1e-12
         )
-        ready = ok0 & ok1 & (cos < math.cos(math.radians(cfg.mono_min_parallax_deg)))
+        ready = ok0 & ok1 & (cos < math.cos(math.radians(cfg.mono.min_parallax_deg)))
         cand, T_w_0 = cand[ready], T_w_0[ready]
         if len(cand) == 0:
             return empty
@@ -703,7 +692,7 @@ class MonoTracker(Tracker):
                 self.camera,
                 T_c_w,
                 pix,
-                min_parallax_rad=math.radians(cfg.mono_min_parallax_deg),
+                min_parallax_rad=math.radians(cfg.mono.min_parallax_deg),
                 max_reprojection_error_px=cfg.pnp_threshold_px,
             )
         ok = tri.ok

@@ -1,6 +1,5 @@
 """RGB-D initialisation pieces: robust depth of keypoints from a depth image, the virtual stereo
-measurement of ORB-SLAM and back-projection to camera-frame points (issue 4, Frontend, Initialisation;
-notes 2.2 un-projection).
+measurement of ORB-SLAM and back-projection to camera-frame points (notes 2.2 un-projection).
 
 Depth images are 16-bit (TUM RGB-D, 7-Scenes: value = depth x ``depth_scale``, camera.yaml) or float
 metres (the simulator's ``RenderedView.depth``, ``depth_scale = 1``); raw values listed in
@@ -11,11 +10,12 @@ z-depth along the optical axis (not the range along the ray).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.config import RgbdConfig
 from slam_service.geometry.camera import CameraModel
 
 FloatArray = NDArray[np.float64]
@@ -28,14 +28,12 @@ class RgbdError(ValueError):
 
 @dataclass(frozen=True)
 class DepthOptions:
-    """How keypoint depth is read (defaults: 7-Scenes camera.yaml and ORB-SLAM's TUM settings).
+    """How keypoint depth is read: the sensor's units, its range, the virtual baseline, and how the
+    neighbourhood of a keypoint is read (``reading``, a ``config.RgbdConfig``). Defaults: 7-Scenes'
+    camera.yaml and ORB-SLAM's TUM settings; a run sets every field (``observe_rgbd``).
 
     depth_scale: raw depth value per metre (camera.yaml ``depth_scale``; 1 for float metres).
     depth_invalid: raw values that mean "no measurement" (camera.yaml ``depth_invalid``).
-    window: side of the square neighbourhood around the keypoint's pixel (odd).
-    min_valid: valid pixels needed in the neighbourhood.
-    max_relative_spread: reject when (max - min) / median of the valid depths exceeds this (a depth
-        discontinuity: the keypoint may sit on an occluding edge, where the median is meaningless).
     min_depth / max_depth: accepted range [m] (the sensor's working range).
     virtual_baseline: b [m] of the virtual stereo measurement u_right = u - fu b / d (ORB-SLAM's TUM
         files use bf = 40 at fu ~ 500-520, b ~ 0.08 m).
@@ -43,19 +41,14 @@ class DepthOptions:
 
     depth_scale: float = 1000.0
     depth_invalid: tuple[float, ...] = (0.0, 65535.0)
-    window: int = 3
-    min_valid: int = 5
-    max_relative_spread: float = 0.05
     min_depth: float = 0.1
     max_depth: float = 10.0
     virtual_baseline: float = 0.08
+    reading: RgbdConfig = field(default_factory=RgbdConfig)
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, bool]] = [
             ("depth_scale must be finite and > 0", math.isfinite(self.depth_scale) and self.depth_scale > 0),
-            ("window must be an odd int in [1, 15]", self.window in range(1, 16, 2)),
-            ("min_valid must be in [1, window^2]", 1 <= self.min_valid <= self.window**2),
-            ("max_relative_spread must be >= 0", self.max_relative_spread >= 0.0),
             ("min_depth must be >= 0", self.min_depth >= 0.0),
             ("max_depth must be > min_depth", self.max_depth > self.min_depth),
             (
@@ -88,7 +81,7 @@ def valid_depth_mask(raw: NDArray, options: DepthOptions) -> BoolArray:
 
 def lookup_depth(depth_image: NDArray, uv: ArrayLike, options: DepthOptions | None = None) -> FloatArray:
     """Depth [m] (...,) of keypoints uv (..., 2): the median of the valid depths in the window around
-    the nearest pixel; NaN when fewer than ``min_valid`` are valid, when they straddle a discontinuity
+    the nearest pixel (``reading``); NaN when fewer than ``min_valid`` are valid, when they straddle a discontinuity
     (relative spread over ``max_relative_spread``), when the median is out of range or the keypoint is
     outside the image. Window pixels outside the image count as invalid."""
     opt = options or DepthOptions()
@@ -105,7 +98,7 @@ def lookup_depth(depth_image: NDArray, uv: ArrayLike, options: DepthOptions | No
         inside = (flat[:, 0] >= -0.5) & (flat[:, 0] < w - 0.5) & (flat[:, 1] >= -0.5) & (flat[:, 1] < h - 0.5)
     u = np.where(inside, np.rint(np.where(inside, flat[:, 0], 0.0)), 0).astype(np.int64)
     v = np.where(inside, np.rint(np.where(inside, flat[:, 1], 0.0)), 0).astype(np.int64)
-    r = opt.window // 2
+    r = opt.reading.window // 2
     d = np.arange(-r, r + 1)
     uu = u[:, None, None] + d[None, None, :]
     vv = v[:, None, None] + d[None, :, None]
@@ -114,13 +107,17 @@ def lookup_depth(depth_image: NDArray, uv: ArrayLike, options: DepthOptions | No
     ok = valid_depth_mask(raw, opt) & in_img.reshape(len(flat), -1)
     z = np.where(ok, raw.astype(np.float64) / opt.depth_scale, np.nan)
     count = ok.sum(axis=1)
-    enough = inside & (count >= opt.min_valid)
+    enough = inside & (count >= opt.reading.min_valid)
     out = np.full(len(flat), np.nan)
     if enough.any():
         zs = z[enough]
         med = np.nanmedian(zs, axis=1)
         spread = np.nanmax(zs, axis=1) - np.nanmin(zs, axis=1)
-        good = (spread <= opt.max_relative_spread * med) & (med >= opt.min_depth) & (med <= opt.max_depth)
+        good = (
+            (spread <= opt.reading.max_relative_spread * med)
+            & (med >= opt.min_depth)
+            & (med <= opt.max_depth)
+        )
         out[np.flatnonzero(enough)[good]] = med[good]
     return out.reshape(shape)
 

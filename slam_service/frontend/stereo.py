@@ -1,6 +1,6 @@
 """Stereo initialisation pieces: rectification of a calibrated pair and sparse matching along epipolar
-rows with sub-pixel disparity, as ORB-SLAM's ``Frame::ComputeStereoMatches`` (issue 4, Frontend,
-Initialisation; notes 2.1-2.2 for the camera models, 7.3 for the depth of a matched point).
+rows with sub-pixel disparity, as ORB-SLAM's ``Frame::ComputeStereoMatches`` (notes 2.1-2.2 for the camera
+models, 7.3 for the depth of a matched point); the matchers' parameters are ``config.StereoConfig``.
 
 Frames (DESIGN.md): ``R_rect_c0`` maps unrectified cam0 coordinates to the rectified left frame,
 p_rect = R_rect_c0 p_c0, so a pose estimated in the rectified frame converts back as
@@ -12,13 +12,14 @@ Pixels use the pixel-centre convention of OpenCV throughout, pyramid levels incl
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.config import StereoKltConfig, StereoMatchConfig
 from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.matching import track_klt
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant
@@ -209,73 +210,6 @@ def stereo_rectify_from_body(
 
 
 @dataclass(frozen=True)
-class StereoMatchOptions:
-    """Parameters of :func:`match_stereo` (defaults: ORB-SLAM2's ComputeStereoMatches).
-
-    row_tolerance_px: |v_l - v_r| <= row_tolerance_px * scale_factor^octave of the right keypoint.
-    scale_factor: the detector's pyramid scale factor (DetectorConfig.orb_scale_factor).
-    min_disparity_px / max_disparity_px: accepted disparity range (0, max]; max None = fu, i.e. depths
-        down to one baseline as in ORB-SLAM.
-    max_descriptor_distance: best Hamming distance allowed (ORB-SLAM: (TH_HIGH + TH_LOW) / 2 = 75); for float
-        (SIFT) descriptors the L2 bound is ``FLOAT_DISTANCE_FACTOR`` times it.
-    ratio: best < ratio * second best among the row candidates (1 disables).
-    octave_window: right keypoints within this many octaves of the left keypoint are candidates.
-    sad_half_window / sad_search: 11 x 11 SAD patch, +-5 px search at the keypoint's octave.
-    patch_normalisation: subtract each patch's "mean" (default) or its "centre" pixel (ORB-SLAM) before
-        the SAD. Measured on exact sub-pixel shifts of a rendered texture: median disparity error
-        0.05-0.11 px with the mean, 0.16-0.17 px with the centre pixel (one noisy sample).
-    subpixel_fit: "parabola" (ORB-SLAM) or "equiangular" (the V-shaped fit suited to SAD; measured
-        0.02-0.05 px on the same shifts).
-    sad_outlier_factor: reject matches with SAD >= factor * median SAD (ORB-SLAM: 1.5 * 1.4; 0 disables).
-    mutual: each right keypoint keeps only its best left keypoint.
-    left_right_check_px: block-match back from right to left and reject when the round trip misses
-        by more than this [px] (0 disables).
-    """
-
-    row_tolerance_px: float = 2.0
-    scale_factor: float = 1.2
-    min_disparity_px: float = 0.0
-    max_disparity_px: float | None = None
-    max_descriptor_distance: float = 75.0
-    ratio: float = 0.9
-    octave_window: int = 1
-    sad_half_window: int = 5
-    sad_search: int = 5
-    patch_normalisation: Literal["mean", "centre"] = "mean"
-    subpixel_fit: Literal["parabola", "equiangular"] = "parabola"
-    sad_outlier_factor: float = 2.1
-    mutual: bool = True
-    left_right_check_px: float = 1.0
-
-    def __post_init__(self) -> None:
-        checks: list[tuple[str, bool]] = [
-            ("row_tolerance_px must be > 0", self.row_tolerance_px > 0.0),
-            ("scale_factor must be >= 1", self.scale_factor >= 1.0),
-            ("min_disparity_px must be >= 0", self.min_disparity_px >= 0.0),
-            (
-                "max_disparity_px must be None or > min_disparity_px",
-                self.max_disparity_px is None or self.max_disparity_px > self.min_disparity_px,
-            ),
-            ("max_descriptor_distance must be > 0", self.max_descriptor_distance > 0.0),
-            ("ratio must be in (0, 1]", 0.0 < self.ratio <= 1.0),
-            ("octave_window must be >= 0", self.octave_window >= 0),
-            ("sad_half_window must be in [1, 15]", 1 <= self.sad_half_window <= 15),
-            ("sad_search must be in [2, 32]", 2 <= self.sad_search <= 32),
-            (
-                "patch_normalisation must be 'mean' or 'centre'",
-                self.patch_normalisation in ("mean", "centre"),
-            ),
-            (
-                "subpixel_fit must be 'parabola' or 'equiangular'",
-                self.subpixel_fit in ("parabola", "equiangular"),
-            ),
-            ("sad_outlier_factor must be >= 0", self.sad_outlier_factor >= 0.0),
-            ("left_right_check_px must be >= 0", self.left_right_check_px >= 0.0),
-        ]
-        _raise_failed("StereoMatchOptions", checks)
-
-
-@dataclass(frozen=True)
 class StereoMatches:
     """Per left keypoint (N,): matched right keypoint index (-1 none), sub-pixel u_right, disparity
     [px] and depth fu b / disparity [m] (NaN where unmatched), and the SAD cost of the refinement."""
@@ -316,13 +250,6 @@ def _rectified_pair(
     return L, R
 
 
-def _raise_failed(what: str, checks: list[tuple[str, bool]]) -> None:
-    """StereoError naming the first failed (message, ok) check of an options class."""
-    for message, ok in checks:
-        if not ok:
-            raise StereoError(f"{what}: {message}")
-
-
 def image_pyramid(image: NDArray[np.uint8], levels: int, scale_factor: float) -> list[U8]:
     """Level l is the image resized by 1 / scale_factor^l (as the ORB pyramid), bilinear."""
     h, w = image.shape
@@ -345,7 +272,7 @@ def _sad_search(
     ref_u: IntArray,
     ref_v: IntArray,
     tgt_u0: IntArray,
-    opt: StereoMatchOptions,
+    opt: StereoMatchConfig,
 ) -> tuple[FloatArray, FloatArray]:
     """For each point: the (2h+1)^2 patch of ``ref`` centred at integer (ref_u, ref_v), slid along row
     ref_v of ``tgt`` over centres tgt_u0 + [-search, search]; both patches minus their mean (or centre
@@ -417,10 +344,10 @@ def _sad_search(
 
 
 def _row_candidates(
-    left: Features, right: Features, options: StereoMatchOptions, max_disparity: float
+    left: Features, right: Features, options: StereoMatchConfig, scale_factor: float, max_disparity: float
 ) -> tuple[IntArray, IntArray]:
     """All (left, right) pairs that satisfy the row, octave and disparity constraints."""
-    s_r = options.scale_factor ** right.octave.astype(np.float64)
+    s_r = scale_factor ** right.octave.astype(np.float64)
     order = np.argsort(right.uv[:, 1], kind="stable")
     v_sorted = right.uv[order, 1]
     tol_max = options.row_tolerance_px * float(s_r.max())
@@ -480,14 +407,20 @@ def match_stereo(
     right: Features,
     fu: float,
     baseline: float,
-    options: StereoMatchOptions | None = None,
+    options: StereoMatchConfig | None = None,
+    *,
+    scale_factor: float,
 ) -> StereoMatches:
     """Sparse stereo matching of left keypoints on a rectified pair (ORB-SLAM2 ComputeStereoMatches):
     row candidates (|dv| <= tolerance x octave scale, octave +-1, 0 <= disparity <= max), best
     descriptor distance (Hamming, or L2 for SIFT) with a ratio test and a mutual check, SAD block matching along the row at the
     keypoint's octave with a parabola (or equiangular) fit for sub-pixel disparity, then SAD-median
-    outlier rejection and a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair)."""
-    opt = options or StereoMatchOptions()
+    outlier rejection and a left-right round trip. depth = fu baseline / disparity (notes 7.3, rays of a rectified pair).
+    ``scale_factor`` is the detector's pyramid scale (``DetectorConfig.orb_scale_factor``): the octave of a
+    keypoint says at which level its row tolerance and SAD search apply."""
+    opt = options or StereoMatchConfig()
+    if not (math.isfinite(scale_factor) and scale_factor >= 1.0):
+        raise StereoError(f"match_stereo: scale_factor must be >= 1, got {scale_factor}")
     L, R = _rectified_pair(left_image, right_image, fu, baseline, "match_stereo")
     if left.binary != right.binary or left.descriptors.shape[1] != right.descriptors.shape[1]:
         raise StereoError(
@@ -501,7 +434,7 @@ def match_stereo(
     if n == 0 or len(right) == 0:
         return StereoMatches(right_index, nan, nan.copy(), nan.copy(), nan.copy())
     max_disp = fu if opt.max_disparity_px is None else float(opt.max_disparity_px)
-    li, ri = _row_candidates(left, right, opt, max_disp)
+    li, ri = _row_candidates(left, right, opt, scale_factor, max_disp)
     dist = _pair_distances(left.descriptors, right.descriptors, li, ri)
     # A float (SIFT, L2 on descriptors of norm 512) bound is 4x the Hamming one, as the tracker's.
     close = dist <= opt.max_descriptor_distance * (1.0 if left.binary else FLOAT_DISTANCE_FACTOR)
@@ -518,14 +451,14 @@ def match_stereo(
         best_r[drop] = -1
 
     levels = int(max(left.octave.max(initial=0), right.octave.max(initial=0))) + 1
-    pyr_l = image_pyramid(L, levels, opt.scale_factor)
-    pyr_r = image_pyramid(R, levels, opt.scale_factor)
+    pyr_l = image_pyramid(L, levels, scale_factor)
+    pyr_r = image_pyramid(R, levels, scale_factor)
     u_right = np.full(n, np.nan)
     sad = np.full(n, np.nan)
     matched = np.flatnonzero(best_r >= 0)
     for octave in np.unique(left.octave[matched]):
         sel = matched[left.octave[matched] == octave]
-        s = opt.scale_factor ** float(octave)
+        s = scale_factor ** float(octave)
         ul = np.rint(_to_level(left.uv[sel, 0], s)).astype(np.int64)
         vl = np.rint(_to_level(left.uv[sel, 1], s)).astype(np.int64)
         ur0 = np.rint(_to_level(right.uv[best_r[sel], 0], s)).astype(np.int64)
@@ -543,7 +476,14 @@ def match_stereo(
     if opt.left_right_check_px > 0.0 and good.any():
         idx = np.flatnonzero(good)
         back = left_right_check(
-            L, R, left.uv[idx], u_right[idx], left.octave[idx], opt, pyramids=(pyr_l, pyr_r)
+            L,
+            R,
+            left.uv[idx],
+            u_right[idx],
+            left.octave[idx],
+            opt,
+            scale_factor=scale_factor,
+            pyramids=(pyr_l, pyr_r),
         )
         good[idx[~back]] = False
     right_index = np.where(good, best_r, -1)
@@ -559,14 +499,15 @@ def left_right_check(
     uv_left: ArrayLike,
     u_right: ArrayLike,
     octave: ArrayLike,
-    options: StereoMatchOptions | None = None,
+    options: StereoMatchConfig | None = None,
     *,
+    scale_factor: float,
     pyramids: tuple[list[U8], list[U8]] | None = None,
 ) -> BoolArray:
     """Left-right consistency without a dense disparity map: block-match the right patch at
     (u_right, v) back along the row of the left image (same SAD + parabola as the forward search) and
     accept where it lands within ``options.left_right_check_px`` of where the forward disparity puts it."""
-    opt = options or StereoMatchOptions()
+    opt = options or StereoMatchConfig()
     uv = np.asarray(uv_left, np.float64).reshape(-1, 2)
     ur = np.asarray(u_right, np.float64).reshape(-1)
     octv = np.asarray(octave, np.int64).reshape(-1)
@@ -577,15 +518,15 @@ def left_right_check(
     if pyramids is None:
         L, R = _grey(left_image, "left"), _grey(right_image, "right")
         levels = int(octv.max(initial=0)) + 1
-        pyramids = (image_pyramid(L, levels, opt.scale_factor), image_pyramid(R, levels, opt.scale_factor))
+        pyramids = (image_pyramid(L, levels, scale_factor), image_pyramid(R, levels, scale_factor))
     pyr_l, pyr_r = pyramids
     # The round trip only has to land within a pixel or so of its target: +-2 px of search suffice.
-    back = replace(opt, sad_search=2)
+    back = opt.model_copy(update={"sad_search": 2})
     ok = np.zeros(uv.shape[0], bool)
     finite = np.isfinite(ur) & np.all(np.isfinite(uv), axis=1)
     for o in np.unique(octv[finite]):
         sel = np.flatnonzero(finite & (octv == o))
-        s = opt.scale_factor ** float(o)
+        s = scale_factor ** float(o)
         ur_l = _to_level(ur[sel], s)
         ul_l = _to_level(uv[sel, 0], s)
         cr = np.rint(ur_l).astype(np.int64)
@@ -599,48 +540,13 @@ def left_right_check(
 # --- KLT along the rows --------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class StereoKltOptions:
-    """Parameters of :func:`match_stereo_klt`.
-
-    window / levels: Lucas-Kanade window side [px] and pyramid levels above the image: from zero
-        disparity the search reaches about window / 2 * 2^levels px (15 px and 4 levels: ~110 px, a depth of
-        0.45 m on EuRoC's 0.11 m baseline).
-    fb_threshold_px: tracking the right point back must land this close to the left keypoint [px].
-    row_tolerance_px: |v_right - v_left| at most this on the rectified pair [px].
-    min_disparity_px / max_disparity_px: accepted disparity range (min, max]; max None = fu (depths down
-        to one baseline).
-    """
-
-    window: int = 15
-    levels: int = 4
-    fb_threshold_px: float = 0.5
-    row_tolerance_px: float = 1.0
-    min_disparity_px: float = 0.0
-    max_disparity_px: float | None = None
-
-    def __post_init__(self) -> None:
-        checks: list[tuple[str, bool]] = [
-            ("window must be odd and in [5, 61]", 5 <= self.window <= 61 and self.window % 2 == 1),
-            ("levels must be in [0, 8]", 0 <= self.levels <= 8),
-            ("fb_threshold_px must be > 0", self.fb_threshold_px > 0.0),
-            ("row_tolerance_px must be > 0", self.row_tolerance_px > 0.0),
-            ("min_disparity_px must be >= 0", self.min_disparity_px >= 0.0),
-            (
-                "max_disparity_px must be None or > min_disparity_px",
-                self.max_disparity_px is None or self.max_disparity_px > self.min_disparity_px,
-            ),
-        ]
-        _raise_failed("StereoKltOptions", checks)
-
-
 def match_stereo_klt(
     left_image: NDArray,
     right_image: NDArray,
     uv_left: ArrayLike,
     fu: float,
     baseline: float,
-    options: StereoKltOptions | None = None,
+    options: StereoKltConfig | None = None,
 ) -> StereoMatches:
     """Sparse stereo on a rectified pair by pyramidal Lucas-Kanade from each left keypoint into the right
     image (as VINS-Fusion does), with a forward-backward check, the row constraint of a rectified pair and
@@ -648,8 +554,8 @@ def match_stereo_klt(
     ``right_index`` is -1 everywhere and ``sad`` NaN; ``valid`` marks the matched keypoints.
 
     Against :func:`match_stereo` (ORB-SLAM's descriptor + SAD search) it saves the right image's detection
-    and description; the choice between them is a configuration (``TrackingConfig.stereo_matcher``)."""
-    opt = options or StereoKltOptions()
+    and description; the choice between them is a configuration (``StereoConfig.matcher``)."""
+    opt = options or StereoKltConfig()
     L, R = _rectified_pair(left_image, right_image, fu, baseline, "match_stereo_klt")
     uv = np.asarray(uv_left, dtype=np.float64).reshape(-1, 2)
     n = uv.shape[0]
@@ -657,7 +563,7 @@ def match_stereo_klt(
     if n == 0:
         return StereoMatches(np.full(0, -1, np.int64), nan, nan.copy(), nan.copy(), nan.copy())
     uv_r, ok = track_klt(
-        L, R, uv, None, window=opt.window, levels=opt.levels, fb_threshold=opt.fb_threshold_px
+        L, R, uv, None, window=opt.window_px, levels=opt.levels, fb_threshold=opt.fb_threshold_px
     )
     max_disp = fu if opt.max_disparity_px is None else float(opt.max_disparity_px)
     disparity = uv[:, 0] - uv_r[:, 0]

@@ -30,9 +30,6 @@ from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
 FloatArray = NDArray[np.float64]
-# Gauss-Newton iterations of a pose refinement from a close start (it converges in 3-5 to far below a
-# pixel's effect)
-_REFINE_ITERATIONS = 5
 
 
 @dataclass(frozen=True)
@@ -381,7 +378,7 @@ class Tracker:
             self.camera,
             T_w_c,
             threshold_px=self.config.pnp_threshold_px,
-            max_iterations=_REFINE_ITERATIONS,
+            max_iterations=self.config.refine_iterations,
         )
 
     def _refine_prediction(

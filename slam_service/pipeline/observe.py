@@ -7,10 +7,10 @@ the same, bit for bit, whichever way they were made (tested).
 A thread overlaps only where both sides release the GIL; the tracker and the backend are Python around
 gtsam, pycolmap and numpy calls and hold it much of the time. A second process does not share the GIL:
 it receives each frame's encoded bytes (I/O stays here, so archives work unchanged) and sends back the
-observation (features, depths: ~100 kB) and its stage timings. It is a plain subprocess
+observation (features, depths) and its stage timings. It is a plain subprocess
 (``observer_main.py``, pickles over its stdin / stdout), not multiprocessing: it starts from any caller
-(no ``__main__`` idiom needed) and from the service's daemonic worker processes. Starting it costs about
-1.5 s (imports), so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with
+(no ``__main__`` idiom needed) and from the service's daemonic worker processes. Starting it costs a second
+interpreter's imports, so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with
 two cores or more.
 """
 
@@ -45,7 +45,7 @@ class ObserverError(RuntimeError):
 
 PROCESS_MIN_FRAMES = 200
 # frames in flight in the observer process: enough to keep it busy through a keyframe's backend update
-# (0.2-0.4 s, 5-8 frames of observing), few enough to bound memory (~0.5 MB a frame)
+# (several frames' observing), few enough to bound the memory the frames in flight hold
 _AHEAD = 16
 _PIPE_BYTES = 4 << 20
 
@@ -151,8 +151,8 @@ class ObserverProcess:
             queue.Queue()
         )
         self._lock = threading.Lock()  # submit() may be called from several threads
-        # A frame's bytes (~0.4 MB) do not fit the pipe's buffer: a writer thread blocks on the pipe until
-        # the process reads them, so that submit() never waits for the observer (measured: 25 ms a frame).
+        # A frame's bytes do not fit the pipe's buffer: a writer thread blocks on the pipe until the
+        # process reads them, so that submit() never waits for the observer.
         self._outbox: queue.Queue[tuple[Future[Any] | None, object]] = queue.Queue()
         self._writer = threading.Thread(target=self._write, name="observer-frames", daemon=True)
         self._reader = threading.Thread(target=self._read, name="observer-replies", daemon=True)

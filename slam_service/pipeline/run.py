@@ -1,4 +1,4 @@
-"""`slam-service run`: the whole pipeline over a sequence on disk, and everything it writes (issue 4).
+"""`slam-service run`: the whole pipeline over a sequence on disk, and everything it writes.
 
 DIR/trajectory.tum   every tracked frame, T_w_c of the left camera, the input's timestamps
 DIR/keyframes.tum    the keyframes

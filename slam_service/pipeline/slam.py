@@ -23,14 +23,12 @@ from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
-from slam_service.config import PipelineConfig
+from slam_service.config import PipelineConfig, StereoKltConfig
 from slam_service.frontend.features import FeatureDetector, Features
 from slam_service.frontend.mono import MonoTracker
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.stereo import (
     RectifiedStereo,
-    StereoKltOptions,
-    StereoMatchOptions,
     match_stereo,
     match_stereo_klt,
     stereo_rectify_from_body,
@@ -102,7 +100,7 @@ class SlamPipeline:
         cfg = self.config
         self.detector = FeatureDetector(cfg.features)
         self.stereo: RectifiedStereo | None = None
-        self.stereo_klt: StereoKltOptions | None = None
+        self.stereo_klt: StereoKltConfig | None = None
         self.T_rect_c0 = np.eye(4)
         if setup.mode == "stereo":
             if len(setup.cameras) < 2:
@@ -113,21 +111,21 @@ class SlamPipeline:
             self.camera = self.stereo.camera
             self.T_rect_c0 = self.stereo.T_rect_c0
             rig = self.stereo.to_stereo_rig()
-            self.stereo_options = StereoMatchOptions(scale_factor=cfg.features.orb_scale_factor)
-            w = cfg.tracking.stereo_klt_window_px | 1  # an odd window
-            self.stereo_klt = StereoKltOptions(window=w) if cfg.tracking.stereo_matcher == "klt" else None
+            self.stereo_options = cfg.tracking.stereo.descriptor
+            self.stereo_klt = cfg.tracking.stereo.klt if cfg.tracking.stereo.matcher == "klt" else None
         elif setup.mode == "rgbd":
             c = setup.cameras[0]
             # Depth d enters the backend as a virtual stereo column u_right = u - fu b / d with the pixel
             # noise sigma_px on both columns, so sigma_d = d^2 sqrt(2) sigma_px / (fu b). Choosing
             # b = sqrt(2) sigma_px / (fu k) makes that the depth noise model sigma_d = k d^2.
-            baseline = float(np.sqrt(2.0) * cfg.backend.pixel_sigma / (c.fu * cfg.rgbd_depth_noise))
+            baseline = float(np.sqrt(2.0) * cfg.backend.pixel_sigma / (c.fu * cfg.tracking.rgbd.depth_noise))
             self.depth_options = DepthOptions(
                 depth_scale=setup.depth_scale,
                 depth_invalid=setup.depth_invalid,
                 virtual_baseline=baseline,
                 max_depth=cfg.tracking.max_depth_m,
                 min_depth=cfg.tracking.min_depth_m,
+                reading=cfg.tracking.rgbd,
             )
             # the virtual stereo measurement is distortion-free: the tracker works on pinhole pixels
             self.camera = CameraModel(c.width, c.height, c.fu, c.fv, c.cu, c.cv, c.skew, None)
@@ -178,10 +176,7 @@ class SlamPipeline:
 
     def _right_side(self) -> tuple[ThreadPoolExecutor, FeatureDetector]:
         """The stereo observer's second thread and its detector (created at the first stereo frame, kept
-        for the pipeline's life). Measured on EuRoC with a core free: observe() 49 -> 35 ms a frame; in
-        full runs, where the tracking process holds the other core most of the time, 19.1 / 24.4 / 23.2
-        fps against 21.0 / 21.6 / 19.3 fps without it (three interleaved pairs, a noisy machine),
-        trajectories identical."""
+        for the pipeline's life): the right image is detected while the left one is."""
         if self._right is None:  # its own detector: no OpenCV object is shared between the threads
             self._right = (
                 ThreadPoolExecutor(1, thread_name_prefix="detect-right"),
@@ -241,6 +236,7 @@ class SlamPipeline:
                     self.stereo.camera.fu,
                     self.stereo.baseline,
                     self.stereo_options,
+                    scale_factor=self.config.features.orb_scale_factor,
                 )
             depth, u_right = sm.depth, sm.u_right
             t0 = self._timed("stereo", t0)

@@ -1,17 +1,15 @@
 """Process settings for the pipeline's hot loop (DESIGN.md, process model): the libraries' thread pools
 and the C allocator.
 
-The pipeline parallelises across frames (``run.py`` observes the next frame in a second thread while this
-one is tracked) and the service across sessions (one worker process each). OpenCV's and OpenBLAS's own
-pools on top of that only oversubscribe the cores: on this 2-core machine each library starts two
-threads per process, and their spin-waiting took CPU from the tracking thread (EuRoC stereo, 400 frames,
-alternating runs: 8.1 -> 9.3 and 10.9 -> 14.3 frames/s with single-threaded libraries).
+The pipeline parallelises across frames (``run.py`` observes the next frame in a second thread or process
+while this one is tracked) and the service across sessions (one worker process each). OpenCV's and
+OpenBLAS's own pools on top of that only oversubscribe the cores: each library starts a thread per core
+in every process, and their spin-waiting takes CPU from the tracking thread.
 
 Each frame allocates image-sized temporaries (a 752x480 float32 image is 1.4 MB). glibc serves blocks above
-its mmap threshold with fresh pages from the kernel and returns them on free, so every frame paid for
-thousands of page faults: 4.75 s of system time in 300 EuRoC stereo frames (25 s user). With the threshold
-and the trim threshold raised (``tune_malloc``) the freed blocks are reused: 0.40 s of system time and
-11.3 -> 15.1 frames/s in the same back-to-back comparison.
+its mmap threshold with fresh pages from the kernel and returns them on free, so every frame pays for
+thousands of page faults. With the threshold and the trim threshold raised (``tune_malloc``) the freed
+blocks are reused instead.
 """
 
 from __future__ import annotations

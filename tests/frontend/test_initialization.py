@@ -8,13 +8,14 @@ import math
 import cv2
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from scipy.optimize import least_squares
 
+from slam_service.config import TwoViewConfig
 from slam_service.frontend.initialization import (
     CHI2_1DOF_95,
     CHI2_2DOF_95,
     InitializationError,
-    InitOptions,
     InitResult,
     InitStatus,
     fundamental_score,
@@ -29,6 +30,9 @@ from slam_service.geometry.lie import make_se3, so3_exp, so3_log
 
 CAM = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0, distortion=RadTan(-0.1, 0.01))
 ROT = np.array([0.03, 0.08, 0.02])
+# The paper's model selection, R_H > 0.45. On an exact plane both models explain every point and R_H is
+# 0.5, which the pipeline's default rule (R_H > 0.5, TwoViewConfig) does not take for a plane.
+PAPER_RULE = TwoViewConfig(rh_threshold=0.45)
 
 
 def _plane_points(rng: np.random.Generator, n: int, normal: tuple[float, float, float]) -> np.ndarray:
@@ -103,7 +107,7 @@ def _check_map(result: InitResult, T: np.ndarray, X: np.ndarray, bad: np.ndarray
 def test_general_scene_selects_the_essential_matrix(noise: float, sigma: float) -> None:
     for seed in range(3):
         uv0, uv1, T, X, bad = _two_view(seed, planar=False, noise=noise)
-        r = initialize_two_view(uv0, uv1, CAM, InitOptions(sigma_px=sigma))
+        r = initialize_two_view(uv0, uv1, CAM, TwoViewConfig(sigma_px=sigma))
         assert r.model == "essential" and r.rh < 0.3
         dR, dt = _errors_deg(r.T_c1_c0, T)
         assert dR < 0.5 and dt < 1.0, (seed, dR, dt)
@@ -117,17 +121,25 @@ def test_planar_scene_selects_the_homography(noise: float, sigma: float) -> None
     # spreads to ~1.3 deg at 1 px, 0.9 m baseline, 500 points): a larger baseline and more points here.
     for seed in range(3):
         uv0, uv1, T, X, bad = _two_view(seed, planar=True, noise=noise, n=800, t=(1.2, 0.15, 0.2))
-        r = initialize_two_view(uv0, uv1, CAM, InitOptions(sigma_px=sigma))
+        r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE.model_copy(update={"sigma_px": sigma}))
         assert r.model == "homography" and r.rh > 0.45
         dR, dt = _errors_deg(r.T_c1_c0, T)
         assert dR < 0.5 and dt < 1.0, (seed, dR, dt)
         _check_map(r, T, X, bad, noise)
 
 
+def test_an_exact_plane_sits_on_the_default_rule_and_falls_to_the_essential_matrix() -> None:
+    uv0, uv1, T, _X, _bad = _two_view(4, planar=True, noise=0.0, outliers=0.0, n=200)
+    r = initialize_two_view(uv0, uv1, CAM)
+    assert r.rh == pytest.approx(0.5, abs=1e-9) and r.model == "essential"
+    dR, dt = _errors_deg(r.T_c1_c0, T)
+    assert dR < 1e-5 and dt < 1e-5
+
+
 def test_noise_free_data_are_reconstructed_exactly() -> None:
     for planar in (False, True):
         uv0, uv1, T, X, _bad = _two_view(4, planar=planar, noise=0.0, outliers=0.0, n=200)
-        r = initialize_two_view(uv0, uv1, CAM)
+        r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE)
         assert r.model == ("homography" if planar else "essential")
         dR, dt = _errors_deg(r.T_c1_c0, T)
         assert dR < 1e-5 and dt < 1e-5
@@ -168,10 +180,10 @@ def test_too_few_matches_and_bad_input() -> None:
         initialize_two_view(uv0, uv1[:10], CAM)
     with pytest.raises(InitializationError, match=r"\(n, 2\)"):
         initialize_two_view(uv0[:, :1], uv1[:, :1], CAM)
-    with pytest.raises(InitializationError, match="rh_threshold"):
-        InitOptions(rh_threshold=1.5)
-    with pytest.raises(InitializationError, match="sigma_px"):
-        InitOptions(sigma_px=0.0)
+    with pytest.raises(ValidationError, match="rh_threshold"):
+        TwoViewConfig(rh_threshold=1.5)
+    with pytest.raises(ValidationError, match="sigma_px"):
+        TwoViewConfig(sigma_px=0.0)
 
 
 def test_twofold_homography_ambiguity_is_reported() -> None:
@@ -181,7 +193,7 @@ def test_twofold_homography_ambiguity_is_reported() -> None:
     uv0, uv1, T, X, _bad = _two_view(
         8, planar=True, noise=0.0, outliers=0.0, n=300, t=(0.9, 0.15, 0.2), normal=normal
     )
-    r = initialize_two_view(uv0, uv1, CAM)
+    r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE)
     assert r.status is InitStatus.AMBIGUOUS and not r.success
     # Independent check with OpenCV: decompose the exact homography of the plane and count, per
     # solution, the points that triangulate in front of both cameras.
@@ -230,7 +242,7 @@ def test_two_view_bundle_adjustment_matches_scipy() -> None:
     R0 = so3_exp(np.array([0.01, -0.01, 0.005])) @ T[:3, :3]
     t0 = T[:3, 3] / s + np.array([0.05, 0.02, -0.03])
     X0 = X / s * 1.03
-    opt = InitOptions(refine_iterations=100, huber_px=1e9)
+    opt = TwoViewConfig(refine_iterations=100, huber_px=1e9)
     R, t = refine_two_view(CAM, uv0, uv1, R0, t0, X0, opt)
 
     def residuals(p: np.ndarray) -> np.ndarray:

@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from pydantic import ValidationError
 
+from slam_service.config import RgbdConfig
 from slam_service.frontend.rgbd import (
     DepthOptions,
     RgbdError,
@@ -72,7 +74,9 @@ def test_invalid_values_holes_and_borders() -> None:
     # At a corner only 4 of 9 window pixels exist: not enough with min_valid = 5, enough with 4.
     corner = [[0.2, -0.3]]
     assert np.isnan(lookup_depth(img, corner, opt))[0]
-    assert np.isfinite(lookup_depth(img, corner, DepthOptions(depth_scale=5000.0, min_valid=4)))[0]
+    assert np.isfinite(
+        lookup_depth(img, corner, DepthOptions(depth_scale=5000.0, reading=RgbdConfig(min_valid=4)))
+    )[0]
     # Outside the image (pixel-centre convention: the image spans [-0.5, W - 0.5)) and NaN keypoints.
     out = lookup_depth(img, [[-0.6, 10.0], [639.5, 10.0], [10.0, 479.6], [np.nan, 3.0]], opt)
     assert np.all(np.isnan(out))
@@ -96,9 +100,9 @@ def test_discontinuities_and_range_are_rejected() -> None:
     steep = (1000.0 + 40.0 * ramp).astype(np.uint16)  # at u = 10: spread 80 mm / 1.4 m = 5.7 %
     assert lookup_depth(gentle, [[100.0, 100.0]], opt)[0] == pytest.approx(2.2)
     assert np.isnan(lookup_depth(steep, [[10.0, 100.0]], opt))[0]
-    assert lookup_depth(steep, [[10.0, 100.0]], DepthOptions(depth_scale=1000.0, max_relative_spread=0.06))[
-        0
-    ] == pytest.approx(1.4)
+    assert lookup_depth(
+        steep, [[10.0, 100.0]], DepthOptions(depth_scale=1000.0, reading=RgbdConfig(max_relative_spread=0.06))
+    )[0] == pytest.approx(1.4)
     # Range limits.
     assert np.isnan(lookup_depth(img, [[320.0, 200.0]], DepthOptions(depth_scale=1000.0, min_depth=1.5)))[0]
     assert np.isnan(lookup_depth(img, [[100.0, 200.0]], DepthOptions(depth_scale=1000.0, max_depth=2.0)))[0]
@@ -164,8 +168,10 @@ def test_distorted_camera_uses_the_undistorted_pixel() -> None:
 
 
 def test_options_are_validated() -> None:
-    with pytest.raises(RgbdError, match="window"):
-        DepthOptions(window=4)
+    with pytest.raises(ValidationError, match="window must be odd"):
+        RgbdConfig(window=4)
+    with pytest.raises(ValidationError, match="min_valid"):
+        RgbdConfig(window=3, min_valid=10)
     with pytest.raises(RgbdError, match="depth_scale"):
         DepthOptions(depth_scale=0.0)
     with pytest.raises(RgbdError, match="max_depth"):

@@ -9,14 +9,13 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from pydantic import ValidationError
 
-from slam_service.config import DetectorConfig
+from slam_service.config import DetectorConfig, StereoKltConfig, StereoMatchConfig
 from slam_service.frontend.features import FeatureDetector, Features
 from slam_service.frontend.stereo import (
     RectifiedStereo,
     StereoError,
-    StereoKltOptions,
-    StereoMatchOptions,
     left_right_check,
     match_stereo,
     match_stereo_klt,
@@ -27,6 +26,9 @@ from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import make_se3, se3_inverse, so3_exp, transform_points
 from slam_service.sim.render import CameraRenderer
 from slam_service.sim.world import TexturedPlane, World, surface_texture
+
+# the detector's pyramid scale, which the descriptor matcher's octaves are in
+SCALE = DetectorConfig().orb_scale_factor
 
 
 def _euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
@@ -158,7 +160,7 @@ def test_subpixel_disparity_of_an_exact_shift(detector: str) -> None:
             left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
         )
         fl, fr = _detector(detector).detect(left), _detector(detector).detect(right)
-        m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+        m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1, scale_factor=SCALE)
         ok = m.valid & (fl.uv[:, 0] > 40) & (fl.uv[:, 0] < 600)
         assert ok.sum() > 300
         err = m.disparity[ok] - d
@@ -176,7 +178,7 @@ def test_rows_outside_the_tolerance_do_not_match() -> None:
         left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 4.5]]), (640, 480), flags=cv2.INTER_CUBIC
     )
     fl, fr = _detector().detect(left), _detector().detect(right)
-    m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+    m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1, scale_factor=SCALE)
     # Every match obeys |v_l - v_r| <= 2 px x 1.2^octave of the right keypoint ...
     ri = m.right_index[m.valid]
     dv = np.abs(fl.uv[m.valid, 1] - fr.uv[ri, 1])
@@ -184,7 +186,9 @@ def test_rows_outside_the_tolerance_do_not_match() -> None:
     level = cv2.warpAffine(
         left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
     )
-    m_level = match_stereo(left, level, fl, _detector().detect(level), fu=500.0, baseline=0.1)
+    m_level = match_stereo(
+        left, level, fl, _detector().detect(level), fu=500.0, baseline=0.1, scale_factor=SCALE
+    )
     # ... so rows 4.5 px apart lose the fine octaves, which a level pair matches.
     assert np.count_nonzero(m_level.valid & (fl.octave == 0)) > 50
     assert np.count_nonzero(m.valid & (fl.octave == 0)) < 0.1 * np.count_nonzero(
@@ -201,8 +205,8 @@ def test_left_right_check_rejects_a_wrong_disparity() -> None:
     )
     uv = np.column_stack([rng.uniform(60, 580, 200), rng.uniform(30, 450, 200)])
     octave = np.zeros(200, np.int64)
-    good = left_right_check(left, right, uv, uv[:, 0] - d, octave)
-    bad = left_right_check(left, right, uv, uv[:, 0] - d - 3.0, octave)
+    good = left_right_check(left, right, uv, uv[:, 0] - d, octave, scale_factor=SCALE)
+    bad = left_right_check(left, right, uv, uv[:, 0] - d - 3.0, octave, scale_factor=SCALE)
     assert good.mean() > 0.9
     assert bad.mean() < 0.1
 
@@ -234,7 +238,7 @@ def test_matching_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # 
     img1 = CameraRenderer(cam1).render(world, T_w_c1).image
     left, right = rs.rectify(img0, img1)
     fl, fr = _detector().detect(left), _detector().detect(right)
-    m = match_stereo(left, right, fl, fr, rs.camera.fu, rs.baseline)
+    m = match_stereo(left, right, fl, fr, rs.camera.fu, rs.baseline, scale_factor=SCALE)
     assert m.valid.sum() > 300
     uv = fl.uv[m.valid]
     rays_rect = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(rs.camera.K).T
@@ -256,11 +260,11 @@ def test_matching_inputs_are_checked() -> None:
         np.zeros(0, np.int64),
         np.zeros((0, 32), np.uint8),
     )
-    assert len(match_stereo(img, img, empty, empty, 500.0, 0.1)) == 0
+    assert len(match_stereo(img, img, empty, empty, 500.0, 0.1, scale_factor=SCALE)) == 0
     with pytest.raises(StereoError, match="baseline"):
-        match_stereo(img, img, empty, empty, 500.0, -0.1)
+        match_stereo(img, img, empty, empty, 500.0, -0.1, scale_factor=SCALE)
     with pytest.raises(StereoError, match="differ in size"):
-        match_stereo(img, np.zeros((50, 100), np.uint8), empty, empty, 500.0, 0.1)
+        match_stereo(img, np.zeros((50, 100), np.uint8), empty, empty, 500.0, 0.1, scale_factor=SCALE)
     sift = Features(
         np.zeros((0, 2)),
         np.zeros(0),
@@ -269,13 +273,19 @@ def test_matching_inputs_are_checked() -> None:
         np.zeros(0, np.int64),
         np.zeros((0, 128), np.float32),
     )
-    assert len(match_stereo(img, img, sift, sift, 500.0, 0.1)) == 0  # float descriptors are matched too
+    assert (
+        len(match_stereo(img, img, sift, sift, 500.0, 0.1, scale_factor=SCALE)) == 0
+    )  # float descriptors are matched too
     with pytest.raises(StereoError, match="same descriptors on both sides, got 32 binary and 128 float"):
-        match_stereo(img, img, empty, sift, 500.0, 0.1)
-    with pytest.raises(StereoError, match="ratio"):
-        StereoMatchOptions(ratio=0.0)
+        match_stereo(img, img, empty, sift, 500.0, 0.1, scale_factor=SCALE)
+    with pytest.raises(StereoError, match="scale_factor"):
+        match_stereo(img, img, empty, empty, 500.0, 0.1, scale_factor=0.5)
+    with pytest.raises(ValidationError, match="ratio"):
+        StereoMatchConfig(ratio=0.0)
+    with pytest.raises(ValidationError, match="max_disparity_px"):
+        StereoMatchConfig(min_disparity_px=5.0, max_disparity_px=2.0)
     with pytest.raises(StereoError, match="uint8"):
-        match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1)
+        match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1, scale_factor=SCALE)
 
 
 # --- KLT along the rows ---------------------------------------------------------------------------------
@@ -317,8 +327,8 @@ def test_klt_rejects_rows_outside_the_tolerance_and_negative_disparity() -> None
     assert match_stereo_klt(left, wrong_way, fl.uv, 500.0, 0.1).valid.mean() < 0.02
     with pytest.raises(StereoError, match="baseline"):
         match_stereo_klt(left, left, fl.uv, 500.0, 0.0)
-    with pytest.raises(StereoError, match="window"):
-        StereoKltOptions(window=4)
+    with pytest.raises(ValidationError, match="window_px must be odd"):
+        StereoKltConfig(window_px=16)
     assert len(match_stereo_klt(left, left, np.zeros((0, 2)), 500.0, 0.1)) == 0
 
 
