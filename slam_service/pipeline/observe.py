@@ -1,8 +1,8 @@
 """Observing frames ahead of the tracker: in a thread, or in a second process (DESIGN.md, process model).
 
-``SlamPipeline.observe`` (decode, rectify, detect, stereo / depth) is a pure function of the frame, so it
-can run ahead of tracking without changing any result: the observations arrive in frame order and are
-the same, bit for bit, whichever way they were made (tested).
+The sensor's observer (``frontend/observer.py``: decode, rectify, detect, stereo / depth) is a pure
+function of the frame, so it can run ahead of tracking without changing any result: the observations
+arrive in frame order and are the same, bit for bit, whichever way they were made (tested).
 
 A thread overlaps only where both sides release the GIL; the tracker and the backend are Python around
 gtsam, pycolmap and numpy calls and hold it much of the time. A second process does not share the GIL:
@@ -31,9 +31,10 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from slam_service.config import PipelineConfig
+from slam_service.frontend.observer import Observer
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.messages import Frame, ImageRef
-from slam_service.pipeline.slam import SensorSetup, SlamPipeline
+from slam_service.pipeline.slam import SensorSetup, SlamPipeline, make_observer, observe_frame
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 ObserveMode = Literal["auto", "thread", "process"]
@@ -83,26 +84,26 @@ class _EncodedFrame:
 
 # --- the observer process --------------------------------------------------------------------------------
 
-_observer: SlamPipeline | None = None
+_observer: Observer | None = None
 _limits: object | None = None
 
 
 def _start_observer(setup: SensorSetup, config: PipelineConfig) -> None:
-    """In the observer process: its pipeline (only ``observe`` is used) and the library settings."""
+    """In the observer process: the sensor's observer and the library settings."""
     global _observer, _limits
     tune_malloc()
     limits = single_threaded_libraries()
     limits.__enter__()  # for the life of the process
     _limits = limits
-    _observer = SlamPipeline(setup, config)
+    _observer = make_observer(setup, config)
 
 
 def observe_encoded(encoded: _EncodedFrame) -> tuple[FrameObservation, dict[str, list[float]]]:
     """In the observer process: one frame's observation and its stage timings."""
     assert _observer is not None
-    _observer.stats.stage_ms.clear()
-    obs = _observer.observe(encoded.frame())
-    return obs, {k: list(v) for k, v in _observer.stats.stage_ms.items()}
+    _observer.stage_ms.clear()
+    obs = observe_frame(_observer, encoded.frame())
+    return obs, {k: list(v) for k, v in _observer.stage_ms.items()}
 
 
 def _widen(fd: int) -> None:

@@ -1,59 +1,55 @@
 """The SLAM pipeline: the only place that wires the frontend to the backend (DESIGN.md, Data flow).
 
-    frame -> decode -> detect -> depth (stereo match | RGB-D lookup) -> tracker.track
-          -> keyframe? backend.add_keyframe -> tracker.apply_update
-          -> the pipeline records each tracked frame relative to its reference keyframe, so that
-             backend corrections of keyframes move the frames that were tracked from them.
+    frame -> the sensor's observer (frontend/observer.py): decode, features, depth -> observation
+          -> tracker.track -> keyframe? backend.add_keyframe -> tracker.apply_update
 
-Stereo runs on the rectified pair: the tracker and the backend see the rectified left camera, and poses
-are converted back to the left camera (cam0) when they are written (``T_w_c0 = T_w_rect T_rect_c0``).
+The pipeline records each tracked frame relative to its reference keyframe, so that backend corrections
+of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
+camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
 """
 
 from __future__ import annotations
 
 import time
 from collections import defaultdict
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Literal
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
-from slam_service.config import PipelineConfig, StereoKltConfig
-from slam_service.frontend.features import FeatureDetector, Features
+from slam_service.config import PipelineConfig
 from slam_service.frontend.mono import MonoTracker
-from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
-from slam_service.frontend.stereo import (
-    RectifiedStereo,
-    match_stereo,
-    match_stereo_klt,
-    stereo_rectify_from_body,
-)
+from slam_service.frontend.observe_mono import MonoObserver
+from slam_service.frontend.observe_rgbd import RgbdObserver
+from slam_service.frontend.observe_stereo import StereoObserver
+from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import se3_covariance_through
-from slam_service.messages import Frame, StereoRig, Trajectory
+from slam_service.messages import Frame, Trajectory
 
-SensorMode = Literal["mono", "stereo", "rgbd"]
+__all__ = [
+    "FrameRecord",
+    "PipelineConfig",
+    "PipelineError",
+    "PipelineStats",
+    "SensorMode",
+    "SensorSetup",
+    "SlamPipeline",
+    "make_observer",
+    "observe_frame",
+]
+
+_OBSERVERS: dict[SensorMode, type[Observer]] = {
+    "mono": MonoObserver,
+    "stereo": StereoObserver,
+    "rgbd": RgbdObserver,
+}
 
 
 class PipelineError(ValueError):
-    """A frame or setup the pipeline cannot use (the message names the frame and what is wrong)."""
-
-
-@dataclass(frozen=True)
-class SensorSetup:
-    """The cameras of a run: cam0 (and cam1 for stereo) with their body extrinsics, depth settings."""
-
-    mode: SensorMode
-    cameras: tuple[CameraModel, ...]
-    T_b_c: tuple[NDArray[np.float64], ...]
-    depth_scale: float = 1000.0
-    depth_invalid: tuple[float, ...] = (0.0,)
+    """A frame or setup the pipeline cannot use (the message names it and what is wrong)."""
 
 
 @dataclass
@@ -80,109 +76,48 @@ class PipelineStats:
     backend_status: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
 
-def _decode(data: bytes, flags: int, name: str) -> NDArray:
-    buf = np.frombuffer(data, np.uint8)
+def make_observer(
+    setup: SensorSetup, config: PipelineConfig, stage_ms: dict[str, list[float]] | None = None
+) -> Observer:
+    """The observer of ``setup.mode``'s sensor (PipelineError when the setup does not fit it)."""
     try:
-        img = cv2.imdecode(buf, flags)
-    except cv2.error as e:  # e.g. OPENCV_IO_MAX_IMAGE_PIXELS exceeded
-        raise PipelineError(f"{name}: cannot decode image ({e.err})") from None
-    if img is None:
-        raise PipelineError(f"{name}: not a decodable image ({len(data)} bytes)")
-    return img
+        return _OBSERVERS[setup.mode](setup, config, stage_ms)
+    except ObserveError as e:
+        raise PipelineError(str(e)) from None
+
+
+def observe_frame(observer: Observer, frame: Frame) -> FrameObservation:
+    """``observer.observe(frame)``, a frame it cannot use raised as PipelineError (as the pipeline and the
+    observer process report it)."""
+    try:
+        return observer.observe(frame)
+    except ObserveError as e:
+        raise PipelineError(str(e)) from None
 
 
 class SlamPipeline:
-    """Runs frames through the frontend and backend; holds the trajectory and the map."""
+    """Runs frames through the sensor's observer, the tracker and the backend; holds the trajectory and
+    the map."""
 
     def __init__(self, setup: SensorSetup, config: PipelineConfig | None = None) -> None:
         self.setup = setup
         self.config = config or PipelineConfig()
         cfg = self.config
-        self.detector = FeatureDetector(cfg.features)
-        self.stereo: RectifiedStereo | None = None
-        self.stereo_klt: StereoKltConfig | None = None
-        self.T_rect_c0 = np.eye(4)
-        if setup.mode == "stereo":
-            if len(setup.cameras) < 2:
-                raise PipelineError("stereo needs two cameras (cam0 and cam1)")
-            self.stereo = stereo_rectify_from_body(
-                setup.cameras[0], setup.T_b_c[0], setup.cameras[1], setup.T_b_c[1]
-            )
-            self.camera = self.stereo.camera
-            self.T_rect_c0 = self.stereo.T_rect_c0
-            rig = self.stereo.to_stereo_rig()
-            self.stereo_options = cfg.tracking.stereo.descriptor
-            self.stereo_klt = cfg.tracking.stereo.klt if cfg.tracking.stereo.matcher == "klt" else None
-        elif setup.mode == "rgbd":
-            c = setup.cameras[0]
-            # Depth d enters the backend as a virtual stereo column u_right = u - fu b / d with the pixel
-            # noise sigma_px on both columns, so sigma_d = d^2 sqrt(2) sigma_px / (fu b). Choosing
-            # b = sqrt(2) sigma_px / (fu k) makes that the depth noise model sigma_d = k d^2.
-            baseline = float(np.sqrt(2.0) * cfg.backend.pixel_sigma / (c.fu * cfg.tracking.rgbd.depth_noise))
-            self.depth_options = DepthOptions(
-                depth_scale=setup.depth_scale,
-                depth_invalid=setup.depth_invalid,
-                virtual_baseline=baseline,
-                max_depth=cfg.tracking.max_depth_m,
-                min_depth=cfg.tracking.min_depth_m,
-                reading=cfg.tracking.rgbd,
-            )
-            # the virtual stereo measurement is distortion-free: the tracker works on pinhole pixels
-            self.camera = CameraModel(c.width, c.height, c.fu, c.fv, c.cu, c.cv, c.skew, None)
-            rig = StereoRig(
-                "stereo",
-                c.width,
-                c.height,
-                c.fu,
-                c.fv,
-                c.cu,
-                c.cv,
-                c.skew,
-                baseline=baseline,
-            )
-        else:
-            c = setup.cameras[0]
-            self.camera = c
-            model, coeffs = "none", ()
-            if isinstance(c.distortion, RadTan):
-                model, coeffs = "radtan", c.distortion.as_array().tolist()
-            elif isinstance(c.distortion, Equidistant):
-                model, coeffs = "equidistant", c.distortion.as_array().tolist()
-            rig = StereoRig(
-                "mono",
-                c.width,
-                c.height,
-                c.fu,
-                c.fv,
-                c.cu,
-                c.cv,
-                c.skew,
-                tuple(coeffs),
-                model,  # type: ignore[arg-type]
-            )
-        self.rig = rig
-        binary = cfg.features.name != "sift" and cfg.features.descriptor != "sift"
-        self.tracker: Tracker = (
-            MonoTracker(self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma)
-            if setup.mode == "mono"
-            else Tracker(self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma)
-        )
-        self.backend = VisualBackend(rig, cfg.backend)
-        self.records: list[FrameRecord] = []
         self.stats = PipelineStats()
-        self._right: tuple[ThreadPoolExecutor, FeatureDetector] | None = None  # stereo: see _right_side
+        self.observer = make_observer(setup, cfg, self.stats.stage_ms)
+        self.camera = self.observer.camera
+        self.T_rect_c0 = self.observer.T_c_c0
+        self.rig = self.observer.rig
+        binary = cfg.features.name != "sift" and cfg.features.descriptor != "sift"
+        # without a measured depth the tracker follows features by KLT and triangulates (frontend/mono.py)
+        tracker_type = MonoTracker if self.rig.kind == "mono" else Tracker
+        self.tracker: Tracker = tracker_type(
+            self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
+        )
+        self.backend = VisualBackend(self.rig, cfg.backend)
+        self.records: list[FrameRecord] = []
 
     # --- per frame ----------------------------------------------------------------------------------
-
-    def _right_side(self) -> tuple[ThreadPoolExecutor, FeatureDetector]:
-        """The stereo observer's second thread and its detector (created at the first stereo frame, kept
-        for the pipeline's life): the right image is detected while the left one is."""
-        if self._right is None:  # its own detector: no OpenCV object is shared between the threads
-            self._right = (
-                ThreadPoolExecutor(1, thread_name_prefix="detect-right"),
-                FeatureDetector(self.detector.config),
-            )
-        return self._right
 
     def _timed(self, stage: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -190,77 +125,8 @@ class SlamPipeline:
         return t1
 
     def observe(self, frame: Frame) -> FrameObservation:
-        """Decode a frame and measure its features (detect + depth)."""
-        t0 = time.perf_counter()
-        colour = None
-        if self.setup.mode == "mono":
-            img = _decode(frame.image.load(), cv2.IMREAD_COLOR, frame.image.name)
-            gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
-            t0 = self._timed("decode", t0)
-            feats = self.detector.detect(gray)
-            self._timed("detect", t0)
-            nan = np.full(len(feats), np.nan)
-            # mono tracks features from frame to frame by KLT on the grey image
-            return FrameObservation(
-                frame.seq, frame.t_ns, feats, nan, nan.copy(), image=gray.astype(np.uint8, copy=False)
-            )
-        if self.setup.mode == "stereo":
-            if frame.right is None:
-                raise PipelineError(
-                    f"frame {frame.seq} ({frame.image.name}): stereo frame without a right image"
-                )
-            left = _decode(frame.image.load(), cv2.IMREAD_GRAYSCALE, frame.image.name)
-            right = _decode(frame.right.load(), cv2.IMREAD_GRAYSCALE, frame.right.name)
-            assert self.stereo is not None
-            t0 = self._timed("decode", t0)
-            left, right = self.stereo.rectify(left, right)
-            if self.stereo_klt is not None:  # no detection in the right image
-                feats = self.detector.detect(left)
-                t0 = self._timed("detect", t0)
-                sm = match_stereo_klt(
-                    left, right, feats.uv, self.stereo.camera.fu, self.stereo.baseline, self.stereo_klt
-                )
-            else:
-                # the right image's features in a second thread: OpenCV releases the GIL, and the
-                # two detections are independent (each its own detector, so no shared OpenCV object)
-                pool, right_detector = self._right_side()
-                right_feats = pool.submit(right_detector.detect, right)
-                feats = self.detector.detect(left)
-                feats_r = right_feats.result()
-                t0 = self._timed("detect", t0)
-                sm = match_stereo(
-                    left,
-                    right,
-                    feats,
-                    feats_r,
-                    self.stereo.camera.fu,
-                    self.stereo.baseline,
-                    self.stereo_options,
-                    scale_factor=self.config.features.orb_scale_factor,
-                )
-            depth, u_right = sm.depth, sm.u_right
-            t0 = self._timed("stereo", t0)
-            return FrameObservation(frame.seq, frame.t_ns, feats, depth, u_right)
-        if frame.depth is None:
-            raise PipelineError(f"frame {frame.seq} ({frame.image.name}): RGB-D frame without a depth image")
-        img = _decode(frame.image.load(), cv2.IMREAD_COLOR, frame.image.name)
-        depth_img = _decode(frame.depth.load(), cv2.IMREAD_UNCHANGED, frame.depth.name)
-        if depth_img.ndim != 2:
-            raise PipelineError(
-                f"{frame.depth.name}: depth image must have one channel, got shape {depth_img.shape}"
-            )
-        gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        t0 = self._timed("decode", t0)
-        feats = self.detector.detect(gray)
-        t0 = self._timed("detect", t0)
-        m = rgbd_measurements(depth_img, feats.uv, self.setup.cameras[0], self.depth_options)
-        # pinhole pixels replace the raw ones (identical without distortion)
-        uv = np.where(m.valid[:, None], m.uv_pinhole, feats.uv)
-        feats = Features(uv, feats.size, feats.angle, feats.response, feats.octave, feats.descriptors)
-        ij = np.clip(np.rint(feats.uv).astype(np.int64), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
-        colour = img[ij[:, 1], ij[:, 0]]
-        self._timed("depth", t0)
-        return FrameObservation(frame.seq, frame.t_ns, feats, m.depth, m.u_right, colour)
+        """Decode a frame and measure its features (the sensor's observer)."""
+        return observe_frame(self.observer, frame)
 
     def process(self, frame: Frame) -> TrackingResult:
         """Observe and track one frame (``observe`` then ``track``)."""
@@ -270,7 +136,7 @@ class SlamPipeline:
         """Track an observed frame and, when it becomes a keyframe, run the backend on it.
 
         ``observe`` is a pure function of the frame, so a caller may run it ahead in another thread
-        (OpenCV releases the GIL) while this runs; the results are the same, in the same order."""
+        or process while this runs; the results are the same, in the same order."""
         self.stats.frames_in += 1
         t0 = time.perf_counter()
         res = self.tracker.track(obs)
@@ -310,7 +176,7 @@ class SlamPipeline:
         return Trajectory(np.array([k.t_ns for k in kfs]), np.stack([k.T_w_c @ self.T_rect_c0 for k in kfs]))
 
     def trajectory(self) -> Trajectory:
-        """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_rect_c0), with the latest keyframe estimates."""
+        """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_c_c0), with the latest keyframe estimates."""
         kfs = self.tracker.map.keyframes
         t, poses = [], []
         for r in sorted(self.records, key=lambda r: r.t_ns):
