@@ -16,6 +16,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.geometry.camera import CameraModel
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -117,25 +119,19 @@ TrackingState = Literal["ok", "weak", "lost"]
 
 
 @dataclass(frozen=True)
-class StereoRig:
+class Rig:
     """What the backend needs to know about the cameras, fixed for a run.
 
-    ``kind`` says which factor the observations get: "mono" (a projection factor through ``camera``,
-    distortion included), or "stereo" (rectified, distortion-free pair with ``baseline`` [m]: a stereo
-    factor on (u_left, u_right, v)). RGB-D runs as "stereo" with a virtual baseline: a depth d becomes
-    u_right = u_left - fu * baseline / d, as ORB-SLAM does, so depth is weighed in pixels like disparity.
+    ``camera`` is the camera of the observations' pixels (the left one of a pair). ``kind`` says which
+    factor the observations get: "mono" (a projection factor through ``camera``, distortion included), or
+    "stereo" (``camera`` is the rectified, distortion-free left camera of a pair with ``baseline`` [m]: a
+    stereo factor on (u_left, u_right, v)). RGB-D runs as "stereo" with a virtual baseline: a depth d
+    becomes u_right = u_left - fu * baseline / d, as ORB-SLAM does, so depth is weighed in pixels like
+    disparity.
     """
 
     kind: Literal["mono", "stereo"]
-    width: int
-    height: int
-    fu: float
-    fv: float
-    cu: float
-    cv: float
-    skew: float = 0.0
-    distortion: tuple[float, ...] = ()  # radtan (k1, k2, p1, p2[, k3]) or equidistant (k1..k4)
-    distortion_model: Literal["none", "radtan", "equidistant"] = "none"
+    camera: CameraModel
     baseline: float = 0.0
 
 

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from slam_service.backend.factors import MAX_ID, FactorBuilder
 from slam_service.config import BackendConfig
 from slam_service.geometry.gtsam_interop import pose_from_gtsam, pose_to_gtsam
-from slam_service.messages import StereoRig
+from slam_service.messages import Rig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -213,7 +213,7 @@ def _optimizer(
     return gtsam.DoglegOptimizer(graph, values, dl)
 
 
-def bundle_adjust(problem: MapProblem, rig: StereoRig, config: BackendConfig) -> BundleAdjustmentResult:
+def bundle_adjust(problem: MapProblem, rig: Rig, config: BackendConfig) -> BundleAdjustmentResult:
     """Optimise all keyframes and landmarks of ``problem`` with config.bundle_adjustment.method.
 
     A RuntimeError from gtsam (an indeterminate system in GN, say) is recovered from: GN and Dogleg fall

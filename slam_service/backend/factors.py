@@ -8,7 +8,7 @@ Variables are ``X(kf_id)`` (the pose ``T_w_c`` of a keyframe's left camera, a ``
   without distortion), residual (u, v), 2 dof;
 - stereo rig: ``GenericStereoFactor3D`` on (u_left, u_right, v) with ``Cal3_S2Stereo``, 3 dof, when the
   observation has a right column with a positive disparity (stereo, or RGB-D as virtual stereo: see
-  ``StereoRig``); otherwise a ``GenericProjectionFactorCal3_S2`` on (u, v) of the rectified left camera.
+  ``Rig``); otherwise a ``GenericProjectionFactorCal3_S2`` on (u, v) of the rectified left camera.
 
 All of them wrap the same isotropic pixel noise in the configured robust kernel, and none throws on
 cheirality: a point behind the camera gives a constant residual of 2 fx with zero Jacobians (gtsam's
@@ -29,9 +29,9 @@ from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.config import BackendConfig
-from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraError, CameraModel
 from slam_service.geometry.gtsam_interop import pose_to_gtsam, to_gtsam_cal
-from slam_service.messages import StereoRig
+from slam_service.messages import Rig
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -42,45 +42,6 @@ MAX_ID = (1 << 56) - 1
 
 class FactorError(ValueError):
     """A rig or observation the factors cannot represent (the message names the field)."""
-
-
-def rig_camera(rig: StereoRig) -> CameraModel:
-    """Our CameraModel of the rig's left camera (distortion included for a mono rig)."""
-    d = rig.distortion
-    distortion: RadTan | Equidistant | None
-    if rig.distortion_model == "none":
-        if any(c != 0.0 for c in d):
-            raise FactorError(f"StereoRig.distortion must be empty or zero for model 'none', got {d}")
-        distortion = None
-    elif rig.distortion_model == "radtan":
-        if len(d) not in (4, 5):
-            raise FactorError(
-                f"StereoRig.distortion: radtan needs (k1, k2, p1, p2[, k3]), got {len(d)} values"
-            )
-        distortion = RadTan(*(float(c) for c in d))
-    elif rig.distortion_model == "equidistant":
-        if len(d) != 4:
-            raise FactorError(
-                f"StereoRig.distortion: equidistant needs (k1, k2, k3, k4), got {len(d)} values"
-            )
-        distortion = Equidistant(*(float(c) for c in d))
-    else:
-        raise FactorError(
-            f"StereoRig.distortion_model must be none|radtan|equidistant, got {rig.distortion_model!r}"
-        )
-    try:
-        return CameraModel(
-            width=rig.width,
-            height=rig.height,
-            fu=rig.fu,
-            fv=rig.fv,
-            cu=rig.cu,
-            cv=rig.cv,
-            skew=rig.skew,
-            distortion=distortion,
-        )
-    except CameraError as e:
-        raise FactorError(f"StereoRig: {e}") from e
 
 
 def _robust(base: gtsam.noiseModel.Base, kernel: str, k: float) -> gtsam.noiseModel.Base:
@@ -99,24 +60,27 @@ def pose_sigmas(sigma_rot: float, sigma_trans: float) -> FloatArray:
 class FactorBuilder:
     """Calibrations and noise models built once per rig; one method per factor kind of the graph."""
 
-    def __init__(self, rig: StereoRig, config: BackendConfig) -> None:
+    def __init__(self, rig: Rig, config: BackendConfig) -> None:
         if rig.kind not in ("mono", "stereo"):
-            raise FactorError(f"StereoRig.kind must be 'mono' or 'stereo', got {rig.kind!r}")
+            raise FactorError(f"Rig.kind must be 'mono' or 'stereo', got {rig.kind!r}")
+        if not isinstance(rig.camera, CameraModel):
+            raise FactorError(f"Rig.camera must be a CameraModel, got {type(rig.camera).__name__}")
         self.rig = rig
         self.config = config
-        self.camera = rig_camera(rig)
+        self.camera = rig.camera
         self.stereo = rig.kind == "stereo"
         if self.stereo:
             # A stereo factor is on a rectified pair: gtsam's StereoCamera ignores skew and distortion.
-            if rig.distortion_model != "none" or rig.skew != 0.0:
-                raise FactorError("a stereo rig must be rectified: distortion_model 'none' and skew 0")
+            if rig.camera.distortion is not None or rig.camera.skew != 0.0:
+                raise FactorError("Rig.camera of a stereo rig must be rectified: no distortion and skew 0")
             if not (math.isfinite(rig.baseline) and rig.baseline > 0.0):
-                raise FactorError(f"StereoRig.baseline must be > 0 for a stereo rig, got {rig.baseline}")
-            self.cal_stereo = gtsam.Cal3_S2Stereo(rig.fu, rig.fv, 0.0, rig.cu, rig.cv, rig.baseline)
+                raise FactorError(f"Rig.baseline must be > 0 for a stereo rig, got {rig.baseline}")
+            c = rig.camera
+            self.cal_stereo = gtsam.Cal3_S2Stereo(c.fu, c.fv, 0.0, c.cu, c.cv, rig.baseline)
         try:
             self.cal = to_gtsam_cal(self.camera)
         except CameraError as e:
-            raise FactorError(f"StereoRig.distortion: {e}") from e
+            raise FactorError(f"Rig.camera.distortion: {e}") from e
         # The projection factor of the calibration in use (gtsam has one class per calibration).
         self._projection_factor: Callable[..., gtsam.NoiseModelFactor]
         if isinstance(self.cal, gtsam.Cal3DS2):

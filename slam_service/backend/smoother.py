@@ -61,7 +61,7 @@ from slam_service.backend.bundle_adjustment import MapProblem
 from slam_service.backend.factors import MAX_ID, FactorBuilder, max_parallax_deg
 from slam_service.config import BackendConfig
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
-from slam_service.messages import BackendUpdate, KeyframeMsg, StereoRig
+from slam_service.messages import BackendUpdate, KeyframeMsg, Rig
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -150,7 +150,7 @@ def _as(arr: object, dtype: type, shape: tuple[int | None, ...], name: str) -> n
 class VisualBackend:
     """iSAM2 over a sliding window of keyframes and their landmarks; one instance per map (module docstring)."""
 
-    def __init__(self, rig: StereoRig, config: BackendConfig | None = None) -> None:
+    def __init__(self, rig: Rig, config: BackendConfig | None = None) -> None:
         self.rig = rig
         self.config = config if config is not None else BackendConfig()
         self.builder = FactorBuilder(rig, self.config)

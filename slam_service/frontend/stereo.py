@@ -23,7 +23,7 @@ from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.matching import track_klt
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant
 from slam_service.geometry.lie import make_se3, se3_inverse
-from slam_service.messages import StereoRig
+from slam_service.messages import Rig
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -107,19 +107,9 @@ class RectifiedStereo:
         pix, _in_image = self.camera.project(np.where(ok[..., None], p, np.nan))
         return pix, np.asarray(ok & (p[..., 2] > 0.0), dtype=np.bool_)
 
-    def to_stereo_rig(self) -> StereoRig:
-        """The backend's view of this pair: a rectified, distortion-free stereo rig."""
-        c = self.camera
-        return StereoRig(
-            kind="stereo",
-            width=c.width,
-            height=c.height,
-            fu=c.fu,
-            fv=c.fv,
-            cu=c.cu,
-            cv=c.cv,
-            baseline=self.baseline,
-        )
+    def to_stereo_rig(self) -> Rig:
+        """The backend's view of this pair: the rectified, distortion-free left camera and the baseline."""
+        return Rig(kind="stereo", camera=self.camera, baseline=self.baseline)
 
 
 def stereo_rectify(cam0: CameraModel, cam1: CameraModel, T_c1_c0: ArrayLike) -> RectifiedStereo:

@@ -36,9 +36,9 @@ from slam_service.frontend.stereo import (
     stereo_rectify_from_body,
 )
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_covariance_through
-from slam_service.messages import Frame, StereoRig, Trajectory
+from slam_service.messages import Frame, Rig, Trajectory
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
 
@@ -131,37 +131,10 @@ class SlamPipeline:
             )
             # the virtual stereo measurement is distortion-free: the tracker works on pinhole pixels
             self.camera = CameraModel(c.width, c.height, c.fu, c.fv, c.cu, c.cv, c.skew, None)
-            rig = StereoRig(
-                "stereo",
-                c.width,
-                c.height,
-                c.fu,
-                c.fv,
-                c.cu,
-                c.cv,
-                c.skew,
-                baseline=baseline,
-            )
+            rig = Rig("stereo", self.camera, baseline)
         else:
-            c = setup.cameras[0]
-            self.camera = c
-            model, coeffs = "none", ()
-            if isinstance(c.distortion, RadTan):
-                model, coeffs = "radtan", c.distortion.as_array().tolist()
-            elif isinstance(c.distortion, Equidistant):
-                model, coeffs = "equidistant", c.distortion.as_array().tolist()
-            rig = StereoRig(
-                "mono",
-                c.width,
-                c.height,
-                c.fu,
-                c.fv,
-                c.cu,
-                c.cv,
-                c.skew,
-                tuple(coeffs),
-                model,  # type: ignore[arg-type]
-            )
+            self.camera = setup.cameras[0]
+            rig = Rig("mono", self.camera)
         self.rig = rig
         binary = cfg.features.name != "sift" and cfg.features.descriptor != "sift"
         self.tracker: Tracker = (

@@ -16,38 +16,29 @@ from slam_service.backend.bundle_adjustment import (
     build_graph,
     bundle_adjust,
 )
-from slam_service.backend.factors import FactorBuilder, rig_camera
+from slam_service.backend.factors import FactorBuilder
 from slam_service.config import BackendConfig, BundleAdjustmentConfig
+from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
-from slam_service.messages import StereoRig
+from slam_service.messages import Rig
 
 FloatArray = NDArray[np.float64]
 
-MONO = StereoRig(
-    kind="mono",
-    width=640,
-    height=480,
-    fu=450.0,
-    fv=450.0,
-    cu=319.5,
-    cv=239.5,
-    distortion=(-0.25, 0.07, 0.0008, -0.0005),
-    distortion_model="radtan",
+MONO = Rig(
+    "mono", CameraModel(640, 480, 450.0, 450.0, 319.5, 239.5, distortion=RadTan(-0.25, 0.07, 0.0008, -0.0005))
 )
-STEREO = StereoRig(
-    kind="stereo", width=640, height=480, fu=450.0, fv=450.0, cu=319.5, cv=239.5, baseline=0.12
-)
+STEREO = Rig("stereo", CameraModel(640, 480, 450.0, 450.0, 319.5, 239.5), baseline=0.12)
 
 
 def problem(
-    rig: StereoRig, n_kf: int = 4, n_pts: int = 40, seed: int = 0, sigma: float = 0.7, outliers: int = 0
+    rig: Rig, n_kf: int = 4, n_pts: int = 40, seed: int = 0, sigma: float = 0.7, outliers: int = 0
 ) -> tuple[MapProblem, FloatArray, FloatArray]:
     """A small BA problem (noisy initial values) with its truth (T_true, P_true)."""
     rng = np.random.default_rng(seed)
     T_true = np.array([se3_exp(np.array([0.0, 0.05 * k, 0.0, 0.3 * k, 0.0, 0.1 * k])) for k in range(n_kf)])
     z = rng.uniform(3.0, 7.0, n_pts)
     P_true = np.column_stack([rng.uniform(-0.4, 0.4, n_pts) * z + 0.4, rng.uniform(-0.3, 0.3, n_pts) * z, z])
-    cam = rig_camera(rig)
+    cam = rig.camera
     kf, lm, uv, ur = [], [], [], []
     for k in range(n_kf):
         p_c = transform_points(se3_inverse(T_true[k]), P_true)
@@ -57,7 +48,7 @@ def problem(
         lm += list(range(n_pts))
         uv.append(px + rng.normal(0, sigma, px.shape))
         if rig.kind == "stereo":
-            ur.append(px[:, 0] - rig.fu * rig.baseline / p_c[:, 2] + rng.normal(0, sigma, n_pts))
+            ur.append(px[:, 0] - rig.camera.fu * rig.baseline / p_c[:, 2] + rng.normal(0, sigma, n_pts))
         else:
             ur.append(np.full(n_pts, np.nan))
     uv_a, ur_a = np.concatenate(uv), np.concatenate(ur)
@@ -92,9 +83,9 @@ def problem(
     return p, T_true, P_true
 
 
-def scipy_ba(p: MapProblem, rig: StereoRig, sigma: float) -> tuple[float, FloatArray, FloatArray]:
+def scipy_ba(p: MapProblem, rig: Rig, sigma: float) -> tuple[float, FloatArray, FloatArray]:
     """The same least squares with scipy (first pose fixed at its prior, plain squares): cost, T, P."""
-    cam = rig_camera(rig)
+    cam = rig.camera
     K, n = p.kf_ids.size, p.landmark_ids.size
     ki = np.searchsorted(p.kf_ids, p.obs_kf_ids)
     li = np.searchsorted(p.landmark_ids, p.obs_landmark_ids)
@@ -114,7 +105,7 @@ def scipy_ba(p: MapProblem, rig: StereoRig, sigma: float) -> tuple[float, FloatA
         px, _ = cam.project(p_c)
         r = [((px - p.obs_uv) / sigma).ravel()]
         if rig.kind == "stereo":
-            ur_hat = px[:, 0] - rig.fu * rig.baseline / p_c[:, 2]
+            ur_hat = px[:, 0] - rig.camera.fu * rig.baseline / p_c[:, 2]
             r.append(np.where(stereo, (ur_hat - np.nan_to_num(p.obs_u_right)) / sigma, 0.0))
         for (a, b), d, s in zip(p.range_kf_ids, p.range_m, p.range_sigma, strict=True):
             ia, ib = np.searchsorted(p.kf_ids, [a, b])
@@ -128,13 +119,13 @@ def scipy_ba(p: MapProblem, rig: StereoRig, sigma: float) -> tuple[float, FloatA
 
 
 @functools.cache
-def scipy_solution(rig: StereoRig) -> tuple[float, FloatArray, FloatArray]:
+def scipy_solution(rig: Rig) -> tuple[float, FloatArray, FloatArray]:
     return scipy_ba(problem(rig, n_kf=3, n_pts=15)[0], rig, 0.7)
 
 
 @pytest.mark.parametrize("rig", [MONO, STEREO], ids=["mono-radtan", "stereo"])
 @pytest.mark.parametrize("method", ["lm", "gn", "dogleg"])
-def test_bundle_adjustment_reaches_scipys_optimum(rig: StereoRig, method: str) -> None:
+def test_bundle_adjustment_reaches_scipys_optimum(rig: Rig, method: str) -> None:
     p, T_true, _ = problem(rig, n_kf=3, n_pts=15)
     cost, T, P = scipy_solution(rig)
     config = BackendConfig(

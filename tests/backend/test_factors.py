@@ -11,33 +11,26 @@ from gtsam.symbol_shorthand import L, X
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from slam_service.backend.factors import FactorBuilder, FactorError, max_parallax_deg, pose_sigmas, rig_camera
+from slam_service.backend.factors import FactorBuilder, FactorError, max_parallax_deg, pose_sigmas
 from slam_service.config import BackendConfig
+from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
-from slam_service.messages import StereoRig
+from slam_service.messages import Rig
 
 RADTAN = (-0.28, 0.08, 0.001, -0.0007)
 EQUI = (0.01, -0.003, 0.0005, -0.0001)
 
 
-def rig(model: str = "radtan", kind: str = "mono", **kw: object) -> StereoRig:
-    d = {"radtan": RADTAN, "equidistant": EQUI, "none": ()}[model]
+def rig(model: str = "radtan", kind: str = "mono", baseline: float | None = None, **kw: object) -> Rig:
+    """A 640x480 rig; ``kw`` overrides CameraModel fields (``distortion`` replaces the model's)."""
+    distortion = {"radtan": RadTan(*RADTAN), "equidistant": Equidistant(*EQUI), "none": None}[model]
     args: dict[str, object] = dict(
-        kind=kind,
-        width=640,
-        height=480,
-        fu=460.0,
-        fv=455.0,
-        cu=318.0,
-        cv=242.0,
-        distortion=d,
-        distortion_model=model,
+        width=640, height=480, fu=460.0, fv=455.0, cu=318.0, cv=242.0, distortion=distortion
     )
-    if kind == "stereo":
-        args["baseline"] = 0.11
     args.update(kw)
-    return StereoRig(**args)  # type: ignore[arg-type]
+    camera = CameraModel(**args)  # type: ignore[arg-type]
+    return Rig(kind, camera, (0.11 if kind == "stereo" else 0.0) if baseline is None else baseline)  # type: ignore[arg-type]
 
 
 def values_of(T_w_c: np.ndarray, p_w: np.ndarray) -> gtsam.Values:
@@ -70,11 +63,11 @@ def test_chi2_is_the_factor_residual(model: str, kind: str, factor_type: type) -
     rng = np.random.default_rng(0)
     T, P = scene(rng, 50)
     T_c_w = se3_inverse(T)
-    pixels, valid = rig_camera(b.rig).project(transform_points(T_c_w, P))
+    pixels, valid = b.rig.camera.project(transform_points(T_c_w, P))
     uv = pixels + rng.normal(0, 2.0, pixels.shape)
     depth = transform_points(T_c_w, P)[:, 2]
     ur = (
-        uv[:, 0] - b.rig.fu * b.rig.baseline / depth + rng.normal(0, 2.0, 50)
+        uv[:, 0] - b.rig.camera.fu * b.rig.baseline / depth + rng.normal(0, 2.0, 50)
         if kind == "stereo"
         else np.full(50, np.nan)
     )
@@ -114,7 +107,7 @@ def test_robust_kernel_on_the_whitened_error(kernel: str, d: float) -> None:
     b = FactorBuilder(rig("none"), BackendConfig(robust_kernel=kernel, robust_threshold=k, pixel_sigma=0.5))
     T = np.eye(4)
     p = np.array([0.0, 0.0, 4.0])
-    u0, v0 = b.rig.cu, b.rig.cv  # the point's pixel
+    u0, v0 = b.rig.camera.cu, b.rig.camera.cv  # the point's pixel
     # A residual of d sigmas along u.
     f = b.observation(1, 2, u0 + d * 0.5, v0, math.nan)
     closed = {
@@ -169,7 +162,7 @@ def test_bearings_and_parallax() -> None:
     b = FactorBuilder(rig("radtan"), BackendConfig())
     rng = np.random.default_rng(3)
     T, P = scene(rng, 20)
-    pixels, _ = rig_camera(b.rig).project(transform_points(se3_inverse(T), P))
+    pixels, _ = b.rig.camera.project(transform_points(se3_inverse(T), P))
     rays, ok = b.bearings_w(np.broadcast_to(T, (20, 4, 4)), pixels)
     expected = (P - T[:3, 3]) / np.linalg.norm(P - T[:3, 3], axis=1, keepdims=True)
     assert ok.all()
@@ -183,22 +176,34 @@ def test_bearings_and_parallax() -> None:
 @pytest.mark.parametrize(
     ("kw", "match"),
     [
-        (dict(model="radtan", kind="stereo"), "rectified"),
+        (dict(model="radtan", kind="stereo"), r"Rig\.camera of a stereo rig must be rectified"),
+        (dict(model="equidistant", kind="stereo"), "rectified"),
         (dict(model="none", kind="stereo", skew=1.0), "rectified"),
-        (dict(model="none", kind="stereo", baseline=0.0), "baseline"),
-        (dict(model="radtan", distortion=(0.1, 0.0, 0.0, 0.0, 0.01)), "k3"),
-        (dict(model="radtan", distortion=(0.1, 0.0)), "radtan needs"),
-        (dict(model="equidistant", distortion=(0.1,)), "equidistant needs"),
-        (dict(model="none", distortion=(0.1,)), "model 'none'"),
-        (dict(model="none", fu=-1.0), "focal"),
+        (dict(model="none", kind="stereo", baseline=0.0), r"Rig\.baseline"),
+        (dict(model="none", kind="stereo", baseline=math.nan), r"Rig\.baseline"),
+        (dict(model="radtan", distortion=RadTan(0.1, 0.0, 0.0, 0.0, 0.01)), r"Rig\.camera\.distortion.*k3"),
+        (dict(model="none", kind="rgbd"), r"Rig\.kind"),
     ],
 )
 def test_rigs_the_factors_cannot_represent(kw: dict[str, object], match: str) -> None:
     model = str(kw.pop("model"))
     kind = str(kw.pop("kind", "mono"))
     with pytest.raises(FactorError, match=match):
-        FactorBuilder(rig(model, kind, **kw), BackendConfig())
+        FactorBuilder(rig(model, kind, **kw), BackendConfig())  # type: ignore[arg-type]
     assert issubclass(FactorError, ValueError)
+
+
+def test_a_rig_without_a_camera_model_is_named() -> None:
+    fields = dict(width=640, height=480, fu=460.0, fv=455.0, cu=318.0, cv=242.0)
+    with pytest.raises(FactorError, match=r"Rig\.camera must be a CameraModel, got dict"):
+        FactorBuilder(Rig("mono", fields), BackendConfig())  # type: ignore[arg-type]
+
+
+def test_the_factors_use_the_rigs_camera_itself() -> None:
+    r = rig("equidistant")
+    b = FactorBuilder(r, BackendConfig())
+    assert b.camera is r.camera
+    assert isinstance(b.cal, gtsam.Cal3Fisheye) and b.cal.k1() == EQUI[0] and b.cal.fy() == 455.0
 
 
 def test_config_rejects_unknown_keys_and_bad_lags() -> None:

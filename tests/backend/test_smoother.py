@@ -23,7 +23,7 @@ from slam_service.backend.smoother import DEPTH_LANDMARK_RELINEARIZE_M, BackendE
 from slam_service.config import BackendConfig, BundleAdjustmentConfig
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_exp, se3_inverse, transform_points
-from slam_service.messages import KeyframeMsg, StereoRig
+from slam_service.messages import KeyframeMsg, Rig
 
 FloatArray = NDArray[np.float64]
 
@@ -33,37 +33,18 @@ RADTAN = RadTan(k1=-0.25, k2=0.07, p1=0.0008, p2=-0.0005)
 
 @dataclass
 class Scene:
-    rig: StereoRig
+    rig: Rig
     msgs: list[KeyframeMsg]
     T_true: FloatArray  # (K, 4, 4)
     P_true: FloatArray  # (N, 3) indexed by landmark id
     outliers: set[int]
 
 
-def _rig(sensor: str) -> StereoRig:
+def _rig(sensor: str) -> Rig:
     if sensor == "mono":
-        return StereoRig(
-            kind="mono",
-            width=W,
-            height=H,
-            fu=F,
-            fv=F,
-            cu=CU,
-            cv=CV,
-            distortion=(RADTAN.k1, RADTAN.k2, RADTAN.p1, RADTAN.p2),
-            distortion_model="radtan",
-        )
+        return Rig("mono", CameraModel(W, H, F, F, CU, CV, distortion=RADTAN))
     # stereo: a 12 cm rectified pair; RGB-D: a virtual 8 cm baseline (u_right = u - fu b / depth).
-    return StereoRig(
-        kind="stereo",
-        width=W,
-        height=H,
-        fu=F,
-        fv=F,
-        cu=CU,
-        cv=CV,
-        baseline=0.12 if sensor == "stereo" else 0.08,
-    )
+    return Rig("stereo", CameraModel(W, H, F, F, CU, CV), baseline=0.12 if sensor == "stereo" else 0.08)
 
 
 def simulate(
@@ -265,7 +246,7 @@ def test_mono_factors_use_the_distortion() -> None:
     # pixels (the cost barely changes) but the trajectory is several times worse.
     scene = simulate("mono", n_kf=12, seed=2, n_outliers=0)
     good, _ = run(scene)
-    bad, _ = run(replace(scene, rig=replace(scene.rig, distortion=(), distortion_model="none")))
+    bad, _ = run(replace(scene, rig=replace(scene.rig, camera=replace(scene.rig.camera, distortion=None))))
     err_good = mean_position_error(good.keyframe_poses()[1], scene.T_true)
     err_bad = mean_position_error(bad.keyframe_poses()[1], scene.T_true)
     assert err_bad > 3.0 * err_good, (err_good, err_bad)

@@ -135,7 +135,7 @@ def test_rectification_rejects_bad_pairs() -> None:
     with pytest.raises(StereoError, match="480x640"):
         rs.rectify(np.zeros((10, 10), np.uint8), np.zeros((480, 640), np.uint8))
     rig = rs.to_stereo_rig()
-    assert rig.kind == "stereo" and rig.baseline == rs.baseline and rig.fu == rs.camera.fu
+    assert rig.kind == "stereo" and rig.baseline == rs.baseline and rig.camera == rs.camera
 
 
 def _detector(name: str = "harris") -> FeatureDetector:
