@@ -2,7 +2,7 @@
 
 The tracker follows features from frame to frame by KLT on the grey image (``mono.MonoTracker``), so
 the observation carries it; no feature has a depth. The camera is the sensor's own, distortion
-included: the backend's projection factor models it (``messages.StereoRig`` of kind "mono").
+included: the backend's projection factor models it (``messages.Rig`` of kind "mono").
 """
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ import numpy as np
 from slam_service.config import PipelineConfig
 from slam_service.frontend.observer import Observer, SensorSetup, decode_image
 from slam_service.frontend.tracker import FrameObservation
-from slam_service.geometry.camera import Equidistant, RadTan
-from slam_service.messages import Frame, StereoRig
+from slam_service.messages import Frame, Rig
 
 
 class MonoObserver(Observer):
@@ -29,23 +28,7 @@ class MonoObserver(Observer):
         c = setup.cameras[0]
         self.camera = c
         self.T_c_c0 = np.eye(4)
-        model, coeffs = "none", ()
-        if isinstance(c.distortion, RadTan):
-            model, coeffs = "radtan", c.distortion.as_array().tolist()
-        elif isinstance(c.distortion, Equidistant):
-            model, coeffs = "equidistant", c.distortion.as_array().tolist()
-        self.rig = StereoRig(
-            "mono",
-            c.width,
-            c.height,
-            c.fu,
-            c.fv,
-            c.cu,
-            c.cv,
-            c.skew,
-            tuple(coeffs),
-            model,  # type: ignore[arg-type]
-        )
+        self.rig = Rig("mono", c)
 
     def observe(self, frame: Frame) -> FrameObservation:
         t0 = time.perf_counter()

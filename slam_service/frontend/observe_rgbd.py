@@ -21,7 +21,7 @@ from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, 
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.geometry.camera import CameraModel
-from slam_service.messages import Frame, StereoRig
+from slam_service.messages import Frame, Rig
 
 
 def virtual_baseline(fu: float, pixel_sigma: float, depth_noise: float) -> float:
@@ -50,7 +50,7 @@ class RgbdObserver(Observer):
         )
         self.camera = CameraModel(c.width, c.height, c.fu, c.fv, c.cu, c.cv, c.skew, None)
         self.T_c_c0 = np.eye(4)
-        self.rig = StereoRig("stereo", c.width, c.height, c.fu, c.fv, c.cu, c.cv, c.skew, baseline=baseline)
+        self.rig = Rig("stereo", self.camera, baseline)
 
     def observe(self, frame: Frame) -> FrameObservation:
         if frame.depth is None:

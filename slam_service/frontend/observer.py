@@ -28,7 +28,7 @@ from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.geometry.camera import CameraModel
-from slam_service.messages import Frame, StereoRig
+from slam_service.messages import Frame, Rig
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
 
@@ -68,7 +68,7 @@ class Observer(ABC):
 
     camera: CameraModel
     T_c_c0: NDArray[np.float64]
-    rig: StereoRig
+    rig: Rig
 
     def __init__(
         self, setup: SensorSetup, config: PipelineConfig, stage_ms: dict[str, list[float]] | None = None

@@ -153,7 +153,7 @@ def backproject(camera: CameraModel, uv: ArrayLike, depth: ArrayLike) -> tuple[F
 class RgbdMeasurements:
     """Per keypoint: depth [m], the pixel in the camera's distortion-free pinhole image ``uv_pinhole``
     (= uv without distortion), its virtual stereo u_right [px] and the camera-frame point (NaN where
-    invalid). The backend's stereo factor works on (uv_pinhole, u_right) (messages.StereoRig)."""
+    invalid). The backend's stereo factor works on (uv_pinhole, u_right) (messages.Rig)."""
 
     depth: FloatArray
     uv_pinhole: FloatArray

@@ -9,7 +9,7 @@ from slam_service.config import DetectorConfig, PipelineConfig
 from slam_service.frontend.features import FeatureDetector
 from slam_service.frontend.observe_mono import MonoObserver
 from slam_service.frontend.observer import ObserveError, SensorSetup
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.messages import Frame, ImageRef
 from slam_service.sim.render import CameraRenderer
 from tests.frontend.observer_scenes import frame, plane_world
@@ -34,29 +34,11 @@ def test_the_observation_is_the_grey_image_and_its_features_without_depth() -> N
     assert np.all(np.isnan(obs.depth)) and np.all(np.isnan(obs.u_right)) and obs.colour is None
 
 
-@pytest.mark.parametrize(
-    ("distortion", "model"),
-    [(None, "none"), (RadTan(-0.1, 0.01), "radtan"), (Equidistant(0.1, 0.01, 0.0, 0.0), "equidistant")],
-)
-def test_the_rig_is_the_camera_with_its_distortion(
-    distortion: RadTan | Equidistant | None, model: str
-) -> None:
-    cam = CameraModel(320, 240, 250.0, 251.0, 161.0, 119.0, 0.5, distortion)
-    obs = MonoObserver(SensorSetup("mono", (cam,), (np.eye(4),)), PipelineConfig())
-    assert obs.camera is cam
+def test_the_rig_is_the_camera_with_its_distortion() -> None:
+    obs = MonoObserver(SensorSetup("mono", (CAM,), (np.eye(4),)), PipelineConfig())
+    assert obs.camera is CAM and obs.rig.camera is CAM
+    assert obs.rig.kind == "mono" and obs.rig.baseline == 0.0
     np.testing.assert_array_equal(obs.T_c_c0, np.eye(4))
-    rig = obs.rig
-    assert rig.kind == "mono" and rig.distortion_model == model
-    assert (rig.width, rig.height, rig.fu, rig.fv, rig.cu, rig.cv, rig.skew) == (
-        320,
-        240,
-        250.0,
-        251.0,
-        161.0,
-        119.0,
-        0.5,
-    )
-    assert rig.distortion == (() if distortion is None else tuple(distortion.as_array().tolist()))
 
 
 def test_a_frame_that_is_not_an_image_is_refused_by_name() -> None:

@@ -67,7 +67,7 @@ def test_the_virtual_baseline_weighs_depth_by_the_noise_model() -> None:
     obs = RgbdObserver(_setup(), cfg)
     b = obs.rig.baseline
     assert b == virtual_baseline(CAM.fu, 1.5, 0.01)
-    assert obs.rig.kind == "stereo" and obs.rig.distortion_model == "none"
+    assert obs.rig.kind == "stereo" and obs.rig.camera is obs.camera and obs.camera.distortion is None
     for d in (0.8, 2.0, 4.0):
         disp = CAM.fu * b / d
         h = 1e-6  # d(d)/d(disparity) by central differences, each column independent
