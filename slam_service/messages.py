@@ -83,6 +83,8 @@ class GroundTruthPose:
     frame: str = "body"
 
 
+TimedSample = ImuSample | OdometrySample | GpsSample
+"""A measurement between frames: the pipeline hands each keyframe those of its interval."""
 Measurement = Frame | ImuSample | OdometrySample | GpsSample | GroundTruthPose
 
 
@@ -153,6 +155,9 @@ class KeyframeMsg:
     new_landmark_p_w: FloatArray  # (M, 3) initial guesses
     earlier_observations: tuple[tuple[int, IntArray, FloatArray, FloatArray], ...] = ()
     """(kf_id, ids, uv, u_right) observations of the new landmarks in earlier keyframes (triangulation)."""
+    samples: tuple[TimedSample, ...] = ()
+    """The timed samples after the previous keyframe, up to and including ``t_ns``, in time order (for
+    the inertial, odometry and GPS factors; the visual factors do not read them)."""
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,8 @@
 
 The sensor's observer (``frontend/observer.py``: decode, rectify, detect, stereo / depth) is a pure
 function of the frame, so it can run ahead of tracking without changing any result: the observations
-arrive in frame order and are the same, bit for bit, whichever way they were made (tested).
+arrive in stream order and are the same, bit for bit, whichever way they were made (tested). Timed
+samples in the stream pass through in their place.
 
 A thread overlaps only where both sides release the GIL; the tracker and the backend are Python around
 gtsam, pycolmap and numpy calls and hold it much of the time. A second process does not share the GIL:
@@ -18,14 +19,13 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import itertools
 import os
 import pickle
 import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, InvalidStateError, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -33,7 +33,7 @@ from typing import Any, Literal
 from slam_service.config import PipelineConfig
 from slam_service.frontend.observer import Observer
 from slam_service.frontend.tracker import FrameObservation
-from slam_service.messages import Frame, ImageRef
+from slam_service.messages import Frame, ImageRef, TimedSample
 from slam_service.pipeline.slam import SensorSetup, SlamPipeline, make_observer, observe_frame
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
@@ -251,30 +251,68 @@ def choose_mode(mode: ObserveMode, frames: int) -> Literal["thread", "process"]:
 
 
 def observed(
-    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto"
-) -> Iterator[FrameObservation]:
-    """The observations of ``frames`` in frame order, made ahead of the caller (module docstring). In a
-    process, the stage timings are added to ``pipeline.stats`` as if observed here. An error of a frame
-    (a corrupt image, say) is raised when that frame's turn comes."""
-    if choose_mode(mode, len(frames)) == "thread":
+    pipeline: SlamPipeline, stream: Sequence[Frame | TimedSample], mode: ObserveMode = "auto"
+) -> Iterator[FrameObservation | TimedSample]:
+    """The stream with each frame replaced by its observation, in stream order, the frames observed ahead
+    of the caller (module docstring); samples pass through. In a process, the stage timings are added to
+    ``pipeline.stats`` as if observed here. An error of a frame (a corrupt image, say) is raised when
+    that frame's turn comes."""
+    frames = sum(isinstance(x, Frame) for x in stream)
+    if choose_mode(mode, frames) == "thread":
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as threads:
-            pending: Future[FrameObservation] | None = None
-            for frame in frames:
-                nxt = threads.submit(pipeline.observe, frame)
-                if pending is not None:
-                    yield pending.result()
-                pending = nxt
-            if pending is not None:
-                yield pending.result()
+            # the next frame is observed while the caller works on this one
+            yield from _in_order(stream, lambda f: threads.submit(pipeline.observe, f).result, ahead=1)
         return
     with ObserverProcess(pipeline.setup, pipeline.config) as observer:
-        it = iter(frames)
-        waiting = collections.deque(observer.submit(f) for f in itertools.islice(it, _AHEAD))
-        while waiting:
-            obs, timings = waiting.popleft().result()
-            following = next(it, None)
-            if following is not None:
-                waiting.append(observer.submit(following))
-            for stage, values in timings.items():
-                pipeline.stats.stage_ms[stage].extend(values)
-            yield obs
+
+        def submit(frame: Frame) -> Callable[[], FrameObservation]:
+            fut = observer.submit(frame)
+
+            def result() -> FrameObservation:
+                obs, timings = fut.result()
+                for stage, values in timings.items():
+                    pipeline.stats.stage_ms[stage].extend(values)
+                return obs
+
+            return result
+
+        yield from _in_order(stream, submit, ahead=_AHEAD)
+
+
+def _in_order(
+    stream: Sequence[Frame | TimedSample],
+    submit: Callable[[Frame], Callable[[], FrameObservation]],
+    ahead: int,
+) -> Iterator[FrameObservation | TimedSample]:
+    """The stream in order, each frame replaced by its observation: ``submit`` starts observing a frame
+    and returns the callable that waits for it; while a frame is waited for, the next ``ahead`` frames
+    are under way."""
+    it = iter(stream)
+    # in stream order: a frame's waiter, or a sample as it came
+    waiting: collections.deque[tuple[Callable[[], FrameObservation] | None, TimedSample | None]] = (
+        collections.deque()
+    )
+    in_flight = 0
+
+    def fill() -> None:
+        nonlocal in_flight
+        while in_flight < ahead:
+            item = next(it, None)
+            if item is None:
+                return
+            if isinstance(item, Frame):
+                waiting.append((submit(item), None))
+                in_flight += 1
+            else:
+                waiting.append((None, item))
+
+    fill()
+    while waiting:
+        wait, sample = waiting.popleft()
+        if wait is None:
+            assert sample is not None
+            yield sample
+            continue
+        in_flight -= 1
+        fill()  # the next frames are under way while this one is waited for and used
+        yield wait()

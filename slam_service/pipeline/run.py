@@ -8,6 +8,7 @@ DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
+The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
 Frames are observed (decoded, features, depth) ahead of tracking, in a second process for long runs or a
 thread (``pipeline/observe.py``); the output does not depend on it.
 """
@@ -31,7 +32,7 @@ from slam_service.io.colmap_model import keyframe_model, write_colmap_model
 from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
-from slam_service.messages import Trajectory
+from slam_service.messages import Frame, TimedSample, Trajectory
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
@@ -62,6 +63,18 @@ def sensor_setup(seq: Sequence, sensor: Literal["mono", "stereo", "rgbd"]) -> Se
         depth_scale=float(seq.depth_scale or 1000.0),
         depth_invalid=tuple(float(x) for x in seq.depth_invalid) or (0.0,),
     )
+
+
+def sensor_stream(seq: Sequence, frames: list[Frame]) -> list[Frame | TimedSample]:
+    """The frames and the sequence's IMU samples up to the last frame, in time order; a sample at a frame's
+    time comes before the frame (it is known when the frame is processed, as ``Sequence.measurements``)."""
+    if not frames:
+        return []
+    end = frames[-1].t_ns
+    items: list[Frame | TimedSample] = [s for s in seq.imu() if s.t_ns <= end]
+    items += frames
+    # stable: within one kind, the input order (both are in time order already)
+    return sorted(items, key=lambda x: (x.t_ns, isinstance(x, Frame)))
 
 
 def ground_truth_cam0(seq: Sequence) -> Trajectory | None:
@@ -156,13 +169,15 @@ def run_sequence(
         pipeline = SlamPipeline(setup, cfg)
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
+        stream = sensor_stream(seq, frames)
         tune_malloc()
         t_loop = time.perf_counter()
+        done = 0
         with single_threaded_libraries():  # the read-ahead thread is the parallelism (threads.py)
-            for i, obs in enumerate(observed(pipeline, frames, observe)):
-                pipeline.track(obs)
-                if progress is not None:
-                    progress(i + 1, total, (i + 1) / max(time.perf_counter() - t_loop, 1e-9))
+            for item in observed(pipeline, stream, observe):
+                if pipeline.route(item) is not None and progress is not None:
+                    done += 1
+                    progress(done, total, done / max(time.perf_counter() - t_loop, 1e-9))
         loop_s = time.perf_counter() - t_loop
         ba_report: dict[str, Any] | None = None
         if final_ba and pipeline.stats.keyframes >= 2:
@@ -184,6 +199,7 @@ def run_sequence(
             "format": seq.format,
             "sensor": sensor,
             "frames_in": st.frames_in,
+            "samples_in": st.samples_in,
             "frames_tracked": st.frames_tracked,
             "tracked_ratio": st.frames_tracked / max(st.frames_in, 1),
             "losses": st.losses,

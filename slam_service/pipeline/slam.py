@@ -1,7 +1,10 @@
 """The SLAM pipeline: the only place that wires the frontend to the backend (DESIGN.md, Data flow).
 
-    frame -> the sensor's observer (frontend/observer.py): decode, features, depth -> observation
-          -> tracker.track -> keyframe? backend.add_keyframe -> tracker.apply_update
+    stream of frames and timed samples (time order)
+      frame  -> the sensor's observer (frontend/observer.py): decode, features, depth -> observation
+             -> tracker.track -> keyframe? backend.add_keyframe -> tracker.apply_update
+      sample -> kept until the next keyframe, which carries the samples of its interval
+             (``KeyframeMsg.samples``)
 
 The pipeline records each tracked frame relative to its reference keyframe, so that backend corrections
 of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
@@ -10,8 +13,10 @@ camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import defaultdict
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +32,7 @@ from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.geometry.lie import se3_covariance_through
-from slam_service.messages import Frame, Trajectory
+from slam_service.messages import Frame, KeyframeMsg, TimedSample, Trajectory
 
 __all__ = [
     "FrameRecord",
@@ -49,7 +54,7 @@ _OBSERVERS: dict[SensorMode, type[Observer]] = {
 
 
 class PipelineError(ValueError):
-    """A frame or setup the pipeline cannot use (the message names it and what is wrong)."""
+    """A frame, sample or setup the pipeline cannot use (the message names it and what is wrong)."""
 
 
 @dataclass
@@ -72,6 +77,7 @@ class PipelineStats:
     losses: int = 0
     segments: int = 0
     keyframes: int = 0
+    samples_in: int = 0
     stage_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
     backend_status: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
@@ -96,8 +102,8 @@ def observe_frame(observer: Observer, frame: Frame) -> FrameObservation:
 
 
 class SlamPipeline:
-    """Runs frames through the sensor's observer, the tracker and the backend; holds the trajectory and
-    the map."""
+    """Routes frames and timed samples through the sensor's observer, the tracker and the backend;
+    holds the trajectory and the map."""
 
     def __init__(self, setup: SensorSetup, config: PipelineConfig | None = None) -> None:
         self.setup = setup
@@ -116,8 +122,11 @@ class SlamPipeline:
         )
         self.backend = VisualBackend(self.rig, cfg.backend)
         self.records: list[FrameRecord] = []
+        self._samples: list[TimedSample] = []  # since the last keyframe, in time order
+        self._last_t_ns: int | None = None  # of the last frame tracked or sample added
+        self._last_kf_t_ns: int | None = None
 
-    # --- per frame ----------------------------------------------------------------------------------
+    # --- the stream ----------------------------------------------------------------------------------
 
     def _timed(self, stage: str, t0: float) -> float:
         t1 = time.perf_counter()
@@ -128,9 +137,61 @@ class SlamPipeline:
         """Decode a frame and measure its features (the sensor's observer)."""
         return observe_frame(self.observer, frame)
 
+    def add_sample(self, sample: TimedSample) -> None:
+        """A timed sample (IMU, odometry, GPS): kept for the next keyframe, whose ``samples`` are those of
+        its interval (after the previous keyframe, up to and including its own time). Samples come in
+        time order, and none older than the last keyframe (PipelineError)."""
+        if self._last_kf_t_ns is not None and sample.t_ns <= self._last_kf_t_ns:
+            raise PipelineError(
+                f"{type(sample).__name__} at t_ns {sample.t_ns} is not after the last keyframe "
+                f"(t_ns {self._last_kf_t_ns}): samples must come in time order with the frames"
+            )
+        if self._samples and sample.t_ns < self._samples[-1].t_ns:
+            raise PipelineError(
+                f"{type(sample).__name__} at t_ns {sample.t_ns} is before the previous sample "
+                f"(t_ns {self._samples[-1].t_ns}): samples must come in time order"
+            )
+        self._samples.append(sample)
+        self.stats.samples_in += 1
+
+    def route(self, item: FrameObservation | TimedSample) -> TrackingResult | None:
+        """One element of the time-ordered stream: an observed frame is tracked (its result returned), a
+        sample is kept for its keyframe (None). Items older than the previous one are a PipelineError."""
+        if self._last_t_ns is not None and item.t_ns < self._last_t_ns:
+            raise PipelineError(
+                f"{type(item).__name__} at t_ns {item.t_ns} comes after one at t_ns {self._last_t_ns}: the "
+                "stream must be in time order"
+            )
+        self._last_t_ns = item.t_ns
+        if isinstance(item, FrameObservation):
+            return self.track(item)
+        self.add_sample(item)
+        return None
+
+    def run(self, stream: Iterable[Frame | TimedSample]) -> Iterator[TrackingResult]:
+        """Observe and route a time-ordered stream here, one frame after the other; yields each frame's
+        result. (``pipeline/observe.py`` observes the frames ahead in another thread or process.)"""
+        for item in stream:
+            res = self.route(self.observe(item) if isinstance(item, Frame) else item)
+            if res is not None:
+                yield res
+
     def process(self, frame: Frame) -> TrackingResult:
         """Observe and track one frame (``observe`` then ``track``)."""
         return self.track(self.observe(frame))
+
+    def _samples_until(self, t_ns: int) -> tuple[TimedSample, ...]:
+        """The kept samples up to and including ``t_ns`` (a keyframe's interval), taken from the buffer."""
+        n = 0
+        while n < len(self._samples) and self._samples[n].t_ns <= t_ns:
+            n += 1
+        taken, self._samples = tuple(self._samples[:n]), self._samples[n:]
+        return taken
+
+    def _with_samples(self, msg: KeyframeMsg) -> KeyframeMsg:
+        self._last_kf_t_ns = msg.t_ns
+        samples = self._samples_until(msg.t_ns)
+        return dataclasses.replace(msg, samples=samples) if samples else msg
 
     def track(self, obs: FrameObservation) -> TrackingResult:
         """Track an observed frame and, when it becomes a keyframe, run the backend on it.
@@ -143,7 +204,7 @@ class SlamPipeline:
         t0 = self._timed("track", t0)
         if res.keyframe is not None:
             for msg in (*res.earlier_keyframes, res.keyframe):
-                update = self.backend.add_keyframe(msg)
+                update = self.backend.add_keyframe(self._with_samples(msg))
                 self.stats.backend_status[update.status] += 1
                 self.tracker.apply_update(update)
                 self.stats.keyframes += 1

@@ -1,4 +1,4 @@
-"""The offline pipeline end to end on simulated sequences with exact ground truth (issue 4, Tests)."""
+"""The offline pipeline end to end on simulated sequences with exact ground truth (pipeline/run.py)."""
 
 from __future__ import annotations
 
@@ -158,3 +158,46 @@ def test_a_dead_observer_process_fails_the_pending_frames_clearly(stereo_sequenc
             observer._proc.wait()
             with pytest.raises(ObserverError, match="observer process"):
                 observer.submit(seq.frame_list[1]).result(timeout=60)
+
+
+def test_the_stream_puts_the_imu_samples_between_the_frames_in_time_order() -> None:
+    from slam_service.geometry.camera import CameraModel
+    from slam_service.io.sequence import Sequence
+    from slam_service.messages import Frame, ImageRef, ImuSample
+    from slam_service.pipeline.run import sensor_stream
+
+    frames = [Frame(t, i, ImageRef(f"{i}.png", lambda: b"")) for i, t in enumerate((100, 200, 300))]
+    imu_t = [50, 100, 150, 160, 200, 250, 300, 350]
+    seq = Sequence(
+        "s",
+        "euroc",
+        [CameraModel(10, 10, 5.0, 5.0, 5.0, 5.0)],
+        [np.eye(4)],
+        frames,
+        imu_t_ns=np.array(imu_t),
+        imu_gyro=np.zeros((8, 3)),
+        imu_accel=np.arange(24.0).reshape(8, 3),
+    )
+    stream = sensor_stream(seq, frames[:2])  # as --max-frames 2: no sample after the last frame
+    kinds = [(type(x).__name__, x.t_ns) for x in stream]
+    assert kinds == [
+        ("ImuSample", 50),
+        ("ImuSample", 100),  # a sample at a frame's time is known when the frame is processed
+        ("Frame", 100),
+        ("ImuSample", 150),
+        ("ImuSample", 160),
+        ("ImuSample", 200),
+        ("Frame", 200),
+    ]
+    imu = [x for x in stream if isinstance(x, ImuSample)]
+    np.testing.assert_array_equal(imu[3].accel, [9.0, 10.0, 11.0])
+    assert sensor_stream(seq, []) == []
+
+
+def test_a_run_routes_the_sequence_imu(stereo_sequence: Path, tmp_path: Path) -> None:
+    with open_sequence(stereo_sequence) as seq:
+        end = seq.frame_list[19].t_ns
+        want = int(np.count_nonzero(seq.imu_t_ns <= end))
+    assert want > 20 * 5  # the simulated IMU runs faster than the cameras
+    report = run_sequence(stereo_sequence, "stereo", tmp_path / "out", max_frames=20)
+    assert report["samples_in"] == want and report["frames_in"] == 20

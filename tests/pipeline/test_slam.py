@@ -1,5 +1,5 @@
 """The pipeline (pipeline/slam.py): each sensor wired to its observer, tracker and rig; observer errors
-as PipelineError; and whole monocular runs against independent oracles: the simulator's exact poses and
+as PipelineError; timed samples routed to their keyframes; and whole monocular runs against independent oracles: the simulator's exact poses and
 ray-cast depths, evo's Sim(3) alignment, and the ground truth of short slices of the shared KITTI and
 7-Scenes sequences."""
 
@@ -19,7 +19,7 @@ from slam_service.frontend.tracker import FrameObservation, Tracker
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_inverse
 from slam_service.io.sequence import open_sequence
-from slam_service.messages import Frame, ImageRef, Trajectory
+from slam_service.messages import BackendUpdate, Frame, ImageRef, KeyframeMsg, OdometrySample, Trajectory
 from slam_service.pipeline.run import ground_truth_cam0, sensor_setup
 from slam_service.pipeline.slam import PipelineError, SensorSetup, SlamPipeline
 from slam_service.sim.render import cast_rays
@@ -128,7 +128,7 @@ def test_simulated_sequence_every_frame_tracked_accurately(sim_mono: Path) -> No
     assert p.tracker.losses == 0 and p.tracker.segments == 1
     assert set(p.stats.backend_status) == {"ok"}
     ate, _s, _R, _t = _sim3(traj, _truth(sim_mono))
-    # measured 0.0034 m over the 3 m path (1 px of noise at 376 px: ~2 mm at 2 m)
+    # 1 px of noise at 376 px is about 2 mm at 2 m: the bound is several times what that gives
     assert ate < 0.015
 
 
@@ -172,7 +172,7 @@ def test_loss_reinitialises_in_the_same_world_at_the_same_scale(sim_mono: Path) 
     assert not any(t_of[i] in seqs for i in range(25, 29))
     assert all(t_of[i] in seqs for i in range(40, 61))  # tracked again after the re-initialisation
     ate, _s, _R, _t = _sim3(traj, _truth(sim_mono))
-    # measured 0.034 m over the 3 m path with one alignment for both parts
+    # one alignment for both parts: a scale jump at the re-initialisation would exceed the bound
     assert ate < 0.1
 
 
@@ -192,7 +192,7 @@ def test_kitti_slice_is_tracked(shared_data: Path) -> None:
     p = _run(path, slice(0, 16))
     assert p.stats.frames_tracked == 16
     ate, _s, _R, _t = _sim3(p.trajectory(), _truth(path))
-    # measured 0.020 m (the whole fragment's target is 0.6 m over 60 m)
+    # the whole fragment's target is 0.6 m over 60 m; a slice of 18 m must do far better
     assert ate < 0.1
 
 
@@ -206,5 +206,66 @@ def test_7scenes_slice_is_tracked_from_its_first_frame(shared_data: Path) -> Non
     first_kf = min(k.frame_seq for k in p.tracker.map.keyframes.values())
     assert first_kf == 0
     ate, _s, _R, _t = _sim3(p.trajectory(), _truth(path))
-    # measured 0.004 m (the ground truth of the whole sequence is good to ~0.03 m: shared/data/README.md)
+    # the ground truth of the whole sequence is good to ~0.03 m (shared/data/README.md), less over a slice
     assert ate < 0.015
+
+
+# --- timed samples: routed to the keyframe of their interval ---------------------------------------------
+
+
+def _odometry(t_ns: int) -> OdometrySample:
+    return OdometrySample(t_ns, v=1e-9 * t_ns, omega=0.0)
+
+
+def test_each_keyframe_carries_the_samples_of_its_interval_and_nothing_else_changes(sim_mono: Path) -> None:
+    """Odometry at 100 Hz between the 20 Hz frames (and one at each frame's time): every keyframe the
+    backend gets holds exactly the samples after the previous keyframe up to its own time (the oracle:
+    the timestamps the backend saw), also the two keyframes a mono initialisation makes at once; the
+    trajectory is the same, bit for bit, as without samples."""
+    with open_sequence(sim_mono) as seq:
+        frames = seq.frame_list[:40]
+        setup = sensor_setup(seq, "mono")
+        plain = SlamPipeline(setup)
+        list(plain.run(frames))
+        samples = [_odometry(t) for t in range(frames[0].t_ns - 20_000_000, frames[-1].t_ns + 1, 10_000_000)]
+        stream = sorted([*samples, *frames], key=lambda x: (x.t_ns, isinstance(x, Frame)))
+        p = SlamPipeline(setup)
+        seen: list[KeyframeMsg] = []
+        add = p.backend.add_keyframe
+
+        def spy(msg: KeyframeMsg) -> BackendUpdate:
+            seen.append(msg)
+            return add(msg)
+
+        p.backend.add_keyframe = spy  # type: ignore[method-assign]
+        results = list(p.run(stream))
+    assert len(results) == len(frames) and p.stats.samples_in == len(samples)
+    assert len(seen) >= 3 and sum(len(m.samples) for m in seen) > 20
+    previous = -1
+    for msg in seen:
+        want = [s.t_ns for s in samples if previous < s.t_ns <= msg.t_ns]
+        assert [s.t_ns for s in msg.samples] == want and all(
+            isinstance(s, OdometrySample) for s in msg.samples
+        )
+        previous = msg.t_ns
+    a, b = plain.trajectory(), p.trajectory()
+    np.testing.assert_array_equal(a.t_ns, b.t_ns)
+    np.testing.assert_array_equal(a.poses, b.poses)
+
+
+def test_samples_and_frames_out_of_time_order_are_refused(sim_mono: Path) -> None:
+    with open_sequence(sim_mono) as seq:
+        frames = seq.frame_list[:30]
+        p = SlamPipeline(sensor_setup(seq, "mono"))
+        p.route(_odometry(frames[0].t_ns + 5))
+        with pytest.raises(PipelineError, match=r"OdometrySample at t_ns \d+ is before the previous sample"):
+            p.add_sample(_odometry(frames[0].t_ns))
+        with pytest.raises(PipelineError, match=r"FrameObservation at t_ns \d+ comes after one at t_ns \d+"):
+            p.route(p.observe(frames[0]))
+        for f in frames[1:]:
+            p.route(p.observe(f))
+        last_kf = max(k.t_ns for k in p.tracker.map.keyframes.values())
+        with pytest.raises(
+            PipelineError, match=rf"OdometrySample at t_ns {last_kf} is not after the last keyframe"
+        ):
+            p.add_sample(_odometry(last_kf))
