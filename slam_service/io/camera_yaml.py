@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -303,44 +304,61 @@ def _num(x: float) -> str:
     return s
 
 
-def format_camera_yaml(config: CameraConfig, comment: str | None = None) -> str:
-    """camera.yaml text of ``config`` (floats written exactly, so parsing gives the same values)."""
+def format_camera_yaml(
+    config: CameraConfig, comment: str | None = None, field_comments: Mapping[str, str] | None = None
+) -> str:
+    """camera.yaml text of ``config`` (floats written exactly, so parsing gives the same values).
+
+    ``comment`` lines head the file; ``field_comments`` maps a top-level field (e.g. ``depth_scale``)
+    to a comment written at the end of its line.
+    """
     c = config.camera
     d = c.distortion
-    lines = [f"# {line}" for line in (comment or "").splitlines()]
-    lines += [
-        f"model: {'fisheye' if isinstance(d, Equidistant) else 'pinhole'}",
-        f"width: {int(c.width)}",
-        f"height: {int(c.height)}",
-        f"fu: {_num(c.fu)}",
-        f"fv: {_num(c.fv)}",
-        f"cu: {_num(c.cu)}",
-        f"cv: {_num(c.cv)}",
-        f"skew: {_num(c.skew)}",
+    notes = dict(field_comments or {})
+    unknown = set(notes) - set(_TOP_KEYS + _OPTIONAL_KEYS)
+    if unknown:
+        raise ValueError(f"field_comments: unknown fields {sorted(unknown)}")
+    fields = [
+        ("model", "fisheye" if isinstance(d, Equidistant) else "pinhole"),
+        ("width", str(int(c.width))),
+        ("height", str(int(c.height))),
+        ("fu", _num(c.fu)),
+        ("fv", _num(c.fv)),
+        ("cu", _num(c.cu)),
+        ("cv", _num(c.cv)),
+        ("skew", _num(c.skew)),
     ]
     if isinstance(d, RadTan):
         ks = ", ".join(f"{k}: {_num(getattr(d, k))}" for k in ("k1", "k2", "p1", "p2", "k3"))
-        lines.append(f"distortion: {{model: radtan, {ks}}}")
+        fields.append(("distortion", f"{{model: radtan, {ks}}}"))
     elif isinstance(d, Equidistant):
         ks = ", ".join(f"{k}: {_num(getattr(d, k))}" for k in ("k1", "k2", "k3", "k4"))
-        lines.append(f"distortion: {{model: equidistant, {ks}}}")
+        fields.append(("distortion", f"{{model: equidistant, {ks}}}"))
     else:
-        lines.append("distortion: {model: none}")
+        fields.append(("distortion", "{model: none}"))
     if config.depth_scale is not None:
-        lines.append(f"depth_scale: {_num(config.depth_scale)}")
+        fields.append(("depth_scale", _num(config.depth_scale)))
     if config.depth_invalid:
-        lines.append(f"depth_invalid: [{', '.join(str(int(v)) for v in config.depth_invalid)}]")
+        fields.append(("depth_invalid", f"[{', '.join(str(int(v)) for v in config.depth_invalid)}]"))
     if config.T_b_c is not None:
         T = np.asarray(config.T_b_c, dtype=np.float64).reshape(4, 4)
         rows = ", ".join("[" + ", ".join(_num(x) for x in row) + "]" for row in T)
-        lines.append(f"T_b_c: [{rows}]")
+        fields.append(("T_b_c", f"[{rows}]"))
+    lines = [f"# {line}" for line in (comment or "").splitlines()]
+    for key, value in fields:
+        lines.append(f"{key}: {value}" + (f"   # {notes[key]}" if key in notes else ""))
     return "\n".join(lines) + "\n"
 
 
-def write_camera_yaml(path: str | os.PathLike[str], config: CameraConfig, comment: str | None = None) -> None:
+def write_camera_yaml(
+    path: str | os.PathLike[str],
+    config: CameraConfig,
+    comment: str | None = None,
+    field_comments: Mapping[str, str] | None = None,
+) -> None:
     """Write ``config`` as camera.yaml (atomically: a temporary file renamed over ``path``)."""
     p = Path(path)
-    text = format_camera_yaml(config, comment)
+    text = format_camera_yaml(config, comment, field_comments)
     parse_camera_yaml(text, str(p))  # what is written must read back
     tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
     tmp.write_text(text, encoding="utf-8")

@@ -335,13 +335,42 @@ def _checked_poses(traj: Trajectory, name: str) -> FloatArray:
     return T
 
 
-def format_tum(traj: Trajectory, name: str = "<trajectory>") -> str:
-    """TUM text ``timestamp tx ty tz qx qy qz qw`` (9-decimal seconds) with a header comment."""
+def _quaternions(T: FloatArray, continuous_sign: bool) -> FloatArray:
+    """(w, x, y, z) of each pose's rotation: w >= 0 everywhere, or (``continuous_sign``) the sign
+    nearest the previous quaternion's, the first with w >= 0, so that a plotted component does not
+    jump where w crosses 0."""
+    q = quat_from_matrix(T[:, :3, :3], tol=ROTATION_TOL)
+    if not continuous_sign:
+        return q
+    flip = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0
+    sign = np.concatenate([[1.0], np.where(np.cumsum(flip) % 2 == 1, -1.0, 1.0)])
+    return np.asarray(q * sign[:, None])
+
+
+def _comment_lines(comment: str | None) -> list[str]:
+    return [f"# {line}" for line in (comment or "").splitlines()]
+
+
+def format_tum(
+    traj: Trajectory,
+    name: str = "<trajectory>",
+    *,
+    comment: str | None = None,
+    decimals: int | None = None,
+    continuous_sign: bool = False,
+) -> str:
+    """TUM text ``timestamp tx ty tz qx qy qz qw`` (9-decimal seconds) with a header comment.
+
+    ``comment`` lines go above the column header, each as a ``#`` line. Numbers are written as the
+    shortest text that reads back to the same double, or with ``decimals`` fixed decimals (TUM's
+    own files have 4-6). ``continuous_sign``: see :func:`_quaternions`.
+    """
     T = _checked_poses(traj, name)
-    q = quat_wxyz_to_xyzw(quat_from_matrix(T[:, :3, :3], tol=ROTATION_TOL))
-    out = [TUM_HEADER]
-    for ns, t, qq in zip(traj.t_ns.tolist(), T[:, :3, 3], q, strict=True):
-        out.append(" ".join([_format_seconds(int(ns)), *map(_num, t), *map(_num, qq)]))
+    q = quat_wxyz_to_xyzw(_quaternions(T, continuous_sign))
+    num = _num if decimals is None else (lambda v: f"{v:.{decimals}f}")
+    out = [*_comment_lines(comment), TUM_HEADER]
+    for ns, t, qq in zip(traj.t_ns.tolist(), T[:, :3, 3].tolist(), q.tolist(), strict=True):
+        out.append(" ".join([_format_seconds(int(ns)), *map(num, t), *map(num, qq)]))
     return "\n".join(out) + "\n"
 
 
@@ -356,13 +385,33 @@ def format_kitti_times(traj: Trajectory) -> str:
     return "".join(_format_seconds(int(ns)) + "\n" for ns in traj.t_ns.tolist())
 
 
-def format_euroc(traj: Trajectory, name: str = "<trajectory>") -> str:
-    """EuRoC/ASL csv ``#timestamp [ns],p_x,p_y,p_z,q_w,q_x,q_y,q_z``."""
+def format_euroc(
+    traj: Trajectory,
+    name: str = "<trajectory>",
+    *,
+    extra: ArrayLike | None = None,
+    header: str = EUROC_HEADER,
+    continuous_sign: bool = False,
+) -> str:
+    """EuRoC/ASL csv ``#timestamp [ns],p_x,p_y,p_z,q_w,q_x,q_y,q_z``.
+
+    ``extra`` (N, k) values are appended to each row, after the quaternion (e.g. the velocity and
+    biases of ``state_groundtruth_estimate0/data.csv``), with ``header`` naming every column.
+    ``continuous_sign``: see :func:`_quaternions`.
+    """
     T = _checked_poses(traj, name)
-    q = quat_from_matrix(T[:, :3, :3], tol=ROTATION_TOL)
-    out = [EUROC_HEADER]
-    for ns, t, qq in zip(traj.t_ns.tolist(), T[:, :3, 3], q, strict=True):
-        out.append(",".join([str(int(ns)), *map(_num, t), *map(_num, qq)]))
+    q = _quaternions(T, continuous_sign)
+    cols = np.concatenate([T[:, :3, 3], q], axis=1)
+    if extra is not None:
+        more = np.asarray(extra, dtype=np.float64)
+        if more.ndim != 2 or more.shape[0] != cols.shape[0]:
+            raise TrajectoryFormatError(
+                f"{name}: extra columns must be ({cols.shape[0]}, k), got shape {more.shape}"
+            )
+        cols = np.concatenate([cols, more], axis=1)
+    out = [header]
+    for ns, row in zip(traj.t_ns.tolist(), cols.tolist(), strict=True):
+        out.append(",".join([str(int(ns)), *map(_num, row)]))
     return "\n".join(out) + "\n"
 
 
@@ -383,9 +432,17 @@ def _atomic_write(path: str | os.PathLike[str], text: str) -> None:
         raise
 
 
-def write_tum(path: str | os.PathLike[str], traj: Trajectory) -> None:
-    """Write a TUM file atomically."""
-    _atomic_write(path, format_tum(traj, str(path)))
+def write_tum(
+    path: str | os.PathLike[str],
+    traj: Trajectory,
+    *,
+    comment: str | None = None,
+    decimals: int | None = None,
+    continuous_sign: bool = False,
+) -> None:
+    """Write a TUM file atomically (options: :func:`format_tum`)."""
+    text = format_tum(traj, str(path), comment=comment, decimals=decimals, continuous_sign=continuous_sign)
+    _atomic_write(path, text)
 
 
 def write_kitti(
@@ -397,6 +454,14 @@ def write_kitti(
         _atomic_write(times_path, format_kitti_times(traj))
 
 
-def write_euroc(path: str | os.PathLike[str], traj: Trajectory) -> None:
-    """Write an EuRoC/ASL csv atomically."""
-    _atomic_write(path, format_euroc(traj, str(path)))
+def write_euroc(
+    path: str | os.PathLike[str],
+    traj: Trajectory,
+    *,
+    extra: ArrayLike | None = None,
+    header: str = EUROC_HEADER,
+    continuous_sign: bool = False,
+) -> None:
+    """Write an EuRoC/ASL csv atomically (options: :func:`format_euroc`)."""
+    text = format_euroc(traj, str(path), extra=extra, header=header, continuous_sign=continuous_sign)
+    _atomic_write(path, text)

@@ -2,9 +2,10 @@
 
 :func:`simulate_sequence` flies a vehicle (``vehicle.py``) round a loop fitted to a seeded room
 (``world.py``), simulates its IMU, wheel odometry and GPS (``sensors.py``), renders its cameras
-(``render.py``) and writes everything with exact ground truth. The sim layer does not import
-``slam_service.io`` (same layer, DESIGN.md), so the files are formatted here, to the formats the
-readers of ``io`` read.
+(``render.py``) and writes everything with exact ground truth. The files ``slam_service.io`` has a
+writer of (camera.yaml, TUM and EuRoC trajectories, seconds in file names) are written by ``io``; the
+EuRoC sensor files (``sensor.yaml``, the IMU, odometry and GPS csv) only the simulator writes, so they
+are formatted here.
 
 Frames: W gravity-aligned, z up, floor z = 0; B = body = IMU (x forward, z up); camera i at
 ``T_w_ci = T_w_b T_b_ci`` (x right, y down, z forward). The cameras look along body x, the quadrotor's
@@ -52,8 +53,10 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
-from slam_service.geometry.quaternion import quat_from_matrix
-from slam_service.messages import GpsSample, OdometrySample
+from slam_service.io.camera_yaml import CameraConfig, write_camera_yaml
+from slam_service.io.timestamps import format_seconds
+from slam_service.io.trajectory_io import write_euroc, write_tum
+from slam_service.messages import GpsSample, OdometrySample, Trajectory
 from slam_service.sim.render import CameraRenderer, PackedWorld, RenderOptions, depth_to_png16
 from slam_service.sim.sensors import ImuNoise, simulate_gps, simulate_imu, simulate_odometry
 from slam_service.sim.vehicle import VehicleTrajectory, fly_ground_robot, fly_quadrotor
@@ -348,14 +351,6 @@ def _check_clearance(world: World, points: FloatArray, what: str, floor: bool = 
             raise SimulationError(f"the {what} comes within {_MIN_CLEARANCE} m of a box at {b.centre_xy}")
 
 
-def _quats_continuous(R: FloatArray) -> FloatArray:
-    """Quaternions (w, x, y, z) of (N, 3, 3) rotations with a continuous sign (the first with w >= 0)."""
-    q = quat_from_matrix(R)
-    flip = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0.0
-    sign = np.concatenate([[1.0], np.where(np.cumsum(flip) % 2 == 1, -1.0, 1.0)])
-    return np.asarray(q * sign[:, None])
-
-
 # ------------------------------------------------------------------------------------- file formats
 
 
@@ -436,37 +431,24 @@ GT_SENSOR_YAML = (
 )
 
 
-def camera_yaml(cam: CameraModel, T_b_c: FloatArray, depth_scale: float | None) -> str:
-    """camera.yaml in the format of shared/data/tum_7scenes_a/camera.yaml (plus T_b_c)."""
-    d = cam.distortion
-    if isinstance(d, Equidistant):
-        model = "fisheye"
-        dist = (
-            f"{{model: equidistant, k1: {_num(d.k1)}, k2: {_num(d.k2)}, k3: {_num(d.k3)}, k4: {_num(d.k4)}}}"
-        )
-    elif isinstance(d, RadTan):
-        model = "pinhole"
-        dist = (
-            f"{{model: radtan, k1: {_num(d.k1)}, k2: {_num(d.k2)}, p1: {_num(d.p1)}, p2: {_num(d.p2)}, "
-            f"k3: {_num(d.k3)}}}"
-        )
-    else:
-        model, dist = "pinhole", "{model: none}"
-    rows = ", ".join("[" + ", ".join(_num(v) for v in T_b_c[i]) + "]" for i in range(4))
-    text = (
-        "# slam-service simulated camera (the colour and depth images are registered: one camera)\n"
-        f"model: {model}\nwidth: {cam.width}\nheight: {cam.height}\n"
-        f"fu: {_num(cam.fu)}\nfv: {_num(cam.fv)}\ncu: {_num(cam.cu)}\ncv: {_num(cam.cv)}\n"
-        f"skew: {_num(cam.skew)}\ndistortion: {dist}\n"
-    )
+def _camera_config(
+    cam: CameraModel, T_b_c: FloatArray, depth_scale: float | None
+) -> tuple[CameraConfig, str, dict[str, str]]:
+    """camera.yaml of a TUM-layout sequence: the config, its heading comment and field comments."""
+    notes = {"T_b_c": "camera -> body (IMU) frame"}
     if depth_scale is not None:
-        text += f"depth_scale: {_num(depth_scale)}   # depth image value per metre\ndepth_invalid: [0]\n"
-    return text + f"T_b_c: [{rows}]   # camera -> body (IMU) frame\n"
-
-
-def _tum_time(t_ns: int) -> str:
-    """Seconds with 9 decimals, exact from the integer nanoseconds (DESIGN.md, Conventions)."""
-    return f"{t_ns // 1_000_000_000}.{t_ns % 1_000_000_000:09d}"
+        notes["depth_scale"] = "depth image value per metre"
+    config = CameraConfig(
+        camera=cam,
+        depth_scale=depth_scale,
+        depth_invalid=(0,) if depth_scale is not None else (),
+        T_b_c=T_b_c + 0.0,  # + 0.0 writes the rotation's -0.0 entries as 0.0
+    )
+    return (
+        config,
+        "slam-service simulated camera (the colour and depth images are registered: one camera)",
+        notes,
+    )
 
 
 # ------------------------------------------------------------------------------------- the writer
@@ -621,8 +603,13 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
         rel(mav / "imu0" / "sensor.yaml")
         gdir = mav / "state_groundtruth_estimate0"
         gdir.mkdir(parents=True, exist_ok=True)
-        q = _quats_continuous(gt.R_w_b)
-        _write_csv(gdir / "data.csv", GT_HEADER, imu_t, np.concatenate([gt.p_w, q, gt.v_w, biases], axis=1))
+        write_euroc(
+            gdir / "data.csv",
+            Trajectory(imu_t, gt.T_w_b()),
+            extra=np.concatenate([gt.v_w, biases], axis=1),
+            header=GT_HEADER,
+            continuous_sign=True,
+        )
         rel(gdir / "data.csv")
         (gdir / "sensor.yaml").write_text(GT_SENSOR_YAML)
         rel(gdir / "sensor.yaml")
@@ -645,7 +632,7 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
                 rng=np.random.default_rng([config.seed, 14, 0, k]),
             )
             t_render += time.perf_counter() - t1
-            name = _tum_time(t)
+            name = format_seconds(t)
             write_png(out / "rgb" / f"{name}.png", view.image)
             rgb_lines.append(f"{name} rgb/{name}.png")
             if depth:
@@ -657,16 +644,16 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
         if depth:
             (out / "depth.txt").write_text("\n".join(depth_lines) + "\n")
             rel(out / "depth.txt")
-        T_w_c_gt = gt.T_w_b() @ T_b_c0
-        q = _quats_continuous(T_w_c_gt[:, :3, :3])
-        gt_lines = ["# ground truth trajectory of the camera (T_w_c)", "# timestamp tx ty tz qx qy qz qw"]
-        for i, t in enumerate(imu_t.tolist()):
-            p, qi = T_w_c_gt[i, :3, 3], q[i]
-            vals = [p[0], p[1], p[2], qi[1], qi[2], qi[3], qi[0]]
-            gt_lines.append(_tum_time(t) + " " + " ".join(f"{v:.9f}" for v in vals))
-        (out / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+        write_tum(
+            out / "groundtruth.txt",
+            Trajectory(imu_t, gt.T_w_b() @ T_b_c0),
+            comment="ground truth trajectory of the camera (T_w_c)",
+            decimals=9,
+            continuous_sign=True,
+        )
         rel(out / "groundtruth.txt")
-        (out / "camera.yaml").write_text(camera_yaml(cam, T_b_c0, config.depth_scale if depth else None))
+        cam_config, comment, notes = _camera_config(cam, T_b_c0, config.depth_scale if depth else None)
+        write_camera_yaml(out / "camera.yaml", cam_config, comment, notes)
         rel(out / "camera.yaml")
         _write_csv(out / "imu.csv", IMU_HEADER, imu_t, np.array([np.r_[s.gyro, s.accel] for s in imu]))
         rel(out / "imu.csv")

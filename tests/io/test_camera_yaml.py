@@ -196,10 +196,30 @@ def test_small_floats_are_written_as_yaml_floats() -> None:
     assert not math.isnan(raw["fu"])
 
 
+def test_field_comments_end_their_lines_and_read_back() -> None:
+    config = parse_camera_yaml(SEVEN_SCENES, "c.yaml")
+    notes = {"depth_scale": "depth image value per metre", "fu": "px"}
+    text = format_camera_yaml(config, comment="head", field_comments=notes)
+    lines = text.splitlines()
+    assert lines[0] == "# head"
+    assert [line for line in lines if "   # " in line] == [
+        f"fu: {config.camera.fu!r}   # px",
+        f"depth_scale: {config.depth_scale!r}   # depth image value per metre",
+    ]
+    back = parse_camera_yaml(text, "w.yaml")
+    assert back.camera == config.camera and back.depth_scale == config.depth_scale
+    assert text.replace("   # px", "").replace("   # depth image value per metre", "") == format_camera_yaml(
+        config, comment="head"
+    )
+    with pytest.raises(ValueError, match="unknown fields"):
+        format_camera_yaml(config, field_comments={"focal": "x"})
+
+
 def test_write_and_read_file(tmp_path: Path) -> None:
     config = parse_camera_yaml(SEVEN_SCENES, "c.yaml")
     p = tmp_path / "camera.yaml"
-    write_camera_yaml(p, config)
+    write_camera_yaml(p, config, "a comment", {"depth_invalid": "no measurement"})
+    assert p.read_text() == format_camera_yaml(config, "a comment", {"depth_invalid": "no measurement"})
     back = read_camera_yaml(p)
     assert back.camera == config.camera and back.depth_invalid == (0, 65535)
     assert [q.name for q in tmp_path.iterdir()] == ["camera.yaml"]  # no temporary file left

@@ -90,6 +90,62 @@ def test_writers_are_atomic_and_auto_detected(tmp_path: Path) -> None:
     assert (tmp_path / "c.csv").read_text().splitlines()[0] == EUROC_HEADER
 
 
+def _yaw_sweep(n: int, last_deg: float) -> Trajectory:
+    """Rotations about z from 0 to ``last_deg``: past 180 deg, q = (cos(a/2), 0, 0, sin(a/2)) has w < 0."""
+    a = np.radians(np.linspace(0.0, last_deg, n))
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(a), -np.sin(a), np.sin(a), np.cos(a)
+    T[:, :3, 3] = np.stack([a, -a, 0.5 * a], axis=1)
+    return Trajectory(t_ns=1_000_000_000 + 5_000_000 * np.arange(n), poses=T)
+
+
+def test_tum_options_comment_fixed_decimals_and_continuous_sign() -> None:
+    traj = _yaw_sweep(37, 350.0)
+    a = np.radians(np.linspace(0.0, 350.0, 37))
+    text = format_tum(traj, comment="first\nsecond", decimals=6, continuous_sign=True)
+    lines = text.splitlines()
+    assert lines[:3] == ["# first", "# second", "# timestamp tx ty tz qx qy qz qw"]
+    rows = [line.split() for line in lines[3:]]
+    assert all(len(tok.split(".")[1]) == 6 for r in rows for tok in r[1:])
+    q_xyzw = np.array([[float(v) for v in r[4:]] for r in rows])
+    # the continuous quaternion of a yaw sweep is (0, 0, sin(a/2), cos(a/2)): w goes negative
+    np.testing.assert_allclose(q_xyzw, np.stack([0 * a, 0 * a, np.sin(a / 2), np.cos(a / 2)], 1), atol=6e-7)
+    assert q_xyzw[-1, 3] < 0.0
+    # by default every w >= 0; both read back to the same poses
+    default = parse_tum(format_tum(traj), "d.txt")
+    assert all(float(line.split()[7]) >= 0.0 for line in format_tum(traj).splitlines()[1:])
+    np.testing.assert_allclose(parse_tum(text, "c.txt").poses, default.poses, atol=2e-6)
+
+
+def test_euroc_extra_columns_header_and_continuous_sign() -> None:
+    traj = _yaw_sweep(20, 300.0)
+    extra = np.arange(40.0).reshape(20, 2) / 3.0
+    header = "#timestamp [ns],p_x,p_y,p_z,q_w,q_x,q_y,q_z,v_x,v_y"
+    text = format_euroc(traj, extra=extra, header=header, continuous_sign=True)
+    lines = text.splitlines()
+    assert lines[0] == header
+    cols = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    assert cols.shape == (20, 10)
+    np.testing.assert_array_equal(cols[:, 8:], extra)  # shortest repr: exact
+    np.testing.assert_array_equal(cols[:, 0], traj.t_ns)
+    w = cols[:, 4]
+    assert w[0] > 0.0 and w[-1] < 0.0  # continuous: w follows cos(a/2) past 180 deg
+    assert np.all(np.einsum("ij,ij->i", cols[1:, 4:8], cols[:-1, 4:8]) > 0.0)
+    back = parse_euroc_csv(text, "gt.csv")  # the reader ignores the extra columns
+    np.testing.assert_allclose(back.poses, traj.poses, atol=1e-12)
+    with pytest.raises(TrajectoryFormatError, match=r"extra columns must be \(20, k\)"):
+        format_euroc(traj, extra=extra[:5])
+
+
+def test_writers_pass_their_options(tmp_path: Path) -> None:
+    traj = _yaw_sweep(5, 40.0)
+    write_tum(tmp_path / "a.txt", traj, comment="c", decimals=3, continuous_sign=True)
+    assert (tmp_path / "a.txt").read_text() == format_tum(traj, comment="c", decimals=3, continuous_sign=True)
+    extra = np.ones((5, 1))
+    write_euroc(tmp_path / "b.csv", traj, extra=extra, header="#h")
+    assert (tmp_path / "b.csv").read_text() == format_euroc(traj, extra=extra, header="#h")
+
+
 # ----------------------------------------------------------------------------- exact timestamps
 @pytest.mark.parametrize(
     ("token", "ns"),
