@@ -1,5 +1,5 @@
 """slam_service.sim: seeded worlds, the ray-casting renderer, vehicles + PID, sensors and the sequence
-writer (DESIGN.md, Layers; issue 2, section 5). Imports only geometry and messages."""
+writer (DESIGN.md, Layers). Imports geometry, messages and the writers of io."""
 
 from slam_service.sim.observations import (
     ObservationError,

@@ -12,16 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan, project_world
+from tests.support.cameras import EUROC_CAM0
 
-EUROC_CAM0 = CameraModel(
-    width=752,
-    height=480,
-    fu=458.654,
-    fv=457.296,
-    cu=367.215,
-    cv=248.375,
-    distortion=RadTan(k1=-0.28340811, k2=0.07395907, p1=0.00019359, p2=1.76187114e-05),
-)
 # TUM-VI cam0 (equidistant, 512x512): a real fisheye calibration.
 TUMVI_CAM0 = CameraModel(
     width=512,

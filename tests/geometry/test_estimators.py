@@ -20,19 +20,11 @@ from slam_service.geometry.estimators import (
     to_pycolmap_camera,
 )
 from slam_service.geometry.lie import se3_inverse, se3_log
+from tests.support.cameras import EUROC_CAM0
 
-EUROC = CameraModel(
-    752,
-    480,
-    458.654,
-    457.296,
-    367.215,
-    248.375,
-    distortion=RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05),
-)
 CAMERAS = {
     "pinhole": CameraModel(640, 480, 500.0, 505.0, 319.5, 239.5),
-    "euroc": EUROC,
+    "euroc": EUROC_CAM0,
     "radtan-k3": CameraModel(640, 480, 500.0, 505.0, 320.0, 240.0, distortion=RadTan(-0.2, 0.05, 1e-3, -1e-3, 0.01)),
     "fisheye": CameraModel(
         512, 512, 190.97847715, 190.97330705, 254.93170606, 256.89744290,
@@ -134,7 +126,7 @@ def test_pnp_recovers_pose_and_inliers(method: Method, name: str) -> None:
 
 @pytest.mark.parametrize("method", ["pycolmap", "opencv"])
 def test_pnp_with_noise_and_normalised_input(method: Method) -> None:
-    cam = EUROC
+    cam = EUROC_CAM0
     rng = np.random.default_rng(3)
     T_w_c, points_w, pixels, is_in = pnp_scene(cam, rng, n=400)
     noisy = pixels + rng.normal(scale=0.3, size=pixels.shape)
@@ -271,10 +263,10 @@ def test_pycolmap_without_half_pixel_shift_would_be_biased() -> None:
 @pytest.mark.parametrize("method", ["pycolmap", "opencv"])
 def test_pnp_deterministic_under_seed(method: Method) -> None:
     rng = np.random.default_rng(5)
-    _T, points_w, pixels, _ = pnp_scene(EUROC, rng, outlier_ratio=0.5)
+    _T, points_w, pixels, _ = pnp_scene(EUROC_CAM0, rng, outlier_ratio=0.5)
     noisy = pixels + rng.normal(scale=0.5, size=pixels.shape)
-    a = estimate_pnp(points_w, noisy, EUROC, method=method, seed=11)
-    b = estimate_pnp(points_w, noisy, EUROC, method=method, seed=11)
+    a = estimate_pnp(points_w, noisy, EUROC_CAM0, method=method, seed=11)
+    b = estimate_pnp(points_w, noisy, EUROC_CAM0, method=method, seed=11)
     assert a.T_w_c is not None and b.T_w_c is not None
     np.testing.assert_array_equal(a.T_w_c, b.T_w_c)
     np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
@@ -283,14 +275,14 @@ def test_pnp_deterministic_under_seed(method: Method) -> None:
 @pytest.mark.parametrize("method", ["pycolmap", "opencv"])
 def test_pnp_failures_are_results(method: Method) -> None:
     rng = np.random.default_rng(6)
-    _T, points_w, pixels, _ = pnp_scene(EUROC, rng, n=30, outlier_ratio=0.0)
-    res = estimate_pnp(points_w[:3], pixels[:3], EUROC, method=method)
+    _T, points_w, pixels, _ = pnp_scene(EUROC_CAM0, rng, n=30, outlier_ratio=0.0)
+    res = estimate_pnp(points_w[:3], pixels[:3], EUROC_CAM0, method=method)
     assert not res.success and res.T_w_c is None and "needs 4" in res.reason
     assert res.inlier_mask.shape == (3,) and not res.inlier_mask.any()
     # Non-finite correspondences are left out, not fed to the solver.
     bad = pixels.copy()
     bad[:5] = np.nan
-    res = estimate_pnp(points_w, bad, EUROC, method=method)
+    res = estimate_pnp(points_w, bad, EUROC_CAM0, method=method)
     assert res.success and not res.inlier_mask[:5].any() and res.inlier_mask[5:].all()
     assert np.isinf(res.reprojection_errors[:5]).all()
 
@@ -298,15 +290,15 @@ def test_pnp_failures_are_results(method: Method) -> None:
 def test_pnp_invalid_inputs_raise() -> None:
     pts, px = np.zeros((10, 3)), np.zeros((10, 2))
     with pytest.raises(EstimatorError, match="threshold_px"):
-        estimate_pnp(pts, px, EUROC, threshold_px=0.0)
+        estimate_pnp(pts, px, EUROC_CAM0, threshold_px=0.0)
     with pytest.raises(EstimatorError, match="confidence"):
-        estimate_pnp(pts, px, EUROC, confidence=1.0)
+        estimate_pnp(pts, px, EUROC_CAM0, confidence=1.0)
     with pytest.raises(EstimatorError, match="method"):
-        estimate_pnp(pts, px, EUROC, method="ransac")  # type: ignore[arg-type]
+        estimate_pnp(pts, px, EUROC_CAM0, method="ransac")  # type: ignore[arg-type]
     with pytest.raises(EstimatorError, match="world points"):
-        estimate_pnp(pts, px[:5], EUROC)
+        estimate_pnp(pts, px[:5], EUROC_CAM0)
     with pytest.raises(EstimatorError, match=r"\(n, 2\)"):
-        estimate_pnp(pts, pts, EUROC)
+        estimate_pnp(pts, pts, EUROC_CAM0)
     with pytest.raises(CameraError, match="skew"):
         estimate_pnp(pts, px, CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0, skew=2.0), method="opencv")
 
@@ -371,7 +363,7 @@ def test_essential_recovers_relative_pose(method: Method, name: str) -> None:
 
 @pytest.mark.parametrize("method", ["opencv", "pycolmap"])
 def test_essential_two_cameras_normalised_and_seeded(method: Method) -> None:
-    cam1, cam2 = EUROC, CAMERAS["radtan-k3"]
+    cam1, cam2 = EUROC_CAM0, CAMERAS["radtan-k3"]
     rng = np.random.default_rng(9)
     R, t, px1, px2, is_in = two_view_scene(cam1, cam2, rng)
     noisy2 = px2 + rng.normal(scale=0.2, size=px2.shape)
@@ -402,10 +394,10 @@ def test_essential_two_cameras_normalised_and_seeded(method: Method) -> None:
 
 def test_essential_failures() -> None:
     rng = np.random.default_rng(10)
-    _R, _t, px1, px2, _ = two_view_scene(EUROC, EUROC, rng, n=20, outlier_ratio=0.0)
-    res = estimate_essential(px1[:4], px2[:4], EUROC)
+    _R, _t, px1, px2, _ = two_view_scene(EUROC_CAM0, EUROC_CAM0, rng, n=20, outlier_ratio=0.0)
+    res = estimate_essential(px1[:4], px2[:4], EUROC_CAM0)
     assert not res.success and res.E is None and "needs 5" in res.reason
     with pytest.raises(EstimatorError, match="but 5 in image 2"):
-        estimate_essential(px1, px2[:5], EUROC)
+        estimate_essential(px1, px2[:5], EUROC_CAM0)
     with pytest.raises(EstimatorError, match="max_iterations"):
-        estimate_essential(px1, px2, EUROC, max_iterations=0)
+        estimate_essential(px1, px2, EUROC_CAM0, max_iterations=0)

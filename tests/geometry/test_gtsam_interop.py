@@ -15,16 +15,8 @@ from slam_service.geometry.gtsam_interop import (
     pose_to_gtsam,
     to_gtsam_cal,
 )
+from tests.support.cameras import EUROC_CAM0
 
-EUROC = CameraModel(
-    752,
-    480,
-    458.654,
-    457.296,
-    367.215,
-    248.375,
-    distortion=RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05),
-)
 CAMERAS = {
     "pinhole": (CameraModel(640, 480, 500.0, 490.0, 320.0, 240.0, skew=2.0), gtsam.PinholeCameraCal3_S2),
     "radtan": (
@@ -33,7 +25,7 @@ CAMERAS = {
         ),
         gtsam.PinholeCameraCal3DS2,
     ),
-    "euroc": (EUROC, gtsam.PinholeCameraCal3DS2),
+    "euroc": (EUROC_CAM0, gtsam.PinholeCameraCal3DS2),
     "fisheye": (
         CameraModel(
             512, 512, 190.0, 191.0, 255.0, 256.0, skew=0.5, distortion=Equidistant(0.01, -0.02, 0.003, -0.001)

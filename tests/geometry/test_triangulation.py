@@ -10,7 +10,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from slam_service.geometry.camera import CameraModel, RadTan
+from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.gtsam_interop import pose_to_gtsam, to_gtsam_cal
 from slam_service.geometry.triangulation import (
     TriangulationError,
@@ -21,17 +21,9 @@ from slam_service.geometry.triangulation import (
     triangulate_dlt,
     triangulate_midpoint,
 )
+from tests.support.cameras import EUROC_CAM0
 
 S = TriangulationStatus
-EUROC = CameraModel(
-    752,
-    480,
-    458.654,
-    457.296,
-    367.215,
-    248.375,
-    distortion=RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05),
-)
 
 
 def looking_at(centre: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -222,7 +214,7 @@ def gtsam_refined(cam: CameraModel, T: np.ndarray, px: np.ndarray, start: np.nda
 
 def test_refine_matches_gtsam() -> None:
     rng = np.random.default_rng(6)
-    cam = EUROC
+    cam = EUROC_CAM0
     T, X = scene(rng, 4, 30)
     px = noisy_pixels(cam, T, X, 1.0, rng)
     lin = triangulate(cam, T, px, max_iterations=1)
@@ -246,12 +238,12 @@ def test_refine_reaches_a_stationary_point_of_the_cost() -> None:
     """Central finite differences of the reprojection cost vanish at the refined point."""
     rng = np.random.default_rng(7)
     T, X = scene(rng, 3, 5)
-    px = noisy_pixels(EUROC, T, X, 2.0, rng)
-    res = refine_point(EUROC, T, px, X + rng.normal(scale=0.05, size=X.shape))
+    px = noisy_pixels(EUROC_CAM0, T, X, 2.0, rng)
+    res = refine_point(EUROC_CAM0, T, px, X + rng.normal(scale=0.05, size=X.shape))
 
     def cost(P: np.ndarray) -> np.ndarray:
         p_c = np.einsum("nij,mj->mni", T[:, :3, :3], P) + T[:, :3, 3]
-        proj, _ = EUROC.project(p_c)
+        proj, _ = EUROC_CAM0.project(p_c)
         return np.sum((proj - px) ** 2, axis=(-1, -2))
 
     h = 1e-6
@@ -266,13 +258,13 @@ def test_refine_reaches_a_stationary_point_of_the_cost() -> None:
 def test_refine_exact_data_and_batch_shapes() -> None:
     rng = np.random.default_rng(8)
     T, X = scene(rng, 3, 12)
-    px = noisy_pixels(EUROC, T, X, 0.0, rng)
+    px = noisy_pixels(EUROC_CAM0, T, X, 0.0, rng)
     start = X + rng.normal(scale=0.1, size=X.shape)
-    res = refine_point(EUROC, T, px.reshape(3, 4, 3, 2), start.reshape(3, 4, 3))
+    res = refine_point(EUROC_CAM0, T, px.reshape(3, 4, 3, 2), start.reshape(3, 4, 3))
     assert res.points.shape == (3, 4, 3) and res.status.shape == (3, 4) and res.errors.shape == (3, 4, 3)
     np.testing.assert_allclose(res.points.reshape(-1, 3), X, atol=1e-9)
     assert res.ok.all()
-    single = refine_point(EUROC, T, px[0], start[0])
+    single = refine_point(EUROC_CAM0, T, px[0], start[0])
     assert single.points.shape == (3,) and single.status_at() == S.OK
     np.testing.assert_allclose(single.points, X[0], atol=1e-9)
 
@@ -280,7 +272,7 @@ def test_refine_exact_data_and_batch_shapes() -> None:
 def test_triangulate_end_to_end_with_distortion() -> None:
     rng = np.random.default_rng(9)
     T, X = scene(rng, 5, 100)
-    res = triangulate(EUROC, T, noisy_pixels(EUROC, T, X, 0.0, rng))
+    res = triangulate(EUROC_CAM0, T, noisy_pixels(EUROC_CAM0, T, X, 0.0, rng))
     np.testing.assert_allclose(res.points, X, atol=1e-9)
     assert res.ok.all() and res.errors.max() < 1e-6
 
@@ -288,30 +280,30 @@ def test_triangulate_end_to_end_with_distortion() -> None:
 def test_refine_failure_codes() -> None:
     rng = np.random.default_rng(10)
     T, X = scene(rng, 3, 1)
-    px = noisy_pixels(EUROC, T, X, 0.0, rng)
+    px = noisy_pixels(EUROC_CAM0, T, X, 0.0, rng)
     bad = px.copy()
     bad[0, 2] += 25.0  # one observation 25 px off
-    res = triangulate(EUROC, T, bad)
+    res = triangulate(EUROC_CAM0, T, bad)
     assert res.status_at(0) == S.HIGH_REPROJECTION_ERROR and res.errors.max() > 2.0
     # Starting behind the cameras: no pixel there, reported as behind.
     centre = -T[0, :3, :3].T @ T[0, :3, 3]
-    res = refine_point(EUROC, T, px, 2 * centre - X)
+    res = refine_point(EUROC_CAM0, T, px, 2 * centre - X)
     assert res.status_at(0) == S.BEHIND_CAMERA
     # A pixel that does not unproject (NaN) cannot start the refinement.
     nan = px.copy()
     nan[0, 1] = np.nan
-    res = triangulate(EUROC, T, nan)
+    res = triangulate(EUROC_CAM0, T, nan)
     assert res.status_at(0) == S.ILL_CONDITIONED and np.isnan(res.points).all()
     with pytest.raises(TriangulationError, match="shapes"):
-        refine_point(EUROC, T, px[:, :2], X)
+        refine_point(EUROC_CAM0, T, px[:, :2], X)
     with pytest.raises(TriangulationError, match="T_c_w"):
-        refine_point(EUROC, T[0], px, X)
+        refine_point(EUROC_CAM0, T[0], px, X)
 
 
 def test_low_parallax_refined() -> None:
     rng = np.random.default_rng(11)
     T, _ = scene(rng, 2, 1, baseline=0.01)
     far = np.array([[0.0, 0.5, 30.0]])
-    res = triangulate(EUROC, T, noisy_pixels(EUROC, T, far, 0.0, rng))
+    res = triangulate(EUROC_CAM0, T, noisy_pixels(EUROC_CAM0, T, far, 0.0, rng))
     assert res.status_at(0) == S.LOW_PARALLAX
     assert isinstance(res, TriangulationResult) and res.parallax[0] < math.radians(1.0)

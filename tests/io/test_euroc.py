@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam_service.geometry.camera import Equidistant, RadTan
+from slam_service.geometry.camera import Equidistant
 from slam_service.io.euroc import EurocError, parse_camera_sensor, parse_imu_sensor
 from slam_service.io.sequence import SequenceError, open_sequence
 from slam_service.messages import Frame, GroundTruthPose, ImuSample
+from tests.support.cameras import EUROC_CAM0
 
 CAM0_YAML = """# General sensor definitions.
 sensor_type: camera
@@ -131,9 +132,7 @@ def test_reads_stereo_imu_and_ground_truth(tmp_path: Path, with_mav0: bool) -> N
     assert [f.t_ns for f in frames] == truth.t_cam
     assert frames[2].image.load() == b"cam0-2"
     assert frames[2].right is not None and frames[2].right.load() == b"cam1-2"
-    c0 = seq.cameras[0]
-    assert (c0.width, c0.height, c0.fu, c0.fv, c0.cu, c0.cv) == (752, 480, 458.654, 457.296, 367.215, 248.375)
-    assert c0.distortion == RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05, 0.0)
+    assert seq.cameras[0] == EUROC_CAM0  # CAM0_YAML holds EuRoC's cam0 calibration
     assert seq.T_b_c[0][0, 3] == -0.0216401454975 and seq.T_b_c[1][0, 3] == -0.0198435579556
     assert seq.T_b_c[0][2, 2] == 0.999660727178
     assert seq.imu_noise is not None and seq.imu_noise.gyro_noise_density == 1.6968e-04

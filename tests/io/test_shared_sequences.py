@@ -24,6 +24,7 @@ from slam_service.io.euroc import read_calibration
 from slam_service.io.kitti import parse_calib
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
 from slam_service.io.trajectory_io import parse_euroc_csv, parse_tum
+from tests.support.cameras import EUROC_CAM0
 
 pytestmark = pytest.mark.shared_data
 
@@ -142,16 +143,7 @@ def test_euroc_v102_calibration_and_ground_truth(archives: dict[tuple[str, str],
     with open_source(path) as src:
         calib = read_calibration(src)
         cam0, cam1 = calib.cameras
-        assert cam0.camera == CameraModel(
-            752,
-            480,
-            458.654,
-            457.296,
-            367.215,
-            248.375,
-            0.0,
-            RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05),
-        )
+        assert cam0.camera == EUROC_CAM0
         assert cam1.camera == CameraModel(
             752,
             480,

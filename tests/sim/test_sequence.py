@@ -24,6 +24,7 @@ from slam_service.sim.sequence import (
     plan_simulation,
     simulate_sequence,
 )
+from tests.support.cameras import EUROC_CAM0
 
 SMALL: dict[str, object] = {
     "camera": {"width": 160, "height": 120, "rate_hz": 10.0},
@@ -233,14 +234,13 @@ def test_same_config_same_bytes_and_another_seed_differs(tmp_path):
 
 def test_camera_settings_defaults():
     default = SimulationConfig().camera.model()
-    assert (default.fu, default.fv, default.cu, default.cv) == (458.654, 457.296, 367.215, 248.375)
-    assert default.distortion == RadTan(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)
+    assert default == EUROC_CAM0
     vga = SimulationConfig.model_validate(
         {"camera": {"width": 640, "height": 480, "distortion_model": "none"}}
     )
     cam = vga.camera.model()
     assert cam.distortion is None and abs(cam.cu - 319.5) < 15 and abs(cam.cv - 239.5) < 15
-    assert cam.fu == pytest.approx(458.654 * 640 / 752)
+    assert cam.fu == pytest.approx(EUROC_CAM0.fu * 640 / 752)
     fish = SimulationConfig.model_validate({"camera": {"distortion_model": "equidistant"}}).camera.model()
     assert fish.distortion == Equidistant(0.0, 0.0, 0.0, 0.0)
 
