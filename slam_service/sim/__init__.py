@@ -20,13 +20,13 @@ from slam_service.sim.render import (
     render_stereo,
 )
 from slam_service.sim.sequence import (
-    SimulationConfig,
     SimulationError,
     SimulationPlan,
     SimulationSummary,
     plan_simulation,
     simulate_sequence,
 )
+from slam_service.sim.settings import SimulationConfig
 from slam_service.sim.world import (
     Box,
     TexturedPlane,

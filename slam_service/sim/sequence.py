@@ -1,11 +1,11 @@
-"""Write a simulated sequence with ground truth in the EuRoC/ASL or TUM RGB-D layout (issue 2, section 5).
+"""Write a simulated sequence with ground truth in the EuRoC/ASL or TUM RGB-D layout.
 
 :func:`simulate_sequence` flies a vehicle (``vehicle.py``) round a loop fitted to a seeded room
 (``world.py``), simulates its IMU, wheel odometry and GPS (``sensors.py``), renders its cameras
-(``render.py``) and writes everything with exact ground truth. The files ``slam_service.io`` has a
-writer of (camera.yaml, TUM and EuRoC trajectories, seconds in file names) are written by ``io``; the
-EuRoC sensor files (``sensor.yaml``, the IMU, odometry and GPS csv) only the simulator writes, so they
-are formatted here.
+(``render.py``) and writes everything with exact ground truth, as its :class:`SimulationConfig`
+(``settings.py``) says. The files ``slam_service.io`` has a writer of (camera.yaml, TUM and EuRoC
+trajectories, seconds in file names) are written by ``io``; the sensor files that only the simulator
+writes (``sensor.yaml``, the IMU, odometry and GPS csv) by ``sensor_files.py``.
 
 Frames: W gravity-aligned, z up, floor z = 0; B = body = IMU (x forward, z up); camera i at
 ``T_w_ci = T_w_b T_b_ci`` (x right, y down, z forward). The cameras look along body x, the quadrotor's
@@ -33,9 +33,6 @@ TUM RGB-D layout::
     camera.yaml                    the format of shared/data/tum_7scenes_a/camera.yaml, with T_b_c
     imu.csv, odometry.csv, gps.csv the columns of the EuRoC files above (body frame B)
     simulation.json
-
-Camera distortion in sensor.yaml: ``radial-tangential`` with (k1, k2, p1, p2) (and k3 as a fifth
-coefficient when it is not 0), or ``equidistant`` with (k1, k2, k3, k4).
 """
 
 from __future__ import annotations
@@ -45,193 +42,42 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraModel
 from slam_service.io.camera_yaml import CameraConfig, write_camera_yaml
 from slam_service.io.timestamps import format_seconds
 from slam_service.io.trajectory_io import write_euroc, write_tum
 from slam_service.messages import GpsSample, OdometrySample, Trajectory
 from slam_service.sim.render import CameraRenderer, PackedWorld, RenderOptions, depth_to_png16
+from slam_service.sim.sensor_files import (
+    BODY_YAML,
+    CAMERA_CSV_HEADER,
+    GPS_HEADER,
+    GT_HEADER,
+    GT_SENSOR_YAML,
+    IMU_HEADER,
+    ODOMETRY_HEADER,
+    camera_sensor_yaml,
+    imu_sensor_yaml,
+    write_csv,
+)
 from slam_service.sim.sensors import ImuNoise, simulate_gps, simulate_imu, simulate_odometry
+from slam_service.sim.settings import SimulationConfig
 from slam_service.sim.vehicle import VehicleTrajectory, fly_ground_robot, fly_quadrotor
 from slam_service.sim.world import World, make_room_world
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-IMU_HEADER = (
-    "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-    "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
-)
-GT_HEADER = (
-    "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
-    "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
-    "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], "
-    "b_a_RS_S_z [m s^-2]"
-)
-ODOMETRY_HEADER = "#timestamp [ns],v_x [m s^-1],omega_z [rad s^-1]"
-GPS_HEADER = "#timestamp [ns],p_x [m],p_y [m],p_z [m],sigma [m]"
-CAMERA_CSV_HEADER = "#timestamp [ns],filename"
-
-# EuRoC cam0 (VI-Sensor MT9M034) calibration: the default camera.
-_EUROC_INTRINSICS = (458.654, 457.296, 367.215, 248.375)
-_EUROC_RADTAN = [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
 _MIN_CLEARANCE = 0.5  # [m] body and camera centres from the room's faces and the boxes
 
 
 class SimulationError(ValueError):
     """A simulation that cannot be written as configured (output folder, room too small, ...)."""
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class CameraSettings(_Model):
-    """Camera intrinsics (defaults: EuRoC cam0, scaled to the image size when that differs)."""
-
-    width: int = Field(752, ge=16, le=4096, description="image width [px]")
-    height: int = Field(480, ge=16, le=4096, description="image height [px]")
-    rate_hz: float = Field(20.0, gt=0.0, le=200.0, description="frame rate [Hz]")
-    fu: float | None = Field(None, gt=0.0, description="focal length [px]; default EuRoC's, scaled to width")
-    fv: float | None = Field(None, gt=0.0, description="focal length [px]; default EuRoC's, scaled to width")
-    cu: float | None = Field(None, description="principal point [px]; default EuRoC's, scaled to width")
-    cv: float | None = Field(None, description="principal point [px]; default EuRoC's, scaled to height")
-    distortion_model: Literal["none", "radtan", "equidistant"] = Field("radtan", description="lens model")
-    distortion: list[float] | None = Field(
-        None,
-        description="radtan: k1 k2 p1 p2 [k3] (default EuRoC cam0's); equidistant: k1 k2 k3 k4 (default 0); "
-        "none: []",
-    )
-
-    @model_validator(mode="after")
-    def _check(self) -> CameraSettings:
-        if self.distortion is None:
-            return self
-        n = len(self.distortion)
-        expected = {"none": (0,), "radtan": (4, 5), "equidistant": (4,)}[self.distortion_model]
-        if n not in expected:
-            raise ValueError(
-                f"camera.distortion: {self.distortion_model} takes {' or '.join(map(str, expected))} "
-                f"coefficients, got {n}"
-            )
-        if not all(math.isfinite(c) for c in self.distortion):
-            raise ValueError("camera.distortion coefficients must be finite")
-        return self
-
-    def model(self) -> CameraModel:
-        """The CameraModel of these settings. Default intrinsics: EuRoC cam0's, with the focal lengths
-        and cu scaled by width / 752 and cv by height / 480 (pixel-centre convention)."""
-        su, sv = self.width / 752.0, self.height / 480.0
-        fu = self.fu if self.fu is not None else _EUROC_INTRINSICS[0] * su
-        fv = self.fv if self.fv is not None else _EUROC_INTRINSICS[1] * su
-        cu = self.cu if self.cu is not None else su * (_EUROC_INTRINSICS[2] + 0.5) - 0.5
-        cv = self.cv if self.cv is not None else sv * (_EUROC_INTRINSICS[3] + 0.5) - 0.5
-        distortion: RadTan | Equidistant | None
-        if self.distortion_model == "radtan":
-            distortion = RadTan(*(self.distortion if self.distortion is not None else _EUROC_RADTAN))
-        elif self.distortion_model == "equidistant":
-            distortion = Equidistant(*(self.distortion or []))
-        else:
-            distortion = None
-        return CameraModel(self.width, self.height, fu, fv, cu, cv, 0.0, distortion)
-
-
-class ImuSettings(_Model):
-    """IMU noise (EuRoC sensor.yaml units; defaults: EuRoC's ADIS16448) and initial biases."""
-
-    rate_hz: float = Field(200.0, gt=0.0, le=2000.0, description="IMU (and ground-truth) rate [Hz]")
-    gyro_noise_density: float = Field(1.6968e-04, ge=0.0, description="rad / s / sqrt(Hz)")
-    gyro_random_walk: float = Field(1.9393e-05, ge=0.0, description="rad / s^2 / sqrt(Hz)")
-    accel_noise_density: float = Field(2.0e-3, ge=0.0, description="m / s^2 / sqrt(Hz)")
-    accel_random_walk: float = Field(3.0e-3, ge=0.0, description="m / s^3 / sqrt(Hz)")
-    gyro_bias_sigma: float = Field(0.005, ge=0.0, description="std of the initial gyro bias per axis [rad/s]")
-    accel_bias_sigma: float = Field(
-        0.05, ge=0.0, description="std of the initial accel bias per axis [m/s^2]"
-    )
-
-
-class OdometrySettings(_Model):
-    """Wheel odometry of the ground robot (forward speed and yaw rate with white noise)."""
-
-    enabled: bool = Field(True, description="write odometry (ground robot only)")
-    rate_hz: float = Field(50.0, gt=0.0, le=1000.0, description="[Hz]")
-    sigma_v: float = Field(0.02, ge=0.0, description="forward speed noise std [m/s]")
-    sigma_omega: float = Field(0.01, ge=0.0, description="yaw rate noise std [rad/s]")
-
-
-class GpsSettings(_Model):
-    """Position fixes of the body origin in W with white noise."""
-
-    enabled: bool = Field(True, description="write GPS fixes")
-    rate_hz: float = Field(5.0, gt=0.0, le=100.0, description="[Hz]")
-    sigma: float = Field(0.3, ge=0.0, description="position noise std per axis [m]")
-
-
-class WorldSettings(_Model):
-    """The seeded room (floor at z = 0, centred on the origin) and its boxes."""
-
-    room_size: tuple[float, float, float] = Field((10.0, 8.0, 3.5), description="x, y, z extent [m]")
-    n_boxes: int = Field(5, ge=0, le=50, description="boxes standing on the floor")
-    texel_size: float = Field(0.01, ge=0.001, le=0.2, description="texture resolution [m per texel]")
-    n_landmarks: int = Field(2000, ge=0, le=1_000_000, description="points sampled on the surfaces")
-    box_clearance: float = Field(0.8, ge=0.0, description="boxes keep this distance from the path [m]")
-
-    @model_validator(mode="after")
-    def _check(self) -> WorldSettings:
-        if min(self.room_size) <= 0.0 or max(self.room_size) > 100.0:
-            raise ValueError(f"world.room_size must be three lengths in (0, 100] m, got {self.room_size}")
-        return self
-
-
-class RenderSettings(_Model):
-    """Image formation (render.RenderOptions)."""
-
-    supersample: int = Field(1, ge=1, le=4, description="n x n rays per pixel (antialiasing)")
-    noise_sigma: float = Field(1.0, ge=0.0, le=50.0, description="Gaussian image noise [DN]")
-    vignetting: float = Field(0.15, ge=0.0, lt=1.0, description="1 - v r^2 brightness falloff")
-    png_compression: int = Field(3, ge=0, le=9, description="PNG compression level")
-
-
-class SimulationConfig(_Model):
-    """Everything a simulated sequence depends on; the same config gives the same bytes."""
-
-    layout: Literal["euroc", "tum"] = Field("euroc", description="output layout")
-    sensor: Literal["mono", "stereo", "rgbd"] = Field("stereo", description="stereo: euroc; rgbd: tum")
-    vehicle: Literal["quadrotor", "ground"] = Field("quadrotor", description="vehicle model")
-    duration_s: float = Field(10.0, gt=0.0, le=600.0, description="sequence length [s]")
-    seed: int = Field(0, ge=0, description="seed of every random choice (world, vehicle, sensors, noise)")
-    t0_ns: int = Field(1_000_000_000, ge=0, description="timestamp of the first sample [ns]")
-    speed_m_s: float | None = Field(
-        None, gt=0.0, le=5.0, description="cruise speed; quadrotor 1.0, ground 0.6"
-    )
-    camera_pitch_deg: float | None = Field(
-        None, ge=-60.0, le=60.0, description="downward camera tilt; quadrotor 15, ground 0"
-    )
-    stereo_baseline_m: float = Field(0.11, gt=0.0, le=2.0, description="cam0 -> cam1 along cam0's x [m]")
-    depth_scale: float = Field(5000.0, gt=0.0, description="depth PNG value per metre (TUM: 5000)")
-    camera: CameraSettings = Field(default_factory=CameraSettings)
-    imu: ImuSettings = Field(default_factory=ImuSettings)
-    odometry: OdometrySettings = Field(default_factory=OdometrySettings)
-    gps: GpsSettings = Field(default_factory=GpsSettings)
-    world: WorldSettings = Field(default_factory=WorldSettings)
-    render: RenderSettings = Field(default_factory=RenderSettings)
-
-    @model_validator(mode="after")
-    def _check(self) -> SimulationConfig:
-        if self.layout == "euroc" and self.sensor == "rgbd":
-            raise ValueError("sensor 'rgbd' needs layout 'tum' (EuRoC has no depth images)")
-        if self.layout == "tum" and self.sensor == "stereo":
-            raise ValueError("sensor 'stereo' needs layout 'euroc' (TUM RGB-D has one colour camera)")
-        if self.camera.rate_hz > self.imu.rate_hz:
-            raise ValueError(f"camera.rate_hz {self.camera.rate_hz} exceeds imu.rate_hz {self.imu.rate_hz}")
-        return self
 
 
 @dataclass
@@ -349,86 +195,6 @@ def _check_clearance(world: World, points: FloatArray, what: str, floor: bool = 
         close = (d < _MIN_CLEARANCE) & (points[:, 2] < b.size[2] + _MIN_CLEARANCE)
         if np.any(close):
             raise SimulationError(f"the {what} comes within {_MIN_CLEARANCE} m of a box at {b.centre_xy}")
-
-
-# ------------------------------------------------------------------------------------- file formats
-
-
-def _num(x: float) -> str:
-    """Shortest repr of a float that round-trips (exact ground truth in text files)."""
-    return repr(float(x) + 0.0)  # + 0.0 turns -0.0 into 0.0
-
-
-def _write_csv(path: Path, header: str, t_ns: IntArray, cols: FloatArray) -> None:
-    lines = [header]
-    for t, row in zip(t_ns.tolist(), cols.tolist(), strict=True):
-        lines.append(f"{t}," + ",".join(repr(v) for v in row))
-    path.write_text("\n".join(lines) + "\n")
-
-
-def _matrix_yaml(T: FloatArray) -> str:
-    rows = [", ".join(_num(v) for v in T[i]) for i in range(4)]
-    return "  cols: 4\n  rows: 4\n  data: [" + ",\n         ".join(rows) + "]\n"
-
-
-def _euroc_distortion(cam: CameraModel) -> tuple[str, list[float]]:
-    d = cam.distortion
-    if isinstance(d, Equidistant):
-        return "equidistant", [d.k1, d.k2, d.k3, d.k4]
-    if isinstance(d, RadTan):
-        coeffs = [d.k1, d.k2, d.p1, d.p2] + ([d.k3] if d.k3 != 0.0 else [])
-        return "radial-tangential", coeffs
-    return "radial-tangential", [0.0, 0.0, 0.0, 0.0]
-
-
-def camera_sensor_yaml(cam: CameraModel, T_b_c: FloatArray, rate_hz: float, comment: str) -> str:
-    """EuRoC/ASL cam*/sensor.yaml (the layout of the real dataset's files)."""
-    model, coeffs = _euroc_distortion(cam)
-    rate = int(rate_hz) if float(rate_hz).is_integer() else rate_hz
-    return (
-        "# General sensor definitions.\n"
-        "sensor_type: camera\n"
-        f"comment: {comment}\n\n"
-        "# Sensor extrinsics wrt. the body-frame.\n"
-        "T_BS:\n" + _matrix_yaml(T_b_c) + "\n"
-        "# Camera specific definitions.\n"
-        f"rate_hz: {rate}\n"
-        f"resolution: [{cam.width}, {cam.height}]\n"
-        "camera_model: pinhole\n"
-        f"intrinsics: [{_num(cam.fu)}, {_num(cam.fv)}, {_num(cam.cu)}, {_num(cam.cv)}] #fu, fv, cu, cv\n"
-        f"distortion_model: {model}\n"
-        f"distortion_coefficients: [{', '.join(_num(c) for c in coeffs)}]\n"
-    )
-
-
-def imu_sensor_yaml(imu: ImuSettings) -> str:
-    """EuRoC/ASL imu0/sensor.yaml (body = IMU, so T_BS = I)."""
-    rate = int(imu.rate_hz) if float(imu.rate_hz).is_integer() else imu.rate_hz
-    return (
-        "#Default imu sensor yaml file\n"
-        "sensor_type: imu\n"
-        "comment: slam-service simulated IMU (body frame)\n\n"
-        "# Sensor extrinsics wrt. the body-frame.\n"
-        "T_BS:\n" + _matrix_yaml(np.eye(4)) + f"rate_hz: {rate}\n\n"
-        "# inertial sensor noise model parameters (static)\n"
-        f"gyroscope_noise_density: {_num(imu.gyro_noise_density)}     # [ rad / s / sqrt(Hz) ]   ( gyro \"white noise\" )\n"
-        f"gyroscope_random_walk: {_num(imu.gyro_random_walk)}       # [ rad / s^2 / sqrt(Hz) ] ( gyro bias diffusion )\n"
-        f"accelerometer_noise_density: {_num(imu.accel_noise_density)}  # [ m / s^2 / sqrt(Hz) ]   ( accel \"white noise\" )\n"
-        f"accelerometer_random_walk: {_num(imu.accel_random_walk)}    # [ m / s^3 / sqrt(Hz) ].  ( accel bias diffusion )\n"
-    )  # fmt: skip
-
-
-BODY_YAML = (
-    "# Body frame.  As in EuRoC, the body frame is the IMU frame (imu0).\n"
-    "comment: Body frame = IMU frame. Synthetic data made by slam-service simulate.\n"
-    "T_BS:\n" + _matrix_yaml(np.eye(4))
-)
-GT_SENSOR_YAML = (
-    "# Sensor extrinsics wrt. the body-frame.\n"
-    "sensor_type: visual-inertial\n"
-    'comment: "Exact synthetic ground truth: body (IMU) pose, velocity and true IMU biases."\n'
-    "T_BS:\n" + _matrix_yaml(np.eye(4))
-)
 
 
 def _camera_config(
@@ -595,7 +361,7 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
                 t_render += time.perf_counter() - t1
                 write_png(mav / f"cam{ci}" / "data" / f"{t}.png", view.image)
         (mav / "imu0").mkdir(parents=True, exist_ok=True)
-        _write_csv(
+        write_csv(
             mav / "imu0" / "data.csv", IMU_HEADER, imu_t, np.array([np.r_[s.gyro, s.accel] for s in imu])
         )
         rel(mav / "imu0" / "data.csv")
@@ -655,13 +421,13 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
         cam_config, comment, notes = _camera_config(cam, T_b_c0, config.depth_scale if depth else None)
         write_camera_yaml(out / "camera.yaml", cam_config, comment, notes)
         rel(out / "camera.yaml")
-        _write_csv(out / "imu.csv", IMU_HEADER, imu_t, np.array([np.r_[s.gyro, s.accel] for s in imu]))
+        write_csv(out / "imu.csv", IMU_HEADER, imu_t, np.array([np.r_[s.gyro, s.accel] for s in imu]))
         rel(out / "imu.csv")
         odo_path, gps_path = out / "odometry.csv", out / "gps.csv"
 
     if odometry:
         odo_path.parent.mkdir(parents=True, exist_ok=True)
-        _write_csv(
+        write_csv(
             odo_path,
             ODOMETRY_HEADER,
             np.array([s.t_ns for s in odometry], dtype=np.int64),
@@ -670,7 +436,7 @@ def simulate_sequence(config: SimulationConfig, out_dir: str | Path) -> Simulati
         rel(odo_path)
     if gps:
         gps_path.parent.mkdir(parents=True, exist_ok=True)
-        _write_csv(
+        write_csv(
             gps_path,
             GPS_HEADER,
             np.array([s.t_ns for s in gps], dtype=np.int64),

@@ -11,20 +11,13 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.sim.render import CameraRenderer, RenderOptions, depth_to_png16
-from slam_service.sim.sequence import (
-    GT_HEADER,
-    IMU_HEADER,
-    SimulationConfig,
-    SimulationError,
-    plan_simulation,
-    simulate_sequence,
-)
-from tests.support.cameras import EUROC_CAM0
+from slam_service.sim.sensor_files import GT_HEADER, IMU_HEADER
+from slam_service.sim.sequence import SimulationError, plan_simulation, simulate_sequence
+from slam_service.sim.settings import SimulationConfig
 
 SMALL: dict[str, object] = {
     "camera": {"width": 160, "height": 120, "rate_hz": 10.0},
@@ -232,30 +225,7 @@ def test_same_config_same_bytes_and_another_seed_differs(tmp_path):
     assert not (tmp_path / "a" / "mav0" / "cam1").exists()
 
 
-def test_camera_settings_defaults():
-    default = SimulationConfig().camera.model()
-    assert default == EUROC_CAM0
-    vga = SimulationConfig.model_validate(
-        {"camera": {"width": 640, "height": 480, "distortion_model": "none"}}
-    )
-    cam = vga.camera.model()
-    assert cam.distortion is None and abs(cam.cu - 319.5) < 15 and abs(cam.cv - 239.5) < 15
-    assert cam.fu == pytest.approx(EUROC_CAM0.fu * 640 / 752)
-    fish = SimulationConfig.model_validate({"camera": {"distortion_model": "equidistant"}}).camera.model()
-    assert fish.distortion == Equidistant(0.0, 0.0, 0.0, 0.0)
-
-
-def test_bad_configs_and_output_folders_are_refused(tmp_path):
-    with pytest.raises(ValidationError, match="rgbd"):
-        SimulationConfig(layout="euroc", sensor="rgbd")
-    with pytest.raises(ValidationError, match="stereo"):
-        SimulationConfig(layout="tum", sensor="stereo")
-    with pytest.raises(ValidationError, match="coefficients"):
-        SimulationConfig.model_validate({"camera": {"distortion_model": "equidistant", "distortion": [0.1]}})
-    with pytest.raises(ValidationError, match="duration_s"):
-        SimulationConfig(duration_s=-1.0)
-    with pytest.raises(ValidationError, match="extra"):
-        SimulationConfig.model_validate({"sensr": "mono"})
+def test_output_folders_and_rooms_that_cannot_hold_a_sequence_are_refused(tmp_path):
     (tmp_path / "mav0").mkdir()
     with pytest.raises(SimulationError, match="mav0"):
         simulate_sequence(config(duration_s=0.2), tmp_path)
