@@ -1,4 +1,4 @@
-"""slam_service.io: dataset readers and map/model writers (DESIGN.md, Layers; issue 2, section 3).
+"""slam_service.io: dataset readers and map/model writers (DESIGN.md, Layers).
 
 - :func:`open_sequence` reads a TUM RGB-D, EuRoC/ASL or KITTI odometry sequence from a folder or a
   .zip / .tar / .tar.gz archive (read in place, with the safety limits of :class:`ArchiveLimits`).

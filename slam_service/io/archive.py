@@ -1,4 +1,4 @@
-"""Safe, read-only access to a sequence stored as a folder, .zip, .tar or .tar.gz (issue 2, section 3).
+"""Safe, read-only access to a sequence stored as a folder, .zip, .tar or .tar.gz.
 
 One interface, :class:`SequenceSource`, lists the regular files of the sequence and reads their bytes.
 Archives are read in place and never extracted. Everything that could make reading unsafe is refused
@@ -29,8 +29,7 @@ the whole stream is decompressed once (it has to be, to list and check the membe
 ``span`` bytes it does not need. ``span`` is ``max(1 MiB, compressed size / 1024)``, so the index of
 any archive holds at most ~1024 checkpoints (~40 MB, 4 % of the data below 1 GB); a 1 GB tar.gz costs
 one full decompression on open (~10 s) and then at most 1 MiB (~10 ms) of extra decompression per
-member read. Measured on the 48 MB 7-Scenes fragment: open 0.45 s, 806 member reads in random order
-1.8 s (2 ms each; with 4 MiB spans 9.8 s).
+member read (benchmarks/RESULTS.md has the times on a real sequence).
 """
 
 from __future__ import annotations

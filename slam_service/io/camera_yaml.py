@@ -1,4 +1,4 @@
-"""``camera.yaml``: the calibration of a sequence without one of its own (issue 2, section 3).
+"""``camera.yaml``: the calibration of a sequence without one of its own.
 
 The format is that of ``../shared/data/tum_7scenes_a/camera.yaml``::
 

@@ -1,4 +1,4 @@
-"""EuRoC / ASL sequences: cam0, cam1, imu0, state_groundtruth_estimate0 (issue 2, section 3).
+"""EuRoC / ASL sequences: cam0, cam1, imu0, state_groundtruth_estimate0.
 
 Layout (``mav0/`` or its contents at the root; ``../shared/tools/render_euroc`` writes the same)::
 

@@ -1,4 +1,4 @@
-"""KITTI odometry sequences: image_0/, image_1/, times.txt, calib.txt, poses.txt (issue 2, section 3).
+"""KITTI odometry sequences: image_0/, image_1/, times.txt, calib.txt, poses.txt.
 
 Layout (one sequence of the KITTI odometry benchmark, ``sequences/NN`` + ``poses/NN.txt``)::
 

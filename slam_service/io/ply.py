@@ -1,4 +1,4 @@
-"""PLY point clouds with optional RGB colours: writer and reader (issue 2, section 3).
+"""PLY point clouds with optional RGB colours: writer and reader.
 
 Written files hold one ``vertex`` element with ``x y z`` (``double`` or ``float``) and, with colours,
 ``uchar red green blue``; ``binary_little_endian`` by default, or ``ascii``. The reader accepts the

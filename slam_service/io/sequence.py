@@ -1,4 +1,4 @@
-"""A dataset sequence as one typed, time-ordered stream of measurements (issue 2, section 3).
+"""A dataset sequence as one typed, time-ordered stream of measurements.
 
 :func:`open_sequence` opens a folder or an archive (:mod:`slam_service.io.archive`), recognises its
 layout and hands it to the reader of that format (:mod:`.tum_rgbd`, :mod:`.euroc`, :mod:`.kitti`),

@@ -1,4 +1,4 @@
-"""Trajectory files: TUM, KITTI and EuRoC/ASL csv (DESIGN.md "Conventions"; issue 2, section 3).
+"""Trajectory files: TUM, KITTI and EuRoC/ASL csv (DESIGN.md "Conventions").
 
 The only code that reads or writes trajectory files. Quaternion order is converted here and nowhere
 else: TUM stores ``qx qy qz qw``, EuRoC csv ``q_w q_x q_y q_z``, the code ``(w, x, y, z)``.

@@ -1,4 +1,4 @@
-"""TUM RGB-D sequences: rgb.txt, depth.txt, groundtruth.txt and camera.yaml (issue 2, section 3).
+"""TUM RGB-D sequences: rgb.txt, depth.txt, groundtruth.txt and camera.yaml.
 
 Layout (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats)::
 

@@ -1,4 +1,4 @@
-"""Simulated point observations of the world's landmarks, with ground truth (issue 2, section 5).
+"""Simulated point observations of the world's landmarks, with ground truth.
 
 A landmark is observed by a camera at ``T_w_c`` when it projects into the image (``CameraModel.project``
 valid: in front, inside the distortion's valid region and the image; notes 2.1, errata 5), lies within

@@ -1,5 +1,5 @@
 """Ray-casting renderer of a :class:`~slam_service.sim.world.World` through our camera models
-(notes 2.2 un-projection, with distortion): mono, stereo and RGB-D images (issue 2, section 5).
+(notes 2.2 un-projection, with distortion): mono, stereo and RGB-D images.
 
 Per camera, once (:class:`CameraRenderer`): every pixel (or every sub-pixel sample when supersampling)
 is un-projected with ``CameraModel.unproject`` to a unit ray in the camera frame; the rays are fixed in

@@ -1,4 +1,4 @@
-"""A seeded simulated world: textured planes (a room, boxes) and landmark points (issue 2, section 5).
+"""A seeded simulated world: textured planes (a room, boxes) and landmark points.
 
 Geometry: every surface is a :class:`TexturedPlane`, a rectangle ``origin + a axis_u + b axis_v`` with
 ``0 <= a <= size[0]``, ``0 <= b <= size[1]``, seen from the side of its normal ``axis_u x axis_v``
