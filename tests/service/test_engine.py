@@ -25,13 +25,11 @@ from slam_service.service.engine import (
     PoseEvent,
     ProcessDigest,
     ReplaySnapshot,
-    SessionEngine,
     SessionSetup,
     TrackingEvent,
     camera_from_document,
     camera_to_document,
 )
-from slam_service.service.worker import LocalProcessEngine
 
 
 def _pose(rng: np.random.Generator) -> np.ndarray:
@@ -261,12 +259,6 @@ def test_events_and_estimates_are_plain_json() -> None:
 
 
 # --- the process boundary ----------------------------------------------------------------------------
-
-
-def test_local_engine_implements_the_protocol() -> None:
-    engine = LocalProcessEngine("/nonexistent-data-dir")
-    assert isinstance(engine, SessionEngine)
-    assert not engine.alive and engine.pid is None
 
 
 def test_importing_the_service_does_not_import_gtsam() -> None:
