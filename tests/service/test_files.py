@@ -254,7 +254,7 @@ def test_the_record_is_flushed_before_the_row_is_committed_without_a_wal_fsync(
     assert raw.execute("SELECT sha256 FROM frames WHERE seq = 0").fetchone()[0] == oracle_sha256(parts)
     raw.close()
     # The other writes of the store keep synchronous=FULL (the frame insert switches it back).
-    assert fs.store._holder().conn.execute("PRAGMA synchronous").fetchone()[0] == 2
+    assert fs.store.db.connection().execute("PRAGMA synchronous").fetchone()[0] == 2
 
 
 def _race(

@@ -1,0 +1,158 @@
+"""The ``frames`` table: the index of a session's frames, each part a span of its segment file
+(:mod:`slam_service.service.segment`; the files themselves are :mod:`slam_service.service.files`')."""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from typing import Literal
+
+from slam_service.service.store.database import Database
+from slam_service.service.store.errors import (
+    ConflictError,
+    FrameOrderConflict,
+    NotFoundError,
+    StoreError,
+    check_int,
+)
+from slam_service.service.store.schema import FRAME_PARTS
+from slam_service.service.store.sessions import require_session
+
+PutStatus = Literal["created", "duplicate"]
+
+
+@dataclass(frozen=True)
+class FramePart:
+    path: str  # relative to the data directory (files.DataDir)
+    size: int
+    offset: int = 0  # of the part's first byte in the file (segment.py)
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    session_id: str
+    seq: int
+    t_ns: int
+    sha256: str  # files.content_sha256 of the parts
+    parts: dict[str, FramePart]
+    committed_ns: int = 0
+
+
+def check_resend(stored: FrameRecord, new: FrameRecord) -> None:
+    """Raise :class:`ConflictError` unless ``new`` is a re-send of ``stored`` (an idempotent PUT)."""
+    problems = []
+    if stored.t_ns != new.t_ns:
+        problems.append(f"t_ns {new.t_ns} sent, {stored.t_ns} stored")
+    if set(stored.parts) != set(new.parts):
+        problems.append(f"parts {sorted(new.parts)} sent, {sorted(stored.parts)} stored")
+    if stored.sha256 != new.sha256:
+        problems.append(f"content sha256 {new.sha256[:16]}... sent, {stored.sha256[:16]}... stored")
+    if problems:
+        raise ConflictError(
+            f"frame seq {stored.seq} of session {stored.session_id!r} is already stored with different "
+            f"content ({'; '.join(problems)})"
+        )
+
+
+def _frame(row: sqlite3.Row) -> FrameRecord:
+    parts = {
+        p: FramePart(row[f"{p}_path"], row[f"{p}_bytes"], row[f"{p}_offset"])
+        for p in FRAME_PARTS
+        if row[f"{p}_path"] is not None
+    }
+    return FrameRecord(row["session_id"], row["seq"], row["t_ns"], row["sha256"], parts, row["committed_ns"])
+
+
+class Frames:
+    """The frame index in ``db``: a frame is committed once per (session, seq), in an open session."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+
+    def find_frame(self, session_id: str, seq: int) -> FrameRecord | None:
+        row = self.db.row("SELECT * FROM frames WHERE session_id = ? AND seq = ?", (session_id, seq))
+        return None if row is None else _frame(row)
+
+    def get_frame(self, session_id: str, seq: int) -> FrameRecord:
+        record = self.find_frame(session_id, seq)
+        if record is None:
+            raise NotFoundError(f"frame seq {seq} of session {session_id!r} not found")
+        return record
+
+    def commit_frame(
+        self,
+        frame: FrameRecord,
+        *,
+        in_order: bool = False,
+        timings: dict[str, float] | None = None,
+        sync: bool = True,
+    ) -> tuple[PutStatus, FrameRecord]:
+        """Insert ``frame`` unless its seq is taken; its files must already be durable and in place.
+
+        Same content at a taken seq -> ``("duplicate", stored)``; other content -> :class:`ConflictError`.
+        With ``in_order`` a new seq below the session's largest stored seq raises :class:`FrameOrderConflict`
+        (checked by the insert itself, so concurrent puts of one session commit in increasing seq order).
+        The insert is one autocommit statement (``Database.autocommit``, which fills ``timings``).
+        ``sync=False`` commits without the WAL fsync, for a frame whose segment record is already durable
+        and re-indexed by recovery (segment.py).
+        """
+        check_int(frame.seq, "frame seq")
+        check_int(frame.t_ns, "frame t_ns")
+        if "image" not in frame.parts or not set(frame.parts) <= set(FRAME_PARTS):
+            raise StoreError(
+                f"frame parts must be 'image' plus optional 'right'/'depth', got {sorted(frame.parts)}"
+            )
+        cols = [frame.parts.get(p) for p in FRAME_PARTS]
+        values = [v for c in cols for v in ((None, None, 0) if c is None else (c.path, c.size, c.offset))]
+        taken = "seq >= ?" if in_order else "seq = ?"
+        names = ", ".join(f"{p}_path, {p}_bytes, {p}_offset" for p in FRAME_PARTS)
+        sql = (
+            f"INSERT INTO frames (session_id, seq, t_ns, sha256, {names}, committed_ns) "
+            f"SELECT ?, ?, ?, ?, {', '.join('?' * 3 * len(FRAME_PARTS))}, ? "
+            "WHERE EXISTS (SELECT 1 FROM sessions WHERE id = ? AND state = 'open') "
+            f"AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND {taken})"
+        )
+        sid = frame.session_id
+        try:
+            with self.db.autocommit(sync=sync, timings=timings) as conn:
+                now = frame.committed_ns or self.db.now()
+                cur = conn.execute(
+                    sql, (sid, frame.seq, frame.t_ns, frame.sha256, *values, now, sid, sid, frame.seq)
+                )
+        except sqlite3.Error as e:
+            raise StoreError(
+                f"{self.db.path}: cannot insert frame seq {frame.seq} of session {sid!r}: {e}"
+            ) from e
+        if cur.rowcount == 1:
+            return "created", FrameRecord(sid, frame.seq, frame.t_ns, frame.sha256, frame.parts, now)
+        # Nothing inserted: say why (committed state, read after the fact).
+        stored = self.find_frame(sid, frame.seq)
+        if stored is not None:
+            check_resend(stored, frame)
+            return "duplicate", stored
+        state = require_session(self.db.connection(), sid)
+        if state != "open":
+            raise ConflictError(f"session {sid!r} is {state}: it accepts no more frames")
+        latest = self.last_frame_seq(sid)
+        if in_order and latest is not None and frame.seq < latest:
+            raise FrameOrderConflict(sid, frame.seq, latest)
+        raise StoreError(
+            f"frame seq {frame.seq} of session {sid!r} was not stored (a concurrent change); retry"
+        )
+
+    def list_frames(
+        self, session_id: str, *, after_seq: int = -1, limit: int | None = None
+    ) -> list[FrameRecord]:
+        """Frames with ``seq > after_seq`` in seq order (a worker's replay after a snapshot)."""
+        lim = "" if limit is None else f" LIMIT {check_int(limit, 'limit')}"
+        rows = self.db.rows(
+            f"SELECT * FROM frames WHERE session_id = ? AND seq > ? ORDER BY seq{lim}",
+            (session_id, after_seq),
+        )
+        return [_frame(r) for r in rows]
+
+    def frame_count(self, session_id: str) -> int:
+        return int(self.db.rows("SELECT COUNT(*) FROM frames WHERE session_id = ?", (session_id,))[0][0])
+
+    def last_frame_seq(self, session_id: str) -> int | None:
+        return self.db.rows("SELECT MAX(seq) FROM frames WHERE session_id = ?", (session_id,))[0][0]
