@@ -1,31 +1,19 @@
-"""The ``SessionEngine`` protocol and the small typed messages that cross its process boundary (issue 3,
-"Process model"; DESIGN.md, "Process model" and "Scale-out").
+"""The ``SessionEngine`` protocol and the small typed messages that cross its process boundary (DESIGN.md,
+"Process model" and "Scale-out").
 
-An engine runs one session's pipeline somewhere else than the API process (gtsam holds the GIL: DESIGN.md,
-"Measured"): a local worker process today (``worker.LocalProcessEngine``), a Ray actor later. What crosses
-the boundary is small: a frame is named by its ``seq`` (its bytes are already durable under the data dir
-and the engine reads them itself, ``files.FrameStore.read_frame``), and what comes back are poses, events,
-trajectories and landmark arrays, never image bytes.
+An engine runs one session's pipeline outside the API process (gtsam holds the GIL): a local worker
+process (``worker.LocalProcessEngine``), or later a remote actor. What crosses the boundary is small: a
+frame is named by its ``seq`` (its bytes are already durable under the data dir and the engine reads them
+itself, ``files.FrameStore.read_frame``), and what comes back are poses, events, trajectories and landmark
+arrays, never image bytes. Sample streams (IMU, odometry, GPS) need no message: they are durable rows of
+the store, which an engine reads itself (``store.Store.read_samples``).
 
-Sample streams (IMU, odometry, GPS) need no message: they are durable rows of the store, and an engine whose
-pipeline uses them reads the time range up to a frame's ``t_ns`` itself (``store.Store.read_samples``).
-
-Snapshots (``ReplaySnapshot``, "Option B"): the pipeline is deterministic (the same frames give the same
-trajectory, bit for bit, DESIGN.md "Layers"), so a snapshot records *what was processed* -- the last seq, a
-running sha256 digest of every frame's outcome, the event counter and the latest estimate (about 850 bytes
-of JSON) -- and a restore replays the logged frames; the digest proves that the replay reproduced the
-snapshot (``EngineStatus.restore_check``). Measured on 2026-12-14 (gtsam 4.3.0, 2 shared cores):
-
-- pickling the pipeline ("Option A") is not possible: ``NonlinearFactorGraph``, ``Values`` and ``Pose3``
-  pickle, but ``IncrementalFixedLagSmoother``, ``ISAM2``, ``ISAM2Params`` and ``cv2.ORB`` raise TypeError,
-  and unpickling a ``Cal3_S2Stereo`` aborts the process (SIGABRT in pybind11);
-- pickling all but those and rebuilding the smoother from its factors, linearisation point and timestamps
-  (0.2 s, 1.7-2.6 MB) is not the same state (iSAM2's Bayes tree and partial relinearisation are lost): on
-  7-Scenes (640x480 RGB-D), cut at frame 30 of 60 the trajectory moves by up to 1.8 mm, cut at 50 of 150
-  by up to 26 mm (6.1 mm RMS), beyond the 1 cm the service promises;
-- the replay runs at the pipeline's own speed: 150 7-Scenes frames replay in 6.9 s (21.7 fps; 22.3 fps live
-  in the worker, 20.7 fps offline in one process, same load) and give the identical trajectory. The cost
-  of a restore is therefore the session's length / ~20 fps (a worker start is ~1 s more).
+Snapshots are replay snapshots (``ReplaySnapshot``): the pipeline's state does not pickle (gtsam's iSAM2
+and OpenCV's detectors refuse) and rebuilding the smoother from its factors is not the same state. The
+pipeline is deterministic (DESIGN.md, "Layers"), so a snapshot records *what was processed* -- the last
+seq, a running digest of every frame's outcome, the event counter and the latest estimate -- and a restore
+replays the logged frames; the digest proves that the replay reproduced the snapshot
+(``EngineStatus.restore_check``).
 
 This module imports neither gtsam nor OpenCV: the API process imports it.
 """
@@ -103,7 +91,7 @@ def _rigid(value: Any, where: str) -> FloatArray:
 
 
 def camera_from_document(doc: Mapping[str, Any], where: str = "camera") -> tuple[CameraModel, FloatArray]:
-    """A camera of the issue-3 session JSON (model, width, height, intrinsics, distortion, T_b_c)."""
+    """A camera of the session JSON (model, width, height, intrinsics, distortion, T_b_c)."""
     model = _field(doc, "model", where)
     if model not in ("pinhole", "fisheye"):
         raise EngineError(f"{where}.model must be 'pinhole' or 'fisheye', got {model!r}")
@@ -144,7 +132,7 @@ def camera_from_document(doc: Mapping[str, Any], where: str = "camera") -> tuple
 
 
 def camera_to_document(camera: CameraModel, T_b_c: FloatArray) -> dict[str, Any]:
-    """The issue-3 JSON of a camera (the inverse of :func:`camera_from_document`)."""
+    """The session JSON of a camera (the inverse of :func:`camera_from_document`)."""
     d = camera.distortion
     if isinstance(d, RadTan):
         dist: dict[str, Any] = {"model": "radtan", "coefficients": [d.k1, d.k2, d.p1, d.p2, d.k3]}
@@ -470,7 +458,9 @@ class OpenRequest:
     setup: SessionSetup
     config: dict[str, Any] | None
     snapshot: bytes | None
-    log_path: str | None = None  # a warm spare's output goes to the session's log from now on (worker.py)
+    log_path: str | None = (
+        None  # a warm spare's output goes to the session's log from now on (worker/main.py)
+    )
     priority: tuple[int, bool] | None = None  # a warm spare lowers its priority now: (nice, background)
 
 
@@ -517,7 +507,7 @@ class Reply:
 
 @dataclass(frozen=True)
 class ReplaySnapshot:
-    """Option B snapshot (module docstring): the frames processed, their digest, the event counter and the
+    """A replay snapshot (module docstring): the frames processed, their digest, the event counter and the
     latest estimate. JSON on disk: small, safe to read, readable by people."""
 
     session_id: str
@@ -602,7 +592,7 @@ class ProcessDigest:
 
 @runtime_checkable
 class SessionEngine(Protocol):
-    """One session's pipeline, run out of the API process (issue 3, "Process model").
+    """One session's pipeline, run out of the API process (DESIGN.md, "Process model").
 
     ``open`` starts it (restoring ``snapshot`` if given: the frames up to its ``upto_seq`` are replayed
     from the store, then the caller ingests the frames logged after it); ``ingest`` tells it that frame

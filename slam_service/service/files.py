@@ -1,4 +1,4 @@
-"""The data directory and durable frame / snapshot files (issue 3, "Embedded default"; DESIGN.md, "Durability").
+"""The data directory and durable frame / snapshot files (DESIGN.md, "Process model").
 
 Layout under ``DATA_DIR``::
 
@@ -17,7 +17,7 @@ record whose row a power loss took. So an acknowledgement waits for one disk flu
 says why that count matters). Puts of one session are serialised (the segment's writer lock, held from
 the duplicate check to the row), so its records are in commit order; a put that fails after its append
 voids its record. A crash leaves at worst a torn last record, which recovery cuts off. Version-1 data
-directories (one file per part, offset 0) read as before.
+directories (one file per part, offset 0) are still read.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ _TMP_MARK: Final = ".tmp-"
 _SEQ_DIGITS: Final = 10
 SEGMENT_NAME: Final = "frames.seg"
 
-# The parts a frame of each sensor carries (issue 3: `image`, plus `right` or `depth` by sensor).
+# The parts a frame of each sensor carries: `image`, plus `right` or `depth` by sensor.
 SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
     "mono": frozenset({"image"}),
     "mono-inertial": frozenset({"image"}),

@@ -1,12 +1,11 @@
-"""API keys: create, verify, revoke, list (issue 3, "Security and bad input").
+"""API keys: create, verify, revoke, list.
 
 A key is ``sk_`` + ``secrets.token_urlsafe(32)`` (256 random bits), shown once by :meth:`KeyRing.create`
 and never stored. The store keeps a salted scrypt hash (``hashlib.scrypt``, parameters recorded per key)
 and, to find the row without hashing against every key, ``lookup`` = the first 16 hex digits of the key's
 sha256 (an index only; the proof is the scrypt hash, compared with :func:`hmac.compare_digest`).
 
-scrypt costs ~0.2 s on this machine, which a request cannot pay each time (p99 < 50 ms): a key verified
-once is remembered in memory by its sha256 (not reversible for a 256-bit secret), and every later request
+scrypt is slow by design, too slow for a request to pay each time: a key verified once is remembered in memory by its sha256 (not reversible for a 256-bit secret), and every later request
 still reads the row, so a revocation by another process (``slam-service keys revoke``) takes effect at once.
 
 Open mode: while no key has ever been created, requests need no key (sessions get owner ``None``). From

@@ -1,4 +1,4 @@
-"""Batch uploads as long-running operations (issue 3, "API": ``POST /v1/uploads``; AIP-151).
+"""Batch uploads as long-running operations (``POST /v1/uploads``; AIP-151).
 
 An upload is an archive (zip, tar, tar.gz of a TUM RGB-D, EuRoC or KITTI sequence) saved durably under the
 data directory, plus the sensor to run it with, an optional format and an optional camera.yaml. The
@@ -185,7 +185,7 @@ class StagedUpload:
 
 # ------------------------------------------------------------------------------------- the session setup
 def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
-    """The session setup JSON (issue 3, ``POST /v1/sessions``) of a sequence run with ``sensor``.
+    """The session setup JSON (``POST /v1/sessions``) of a sequence run with ``sensor``.
 
     Cameras, ``T_b_c`` and the depth encoding are those ``pipeline.run.sensor_setup`` gives the pipeline,
     so an upload tracks exactly as ``slam-service run`` on the same frames; an inertial sensor also needs

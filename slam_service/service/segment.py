@@ -1,5 +1,5 @@
-"""A session's frame segment: one append-only file holding every frame's parts (issue 3, "Embedded default":
-"a frame is acknowledged only after its bytes are fsynced and its row committed"; DESIGN.md, "Durability").
+"""A session's frame segment: one append-only file holding every frame's parts (DESIGN.md, "Process model":
+a frame is acknowledged only after its bytes are fsynced and its row committed).
 
 Each frame is one record, appended by one ``pwritev`` and made durable by one ``fdatasync``::
 
@@ -11,11 +11,9 @@ Each frame is one record, appended by one ``pwritev`` and made durable by one ``
 
 The record carries everything the frame's row in the index holds, so the segment, not the SQLite row, is
 what makes an acknowledged frame durable: the row is committed without its own WAL fsync and, should a
-power loss take it, start-up recovery re-indexes the record (:func:`scan`). That makes an acknowledgement
-one disk flush instead of four (two part files, their directory, the WAL). Why it matters on this
-machine: with both cores busy, every blocking disk flush waited about one 4 ms scheduler tick
-(``fdatasync`` of 580 kB: 1.0 ms with a core free, 4.0 ms median with two ``SCHED_IDLE`` spinners;
-a pipe round trip stayed at 0.02 ms), so the count of flushes per acknowledgement sets its latency.
+power loss take it, start-up recovery re-indexes the record (:func:`scan`). An acknowledgement thus waits
+for one disk flush instead of four (two part files, their directory, the WAL); on a loaded machine each
+blocking flush can wait for a scheduler tick, so the count of flushes sets the acknowledgement's latency.
 
 Writers of one segment are serialised: by a lock per file within the process (held by the caller across
 append, flush and row commit, so a session's records are in commit order) and by ``flock`` around the

@@ -1,4 +1,4 @@
-"""Run the HTTP service under uvicorn (issue 3, "Embedded default": ``slam-service serve``).
+"""Run the HTTP service under uvicorn (``slam-service serve``).
 
 This module sits in the service layer, below ``api`` (DESIGN.md, "Layers"), so it does not import the app:
 the caller builds it (``api.service_app.build_service_app(settings)``) and hands it over with the settings,

@@ -1,36 +1,26 @@
-"""``SessionManager``: the live sessions of the API process and their engines (issue 3, "Process model").
+"""``SessionManager``: the live sessions of the API process and their engines (DESIGN.md, "Process model").
 
-- Live sessions are capped (default ``os.cpu_count()``). Opening one more evicts the least recently used
+- Live sessions are capped (default ``os.cpu_count()``): opening one more evicts the least recently used
   idle session (no frame pending); when every live session is busy, :class:`CapacityError` (HTTP 503).
-- Idle sessions (no call for ``idle_timeout_s`` and nothing pending) are snapshotted and their worker stopped.
-- A worker that died (killed, crashed) is restarted and its session restored: the latest snapshot, then the
-  frames logged after it (``store.list_frames(after_seq=...)``). Snapshots are replay snapshots
-  (``engine.ReplaySnapshot``): the engine re-processes the snapshot's frames and checks that it reproduced
-  the snapshot's digest, so a restored session's trajectory is the uninterrupted one, bit for bit. A
-  session whose worker dies ``max_restarts`` times within ``restart_window_s`` (a frame that crashes the
-  pipeline would crash every replay) is marked ``failed``.
+  Idle sessions (no call for ``idle_timeout_s``, nothing pending) are snapshotted and their worker stopped.
+- A worker that died is restarted and its session restored: the latest snapshot (a replay snapshot,
+  ``engine.ReplaySnapshot``), then the frames logged after it, so a restored session's trajectory is the
+  uninterrupted one, bit for bit. A session whose worker dies ``max_restarts`` times within
+  ``restart_window_s`` (a frame that crashes the pipeline crashes every replay) is marked ``failed``.
 - Frames are processed in seq order, live and in a replay, so both give the same result: :meth:`put_frame`
-  stores a frame and ingests it under the session's lock, and refuses a new seq below the last stored one
+  stores and ingests a frame under the session's lock and refuses a seq below the last stored one
   (:class:`FrameOrderError`, HTTP 409).
-- Events (``engine.Event``) go to a per-session :class:`EventLog` that outlives engine restarts; a restored
-  engine re-emits the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID``
-  sees every event once.
-
-- Workers run below the API's priority (``worker.lower_priority``: nice ``worker_nice``, a scheduling
-  group of their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. The worker of a
-  batch upload's session (its id is its operation's) runs at ``batch_worker_nice`` (default 0) in its own
-  group: an upload is one job its client waits for as a whole, the same job as an offline ``slam-service
-  run`` (nice 0), and at nice +10 its group would yield the CPUs to every other process of the machine
-  (a group at +10 weighs 110 against 1024). On the shared 2-core machine the batch comparison of
-  ``benchmarks/bench_service.py`` did not separate the two (per-pair overheads spread over -19..+52 % at
-  +10 and -6..+50 % at 0, with the other load coming and going). A warm spare
-  worker (``worker.SparePool``, ``warm_spares``) is kept spawned, pipeline imported, so that a session
-  starts in a ready process.
-- The API's hook :meth:`frame_committed` only queues the frame: the hand-over to the worker (which may open,
-  restore or evict sessions, seconds of work) runs in background threads, in seq order per session, so an
-  acknowledgement never waits on a worker. A frame that cannot be handed over now (the cap is reached,
-  the session failed) stays durable and is processed when the session is next live; that is logged in
-  one line per session until it is live again, not per frame.
+- Events go to a per-session :class:`EventLog` that outlives engine restarts; a restored engine re-emits
+  the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID`` sees each once.
+- Workers run below the API's priority (``worker.priority``: nice ``worker_nice``, a scheduling group of
+  their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. A batch upload's worker
+  (its session id is its operation's) runs at ``batch_worker_nice`` (default 0): an upload is one job its
+  client waits for as a whole, like an offline ``slam-service run``, and a group at +10 would yield the
+  CPUs to every other process of the machine. A warm spare worker (``worker.SparePool``) is kept ready.
+- :meth:`frame_committed`, the API's hook, only queues the frame: the hand-over to the worker (which may
+  open, restore or evict sessions) runs in background threads, in seq order per session, so an
+  acknowledgement never waits on a worker. A frame that cannot be handed over now (cap reached, session
+  failed) stays durable and is processed when the session is next live, logged once per episode.
 
 Calls block (engine round trips, fsync): the asyncio API calls them through ``asyncio.to_thread``.
 ``maintain()`` does the periodic work (restarts, evictions, snapshots); ``start()`` runs it in a thread.

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing.connection
 import os
 import signal
 import threading
-import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -467,10 +467,12 @@ def sequence(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Trajectory
     return out, pipeline.trajectory()
 
 
-def _wait_dead(engine: SessionEngine) -> None:
-    deadline = time.monotonic() + 30
-    while engine.alive and time.monotonic() < deadline:
-        time.sleep(0.05)
+def _wait_dead(engine: LocalProcessEngine) -> None:
+    """Until the killed worker has exited and its engine's reader has recorded why (no polling)."""
+    assert engine.sentinel is not None and engine._reader is not None
+    assert multiprocessing.connection.wait([engine.sentinel], timeout=60)
+    engine._reader.join(timeout=60)
+    assert not engine.alive
 
 
 def test_sigkill_mid_stream_restores_the_uninterrupted_trajectory(

@@ -7,7 +7,7 @@ fairly between groups first, so a worker left in the API's group would spend the
 API's threads would wait behind the other groups of the machine even with the worker niced; (2) adds
 ``nice`` to its niceness; (3) puts every thread in ``SCHED_IDLE``, so within a group a waking API thread
 always takes the CPU first. None of this needs a privilege; on an idle machine a worker runs as fast as
-any. A worker in its own session no longer gets the terminal's SIGINT: it exits when its parent's pipe
+any. A worker in its own session does not get the terminal's SIGINT: it exits when its parent's pipe
 closes.
 """
 
