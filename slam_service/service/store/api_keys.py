@@ -6,8 +6,9 @@ from __future__ import annotations
 import sqlite3
 from dataclasses import dataclass, field
 
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import ConflictError, NotFoundError
+from slam_service.service.store.rows import record
 
 
 @dataclass(frozen=True)
@@ -27,23 +28,11 @@ class ApiKeyRecord:
 
 
 def _api_key(row: sqlite3.Row) -> ApiKeyRecord:
-    return ApiKeyRecord(
-        row["id"],
-        row["name"],
-        row["created_ns"],
-        row["revoked_ns"],
-        row["lookup"],
-        row["kdf"],
-        row["salt"],
-        row["hash"],
-    )
+    return record(ApiKeyRecord, row)
 
 
-class ApiKeys:
+class ApiKeys(Aggregate):
     """The API keys in ``db``; a revoked key stays (its id is never reused)."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def insert_api_key(
         self, key_id: str, name: str, *, lookup: str, kdf: str, salt: bytes, hash: bytes

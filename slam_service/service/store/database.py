@@ -186,3 +186,10 @@ class Database:
 
     def schema_version(self) -> int:
         return schema.schema_version(self)
+
+
+class Aggregate:
+    """The SQL of one kind of record (sessions, frames...) over a database: what an aggregate holds."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db

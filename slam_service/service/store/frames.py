@@ -7,7 +7,7 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Literal
 
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import (
     ConflictError,
     FrameOrderConflict,
@@ -15,6 +15,7 @@ from slam_service.service.store.errors import (
     StoreError,
     check_int,
 )
+from slam_service.service.store.rows import record
 from slam_service.service.store.schema import FRAME_PARTS
 from slam_service.service.store.sessions import require_session
 
@@ -60,14 +61,11 @@ def _frame(row: sqlite3.Row) -> FrameRecord:
         for p in FRAME_PARTS
         if row[f"{p}_path"] is not None
     }
-    return FrameRecord(row["session_id"], row["seq"], row["t_ns"], row["sha256"], parts, row["committed_ns"])
+    return record(FrameRecord, row, parts=parts)
 
 
-class Frames:
+class Frames(Aggregate):
     """The frame index in ``db``: a frame is committed once per (session, seq), in an open session."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def find_frame(self, session_id: str, seq: int) -> FrameRecord | None:
         row = self.db.row("SELECT * FROM frames WHERE session_id = ? AND seq = ?", (session_id, seq))

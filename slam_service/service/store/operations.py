@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final, Literal
 
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import ConflictError, NotFoundError, StoreError
 from slam_service.service.store.rows import (
     ANY_OWNER,
@@ -19,6 +19,7 @@ from slam_service.service.store.rows import (
     json_load,
     owner_clause,
     owner_text,
+    record,
 )
 from slam_service.service.store.sessions import require_session
 
@@ -46,26 +47,18 @@ class OperationRecord:
 
 
 def _operation(row: sqlite3.Row) -> OperationRecord:
-    return OperationRecord(
-        row["id"],
-        row["kind"],
-        row["owner_key_id"],
-        row["session_id"],
-        row["state"],
-        json.loads(row["metadata_json"]),
-        json_load(row["response_json"]),
-        json_load(row["error_json"]),
-        bool(row["cancel_requested"]),
-        row["created_ns"],
-        row["updated_ns"],
+    return record(
+        OperationRecord,
+        row,
+        metadata=json.loads(row["metadata_json"]),
+        response=json_load(row["response_json"]),
+        error=json_load(row["error_json"]),
+        cancel_requested=bool(row["cancel_requested"]),
     )
 
 
-class Operations:
+class Operations(Aggregate):
     """Operations in ``db``, visible per owner; an unfinished one is updated, a finished one is final."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def create_operation(
         self,

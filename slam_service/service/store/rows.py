@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
-from typing import Any, Final, Literal
+import sqlite3
+from typing import Any, Final, Literal, TypeVar
 
 from slam_service.service.store.errors import StoreError
 
@@ -48,3 +50,13 @@ def json_dump(value: Any, what: str) -> str:
 
 def json_load(text: str | None) -> Any:
     return None if text is None else json.loads(text)
+
+
+R = TypeVar("R")
+
+
+def record(cls: type[R], row: sqlite3.Row, **decoded: Any) -> R:
+    """The record dataclass ``cls`` of a row whose columns are named as its fields; ``decoded`` gives the
+    fields stored in another form (a JSON column, a flag)."""
+    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+    return cls(**{f.name: decoded[f.name] if f.name in decoded else row[f.name] for f in fields})

@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import INT64_MAX, ConflictError, StoreError, check_int
 from slam_service.service.store.schema import SAMPLE_COLUMNS
 from slam_service.service.store.sessions import require_open
@@ -38,11 +38,8 @@ class AppendResult:
     duplicates: int
 
 
-class SampleLogs:
+class SampleLogs(Aggregate):
     """The sample logs in ``db``, one per stream (``SAMPLE_COLUMNS`` names each stream's values)."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def append_samples(
         self, session_id: str, stream: SampleStream, t_ns: ArrayLike, values: ArrayLike

@@ -9,9 +9,9 @@ from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
 from slam_service.messages import SensorKind
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import ConflictError, NotFoundError, StoreError, check_int
-from slam_service.service.store.rows import OwnerFilter, json_dump, owner_clause, owner_text
+from slam_service.service.store.rows import OwnerFilter, json_dump, owner_clause, owner_text, record
 from slam_service.service.store.schema import SESSION_ID_PATTERN
 
 SessionState = Literal["open", "closed", "failed"]
@@ -44,22 +44,11 @@ def require_open(conn: sqlite3.Connection, session_id: str, what: str) -> None:
 
 
 def _session(row: sqlite3.Row) -> SessionRecord:
-    return SessionRecord(
-        row["id"],
-        row["owner_key_id"],
-        row["sensor"],
-        json.loads(row["setup_json"]),
-        row["state"],
-        row["created_ns"],
-        row["updated_ns"],
-    )
+    return record(SessionRecord, row, setup=json.loads(row["setup_json"]))
 
 
-class Sessions:
+class Sessions(Aggregate):
     """Sessions in ``db``, visible per owner (an API key id, ``None`` for open mode, or ``ANY_OWNER``)."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def create_session(
         self,

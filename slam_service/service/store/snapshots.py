@@ -6,8 +6,9 @@ import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from slam_service.service.store.database import Database
+from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import NotFoundError, check_int
+from slam_service.service.store.rows import record
 from slam_service.service.store.sessions import require_session
 
 
@@ -22,16 +23,11 @@ class SnapshotRecord:
 
 
 def _snapshot(row: sqlite3.Row) -> SnapshotRecord:
-    return SnapshotRecord(
-        *(row[k] for k in ("session_id", "upto_seq", "path", "size", "sha256", "created_ns"))
-    )
+    return record(SnapshotRecord, row)
 
 
-class Snapshots:
+class Snapshots(Aggregate):
     """The snapshot index in ``db`` (the files are files.FrameStore's)."""
-
-    def __init__(self, db: Database) -> None:
-        self.db = db
 
     def commit_snapshot(
         self, session_id: str, upto_seq: int, path: str, size: int, sha256: str, publish: Callable[[], None]

@@ -1,4 +1,4 @@
-"""service.store: the Store facade gives every aggregate's methods under their names, over one database
+"""service.store: Store is every aggregate at once, over one database
 (a session's deletion cascades through the other aggregates' tables), and holds under threads."""
 
 from __future__ import annotations
@@ -23,15 +23,24 @@ def _frame(session_id: str, seq: int, sha: str = "ab" * 32, t_ns: int = 5) -> Fr
     return FrameRecord(session_id, seq, t_ns, sha, {"image": FramePart(f"f/{seq}.image.png", 3)})
 
 
-@pytest.mark.parametrize("aggregate", [Sessions, Frames, SampleLogs, Snapshots, Operations, ApiKeys])
-def test_every_public_method_of_an_aggregate_is_the_stores(store: Store, aggregate: type) -> None:
-    """A method added to an aggregate and not to the facade fails here."""
-    names = [n for n, _ in inspect.getmembers(aggregate, inspect.isfunction) if not n.startswith("_")]
-    assert names
-    for name in names:
-        method = getattr(store, name)
-        assert isinstance(method.__self__, aggregate) and method.__self__.db is store.db, name
-        assert method.__func__ is getattr(aggregate, name), name
+_AGGREGATES = (Sessions, Frames, SampleLogs, Snapshots, Operations, ApiKeys)
+
+
+def test_the_aggregates_share_no_name_so_the_store_has_each_ones_methods(store: Store) -> None:
+    """Store is all the aggregates at once: a name two of them defined would silently be the first's."""
+    owners: dict[str, type] = {}
+    for aggregate in _AGGREGATES:
+        own = set(vars(aggregate)) - {"__init__", "__doc__", "__module__", "__dict__", "__weakref__"}
+        own -= {n for n in own if n.startswith("__")}
+        assert own, aggregate
+        for name in own:
+            assert name not in owners, f"{name} is both {owners[name].__name__}'s and {aggregate.__name__}'s"
+            owners[name] = aggregate
+            assert getattr(type(store), name) is vars(aggregate)[name]
+    assert owners["commit_frame"] is Frames and owners["revoke_api_key"] is ApiKeys
+    for aggregate in _AGGREGATES:  # each holds only its database, which Store gives them all at once
+        assert list(inspect.signature(aggregate.__init__).parameters) == ["self", "db"]
+    assert all(isinstance(store, a) for a in _AGGREGATES) and store.db.path == store.path
 
 
 def test_session_round_trip_state_and_delete_cascade(store: Store) -> None:
