@@ -262,10 +262,12 @@ def test_events_and_estimates_are_plain_json() -> None:
 
 
 def test_importing_the_service_does_not_import_gtsam() -> None:
-    """The API process imports these modules; gtsam (and OpenCV) load only in workers (DESIGN.md)."""
+    """The API process imports these modules (a package imports all its modules); gtsam (and OpenCV) load
+    only in workers (DESIGN.md)."""
     code = (
         "import sys\n"
         "import slam_service.service.engine, slam_service.service.worker, slam_service.service.sessions\n"
+        "import slam_service.service.store, slam_service.service.files, slam_service.service.keys\n"
         "print(sorted(m for m in ('gtsam', 'cv2', 'slam_service.pipeline.slam') if m in sys.modules))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
