@@ -135,7 +135,9 @@ class FakeEngine:
         return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
 
     def keyframe_map(self) -> KeyframeMap:
-        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
+        raise EngineError(
+            "the fake engine keeps no keyframes (the real one: tests/service/worker/test_child_session.py)"
+        )
 
     def snapshot(self) -> Snapshot:
         self._check()
