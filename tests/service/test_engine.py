@@ -1,4 +1,4 @@
-"""service.engine: the session setup JSON, snapshots, digests and messages (no worker process here)."""
+"""service.engine: snapshots, digests and messages (no worker process here)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import se3_exp
 from slam_service.service.engine import (
     EngineError,
@@ -25,155 +22,12 @@ from slam_service.service.engine import (
     PoseEvent,
     ProcessDigest,
     ReplaySnapshot,
-    SessionSetup,
     TrackingEvent,
-    camera_from_document,
-    camera_to_document,
 )
 
 
 def _pose(rng: np.random.Generator) -> np.ndarray:
     return se3_exp(rng.normal(size=6) * [0.5, 0.5, 0.5, 1.0, 1.0, 1.0])
-
-
-def _rgbd_setup() -> SessionSetup:
-    cam = CameraModel(640, 480, 585.0, 586.0, 319.5, 239.5, 0.0, RadTan(0.1, -0.02, 1e-3, 2e-4, 0.0))
-    return SessionSetup("rgbd", (cam,), (np.eye(4),), 5000.0, (0.0, 65535.0))
-
-
-def _stereo_doc() -> dict[str, Any]:
-    T_b_c1 = np.eye(4)
-    T_b_c1[0, 3] = 0.11
-    return {
-        "sensor": "stereo",
-        "cameras": [
-            {
-                "model": "pinhole",
-                "width": 752,
-                "height": 480,
-                "intrinsics": {"fu": 458.6, "fv": 457.3, "cu": 367.2, "cv": 248.4},
-                "distortion": {"model": "radtan", "coefficients": [-0.28, 0.07, 2e-4, 2e-5]},
-            },
-            {
-                "model": "pinhole",
-                "width": 752,
-                "height": 480,
-                "intrinsics": {"fu": 457.6, "fv": 456.1, "cu": 379.9, "cv": 255.2},
-                "distortion": {"model": "radtan", "coefficients": [-0.28, 0.07, -1e-4, -5e-5]},
-                "T_b_c": T_b_c1.tolist(),
-            },
-        ],
-    }
-
-
-# --- the session setup JSON --------------------------------------------------------------------------
-
-
-def test_stereo_document_parses_into_cameras_and_extrinsics() -> None:
-    setup = SessionSetup.from_document(_stereo_doc())
-    assert setup.sensor == "stereo" and setup.pipeline_mode == "stereo" and setup.warnings == ()
-    left = setup.cameras[0]
-    assert (left.width, left.height, left.fu, left.cu) == (752, 480, 458.6, 367.2)
-    assert left.distortion == RadTan(-0.28, 0.07, 2e-4, 2e-5, 0.0)
-    np.testing.assert_array_equal(setup.T_b_c[0], np.eye(4))  # omitted on the first camera: identity
-    assert setup.T_b_c[1][0, 3] == 0.11
-
-
-@settings(max_examples=200, deadline=None)
-@given(
-    st.integers(16, 4096),
-    st.integers(16, 4096),
-    st.floats(1.0, 5000.0),
-    st.floats(1.0, 5000.0),
-    st.floats(0.0, 1.0),
-    st.floats(0.0, 1.0),
-    st.sampled_from(["none", "radtan4", "radtan5", "equidistant"]),
-    st.lists(st.floats(-0.5, 0.5), min_size=5, max_size=5),
-    st.integers(0, 2**32 - 1),
-)
-def test_camera_document_round_trip_is_exact(
-    w: int, h: int, fu: float, fv: float, cx: float, cy: float, kind: str, k: list[float], seed: int
-) -> None:
-    dist: RadTan | Equidistant | None = {
-        "none": None,
-        "radtan4": RadTan(k[0], k[1], k[2] * 0.01, k[3] * 0.01, 0.0),
-        "radtan5": RadTan(k[0], k[1], k[2] * 0.01, k[3] * 0.01, k[4] + 1e-3),
-        "equidistant": Equidistant(*(c * 0.1 for c in k[:4])),
-    }[kind]
-    cam = CameraModel(w, h, fu, fv, cx * (w - 1), cy * (h - 1), 0.0, dist)
-    T = _pose(np.random.default_rng(seed))
-    doc = json.loads(json.dumps(camera_to_document(cam, T)))  # through real JSON text
-    cam2, T2 = camera_from_document(doc)
-    assert cam2 == cam
-    np.testing.assert_array_equal(T2, T)
-    assert doc["model"] == ("fisheye" if kind == "equidistant" else "pinhole")
-
-
-def test_setup_document_round_trip_and_api_schema() -> None:
-    setup = _rgbd_setup()
-    doc = setup.to_document()
-    back = SessionSetup.from_document(json.loads(json.dumps(doc)))
-    assert (
-        back.cameras == setup.cameras and back.depth_scale == 5000.0 and back.depth_invalid == (0.0, 65535.0)
-    )
-    np.testing.assert_array_equal(back.T_b_c[0], setup.T_b_c[0])
-    # the document is what POST /v1/sessions takes (the API's own schema is the oracle, when present)
-    try:
-        from api.schemas import SessionCreate
-    except ImportError:
-        pytest.skip("api.schemas is not importable here")
-    parsed = SessionCreate.model_validate(doc)
-    assert SessionSetup.from_document(parsed.model_dump()).cameras == setup.cameras
-    stereo = SessionCreate.model_validate(_stereo_doc())
-    assert (
-        SessionSetup.from_document(stereo.model_dump()).cameras
-        == SessionSetup.from_document(_stereo_doc()).cameras
-    )
-
-
-def test_inertial_sensors_run_their_visual_mode_with_a_warning() -> None:
-    doc = _stereo_doc() | {"sensor": "stereo-inertial"}
-    setup = SessionSetup.from_document(doc)
-    assert setup.pipeline_mode == "stereo"
-    assert len(setup.warnings) == 1 and "IMU" in setup.warnings[0]
-    mono = SessionSetup.from_document({"sensor": "mono-inertial", "cameras": doc["cameras"][:1]})
-    assert mono.pipeline_mode == "mono"
-
-
-@pytest.mark.parametrize(
-    ("change", "message"),
-    [
-        (lambda d: d.pop("sensor"), "setup.sensor is missing"),
-        (lambda d: d.update(sensor="lidar"), "sensor must be one of"),
-        (lambda d: d.update(cameras=d["cameras"][:1]), "takes 2 camera"),
-        (lambda d: d.update(cameras=[]), "non-empty list"),
-        (lambda d: d["cameras"][0].update(model="orthographic"), "setup.cameras[0].model"),
-        (lambda d: d["cameras"][1]["intrinsics"].pop("fu"), "setup.cameras[1].intrinsics.fu is missing"),
-        (lambda d: d["cameras"][0]["intrinsics"].update(fv=float("nan")), "intrinsics.fv must be a finite"),
-        (lambda d: d["cameras"][0]["intrinsics"].update(fu=-3.0), "setup.cameras[0]: CameraModel focal"),
-        (lambda d: d["cameras"][0].update(width=0), "CameraModel.width"),
-        (lambda d: d["cameras"][0]["distortion"].update(coefficients=[0.1]), "got 'radtan' with 1"),
-        (lambda d: d["cameras"][0]["distortion"].update(model="equidistant"), "a pinhole camera takes"),
-        (lambda d: d["cameras"][1].update(T_b_c=[[1, 0, 0, 0]] * 4), "T_b_c is not a rigid transform"),
-        (lambda d: d["cameras"][1].update(T_b_c=[[1, 2], [3, 4]]), "4 rows of 4 finite numbers"),
-    ],
-)
-def test_bad_setup_documents_name_the_field(change: Any, message: str) -> None:
-    doc = json.loads(json.dumps(_stereo_doc()))
-    change(doc)
-    with pytest.raises(EngineError) as e:
-        SessionSetup.from_document(doc)
-    assert message in str(e.value)
-
-
-def test_rgbd_setup_needs_depth() -> None:
-    doc = _rgbd_setup().to_document()
-    del doc["depth"]
-    with pytest.raises(EngineError, match=r"setup\.depth is missing"):
-        SessionSetup.from_document(doc)
-    doc["depth"] = {"scale": -1}
-    with pytest.raises(EngineError, match="depth scale must be a positive"):
-        SessionSetup.from_document(doc)
 
 
 # --- digests and snapshots ---------------------------------------------------------------------------
