@@ -12,13 +12,15 @@ from slam_service.frontend.observer import ObserveError, SensorSetup
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.messages import Frame, ImageRef
 from slam_service.sim.render import CameraRenderer
-from tests.frontend.observer_scenes import frame, plane_world
+from tests.frontend.scenes import frame, plane_world
 
 CAM = CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0, distortion=RadTan(-0.1, 0.01, 1e-4, -2e-4))
 
 
 def test_the_observation_is_the_grey_image_and_its_features_without_depth() -> None:
-    world, _n = plane_world(np.random.default_rng(1), np.array([0.0, 0.0, 3.0]), 20.0)
+    world, _n = plane_world(
+        np.random.default_rng(1), np.array([0.0, 0.0, 3.0]), 20.0, colour_lo=(0.1, 0.3, 0.2)
+    )
     bgr = CameraRenderer(CAM).render(world, np.eye(4), colour=True).image
     cfg = PipelineConfig.model_validate({"features": {"max_features": 400}})
     obs = MonoObserver(SensorSetup("mono", (CAM,), (np.eye(4),)), cfg).observe(frame(4, bgr))

@@ -16,7 +16,7 @@ from slam_service.frontend.observer import ObserveError, SensorSetup
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.messages import Frame
 from slam_service.sim.render import CameraRenderer
-from tests.frontend.observer_scenes import frame, plane_depth, plane_world, png
+from tests.frontend.scenes import frame, plane_depth, plane_world, png
 
 CAM = CameraModel(320, 240, 260.0, 258.0, 158.0, 121.0, distortion=RadTan(-0.05, 0.01))
 
@@ -27,7 +27,7 @@ def _setup(scale: float = 5000.0) -> SensorSetup:
 
 def test_features_take_the_plane_depth_the_pinhole_pixel_and_the_virtual_column() -> None:
     centre = np.array([0.2, 0.0, 2.5])
-    world, normal = plane_world(np.random.default_rng(3), centre, 30.0)
+    world, normal = plane_world(np.random.default_rng(3), centre, 30.0, colour_lo=(0.1, 0.3, 0.2))
     view = CameraRenderer(CAM).render(world, np.eye(4), colour=True, depth=True)
     assert view.depth is not None
     raw = np.rint(view.depth * 5000.0).astype(np.uint16)  # TUM's 16-bit depth, 5000 per metre

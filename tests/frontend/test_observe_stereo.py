@@ -7,28 +7,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from slam_service.config import PipelineConfig
 from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, SensorSetup
 from slam_service.frontend.stereo import stereo_rectify_from_body
-from slam_service.geometry.camera import CameraModel, RadTan
+from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import Frame
 from slam_service.sim.render import CameraRenderer
-from tests.frontend.observer_scenes import frame, plane_depth, plane_world, png
+from tests.frontend.scenes import euroc_camera, frame, plane_depth, plane_world, png
 
 PINHOLE = CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0)
 T_B_C1 = np.array([[1.0, 0, 0, 0.12], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
-
-
-def _euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
-    y = yaml.safe_load(path.read_text())
-    fu, fv, cu, cv = y["intrinsics"]
-    w, h = y["resolution"]
-    cam = CameraModel(w, h, fu, fv, cu, cv, distortion=RadTan(*y["distortion_coefficients"]))
-    return cam, np.asarray(y["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
 
 
 def _depth_errors(obs: StereoObserver, setup: SensorSetup, matcher: str) -> np.ndarray:
@@ -66,8 +57,8 @@ def test_an_ideal_pair_measures_the_plane(matcher: str) -> None:
 @pytest.mark.shared_data
 @pytest.mark.parametrize("matcher", ["descriptor", "klt"])
 def test_a_rendered_euroc_pair_is_rectified_and_measures_the_plane(shared_data: Path, matcher: str) -> None:
-    cam0, T_b_c0 = _euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
-    cam1, T_b_c1 = _euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
+    cam0, T_b_c0 = euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
+    cam1, T_b_c1 = euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
     setup = SensorSetup("stereo", (cam0, cam1), (T_b_c0, T_b_c1))
     cfg = PipelineConfig.model_validate({"tracking": {"stereo": {"matcher": matcher}}})
     obs = StereoObserver(setup, cfg)

@@ -8,7 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import yaml
 from pydantic import ValidationError
 
 from slam_service.config import DetectorConfig, StereoKltConfig, StereoMatchConfig
@@ -22,30 +21,20 @@ from slam_service.frontend.stereo import (
     stereo_rectify,
     stereo_rectify_from_body,
 )
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraModel, Equidistant
 from slam_service.geometry.lie import make_se3, se3_inverse, so3_exp, transform_points
 from slam_service.sim.render import CameraRenderer
-from slam_service.sim.world import TexturedPlane, World, surface_texture
+from slam_service.sim.world import surface_texture
+from tests.frontend.scenes import euroc_camera, plane_world
 
 # the detector's pyramid scale, which the descriptor matcher's octaves are in
 SCALE = DetectorConfig().orb_scale_factor
 
 
-def _euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
-    """CameraModel and T_b_c (EuRoC T_BS) of one ../shared/data/euroc_v102/camX/sensor.yaml."""
-    y = yaml.safe_load(path.read_text())
-    fu, fv, cu, cv = y["intrinsics"]
-    w, h = y["resolution"]
-    assert y["distortion_model"] == "radial-tangential"
-    cam = CameraModel(w, h, fu, fv, cu, cv, distortion=RadTan(*y["distortion_coefficients"]))
-    T = np.asarray(y["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
-    return cam, T
-
-
 @pytest.fixture(scope="module")
 def euroc(shared_data: Path) -> tuple[CameraModel, np.ndarray, CameraModel, np.ndarray, RectifiedStereo]:
-    cam0, T_b_c0 = _euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
-    cam1, T_b_c1 = _euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
+    cam0, T_b_c0 = euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
+    cam1, T_b_c1 = euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
     return cam0, T_b_c0, cam1, T_b_c1, stereo_rectify_from_body(cam0, T_b_c0, cam1, T_b_c1)
 
 
@@ -211,19 +200,6 @@ def test_left_right_check_rejects_a_wrong_disparity() -> None:
     assert bad.mean() < 0.1
 
 
-def _plane_world(
-    rng: np.random.Generator, centre: np.ndarray, normal_tilt_deg: float
-) -> tuple[World, np.ndarray]:
-    a = np.radians(normal_tilt_deg)
-    axis_u = np.array([np.cos(a), 0.0, np.sin(a)])
-    axis_v = np.array([0.0, -1.0, 0.0])
-    size = (12.0, 9.0)
-    tex = surface_texture((900, 1200), rng, 0.01)
-    origin = centre - 0.5 * size[0] * axis_u - 0.5 * size[1] * axis_v
-    plane = TexturedPlane(origin, axis_u, axis_v, size, tex)
-    return World((plane,), np.zeros((0, 3)), np.zeros(0, np.int64)), np.cross(axis_u, axis_v)
-
-
 @pytest.mark.shared_data
 def test_matching_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # type: ignore[no-untyped-def]
     """Render the raw (distorted) EuRoC pair of a slanted textured plane, rectify with our tables,
@@ -231,7 +207,7 @@ def test_matching_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # 
     cam0, T_b_c0, cam1, T_b_c1, rs = euroc
     rng = np.random.default_rng(8)
     centre = np.array([0.0, 0.0, 3.0])
-    world, normal = _plane_world(rng, centre, 25.0)
+    world, normal = plane_world(rng, centre, 25.0)
     T_w_c0 = np.eye(4)  # world = cam0 frame
     T_w_c1 = se3_inverse(T_b_c0) @ T_b_c1
     img0 = CameraRenderer(cam0).render(world, T_w_c0).image
@@ -338,7 +314,7 @@ def test_klt_on_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # ty
     cam0, T_b_c0, cam1, T_b_c1, rs = euroc
     rng = np.random.default_rng(8)
     centre = np.array([0.0, 0.0, 3.0])
-    world, normal = _plane_world(rng, centre, 25.0)
+    world, normal = plane_world(rng, centre, 25.0)
     img0 = CameraRenderer(cam0).render(world, np.eye(4)).image
     img1 = CameraRenderer(cam1).render(world, se3_inverse(T_b_c0) @ T_b_c1).image
     left, right = rs.rectify(img0, img1)
