@@ -17,7 +17,7 @@ import numpy as np
 
 from slam_service.config import PipelineConfig
 from slam_service.frontend.features import Features
-from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, decode_image
+from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, decode_image, required_part
 from slam_service.frontend.rgbd import DepthOptions, rgbd_measurements
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.geometry.camera import CameraModel
@@ -53,14 +53,13 @@ class RgbdObserver(Observer):
         self.rig = Rig("stereo", self.camera, baseline)
 
     def observe(self, frame: Frame) -> FrameObservation:
-        if frame.depth is None:
-            raise ObserveError(f"frame {frame.seq} ({frame.image.name}): RGB-D frame without a depth image")
+        depth_ref = required_part(frame, frame.depth, "RGB-D frame without a depth image")
         t0 = time.perf_counter()
         img = decode_image(frame.image.load(), cv2.IMREAD_COLOR, frame.image.name)
-        depth_img = decode_image(frame.depth.load(), cv2.IMREAD_UNCHANGED, frame.depth.name)
+        depth_img = decode_image(depth_ref.load(), cv2.IMREAD_UNCHANGED, depth_ref.name)
         if depth_img.ndim != 2:
             raise ObserveError(
-                f"{frame.depth.name}: depth image must have one channel, got shape {depth_img.shape}"
+                f"{depth_ref.name}: depth image must have one channel, got shape {depth_img.shape}"
             )
         gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         t0 = self._lap("decode", t0)

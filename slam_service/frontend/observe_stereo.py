@@ -20,7 +20,7 @@ import cv2
 
 from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector
-from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, decode_image
+from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, decode_image, required_part
 from slam_service.frontend.stereo import match_stereo, match_stereo_klt, stereo_rectify_from_body
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.messages import Frame
@@ -53,11 +53,10 @@ class StereoObserver(Observer):
         return self._right
 
     def observe(self, frame: Frame) -> FrameObservation:
-        if frame.right is None:
-            raise ObserveError(f"frame {frame.seq} ({frame.image.name}): stereo frame without a right image")
+        right_ref = required_part(frame, frame.right, "stereo frame without a right image")
         t0 = time.perf_counter()
         left = decode_image(frame.image.load(), cv2.IMREAD_GRAYSCALE, frame.image.name)
-        right = decode_image(frame.right.load(), cv2.IMREAD_GRAYSCALE, frame.right.name)
+        right = decode_image(right_ref.load(), cv2.IMREAD_GRAYSCALE, right_ref.name)
         t0 = self._lap("decode", t0)
         left, right = self.stereo.rectify(left, right)
         fu, baseline = self.stereo.camera.fu, self.stereo.baseline

@@ -28,7 +28,7 @@ from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.geometry.camera import CameraModel
-from slam_service.messages import Frame, Rig
+from slam_service.messages import Frame, ImageRef, Rig
 
 SensorMode = Literal["mono", "stereo", "rgbd"]
 
@@ -60,6 +60,14 @@ def decode_image(data: bytes, flags: int, name: str) -> NDArray:
     if img is None:
         raise ObserveError(f"{name}: not a decodable image ({len(data)} bytes)")
     return img
+
+
+def required_part(frame: Frame, part: ImageRef | None, what: str) -> ImageRef:
+    """A frame's second image (``frame.right`` / ``frame.depth``); ObserveError naming the frame and
+    ``what`` the sensor needs when it is missing."""
+    if part is None:
+        raise ObserveError(f"frame {frame.seq} ({frame.image.name}): {what}")
+    return part
 
 
 class Observer(ABC):
