@@ -2,7 +2,7 @@
 
 Bodies are JSON arrays (``api.schemas.ImuBatch`` / ``OdometryBatch`` / ``GpsBatch``: finite values, sane
 magnitudes, timestamps strictly increasing), or for IMU a ``text/csv`` body in EuRoC column order
-(``timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z``, ``api.schemas.parse_imu_csv``). A 422 names the sample
+(``timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z``, ``slam_service.io.imu_csv``). A 422 names the sample
 index (or CSV line) and the field. A batch is committed all-or-nothing (202); timestamps also increase
 across batches of one stream: a sample not after the last stored one is a 409, except a re-sent batch
 whose samples are stored with the same values, which is counted as duplicates (store module docstring).
@@ -28,8 +28,8 @@ from api.schemas import (
     SampleColumns,
     SampleStream,
     SchemaError,
+    imu_csv_columns,
     ns_to_seconds,
-    parse_imu_csv,
 )
 from slam_service.service.keys import Principal
 
@@ -82,7 +82,7 @@ def parse_csv_batch(body: bytes) -> SampleColumns:
             f"the CSV body is not UTF-8 text (byte {e.start})", [{"loc": ["body"], "msg": str(e)}]
         ) from None
     try:
-        return parse_imu_csv(text)
+        return imu_csv_columns(text)
     except SchemaError as e:
         raise ApiError.from_schema_error(e) from None
 

@@ -3,9 +3,9 @@
 ``SlamClient(url, api_key=...)`` covers the API: sessions, frames (multipart PUT), IMU / odometry / GPS
 batches, pose, trajectory, map, events (Server-Sent Events, resumed with ``Last-Event-ID``), ground truth,
 metrics, uploads and their operations (``wait_operation`` with a progress callback) and health. Results
-are the models of :mod:`api.schemas`, validated as they arrive; the client imports nothing else of the
-service (DESIGN.md, "Layers"). Every error answer raises :class:`ClientError` carrying the RFC 9457 problem
-body (``status``, ``detail``, ``errors``).
+are the models of :mod:`api.schemas`, validated as they arrive; besides them the client imports only
+``io.timestamps`` (timestamps as the API reads them; DESIGN.md, "Layers"). Every error answer raises
+:class:`ClientError` carrying the RFC 9457 problem body (``status``, ``detail``, ``errors``).
 
 Requests answered 429 or 503 with ``Retry-After`` are retried (``max_retries`` times, waiting as told, at
 most ``max_retry_wait_s``) when they are safe to repeat: GET, PUT, DELETE, and a POST with an
@@ -56,6 +56,7 @@ from api.schemas import (
     SessionList,
     TrajectoryResponse,
 )
+from slam_service.io.timestamps import format_seconds
 
 M = TypeVar("M", bound=BaseModel)
 Progress = Callable[[Operation], None]
@@ -105,7 +106,7 @@ def format_timestamp(t_ns: int) -> str:
     """Int nanoseconds -> the decimal seconds string the API reads exactly (``api.schemas.parse_timestamp``)."""
     if t_ns < 0:
         raise ValueError(f"timestamp must be >= 0 ns, got {t_ns}")
-    return f"{t_ns // 1_000_000_000}.{t_ns % 1_000_000_000:09d}"
+    return format_seconds(t_ns)
 
 
 def _problem(response: httpx.Response) -> Problem | None:

@@ -369,42 +369,33 @@ def test_sample_columns_match_the_store() -> None:
     assert dict(store.SAMPLE_COLUMNS) == S.SAMPLE_COLUMNS
 
 
-EUROC_CSV = """#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]
-1403715273262142976,-0.003490658503988659,0.7923794804054256,0.1060287520747632,7.85548496,-0.08988996,-3.49221921
-1403715273267142912,-0.005235987755982988,0.7714355293814937,0.1040923786277643,7.77379655,-0.06537343,-3.29616663
-
-1403715273272143104, -0.006981317007977318, 0.7505426810037486, 0.1022075286093227, 7.71659135, -0.16345125, -3.22264689
-"""
-
-
-def test_imu_csv_matches_numpy_loadtxt() -> None:
-    c = S.parse_imu_csv(EUROC_CSV)
-    ref = np.loadtxt(EUROC_CSV.splitlines(), delimiter=",", comments="#", dtype=np.float64)
-    np.testing.assert_array_equal(c.values, ref[:, 1:])
-    ints = np.loadtxt(EUROC_CSV.splitlines(), delimiter=",", comments="#", usecols=0, dtype=np.int64)
-    np.testing.assert_array_equal(c.t_ns, ints)  # exact nanoseconds, no float on the way
+def test_imu_csv_columns_are_the_io_reader_within_the_json_limits() -> None:
+    text = "#h\n1403715273262142976,-0.0035,0.79,0.106,7.86,-0.09,-3.49\n1403715273267142912,0,0,0,0,0,9.8\n"
+    c = S.imu_csv_columns(text)
+    assert c.stream == "imu" and c.t_ns.tolist() == [1403715273262142976, 1403715273267142912]
+    np.testing.assert_array_equal(
+        c.values, [[-0.0035, 0.79, 0.106, 7.86, -0.09, -3.49], [0, 0, 0, 0, 0, 9.8]]
+    )
+    assert c.values.shape[1] == len(S.SAMPLE_COLUMNS["imu"])
 
 
 @pytest.mark.parametrize(
-    ("text", "needle"),
+    ("text", "needle", "loc"),
     [
-        ("1,2,3\n", "line 1: expected 7 comma-separated columns, got 3"),
-        ("#h\n1.5,0,0,0,0,0,9.8\n", "line 2: timestamp '1.5' is not a non-negative integer"),
-        ("-1,0,0,0,0,0,9.8\n", "line 1: timestamp '-1'"),
-        ("1,0,0,x,0,0,9.8\n", "line 1: a gyro / accel value is not a number"),
-        ("1,0,0,nan,0,0,9.8\n", "line 1: values must be finite"),
-        ("1,0,0,40,0,0,9.8\n", "line 1: |gyro| = 40 rad/s"),
-        ("1,0,0,0,0,0,170\n", "line 1: |accel| = 170 m/s^2"),
-        ("5,0,0,0,0,0,9.8\n\n5,0,0,0,0,0,9.8\n", "line 3: timestamp 5 ns is not after 5 ns (line 1)"),
-        ("# only a header\n", "no samples"),
-        ("99999999999999999999,0,0,0,0,0,9.8\n", "outside the int64 range"),
+        ("#h\n1,0,0,40,0,0,9.8\n", "line 2: |gyro| = 40 rad/s", ("body", "line 2")),
+        ("1,0,0,0,0,0,170\n", "line 1: |accel| = 170 m/s^2", ("body", "line 1")),
+        ("# only a header\n", "no samples", ("body",)),
+        ("".join(f"{i},0,0,0,0,0,9.8\n" for i in range(1, 100_002)), "the limit is 100000", ("body",)),
     ],
 )
-def test_imu_csv_errors_name_the_line(text: str, needle: str) -> None:
+def test_imu_csv_columns_errors_are_schema_errors_at_the_line(
+    text: str, needle: str, loc: tuple[str, ...]
+) -> None:
+    """The bounds are the JSON batch's (S.MAX_GYRO_RAD_S, S.MAX_ACCEL_M_S2, S.MAX_BATCH_SAMPLES)."""
     with pytest.raises(S.SchemaError) as info:
-        S.parse_imu_csv(text)
+        S.imu_csv_columns(text)
     assert needle in str(info.value)
-    assert info.value.loc[0] == "body"
+    assert info.value.loc == loc
 
 
 # ----------------------------------------------------------------------------- pose, trajectory, map

@@ -1,0 +1,60 @@
+"""``GET /v1/sessions/{id}/events``: the Server-Sent Event types, one model each (discriminated by ``type``)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from api.schemas.common import (
+    Matrix4,
+    ResponseModel,
+    SessionState,
+    TrackingState,
+)
+
+
+# ------------------------------------------------------------------------------------------- events
+class _Event(ResponseModel):
+    id: int = Field(ge=1, description="event id (also the SSE `id:` line); resume with Last-Event-ID")
+
+
+class PoseEvent(_Event):
+    """A tracked frame's pose."""
+
+    type: Literal["pose"] = Field("pose", description="event type (also the SSE `event:` line)")
+    seq: int = Field(ge=0, description="frame sequence number")
+    t: float = Field(description="timestamp [s]")
+    tracking: Literal["ok", "weak", "lost"] = Field(description="tracking state of this frame")
+    T_w_c: Matrix4 = Field(description="camera -> world, 4 rows of 4")
+
+
+class KeyframeEvent(_Event):
+    """A new keyframe, or the optimised pose of an existing one."""
+
+    type: Literal["keyframe"] = Field("keyframe", description="event type (also the SSE `event:` line)")
+    kf_id: int = Field(ge=0, description="keyframe id")
+    seq: int = Field(ge=0, description="frame the keyframe was made from")
+    t: float = Field(description="timestamp [s]")
+    T_w_c: Matrix4 = Field(description="camera -> world after the latest optimisation")
+    landmarks: int = Field(ge=0, description="landmarks the keyframe observed when it was made")
+
+
+class TrackingEvent(_Event):
+    """A change of tracking state."""
+
+    type: Literal["tracking"] = Field("tracking", description="event type (also the SSE `event:` line)")
+    state: TrackingState = Field(description="the new tracking state")
+    reason: str | None = Field(None, description="why (for weak / lost)")
+    seq: int | None = Field(None, ge=0, description="frame at which the state changed")
+
+
+class SessionEvent(_Event):
+    """A change of the session's state; the stream ends after closed / failed."""
+
+    type: Literal["session"] = Field("session", description="event type (also the SSE `event:` line)")
+    state: SessionState = Field(description="the new session state")
+    detail: str | None = Field(None, description="why a session failed")
+
+
+Event = Annotated[PoseEvent | KeyframeEvent | TrackingEvent | SessionEvent, Field(discriminator="type")]
