@@ -4,7 +4,8 @@ gtsam, never decodes an image and never runs a pipeline).
 ``create_app(settings)`` builds the app: the request body limit (FastAPI's ``max_body_size``, 413), the
 problem handlers of :mod:`api.problems`, ``/healthz``, ``/readyz``, ``/metrics`` (Prometheus text format
 0.0.4, written here: prometheus_client is not a dependency), the OpenAPI document at ``/openapi.json``
-with docs at ``/docs``, and the routers it is given mounted under ``/v1``.
+with docs at ``/docs`` (each operation's id is its endpoint's name: :func:`operation_id`), and the
+routers it is given mounted under ``/v1``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any, Final, Literal
 
 from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from api.problems import (
@@ -285,7 +287,7 @@ class SlamServiceApp(FastAPI):
 
     def openapi(self) -> dict[str, Any]:
         if self.openapi_schema is None:
-            problem_media_types(super().openapi())
+            check_operation_ids(problem_media_types(super().openapi()))
         assert self.openapi_schema is not None
         return self.openapi_schema
 
@@ -352,6 +354,23 @@ def _ops_router(checks: Mapping[str, ReadinessCheck], metrics: RequestMetrics) -
     return router
 
 
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI ``operationId``: its endpoint's name (``create_session``, ``put_frame``,
+    ``get_trajectory``), so that generated clients have short function names."""
+    return route.name
+
+
+def check_operation_ids(document: dict[str, Any]) -> None:
+    """Every operation of an OpenAPI document has its own ``operationId`` (a generated client's function)."""
+    seen: dict[str, str] = {}
+    for path, item in document.get("paths", {}).items():
+        for method, operation in item.items():
+            name, where = operation.get("operationId"), f"{method.upper()} {path}"
+            if name in seen:
+                raise RuntimeError(f"operation id {name!r} of {where} is taken by {seen[name]}")
+            seen[name] = where
+
+
 def create_app(
     settings: Settings,
     *,
@@ -371,6 +390,7 @@ def create_app(
         docs_url="/docs",
         redoc_url=None,
         max_body_size=settings.max_body_bytes,
+        generate_unique_id_function=operation_id,
     )
     app.request_metrics = RequestMetrics(collectors)
     app.state.settings = settings

@@ -12,13 +12,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from fastapi import APIRouter
+
 from api.routers import SERVICE_ROUTERS
-from api.service_app import RouterFactory, build_service_app
+from api.service_app import build_service_app
 from api.settings import Settings
 
 REGENERATE = ".venv/bin/python -m api.export_openapi > api/openapi.json"
 #: The routers ``slam-service serve`` mounts besides build_service_app's own (sessions, frames, samples).
-ROUTERS: tuple[RouterFactory, ...] = SERVICE_ROUTERS
+ROUTERS: tuple[APIRouter, ...] = SERVICE_ROUTERS
 
 
 def openapi_document() -> dict[str, Any]:

@@ -33,6 +33,8 @@ height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` s
 depth image is a 16-bit single-channel PNG (``api.schemas.Depth``), else 422 naming the part.
 """
 
+from __future__ import annotations
+
 import asyncio
 import re
 import struct
@@ -40,26 +42,22 @@ import time
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Any, Final, Literal
+from typing import Annotated, Any, Final, Literal
 
-from fastapi import APIRouter, Depends, Path, Request, Response
+from fastapi import APIRouter, Path, Request, Response
 from starlette.datastructures import FormData, UploadFile
 
+from api.dependencies import Caller, State
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
 from api.schemas import FRAME_PARTS, FrameAck, SchemaError, SessionCreate, ns_to_seconds, parse_timestamp
 from slam_service.service.files import PutResult
-from slam_service.service.keys import Principal
 from slam_service.service.store import FrameOrderConflict, NotFoundError
-
-if TYPE_CHECKING:
-    from api.service_app import ServiceState
 
 MAX_SEQ: Final = 2**63 - 1
 PART_NAMES: Final = ("image", "right", "depth")
 _FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}
 _MULTIPART: Final = "multipart/form-data"
-_SESSION_CACHE: Final = 4096  # sessions whose setup a frame route remembers (oldest dropped first)
 
 
 # ------------------------------------------------------------------------------------ image headers
@@ -359,92 +357,86 @@ _BODY_DOC: Final = {
 }
 
 
-def frames_router(state: "ServiceState") -> APIRouter:
-    """The frame route over ``state``'s frame store (mounted under /v1)."""
-    router = APIRouter(tags=["frames"], responses=problem_responses(503))
-    # (session id, caller's key id) -> the session's sensor and validated setup (module docstring)
-    sessions: dict[tuple[str, str | None], tuple[str, SessionCreate]] = {}
-    Caller = Annotated[Principal, Depends(state.principal)]
-    Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
+Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
 
-    @router.put(
-        "/sessions/{session_id}/frames/{seq}",
-        status_code=202,
-        response_model=FrameAck,
-        summary="Store a frame; 202 once its bytes are fsynced and its row committed",
-        description=(
-            "Idempotent: the same seq with the same bytes and timestamp again is a 202 with "
-            "`duplicate: true` and no effect; other content for a stored seq is a 409. Live frames are "
-            "processed in seq order: a new frame whose seq is below the session's latest stored seq is "
-            "refused with a 409 `frame-out-of-order` problem naming both (`seq`, `latest_seq`), and "
-            "nothing is stored; gaps in seq are allowed. The `Server-Timing` header of a 202 gives the "
-            "time [ms] of the request's phases (`store.*`: wait for the session's segment, append + "
-            "flush, database lock wait, commit)."
-        ),
-        openapi_extra=_BODY_DOC,
-        responses=problem_responses(404, 409, 415),
+frames_router = APIRouter(tags=["frames"], responses=problem_responses(503))
+"""The frame route (mounted under /v1)."""
+
+
+@frames_router.put(
+    "/sessions/{session_id}/frames/{seq}",
+    status_code=202,
+    response_model=FrameAck,
+    summary="Store a frame; 202 once its bytes are fsynced and its row committed",
+    description=(
+        "Idempotent: the same seq with the same bytes and timestamp again is a 202 with "
+        "`duplicate: true` and no effect; other content for a stored seq is a 409. Live frames are "
+        "processed in seq order: a new frame whose seq is below the session's latest stored seq is "
+        "refused with a 409 `frame-out-of-order` problem naming both (`seq`, `latest_seq`), and "
+        "nothing is stored; gaps in seq are allowed. The `Server-Timing` header of a 202 gives the "
+        "time [ms] of the request's phases (`store.*`: wait for the session's segment, append + "
+        "flush, database lock wait, commit)."
+    ),
+    openapi_extra=_BODY_DOC,
+    responses=problem_responses(404, 409, 415),
+)
+async def put_frame(
+    request: Request, response: Response, session_id: SessionId, seq: Seq, state: State, caller: Caller
+) -> FrameAck:
+    timing = ServerTiming()
+    media = _media_type(request)
+    if media != _MULTIPART:
+        raise ApiError.unsupported_media_type(media, [_MULTIPART])
+    session = state.setups.get(session_id, caller.owner_key_id)
+    if session is None:  # a session's sensor and setup never change: looked up once per caller
+        record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+        session = (record.sensor, SessionCreate.model_validate(record.setup))
+        state.setups.put(session_id, caller.owner_key_id, *session)
+    sensor, setup = session
+    timing.mark("session")
+    form = await request.form(**_FORM_LIMITS)
+    try:
+        frame = await read_frame_form(form, sensor)
+    finally:
+        await form.close()
+    timing.mark("form")
+    check_images(frame.parts, setup, state.settings.max_image_pixels)
+    timing.mark("check")
+
+    def store_and_hand_over() -> tuple[PutResult, float | None]:
+        """One thread hop: store the frame durably, then queue it for its worker (never waits on it)."""
+        result = state.frames.put_frame(session_id, seq, frame.t_ns, frame.parts, in_order=True)
+        if result.status != "created":
+            return result, None
+        t0 = time.perf_counter()
+        state.frame_committed(session_id, seq)
+        return result, time.perf_counter() - t0
+
+    try:
+        result, handoff_s = await asyncio.to_thread(store_and_hand_over)
+    except NotFoundError:
+        state.setups.drop(session_id, caller.owner_key_id)  # deleted meanwhile
+        raise
+    except FrameOrderConflict as e:
+        raise ApiError(
+            409,
+            str(e),
+            type_slug="frame-out-of-order",
+            extensions={"seq": e.seq, "latest_seq": e.latest_seq},
+        ) from None
+    steps = {f"store.{k}": v for k, v in result.timings_s.items()}
+    if handoff_s is not None:
+        steps["handoff"] = handoff_s
+    timing.mark("store", steps)
+    state.counters.frame(result)
+    response.headers["Server-Timing"] = timing.header()
+    stored = result.record
+    return FrameAck(
+        session_id=session_id,
+        seq=seq,
+        t=ns_to_seconds(stored.t_ns),
+        t_ns=stored.t_ns,
+        sha256=stored.sha256,
+        parts={name: part.size for name, part in stored.parts.items()},
+        duplicate=result.status == "duplicate",
     )
-    async def put_frame(
-        request: Request, response: Response, session_id: SessionId, seq: Seq, caller: Caller
-    ) -> FrameAck:
-        timing = ServerTiming()
-        media = _media_type(request)
-        if media != _MULTIPART:
-            raise ApiError.unsupported_media_type(media, [_MULTIPART])
-        session = sessions.get((session_id, caller.owner_key_id))
-        if session is None:  # a session's sensor and setup never change: looked up once per caller
-            record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
-            session = (record.sensor, SessionCreate.model_validate(record.setup))
-            if len(sessions) >= _SESSION_CACHE:
-                sessions.pop(next(iter(sessions)))
-            sessions[(session_id, caller.owner_key_id)] = session
-        sensor, setup = session
-        timing.mark("session")
-        form = await request.form(**_FORM_LIMITS)
-        try:
-            frame = await read_frame_form(form, sensor)
-        finally:
-            await form.close()
-        timing.mark("form")
-        check_images(frame.parts, setup, state.settings.max_image_pixels)
-        timing.mark("check")
-
-        def store_and_hand_over() -> tuple[PutResult, float | None]:
-            """One thread hop: store the frame durably, then queue it for its worker (never waits on it)."""
-            result = state.frames.put_frame(session_id, seq, frame.t_ns, frame.parts, in_order=True)
-            if result.status != "created":
-                return result, None
-            t0 = time.perf_counter()
-            state.frame_committed(session_id, seq)
-            return result, time.perf_counter() - t0
-
-        try:
-            result, handoff_s = await asyncio.to_thread(store_and_hand_over)
-        except NotFoundError:
-            sessions.pop((session_id, caller.owner_key_id), None)  # deleted meanwhile
-            raise
-        except FrameOrderConflict as e:
-            raise ApiError(
-                409,
-                str(e),
-                type_slug="frame-out-of-order",
-                extensions={"seq": e.seq, "latest_seq": e.latest_seq},
-            ) from None
-        steps = {f"store.{k}": v for k, v in result.timings_s.items()}
-        if handoff_s is not None:
-            steps["handoff"] = handoff_s
-        timing.mark("store", steps)
-        state.counters.frame(result)
-        response.headers["Server-Timing"] = timing.header()
-        stored = result.record
-        return FrameAck(
-            session_id=session_id,
-            seq=seq,
-            t=ns_to_seconds(stored.t_ns),
-            t_ns=stored.t_ns,
-            sha256=stored.sha256,
-            parts={name: part.size for name, part in stored.parts.items()},
-            duplicate=result.status == "duplicate",
-        )
-
-    return router

@@ -2,22 +2,26 @@
 
 Bodies are JSON arrays (``api.schemas.ImuBatch`` / ``OdometryBatch`` / ``GpsBatch``: finite values, sane
 magnitudes, timestamps strictly increasing), or for IMU a ``text/csv`` body in EuRoC column order
-(``timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z``, ``slam_service.io.imu_csv``). A 422 names the sample
+(``timestamp [ns], w_x, w_y, w_z, a_x, a_y, a_z``, ``slam_service.io.imu_csv``), to ``.../imu`` or
+``.../imu/csv`` (the CSV form's own operation in the OpenAPI document). A 422 names the sample
 index (or CSV line) and the field. A batch is committed all-or-nothing (202); timestamps also increase
 across batches of one stream: a sample not after the last stored one is a 409, except a re-sent batch
 whose samples are stored with the same values, which is counted as duplicates (store module docstring).
 
 Parsing a large batch (up to ``MAX_BATCH_SAMPLES``) takes a while, so it runs in a worker thread, as the
-store calls do. No ``from __future__ import annotations``: see ``routes_sessions``.
+store calls do.
 """
+
+from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Annotated, Any, Final
+from typing import Any, Final
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, ValidationError
 
+from api.dependencies import Caller, State
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
 from api.schemas import (
@@ -31,10 +35,8 @@ from api.schemas import (
     imu_csv_columns,
     ns_to_seconds,
 )
+from api.state import ServiceState
 from slam_service.service.keys import Principal
-
-if TYPE_CHECKING:
-    from api.service_app import ServiceState
 
 JSON: Final = "application/json"
 CSV: Final = "text/csv"
@@ -88,86 +90,115 @@ def parse_csv_batch(body: bytes) -> SampleColumns:
 
 
 def _body_doc(stream: SampleStream) -> dict[str, Any]:
-    content: dict[str, Any] = {
-        JSON: {"schema": {"$ref": f"#/components/schemas/{BATCH_MODELS[stream].__name__}"}}
+    schema = {"$ref": f"#/components/schemas/{BATCH_MODELS[stream].__name__}"}
+    return {"requestBody": {"required": True, "content": {JSON: {"schema": schema}}}}
+
+
+# The CSV form is its own operation in the OpenAPI document (POST .../imu takes it too): a client generated
+# from the document (openapi-python-client) cannot send a JSON array and a raw body through one function.
+_CSV_BODY_DOC: Final = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            CSV: {
+                "schema": {
+                    "type": "string",
+                    "format": "binary",  # UTF-8 text, as octets: see api/openapi-client.yaml
+                    "description": "EuRoC imu0/data.csv rows: timestamp [ns], gyro x y z [rad/s], accel x y z "
+                    "[m/s^2]; '#' lines are skipped",
+                },
+                "example": _CSV_EXAMPLE,
+            }
+        },
     }
-    if stream == "imu":
-        content[CSV] = {
-            "schema": {
-                "type": "string",
-                "description": "EuRoC imu0/data.csv rows: timestamp [ns], gyro x y z [rad/s], accel x y z "
-                "[m/s^2]; '#' lines are skipped",
-            },
-            "example": _CSV_EXAMPLE,
-        }
-    return {"requestBody": {"required": True, "content": content}}
+}
 
 
-def samples_router(state: "ServiceState") -> APIRouter:
-    """The sample-batch routes over ``state``'s store (mounted under /v1)."""
-    router = APIRouter(tags=["samples"], responses=problem_responses(503))
-    Caller = Annotated[Principal, Depends(state.principal)]
+samples_router = APIRouter(tags=["samples"], responses=problem_responses(503))
+"""The sample-batch routes (mounted under /v1)."""
 
-    async def ingest(
-        request: Request, session_id: str, caller: Principal, stream: SampleStream
-    ) -> SampleBatchAck:
-        media = _media_type(request)
-        accepted = [JSON, CSV] if stream == "imu" else [JSON]
-        parse: Callable[[bytes], SampleColumns]
-        if _is_json(media):
-            parse = lambda body: parse_json_batch(stream, body)
-        elif stream == "imu" and media == CSV:
-            parse = parse_csv_batch
-        else:
-            raise ApiError.unsupported_media_type(media, accepted)
-        await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
-        columns = await asyncio.to_thread(parse, await request.body())
-        result = await asyncio.to_thread(
-            state.store.append_samples, session_id, stream, columns.t_ns, columns.values
-        )
-        state.counters.batch(stream, result.appended, result.duplicates)
-        return SampleBatchAck(
-            session_id=session_id,
-            stream=stream,
-            appended=result.appended,
-            duplicates=result.duplicates,
-            t_first=ns_to_seconds(int(columns.t_ns[0])),
-            t_last=ns_to_seconds(int(columns.t_ns[-1])),
-        )
 
-    responses = problem_responses(404, 409, 415)
-
-    @router.post(
-        "/sessions/{session_id}/imu",
-        status_code=202,
-        response_model=SampleBatchAck,
-        summary="Append IMU samples (JSON, or CSV in EuRoC column order)",
-        openapi_extra=_body_doc("imu"),
-        responses=responses,
+async def ingest(
+    request: Request, state: ServiceState, session_id: str, caller: Principal, stream: SampleStream
+) -> SampleBatchAck:
+    media = _media_type(request)
+    accepted = [JSON, CSV] if stream == "imu" else [JSON]
+    parse: Callable[[bytes], SampleColumns]
+    if _is_json(media):
+        parse = lambda body: parse_json_batch(stream, body)
+    elif stream == "imu" and media == CSV:
+        parse = parse_csv_batch
+    else:
+        raise ApiError.unsupported_media_type(media, accepted)
+    await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+    columns = await asyncio.to_thread(parse, await request.body())
+    result = await asyncio.to_thread(
+        state.store.append_samples, session_id, stream, columns.t_ns, columns.values
     )
-    async def post_imu(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
-        return await ingest(request, session_id, caller, "imu")
-
-    @router.post(
-        "/sessions/{session_id}/odometry",
-        status_code=202,
-        response_model=SampleBatchAck,
-        summary="Append wheel odometry samples",
-        openapi_extra=_body_doc("odometry"),
-        responses=responses,
+    state.counters.batch(stream, result.appended, result.duplicates)
+    return SampleBatchAck(
+        session_id=session_id,
+        stream=stream,
+        appended=result.appended,
+        duplicates=result.duplicates,
+        t_first=ns_to_seconds(int(columns.t_ns[0])),
+        t_last=ns_to_seconds(int(columns.t_ns[-1])),
     )
-    async def post_odometry(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
-        return await ingest(request, session_id, caller, "odometry")
 
-    @router.post(
-        "/sessions/{session_id}/gps",
-        status_code=202,
-        response_model=SampleBatchAck,
-        summary="Append GPS fixes",
-        openapi_extra=_body_doc("gps"),
-        responses=responses,
-    )
-    async def post_gps(request: Request, session_id: SessionId, caller: Caller) -> SampleBatchAck:
-        return await ingest(request, session_id, caller, "gps")
 
-    return router
+_RESPONSES: Final = problem_responses(404, 409, 415)
+
+
+@samples_router.post(
+    "/sessions/{session_id}/imu",
+    status_code=202,
+    response_model=SampleBatchAck,
+    summary="Append IMU samples (JSON, or CSV in EuRoC column order)",
+    description="The JSON array below, or with `Content-Type: text/csv` the CSV body of POST .../imu/csv.",
+    openapi_extra=_body_doc("imu"),
+    responses=_RESPONSES,
+)
+async def post_imu(request: Request, session_id: SessionId, state: State, caller: Caller) -> SampleBatchAck:
+    return await ingest(request, state, session_id, caller, "imu")
+
+
+@samples_router.post(
+    "/sessions/{session_id}/imu/csv",
+    status_code=202,
+    response_model=SampleBatchAck,
+    summary="Append IMU samples as CSV in EuRoC column order (timestamps in exact nanoseconds)",
+    openapi_extra=_CSV_BODY_DOC,
+    responses=_RESPONSES,
+)
+async def post_imu_csv(
+    request: Request, session_id: SessionId, state: State, caller: Caller
+) -> SampleBatchAck:
+    if _media_type(request) != CSV:
+        raise ApiError.unsupported_media_type(_media_type(request), [CSV])
+    return await ingest(request, state, session_id, caller, "imu")
+
+
+@samples_router.post(
+    "/sessions/{session_id}/odometry",
+    status_code=202,
+    response_model=SampleBatchAck,
+    summary="Append wheel odometry samples",
+    openapi_extra=_body_doc("odometry"),
+    responses=_RESPONSES,
+)
+async def post_odometry(
+    request: Request, session_id: SessionId, state: State, caller: Caller
+) -> SampleBatchAck:
+    return await ingest(request, state, session_id, caller, "odometry")
+
+
+@samples_router.post(
+    "/sessions/{session_id}/gps",
+    status_code=202,
+    response_model=SampleBatchAck,
+    summary="Append GPS fixes",
+    openapi_extra=_body_doc("gps"),
+    responses=_RESPONSES,
+)
+async def post_gps(request: Request, session_id: SessionId, state: State, caller: Caller) -> SampleBatchAck:
+    return await ingest(request, state, session_id, caller, "gps")

@@ -5,22 +5,21 @@ Every route is scoped to the caller: the store is asked with ``owner=principal.o
 key's session is a 404, exactly like one that does not exist (its existence is not revealed). A session is
 created ``open`` with its validated setup stored with defaults resolved; 201 carries ``Location``.
 
-No ``from __future__ import annotations`` here: FastAPI evaluates the route signatures, whose
-``Depends(state.principal)`` refers to the router factory's local ``state``.
+The router is module-level; the routes take the app's state and the caller as dependencies
+(``api.dependencies``).
 """
 
+from __future__ import annotations
+
 import asyncio
-from typing import TYPE_CHECKING, Annotated, Final
+from typing import Annotated, Final
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 
+from api.dependencies import Caller, State, current_principal
 from api.problems import ApiError, problem_responses
 from api.schemas import ID_PATTERN, Session, SessionCreate, SessionList, SessionListQuery, utc_from_ns
-from slam_service.service.keys import Principal
 from slam_service.service.store import SessionRecord, Store
-
-if TYPE_CHECKING:
-    from api.service_app import ServiceState
 
 SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id (from POST /v1/sessions)")]
 
@@ -75,61 +74,63 @@ def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
     return session_resource(record, store.frame_count(session_id))
 
 
-def sessions_router(state: "ServiceState") -> APIRouter:
-    """The session routes over ``state``'s store (mounted under /v1)."""
-    router = APIRouter(tags=["sessions"], responses=problem_responses(503))
-    Caller = Annotated[Principal, Depends(state.principal)]
+sessions_router = APIRouter(tags=["sessions"], responses=problem_responses(503))
+"""The session routes (mounted under /v1)."""
 
-    @router.post(
-        "/sessions",
-        status_code=201,
-        response_model=Session,
-        summary="Create a live session with its sensor setup",
-        responses={201: {"description": "Created", "headers": _LOCATION_HEADER}, **problem_responses(415)},
-        dependencies=[Depends(state.principal), Depends(require_json)],  # 401 / 429 before 415
+
+@sessions_router.post(
+    "/sessions",
+    status_code=201,
+    response_model=Session,
+    summary="Create a live session with its sensor setup",
+    responses={201: {"description": "Created", "headers": _LOCATION_HEADER}, **problem_responses(415)},
+    dependencies=[Depends(current_principal), Depends(require_json)],  # 401 / 429 before 415
+)
+async def create_session(body: SessionCreate, response: Response, state: State, caller: Caller) -> Session:
+    check_pixel_limit(body, state.settings.max_image_pixels)
+    setup = body.model_dump(mode="json")
+    record = await asyncio.to_thread(
+        state.store.create_session, body.sensor, setup, owner_key_id=caller.owner_key_id
     )
-    async def create_session(body: SessionCreate, response: Response, caller: Caller) -> Session:
-        check_pixel_limit(body, state.settings.max_image_pixels)
-        setup = body.model_dump(mode="json")
-        record = await asyncio.to_thread(
-            state.store.create_session, body.sensor, setup, owner_key_id=caller.owner_key_id
-        )
-        await asyncio.to_thread(state.session_created, record)
-        response.headers["Location"] = session_location(record.id)
-        return session_resource(record, 0)
+    await asyncio.to_thread(state.session_created, record)
+    response.headers["Location"] = session_location(record.id)
+    return session_resource(record, 0)
 
-    @router.get("/sessions", response_model=SessionList, summary="The caller's sessions, oldest first")
-    async def list_sessions(query: Annotated[SessionListQuery, Query()], caller: Caller) -> SessionList:
-        def read() -> SessionList:
-            store = state.store
-            records = store.list_sessions(owner=caller.owner_key_id, state=query.state, limit=query.limit)
-            return SessionList(sessions=[session_resource(r, store.frame_count(r.id)) for r in records])
 
-        return await asyncio.to_thread(read)
+@sessions_router.get("/sessions", response_model=SessionList, summary="The caller's sessions, oldest first")
+async def list_sessions(
+    query: Annotated[SessionListQuery, Query()], state: State, caller: Caller
+) -> SessionList:
+    def read() -> SessionList:
+        store = state.store
+        records = store.list_sessions(owner=caller.owner_key_id, state=query.state, limit=query.limit)
+        return SessionList(sessions=[session_resource(r, store.frame_count(r.id)) for r in records])
 
-    @router.get(
-        "/sessions/{session_id}",
-        response_model=Session,
-        summary="One session",
-        responses=problem_responses(404),
-    )
-    async def get_session(session_id: SessionId, caller: Caller) -> Session:
-        return await asyncio.to_thread(_read_session, state.store, session_id, caller.owner_key_id)
+    return await asyncio.to_thread(read)
 
-    @router.delete(
-        "/sessions/{session_id}",
-        status_code=204,
-        response_class=Response,
-        summary="Delete a session with its frames, samples and snapshots",
-        responses={204: {"description": "Deleted"}, **problem_responses(404)},
-    )
-    async def delete_session(session_id: SessionId, caller: Caller) -> Response:
-        def delete() -> None:
-            state.store.get_session(session_id, owner=caller.owner_key_id)  # 404 before telling anyone
-            state.session_deleted(session_id)
-            state.frames.delete_session(session_id, owner=caller.owner_key_id)
 
-        await asyncio.to_thread(delete)
-        return Response(status_code=204)
+@sessions_router.get(
+    "/sessions/{session_id}",
+    response_model=Session,
+    summary="One session",
+    responses=problem_responses(404),
+)
+async def get_session(session_id: SessionId, state: State, caller: Caller) -> Session:
+    return await asyncio.to_thread(_read_session, state.store, session_id, caller.owner_key_id)
 
-    return router
+
+@sessions_router.delete(
+    "/sessions/{session_id}",
+    status_code=204,
+    response_class=Response,
+    summary="Delete a session with its frames, samples and snapshots",
+    responses={204: {"description": "Deleted"}, **problem_responses(404)},
+)
+async def delete_session(session_id: SessionId, state: State, caller: Caller) -> Response:
+    def delete() -> None:
+        state.store.get_session(session_id, owner=caller.owner_key_id)  # 404 before telling anyone
+        state.session_deleted(session_id)
+        state.frames.delete_session(session_id, owner=caller.owner_key_id)
+
+    await asyncio.to_thread(delete)
+    return Response(status_code=204)

@@ -16,9 +16,12 @@ header, the same request again (same key, sensor, format and archive and camera 
 operation; another request under a used key is a 409.
 
 Operations run only where a session manager runs the sessions (``SessionManager`` as the app's hooks):
-without one, ``POST /v1/uploads`` answers 503. No ``from __future__ import annotations``: see
-``routes_sessions``.
+without one, ``POST /v1/uploads`` answers 503. The runner starts with the app (the router's lifespan, after
+the store opened, resuming unfinished operations), with the :class:`RunnerOptions` of
+:func:`configure_uploads`, and stops before the store closes; it lives in ``app.state.uploads``.
 """
+
+from __future__ import annotations
 
 import asyncio
 import hashlib
@@ -27,13 +30,14 @@ import logging
 from collections.abc import AsyncIterator, Mapping
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
-from typing import IO, TYPE_CHECKING, Annotated, Any, Final
+from typing import IO, Annotated, Any, Final
 
-from fastapi import APIRouter, Depends, Header, Path, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, Header, Path, Request, Response
 from pydantic import ValidationError
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
+from api.dependencies import Caller, State
 from api.problems import ApiError, error_items, problem_responses, summarise
 from api.routes_frames import check_images
 from api.routes_sessions import check_pixel_limit
@@ -48,9 +52,9 @@ from api.schemas import (
     utc_from_ns,
 )
 from api.settings import Settings
+from api.state import ServiceState
 from slam_service.io.archive import ArchiveLimits
 from slam_service.io.camera_yaml import CameraYamlError, parse_camera_yaml
-from slam_service.service.keys import Principal
 from slam_service.service.operations import (
     INVALID_ARGUMENT,
     KIND,
@@ -63,9 +67,6 @@ from slam_service.service.operations import (
 )
 from slam_service.service.store import NotFoundError, OperationRecord
 
-if TYPE_CHECKING:
-    from api.service_app import ServiceState
-
 log = logging.getLogger("api.routes_uploads")
 
 _MULTIPART: Final = "multipart/form-data"
@@ -74,6 +75,7 @@ _MAX_HEADER_BYTES: Final = 8 * 1024
 _MAX_PARTS: Final = 16
 _FLUSH_BYTES: Final = 1024 * 1024
 _HEAD_BYTES: Final = 512
+UNLIMITED_BODY: Final = 2**63 - 1
 
 OperationId = Annotated[str, Path(pattern=ID_PATTERN, description="operation id (from POST /v1/uploads)")]
 IdempotencyHeader = Annotated[
@@ -320,6 +322,23 @@ class UploadForm:
         await self._flush()
 
 
+def too_large(limit_bytes: int) -> ApiError:
+    """The 413 the body limiter gives (``problems.ProblemBodyMiddleware``), closing the connection as it does."""
+    error = ApiError.content_too_large(limit_bytes)
+    error.headers["Connection"] = "close"
+    return error
+
+
+async def limited(stream: AsyncIterator[bytes], limit_bytes: int) -> AsyncIterator[bytes]:
+    """``stream``'s chunks, then 413 as soon as they add up to more than ``limit_bytes``."""
+    total = 0
+    async for chunk in stream:
+        total += len(chunk)
+        if total > limit_bytes:
+            raise too_large(limit_bytes)
+        yield chunk
+
+
 def archive_kind(head: bytes) -> str | None:
     """zip / tar.gz / tar by the first bytes (as ``io.archive.open_source``), else None."""
     if head[:4] in (b"PK\x03\x04", b"PK\x05\x06"):
@@ -433,26 +452,34 @@ def archive_limits(settings: Settings) -> ArchiveLimits:
 
 
 # ------------------------------------------------------------------------------------------- routes
-class _Runner:
-    """The runner once started (at the app's start-up, on the open store and the session manager)."""
+@dataclass(frozen=True)
+class RunnerOptions:
+    """How many uploads run at once, and how many frames an upload reads ahead of its engine."""
+
+    max_parallel: int = 1
+    max_ahead: int = 16
+
+
+def configure_uploads(app: FastAPI, options: RunnerOptions) -> None:
+    """Set the runner's options of ``app`` (before it starts; the defaults otherwise)."""
+    app.state.upload_options = options
+
+
+class Uploads:
+    """The runner once started (at the app's start-up, on the open store and the session manager), or why
+    there is none."""
 
     def __init__(self) -> None:
         self.runner: OperationRunner | None = None
         self.reason = "the service is not started; retry shortly"
 
-
-def uploads_router(state: "ServiceState", *, max_parallel: int = 1, max_ahead: int = 16) -> APIRouter:
-    """The upload and operation routes over ``state`` (mounted under /v1). The runner starts with the app
-    (after the store opened, resuming unfinished operations) and stops before the store closes."""
-    settings = state.settings
-    holder = _Runner()
-
-    def start() -> None:
+    def start(self, state: ServiceState, options: RunnerOptions) -> None:
         hooks = state.hooks
         if not isinstance(hooks, BatchSessions):
-            holder.reason = "batch uploads need the session manager, and this server runs without one"
+            self.reason = "batch uploads need the session manager, and this server runs without one"
             log.warning("uploads are disabled: the service has no session manager as its hooks")
             return
+        settings = state.settings
         runner = OperationRunner(
             state.frames,
             hooks,
@@ -460,128 +487,150 @@ def uploads_router(state: "ServiceState", *, max_parallel: int = 1, max_ahead: i
             validate_setup=setup_validator(settings.max_image_pixels),
             check_frame=frame_checker(settings.max_image_pixels),
             on_frame=state.counters.frame,
-            max_parallel=max_parallel,
-            max_ahead=max_ahead,
+            max_parallel=options.max_parallel,
+            max_ahead=options.max_ahead,
         )
         runner.start()
-        holder.runner = runner
+        self.runner = runner
 
-    def stop() -> None:
-        runner, holder.runner = holder.runner, None
-        holder.reason = "the service is stopping"
+    def stop(self) -> None:
+        runner, self.runner = self.runner, None
+        self.reason = "the service is stopping"
         if runner is not None:
             runner.shutdown()
 
-    @asynccontextmanager
-    async def lifespan(app: Any) -> AsyncIterator[None]:
-        await asyncio.to_thread(start)
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    uploads = app.state.uploads = Uploads()
+    options = getattr(app.state, "upload_options", RunnerOptions())
+    await asyncio.to_thread(uploads.start, app.state.service, options)
+    try:
+        yield
+    finally:
+        await asyncio.to_thread(uploads.stop)
+
+
+def upload_runner(request: Request) -> OperationRunner:
+    """The app's running operation runner, else 503 saying why there is none."""
+    uploads: Uploads | None = getattr(request.app.state, "uploads", None)
+    if uploads is None or uploads.runner is None:
+        raise ApiError.unavailable(Uploads().reason if uploads is None else uploads.reason)
+    return uploads.runner
+
+
+uploads_router = APIRouter(tags=["uploads"], lifespan=_lifespan, responses=problem_responses(503))
+"""The upload and operation routes (mounted under /v1)."""
+
+
+@uploads_router.post(
+    "/uploads",
+    status_code=202,
+    response_model=Operation,
+    summary="Upload a sequence archive; it becomes a session in a long-running operation",
+    openapi_extra=_BODY_DOC,
+    # The app's limit (settings.max_body_bytes) is lifted here: the route enforces the app's
+    # settings.max_upload_bytes itself while it streams (a route's own limit is fixed at import time).
+    max_body_size=UNLIMITED_BODY,
+    responses={
+        202: {"description": "Accepted: poll the operation", "headers": _LOCATION_HEADER},
+        **problem_responses(409, 415),
+    },
+)
+async def create_upload(
+    request: Request,
+    response: Response,
+    caller: Caller,
+    state: State,
+    runner: Annotated[OperationRunner, Depends(upload_runner)],
+    idempotency_key: IdempotencyHeader = None,
+) -> Operation:
+    limit = state.settings.max_upload_bytes
+    length = request.headers.get("content-length", "")
+    if length.isdigit() and int(length) > limit:  # before anything else, as a body limiter answers
+        raise too_large(limit)
+    value = request.headers.get("content-type")
+    media = None if value is None else value.split(";", 1)[0].strip().lower()
+    if media != _MULTIPART:
+        raise ApiError.unsupported_media_type(media, [_MULTIPART])
+    _, params = parse_options_header(value)
+    boundary = params.get(b"boundary")
+    if not boundary:
+        raise ApiError.bad_request("the multipart Content-Type has no boundary")
+    staged: StagedUpload = await asyncio.to_thread(runner.stage)
+    submitted = False
+    try:
+        spool = await asyncio.to_thread(open, staged.spool_path, "xb")
         try:
-            yield
+            form = UploadForm(boundary, spool)
+            await form.read(limited(request.stream(), limit))
         finally:
-            await asyncio.to_thread(stop)
+            await asyncio.to_thread(spool.close)
+        if not form.has_archive:
+            form.errors.append(
+                {"loc": ["body", "archive"], "msg": "part 'archive' (the sequence) is required"}
+            )
+        if "sensor" not in form.fields:
+            form.errors.append({"loc": ["body", "sensor"], "msg": "field 'sensor' is required"})
+        if form.errors:
+            raise ApiError.unprocessable(summarise(form.errors), form.errors)
+        options = _options(form.fields)
+        _check_archive_head(bytes(form.archive_head), form.archive_bytes)
+        camera = form.fields.get("camera")
+        if camera is not None:
+            await asyncio.to_thread(_check_camera, camera)  # up to 1 MiB of YAML: not on the loop
+            await asyncio.to_thread(staged.camera_path.write_bytes, camera)
+        digest = request_sha256(options, form.archive_sha256, camera)
 
-    router = APIRouter(tags=["uploads"], lifespan=lifespan, responses=problem_responses(503))
-    Caller = Annotated[Principal, Depends(state.principal)]
+        def submit() -> tuple[OperationRecord, bool]:
+            return runner.submit(
+                staged,
+                archive_name=form.archive_filename,
+                sensor=options.sensor,
+                format=options.format,
+                owner_key_id=caller.owner_key_id,
+                idempotency_key=idempotency_key,
+                request_sha256=None if idempotency_key is None else digest,
+            )
 
-    @router.post(
-        "/uploads",
-        status_code=202,
-        response_model=Operation,
-        summary="Upload a sequence archive; it becomes a session in a long-running operation",
-        openapi_extra=_BODY_DOC,
-        max_body_size=settings.max_upload_bytes,
-        responses={
-            202: {"description": "Accepted: poll the operation", "headers": _LOCATION_HEADER},
-            **problem_responses(409, 415),
-        },
-    )
-    async def create_upload(
-        request: Request, response: Response, caller: Caller, idempotency_key: IdempotencyHeader = None
-    ) -> Operation:
-        value = request.headers.get("content-type")
-        media = None if value is None else value.split(";", 1)[0].strip().lower()
-        if media != _MULTIPART:
-            raise ApiError.unsupported_media_type(media, [_MULTIPART])
-        _, params = parse_options_header(value)
-        boundary = params.get(b"boundary")
-        if not boundary:
-            raise ApiError.bad_request("the multipart Content-Type has no boundary")
-        runner = holder.runner
-        if runner is None:
-            raise ApiError.unavailable(holder.reason)
-        staged: StagedUpload = await asyncio.to_thread(runner.stage)
-        submitted = False
+        submitted = True  # submit discards the staging folder itself on any outcome but success
         try:
-            spool = await asyncio.to_thread(open, staged.spool_path, "xb")
-            try:
-                form = UploadForm(boundary, spool)
-                await form.read(request.stream())
-            finally:
-                await asyncio.to_thread(spool.close)
-            if not form.has_archive:
-                form.errors.append(
-                    {"loc": ["body", "archive"], "msg": "part 'archive' (the sequence) is required"}
-                )
-            if "sensor" not in form.fields:
-                form.errors.append({"loc": ["body", "sensor"], "msg": "field 'sensor' is required"})
-            if form.errors:
-                raise ApiError.unprocessable(summarise(form.errors), form.errors)
-            options = _options(form.fields)
-            _check_archive_head(bytes(form.archive_head), form.archive_bytes)
-            camera = form.fields.get("camera")
-            if camera is not None:
-                await asyncio.to_thread(_check_camera, camera)  # up to 1 MiB of YAML: not on the loop
-                await asyncio.to_thread(staged.camera_path.write_bytes, camera)
-            digest = request_sha256(options, form.archive_sha256, camera)
+            record, _ = await asyncio.to_thread(submit)
+        except UploadError as e:
+            raise ApiError.unprocessable(e.message) from None
+    finally:
+        if not submitted:
+            await asyncio.to_thread(runner.discard, staged)
+    response.headers["Location"] = operation_location(record.id)
+    return operation_resource(record)
 
-            def submit() -> tuple[OperationRecord, bool]:
-                return runner.submit(
-                    staged,
-                    archive_name=form.archive_filename,
-                    sensor=options.sensor,
-                    format=options.format,
-                    owner_key_id=caller.owner_key_id,
-                    idempotency_key=idempotency_key,
-                    request_sha256=None if idempotency_key is None else digest,
-                )
 
-            submitted = True  # submit discards the staging folder itself on any outcome but success
-            try:
-                record, _ = await asyncio.to_thread(submit)
-            except UploadError as e:
-                raise ApiError.unprocessable(e.message) from None
-        finally:
-            if not submitted:
-                await asyncio.to_thread(runner.discard, staged)
-        response.headers["Location"] = operation_location(record.id)
-        return operation_resource(record)
+def _get(state: ServiceState, op_id: str, owner: str | None) -> OperationRecord:
+    record = state.store.get_operation(op_id, owner=owner)
+    if record.kind != KIND:
+        raise NotFoundError(f"operation {op_id!r} not found")
+    return record
 
-    def _get(op_id: str, owner: str | None) -> OperationRecord:
-        record = state.store.get_operation(op_id, owner=owner)
-        if record.kind != KIND:
-            raise NotFoundError(f"operation {op_id!r} not found")
-        return record
 
-    @router.get(
-        "/operations/{operation_id}",
-        response_model=Operation,
-        summary="An operation: its progress, then its response or error once done",
-        responses=problem_responses(404),
-    )
-    async def get_operation(operation_id: OperationId, caller: Caller) -> Operation:
-        return operation_resource(await asyncio.to_thread(_get, operation_id, caller.owner_key_id))
+@uploads_router.get(
+    "/operations/{operation_id}",
+    response_model=Operation,
+    summary="An operation: its progress, then its response or error once done",
+    responses=problem_responses(404),
+)
+async def get_operation(operation_id: OperationId, state: State, caller: Caller) -> Operation:
+    return operation_resource(await asyncio.to_thread(_get, state, operation_id, caller.owner_key_id))
 
-    @router.post(
-        "/operations/{operation_id}:cancel",
-        response_model=Operation,
-        summary="Ask an operation to stop (checked between frames); a finished one is unchanged",
-        responses=problem_responses(404),
-    )
-    async def cancel_operation(operation_id: OperationId, caller: Caller) -> Operation:
-        def cancel() -> OperationRecord:
-            _get(operation_id, caller.owner_key_id)
-            return state.store.request_cancel(operation_id, owner=caller.owner_key_id)
 
-        return operation_resource(await asyncio.to_thread(cancel))
+@uploads_router.post(
+    "/operations/{operation_id}:cancel",
+    response_model=Operation,
+    summary="Ask an operation to stop (checked between frames); a finished one is unchanged",
+    responses=problem_responses(404),
+)
+async def cancel_operation(operation_id: OperationId, state: State, caller: Caller) -> Operation:
+    def cancel() -> OperationRecord:
+        _get(state, operation_id, caller.owner_key_id)
+        return state.store.request_cancel(operation_id, owner=caller.owner_key_id)
 
-    return router
+    return operation_resource(await asyncio.to_thread(cancel))

@@ -16,7 +16,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import queue
@@ -39,7 +38,7 @@ import numpy as np
 import pytest
 
 from api.routes_results import results_router
-from api.routes_uploads import uploads_router
+from api.routes_uploads import RunnerOptions, configure_uploads, uploads_router
 from api.schemas import KeyframeEvent, Operation, PoseEvent, SessionEvent, TrackingEvent
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
@@ -198,10 +197,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]
     # frames are tracked in about a second, and the cancel test needs the upload still midway.
     app = build_service_app(
         Settings(data_dir=root),
-        routers=[functools.partial(uploads_router, max_ahead=2), results_router],
+        routers=[uploads_router, results_router],
         hooks_factory=manager,
         status_for={CapacityError: 503},
     )
+    configure_uploads(app, RunnerOptions(max_ahead=2))
     with ThreadedServer(app) as s:
         yield s
 
@@ -406,12 +406,11 @@ def test_sigkill_of_the_worker_mid_batch_is_invisible(
 
 # -------------------------------------------------------------------------------------- crash test
 SERVE = """
-import functools
 import sys
 import time
 from pathlib import Path
 from api.routes_results import results_router
-from api.routes_uploads import uploads_router
+from api.routes_uploads import RunnerOptions, configure_uploads, uploads_router
 from api.service_app import build_service_app
 from api.settings import Settings
 from slam_service.service.server import serve
@@ -434,9 +433,9 @@ def manager(state):
 if __name__ == "__main__":
     settings = Settings(data_dir=Path(sys.argv[1]), port=0)
     # uploads at most 2 frames ahead of the worker (as the in-process server above): the kill lands mid-batch
-    app = build_service_app(settings, routers=[functools.partial(uploads_router, max_ahead=2), results_router],
-                            hooks_factory=manager,
+    app = build_service_app(settings, routers=[uploads_router, results_router], hooks_factory=manager,
                             status_for={CapacityError: 503})
+    configure_uploads(app, RunnerOptions(max_ahead=2))
     serve(settings, app, log_level="warning", on_ready=lambda url: print(f"slam-service listening on {url}", flush=True))
 """
 

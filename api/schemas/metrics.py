@@ -3,21 +3,36 @@ the accuracy of the estimate against it (``slam_service.eval``'s report)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from api.schemas.common import (
-    Id,
-    ResponseModel,
-    Row3,
-    Vec3,
-)
+from api.schemas.common import Id, RequestModel, ResponseModel, Row3, Seconds, Vec3
+
+MAX_GROUND_TRUTH_POSES: Final = 1_000_000
 
 
 # ------------------------------------------------------------------------------ ground truth, metrics
+class GroundTruthPose(RequestModel):
+    """One ground-truth pose: ``T_w_c`` of the left camera as position and quaternion (a TUM line)."""
+
+    t: Seconds
+    position: Vec3 = Field(description="p_w_c [m]")
+    quaternion: Annotated[list[float], Field(min_length=4, max_length=4)] = Field(
+        description="R_w_c as a Hamilton quaternion (w, x, y, z); its norm is 1 within 1e-3 (it is normalised)"
+    )
+
+
+class GroundTruth(RequestModel):
+    """``PUT .../ground-truth`` as JSON: the poses of a TUM file as numbers (timestamps not decreasing)."""
+
+    poses: list[GroundTruthPose] = Field(
+        min_length=1, max_length=MAX_GROUND_TRUTH_POSES, description="poses in time order"
+    )
+
+
 class GroundTruthAck(ResponseModel):
-    """``PUT .../ground-truth``: the TUM file was read and stored."""
+    """``PUT .../ground-truth``: the ground truth was read and stored."""
 
     session_id: Id
     poses: int = Field(ge=1, description="poses read")

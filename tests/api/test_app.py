@@ -8,6 +8,7 @@ import importlib.metadata
 import json
 import logging
 import math
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -426,3 +427,24 @@ def test_settings_defaults_and_bounds(tmp_path: Path) -> None:
         s.port = 1  # type: ignore[misc]
     app = create_app(s)
     assert app.state.settings is s and app.max_body_size == s.max_body_bytes
+
+
+def test_operation_ids_are_the_endpoint_names_and_unique(tmp_path: Path) -> None:
+    first, second = APIRouter(), APIRouter()
+
+    @first.get("/things/{thing}")
+    def get_thing(thing: str) -> dict[str, str]:
+        return {"thing": thing}
+
+    app = create_app(Settings(data_dir=tmp_path), routers=[first])
+    ops = {op["operationId"] for path in app.openapi()["paths"].values() for op in path.values()}
+    assert ops == {"healthz", "readyz", "prometheus_metrics", "get_thing"}
+
+    @second.get("/other/{thing}", name="get_thing")
+    def other(thing: str) -> dict[str, str]:
+        return {"thing": thing}
+
+    with pytest.raises(
+        RuntimeError, match=re.escape("operation id 'get_thing' of GET /v1/other/{thing} is taken by GET")
+    ):
+        create_app(Settings(data_dir=tmp_path), routers=[first, second]).openapi()

@@ -10,7 +10,6 @@ frames and with ``slam_service.eval.evaluate``."""
 
 from __future__ import annotations
 
-import functools
 import io
 import json
 import subprocess
@@ -32,7 +31,7 @@ from pydantic import TypeAdapter
 from scipy.spatial.transform import Rotation
 
 from api.problems import PROBLEM_JSON
-from api.routes_results import GROUND_TRUTH_FILE, results_router
+from api.routes_results import GROUND_TRUTH_FILE, EventStreamOptions, configure_event_streams, results_router
 from api.schemas import (
     Event,
     GroundTruthAck,
@@ -249,13 +248,15 @@ class FakeResults:
         return log
 
 
-def make_app(tmp_path: Path, fake: FakeResults | None, **router_kw: Any) -> Any:
-    router = functools.partial(results_router, **router_kw) if router_kw else results_router
-    return build_service_app(
+def make_app(tmp_path: Path, fake: FakeResults | None, **stream_options: Any) -> Any:
+    app = build_service_app(
         Settings(data_dir=tmp_path / "data"),
-        routers=(router,),
+        routers=(results_router,),
         hooks_factory=None if fake is None else (lambda _state: fake),
     )
+    if stream_options:
+        configure_event_streams(app, EventStreamOptions(**stream_options))
+    return app
 
 
 @pytest.fixture
@@ -395,6 +396,25 @@ def test_trajectory_text_formats_are_the_offline_writers_bytes(client: TestClien
     np.testing.assert_array_equal(euroc.t_ns, traj.t_ns)
     kitti = parse_kitti(client.get(f"/v1/sessions/{sid}/trajectory?format=kitti").text, "kitti")
     np.testing.assert_allclose(kitti.poses, traj.poses, atol=1e-12)
+
+
+@pytest.mark.parametrize("keyframes", [False, True])
+def test_each_format_has_its_own_operation_with_the_same_bytes(
+    client: TestClient, fake: FakeResults, keyframes: bool
+) -> None:
+    sid = create(client, "rgbd")
+    kf = "true" if keyframes else "false"
+    for fmt in ("tum", "kitti", "euroc"):
+        by_query = client.get(f"/v1/sessions/{sid}/trajectory?format={fmt}&keyframes={kf}")
+        own = client.get(f"/v1/sessions/{sid}/trajectory/{fmt}?keyframes={kf}")
+        assert own.status_code == 200 and own.content == by_query.content
+        assert own.headers["content-type"] == by_query.headers["content-type"]
+        assert own.headers["content-disposition"] == by_query.headers["content-disposition"]
+    for fmt in ("ply", "colmap"):
+        by_query = client.get(f"/v1/sessions/{sid}/map?format={fmt}")
+        own = client.get(f"/v1/sessions/{sid}/map/{fmt}")
+        assert own.status_code == 200 and own.content == by_query.content
+        assert own.headers["content-type"] == by_query.headers["content-type"]
 
 
 def test_a_trajectory_without_poses_yet(client: TestClient, fake: FakeResults) -> None:
@@ -814,12 +834,84 @@ def test_malformed_ground_truth_is_422_naming_the_line(
     assert not (service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE).exists()
 
 
-def test_an_empty_ground_truth_is_422_and_json_is_415(client: TestClient) -> None:
+def test_an_empty_ground_truth_is_422_and_other_media_415(client: TestClient) -> None:
     sid = create(client)
     p = problem(put_gt(client, sid, "# nothing but a comment\n\n"), 422)
     assert "no poses" in p["detail"] and p["errors"][0]["loc"] == ["body"]
-    problem(put_gt(client, sid, GOOD, "application/json"), 415)
+    problem(put_gt(client, sid, GOOD, "application/json"), 422)  # TUM text is not JSON
+    problem(put_gt(client, sid, GOOD, "application/xml"), 415)
     problem(client.put(f"/v1/sessions/{sid}/ground-truth", data={"a": "b"}), 415)  # a form
+
+
+def gt_json(traj: Trajectory) -> dict[str, Any]:
+    """The JSON form of a ground truth, quaternions by scipy (an oracle independent of the service)."""
+    q_xyzw = Rotation.from_matrix(traj.poses[:, :3, :3]).as_quat()
+    return {
+        "poses": [
+            {"t": int(ns) / 1e9, "position": T[:3, 3].tolist(), "quaternion": [q[3], q[0], q[1], q[2]]}
+            for ns, T, q in zip(traj.t_ns.tolist(), traj.poses, q_xyzw.tolist(), strict=True)
+        ]
+    }
+
+
+def test_the_tum_operation_takes_tum_text_only(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    gt = transformed(fake.sessions[sid].trajectory, rigid(np.random.default_rng(6)))
+    r = client.put(f"/v1/sessions/{sid}/ground-truth/tum", content=format_tum(gt))  # no Content-Type
+    assert r.status_code == 201 and r.json()["poses"] == 40
+    ok = client.put(
+        f"/v1/sessions/{sid}/ground-truth/tum", content=format_tum(gt), headers={"Content-Type": "text/plain"}
+    )
+    assert ok.status_code == 200
+    problem(client.put(f"/v1/sessions/{sid}/ground-truth/tum", json=gt_json(gt)), 415)
+    bad = client.put(f"/v1/sessions/{sid}/ground-truth/tum", content="0 0 0 0 0 0 0 1\n1 0 0\n")
+    p = problem(bad, 422)
+    assert p["errors"][0]["loc"] == ["body", "line 2"]
+
+
+def test_a_json_ground_truth_gives_the_metrics_of_its_tum_text(client: TestClient, fake: FakeResults) -> None:
+    sid = create(client, "rgbd")
+    gt = transformed(fake.sessions[sid].trajectory, rigid(np.random.default_rng(5)))
+    assert put_gt(client, sid, format_tum(gt)).status_code == 201
+    from_tum = client.get(f"/v1/sessions/{sid}/metrics").json()
+    r = client.put(f"/v1/sessions/{sid}/ground-truth", json=gt_json(gt))
+    assert r.status_code == 200, r.text  # replaces the TUM one
+    ack = GroundTruthAck.model_validate(r.json())
+    assert (ack.poses, ack.t_first, ack.t_last) == (40, gt.t_ns[0] / 1e9, gt.t_ns[-1] / 1e9)
+    stored = parse_tum(
+        (service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE).read_text(), "gt"
+    )
+    np.testing.assert_array_equal(stored.t_ns, gt.t_ns)
+    np.testing.assert_allclose(stored.poses, gt.poses, atol=1e-12)
+    from_json = client.get(f"/v1/sessions/{sid}/metrics").json()
+    assert from_json.keys() == from_tum.keys()
+    np.testing.assert_allclose(from_json["ate"]["rmse"], from_tum["ate"]["rmse"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(from_json["rotation"], from_tum["rotation"], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("edit", "loc", "needle"),
+    [
+        (lambda d: d["poses"][2].update(t=0.0), ["body", "poses", 2], "must not decrease"),
+        (
+            lambda d: d["poses"][1].update(quaternion=[2.0, 0, 0, 0]),
+            ["body", "poses", 1],
+            "quaternion norm 2",
+        ),
+        (lambda d: d["poses"][0].update(extra=1), ["body", "poses", 0, "extra"], "Extra inputs"),
+        (lambda d: d["poses"][0].update(position=[0, 0]), ["body", "poses", 0, "position"], "at least 3"),
+        (lambda d: d.update(poses=[]), ["body", "poses"], "at least 1"),
+    ],
+)
+def test_json_ground_truth_errors_name_the_pose(
+    client: TestClient, fake: FakeResults, edit: Any, loc: list[Any], needle: str
+) -> None:
+    sid = create(client, "rgbd")
+    doc = gt_json(fake.sessions[sid].trajectory)
+    edit(doc)
+    p = problem(client.put(f"/v1/sessions/{sid}/ground-truth", json=doc), 422)
+    assert p["errors"][0]["loc"] == loc and needle in p["errors"][0]["msg"], p
+    assert not (service(client).frames.data_dir.exports_dir(sid) / GROUND_TRUTH_FILE).exists()
 
 
 # --------------------------------------------------------------------------- every route, 404 / 503
@@ -828,6 +920,8 @@ def routes(sid: str) -> list[tuple[str, str, dict[str, Any]]]:
         ("GET", f"/v1/sessions/{sid}/pose", {}),
         ("GET", f"/v1/sessions/{sid}/trajectory?format=tum", {}),
         ("GET", f"/v1/sessions/{sid}/map?format=colmap", {}),
+        *(("GET", f"/v1/sessions/{sid}/trajectory/{f}", {}) for f in ("tum", "kitti", "euroc")),
+        *(("GET", f"/v1/sessions/{sid}/map/{f}", {}) for f in ("ply", "colmap")),
         ("GET", f"/v1/sessions/{sid}/events", {}),
         ("GET", f"/v1/sessions/{sid}/metrics", {}),
         (
@@ -835,6 +929,7 @@ def routes(sid: str) -> list[tuple[str, str, dict[str, Any]]]:
             f"/v1/sessions/{sid}/ground-truth",
             {"content": GOOD, "headers": {"Content-Type": "text/plain"}},
         ),
+        ("PUT", f"/v1/sessions/{sid}/ground-truth/tum", {"content": GOOD}),
     ]
 
 
@@ -1075,9 +1170,10 @@ def test_end_to_end_workers_uvicorn_and_a_real_sequence(tmp_path: Path, shared_d
     seq = shared_data / "tum_7scenes_a"
     app = build_service_app(
         Settings(data_dir=tmp_path / "data"),
-        routers=(functools.partial(results_router, poll_s=0.01, keepalive_s=0.5, check_s=0.1),),
+        routers=(results_router,),
         hooks_factory=lambda state: SessionManager(state.frames, max_live=1),
     )
+    configure_event_streams(app, EventStreamOptions(poll_s=0.01, keepalive_s=0.5, check_s=0.1))
     with ThreadedServer(app) as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         manager = app.state.service.hooks
         assert isinstance(manager, SessionManager)

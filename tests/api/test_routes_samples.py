@@ -116,6 +116,21 @@ def test_json_batches_of_every_stream_are_stored_exactly(client: TestClient) -> 
         assert f'slam_samples_appended_total{{stream="{stream}"}} 50' in metrics
 
 
+def test_the_csv_operation_takes_csv_only(client: TestClient) -> None:
+    sid = new_session(client)
+    text = CSV_HEADER + "1403636579758555392,0.1,0.2,0.3,0,0,9.8\n"
+    r = client.post(
+        f"/v1/sessions/{sid}/imu/csv", content=text.encode(), headers={"content-type": "text/csv"}
+    )
+    assert r.status_code == 202 and r.json()["appended"] == 1, r.text
+    assert service(client).store.read_samples(sid, "imu").t_ns.tolist() == [1403636579758555392]
+    body = [{"t": 1403636580.0, "gyro": [0.0, 0.0, 0.0], "accel": [0.0, 0.0, 9.8]}]
+    r = client.post(f"/v1/sessions/{sid}/imu/csv", json=body)
+    assert r.status_code == 415 and "text/csv" in r.json()["detail"]
+    bad = client.post(f"/v1/sessions/{sid}/imu/csv", content=b"1,2,3\n", headers={"content-type": "text/csv"})
+    assert bad.status_code == 422 and bad.json()["errors"][0]["loc"] == ["body", "line 1"]
+
+
 def test_euroc_csv_imu_is_stored_as_numpy_reads_it(client: TestClient) -> None:
     sid = new_session(client)
     rng = np.random.default_rng(11)

@@ -24,8 +24,10 @@ import httpx
 import numpy as np
 import pytest
 import yaml
+from fastapi import APIRouter
 from fastapi.testclient import TestClient
 
+from api.dependencies import Caller, State
 from api.problems import PROBLEM_JSON
 from api.routers import SERVICE_ROUTERS
 from api.service_app import ServiceState, build_service_app
@@ -202,21 +204,19 @@ def test_the_managers_errors_map_to_statuses(tmp_path: Path) -> None:
         assert c.get("/v1/sessions").json()["sessions"] == []
 
 
-def test_extra_router_factories_share_the_state(tmp_path: Path) -> None:
-    from fastapi import APIRouter
+def test_extra_routers_reach_the_state_through_the_dependency(tmp_path: Path) -> None:
+    probe_router = APIRouter()  # one module-level router, mounted in two apps: each sees its own state
 
-    def pose_router(state: ServiceState) -> APIRouter:
-        router = APIRouter()
+    @probe_router.get("/sessions/{session_id}/probe")
+    def probe(session_id: str, state: State, caller: Caller) -> dict[str, Any]:
+        return {"frames": state.store.frame_count(session_id), "root": str(state.settings.data_dir)}
 
-        @router.get("/sessions/{session_id}/probe")
-        def probe(session_id: str) -> dict[str, int]:
-            return {"frames": state.store.frame_count(session_id)}
-
-        return router
-
-    with TestClient(build_service_app(Settings(data_dir=tmp_path / "data"), routers=(pose_router,))) as c:
-        sid = c.post("/v1/sessions", json=SETUP).json()["id"]
-        assert c.get(f"/v1/sessions/{sid}/probe").json() == {"frames": 0}
+    apps = [build_service_app(Settings(data_dir=tmp_path / d), routers=(probe_router,)) for d in "ab"]
+    with TestClient(apps[0]) as a, TestClient(apps[1]) as b:
+        sid = a.post("/v1/sessions", json=SETUP).json()["id"]
+        assert a.get(f"/v1/sessions/{sid}/probe").json() == {"frames": 0, "root": str(tmp_path / "a")}
+        assert b.get(f"/v1/sessions/{sid}/probe").json()["root"] == str(tmp_path / "b")
+        assert b.get(f"/v1/sessions/{sid}").status_code == 404
 
 
 # -------------------------------------------------------------------------------------- OpenAPI
@@ -246,7 +246,11 @@ def test_every_reference_of_the_openapi_document_resolves(tmp_path: Path) -> Non
     frame_body = doc["paths"]["/v1/sessions/{session_id}/frames/{seq}"]["put"]["requestBody"]["content"]
     assert frame_body["multipart/form-data"]["schema"]["required"] == ["image", "timestamp"]
     imu_body = doc["paths"]["/v1/sessions/{session_id}/imu"]["post"]["requestBody"]["content"]
-    assert set(imu_body) == {"application/json", "text/csv"}
+    assert set(imu_body) == {"application/json"}  # the CSV form is its own operation
+    csv_body = doc["paths"]["/v1/sessions/{session_id}/imu/csv"]["post"]["requestBody"]["content"]
+    assert set(csv_body) == {"text/csv"}
+    operation_ids = [op["operationId"] for path in doc["paths"].values() for op in path.values()]
+    assert len(set(operation_ids)) == len(operation_ids) and "create_session" in operation_ids
     assert doc["components"]["securitySchemes"]["ApiKey"] == {
         "type": "apiKey",
         "in": "header",
