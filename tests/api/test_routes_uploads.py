@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 import time
 import zipfile
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,21 +28,11 @@ from api.routes_uploads import uploads_router
 from api.schemas import Operation, Problem
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
-from slam_service.messages import Trajectory
-from slam_service.service.engine import (
-    EngineError,
-    EngineInfo,
-    EngineStatus,
-    Estimate,
-    KeyframeMap,
-    MapPoints,
-    SessionSetup,
-    Snapshot,
-)
 from slam_service.service.files import FrameStore
 from slam_service.service.operations import OperationRunner
 from slam_service.service.sessions import CapacityError, SessionManager
 from slam_service.service.store import ANY_OWNER
+from tests.support.fake_engine import FakeEngine, Gate
 
 REPO = Path(__file__).resolve().parents[2]
 W, H = 32, 24
@@ -71,65 +59,6 @@ def tum_zip(dest: Path, n: int, *, camera: bool = True, extra: Mapping[str, byte
         for name, data in (extra or {}).items():
             z.writestr(name, data)
     return dest
-
-
-@dataclass
-class Gate:
-    at: int | None = None
-    reached: threading.Event = field(default_factory=threading.Event)
-    release: threading.Event = field(default_factory=threading.Event)
-
-
-class FakeEngine:
-    """Processes each frame at once by reading it back from the store; ``gate`` holds one frame."""
-
-    def __init__(self, frames: FrameStore, gate: Gate) -> None:
-        self.frames, self.gate = frames, gate
-        self.processed: list[int] = []
-        self.session_id = ""
-        self._alive = False
-
-    def open(self, session_id: str, setup: SessionSetup, config: Any = None, **kw: Any) -> EngineInfo:
-        self.session_id, self._alive = session_id, True
-        return EngineInfo(session_id, None, setup.pipeline_mode)
-
-    def ingest(self, seq: int) -> None:
-        if seq == self.gate.at:
-            self.gate.reached.set()
-            assert self.gate.release.wait(30)
-        self.frames.read_frame(self.session_id, seq)
-        self.processed.append(seq)
-
-    def status(self) -> EngineStatus:
-        last = self.processed[-1] if self.processed else None
-        return EngineStatus(
-            self.session_id, None, True, last, last, len(self.processed), 0, 0, 0, 0, False, "none"
-        )
-
-    def estimate(self) -> Estimate:
-        return Estimate(self.session_id, "initializing")
-
-    def wait_processed(self, seq: int, timeout: float) -> EngineStatus:
-        return self.status()
-
-    def trajectory(self, *, keyframes: bool = False) -> Trajectory:
-        return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-
-    def landmarks(self) -> MapPoints:
-        return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
-
-    def keyframe_map(self) -> KeyframeMap:
-        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
-
-    def snapshot(self) -> Snapshot:
-        return Snapshot(self.processed[-1] if self.processed else -1, b"[]")
-
-    def close(self) -> None:
-        self._alive = False
-
-    @property
-    def alive(self) -> bool:
-        return self._alive
 
 
 def make_app(root: Path, gate: Gate | None = None, *, manager: bool = True, **settings: Any) -> Any:

@@ -11,14 +11,12 @@ session setup, and the store. The real pipeline through the service is tested in
 from __future__ import annotations
 
 import io
-import json
 import shutil
 import tarfile
-import threading
 import time
 import zipfile
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,19 +27,8 @@ import pytest
 from api.schemas import SessionCreate
 from slam_service.io.archive import ArchiveLimits
 from slam_service.io.sequence import open_sequence
-from slam_service.messages import Trajectory
 from slam_service.pipeline.run import sensor_setup
-from slam_service.service.engine import (
-    EngineError,
-    EngineInfo,
-    EngineStatus,
-    Estimate,
-    EventSink,
-    KeyframeMap,
-    MapPoints,
-    SessionSetup,
-    Snapshot,
-)
+from slam_service.service.engine import SessionSetup
 from slam_service.service.files import FrameStore
 from slam_service.service.operations import (
     ABORTED,
@@ -55,6 +42,7 @@ from slam_service.service.operations import (
 from slam_service.service.sessions import CapacityError, SessionManager
 from slam_service.service.store import ANY_OWNER, ConflictError, OperationRecord
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+from tests.support.fake_engine import FakeEngine, Gate
 
 W, H = 64, 48
 CAMERA_YAML = f"""model: pinhole
@@ -117,80 +105,6 @@ def zip_folder(folder: Path, dest: Path) -> Path:
 
 # ------------------------------------------------------------------------------------- a fake engine
 @dataclass
-class Gate:
-    """Holds the fake engine when it processes frame ``at`` until released."""
-
-    at: int | None = None
-    reached: threading.Event = field(default_factory=threading.Event)
-    release: threading.Event = field(default_factory=threading.Event)
-
-
-class FakeEngine:
-    """Processes a frame by reading it from the store (content digest checked), synchronously."""
-
-    def __init__(self, frames: FrameStore, made: list[FakeEngine], gate: Gate) -> None:
-        self.frames = frames
-        self.gate = gate
-        self.processed: list[int] = []
-        self.setup: SessionSetup | None = None
-        self.session_id = ""
-        self._alive = False
-        made.append(self)
-
-    def open(
-        self,
-        session_id: str,
-        setup: SessionSetup,
-        config: Mapping[str, Any] | None = None,
-        *,
-        snapshot: bytes | None = None,
-        on_event: EventSink | None = None,
-    ) -> EngineInfo:
-        self.session_id, self.setup, self._alive = session_id, setup, True
-        if snapshot is not None:
-            self.processed = list(json.loads(snapshot))
-        return EngineInfo(session_id, None, setup.pipeline_mode)
-
-    def ingest(self, seq: int) -> None:
-        if seq == self.gate.at:
-            self.gate.reached.set()
-            assert self.gate.release.wait(30)
-        self.frames.read_frame(self.session_id, seq)
-        self.processed.append(seq)
-
-    def status(self) -> EngineStatus:
-        last = self.processed[-1] if self.processed else None
-        return EngineStatus(
-            self.session_id, None, True, last, last, len(self.processed), 0, 0, 0, 0, False, "none"
-        )
-
-    def estimate(self) -> Estimate:
-        return Estimate(self.session_id, "initializing")
-
-    def wait_processed(self, seq: int, timeout: float) -> EngineStatus:
-        return self.status()
-
-    def trajectory(self, *, keyframes: bool = False) -> Trajectory:
-        return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-
-    def landmarks(self) -> MapPoints:
-        return MapPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
-
-    def keyframe_map(self) -> KeyframeMap:
-        raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
-
-    def snapshot(self) -> Snapshot:
-        return Snapshot(self.processed[-1] if self.processed else -1, json.dumps(self.processed).encode())
-
-    def close(self) -> None:
-        self._alive = False
-
-    @property
-    def alive(self) -> bool:
-        return self._alive
-
-
-@dataclass
 class Service:
     frames: FrameStore
     manager: SessionManager
@@ -203,7 +117,7 @@ def service(root: Path, gate: Gate | None = None, **kw: Any) -> Service:
     frames = FrameStore.open(root)
     made: list[FakeEngine] = []
     g = gate or Gate()
-    manager = SessionManager(frames, engine_factory=lambda: FakeEngine(frames, made, g), max_live=2)
+    manager = SessionManager(frames, engine_factory=lambda: FakeEngine(frames, g, made), max_live=2)
     runner = OperationRunner(frames, manager, poll_s=0.02, **kw)
     return Service(frames, manager, runner, made, g)
 
