@@ -387,6 +387,16 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return out
 
 
+def problem_content(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """Problem responses documented as application/problem+json explicitly, for routes whose success is not
+    JSON: FastAPI would list a ``model`` response under the route's media type (text/event-stream...)."""
+    ref = {"$ref": f"#/components/schemas/{Problem.__name__}"}
+    return {
+        s: {"description": status_title(s), "content": {PROBLEM_JSON: {"schema": ref}}}
+        for s in sorted(set(statuses))
+    }
+
+
 def problem_media_types(schema: dict[str, Any]) -> dict[str, Any]:
     """In an OpenAPI document, serve the problem schemas of 4xx/5xx responses as application/problem+json."""
     for path in schema.get("paths", {}).values():

@@ -15,9 +15,7 @@ session is a 404, as in ``routes_sessions``.
   attachment named as ``slam-service run`` names its files.
 - map: JSON (``MapResponse``, with limit and bbox), binary PLY (application/octet-stream) or the zipped
   COLMAP text model (application/zip; 409 when the camera has no COLMAP form).
-- events: Server-Sent Events mapped 1:1 from the engine's (``engine.Event``) with the same ids, so a
-  client resumes with ``Last-Event-ID``. See :func:`sse_message` for what each carries and what is
-  left out, and :class:`EventStreamOptions` for the loop (no thread per subscriber, bounded memory).
+- events: Server-Sent Events, :mod:`api.routes_events` (its router is included here).
 - ground truth: TUM text (text/plain) or the same poses as JSON (``GroundTruth``, application/json); a
   422 names the TUM line or the JSON pose.
 - metrics: the whole trajectory against the ground truth; 409 while there is none.
@@ -27,35 +25,27 @@ from __future__ import annotations
 
 import asyncio
 import json
-import logging
-import threading
-from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
-from typing import Annotated, Any, Final, Protocol, TypeVar, runtime_checkable
+from typing import Annotated, Any, Final
 
 import numpy as np
-from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
-from fastapi.responses import Response, StreamingResponse
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
 from pydantic import ValidationError
 
 from api.app import V1_PROBLEMS
 from api.dependencies import Caller, State
-from api.problems import PROBLEM_JSON, ApiError, problem_responses, status_title
+from api.engine_calls import call, session, settled, source
+from api.problems import ApiError, problem_content, problem_responses
+from api.routes_events import events_router
 from api.routes_sessions import SessionId
 from api.schemas import (
-    Event,
     GroundTruth,
     GroundTruthAck,
-    KeyframeEvent,
     MapQuery,
     MapResponse,
     MetricsQuery,
     MetricsResponse,
     Pose,
-    PoseEvent,
-    Problem,
-    SessionEvent,
-    TrackingEvent,
     TrajectoryFormat,
     TrajectoryQuery,
     TrajectoryResponse,
@@ -66,97 +56,25 @@ from api.state import ServiceState
 from slam_service.messages import Trajectory
 from slam_service.service import results
 from slam_service.service.engine import (
-    EngineError,
-    EngineInfo,
-    EngineStatus,
     Estimate,
     KeyframeMap,
-    MapPoints,
 )
-from slam_service.service.engine import Event as EngineEvent
-from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
-from slam_service.service.engine import PoseEvent as EnginePoseEvent
-from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
 from slam_service.service.files import write_durable
 from slam_service.service.keys import Principal
 from slam_service.service.results import GROUND_TRUTH_FILE, MAX_DT_S
-from slam_service.service.sessions import CapacityError, EventLog, SessionError, SessionFailedError
-from slam_service.service.store import ANY_OWNER, NotFoundError, SessionRecord
+from slam_service.service.store import NotFoundError, SessionRecord
 
-__all__ = ["GROUND_TRUTH_FILE", "EventStreamOptions", "configure_event_streams", "results_router"]
+__all__ = ["GROUND_TRUTH_FILE", "colmap_zip", "results_router"]
 
-log = logging.getLogger("api.routes_results")
 
-MAX_EVENT_ID: Final = 2**63 - 1
-EVENT_STREAM: Final = "text/event-stream"
 JSON_MEDIA: Final = "application/json"
 TUM_MEDIA: Final = ("text/plain", "application/octet-stream")  # the ground truth's TUM text
-RETRY_MS: Final = 2000  # the SSE `retry:` a client waits before reconnecting
 TEXT_MEDIA: Final = {"tum": "text/plain", "kitti": "text/plain", "euroc": "text/csv"}
 PLY_MEDIA: Final = "application/octet-stream"
 ZIP_MEDIA: Final = "application/zip"
 # Text bodies are documented as octets (UTF-8 text): api/openapi-client.yaml has openapi-python-client,
 # which reads JSON and application/octet-stream bodies only, treat them as bytes.
 TEXT_SCHEMA: Final = {"type": "string", "format": "binary"}
-_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, SessionEvent)
-
-_T = TypeVar("_T")
-
-
-@runtime_checkable
-class ResultSource(Protocol):
-    """What the routes read from the session hooks (``sessions.SessionManager`` has it); calls block."""
-
-    def open(self, session_id: str) -> EngineInfo: ...
-
-    def status(self, session_id: str) -> EngineStatus: ...
-
-    def estimate(self, session_id: str) -> Estimate: ...
-
-    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory: ...
-
-    def landmarks(self, session_id: str) -> MapPoints: ...
-
-    def keyframe_map(self, session_id: str) -> KeyframeMap: ...
-
-    def events(self, session_id: str) -> EventLog: ...
-
-
-@dataclass(frozen=True)
-class EventStreamOptions:
-    """How an event stream runs. It polls its session's ``EventLog`` from the event loop every ``poll_s`` (a
-    lock and a read: no thread per subscriber), takes at most ``batch`` events at a time and sends them one
-    by one, each ``await send`` waiting for the client (so a subscriber holds at most ``batch`` events plus
-    the transport's buffer); sends a ``: keep-alive`` comment after ``keepalive_s`` of silence; and every
-    ``check_s`` looks the session up: deleted, ``closed`` or ``failed``, a last ``session`` event ends the
-    stream. Once ``stopping`` is set (None: ``ServiceState.stopping``, which the server of
-    ``slam_service.service.server`` sets when its shutdown begins, before uvicorn waits for open
-    responses to finish), or the hooks are closed, a stream ends cleanly without one (the client resumes
-    later). Otherwise uvicorn cancels an open stream at its graceful-shutdown timeout
-    (``server.GRACEFUL_SHUTDOWN_S``): the client sees a truncated body; nothing is left running either way."""
-
-    poll_s: float = 0.05
-    keepalive_s: float = 15.0
-    check_s: float = 1.0
-    batch: int = 256
-    stopping: threading.Event | None = None
-
-    def __post_init__(self) -> None:
-        if not (self.poll_s > 0 and self.keepalive_s > 0 and self.check_s > 0 and self.batch >= 1):
-            raise ValueError(
-                f"poll_s, keepalive_s and check_s must be > 0 and batch >= 1, got {self.poll_s}, "
-                f"{self.keepalive_s}, {self.check_s}, {self.batch}"
-            )
-
-
-def configure_event_streams(app: FastAPI, options: EventStreamOptions) -> None:
-    """Set how the event streams of ``app`` run (the defaults otherwise)."""
-    app.state.event_stream_options = options
-
-
-def event_stream_options(request: Request) -> EventStreamOptions:
-    options: EventStreamOptions = getattr(request.app.state, "event_stream_options", EventStreamOptions())
-    return options
 
 
 # ------------------------------------------------------------------------------------------ encoders
@@ -174,95 +92,7 @@ def pose_resource(est: Estimate) -> Pose:
     )
 
 
-def sse_message(ev: EngineEvent) -> str | None:
-    """The SSE message (``id:``, ``event:``, one ``data:`` line of JSON) of an engine event, or None when
-    ``api.schemas.Event`` has no form for it.
-
-    - pose -> ``PoseEvent`` (a frame lost before any map exists has no pose: not sent; ``reason`` and
-      ``num_inliers`` have no field);
-    - keyframe -> ``KeyframeEvent`` of the new keyframe with its pose after the backend's update. The
-      engine's corrections of earlier keyframes (in the same event) have no id of their own: re-read
-      ``trajectory?keyframes=true``. ``landmarks``: those the keyframe observed when it was made;
-    - tracking -> ``TrackingEvent``; frame_error -> not sent (no schema type; the frame is skipped)."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent
-    if isinstance(ev, EnginePoseEvent):
-        if ev.T_w_c is None:
-            return None
-        model = PoseEvent(
-            id=ev.id, seq=ev.seq, t=ns_to_seconds(ev.t_ns), tracking=ev.state, T_w_c=ev.T_w_c.tolist()
-        )
-    elif isinstance(ev, EngineKeyframeEvent):
-        mine = np.flatnonzero(np.asarray(ev.updated_kf_ids) == ev.kf_id)
-        if mine.size == 0:
-            log.warning("keyframe event %d: keyframe %d is not among its updates; not sent", ev.id, ev.kf_id)
-            return None
-        model = KeyframeEvent(
-            id=ev.id,
-            kf_id=ev.kf_id,
-            seq=ev.seq,
-            t=ns_to_seconds(ev.t_ns),
-            T_w_c=np.asarray(ev.updated_T_w_c[int(mine[0])]).tolist(),
-            landmarks=ev.landmarks,
-        )
-    elif isinstance(ev, EngineTrackingEvent):
-        model = TrackingEvent(id=ev.id, state=ev.state, reason=ev.reason or None, seq=ev.seq)
-    else:
-        return None
-    return _frame(model.id, model.type, model.model_dump_json())
-
-
-def _frame(event_id: int, kind: str, data: str) -> str:
-    return f"id: {event_id}\nevent: {kind}\ndata: {data}\n\n"
-
-
 # ------------------------------------------------------------------------------------ the service's results
-def source(state: ServiceState) -> ResultSource:
-    """The session hooks as a result source, else 503 (starting, stopping, or no engine at all)."""
-    hooks = state.hooks
-    if hooks is None:
-        _ = state.store  # 503 "not started" while the service is starting or stopping
-    if not isinstance(hooks, ResultSource):
-        raise ApiError.unavailable("this service runs no session engine: nothing computes results")
-    return hooks
-
-
-async def session(state: ServiceState, session_id: str, caller: Caller) -> SessionRecord:
-    """The caller's session (404 for another key's)."""
-    record: SessionRecord = await asyncio.to_thread(
-        state.store.get_session, session_id, owner=caller.owner_key_id
-    )
-    return record
-
-
-async def call(session_id: str, fn: Callable[..., _T], *args: Any, **kw: Any) -> _T:
-    """``fn(*args, **kw)`` in a thread; the manager's errors become problems."""
-    try:
-        return await asyncio.to_thread(fn, *args, **kw)
-    except CapacityError as e:
-        raise ApiError.unavailable(str(e), retry_after_s=5) from None
-    except SessionFailedError as e:
-        raise ApiError(409, str(e), type_slug="session-failed") from None
-    except SessionError as e:
-        raise ApiError(409, str(e), type_slug="session-cannot-run") from None
-    except EngineError as e:
-        raise ApiError.unavailable(
-            f"session {session_id!r}: its engine did not answer: {e}", retry_after_s=1
-        ) from None
-
-
-async def settled(state: ServiceState, session_id: str) -> ResultSource:
-    """The source, once the session's engine is not replaying a snapshot (else 503 Retry-After)."""
-    src = source(state)
-    status = await call(session_id, src.status, session_id)
-    if status.restoring:
-        raise ApiError.unavailable(
-            f"session {session_id!r} is being restored: its frames up to seq {status.restored_upto_seq} "
-            f"are replaying (at seq {status.last_processed_seq}); retry shortly",
-            retry_after_s=2,
-        )
-    return src
-
-
 def colmap_zip(record: SessionRecord, kmap: KeyframeMap) -> bytes:
     """``results.colmap_zip`` of the session; 409 when the model has no COLMAP form."""
     try:
@@ -312,33 +142,6 @@ def _json(doc: dict[str, Any]) -> bytes:
 
 def _attachment(name: str) -> dict[str, str]:
     return {"Content-Disposition": f'attachment; filename="{name}"'}
-
-
-class EventStreamResponse(StreamingResponse):
-    """``text/event-stream``; named so that the OpenAPI document lists the events under that type."""
-
-    media_type = EVENT_STREAM
-
-
-_EVENT_DATA_SCHEMA: Final = {
-    "oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in _EVENT_MODELS],
-    "discriminator": {
-        "propertyName": "type",
-        "mapping": {
-            m.model_fields["type"].default: f"#/components/schemas/{m.__name__}" for m in _EVENT_MODELS
-        },
-    },
-}
-
-
-def _problem_content(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """Problem responses documented as application/problem+json explicitly: FastAPI would list a
-    ``model`` response under the route's media type, text/event-stream here."""
-    ref = {"$ref": f"#/components/schemas/{Problem.__name__}"}
-    return {
-        s: {"description": status_title(s), "content": {PROBLEM_JSON: {"schema": ref}}}
-        for s in sorted(set(statuses))
-    }
 
 
 results_router = APIRouter(tags=["results"], responses=problem_responses(404, 503))
@@ -409,7 +212,7 @@ async def trajectory_response(
 # One operation per text format as well: a client generated from the OpenAPI document parses a 200 by
 # the one media type its operation declares (openapi-python-client reads the first it knows).
 Keyframes = Annotated[bool, Query(description="keyframe poses only")]
-_TEXT_PROBLEMS: Final = {**_problem_content(*V1_PROBLEMS, 404, 409, 503)}
+_TEXT_PROBLEMS: Final = {**problem_content(*V1_PROBLEMS, 404, 409, 503)}
 
 
 def _text_doc(media: str, what: str) -> dict[str, Any]:
@@ -537,132 +340,7 @@ async def get_map_colmap(session_id: SessionId, state: State, caller: Caller) ->
 # -- events ----------------------------------------------------------------------------------------
 
 
-@results_router.get(
-    "/sessions/{session_id}/events",
-    response_model=Event,  # puts the event models into the components; the body is the stream below
-    response_class=EventStreamResponse,
-    summary="Server-Sent Events: poses, keyframes, tracking state; resume with Last-Event-ID",
-    description=(
-        "Each message has `id:` (the event id), `event:` (its type) and one `data:` line, the JSON of "
-        "the event (`x-event-data`). Without Last-Event-ID the stream starts at the oldest event the "
-        "service holds; with it, after that id (410 when events after it were dropped). `: keep-alive` "
-        "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
-        "failed), or when the service stops (reconnect and resume). Not sent: poses of frames lost "
-        "before any map exists, frame errors, and the engine's corrections of earlier keyframes (re-read "
-        "trajectory?keyframes=true); keyframe `landmarks`: those the keyframe observed when it was made."
-    ),
-    responses={
-        200: {
-            "description": "the event stream",
-            "content": {
-                EVENT_STREAM: {
-                    "schema": {"type": "string", "description": "text/event-stream messages"},
-                    "x-event-data": _EVENT_DATA_SCHEMA,
-                }
-            },
-        },
-        **_problem_content(*V1_PROBLEMS, 404, 409, 410, 503),
-    },
-)
-async def get_events(
-    session_id: SessionId,
-    state: State,
-    caller: Caller,
-    options: Annotated[EventStreamOptions, Depends(event_stream_options)],
-    last_event_id: Annotated[
-        int | None,
-        Header(
-            alias="Last-Event-ID",
-            ge=0,
-            le=MAX_EVENT_ID,
-            description="the id of the last event received: the stream resumes after it",
-        ),
-    ] = None,
-) -> Response:
-    await session(state, session_id, caller)
-    src = source(state)
-    await call(session_id, src.open, session_id)  # restores an evicted session: its events come back
-    events = src.events(session_id)
-    first = events.first_id
-    if last_event_id is not None and first is not None and last_event_id + 1 < first:
-        raise ApiError(
-            410,
-            f"session {session_id!r}: events {last_event_id + 1} to {first - 1} are no longer held (the "
-            f"service keeps the latest events, from id {first}); reload the trajectory and the map, "
-            "then reconnect without Last-Event-ID",
-            type_slug="events-expired",
-        )
-    start = last_event_id if last_event_id is not None else (first - 1 if first is not None else 0)
-    return EventStreamResponse(
-        stream(state, options, session_id, src, events, start),
-        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
-    )
-
-
-async def stream(
-    state: ServiceState,
-    options: EventStreamOptions,
-    session_id: str,
-    src: ResultSource,
-    events: EventLog,
-    cursor: int,
-) -> AsyncIterator[str]:
-    """The SSE body from after event ``cursor`` (:class:`EventStreamOptions` says how it runs and ends)."""
-    stopping = options.stopping if options.stopping is not None else state.stopping
-    loop = asyncio.get_running_loop()
-    yield f"retry: {RETRY_MS}\n\n"
-    last_sent = last_check = loop.time()
-    while True:
-        if stopping.is_set():
-            yield ": the service is stopping; reconnect with Last-Event-ID to resume\n\n"
-            return
-        got = events.after(cursor, limit=options.batch) if events.last_id > cursor else []
-        if got:
-            if got[0].id > cursor + 1:  # ids are consecutive: the log dropped some before we read them
-                yield (
-                    f": events {cursor + 1} to {got[0].id - 1} were dropped before they were sent; "
-                    "reconnect with Last-Event-ID to be told how to catch up\n\n"
-                )
-                return
-            for ev in got:
-                cursor = ev.id
-                message = sse_message(ev)
-                if message is not None:
-                    yield message
-                    last_sent = loop.time()
-            continue
-        now = loop.time()
-        if now - last_check >= options.check_s:
-            last_check = now
-            end = await ending(state, session_id, src, max(cursor, events.last_id) + 1)
-            if end is not None:
-                if end:
-                    yield end
-                return
-        if now - last_sent >= options.keepalive_s:
-            yield ": keep-alive\n\n"
-            last_sent = now
-        await asyncio.sleep(options.poll_s)
-
-
-async def ending(state: ServiceState, session_id: str, src: ResultSource, event_id: int) -> str | None:
-    """The last message of a stream whose session is gone, closed or failed ('' when the service stops
-    without a word), or None to go on."""
-    if state.hooks is not src:
-        return ""
-    try:
-        record: SessionRecord = await asyncio.to_thread(state.store.get_session, session_id, owner=ANY_OWNER)
-    except NotFoundError:
-        ev = SessionEvent(id=event_id, state="closed", detail="the session was deleted")
-        return _frame(ev.id, ev.type, ev.model_dump_json())
-    except Exception as e:  # the store is closing with the service: end, the client resumes
-        log.info("event stream of session %s ends: %s", session_id, e)
-        return ""
-    if record.state == "open":
-        return None
-    detail = "its worker kept dying; see the service log" if record.state == "failed" else None
-    ev = SessionEvent(id=event_id, state=record.state, detail=detail)
-    return _frame(ev.id, ev.type, ev.model_dump_json())
+results_router.include_router(events_router)  # between the map and the ground truth in the document
 
 
 # -- ground truth, metrics -------------------------------------------------------------------------------

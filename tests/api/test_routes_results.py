@@ -31,7 +31,8 @@ from pydantic import TypeAdapter
 from scipy.spatial.transform import Rotation
 
 from api.problems import PROBLEM_JSON
-from api.routes_results import GROUND_TRUTH_FILE, EventStreamOptions, configure_event_streams, results_router
+from api.routes_events import EventStreamOptions, configure_event_streams
+from api.routes_results import GROUND_TRUTH_FILE, results_router
 from api.schemas import (
     Event,
     GroundTruthAck,
