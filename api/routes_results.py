@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from typing import Annotated, Any, Final
+from typing import Annotated, Any, Final, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
@@ -215,47 +215,42 @@ Keyframes = Annotated[bool, Query(description="keyframe poses only")]
 _TEXT_PROBLEMS: Final = {**problem_content(*V1_PROBLEMS, 404, 409, 503)}
 
 
-def _text_doc(media: str, what: str) -> dict[str, Any]:
+def _one_media(media: str, schema: dict[str, Any], what: str) -> dict[str, Any]:
+    """The route arguments of a GET whose 200 has one media type (and problem+json errors)."""
     return {
+        "methods": ["GET"],
         "response_class": Response,
-        "responses": {
-            200: {"description": what, "content": {media: {"schema": TEXT_SCHEMA}}},
-            **_TEXT_PROBLEMS,
-        },
+        "responses": {200: {"description": what, "content": {media: {"schema": schema}}}, **_TEXT_PROBLEMS},
     }
 
 
-@results_router.get(
-    "/sessions/{session_id}/trajectory/tum",
-    summary="The trajectory as TUM text (`t tx ty tz qx qy qz qw`), as `?format=tum`",
-    **_text_doc(TEXT_MEDIA["tum"], "TUM text, as `slam-service run` writes trajectory.tum"),
-)
-async def get_trajectory_tum(
-    session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
-) -> Response:
-    return await trajectory_response(state, session_id, caller, "tum", keyframes)
+_TRAJECTORY_TEXT: Final[dict[results.TextFormat, tuple[str, str]]] = {
+    "tum": ("TUM text (`t tx ty tz qx qy qz qw`)", "TUM text, as `slam-service run` writes trajectory.tum"),
+    "kitti": (
+        "KITTI text (12 numbers a line, no time)",
+        "KITTI text: the 3x4 [R | t] of each pose, row-major",
+    ),
+    "euroc": ("EuRoC csv (`#timestamp [ns],p_x,...,q_z`)", "EuRoC / ASL csv, timestamps in ns"),
+}
 
 
-@results_router.get(
-    "/sessions/{session_id}/trajectory/kitti",
-    summary="The trajectory as KITTI text (12 numbers a line, no time), as `?format=kitti`",
-    **_text_doc(TEXT_MEDIA["kitti"], "KITTI text: the 3x4 [R | t] of each pose, row-major"),
-)
-async def get_trajectory_kitti(
-    session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
-) -> Response:
-    return await trajectory_response(state, session_id, caller, "kitti", keyframes)
+def _add_trajectory_text_route(fmt: results.TextFormat, summary: str, what: str) -> None:
+    async def endpoint(
+        session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
+    ) -> Response:
+        return await trajectory_response(state, session_id, caller, fmt, keyframes)
+
+    results_router.add_api_route(
+        f"/sessions/{{session_id}}/trajectory/{fmt}",
+        endpoint,
+        name=f"get_trajectory_{fmt}",
+        summary=f"The trajectory as {summary}, as `?format={fmt}`",
+        **_one_media(TEXT_MEDIA[fmt], TEXT_SCHEMA, what),
+    )
 
 
-@results_router.get(
-    "/sessions/{session_id}/trajectory/euroc",
-    summary="The trajectory as EuRoC csv (`#timestamp [ns],p_x,...,q_z`), as `?format=euroc`",
-    **_text_doc(TEXT_MEDIA["euroc"], "EuRoC / ASL csv, timestamps in ns"),
-)
-async def get_trajectory_euroc(
-    session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
-) -> Response:
-    return await trajectory_response(state, session_id, caller, "euroc", keyframes)
+for _fmt, (_summary, _what) in _TRAJECTORY_TEXT.items():
+    _add_trajectory_text_route(_fmt, _summary, _what)
 
 
 # -- map -------------------------------------------------------------------------------------------
@@ -305,39 +300,36 @@ async def map_response(state: ServiceState, session_id: str, caller: Principal, 
     return Response(data, media_type=PLY_MEDIA, headers=_attachment("map.ply"))
 
 
-def _binary_doc(media: str, what: str) -> dict[str, Any]:
-    return {
-        "response_class": Response,
-        "responses": {
-            200: {
-                "description": what,
-                "content": {media: {"schema": {"type": "string", "format": "binary"}}},
-            },
-            **_TEXT_PROBLEMS,
-        },
-    }
+_MAP_FILES: Final[dict[Literal["ply", "colmap"], tuple[str, str, str]]] = {
+    "ply": (
+        PLY_MEDIA,
+        "The landmarks as binary PLY (colours for RGB-D)",
+        "binary little-endian PLY of the landmarks",
+    ),
+    "colmap": (
+        ZIP_MEDIA,
+        "The map as a zipped COLMAP text model",
+        "a zip of the COLMAP text model at its root: cameras.txt, images.txt (the keyframes with their "
+        "observations), points3D.txt (with tracks)",
+    ),
+}
 
 
-@results_router.get(
-    "/sessions/{session_id}/map/ply",
-    summary="The landmarks as binary PLY (colours for RGB-D), as `?format=ply`",
-    **_binary_doc(PLY_MEDIA, "binary little-endian PLY of the landmarks"),
-)
-async def get_map_ply(session_id: SessionId, state: State, caller: Caller) -> Response:
-    return await map_response(state, session_id, caller, MapQuery(format="ply"))
+def _add_map_file_route(fmt: Literal["ply", "colmap"], media: str, summary: str, what: str) -> None:
+    async def endpoint(session_id: SessionId, state: State, caller: Caller) -> Response:
+        return await map_response(state, session_id, caller, MapQuery(format=fmt))
+
+    results_router.add_api_route(
+        f"/sessions/{{session_id}}/map/{fmt}",
+        endpoint,
+        name=f"get_map_{fmt}",
+        summary=f"{summary}, as `?format={fmt}`",
+        **_one_media(media, {"type": "string", "format": "binary"}, what),
+    )
 
 
-@results_router.get(
-    "/sessions/{session_id}/map/colmap",
-    summary="The map as a zipped COLMAP text model, as `?format=colmap`",
-    description="cameras.txt, images.txt (the keyframes with their observations), points3D.txt (with tracks).",
-    **_binary_doc(ZIP_MEDIA, "a zip of the COLMAP text model at its root"),
-)
-async def get_map_colmap(session_id: SessionId, state: State, caller: Caller) -> Response:
-    return await map_response(state, session_id, caller, MapQuery(format="colmap"))
-
-
-# -- events ----------------------------------------------------------------------------------------
+for _map_fmt, (_media, _summary, _what) in _MAP_FILES.items():
+    _add_map_file_route(_map_fmt, _media, _summary, _what)
 
 
 results_router.include_router(events_router)  # between the map and the ground truth in the document

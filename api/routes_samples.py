@@ -149,56 +149,50 @@ async def ingest(
 _RESPONSES: Final = problem_responses(404, 409, 415)
 
 
-@samples_router.post(
-    "/sessions/{session_id}/imu",
-    status_code=202,
-    response_model=SampleBatchAck,
+def _add_route(path: str, name: str, stream: SampleStream, csv_only: bool, **doc: Any) -> None:
+    async def endpoint(
+        request: Request, session_id: SessionId, state: State, caller: Caller
+    ) -> SampleBatchAck:
+        media = _media_type(request)
+        if csv_only and media != CSV:
+            raise ApiError.unsupported_media_type(media, [CSV])
+        return await ingest(request, state, session_id, caller, stream)
+
+    samples_router.add_api_route(
+        f"/sessions/{{session_id}}/{path}",
+        endpoint,
+        methods=["POST"],
+        name=name,
+        status_code=202,
+        response_model=SampleBatchAck,
+        responses=_RESPONSES,
+        **doc,
+    )
+
+
+_add_route(
+    "imu",
+    "post_imu",
+    "imu",
+    False,
     summary="Append IMU samples (JSON, or CSV in EuRoC column order)",
     description="The JSON array below, or with `Content-Type: text/csv` the CSV body of POST .../imu/csv.",
     openapi_extra=_body_doc("imu"),
-    responses=_RESPONSES,
 )
-async def post_imu(request: Request, session_id: SessionId, state: State, caller: Caller) -> SampleBatchAck:
-    return await ingest(request, state, session_id, caller, "imu")
-
-
-@samples_router.post(
-    "/sessions/{session_id}/imu/csv",
-    status_code=202,
-    response_model=SampleBatchAck,
+_add_route(
+    "imu/csv",
+    "post_imu_csv",
+    "imu",
+    True,
     summary="Append IMU samples as CSV in EuRoC column order (timestamps in exact nanoseconds)",
     openapi_extra=_CSV_BODY_DOC,
-    responses=_RESPONSES,
 )
-async def post_imu_csv(
-    request: Request, session_id: SessionId, state: State, caller: Caller
-) -> SampleBatchAck:
-    if _media_type(request) != CSV:
-        raise ApiError.unsupported_media_type(_media_type(request), [CSV])
-    return await ingest(request, state, session_id, caller, "imu")
-
-
-@samples_router.post(
-    "/sessions/{session_id}/odometry",
-    status_code=202,
-    response_model=SampleBatchAck,
+_add_route(
+    "odometry",
+    "post_odometry",
+    "odometry",
+    False,
     summary="Append wheel odometry samples",
     openapi_extra=_body_doc("odometry"),
-    responses=_RESPONSES,
 )
-async def post_odometry(
-    request: Request, session_id: SessionId, state: State, caller: Caller
-) -> SampleBatchAck:
-    return await ingest(request, state, session_id, caller, "odometry")
-
-
-@samples_router.post(
-    "/sessions/{session_id}/gps",
-    status_code=202,
-    response_model=SampleBatchAck,
-    summary="Append GPS fixes",
-    openapi_extra=_body_doc("gps"),
-    responses=_RESPONSES,
-)
-async def post_gps(request: Request, session_id: SessionId, state: State, caller: Caller) -> SampleBatchAck:
-    return await ingest(request, state, session_id, caller, "gps")
+_add_route("gps", "post_gps", "gps", False, summary="Append GPS fixes", openapi_extra=_body_doc("gps"))
