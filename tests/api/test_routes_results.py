@@ -1,10 +1,9 @@
-"""api.routes_results: pose, trajectory, map, events, ground truth and metrics.
+"""api.routes_results: pose, trajectory, map, ground truth and metrics (events: test_routes_events.py).
 
-With TestClient over a fake session manager (canned estimates, trajectories, landmarks and an EventLog):
-every format against an independent oracle (scipy's quaternions, a hand-written PLY reader, pycolmap
-reading the COLMAP zip, closed-form alignments for the metrics) and every error path. Event streams also
-over a real uvicorn on loopback (incremental delivery, keep-alive, resume, bounded batches, the end on
-deletion and on server stop). End to end: a real SessionManager with worker processes, 25 frames of
+With TestClient over a fake session manager (tests.support.fake_results: canned estimates, trajectories,
+landmarks and an EventLog): every format against an independent oracle (scipy's quaternions, a
+hand-written PLY reader, pycolmap reading the COLMAP zip, closed-form alignments for the metrics) and every
+error path. End to end: a real SessionManager with worker processes, 25 frames of
 7-Scenes PUT over HTTP, compared with ``slam-service run`` (``pipeline.run.run_sequence``) on the same
 frames and with ``slam_service.eval.evaluate``."""
 
@@ -14,10 +13,8 @@ import io
 import json
 import subprocess
 import sys
-import threading
 import zipfile
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,21 +24,18 @@ import pycolmap
 import pytest
 from fastapi.testclient import TestClient
 from numpy.typing import NDArray
-from pydantic import TypeAdapter
 from scipy.spatial.transform import Rotation
 
-from api.problems import PROBLEM_JSON
 from api.routes_events import EventStreamOptions, configure_event_streams
 from api.routes_results import GROUND_TRUTH_FILE, results_router
 from api.schemas import (
-    Event,
     GroundTruthAck,
     MapResponse,
     MetricsResponse,
     Pose,
     TrajectoryResponse,
 )
-from api.service_app import ServiceState, build_service_app
+from api.service_app import build_service_app
 from api.settings import Settings
 from slam_service.eval import evaluate
 from slam_service.io.trajectory_io import (
@@ -53,211 +47,19 @@ from slam_service.io.trajectory_io import (
     parse_tum,
 )
 from slam_service.messages import Trajectory
-from slam_service.service import server as server_module
-from slam_service.service.engine import (
-    EngineError,
-    EngineInfo,
-    EngineStatus,
-    Estimate,
-    FrameErrorEvent,
-    KeyframeEvent,
-    KeyframeMap,
-    MapPoints,
-    PoseEvent,
-    TrackingEvent,
-    camera_from_document,
-)
-from slam_service.service.engine import Event as EngineEvent
+from slam_service.service.engine import EngineError, Estimate
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, EventLog, SessionFailedError
-from slam_service.service.store import ANY_OWNER, SessionRecord
-
-FloatArray = NDArray[np.float64]
-EVENTS = TypeAdapter(Event)
-
-
-def camera(**kw: Any) -> dict[str, Any]:
-    cam: dict[str, Any] = {
-        "model": "pinhole",
-        "width": 64,
-        "height": 48,
-        "intrinsics": {"fu": 50.0, "fv": 52.0, "cu": 31.5, "cv": 23.5},
-    }
-    cam.update(kw)
-    return cam
-
-
-SETUPS: dict[str, dict[str, Any]] = {
-    "mono": {"sensor": "mono", "cameras": [camera()]},
-    "rgbd": {"sensor": "rgbd", "cameras": [camera()], "depth": {"scale": 1000.0}},
-    "skewed": {
-        "sensor": "mono",
-        "cameras": [camera(intrinsics={"fu": 50.0, "fv": 50.0, "cu": 31.5, "cv": 23.5, "skew": 0.5})],
-    },
-}
-
-
-# ------------------------------------------------------------------------------------ canned data
-def random_trajectory(rng: np.random.Generator, n: int, t0_ns: int = 1_000_000_000) -> Trajectory:
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, :3, :3] = Rotation.random(n, rng=rng).as_matrix()
-    T[:, :3, 3] = np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0)
-    return Trajectory(t0_ns + 33_333_333 * np.arange(n, dtype=np.int64), T)
-
-
-def canned_events(traj: Trajectory) -> list[EngineEvent]:
-    """What a worker emits: poses (one lost before any map), a tracking change, a keyframe with an
-    earlier keyframe's correction, a frame error."""
-    t, T = traj.t_ns, traj.poses
-    return [
-        PoseEvent(1, 0, int(t[0]), "lost", "initialisation needs depth", None, 0),
-        PoseEvent(2, 1, int(t[1]), "ok", "initialised", T[1], 120),
-        TrackingEvent(3, 1, "ok", "initializing", "initialised"),
-        KeyframeEvent(4, 1, int(t[1]), 7, np.array([3, 7]), np.stack([T[0], T[1]]), 57),
-        PoseEvent(5, 2, int(t[2]), "weak", "few PnP inliers", T[2], 14),
-        TrackingEvent(6, 2, "weak", "ok", "few PnP inliers"),
-        FrameErrorEvent(7, 3, "frame seq 3: PipelineError: undecodable"),
-        PoseEvent(8, 4, int(t[4]), "ok", "tracked", T[4], 99),
-    ]
-
-
-class RecordingLog(EventLog):
-    """An EventLog that records the ``limit`` of every read (the stream must always bound it)."""
-
-    def __init__(self, maxlen: int = 10_000) -> None:
-        super().__init__(maxlen)
-        self.limits: list[int | None] = []
-        self.largest_read = 0
-
-    def after(self, after_id: int = 0, *, timeout: float = 0.0, limit: int | None = None) -> list[Any]:
-        out = super().after(after_id, timeout=timeout, limit=limit)
-        self.limits.append(limit)
-        self.largest_read = max(self.largest_read, len(out))
-        return out
-
-
-def observed_map(
-    session: SessionRecord,
-    kf_ids: NDArray[np.int64],
-    t_ns: NDArray[np.int64],
-    T_w_c: FloatArray,
-    points: MapPoints,
-) -> KeyframeMap:
-    """Keyframes that observe every landmark in front of them and inside the image, at its projection
-    through the session's camera (geometry.camera: the OpenCV pixel convention)."""
-    cam, _ = camera_from_document(session.setup["cameras"][0])
-    obs_image, obs_point, obs_uv = [], [], []
-    for k, T in enumerate(T_w_c):
-        p_c = (points.p_w - T[:3, 3]) @ T[:3, :3]  # R_c_w (p_w - p_w_c), row vectors
-        uv, ok = cam.project(p_c)
-        ok &= p_c[:, 2] > 0.1
-        obs_image.append(np.full(int(ok.sum()), k, np.int64))
-        obs_point.append(np.flatnonzero(ok).astype(np.int64))
-        obs_uv.append(uv[ok])
-    return KeyframeMap(
-        cam,
-        kf_ids.astype(np.int64),
-        t_ns.astype(np.int64),
-        T_w_c,
-        points,
-        np.concatenate(obs_image),
-        np.concatenate(obs_point),
-        np.concatenate(obs_uv),
-    )
-
-
-@dataclass
-class Canned:
-    estimate: Estimate
-    trajectory: Trajectory
-    keyframes: Trajectory
-    landmarks: MapPoints
-    log: RecordingLog
-    kmap: KeyframeMap
-    restoring: bool = False
-
-
-@dataclass
-class FakeResults:
-    """The session hooks and result source of ``sessions.SessionManager``, over canned data."""
-
-    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(7))
-    sessions: dict[str, Canned] = field(default_factory=dict)
-    error: Exception | None = None
-    opened: list[str] = field(default_factory=list)
-    closed: bool = False
-    events_served: threading.Event = field(default_factory=threading.Event)  # set by events()
-
-    def session_created(self, session: SessionRecord) -> None:
-        traj = random_trajectory(self.rng, 40)
-        kf = np.array([0, 9, 20, 33])
-        ids = self.rng.permutation(300)[:200].astype(np.int64) + 5  # unsorted, as a map may hold them
-        p_w = self.rng.uniform(-5.0, 5.0, size=(200, 3))
-        colour = self.rng.integers(0, 256, size=(200, 3), dtype=np.uint8)
-        est = Estimate(session.id, "initializing")
-        log = RecordingLog()
-        points = MapPoints(ids, p_w, colour)
-        kmap = observed_map(session, kf, traj.t_ns[kf], traj.poses[kf], points)
-        self.sessions[session.id] = Canned(
-            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), points, log, kmap
-        )
-
-    def frame_committed(self, session_id: str, seq: int) -> None:
-        pass
-
-    def session_deleted(self, session_id: str) -> None:
-        gone = self.sessions.pop(session_id, None)
-        if gone is not None:
-            gone.log.close()
-
-    def close(self) -> None:
-        self.closed = True
-
-    def _get(self, session_id: str) -> Canned:
-        if self.error is not None:
-            raise self.error
-        return self.sessions[session_id]
-
-    def open(self, session_id: str) -> EngineInfo:
-        self._get(session_id)
-        self.opened.append(session_id)
-        return EngineInfo(session_id, 1234, "rgbd")
-
-    def status(self, session_id: str) -> EngineStatus:
-        s = self._get(session_id)
-        return EngineStatus(
-            session_id, 1234, True, 39, 12 if s.restoring else 39, 40, 0, 0, 0, s.log.last_id,
-            s.restoring, "pending" if s.restoring else "none", 30 if s.restoring else None,
-        )  # fmt: skip
-
-    def estimate(self, session_id: str) -> Estimate:
-        return self._get(session_id).estimate
-
-    def trajectory(self, session_id: str, *, keyframes: bool = False) -> Trajectory:
-        s = self._get(session_id)
-        return s.keyframes if keyframes else s.trajectory
-
-    def landmarks(self, session_id: str) -> MapPoints:
-        return self._get(session_id).landmarks
-
-    def keyframe_map(self, session_id: str) -> KeyframeMap:
-        return self._get(session_id).kmap
-
-    def events(self, session_id: str) -> EventLog:
-        log = self._get(session_id).log
-        self.events_served.set()
-        return log
-
-
-def make_app(tmp_path: Path, fake: FakeResults | None, **stream_options: Any) -> Any:
-    app = build_service_app(
-        Settings(data_dir=tmp_path / "data"),
-        routers=(results_router,),
-        hooks_factory=None if fake is None else (lambda _state: fake),
-    )
-    if stream_options:
-        configure_event_streams(app, EventStreamOptions(**stream_options))
-    return app
+from slam_service.service.sessions import CapacityError, SessionFailedError
+from tests.support.fake_results import (
+    FakeResults,
+    FloatArray,
+    Reader,
+    create,
+    events_of,
+    make_app,
+    problem,
+    service,
+)
 
 
 @pytest.fixture
@@ -269,72 +71,6 @@ def fake() -> FakeResults:
 def client(tmp_path: Path, fake: FakeResults) -> Iterator[TestClient]:
     with TestClient(make_app(tmp_path, fake, poll_s=0.005, check_s=0.02)) as c:
         yield c
-
-
-def service(c: TestClient) -> ServiceState:
-    state: ServiceState = c.app.state.service  # type: ignore[attr-defined]
-    return state
-
-
-def create(c: TestClient, kind: str = "mono", headers: dict[str, str] | None = None) -> str:
-    r = c.post("/v1/sessions", json=SETUPS[kind], headers=headers or {})
-    assert r.status_code == 201, r.text
-    sid: str = r.json()["id"]
-    return sid
-
-
-def problem(r: httpx.Response, status: int) -> dict[str, Any]:
-    assert r.status_code == status, r.text
-    assert r.headers["content-type"].startswith(PROBLEM_JSON)
-    body: dict[str, Any] = r.json()
-    assert body["status"] == status and body["detail"]
-    return body
-
-
-def parse_sse(text: str) -> list[dict[str, Any]]:
-    """Messages of a text/event-stream body (HTML standard, 9.2.6): fields per message; comments kept."""
-    out: list[dict[str, Any]] = []
-    msg: dict[str, Any] = {}
-    for line in text.split("\n"):
-        if line == "":
-            if msg:
-                out.append(msg)
-            msg = {}
-        elif line.startswith(":"):
-            out.append({"comment": line[1:].strip()})
-        else:
-            name, _, value = line.partition(":")
-            msg[name] = value[1:] if value.startswith(" ") else value
-    return out
-
-
-def events_of(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The data of the messages with an id, checked against ``api.schemas.Event`` and the SSE lines."""
-    out = []
-    for m in messages:
-        if "data" not in m:
-            continue
-        data = json.loads(m["data"])
-        EVENTS.validate_python(data)
-        assert m["id"] == str(data["id"]) and m["event"] == data["type"]
-        out.append(data)
-    return out
-
-
-def delete_later(c: TestClient, fake: FakeResults, sid: str) -> threading.Thread:
-    """Delete the session as the DELETE route does (hooks, then rows and files), from another thread, once
-    the events route holds the session's log (a deletion from then on ends the stream after its events)."""
-    state = service(c)
-    fake.events_served.clear()
-
-    def go() -> None:
-        assert fake.events_served.wait(30)
-        state.session_deleted(sid)
-        state.frames.delete_session(sid, owner=ANY_OWNER)
-
-    thread = threading.Thread(target=go)
-    thread.start()
-    return thread
 
 
 # ------------------------------------------------------------------------------------------- pose
@@ -580,105 +316,6 @@ def test_a_camera_colmap_cannot_hold_is_409(client: TestClient) -> None:
     body = problem(client.get(f"/v1/sessions/{sid}/map?format=colmap"), 409)
     assert "skew" in body["detail"]
     assert client.get(f"/v1/sessions/{sid}/map?format=ply").status_code == 200
-
-
-# ----------------------------------------------------------------------------------------- events
-def fill(fake: FakeResults, sid: str) -> list[EngineEvent]:
-    events = canned_events(fake.sessions[sid].trajectory)
-    for ev in events:
-        fake.sessions[sid].log.append(ev)
-    return events
-
-
-@pytest.mark.timeout(60)
-def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
-    client: TestClient, fake: FakeResults
-) -> None:
-    sid = create(client)
-    T = fake.sessions[sid].trajectory.poses
-    t = fake.sessions[sid].trajectory.t_ns
-    fill(fake, sid)
-    timer = delete_later(client, fake, sid)
-    r = client.get(f"/v1/sessions/{sid}/events")
-    timer.join()
-    assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
-    assert r.headers["cache-control"] == "no-cache"
-    messages = parse_sse(r.text)
-    assert messages[0] == {"retry": "2000"}
-    got = events_of(messages)
-    # the lost-before-any-map pose (1) and the frame error (7) have no schema form; ids are the engine's
-    assert [(e["id"], e["type"]) for e in got] == [
-        (2, "pose"), (3, "tracking"), (4, "keyframe"), (5, "pose"),
-        (6, "tracking"), (8, "pose"), (9, "session"),
-    ]  # fmt: skip
-    assert got[0] == {
-        "id": 2,
-        "type": "pose",
-        "seq": 1,
-        "t": t[1] / 1e9,
-        "tracking": "ok",
-        "T_w_c": T[1].tolist(),
-    }
-    assert got[1] == {"id": 3, "type": "tracking", "state": "ok", "reason": "initialised", "seq": 1}
-    # the new keyframe with its own pose from the updates (keyframe 3's correction is not sent)
-    assert got[2] == {
-        "id": 4, "type": "keyframe", "kf_id": 7, "seq": 1, "t": t[1] / 1e9,
-        "T_w_c": T[1].tolist(), "landmarks": 57,
-    }  # fmt: skip
-    assert got[4]["state"] == "weak" and got[4]["reason"] == "few PnP inliers"
-    assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": "the session was deleted"}
-    assert r.text.endswith("\n\n")
-
-
-@pytest.mark.timeout(60)
-def test_events_resume_after_last_event_id(client: TestClient, fake: FakeResults) -> None:
-    sid = create(client)
-    fill(fake, sid)
-    for last, first_sent in [(0, 2), (2, 3), (4, 5), (6, 8), (8, 9), (100, 101)]:
-        timer = delete_later(client, fake, sid) if last == 100 else None
-        if timer is None:
-            # end each stream with a state change instead of a deletion: closed, drained first
-            service(client).store.set_session_state(sid, "closed", owner=ANY_OWNER)
-        r = client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": str(last)})
-        got = events_of(parse_sse(r.text))
-        assert got[0]["id"] == first_sent and all(e["id"] > last for e in got)
-        assert got[-1]["type"] == "session"
-        if timer is not None:
-            timer.join()
-            assert got == [
-                {"id": 101, "type": "session", "state": "closed", "detail": "the session was deleted"}
-            ]
-        else:
-            assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": None}
-            service(client).store.set_session_state(sid, "open", owner=ANY_OWNER)
-
-
-@pytest.mark.timeout(60)
-def test_a_failed_session_ends_its_stream_with_a_failed_event(client: TestClient, fake: FakeResults) -> None:
-    sid = create(client)
-    fill(fake, sid)
-    service(client).store.set_session_state(sid, "failed", owner=ANY_OWNER)
-    got = events_of(parse_sse(client.get(f"/v1/sessions/{sid}/events").text))
-    assert got[-1]["type"] == "session" and got[-1]["state"] == "failed" and got[-1]["detail"]
-    assert fake.opened == [sid]  # the stream makes the session live (its events come back after a restart)
-
-
-def test_events_too_old_to_resume_are_410(client: TestClient, fake: FakeResults) -> None:
-    sid = create(client)
-    log = fake.sessions[sid].log = RecordingLog(maxlen=3)
-    for ev in canned_events(fake.sessions[sid].trajectory):
-        log.append(ev)
-    assert log.first_id == 6
-    body = problem(client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": "3"}), 410)
-    assert "events 4 to 5 are no longer held" in body["detail"]
-    assert body["type"].endswith("events-expired")
-
-
-@pytest.mark.parametrize("value", ["abc", "-1", "1.5", str(2**63)])
-def test_a_malformed_last_event_id_is_422(client: TestClient, value: str) -> None:
-    sid = create(client)
-    body = problem(client.get(f"/v1/sessions/{sid}/events", headers={"Last-Event-ID": value}), 422)
-    assert body["errors"][0]["loc"] == ["header", "Last-Event-ID"]
 
 
 # --------------------------------------------------------------------------- ground truth, metrics
@@ -992,120 +629,6 @@ def test_the_managers_errors_become_problems(
     fake.error = error
     for method, url, kw in routes(sid)[:4]:
         assert words in problem(client.request(method, url, **kw), status)["detail"]
-
-
-# ------------------------------------------------------------------- event streams over real uvicorn
-class Reader(threading.Thread):
-    """Reads an event stream in a thread: messages as they arrive, and how the stream ended."""
-
-    def __init__(self, url: str, headers: dict[str, str] | None = None) -> None:
-        super().__init__(daemon=True)
-        self.url, self.headers = url, headers or {}
-        self.messages: list[dict[str, Any]] = []
-        self.arrived = threading.Condition()
-        self.ended: str | None = None
-
-    def run(self) -> None:
-        buf = ""
-        try:
-            with httpx.stream("GET", self.url, headers=self.headers, timeout=60) as r:
-                assert r.status_code == 200
-                for chunk in r.iter_text():
-                    buf += chunk
-                    *complete, buf = buf.split("\n\n")
-                    with self.arrived:
-                        for block in complete:
-                            self.messages.extend(parse_sse(block + "\n\n"))
-                        self.arrived.notify_all()
-            self.ended = "clean"
-        except httpx.HTTPError as e:
-            self.ended = type(e).__name__
-        with self.arrived:
-            self.arrived.notify_all()
-
-    def wait_for(self, pred: Any, timeout: float = 30.0) -> None:
-        with self.arrived:
-            assert self.arrived.wait_for(lambda: pred(self.messages) or self.ended is not None, timeout)
-        assert pred(self.messages), (self.messages, self.ended)
-
-
-@pytest.fixture
-def live(tmp_path: Path, fake: FakeResults) -> Iterator[tuple[ThreadedServer, FakeResults, Any]]:
-    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.3, check_s=0.05, batch=4)
-    with ThreadedServer(app) as srv:
-        yield srv, fake, app
-
-
-@pytest.mark.timeout(60)
-def test_events_arrive_live_with_keep_alives_in_bounded_batches(live: Any) -> None:
-    srv, fake, _ = live
-    sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
-    traj = fake.sessions[sid].trajectory
-    reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
-    reader.start()
-    reader.wait_for(lambda ms: any(m.get("comment") == "keep-alive" for m in ms))  # nothing yet: alive
-    log = fake.sessions[sid].log
-    for i in range(1, 31):  # events after the client connected reach it
-        log.append(PoseEvent(i, i, int(traj.t_ns[i]), "ok", "tracked", traj.poses[i], 50))
-    reader.wait_for(lambda ms: len(events_of(ms)) == 30)
-    assert [e["id"] for e in events_of(reader.messages)] == list(range(1, 31))
-    assert log.limits and set(log.limits) == {4} and log.largest_read <= 4  # never more than `batch`
-    # a second client resumes after id 25
-    resumed = Reader(f"{srv.url}/v1/sessions/{sid}/events", {"Last-Event-ID": "25"})
-    resumed.start()
-    resumed.wait_for(lambda ms: len(events_of(ms)) == 5)
-    assert [e["id"] for e in events_of(resumed.messages)] == [26, 27, 28, 29, 30]
-    assert httpx.delete(f"{srv.url}/v1/sessions/{sid}").status_code == 204
-    for r in (reader, resumed):
-        r.join(30)
-        assert r.ended == "clean" and events_of(r.messages)[-1]["type"] == "session"
-
-
-@pytest.mark.timeout(60)
-def test_a_stream_ends_when_the_server_stops(
-    tmp_path: Path, fake: FakeResults, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # uvicorn waits this long for open responses before it cancels them (then the lifespan closes)
-    monkeypatch.setattr(server_module, "GRACEFUL_SHUTDOWN_S", 5)  # a clean end takes ~0.01 s of it
-    before = set(threading.enumerate())
-    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05)
-    srv = ThreadedServer(app).start()
-    sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
-    reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
-    reader.start()
-    reader.wait_for(lambda ms: any("comment" in m for m in ms))
-    srv.stop()
-    reader.join(30)
-    assert not reader.is_alive() and reader.ended is not None, reader.ended
-    # the server told the app that shutdown began (app.state.stopping): the stream ended with a word,
-    # not cut by uvicorn at its graceful-shutdown timeout
-    assert reader.ended == "clean", reader.ended
-    assert reader.messages[-1] == {
-        "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
-    }
-    assert not srv._thread.is_alive()
-    assert fake.closed  # the server got through its shutdown: the lifespan closed the hooks
-    # no thread of the server is left (uvicorn's, the event loop's executor)
-    assert [t.name for t in threading.enumerate() if t not in before] == []
-
-
-@pytest.mark.timeout(60)
-def test_a_stream_ends_cleanly_once_told_the_service_is_stopping(tmp_path: Path, fake: FakeResults) -> None:
-    stopping = threading.Event()
-    app = make_app(tmp_path, fake, poll_s=0.01, keepalive_s=0.2, check_s=0.05, stopping=stopping)
-    with ThreadedServer(app) as srv:
-        sid = httpx.post(f"{srv.url}/v1/sessions", json=SETUPS["mono"]).json()["id"]
-        fill(fake, sid)
-        reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
-        reader.start()
-        reader.wait_for(lambda ms: len(events_of(ms)) == 6)
-        stopping.set()  # what the server's owner does before uvicorn waits for open responses
-        reader.join(30)
-        assert reader.ended == "clean"
-        assert reader.messages[-1] == {
-            "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
-        }
-        assert [e["id"] for e in events_of(reader.messages)] == [2, 3, 4, 5, 6, 8]  # no session event
 
 
 def test_importing_the_routes_loads_no_gtsam_opencv_pycolmap_or_matplotlib() -> None:
