@@ -1,7 +1,7 @@
-"""Global bundle adjustment over all keyframes and landmarks at the end of a run (issue 4, "Batch";
+"""Global bundle adjustment over all keyframes and landmarks at the end of a run (DESIGN.md, "Layers";
 notes 6.1 Gauss-Newton, 6.2 Levenberg-Marquardt, errata 9 and 10).
 
-The graph is the online backend's, rebuilt in one piece: the same observation factors (``factors.py``),
+The graph is the online backend's, rebuilt in one piece: the same observation factors (``factors/``),
 the same gauge prior on the first keyframe (and, mono, the same prior on the first baseline's length),
 the same weak priors. ``MapProblem`` is that graph as plain arrays; ``VisualBackend.map_problem()``
 produces it and ``bundle_adjust`` solves it with gtsam's LM, GN or Dogleg.

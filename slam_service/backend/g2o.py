@@ -1,4 +1,4 @@
-"""Pose-graph files (issue 4, "Pose graphs"): g2o, TORO and gtsam's text dialect, 2D and 3D, read into a
+"""Pose-graph files (DESIGN.md, "Layers"): g2o, TORO and gtsam's text dialect, 2D and 3D, read into a
 gtsam ``NonlinearFactorGraph`` + ``Values``; results written back as g2o.
 
 The semantics are gtsam 4.3.0's ``readG2o`` / ``load2D`` / ``load3D`` (``gtsam/slam/dataset.cpp``; see

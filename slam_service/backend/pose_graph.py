@@ -1,4 +1,4 @@
-"""Pose-graph optimisation (issue 4, "Pose graphs"; notes 6.1 Gauss-Newton and 6.2 Levenberg-Marquardt,
+"""Pose-graph optimisation (DESIGN.md, "Layers"; notes 6.1 Gauss-Newton and 6.2 Levenberg-Marquardt,
 DESIGN errata 9-10): batch LM, Gauss-Newton or Dogleg, or incremental iSAM2, over a ``PoseGraph`` from
 odometry, chordal (3D, ``gtsam.InitializePose3``) or LAGO (2D, ``gtsam.lago``) initial values.
 

@@ -338,7 +338,7 @@ def test_landmarks_measured_in_depth_relinearize_at_a_coarser_threshold() -> Non
     given = BackendConfig(relinearize_threshold_landmark=0.005)
     assert VisualBackend(stereo, given).landmark_relinearize_threshold == 0.005
     # what iSAM2 is given: gtsam prints its parameters, the thresholds per symbol character
-    text = str(VisualBackend(stereo, BackendConfig(relinearize_threshold=0.02))._smoother.params())
+    text = str(VisualBackend(stereo, BackendConfig(relinearize_threshold=0.02)).isam.smoother.params())
     assert "'l' -> [0.1 0.1 0.1 ]" in text and "'x' -> [0.02 0.02 0.02 0.02 0.02 0.02 ]" in text
 
 
@@ -579,7 +579,7 @@ def test_a_runtime_error_from_gtsam_is_recovered_by_rebuilding(monkeypatch: pyte
     scene = simulate("stereo", n_kf=20, max_obs=60, seed=14)
     backend = VisualBackend(scene.rig)
     updates = [backend.add_keyframe(m) for m in scene.msgs[:8]]
-    backend._smoother = _FailingSmoother(backend._smoother, fail=1)  # type: ignore[assignment]
+    backend.isam.smoother = _FailingSmoother(backend.isam.smoother, fail=1)  # type: ignore[assignment]
     u = backend.add_keyframe(scene.msgs[8])
     assert "gtsam raised" in u.status and "rebuilt from the current estimate" in u.status
     assert u.kf_ids.tolist() == [m.kf_id for m in scene.msgs[:9]]
@@ -587,24 +587,24 @@ def test_a_runtime_error_from_gtsam_is_recovered_by_rebuilding(monkeypatch: pyte
     def failing_smoothers(n: int, key: int | None) -> None:
         """The next n smoothers the backend builds raise on their first update, naming ``key``."""
         made: list[int] = []
-        real = backend._new_smoother
+        real = backend.isam.new_smoother
 
         def factory() -> object:
             made.append(1)
             return _FailingSmoother(real(), fail=1 if len(made) <= n else 0, key=key)
 
-        monkeypatch.setattr(backend, "_new_smoother", factory)
+        monkeypatch.setattr(backend.isam, "new_smoother", factory)
 
     # The rebuilt smoother fails too, naming a landmark: that landmark is dropped and reported.
     j = int(u.landmark_ids[0])
     key = gtsam.symbol("l", j)
-    backend._smoother = _FailingSmoother(backend._smoother, fail=1, key=key)  # type: ignore[assignment]
+    backend.isam.smoother = _FailingSmoother(backend.isam.smoother, fail=1, key=key)  # type: ignore[assignment]
     failing_smoothers(1, key)
     u = backend.add_keyframe(scene.msgs[9])
     assert f"without landmark {j}" in u.status and j in u.removed_landmark_ids.tolist()
     assert j not in u.landmark_ids.tolist()
     # Every rebuild fails, naming nothing: the window keeps its poses and the run goes on.
-    backend._smoother = _FailingSmoother(backend._smoother, fail=1)  # type: ignore[assignment]
+    backend.isam.smoother = _FailingSmoother(backend.isam.smoother, fail=1)  # type: ignore[assignment]
     failing_smoothers(1, None)
     u = backend.add_keyframe(scene.msgs[10])
     assert "poses only" in u.status and u.landmark_ids.size == 0
@@ -632,3 +632,24 @@ def test_gtsam_failure_without_regularisation_does_not_end_the_run() -> None:
     assert recovered and all("Indeterminate linear system" in u.status for u in recovered)
     _, T = backend.keyframe_poses()
     assert np.all(np.isfinite(T)) and mean_position_error(T, scene.T_true) < 0.1
+
+
+# --- the global map ------------------------------------------------------------------------------------------
+
+
+def test_the_global_map_holds_every_observation_of_the_run() -> None:
+    scene = simulate("stereo", n_kf=12, max_obs=60, seed=3)
+    backend, _ = run(scene, BackendConfig(lag=4))
+    gm = backend.global_map
+    in_map = set(backend.landmarks()[0].tolist())
+    # The oracle: what each keyframe observed, from the messages themselves.
+    seen: dict[int, set[int]] = {m.kf_id: set(m.landmark_ids.tolist()) for m in scene.msgs}
+    for m in scene.msgs:
+        for k, ids, _, _ in m.earlier_observations:
+            seen[int(k)] |= set(ids.tolist())
+    assert list(gm.keyframes) == [m.kf_id for m in scene.msgs]  # every keyframe, not only the window's
+    assert len(backend.window.keyframes) == 4
+    for a in seen:
+        assert set(gm.landmarks_of(a).tolist()) == seen[a] & in_map
+        expected = {b: len(seen[a] & seen[b] & in_map) for b in seen if b != a}
+        assert gm.covisible(a) == {b: n for b, n in expected.items() if n}
