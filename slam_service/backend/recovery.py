@@ -15,8 +15,8 @@ import gtsam
 from gtsam.symbol_shorthand import L, X
 
 from slam_service.backend.factors import FactorBuilder
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
-from slam_service.backend.factors.projection import PixelObservation
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch, FactorLedger, GraphPriors
 from slam_service.backend.isam import L_CHR, Isam

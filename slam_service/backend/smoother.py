@@ -32,8 +32,8 @@ from numpy.typing import NDArray
 
 from slam_service.backend.bundle_adjustment import MapProblem
 from slam_service.backend.factors import FactorBuilder
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
-from slam_service.backend.factors.projection import PixelObservation
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch, GraphPriors
 from slam_service.backend.isam import Isam

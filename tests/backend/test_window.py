@@ -7,8 +7,8 @@ import pytest
 from gtsam.symbol_shorthand import L, X
 
 from slam_service.backend.factors import FactorBuilder
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import PointMeasurement, PoseMeasurement
-from slam_service.backend.factors.projection import PixelObservation
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch
 from slam_service.backend.window import Window

@@ -1,8 +1,9 @@
 """The factors of the backend's graph: one kind per module behind ``kind.FactorKind``.
 
-``projection`` (an image observation through the camera), ``stereo`` (a rectified or virtual-stereo
-observation), ``priors`` (pose, anchor, mono scale, landmark). ``builder.FactorBuilder`` holds the kinds
-of one rig; a new kind (IMU, odometry, GPS, loop) is its own module and one attribute there.
+``observation`` (what the image kinds share), ``projection`` (an image observation through the camera),
+``stereo`` (a rectified or virtual-stereo observation), ``priors`` (pose, anchor, mono scale, landmark).
+``builder.FactorBuilder`` holds the kinds of one rig; a new kind (IMU, odometry, GPS, loop) is its own
+module and one attribute there.
 """
 
 from slam_service.backend.factors.builder import FactorBuilder, max_parallax_deg

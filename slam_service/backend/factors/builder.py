@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.factors.kind import FactorError, FactorKind, pose_sigmas, robust
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import (
     Anchor,
     DistanceMeasurement,
@@ -27,7 +28,7 @@ from slam_service.backend.factors.priors import (
     PosePrior,
     ScalePrior,
 )
-from slam_service.backend.factors.projection import PixelObservation, ProjectionFactor
+from slam_service.backend.factors.projection import ProjectionFactor
 from slam_service.backend.factors.stereo import StereoFactor
 from slam_service.config import BackendConfig
 from slam_service.geometry.camera import CameraModel

@@ -9,37 +9,22 @@ Jacobians (``throwCheirality=False``), which the backend rejects before it reach
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import ClassVar
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import NDArray
 
-from slam_service.backend.factors.kind import FactorError, FactorKind, FactorName
+from slam_service.backend.factors.kind import FactorError
+from slam_service.backend.factors.observation import ImageObservationKind, PixelObservation
 from slam_service.geometry.camera import CameraError, CameraModel
 from slam_service.geometry.gtsam_interop import to_gtsam_cal
 
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class PixelObservation:
-    """Landmark ``landmark_id`` seen by keyframe ``kf_id`` at left pixel (u, v); ``u_right`` is the
-    right-image column of a stereo (or virtual-stereo) measurement, NaN without one."""
-
-    kf_id: int
-    landmark_id: int
-    u: float
-    v: float
-    u_right: float
-
-
-class ProjectionFactor(FactorKind[PixelObservation]):
+class ProjectionFactor(ImageObservationKind):
     """(u, v) of L(j) in X(k) through the camera's calibration, distortion included."""
-
-    tag: ClassVar[str] = "obs"
 
     def __init__(self, camera: CameraModel, noise: gtsam.noiseModel.Base) -> None:
         self.camera = camera
@@ -55,12 +40,6 @@ class ProjectionFactor(FactorKind[PixelObservation]):
             self._make = gtsam.GenericProjectionFactorCal3Fisheye
         else:
             self._make = gtsam.GenericProjectionFactorCal3_S2
-
-    def name(self, m: PixelObservation) -> FactorName:
-        return (self.tag, m.kf_id, m.landmark_id)
-
-    def keys(self, m: PixelObservation) -> tuple[int, ...]:
-        return (X(m.kf_id), L(m.landmark_id))
 
     def factor(self, m: PixelObservation) -> gtsam.NoiseModelFactor:
         return self._make(

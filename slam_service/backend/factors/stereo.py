@@ -9,25 +9,22 @@ does not throw on cheirality.
 from __future__ import annotations
 
 import math
-from typing import ClassVar
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import NDArray
 
-from slam_service.backend.factors.kind import FactorError, FactorKind, FactorName
-from slam_service.backend.factors.projection import PixelObservation
+from slam_service.backend.factors.kind import FactorError
+from slam_service.backend.factors.observation import ImageObservationKind, PixelObservation
 from slam_service.geometry.camera import CameraModel
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 
-class StereoFactor(FactorKind[PixelObservation]):
+class StereoFactor(ImageObservationKind):
     """(u_left, u_right, v) of L(j) in X(k) through the rectified pair of ``camera`` and ``baseline``."""
-
-    tag: ClassVar[str] = "obs"
 
     def __init__(self, camera: CameraModel, baseline: float, noise: gtsam.noiseModel.Base) -> None:
         # gtsam's StereoCamera ignores skew and distortion: the pair must be rectified.
@@ -39,12 +36,6 @@ class StereoFactor(FactorKind[PixelObservation]):
         self.baseline = baseline
         self.noise = noise
         self.cal = gtsam.Cal3_S2Stereo(camera.fu, camera.fv, 0.0, camera.cu, camera.cv, baseline)
-
-    def name(self, m: PixelObservation) -> FactorName:
-        return (self.tag, m.kf_id, m.landmark_id)
-
-    def keys(self, m: PixelObservation) -> tuple[int, ...]:
-        return (X(m.kf_id), L(m.landmark_id))
 
     def factor(self, m: PixelObservation) -> gtsam.NoiseModelFactor:
         return gtsam.GenericStereoFactor3D(

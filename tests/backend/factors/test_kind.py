@@ -11,8 +11,8 @@ from gtsam.symbol_shorthand import L, X
 
 from slam_service.backend.factors import FactorBuilder, FactorKind, pose_sigmas
 from slam_service.backend.factors.kind import robust
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
-from slam_service.backend.factors.projection import PixelObservation
 from slam_service.config import BackendConfig
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.messages import Rig

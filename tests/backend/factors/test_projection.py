@@ -10,7 +10,8 @@ import pytest
 from gtsam.symbol_shorthand import L, X
 
 from slam_service.backend.factors import FactorError
-from slam_service.backend.factors.projection import PixelObservation, ProjectionFactor
+from slam_service.backend.factors.observation import PixelObservation
+from slam_service.backend.factors.projection import ProjectionFactor
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
 from slam_service.geometry.lie import se3_exp

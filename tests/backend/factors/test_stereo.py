@@ -10,7 +10,7 @@ import pytest
 from gtsam.symbol_shorthand import L, X
 
 from slam_service.backend.factors import FactorError
-from slam_service.backend.factors.projection import PixelObservation
+from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.stereo import StereoFactor
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
