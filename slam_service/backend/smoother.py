@@ -1,5 +1,5 @@
 """The online visual backend: iSAM2 over a sliding window of keyframe poses and landmarks (DESIGN.md,
-"Backend"; notes 6).
+"Data flow"; notes 6).
 
 The graph, in the words of gtsam's VisualISAM2Example: X(k) is keyframe k's pose ``T_w_c``, L(j)
 landmark j; each observation is a projection or stereo factor (``factors/``). Priors fix what the images

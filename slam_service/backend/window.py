@@ -1,5 +1,5 @@
 """The sliding window of the smoother: which keyframes and landmarks are in the active problem, the
-factors on them, and the anchors that stand for the keyframes that left (DESIGN.md, "Backend").
+factors on them, and the anchors that stand for the keyframes that left (DESIGN.md, "Data flow").
 
 A keyframe leaves once its time (its index, or its seconds since the first keyframe) falls below the
 newest time minus the lag; every factor on it goes with it, and a landmark leaves with its last observer
