@@ -19,6 +19,7 @@ from slam_service.backend.graph import Batch, FactorLedger
 FloatArray = NDArray[np.float64]
 
 L_CHR = ord("l")
+X_CHR = ord("x")
 
 
 class Isam:
@@ -66,11 +67,12 @@ class Isam:
             self.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups)
 
     def estimate(self) -> tuple[list[int], list[FloatArray], list[int], FloatArray]:
-        """(keyframe ids, their T_w_c, landmark ids, their points (n, 3)) of the current estimate."""
+        """(keyframe ids, their T_w_c, landmark ids, their points (n, 3)) of the current estimate (the
+        only Pose3 variables are the keyframes')."""
         est = self.smoother.calculateEstimate()
         keys = np.array(est.keys(), dtype=np.uint64)
-        is_l = (keys >> np.uint64(56)) == np.uint64(L_CHR)
-        l_keys = keys[is_l]
+        chars = keys >> np.uint64(56)  # a key is the symbol's character over its 56-bit index
+        l_keys, x_keys = keys[chars == np.uint64(L_CHR)], keys[chars == np.uint64(X_CHR)]
         points = gtsam.utilities.extractPoint3(est) if l_keys.size else np.zeros((0, 3))
         poses = gtsam.utilities.extractPose3(est)
         Ts = []
@@ -79,7 +81,7 @@ class Isam:
             T[:3, :3] = row[:9].reshape(3, 3)
             T[:3, 3] = row[9:]
             Ts.append(T)
-        return (keys[~is_l] - np.uint64(X(0))).tolist(), Ts, (l_keys - np.uint64(L(0))).tolist(), points
+        return (x_keys - np.uint64(X(0))).tolist(), Ts, (l_keys - np.uint64(L(0))).tolist(), points
 
     def size(self) -> tuple[int, int]:
         """(variables, factors) in the smoother's active problem."""

@@ -19,7 +19,7 @@ from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch, FactorLedger, GraphPriors
-from slam_service.backend.isam import L_CHR, Isam
+from slam_service.backend.isam import L_CHR, X_CHR, Isam
 from slam_service.backend.landmark_policy import constrained
 from slam_service.backend.window import Window
 from slam_service.config import BackendConfig
@@ -81,7 +81,7 @@ class Recovery:
                 self.map.landmarks[j].state = "removed"
                 removed.append(j)
                 actions.append(f", without landmark {j}")
-            elif symbol is not None and symbol.chr() == ord("x") and symbol.index() in w.keyframes:
+            elif symbol is not None and symbol.chr() == X_CHR and symbol.index() in w.keyframes:
                 k = int(symbol.index())
                 if k in self.priors.keyframes:
                     break  # a prior did not help: give up on the landmarks
