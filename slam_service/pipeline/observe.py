@@ -1,16 +1,17 @@
 """Observing frames ahead of the tracker: in a thread, or in a second process (DESIGN.md, process model).
 
-``SlamPipeline.observe`` (decode, rectify, detect, stereo / depth) is a pure function of the frame, so it
-can run ahead of tracking without changing any result: the observations arrive in frame order and are
-the same, bit for bit, whichever way they were made (tested).
+The sensor's observer (``frontend/observer.py``: decode, rectify, detect, stereo / depth) is a pure
+function of the frame, so it can run ahead of tracking without changing any result: the observations
+arrive in stream order and are the same, bit for bit, whichever way they were made (tested). Timed
+samples in the stream pass through in their place.
 
 A thread overlaps only where both sides release the GIL; the tracker and the backend are Python around
 gtsam, pycolmap and numpy calls and hold it much of the time. A second process does not share the GIL:
 it receives each frame's encoded bytes (I/O stays here, so archives work unchanged) and sends back the
-observation (features, depths: ~100 kB) and its stage timings. It is a plain subprocess
+observation (features, depths) and its stage timings. It is a plain subprocess
 (``observer_main.py``, pickles over its stdin / stdout), not multiprocessing: it starts from any caller
-(no ``__main__`` idiom needed) and from the service's daemonic worker processes. Starting it costs about
-1.5 s (imports), so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with
+(no ``__main__`` idiom needed) and from the service's daemonic worker processes. Starting it costs a second
+interpreter's imports, so ``auto`` uses it for runs of ``PROCESS_MIN_FRAMES`` frames or more on a machine with
 two cores or more.
 """
 
@@ -18,22 +19,22 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import itertools
 import os
 import pickle
 import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, InvalidStateError, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal
 
 from slam_service.config import PipelineConfig
+from slam_service.frontend.observer import Observer
 from slam_service.frontend.tracker import FrameObservation
-from slam_service.messages import Frame, ImageRef
-from slam_service.pipeline.slam import SensorSetup, SlamPipeline
+from slam_service.messages import Frame, ImageRef, TimedSample
+from slam_service.pipeline.slam import SensorSetup, SlamPipeline, make_observer, observe_frame
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 ObserveMode = Literal["auto", "thread", "process"]
@@ -45,7 +46,7 @@ class ObserverError(RuntimeError):
 
 PROCESS_MIN_FRAMES = 200
 # frames in flight in the observer process: enough to keep it busy through a keyframe's backend update
-# (0.2-0.4 s, 5-8 frames of observing), few enough to bound memory (~0.5 MB a frame)
+# (several frames' observing), few enough to bound the memory the frames in flight hold
 _AHEAD = 16
 _PIPE_BYTES = 4 << 20
 
@@ -83,26 +84,26 @@ class _EncodedFrame:
 
 # --- the observer process --------------------------------------------------------------------------------
 
-_observer: SlamPipeline | None = None
+_observer: Observer | None = None
 _limits: object | None = None
 
 
 def _start_observer(setup: SensorSetup, config: PipelineConfig) -> None:
-    """In the observer process: its pipeline (only ``observe`` is used) and the library settings."""
+    """In the observer process: the sensor's observer and the library settings."""
     global _observer, _limits
     tune_malloc()
     limits = single_threaded_libraries()
     limits.__enter__()  # for the life of the process
     _limits = limits
-    _observer = SlamPipeline(setup, config)
+    _observer = make_observer(setup, config)
 
 
 def observe_encoded(encoded: _EncodedFrame) -> tuple[FrameObservation, dict[str, list[float]]]:
     """In the observer process: one frame's observation and its stage timings."""
     assert _observer is not None
-    _observer.stats.stage_ms.clear()
-    obs = _observer.observe(encoded.frame())
-    return obs, {k: list(v) for k, v in _observer.stats.stage_ms.items()}
+    _observer.stage_ms.clear()
+    obs = observe_frame(_observer, encoded.frame())
+    return obs, {k: list(v) for k, v in _observer.stage_ms.items()}
 
 
 def _widen(fd: int) -> None:
@@ -151,8 +152,8 @@ class ObserverProcess:
             queue.Queue()
         )
         self._lock = threading.Lock()  # submit() may be called from several threads
-        # A frame's bytes (~0.4 MB) do not fit the pipe's buffer: a writer thread blocks on the pipe until
-        # the process reads them, so that submit() never waits for the observer (measured: 25 ms a frame).
+        # A frame's bytes do not fit the pipe's buffer: a writer thread blocks on the pipe until the
+        # process reads them, so that submit() never waits for the observer.
         self._outbox: queue.Queue[tuple[Future[Any] | None, object]] = queue.Queue()
         self._writer = threading.Thread(target=self._write, name="observer-frames", daemon=True)
         self._reader = threading.Thread(target=self._read, name="observer-replies", daemon=True)
@@ -250,30 +251,68 @@ def choose_mode(mode: ObserveMode, frames: int) -> Literal["thread", "process"]:
 
 
 def observed(
-    pipeline: SlamPipeline, frames: Sequence[Frame], mode: ObserveMode = "auto"
-) -> Iterator[FrameObservation]:
-    """The observations of ``frames`` in frame order, made ahead of the caller (module docstring). In a
-    process, the stage timings are added to ``pipeline.stats`` as if observed here. An error of a frame
-    (a corrupt image, say) is raised when that frame's turn comes."""
-    if choose_mode(mode, len(frames)) == "thread":
+    pipeline: SlamPipeline, stream: Sequence[Frame | TimedSample], mode: ObserveMode = "auto"
+) -> Iterator[FrameObservation | TimedSample]:
+    """The stream with each frame replaced by its observation, in stream order, the frames observed ahead
+    of the caller (module docstring); samples pass through. In a process, the stage timings are added to
+    ``pipeline.stats`` as if observed here. An error of a frame (a corrupt image, say) is raised when
+    that frame's turn comes."""
+    frames = sum(isinstance(x, Frame) for x in stream)
+    if choose_mode(mode, frames) == "thread":
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="observe") as threads:
-            pending: Future[FrameObservation] | None = None
-            for frame in frames:
-                nxt = threads.submit(pipeline.observe, frame)
-                if pending is not None:
-                    yield pending.result()
-                pending = nxt
-            if pending is not None:
-                yield pending.result()
+            # the next frame is observed while the caller works on this one
+            yield from _in_order(stream, lambda f: threads.submit(pipeline.observe, f).result, ahead=1)
         return
     with ObserverProcess(pipeline.setup, pipeline.config) as observer:
-        it = iter(frames)
-        waiting = collections.deque(observer.submit(f) for f in itertools.islice(it, _AHEAD))
-        while waiting:
-            obs, timings = waiting.popleft().result()
-            following = next(it, None)
-            if following is not None:
-                waiting.append(observer.submit(following))
-            for stage, values in timings.items():
-                pipeline.stats.stage_ms[stage].extend(values)
-            yield obs
+
+        def submit(frame: Frame) -> Callable[[], FrameObservation]:
+            fut = observer.submit(frame)
+
+            def result() -> FrameObservation:
+                obs, timings = fut.result()
+                for stage, values in timings.items():
+                    pipeline.stats.stage_ms[stage].extend(values)
+                return obs
+
+            return result
+
+        yield from _in_order(stream, submit, ahead=_AHEAD)
+
+
+def _in_order(
+    stream: Sequence[Frame | TimedSample],
+    submit: Callable[[Frame], Callable[[], FrameObservation]],
+    ahead: int,
+) -> Iterator[FrameObservation | TimedSample]:
+    """The stream in order, each frame replaced by its observation: ``submit`` starts observing a frame
+    and returns the callable that waits for it; while a frame is waited for, the next ``ahead`` frames
+    are under way."""
+    it = iter(stream)
+    # in stream order: a frame's waiter, or a sample as it came
+    waiting: collections.deque[tuple[Callable[[], FrameObservation] | None, TimedSample | None]] = (
+        collections.deque()
+    )
+    in_flight = 0
+
+    def fill() -> None:
+        nonlocal in_flight
+        while in_flight < ahead:
+            item = next(it, None)
+            if item is None:
+                return
+            if isinstance(item, Frame):
+                waiting.append((submit(item), None))
+                in_flight += 1
+            else:
+                waiting.append((None, item))
+
+    fill()
+    while waiting:
+        wait, sample = waiting.popleft()
+        if wait is None:
+            assert sample is not None
+            yield sample
+            continue
+        in_flight -= 1
+        fill()  # the next frames are under way while this one is waited for and used
+        yield wait()

@@ -8,42 +8,33 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import yaml
+from pydantic import ValidationError
 
-from slam_service.config import DetectorConfig
+from slam_service.config import DetectorConfig, StereoKltConfig, StereoMatchConfig
 from slam_service.frontend.features import FeatureDetector, Features
 from slam_service.frontend.stereo import (
     RectifiedStereo,
     StereoError,
-    StereoKltOptions,
-    StereoMatchOptions,
     left_right_check,
     match_stereo,
     match_stereo_klt,
     stereo_rectify,
     stereo_rectify_from_body,
 )
-from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
+from slam_service.geometry.camera import CameraModel, Equidistant
 from slam_service.geometry.lie import make_se3, se3_inverse, so3_exp, transform_points
 from slam_service.sim.render import CameraRenderer
-from slam_service.sim.world import TexturedPlane, World, surface_texture
+from slam_service.sim.world import surface_texture
+from tests.frontend.scenes import euroc_camera, plane_world
 
-
-def _euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
-    """CameraModel and T_b_c (EuRoC T_BS) of one ../shared/data/euroc_v102/camX/sensor.yaml."""
-    y = yaml.safe_load(path.read_text())
-    fu, fv, cu, cv = y["intrinsics"]
-    w, h = y["resolution"]
-    assert y["distortion_model"] == "radial-tangential"
-    cam = CameraModel(w, h, fu, fv, cu, cv, distortion=RadTan(*y["distortion_coefficients"]))
-    T = np.asarray(y["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
-    return cam, T
+# the detector's pyramid scale, which the descriptor matcher's octaves are in
+SCALE = DetectorConfig().orb_scale_factor
 
 
 @pytest.fixture(scope="module")
 def euroc(shared_data: Path) -> tuple[CameraModel, np.ndarray, CameraModel, np.ndarray, RectifiedStereo]:
-    cam0, T_b_c0 = _euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
-    cam1, T_b_c1 = _euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
+    cam0, T_b_c0 = euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
+    cam1, T_b_c1 = euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
     return cam0, T_b_c0, cam1, T_b_c1, stereo_rectify_from_body(cam0, T_b_c0, cam1, T_b_c1)
 
 
@@ -158,7 +149,7 @@ def test_subpixel_disparity_of_an_exact_shift(detector: str) -> None:
             left, np.array([[1.0, 0.0, -d], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
         )
         fl, fr = _detector(detector).detect(left), _detector(detector).detect(right)
-        m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+        m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1, scale_factor=SCALE)
         ok = m.valid & (fl.uv[:, 0] > 40) & (fl.uv[:, 0] < 600)
         assert ok.sum() > 300
         err = m.disparity[ok] - d
@@ -176,7 +167,7 @@ def test_rows_outside_the_tolerance_do_not_match() -> None:
         left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 4.5]]), (640, 480), flags=cv2.INTER_CUBIC
     )
     fl, fr = _detector().detect(left), _detector().detect(right)
-    m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1)
+    m = match_stereo(left, right, fl, fr, fu=500.0, baseline=0.1, scale_factor=SCALE)
     # Every match obeys |v_l - v_r| <= 2 px x 1.2^octave of the right keypoint ...
     ri = m.right_index[m.valid]
     dv = np.abs(fl.uv[m.valid, 1] - fr.uv[ri, 1])
@@ -184,7 +175,9 @@ def test_rows_outside_the_tolerance_do_not_match() -> None:
     level = cv2.warpAffine(
         left, np.array([[1.0, 0.0, -9.0], [0.0, 1.0, 0.0]]), (640, 480), flags=cv2.INTER_CUBIC
     )
-    m_level = match_stereo(left, level, fl, _detector().detect(level), fu=500.0, baseline=0.1)
+    m_level = match_stereo(
+        left, level, fl, _detector().detect(level), fu=500.0, baseline=0.1, scale_factor=SCALE
+    )
     # ... so rows 4.5 px apart lose the fine octaves, which a level pair matches.
     assert np.count_nonzero(m_level.valid & (fl.octave == 0)) > 50
     assert np.count_nonzero(m.valid & (fl.octave == 0)) < 0.1 * np.count_nonzero(
@@ -201,23 +194,10 @@ def test_left_right_check_rejects_a_wrong_disparity() -> None:
     )
     uv = np.column_stack([rng.uniform(60, 580, 200), rng.uniform(30, 450, 200)])
     octave = np.zeros(200, np.int64)
-    good = left_right_check(left, right, uv, uv[:, 0] - d, octave)
-    bad = left_right_check(left, right, uv, uv[:, 0] - d - 3.0, octave)
+    good = left_right_check(left, right, uv, uv[:, 0] - d, octave, scale_factor=SCALE)
+    bad = left_right_check(left, right, uv, uv[:, 0] - d - 3.0, octave, scale_factor=SCALE)
     assert good.mean() > 0.9
     assert bad.mean() < 0.1
-
-
-def _plane_world(
-    rng: np.random.Generator, centre: np.ndarray, normal_tilt_deg: float
-) -> tuple[World, np.ndarray]:
-    a = np.radians(normal_tilt_deg)
-    axis_u = np.array([np.cos(a), 0.0, np.sin(a)])
-    axis_v = np.array([0.0, -1.0, 0.0])
-    size = (12.0, 9.0)
-    tex = surface_texture((900, 1200), rng, 0.01)
-    origin = centre - 0.5 * size[0] * axis_u - 0.5 * size[1] * axis_v
-    plane = TexturedPlane(origin, axis_u, axis_v, size, tex)
-    return World((plane,), np.zeros((0, 3)), np.zeros(0, np.int64)), np.cross(axis_u, axis_v)
 
 
 @pytest.mark.shared_data
@@ -227,14 +207,14 @@ def test_matching_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # 
     cam0, T_b_c0, cam1, T_b_c1, rs = euroc
     rng = np.random.default_rng(8)
     centre = np.array([0.0, 0.0, 3.0])
-    world, normal = _plane_world(rng, centre, 25.0)
+    world, normal = plane_world(rng, centre, 25.0)
     T_w_c0 = np.eye(4)  # world = cam0 frame
     T_w_c1 = se3_inverse(T_b_c0) @ T_b_c1
     img0 = CameraRenderer(cam0).render(world, T_w_c0).image
     img1 = CameraRenderer(cam1).render(world, T_w_c1).image
     left, right = rs.rectify(img0, img1)
     fl, fr = _detector().detect(left), _detector().detect(right)
-    m = match_stereo(left, right, fl, fr, rs.camera.fu, rs.baseline)
+    m = match_stereo(left, right, fl, fr, rs.camera.fu, rs.baseline, scale_factor=SCALE)
     assert m.valid.sum() > 300
     uv = fl.uv[m.valid]
     rays_rect = np.column_stack([uv, np.ones(len(uv))]) @ np.linalg.inv(rs.camera.K).T
@@ -256,11 +236,11 @@ def test_matching_inputs_are_checked() -> None:
         np.zeros(0, np.int64),
         np.zeros((0, 32), np.uint8),
     )
-    assert len(match_stereo(img, img, empty, empty, 500.0, 0.1)) == 0
+    assert len(match_stereo(img, img, empty, empty, 500.0, 0.1, scale_factor=SCALE)) == 0
     with pytest.raises(StereoError, match="baseline"):
-        match_stereo(img, img, empty, empty, 500.0, -0.1)
+        match_stereo(img, img, empty, empty, 500.0, -0.1, scale_factor=SCALE)
     with pytest.raises(StereoError, match="differ in size"):
-        match_stereo(img, np.zeros((50, 100), np.uint8), empty, empty, 500.0, 0.1)
+        match_stereo(img, np.zeros((50, 100), np.uint8), empty, empty, 500.0, 0.1, scale_factor=SCALE)
     sift = Features(
         np.zeros((0, 2)),
         np.zeros(0),
@@ -269,13 +249,19 @@ def test_matching_inputs_are_checked() -> None:
         np.zeros(0, np.int64),
         np.zeros((0, 128), np.float32),
     )
-    assert len(match_stereo(img, img, sift, sift, 500.0, 0.1)) == 0  # float descriptors are matched too
+    assert (
+        len(match_stereo(img, img, sift, sift, 500.0, 0.1, scale_factor=SCALE)) == 0
+    )  # float descriptors are matched too
     with pytest.raises(StereoError, match="same descriptors on both sides, got 32 binary and 128 float"):
-        match_stereo(img, img, empty, sift, 500.0, 0.1)
-    with pytest.raises(StereoError, match="ratio"):
-        StereoMatchOptions(ratio=0.0)
+        match_stereo(img, img, empty, sift, 500.0, 0.1, scale_factor=SCALE)
+    with pytest.raises(StereoError, match="scale_factor"):
+        match_stereo(img, img, empty, empty, 500.0, 0.1, scale_factor=0.5)
+    with pytest.raises(ValidationError, match="ratio"):
+        StereoMatchConfig(ratio=0.0)
+    with pytest.raises(ValidationError, match="max_disparity_px"):
+        StereoMatchConfig(min_disparity_px=5.0, max_disparity_px=2.0)
     with pytest.raises(StereoError, match="uint8"):
-        match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1)
+        match_stereo(img.astype(np.float32), img, empty, empty, 500.0, 0.1, scale_factor=SCALE)
 
 
 # --- KLT along the rows ---------------------------------------------------------------------------------
@@ -317,8 +303,8 @@ def test_klt_rejects_rows_outside_the_tolerance_and_negative_disparity() -> None
     assert match_stereo_klt(left, wrong_way, fl.uv, 500.0, 0.1).valid.mean() < 0.02
     with pytest.raises(StereoError, match="baseline"):
         match_stereo_klt(left, left, fl.uv, 500.0, 0.0)
-    with pytest.raises(StereoError, match="window"):
-        StereoKltOptions(window=4)
+    with pytest.raises(ValidationError, match="window_px must be odd"):
+        StereoKltConfig(window_px=16)
     assert len(match_stereo_klt(left, left, np.zeros((0, 2)), 500.0, 0.1)) == 0
 
 
@@ -328,7 +314,7 @@ def test_klt_on_a_rendered_euroc_pair_recovers_plane_depth(euroc) -> None:  # ty
     cam0, T_b_c0, cam1, T_b_c1, rs = euroc
     rng = np.random.default_rng(8)
     centre = np.array([0.0, 0.0, 3.0])
-    world, normal = _plane_world(rng, centre, 25.0)
+    world, normal = plane_world(rng, centre, 25.0)
     img0 = CameraRenderer(cam0).render(world, np.eye(4)).image
     img1 = CameraRenderer(cam1).render(world, se3_inverse(T_b_c0) @ T_b_c1).image
     left, right = rs.rectify(img0, img1)
