@@ -14,6 +14,15 @@ Durability: ``synchronous=FULL``, so a committed transaction survives power loss
 crash; a statement may ask for ``NORMAL`` when what it records is durable elsewhere already (a frame's
 row, whose segment record was flushed first: files.py, segment.py). Calls block: do not make them on the
 event loop thread itself.
+
+Disk space: the file is in incremental auto-vacuum mode (``auto_vacuum = INCREMENTAL``), so the pages a
+deletion frees can be given back to the file system: :meth:`Database.reclaim` (run after a session is
+deleted, and on open) hands the free pages back in steps of :data:`RECLAIM_STEP_PAGES`, each its own short
+write under the gate so that other writers interleave, then checkpoints the WAL so that ``slam.db`` itself
+shrinks. The mode can only be chosen before the first table exists or by a ``VACUUM``: a database made
+without it is converted once on open (:func:`.schema.migrate`). The WAL file is cut back to
+:data:`WAL_SIZE_LIMIT` bytes when it restarts (``journal_size_limit``), so a large deletion does not leave
+it at its peak size either.
 """
 
 from __future__ import annotations
@@ -31,6 +40,11 @@ from typing import Any, Final
 
 from slam_service.service.store import schema
 from slam_service.service.store.errors import StoreError, check_int
+
+RECLAIM_STEP_PAGES: Final = 1024
+"""Free pages handed back per write in :meth:`Database.reclaim` (4 MiB at SQLite's default page size)."""
+WAL_SIZE_LIMIT: Final = 64 * 1024 * 1024
+"""Bytes the WAL file keeps when it restarts after a checkpoint (``PRAGMA journal_size_limit``)."""
 
 
 class _Conn:
@@ -70,6 +84,7 @@ class Database:
             raise StoreError(f"database directory {self.path.parent} does not exist")
         self._gate = _writer_gate(self.path)
         schema.migrate(self)
+        self.reclaim()  # pages a deletion inside a transaction, or a crash mid-reclaim, left free
 
     def _holder(self) -> _Conn:
         if self._closed:
@@ -90,6 +105,7 @@ class Database:
                 raise StoreError(f"{self.path}: SQLite refused WAL mode (journal_mode is {mode!r})")
             conn.execute("PRAGMA synchronous = FULL")
             conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute(f"PRAGMA journal_size_limit = {WAL_SIZE_LIMIT}")
         except sqlite3.Error as e:
             raise StoreError(f"cannot open database {self.path}: {e}") from e
         holder = _Conn(conn)
@@ -169,6 +185,40 @@ class Database:
         if timings is not None:
             timings["lock"] = t1 - t0
             timings["commit"] = time.perf_counter() - t1
+
+    def auto_vacuum(self) -> int:
+        """The file's auto-vacuum mode: 0 none, 1 full, 2 incremental."""
+        return int(self.rows("PRAGMA auto_vacuum")[0][0])
+
+    def free_pages(self) -> int:
+        """Pages of the file that hold no data (``PRAGMA freelist_count``)."""
+        return int(self.rows("PRAGMA freelist_count")[0][0])
+
+    def reclaim(self) -> int:
+        """Give the free pages back to the file system (module docstring, "Disk space"); returns how many.
+
+        Inside a write transaction of this thread it does nothing (the pages are reclaimed by the next
+        call outside one): ``incremental_vacuum`` would run in that transaction and hold the write lock
+        for as long as it takes."""
+        if self._holder().depth or self.auto_vacuum() != 2:
+            return 0
+        freed = 0
+        while (free := self.free_pages()) > 0:
+            with self.autocommit() as conn:
+                try:
+                    # executescript steps the pragma to its end: execute() would free a single page
+                    conn.executescript(f"PRAGMA incremental_vacuum({RECLAIM_STEP_PAGES});")
+                except sqlite3.Error as e:
+                    raise StoreError(f"{self.path}: incremental vacuum failed: {e}") from e
+            left = self.free_pages()
+            if left >= free:  # nothing moved (cannot happen in incremental mode): do not spin
+                break
+            freed += free - left
+        if freed:
+            # A passive checkpoint waits for no reader; the file shrinks once the WAL is copied back
+            # (if a reader holds an old snapshot, a later automatic checkpoint does it).
+            self.rows("PRAGMA wal_checkpoint(PASSIVE)")
+        return freed
 
     def rows(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         """A read on this thread's connection; an SQLite error becomes a :class:`StoreError`."""

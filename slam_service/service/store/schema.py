@@ -12,6 +12,7 @@ store's clock, ``t_ns`` are sensor timestamps.
 from __future__ import annotations
 
 import re
+import sqlite3
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
@@ -139,8 +140,11 @@ def schema_version(db: Database) -> int:
 
 
 def migrate(db: Database) -> None:
-    """Apply pending migrations; a database at the current version is not written at all."""
-    if _check_version(db) == SCHEMA_VERSION:
+    """Put the file in incremental auto-vacuum mode (:func:`incremental_auto_vacuum`), then apply pending
+    migrations; a database at the current version, in that mode, is not written at all."""
+    version = _check_version(db)
+    incremental_auto_vacuum(db)
+    if version == SCHEMA_VERSION:
         return
     with db.write() as conn:
         current = _check_version(db)  # another process may have migrated meanwhile
@@ -155,6 +159,29 @@ def migrate(db: Database) -> None:
                 conn.execute(
                     "INSERT INTO schema_migrations VALUES (?, ?, ?)", (m.version, m.description, db.now())
                 )
+
+
+def incremental_auto_vacuum(db: Database) -> bool:
+    """Switch the file to ``auto_vacuum = INCREMENTAL`` unless it is already; returns whether it was switched.
+
+    SQLite applies the mode only to a file without tables, or through a ``VACUUM``, which rewrites the
+    whole file (instant for a new database; for one made by an earlier slam-service, once, on open). It is
+    not a numbered migration: the mode is a property of the file, read back here on every open, and a
+    slam-service without this step reads such a file unchanged."""
+    if db.auto_vacuum() == 2:
+        return False
+    with db.autocommit() as conn:
+        try:
+            conn.execute("PRAGMA auto_vacuum = INCREMENTAL")
+            conn.execute("VACUUM")
+        except sqlite3.Error as e:
+            raise StoreError(f"{db.path}: cannot switch to incremental auto-vacuum: {e}") from e
+    mode = db.auto_vacuum()
+    if mode != 2:
+        raise StoreError(
+            f"{db.path}: SQLite kept auto_vacuum = {mode} after VACUUM (expected 2, incremental)"
+        )
+    return True
 
 
 def _check_version(db: Database) -> int:

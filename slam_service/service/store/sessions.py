@@ -113,8 +113,10 @@ class Sessions(Aggregate):
         return self.get_session(session_id, owner=owner)
 
     def delete_session(self, session_id: str, *, owner: OwnerFilter) -> SessionRecord:
-        """Delete the session's rows (frames, samples, snapshots cascade); files.FrameStore removes files."""
+        """Delete the session's rows (frames, samples, snapshots cascade), then give their pages back to the
+        file system (``Database.reclaim``); files.FrameStore removes files."""
         with self.db.write() as conn:
             record = self.get_session(session_id, owner=owner)
             conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,))
+        self.db.reclaim()
         return record

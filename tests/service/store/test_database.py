@@ -1,5 +1,6 @@
 """service.store.database: the connection policy, read back from SQLite itself (WAL, pragmas), one
-connection per thread, atomic re-entrant writes, autocommit statements, the writer gate."""
+connection per thread, atomic re-entrant writes, autocommit statements, the writer gate; disk space
+(incremental auto-vacuum: a deleted session's pages go back to the file system, an old file is converted)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ import sqlite3
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from slam_service.service.store import FramePart, FrameRecord, Store, StoreError
+from slam_service.service.store import ANY_OWNER, FramePart, FrameRecord, Store, StoreError
 from slam_service.service.store.database import Database
 
 
@@ -137,3 +139,60 @@ def test_an_autocommit_statement_commits_alone_and_restores_full_sync(db: Databa
     other = sqlite3.connect(db.path)  # committed: another connection reads it
     assert other.execute("SELECT x FROM t").fetchall() == [(1,)]
     other.close()
+
+
+# ------------------------------------------------------------------------------------------- disk space
+def _fill(store: Store, n: int) -> str:
+    """A session with ``n`` IMU samples (the store's largest rows per byte of request)."""
+    sid = store.create_session("mono-inertial", {}, owner_key_id=None).id
+    t = np.arange(n, dtype=np.int64) * 5_000_000
+    store.append_samples(sid, "imu", t, np.tile([0.1, 0.2, 0.3, 0.0, 0.0, 9.81], (n, 1)))
+    return sid
+
+
+def test_a_new_database_is_in_incremental_auto_vacuum_mode(db: Database) -> None:
+    assert db.auto_vacuum() == 2
+    raw = sqlite3.connect(db.path)  # a property of the file, not of this connection
+    assert raw.execute("PRAGMA auto_vacuum").fetchone()[0] == 2
+    raw.close()
+
+
+def test_deleting_a_session_gives_its_pages_back_and_slam_db_shrinks(tmp_path: Path) -> None:
+    with Store(tmp_path / "slam.db") as s:
+        keep = _fill(s, 1_000)
+        sid = _fill(s, 100_000)
+        s.db.rows("PRAGMA wal_checkpoint(TRUNCATE)")  # every page in slam.db itself
+        full = (tmp_path / "slam.db").stat().st_size
+        s.delete_session(sid, owner=ANY_OWNER)
+        assert s.db.free_pages() == 0
+        after = (tmp_path / "slam.db").stat().st_size
+        assert len(s.read_samples(keep, "imu").t_ns) == 1_000
+    # 100,000 rows of 8 numbers are several MiB; what is left is the schema and 1,000 rows
+    assert full > 4 * 2**20 and after < full // 10
+
+
+def test_a_database_made_without_auto_vacuum_is_converted_on_open_keeping_its_rows(tmp_path: Path) -> None:
+    path = tmp_path / "slam.db"
+    with Store(path) as s:
+        sid = _fill(s, 2_000)
+    raw = sqlite3.connect(path, isolation_level=None)
+    raw.execute("PRAGMA auto_vacuum = NONE")
+    raw.execute("VACUUM")
+    assert raw.execute("PRAGMA auto_vacuum").fetchone()[0] == 0
+    raw.close()
+    with Store(path) as s:
+        assert s.db.auto_vacuum() == 2
+        assert len(s.read_samples(sid, "imu").t_ns) == 2_000
+        s.delete_session(sid, owner=ANY_OWNER)
+        assert s.db.free_pages() == 0
+
+
+def test_no_reclaim_inside_a_write_transaction(tmp_path: Path) -> None:
+    s = Store(tmp_path / "other.db")
+    sid = _fill(s, 5_000)
+    with s.write() as conn:
+        conn.execute("DELETE FROM sessions WHERE id = ?", (sid,))
+        assert s.db.reclaim() == 0  # it would hold the write lock for the whole vacuum
+    assert s.db.free_pages() > 0
+    assert s.db.reclaim() > 0 and s.db.free_pages() == 0
+    s.close()
