@@ -26,9 +26,9 @@ def service_state(request: Request) -> ServiceState:
 async def current_principal(
     request: Request, api_key: Annotated[str | None, Security(api_key_scheme)] = None
 ) -> Principal:
-    """The principal of the request: its ``X-API-Key`` checked by the key ring, then one token of its
-    rate-limit bucket spent."""
-    return await service_state(request).principal(api_key)
+    """The principal of the request: its ``X-API-Key`` checked by the key ring (failures limited per
+    client address), then one token of its rate-limit bucket spent."""
+    return await service_state(request).principal(request, api_key)
 
 
 State = Annotated[ServiceState, Depends(service_state)]

@@ -1,7 +1,8 @@
 """api.auth: the token bucket against an independent formulation of the same limit (the generic cell rate
 algorithm of ITU-T I.371, exact in Fractions), and the X-API-Key dependency through the service app: open
 mode, 401 with a challenge for missing / malformed / unknown / revoked keys, 429 with Retry-After per key
-(a stepped clock, no sleeping)."""
+(a stepped clock, no sleeping); failed authentications limited per client address (its bucket, an IPv6
+address's /64), a locked-out address refused before its key is looked at."""
 
 from __future__ import annotations
 
@@ -16,7 +17,14 @@ from fastapi.testclient import TestClient
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from api.auth import OPEN_MODE_BUCKET, RateLimiter, RateLimitError
+from api.auth import (
+    AUTH_FAILURE_BURST,
+    AUTH_FAILURE_RATE_PER_S,
+    OPEN_MODE_BUCKET,
+    RateLimiter,
+    RateLimitError,
+    client_bucket,
+)
 from api.problems import PROBLEM_JSON, TYPE_BASE
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
@@ -235,3 +243,52 @@ def test_a_bad_key_spends_no_token(client: TestClient) -> None:
     # Authentication comes first: the failed requests spent nothing of the key's (or anyone's) bucket.
     assert service(client).limiter.tokens(key.record.id) == 3.0
     assert service(client).limiter.rejected == 0
+
+
+# ------------------------------------------------------------------------ failed authentications
+def test_retry_in_tells_the_wait_and_spends_nothing() -> None:
+    clock = Clock()
+    limiter = RateLimiter(0.5, 2, clock=clock)
+    assert limiter.retry_in("a") == 0.0 and limiter.tokens("a") == 2.0
+    assert limiter.acquire("a") == 0.0 and limiter.acquire("a") == 0.0
+    assert limiter.retry_in("a") == 2.0 and limiter.retry_in("a") == 2.0  # (1 - 0) / 0.5, unchanged
+    clock.t += 1.5
+    assert limiter.retry_in("a") == 0.5 and limiter.rejected == 0
+
+
+@pytest.mark.parametrize(
+    ("host", "bucket"),
+    [
+        ("10.1.2.3", "10.1.2.3"),
+        ("2001:db8:1:2::7", "2001:db8:1:2::/64"),
+        ("2001:db8:1:2:ffff::1", "2001:db8:1:2::/64"),  # the same /64: one host, one bucket
+        ("2001:db8:1:3::7", "2001:db8:1:3::/64"),
+        ("::ffff:10.1.2.3", "10.1.2.3"),  # an IPv4 client on a dual-stack socket
+        ("testclient", "testclient"),
+        (None, "(unknown address)"),
+    ],
+)
+def test_client_bucket(host: str | None, bucket: str) -> None:
+    assert client_bucket(host) == bucket
+
+
+def test_failed_authentications_lock_the_address_out_then_a_token_comes_back(
+    client: TestClient, clock: Clock
+) -> None:
+    good = service(client).keyring.create("a")
+    wrong = {"X-API-Key": "sk_wrong"}
+    for _ in range(AUTH_FAILURE_BURST):
+        problem(client.get("/v1/sessions", headers=wrong), 401)
+    r = client.get("/v1/sessions", headers=wrong)
+    body = problem(r, 429)
+    wait = math.ceil(1 / AUTH_FAILURE_RATE_PER_S)
+    assert r.headers["retry-after"] == str(wait) and body["retry_after_s"] == wait
+    assert body["type"] == TYPE_BASE + "rate-limited" and "client testclient" in body["detail"]
+    assert f"at most {AUTH_FAILURE_BURST}" in body["detail"]
+    # locked out: the valid key too, and without a lookup of the key (nothing spent of its bucket)
+    problem(client.get("/v1/sessions", headers={"X-API-Key": good.plaintext}), 429)
+    assert service(client).limiter.tokens(good.record.id) == 3.0
+    clock.t += 1 / AUTH_FAILURE_RATE_PER_S
+    assert client.get("/v1/sessions", headers={"X-API-Key": good.plaintext}).status_code == 200
+    problem(client.get("/v1/sessions", headers=wrong), 401)  # the token that came back
+    problem(client.get("/v1/sessions", headers=wrong), 429)
