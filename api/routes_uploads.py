@@ -15,6 +15,10 @@ The answer is 202 with ``Location: /v1/operations/{id}`` and the operation. With
 header, the same request again (same key, sensor, format and archive and camera bytes) returns the same
 operation; another request under a used key is a 409.
 
+The operation stores the archive's ground truth as its session's and closes the session when it succeeds
+(later frames and samples: 409); deleting the session mid-run cancels the operation
+(``slam_service.service.operations``, module docstring).
+
 Operations run only where a session manager runs the sessions (``SessionManager`` as the app's hooks):
 without one, ``POST /v1/uploads`` answers 503. The runner starts with the app (the router's lifespan, after
 the store opened, resuming unfinished operations), with the :class:`RunnerOptions` of
@@ -323,6 +327,14 @@ uploads_router = APIRouter(tags=["uploads"], lifespan=_lifespan, responses=probl
     status_code=202,
     response_model=Operation,
     summary="Upload a sequence archive; it becomes a session in a long-running operation",
+    description=(
+        "The operation's session has the operation's id. The archive's ground truth (TUM "
+        "`groundtruth.txt`, EuRoC `state_groundtruth_estimate0`, KITTI poses), if it has one, becomes the "
+        "session's: its metrics answer without a `PUT .../ground-truth`. Once the operation succeeded, "
+        "its session is `closed`: it holds the upload's result, and frames or samples sent to it later "
+        "are refused with a 409. Deleting the session while the operation runs stops its worker at once; "
+        "the operation ends `cancelled` (error code 1) naming the deleted session."
+    ),
     openapi_extra=_BODY_DOC,
     # The app's limit (settings.max_body_bytes) is lifted here: the route enforces the app's
     # settings.max_upload_bytes itself while it streams (a route's own limit is fixed at import time).

@@ -12,8 +12,12 @@ data directory, plus the sensor to run it with, an optional format and an option
   then ingested by the session's worker, which decodes them: this process never does); the runner stays
   at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
   pipeline's rate. IMU samples of an inertial sensor are appended to the store first.
+- the sequence's ground truth (TUM ``groundtruth.txt``, EuRoC ``state_groundtruth_estimate0``, KITTI poses), if it has
+  one, is stored as the session's, as ``PUT .../ground-truth`` would: its metrics answer like any session's.
 - once every frame is processed the operation finishes with ``response {session_id}`` (stage ``finished``;
-  the session's trajectory, map, events and metrics are served from its engine like any session's), or
+  the session's trajectory, map, events and metrics are served from its engine like any session's) and the
+  session is closed in the same transaction: it holds the upload's result, so a later frame or sample
+  sent to it is refused (409, "session ... is closed"), never mixed into that result; or
   with ``error {code, message}`` (google.rpc codes; the stage says where it stopped). The stages
   ``optimizing`` and ``exporting`` of ``api.schemas.OperationStage`` are not used: the engine runs no
   final optimisation and writes no files.
@@ -25,6 +29,9 @@ start-up) resumes every unfinished operation: frames already stored are not stor
 worker replays them, ``SessionManager``), the rest follow; a crash in the instant between the row's commit
 and the rename leaves an operation without its files, which fails with ``ABORTED`` (upload again).
 Cancelling (``request_cancel``) is cooperative: checked between frames and while waiting for the worker.
+Deleting the session mid-run stops its worker at once (``SessionManager.session_deleted``); the runner
+stops at its next call to the manager and the operation ends ``cancelled`` (code ``CANCELLED``), its
+error naming the deleted session.
 The upload's folder is removed once the operation is done.
 
 This module imports neither gtsam nor OpenCV (the API process imports it).
@@ -51,7 +58,8 @@ import numpy as np
 
 from slam_service.io.archive import ArchiveError, ArchiveLimits
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
-from slam_service.messages import Frame, SensorKind
+from slam_service.messages import Frame, SensorKind, Trajectory
+from slam_service.service import results
 from slam_service.service.engine import (
     EngineError,
     EngineStatus,
@@ -60,7 +68,7 @@ from slam_service.service.engine import (
     WorkerDied,
     camera_to_document,
 )
-from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir
+from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir, write_durable
 from slam_service.service.sessions import CapacityError, SessionError
 from slam_service.service.store import (
     ANY_OWNER,
@@ -110,6 +118,10 @@ class _Stopped(Exception):
 
 class _Cancelled(Exception):
     """``POST :cancel`` was received."""
+
+
+class _SessionDeleted(Exception):
+    """The operation's session was deleted (``DELETE /v1/sessions/{id}``) while it ran."""
 
 
 @runtime_checkable
@@ -492,6 +504,16 @@ class OperationRunner:
         except _Stopped:
             log.info("upload operation %s: stopped with the server; it resumes at the next start", op_id)
             return self.store.get_operation(op_id, owner=ANY_OWNER)
+        except _SessionDeleted:
+            done = job.metadata.get("frames_done", 0)
+            total = job.metadata.get("frames_total")
+            sid = job.metadata.get("session_id") or op_id
+            message = (
+                f"cancelled: session {sid!r} was deleted while the upload ran (after {done} of {total} "
+                "frames); its worker was stopped and nothing of the upload is kept"
+            )
+            log.info("upload operation %s: %s", op_id, message)
+            self._finish(job, "cancelled", error={"code": CANCELLED, "message": message})
         except _Cancelled:
             done = job.metadata.get("frames_done", 0)
             total = job.metadata.get("frames_total")
@@ -541,12 +563,26 @@ class OperationRunner:
             setup = json.loads(json.dumps(self.validate_setup(session_setup(seq, sensor))))
             job.metadata.update(format=seq.format, frames_total=len(seq.frame_list))
             sid = self._session(op, job, setup)
+            self._store_ground_truth(sid, seq)
             if sensor.endswith("-inertial"):
                 self._append_imu(job, sid, seq)
             self._update(job, stage="tracking")
             self._track(job, sid, seq, sensor, setup, directory)
         job.metadata.update(stage="finished", frames_done=job.metadata["frames_total"])
-        self._finish(job, "succeeded", response={"session_id": sid})
+        self._finish(job, "succeeded", response={"session_id": sid}, close_session=sid)
+
+    def _store_ground_truth(self, sid: str, seq: Sequence) -> None:
+        """Store the sequence's ground truth as the session's (what ``PUT .../ground-truth`` stores), so
+        that its metrics answer: the left camera's ``T_w_c``, as ``pipeline.run.ground_truth_cam0`` gives
+        ``slam-service run``. One already there (a resumed operation's, or the client's) is kept."""
+        gt = seq.ground_truth
+        if gt is None or len(gt) == 0:
+            return
+        if seq.ground_truth_frame == "body":
+            gt = Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
+        path = results.ground_truth_path(self.frames.data_dir.exports_dir(sid))
+        if not path.is_file():
+            write_durable(path, results.ground_truth_tum(gt))
 
     def _session(self, op: OperationRecord, job: _Job, setup: dict[str, Any]) -> str:
         """The operation's session: created (id = the operation's id) or, on resume, found again."""
@@ -587,9 +623,12 @@ class OperationRunner:
         values = np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1)
         for i in range(0, len(seq.imu_t_ns), _IMU_BATCH):
             self._check(job.id)
-            self.store.append_samples(
-                sid, "imu", seq.imu_t_ns[i : i + _IMU_BATCH], values[i : i + _IMU_BATCH]
-            )
+            try:
+                self.store.append_samples(
+                    sid, "imu", seq.imu_t_ns[i : i + _IMU_BATCH], values[i : i + _IMU_BATCH]
+                )
+            except NotFoundError:
+                raise _SessionDeleted from None
 
     def _track(
         self,
@@ -642,6 +681,8 @@ class OperationRunner:
     def _put(self, op_id: str, sid: str, seq: int, t_ns: int, parts: Mapping[str, bytes]) -> PutResult:
         try:
             return self._while_full(op_id, lambda: self.sessions.put_frame(sid, seq, t_ns, parts))
+        except NotFoundError:  # the manager's SessionDeletedError, or the rows already gone
+            raise _SessionDeleted from None
         except (SessionError, StoreError) as e:
             raise UploadError(ABORTED, f"frame {seq}: {e}") from None
 
@@ -654,15 +695,31 @@ class OperationRunner:
             except EngineTimeout:
                 self._progress(job, sid)
                 continue
+            except NotFoundError:
+                raise _SessionDeleted from None
             except (SessionError, EngineError) as e:
+                if self._deleted(sid):  # its worker was stopped by the deletion, under our feet
+                    raise _SessionDeleted from None
                 raise UploadError(ABORTED, f"the session's worker failed: {e}") from None
             job.processed(status.frames_processed)
             self._update(job)
             return
 
+    def _deleted(self, sid: str) -> bool:
+        """Whether the session was deleted (the manager refuses to reopen it, or its row is gone)."""
+        try:
+            self.sessions.status(sid)
+        except NotFoundError:
+            return True
+        except Exception:  # any other failure is the caller's to report
+            return False
+        return False
+
     def _progress(self, job: _Job, sid: str) -> None:
         try:
             job.processed(self.sessions.status(sid).frames_processed)
+        except NotFoundError:
+            raise _SessionDeleted from None
         except (SessionError, EngineError) as e:
             log.warning("upload operation %s: no status from the worker: %s", job.id, e)
             return
@@ -702,9 +759,18 @@ class OperationRunner:
         *,
         response: dict[str, Any] | None = None,
         error: dict[str, Any] | None = None,
+        close_session: str | None = None,
     ) -> None:
-        self.store.update_operation(job.id, metadata=job.metadata)
-        self.store.finish_operation(job.id, state, response=response, error=error)
+        """End the operation; ``close_session`` is closed in the same transaction (a crash leaves both
+        done or neither), so that no later frame changes the result the operation reported."""
+        with self.store.write():
+            self.store.update_operation(job.id, metadata=job.metadata)
+            if close_session is not None:
+                try:
+                    self.store.set_session_state(close_session, "closed", owner=ANY_OWNER)
+                except NotFoundError:  # deleted after its last frame: nothing is left to report
+                    raise _SessionDeleted from None
+            self.store.finish_operation(job.id, state, response=response, error=error)
         shutil.rmtree(self.upload_dir(job.id), ignore_errors=True)
         if self.uploads_dir.is_dir():
             fsync_dir(self.uploads_dir)

@@ -12,6 +12,9 @@
   (:class:`FrameOrderError`, HTTP 409).
 - Events go to a per-session :class:`EventLog` that outlives engine restarts; a restored engine re-emits
   the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID`` sees each once.
+- Deleting a session (:meth:`SessionManager.session_deleted`) stops its worker at once and keeps it
+  stopped: whatever still runs for it (its batch upload, a frame hand-over) gets
+  :class:`SessionDeletedError` (a ``NotFoundError``) instead of a new worker.
 - Workers run below the API's priority (``worker.priority``: nice ``worker_nice``, a scheduling group of
   their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. A batch upload's worker
   (its session id is its operation's) runs at ``batch_worker_nice`` (default 0): an upload is one job its
@@ -87,6 +90,11 @@ class FrameOrderError(SessionError):
 
 class SessionFailedError(SessionError):
     """The session's worker kept dying; the session is marked failed."""
+
+
+class SessionDeletedError(NotFoundError):
+    """The session is being deleted (``session_deleted``): no worker starts for it again, so a caller still
+    running for it (a batch upload, a frame hand-over) stops instead of reopening it."""
 
 
 class EventLog:
@@ -223,6 +231,8 @@ class SessionManager:
             max_workers=max(2, self.max_live), thread_name_prefix="handoff"
         )
         self._deferred: dict[str, int] = {}  # session -> frames not handed over since it was last live
+        # sessions told deleted whose row may still exist: never opened again (pruned by maintain())
+        self._deleted: set[str] = set()
 
     # --- lifecycle -------------------------------------------------------------------------------------
 
@@ -317,6 +327,8 @@ class SessionManager:
             if live is not None and live.engine.alive:
                 live.last_used = self.clock()
                 return live
+            if session_id in self._deleted:
+                raise SessionDeletedError(f"session {session_id!r} was deleted")
             if live is not None:  # its worker died
                 return self._restart(live)
             self._reserve(session_id)
@@ -655,9 +667,14 @@ class SessionManager:
             )
 
     def session_deleted(self, session_id: str) -> None:
-        with self._lock:
-            self._deferred.pop(session_id, None)
-        self.forget(session_id)
+        """Stop the session's worker now, before its rows and files go, and keep it stopped: a caller
+        still running for it (its batch upload) gets :class:`SessionDeletedError` instead of a new worker.
+        Under the session lock, so a worker being started for it is started, then stopped."""
+        with self._session_locks[session_id]:
+            with self._lock:
+                self._deleted.add(session_id)
+                self._deferred.pop(session_id, None)
+            self.forget(session_id)
 
     def close(self) -> None:
         self.shutdown()
@@ -670,6 +687,15 @@ class SessionManager:
         now = self.clock()
         with self._lock:
             lives = list(self._live.values())
+            deleted = list(self._deleted)
+        for sid in deleted:  # once the row is gone, opening the session fails on its own (NotFoundError)
+            try:
+                self.store.get_session(sid, owner=ANY_OWNER)
+            except NotFoundError:
+                with self._lock:
+                    self._deleted.discard(sid)
+            except StoreError:
+                pass
         for live in lives:
             sid = live.session_id
             try:

@@ -138,7 +138,11 @@ def test_an_upload_is_accepted_and_its_operation_makes_an_ordinary_session(
     sid = done.response.session_id
     assert done.metadata.session_id == sid
     session = client.get(f"/v1/sessions/{sid}").json()
-    assert (session["frames"], session["state"], session["setup"]["name"]) == (5, "open", "seq")
+    assert (session["frames"], session["state"], session["setup"]["name"]) == (
+        5,
+        "closed",
+        "seq",
+    )  # the upload finished it
     with zipfile.ZipFile(tmp_path / "seq.zip") as z:
         stored = state_of(client).frames.read_frame(sid, 3).parts
         assert stored == {"image": z.read("seq/rgb/003.png")}

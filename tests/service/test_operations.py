@@ -1,6 +1,7 @@
 """service.operations: an uploaded archive becomes an ordinary session (every frame stored with the archive's
-bytes, in order), progress and stages, cancel between frames, resume after a crash from the frames
-already stored, idempotency keys, and bad archives failing with an error that names the problem.
+bytes, in order, its ground truth the session's, the session closed once the operation succeeded),
+progress and stages, cancel between frames, deleting the session mid-run, resume after a crash from the
+frames already stored, idempotency keys, and bad archives failing with an error that names the problem.
 
 The runner drives a real ``SessionManager`` and ``FrameStore`` over an in-process fake engine (the
 SessionEngine protocol without a pipeline; a gate holds it at one frame so that a test can act mid-batch).
@@ -27,9 +28,10 @@ import pytest
 from api.schemas import SessionCreate
 from slam_service.io.archive import ArchiveLimits
 from slam_service.io.sequence import open_sequence
-from slam_service.pipeline.run import sensor_setup
+from slam_service.pipeline.run import ground_truth_cam0, sensor_setup
+from slam_service.service import results
 from slam_service.service.engine import SessionSetup
-from slam_service.service.files import FrameStore
+from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.operations import (
     ABORTED,
     CANCELLED,
@@ -39,8 +41,8 @@ from slam_service.service.operations import (
     safe_filename,
     session_setup,
 )
-from slam_service.service.sessions import CapacityError, SessionManager
-from slam_service.service.store import ANY_OWNER, ConflictError, OperationRecord
+from slam_service.service.sessions import CapacityError, SessionDeletedError, SessionManager
+from slam_service.service.store import ANY_OWNER, ConflictError, NotFoundError, OperationRecord
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 from tests.support.fake_engine import FakeEngine, Gate
 
@@ -233,6 +235,61 @@ def test_an_inertial_upload_stores_the_imu_samples(tmp_path: Path, svc: Service)
         assert right is not None and noise is not None
         assert svc.frames.read_frame(sid, 0).parts["right"] == right.load()
         assert svc.frames.store.get_session(sid, owner=ANY_OWNER).setup["imu"]["rate_hz"] == noise.rate_hz
+        # EuRoC's ground truth is the body's: stored as the left camera's, as slam-service run uses it
+        gt, expected = results.read_ground_truth(svc.frames.data_dir.exports_dir(sid)), ground_truth_cam0(seq)
+        assert gt is not None and expected is not None
+        np.testing.assert_array_equal(gt.t_ns, expected.t_ns)
+        np.testing.assert_allclose(gt.poses, expected.poses, rtol=0, atol=1e-8)
+
+
+def test_a_successful_upload_stores_its_ground_truth_and_closes_its_session(
+    tmp_path: Path, svc: Service
+) -> None:
+    op, _ = submit(svc.runner, zip_folder(tum_folder(tmp_path / "seq", 4), tmp_path / "seq.zip"))
+    done = svc.runner.run_operation(op.id)
+    assert done.state == "succeeded", done.error
+    sid = op.id
+    gt = results.read_ground_truth(svc.frames.data_dir.exports_dir(sid))
+    assert gt is not None  # groundtruth.txt of tum_folder: "t i*0.01 0 0 0 0 0 1"
+    assert gt.t_ns.tolist() == [1_000_000_000 + round(i / 30 * 1e6) * 1000 for i in range(4)]
+    np.testing.assert_array_equal(gt.poses[:, :3, 3], [[i * 0.01, 0.0, 0.0] for i in range(4)])
+    assert svc.frames.store.get_session(sid, owner=ANY_OWNER).state == "closed"
+    with pytest.raises(ConflictError, match=f"session {sid!r} is closed"):
+        svc.frames.put_frame(sid, 4, 9_000_000_000, {"image": png(9), "depth": png(9, depth=True)})
+    with pytest.raises(ConflictError, match=f"session {sid!r} is closed"):
+        svc.frames.store.append_samples(sid, "imu", [9_000_000_000], [[0.0] * 6])
+
+
+def test_deleting_the_session_mid_run_stops_it_and_cancels_the_operation(tmp_path: Path) -> None:
+    """The manager is told of the deletion at frame 3 (the route's first step; the rows are still there):
+    the runner stops at its next call, no engine is made for the session again."""
+    archive = zip_folder(tum_folder(tmp_path / "seq", 10), tmp_path / "seq.zip")
+    engines: list[int] = []
+
+    def on_frame(result: PutResult) -> None:
+        if result.record.seq == 3:
+            engines.append(len(s.made))
+            s.manager.session_deleted(result.record.session_id)
+
+    s = service(tmp_path / "data", on_frame=on_frame)
+    try:
+        op, _ = submit(s.runner, archive)
+        done = s.runner.run_operation(op.id)
+        assert done.state == "cancelled" and done.error is not None and done.error["code"] == CANCELLED
+        assert f"session {op.id!r} was deleted" in done.error["message"]
+        assert op.id not in s.manager.live_sessions() and len(s.made) == engines[0]
+        assert s.frames.store.frame_count(op.id) == 4  # nothing stored after the deletion
+        with pytest.raises(SessionDeletedError):
+            s.manager.open(op.id)
+        s.frames.delete_session(op.id, owner=ANY_OWNER)
+        s.manager.maintain()  # the row is gone: the manager forgets the deletion, opening fails by itself
+        with pytest.raises(NotFoundError) as e:
+            s.manager.open(op.id)
+        assert type(e.value) is NotFoundError and len(s.made) == engines[0]
+    finally:
+        s.runner.shutdown()
+        s.manager.shutdown()
+        s.frames.close()
 
 
 def test_cancel_is_checked_between_frames(tmp_path: Path) -> None:

@@ -44,10 +44,11 @@ from slam_service.service.sessions import (
     CapacityError,
     EventLog,
     FrameOrderError,
+    SessionDeletedError,
     SessionFailedError,
     SessionManager,
 )
-from slam_service.service.store import ConflictError, FrameOrderConflict, NotFoundError
+from slam_service.service.store import ANY_OWNER, ConflictError, FrameOrderConflict, NotFoundError
 from slam_service.service.worker import LocalProcessEngine
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -231,6 +232,30 @@ def test_the_api_hooks_open_ingest_and_forget(frames: FrameStore) -> None:
     m.session_created(frames.store.get_session("b", owner=None))
     m.close()
     assert m.live_sessions() == [] and frames.store.latest_snapshot("b") is not None
+
+
+def test_a_deleted_session_gets_no_worker_again_while_its_row_is_going(
+    frames: FrameStore, caplog: pytest.LogCaptureFixture
+) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0, 1)
+    m.session_deleted("a")  # the route tells the manager first, then deletes the rows
+    assert m.live_sessions() == [] and not made[0].alive
+    for call in (lambda: m.open("a"), lambda: m.status("a"), lambda: _put(m, "a", 2)):
+        with pytest.raises(SessionDeletedError, match="session 'a' was deleted"):
+            call()
+    frames.put_frame("a", 3, 4_000_000, _parts(3))
+    with caplog.at_level(logging.WARNING):
+        m.frame_committed("a", 3)  # a frame that raced the deletion: dropped without a word
+        assert m.wait_handed_over("a", timeout=10)
+    assert len(made) == 1 and "not processed now" not in caplog.text
+    frames.delete_session("a", owner=ANY_OWNER)
+    m.maintain()  # the row is gone: the manager forgets the deletion
+    with pytest.raises(NotFoundError, match="session 'a' not found") as e:
+        m.open("a")
+    assert type(e.value) is NotFoundError and len(made) == 1
+    m.close()
 
 
 def test_the_cap_evicts_the_least_recently_used_idle_session(frames: FrameStore) -> None:
