@@ -8,7 +8,9 @@ it accepts (the HTTP API: sane MEMS magnitudes and a batch size); an error names
 
 from __future__ import annotations
 
+import io
 import math
+import re
 from dataclasses import dataclass
 from typing import Final
 
@@ -16,6 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 _INT64_MAX: Final = 2**63 - 1
+MAX_TIMESTAMP_DIGITS: Final = 20  # int64 nanoseconds have at most 19 digits; one leading zero is fine
+_TIMESTAMP: Final = re.compile(rf"[0-9]{{1,{MAX_TIMESTAMP_DIGITS}}}")
+_SHOWN_CHARS: Final = 32
 
 
 class ImuCsvError(ValueError):
@@ -52,45 +57,76 @@ def norm_error(v: list[float], limit: float, what: str, unit: str) -> str | None
     return f"|{what}| = {n:.6g} {unit} is not below the limit of {limit:g} {unit}"
 
 
+def _timestamp(field: str, no: int) -> int:
+    """A timestamp field -> int ns: 1 to 20 ASCII digits (``isdigit`` also admits other scripts' digits,
+    and ``int`` of thousands of digits is slow or refused), within int64."""
+    if not _TIMESTAMP.fullmatch(field):
+        shown = field if len(field) <= _SHOWN_CHARS else field[:_SHOWN_CHARS] + "..."
+        raise ImuCsvError(
+            f"line {no}: timestamp {shown!r} is not a non-negative integer of ns (1 to "
+            f"{MAX_TIMESTAMP_DIGITS} ASCII digits 0-9; got {len(field)} characters)",
+            no,
+        )
+    t = int(field)
+    if t > _INT64_MAX:
+        raise ImuCsvError(f"line {no}: timestamp {t} ns is outside the int64 range", no)
+    return t
+
+
+def _sample(no: int, s: str, bounds: ImuCsvBounds) -> tuple[int, list[float]]:
+    """One data line -> (t_ns, [gx gy gz ax ay az]); :class:`ImuCsvError` names what is wrong."""
+    fields = [f.strip() for f in s.split(",")]
+    if len(fields) != 7:
+        raise ImuCsvError(f"line {no}: expected 7 comma-separated columns, got {len(fields)}", no)
+    t = _timestamp(fields[0], no)
+    try:
+        if not all(f.isascii() and "_" not in f for f in fields[1:]):
+            raise ValueError
+        v = [float(f) for f in fields[1:]]
+    except ValueError:
+        shown = [f if len(f) <= _SHOWN_CHARS else f[:_SHOWN_CHARS] + "..." for f in fields[1:]]
+        raise ImuCsvError(
+            f"line {no}: a gyro / accel value is not a number (ASCII decimal): {shown}", no
+        ) from None
+    if not all(math.isfinite(x) for x in v):
+        raise ImuCsvError(f"line {no}: values must be finite, got {v}", no)
+    why = norm_error(v[:3], bounds.max_gyro_rad_s, "gyro", "rad/s") or norm_error(
+        v[3:], bounds.max_accel_m_s2, "accel", "m/s^2"
+    )
+    if why is not None:
+        raise ImuCsvError(f"line {no}: {why}", no)
+    return t, v
+
+
 def parse_imu_csv(text: str, bounds: ImuCsvBounds = ImuCsvBounds()) -> ImuCsv:
-    """EuRoC-ordered IMU CSV text -> :class:`ImuCsv`; :class:`ImuCsvError` names the first bad line."""
+    """EuRoC-ordered IMU CSV text -> :class:`ImuCsv`; :class:`ImuCsvError` names the first bad line.
+
+    Lines are read one at a time and the sample past ``bounds.max_samples`` is refused before anything
+    after it is parsed."""
     t_list: list[int] = []
     rows: list[list[float]] = []
-    lines: list[int] = []
-    for no, raw in enumerate(text.splitlines(), start=1):
+    last_line = 0
+    # Universal newlines, as str.splitlines for \n, \r\n and \r, without a list of every line.
+    for no, raw in enumerate(io.StringIO(text, newline=None), start=1):
         s = raw.strip()
         if not s or s.startswith("#"):
             continue
-        fields = [f.strip() for f in s.split(",")]
-        if len(fields) != 7:
-            raise ImuCsvError(f"line {no}: expected 7 comma-separated columns, got {len(fields)}", no)
-        if not fields[0].isdigit():
-            raise ImuCsvError(f"line {no}: timestamp {fields[0]!r} is not a non-negative integer of ns", no)
-        t = int(fields[0])
-        if t > _INT64_MAX:
-            raise ImuCsvError(f"line {no}: timestamp {t} ns is outside the int64 range", no)
-        try:
-            v = [float(f) for f in fields[1:]]
-        except ValueError:
-            raise ImuCsvError(f"line {no}: a gyro / accel value is not a number: {fields[1:]}", no) from None
-        if not all(math.isfinite(x) for x in v):
-            raise ImuCsvError(f"line {no}: values must be finite, got {v}", no)
-        why = norm_error(v[:3], bounds.max_gyro_rad_s, "gyro", "rad/s") or norm_error(
-            v[3:], bounds.max_accel_m_s2, "accel", "m/s^2"
-        )
-        if why is not None:
-            raise ImuCsvError(f"line {no}: {why}", no)
+        if bounds.max_samples is not None and len(rows) == bounds.max_samples:
+            raise ImuCsvError(
+                f"line {no}: more than {bounds.max_samples} samples in one batch; the limit is "
+                f"{bounds.max_samples}",
+                no,
+            )
+        t, v = _sample(no, s, bounds)
         if t_list and t <= t_list[-1]:
             raise ImuCsvError(
-                f"line {no}: timestamp {t} ns is not after {t_list[-1]} ns (line {lines[-1]}); "
+                f"line {no}: timestamp {t} ns is not after {t_list[-1]} ns (line {last_line}); "
                 "timestamps increase strictly within a batch",
                 no,
             )
         t_list.append(t)
         rows.append(v)
-        lines.append(no)
+        last_line = no
     if not rows:
         raise ImuCsvError("the CSV text has no samples")
-    if bounds.max_samples is not None and len(rows) > bounds.max_samples:
-        raise ImuCsvError(f"{len(rows)} samples in one batch; the limit is {bounds.max_samples}")
     return ImuCsv(np.array(t_list, dtype=np.int64), np.array(rows, dtype=np.float64))
