@@ -255,6 +255,15 @@ def alignment(sensor: str, align: Literal["auto", "se3", "sim3", "none"]) -> Ali
     return align
 
 
+def _describe(traj: Trajectory) -> str:
+    """'N poses, t0..t1 s' and how many of them repeat a timestamp (a ground truth may)."""
+    t = traj.t_ns
+    repeated = int(np.count_nonzero(np.diff(t) == 0)) if t.size > 1 else 0
+    span = f"{format_seconds(int(t[0]))}..{format_seconds(int(t[-1]))} s" if t.size else "no time"
+    extra = f", {repeated} of them repeating the previous timestamp" if repeated else ""
+    return f"{t.size} pose{'' if t.size == 1 else 's'}, {span}{extra}"
+
+
 def metrics_document(
     session_id: str,
     est: Trajectory,
@@ -264,16 +273,30 @@ def metrics_document(
     rpe_unit: Literal["f", "m"],
 ) -> dict[str, Any]:
     """``eval.evaluate`` as the API's ``MetricsResponse`` document; :class:`NothingToEvaluate` when there is
-    nothing to evaluate (no tracked pose yet, no pose associated within :data:`MAX_DT_S`...)."""
+    nothing to evaluate (no tracked pose yet, no pose associated within :data:`MAX_DT_S`...).
+
+    Poses are always paired by time: a live session's frames and a stored ground truth both carry
+    timestamps, so ``eval``'s index matching of KITTI poses without time never applies (a pose at t = 0
+    would look like pose index 0 to it)."""
     from slam_service.eval import AlignmentError, AssociationError, MetricsError, evaluate
 
     if len(est) == 0:
         raise NothingToEvaluate(f"session {session_id!r} has no tracked pose yet")
     try:
-        report = evaluate(est, gt, align=align, max_dt_s=MAX_DT_S, rpe_delta=rpe_delta, rpe_unit=rpe_unit)
+        report = evaluate(
+            est,
+            gt,
+            align=align,
+            max_dt_s=MAX_DT_S,
+            rpe_delta=rpe_delta,
+            rpe_unit=rpe_unit,
+            match="time",
+        )
     except (AssociationError, AlignmentError, MetricsError) as e:
         raise NothingToEvaluate(
-            f"session {session_id!r}: the trajectory cannot be evaluated against the ground truth: {e}"
+            f"session {session_id!r}: the trajectory cannot be evaluated against the ground truth: {e} "
+            f"(trajectory: {_describe(est)}; ground truth: {_describe(gt)}; poses are paired by time "
+            f"within {MAX_DT_S} s)"
         ) from None
     doc = report.to_dict()
     doc.pop("plot", None)

@@ -245,3 +245,24 @@ def test_metrics_without_a_pose_or_an_association_are_nothing_to_evaluate() -> N
     later = Trajectory(gt.t_ns + 10**12, gt.poses)  # 1000 s later: nothing within MAX_DT_S
     with pytest.raises(R.NothingToEvaluate, match="cannot be evaluated against the ground truth"):
         R.metrics_document("s1", later, gt, "se3", 1.0, "f")
+
+
+def test_metrics_pair_poses_by_time_even_at_t_zero_with_repeated_ground_truth_stamps() -> None:
+    """A ground truth with repeated stamps and a trajectory starting at t = 0: eval's index matching of
+    KITTI poses (t_ns == 0, 1, 2...) must not apply, and the message says what the two hold."""
+    gt = trajectory(6, seed=2)
+    gt = Trajectory(np.repeat(np.arange(3, dtype=np.int64) * 100_000_000, 2), gt.poses)  # 0 0 .1 .1 .2 .2
+    first = Trajectory(np.zeros(1, np.int64), gt.poses[:1])  # one tracked pose, at t = 0
+    with pytest.raises(R.NothingToEvaluate) as info:
+        R.metrics_document("s1", first, gt, "se3", 1.0, "f")
+    msg = str(info.value)
+    assert "KITTI" not in msg and "pose indices" not in msg
+    assert "Umeyama alignment needs at least 3 points, got 1" in msg
+    assert "trajectory: 1 pose, 0.000000000..0.000000000 s" in msg
+    assert (
+        "ground truth: 6 poses, 0.000000000..0.200000000 s, 3 of them repeating the previous timestamp" in msg
+    )
+    # Paired by time, repeated stamps evaluate (each estimate pose takes one of its stamp's poses).
+    est = Trajectory(np.arange(3, dtype=np.int64) * 100_000_000, gt.poses[1::2])
+    doc = R.metrics_document("s1", est, gt, "se3", 1.0, "f")
+    assert doc["matched"] == 3 and np.isfinite(doc["ate"]["rmse"])
