@@ -8,8 +8,14 @@ index (or CSV line) and the field. A batch is committed all-or-nothing (202); ti
 across batches of one stream: a sample not after the last stored one is a 409, except a re-sent batch
 whose samples are stored with the same values, which is counted as duplicates (store module docstring).
 
-Parsing a large batch (up to ``MAX_BATCH_SAMPLES``) takes a while, so it runs in a worker thread, as the
-store calls do.
+A body is bounded before it is parsed whole (``api.json_body``): over ``MAX_BATCH_BYTES`` it is a 413 from
+its ``Content-Length`` (or once a chunked body passes it), and the sample past ``MAX_BATCH_SAMPLES`` is a
+422 as soon as the parser reaches it (JSON element by element, CSV line by line). A repeated JSON key is a
+422 naming it. Parsing a large batch takes a while, so it runs in a worker thread, as the store calls do.
+
+Samples are stored whether or not the session's pipeline uses the stream; the acknowledgement's ``used``
+and ``note`` say which (``service.session_setup.unused_samples_reason``: a mono session's IMU, or any
+stream the visual pipeline does not take yet).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from fastapi import APIRouter, Request
 from pydantic import BaseModel, ValidationError
 
 from api.dependencies import Caller, State
+from api.json_body import decode_json_array, read_body
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
 from api.schemas import (
@@ -35,8 +42,10 @@ from api.schemas import (
     imu_csv_columns,
     ns_to_seconds,
 )
+from api.schemas.common import MAX_BATCH_BYTES, MAX_BATCH_SAMPLES
 from api.state import ServiceState
 from slam_service.service.keys import Principal
+from slam_service.service.session_setup import unused_samples_reason
 
 JSON: Final = "application/json"
 CSV: Final = "text/csv"
@@ -68,9 +77,11 @@ def _is_json(media: str | None) -> bool:
 
 
 def parse_json_batch(stream: SampleStream, body: bytes) -> SampleColumns:
-    """A JSON batch of ``stream`` as columns; 422 naming each invalid sample index and field."""
+    """A JSON batch of ``stream`` as columns; 422 naming each invalid sample index and field, a repeated
+    key, or the sample past ``MAX_BATCH_SAMPLES`` (the rest of the body is not parsed)."""
+    items = decode_json_array(body, MAX_BATCH_SAMPLES, f"{stream} samples")
     try:
-        return BATCH_MODELS[stream].model_validate_json(body).columns()
+        return BATCH_MODELS[stream].model_validate(items).columns()
     except ValidationError as e:
         raise ApiError.from_validation_error(e, ("body",)) from None
 
@@ -130,12 +141,14 @@ async def ingest(
         parse = parse_csv_batch
     else:
         raise ApiError.unsupported_media_type(media, accepted)
-    await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
-    columns = await asyncio.to_thread(parse, await request.body())
+    record = await asyncio.to_thread(state.store.get_session, session_id, owner=caller.owner_key_id)
+    body = await read_body(request, MAX_BATCH_BYTES, f"a batch of {stream} samples")
+    columns = await asyncio.to_thread(parse, body)
     result = await asyncio.to_thread(
         state.store.append_samples, session_id, stream, columns.t_ns, columns.values
     )
     state.counters.batch(stream, result.appended, result.duplicates)
+    unused = unused_samples_reason(record.sensor, stream)
     return SampleBatchAck(
         session_id=session_id,
         stream=stream,
@@ -143,10 +156,12 @@ async def ingest(
         duplicates=result.duplicates,
         t_first=ns_to_seconds(int(columns.t_ns[0])),
         t_last=ns_to_seconds(int(columns.t_ns[-1])),
+        used=unused is None,
+        note=unused,
     )
 
 
-_RESPONSES: Final = problem_responses(404, 409, 415)
+_RESPONSES: Final = problem_responses(404, 409, 413, 415)
 
 
 def _add_route(path: str, name: str, stream: SampleStream, csv_only: bool, **doc: Any) -> None:

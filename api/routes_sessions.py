@@ -3,7 +3,10 @@ sees only its own sessions).
 
 Every route is scoped to the caller: the store is asked with ``owner=principal.owner_key_id``, so another
 key's session is a 404, exactly like one that does not exist (its existence is not revealed). A session is
-created ``open`` with its validated setup stored with defaults resolved; 201 carries ``Location``.
+created ``open`` with its validated setup stored with defaults resolved; 201 carries ``Location``. The
+setup's ``config`` is validated here against the pipeline's configuration tree
+(``slam_service.config.PipelineConfig``, as the worker reads it), so a bad one is a 422 naming the field,
+not a failure when the session opens; the body is read by ``api.json_body`` (a repeated key is a 422).
 
 The router is module-level; the routes take the app's state and the caller as dependencies
 (``api.dependencies``).
@@ -15,10 +18,14 @@ import asyncio
 from typing import Annotated, Final
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from pydantic import ValidationError
 
 from api.dependencies import Caller, State, current_principal
+from api.json_body import StrictJsonRoute
 from api.problems import ApiError, problem_responses
 from api.schemas import ID_PATTERN, Session, SessionCreate, SessionList, SessionListQuery, utc_from_ns
+from api.schemas.sessions import STORED_SETUP
+from slam_service.config import PipelineConfig
 from slam_service.service.store import SessionRecord, Store
 
 SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id (from POST /v1/sessions)")]
@@ -37,7 +44,7 @@ def session_resource(record: SessionRecord, frames: int) -> Session:
     return Session(
         id=record.id,
         state=record.state,
-        setup=SessionCreate.model_validate(record.setup),
+        setup=SessionCreate.model_validate(record.setup, context={STORED_SETUP: True}),
         frames=frames,
         created_at=utc_from_ns(record.created_ns),
         updated_at=utc_from_ns(record.updated_ns),
@@ -59,6 +66,17 @@ def check_pixel_limit(body: SessionCreate, max_image_pixels: int) -> None:
         raise ApiError.unprocessable(f"cameras[{errors[0]['loc'][2]}]: {errors[0]['msg']}", errors)
 
 
+def check_config(body: SessionCreate) -> None:
+    """422 naming each invalid field of the setup's ``config`` (the pipeline configuration tree, validated
+    as the worker will validate it when the session opens)."""
+    if body.config is None:
+        return
+    try:
+        PipelineConfig.model_validate(body.config)
+    except ValidationError as e:
+        raise ApiError.from_validation_error(e, ("body", "config")) from None
+
+
 def require_json(request: Request) -> None:
     """415 unless the body is JSON (``application/json`` or ``application/*+json``)."""
     value = request.headers.get("content-type")
@@ -74,7 +92,7 @@ def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
     return session_resource(record, store.frame_count(session_id))
 
 
-sessions_router = APIRouter(tags=["sessions"], responses=problem_responses(503))
+sessions_router = APIRouter(tags=["sessions"], responses=problem_responses(503), route_class=StrictJsonRoute)
 """The session routes (mounted under /v1)."""
 
 
@@ -88,6 +106,7 @@ sessions_router = APIRouter(tags=["sessions"], responses=problem_responses(503))
 )
 async def create_session(body: SessionCreate, response: Response, state: State, caller: Caller) -> Session:
     check_pixel_limit(body, state.settings.max_image_pixels)
+    check_config(body)
     setup = body.model_dump(mode="json")
     record = await asyncio.to_thread(
         state.store.create_session, body.sensor, setup, owner_key_id=caller.owner_key_id

@@ -36,6 +36,8 @@ MAX_YAW_RATE_RAD_S: Final = MAX_GYRO_RAD_S  # |omega| bound of wheel odometry
 MAX_GPS_POSITION_M: Final = 1.0e7  # |p_w| bound (ECEF coordinates are ~6.4e6 m)
 MAX_GPS_SIGMA_M: Final = 1.0e4
 MAX_BATCH_SAMPLES: Final = 100_000
+# A batch body's bytes: 100,000 samples of ~500 bytes, room for pretty-printed JSON with 17-digit numbers.
+MAX_BATCH_BYTES: Final = 48 * 1024 * 1024
 MAX_EXTRINSIC_TRANSLATION_M: Final = 100.0
 RIGID_TOL: Final = 1e-6  # max |R^T R - I| of a rotation (geometry.rotations.ROTATION_TOL)
 MAX_IMAGE_SIDE: Final = 65_535

@@ -165,7 +165,8 @@ def imu_csv_columns(text: str) -> SampleColumns:
 
 
 class SampleBatchAck(ResponseModel):
-    """202 of a sample batch: committed all-or-nothing; samples already stored with equal values are no-ops."""
+    """202 of a sample batch: committed all-or-nothing; samples already stored with equal values are no-ops.
+    ``used`` / ``note`` say whether the session's pipeline reads the stream."""
 
     session_id: Id
     stream: SampleStream = Field(description="imu | odometry | gps")
@@ -173,3 +174,10 @@ class SampleBatchAck(ResponseModel):
     duplicates: int = Field(ge=0, description="samples already stored with the same values (a retried batch)")
     t_first: float = Field(description="timestamp of the batch's first sample [s]")
     t_last: float = Field(description="timestamp of the batch's last sample [s]")
+    used: bool = Field(
+        description="true when the session's pipeline uses this stream; false: the samples are stored "
+        "but do not change the trajectory"
+    )
+    note: str | None = Field(
+        None, description="why the stream is not used, when `used` is false (e.g. a mono session's IMU)"
+    )

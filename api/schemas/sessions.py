@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from api.schemas.common import (
     MAX_EXTRINSIC_TRANSLATION_M,
@@ -21,7 +21,13 @@ from api.schemas.common import (
     SessionState,
     check_rigid,
 )
+from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.messages import SensorKind
+from slam_service.service.session_setup import distortion_fault
+
+STORED_SETUP: Final = "stored_setup"
+"""Validation context key: ``{STORED_SETUP: True}`` re-reads a setup the store holds (validated when it was
+created) without the costlier checks (the distortion's inverse over the image)."""
 
 
 # ------------------------------------------------------------------------------ session creation
@@ -90,7 +96,7 @@ class Camera(RequestModel):
         return v
 
     @model_validator(mode="after")
-    def _consistent(self) -> Camera:
+    def _consistent(self, info: ValidationInfo) -> Camera:
         wanted = ("equidistant",) if self.model == "fisheye" else ("none", "radtan")
         if self.distortion.model not in wanted:
             raise SchemaError(
@@ -105,7 +111,26 @@ class Camera(RequestModel):
             raise SchemaError(
                 f"intrinsics.cv = {k.cv:g} px is outside the image [-0.5, {self.height - 0.5:g}]"
             )
+        # Coefficients whose distortion cannot be inverted over the image (1e300, a fold-over inside it)
+        # leave pixels without a ray: the pipeline would drop their features or fail.
+        # A stored setup passed this check when it was created (STORED_SETUP skips it).
+        fault = None if (info.context or {}).get(STORED_SETUP) else distortion_fault(self.camera_model())
+        if fault is not None:
+            sep = "." if fault.coefficient is not None else ": "
+            raise SchemaError(f"distortion{sep}{fault.message}")
         return self
+
+    def camera_model(self) -> CameraModel:
+        """The geometry of this camera (``geometry.camera``; its extrinsics are ``T_b_c``)."""
+        k, d = self.intrinsics, self.distortion
+        distortion = (
+            RadTan(*d.coefficients)
+            if d.model == "radtan"
+            else Equidistant(*d.coefficients)
+            if d.model == "equidistant"
+            else None
+        )
+        return CameraModel(self.width, self.height, k.fu, k.fv, k.cu, k.cv, k.skew, distortion)
 
 
 class Imu(RequestModel):
@@ -152,7 +177,8 @@ class SessionCreate(RequestModel):
     depth: Depth | None = Field(None, description="depth encoding: required exactly when the sensor is rgbd")
     config: dict[str, Any] | None = Field(
         None,
-        description="pipeline configuration overrides (slam_service.config tree), validated when the session opens",
+        description="pipeline configuration overrides (the slam_service.config tree, as in config.yaml); "
+        "validated at creation: a 422 names each invalid field",
     )
 
     @model_validator(mode="after")

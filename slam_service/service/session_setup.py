@@ -6,9 +6,10 @@ Imports neither gtsam nor OpenCV: the API process parses setups with it.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Final, Literal, get_args
 
 import numpy as np
@@ -120,6 +121,116 @@ def camera_to_document(camera: CameraModel, T_b_c: FloatArray) -> dict[str, Any]
         "distortion": dist,
         "T_b_c": np.asarray(T_b_c, dtype=np.float64).tolist(),
     }
+
+
+# --------------------------------------------------------------------------- distortion bounds
+_EDGE_SAMPLES: Final = 257  # pixels along each image edge (the distortion is largest at the edges)
+_GRID_SAMPLES: Final = 33  # an interior grid of this many pixels a side
+_RADTAN_NAMES: Final = ("k1", "k2", "p1", "p2", "k3")
+_EQUIDISTANT_NAMES: Final = ("k1", "k2", "k3", "k4")
+
+
+@dataclass(frozen=True)
+class DistortionFault:
+    """Why a camera's distortion cannot be inverted over its image: ``pixel`` has no undistorted ray;
+    ``coefficient`` is the index of the coefficient that, set to 0 alone, makes the image invert (None when
+    no single one does)."""
+
+    pixel: tuple[float, float]
+    coefficient: int | None
+    message: str
+
+
+def _region_pixels(camera: CameraModel) -> FloatArray:
+    """Pixels that must unproject: the image's edges and an interior grid for radtan; for equidistant
+    (fisheye) the same inside the largest circle about the principal point that fits in the image, as a
+    fisheye image's corners may lie outside the lens's field of view."""
+    lo_u, hi_u, lo_v, hi_v = -0.5, camera.width - 0.5, -0.5, camera.height - 0.5
+    eu, ev = np.linspace(lo_u, hi_u, _EDGE_SAMPLES), np.linspace(lo_v, hi_v, _EDGE_SAMPLES)
+    gu, gv = np.meshgrid(np.linspace(lo_u, hi_u, _GRID_SAMPLES), np.linspace(lo_v, hi_v, _GRID_SAMPLES))
+    edges = [
+        np.stack([eu, np.full_like(eu, lo_v)], -1),
+        np.stack([eu, np.full_like(eu, hi_v)], -1),
+        np.stack([np.full_like(ev, lo_u), ev], -1),
+        np.stack([np.full_like(ev, hi_u), ev], -1),
+    ]
+    px = np.concatenate([*edges, np.stack([gu.ravel(), gv.ravel()], -1)])
+    if not isinstance(camera.distortion, Equidistant):
+        return px
+    rho = min(camera.cu - lo_u, hi_u - camera.cu, camera.cv - lo_v, hi_v - camera.cv)
+    a = np.linspace(0.0, 2.0 * np.pi, 4 * _EDGE_SAMPLES, endpoint=False)
+    circle = np.stack([camera.cu + rho * np.cos(a), camera.cv + rho * np.sin(a)], -1)
+    inside = np.hypot(px[:, 0] - camera.cu, px[:, 1] - camera.cv) <= rho
+    return np.concatenate([circle, px[inside]])
+
+
+def _first_failure(camera: CameraModel) -> tuple[float, float] | None:
+    px = _region_pixels(camera)
+    with np.errstate(all="ignore"):  # huge coefficients overflow to inf / NaN: those pixels fail
+        _, ok = camera.unproject(px)
+    bad = np.flatnonzero(~ok)
+    return None if bad.size == 0 else (float(px[bad[0], 0]), float(px[bad[0], 1]))
+
+
+@functools.lru_cache(maxsize=1024)  # a pure function of the camera; sessions share cameras
+def distortion_fault(camera: CameraModel) -> DistortionFault | None:
+    """None when every pixel of the image (radtan) or of its inscribed circle (equidistant) has an
+    undistorted ray (``CameraModel.unproject``'s Newton inverse converges inside the distortion's valid
+    region, notes 2.2), else what fails: the pipeline could not unproject those pixels' features."""
+    d = camera.distortion
+    if d is None:
+        return None
+    pixel = _first_failure(camera)
+    if pixel is None:
+        return None
+    names = _RADTAN_NAMES if isinstance(d, RadTan) else _EQUIDISTANT_NAMES
+    coeffs = [float(getattr(d, n)) for n in names]
+    culprit = None
+    for i in sorted(range(len(coeffs)), key=lambda i: -abs(coeffs[i])):  # the largest first
+        if coeffs[i] == 0.0:
+            continue
+        zeroed = [0.0 if j == i else c for j, c in enumerate(coeffs)]
+        trial = RadTan(*zeroed) if isinstance(d, RadTan) else Equidistant(*zeroed)
+        if _first_failure(replace(camera, distortion=trial)) is None:
+            culprit = i
+            break
+    model = "radtan" if isinstance(d, RadTan) else "equidistant"
+    where = "image" if isinstance(d, RadTan) else "image's inscribed circle"
+    what = (
+        f"coefficients[{culprit}] ({names[culprit]} = {coeffs[culprit]:g}) makes "
+        if culprit is not None
+        else f"the coefficients ({', '.join(f'{n} = {c:g}' for n, c in zip(names, coeffs, strict=True))}) make "
+    )
+    message = (
+        f"{what}the {model} distortion non-invertible over the {where}: pixel ({pixel[0]:g}, {pixel[1]:g}) "
+        "has no undistorted ray (the distortion folds over before the image edge, or overflows)"
+    )
+    return DistortionFault(pixel, culprit, message)
+
+
+SampleStreamName = Literal["imu", "odometry", "gps"]
+
+_STREAM_NAMES: Final[dict[str, str]] = {
+    "imu": "IMU samples",
+    "odometry": "wheel odometry",
+    "gps": "GPS fixes",
+}
+
+
+def unused_samples_reason(sensor: SensorKind, stream: SampleStreamName) -> str | None:
+    """Why the pipeline of a ``sensor`` session does not use a sample ``stream``, or None when it does.
+
+    Samples are stored either way (all-or-nothing, in order), so a client can send them before the
+    pipeline reads them; the API says so in each batch's acknowledgement. The tracking pipeline is
+    visual today (``SessionSetup.warnings``): no stream is used by any sensor."""
+    what = _STREAM_NAMES[stream]
+    if stream == "imu" and not sensor.endswith("-inertial"):
+        return (
+            f"sensor {sensor!r} has no IMU in its setup (only mono-inertial / stereo-inertial sessions "
+            f"declare one): the {what} are stored, not used"
+        )
+    mode = "stereo" if sensor.startswith("stereo") else "rgbd" if sensor == "rgbd" else "mono"
+    return f"the pipeline takes no {what} yet (sensor {sensor!r} runs {mode} tracking): they are stored, not used"
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from api.problems import PROBLEM_JSON
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
+from slam_service.service.session_setup import unused_samples_reason
 
 FAST = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 SETUP = {
@@ -107,6 +108,8 @@ def test_json_batches_of_every_stream_are_stored_exactly(client: TestClient) -> 
             "duplicates": 0,
             "t_first": batch[0]["t"],
             "t_last": batch[-1]["t"],
+            "used": False,  # a mono session: no stream changes its trajectory
+            "note": unused_samples_reason("mono", stream),  # type: ignore[arg-type]
         }
         stored = service(client).store.read_samples(sid, stream)  # type: ignore[arg-type]
         assert stored.t_ns.tolist() == [ns(s["t"]) for s in batch]

@@ -13,7 +13,14 @@ from hypothesis import strategies as st
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import se3_exp
 from slam_service.service.engine_errors import EngineError
-from slam_service.service.session_setup import SessionSetup, camera_from_document, camera_to_document
+from slam_service.service.session_setup import (
+    SessionSetup,
+    camera_from_document,
+    camera_to_document,
+    distortion_fault,
+    unused_samples_reason,
+)
+from tests.support.cameras import EUROC_CAM0
 
 
 def _pose(rng: np.random.Generator) -> np.ndarray:
@@ -158,3 +165,74 @@ def test_rgbd_setup_needs_depth() -> None:
     doc["depth"] = {"scale": -1}
     with pytest.raises(EngineError, match="depth scale must be a positive"):
         SessionSetup.from_document(doc)
+
+
+# ------------------------------------------------------------------------------- distortion bounds
+def _centred(width: int, height: int, f: float, distortion: RadTan | Equidistant) -> CameraModel:
+    return CameraModel(width, height, f, f, (width - 1) / 2, (height - 1) / 2, 0.0, distortion)
+
+
+@pytest.mark.parametrize("k1", [-0.3, -0.8])
+@pytest.mark.parametrize(("ratio", "inverts"), [(0.99, True), (1.01, False)])
+def test_radtan_inverts_exactly_up_to_its_fold(k1: float, ratio: float, inverts: bool) -> None:
+    """r_d = r (1 + k1 r^2) peaks at r = 1 / sqrt(-3 k1) with r_d = (2/3) / sqrt(-3 k1): an image whose
+    corner lies beyond that distorted radius has pixels with no ray, one within it has none such."""
+    rd_max = (2.0 / 3.0) / np.sqrt(-3.0 * k1)
+    w, h = 640, 480
+    f = np.hypot(w / 2, h / 2) / (ratio * rd_max)  # the corner's distorted radius is ratio * rd_max
+    fault = distortion_fault(_centred(w, h, f, RadTan(k1=k1, p1=1e-6)))
+    if inverts:
+        assert fault is None
+    else:
+        assert fault is not None and fault.coefficient == 0  # k1 alone: with it 0 the image inverts
+        assert abs(abs(fault.pixel[0] - (w - 1) / 2) - w / 2) < 1e-9  # a corner
+        assert fault.message.startswith(f"coefficients[0] (k1 = {k1:g}) makes the radtan distortion")
+
+
+@pytest.mark.parametrize(("ratio", "inverts"), [(0.99, True), (1.01, False)])
+def test_equidistant_inverts_over_the_inscribed_circle_up_to_its_fold(ratio: float, inverts: bool) -> None:
+    """theta_d = theta (1 + k1 theta^2) peaks at theta = 1 / sqrt(-3 k1) < pi / 2 for k1 = -0.2; the
+    corners outside the inscribed circle are not required to invert (a fisheye's view ends there)."""
+    k1 = -0.2
+    theta = 1.0 / np.sqrt(-3.0 * k1)
+    td_max = theta * (1.0 + k1 * theta**2)
+    size = 512
+    f = (size / 2) / (ratio * td_max)
+    fault = distortion_fault(_centred(size, size, f, Equidistant(k1=k1)))
+    assert (fault is None) == inverts
+    if fault is not None:
+        assert fault.coefficient == 0 and "inscribed circle" in fault.message
+
+
+def test_real_calibrations_invert_and_huge_coefficients_do_not() -> None:
+    assert distortion_fault(EUROC_CAM0) is None
+    tum_fr1 = CameraModel(
+        640, 480, 517.3, 516.5, 318.6, 255.3, 0.0, RadTan(0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    )
+    assert distortion_fault(tum_fr1) is None
+    tum_vi = CameraModel(
+        512, 512, 190.98, 190.98, 254.93, 256.90, 0.0, Equidistant(3.5e-3, 7.2e-4, -2.1e-3, 2.0e-4)
+    )
+    assert distortion_fault(tum_vi) is None
+    for i in range(5):
+        coeffs = [0.0] * 5
+        coeffs[i] = 1e300 if i % 2 == 0 else -1e300
+        fault = distortion_fault(_centred(64, 48, 50.0, RadTan(*coeffs)))
+        assert fault is not None and fault.coefficient == i, (i, fault)
+    # EuRoC's k1 folds over inside its image without k2: no single coefficient is then to blame
+    huge_k2 = RadTan(EUROC_CAM0.distortion.k1, -1e300)  # type: ignore[union-attr]
+    fault = distortion_fault(_centred(752, 480, 458.654, huge_k2))
+    assert fault is not None and fault.coefficient is None and "k2 = -1e+300" in fault.message
+    both = distortion_fault(_centred(64, 48, 50.0, RadTan(k1=1e300, k2=1e300)))
+    assert both is not None and both.coefficient is None  # zeroing either alone does not help
+    assert both.message.startswith("the coefficients (k1 = 1e+300, k2 = 1e+300, p1 = 0, p2 = 0, k3 = 0) make")
+
+
+# --------------------------------------------------------------------------------- sample streams
+def test_unused_sample_streams_say_why() -> None:
+    assert "sensor 'rgbd' has no IMU in its setup" in str(unused_samples_reason("rgbd", "imu"))
+    inertial = str(unused_samples_reason("stereo-inertial", "imu"))
+    assert "takes no IMU samples yet (sensor 'stereo-inertial' runs stereo tracking)" in inertial
+    for sensor in ("mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"):
+        for stream in ("imu", "odometry", "gps"):
+            assert "stored, not used" in str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
