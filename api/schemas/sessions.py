@@ -50,7 +50,9 @@ class Distortion(RequestModel):
     coefficients: list[float] = Field(
         default_factory=list,
         max_length=5,
-        description="none: []; radtan: [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]; equidistant: [k1, k2, k3, k4]",
+        description="none: []; radtan: [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]; equidistant: [k1, k2, k3, k4]. "
+        "The distortion must be invertible over the image (radtan) or the image's inscribed circle "
+        "(equidistant): a 422 names the coefficient that makes it fold over",
     )
 
     @model_validator(mode="after")

@@ -5,6 +5,7 @@ scoping between API keys and open mode, the session manager's hooks, and every e
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -148,6 +149,20 @@ def test_create_answers_201_with_location_and_the_resolved_setup(client: TestCli
         ),
         (lambda b: b.update(colour=True), ["body", "colour"], "Extra inputs"),
         (lambda b: b["cameras"][0]["intrinsics"].update(cu=1000.0), ["body"], "outside the image"),
+        # the config tree, as the worker will read it (was a 500 at creation)
+        (
+            lambda b: b.update(config={"features": {"max_features": 0}}),
+            ["body", "config", "features", "max_features"],
+            "greater than or equal to 1",
+        ),
+        (lambda b: b.update(config={"colour": 1}), ["body", "config", "colour"], "Extra inputs"),
+        (
+            lambda b: b["cameras"][0].update(
+                distortion={"model": "radtan", "coefficients": [0, 1e300, 0, 0]}
+            ),
+            ["body", "cameras", 0],
+            "distortion.coefficients[1] (k2 = 1e+300)",
+        ),
     ],
 )
 def test_an_invalid_setup_is_a_422_naming_the_field(
@@ -157,6 +172,13 @@ def test_an_invalid_setup_is_a_422_naming_the_field(
     mutate(body)
     p = problem(client.post("/v1/sessions", json=body), 422)
     assert any(e["loc"][: len(loc_prefix)] == loc_prefix and needle in e["msg"] for e in p["errors"]), p
+    assert client.get("/v1/sessions").json()["sessions"] == []
+
+
+def test_a_repeated_key_is_a_422_naming_it(client: TestClient) -> None:
+    text = json.dumps(SETUPS["mono"]).replace('"sensor": "mono"', '"sensor": "mono", "sensor": "rgbd"')
+    p = problem(client.post("/v1/sessions", content=text, headers={"content-type": "application/json"}), 422)
+    assert "duplicate key 'sensor'" in p["detail"] and p["errors"][0]["loc"] == ["body"]
     assert client.get("/v1/sessions").json()["sessions"] == []
 
 
