@@ -385,7 +385,11 @@ def test_imu_csv_columns_are_the_io_reader_within_the_json_limits() -> None:
         ("#h\n1,0,0,40,0,0,9.8\n", "line 2: |gyro| = 40 rad/s", ("body", "line 2")),
         ("1,0,0,0,0,0,170\n", "line 1: |accel| = 170 m/s^2", ("body", "line 1")),
         ("# only a header\n", "no samples", ("body",)),
-        ("".join(f"{i},0,0,0,0,0,9.8\n" for i in range(1, 100_002)), "the limit is 100000", ("body",)),
+        (
+            "".join(f"{i},0,0,0,0,0,9.8\n" for i in range(1, 100_002)),
+            "the limit is 100000",
+            ("body", "line 100001"),
+        ),
     ],
 )
 def test_imu_csv_columns_errors_are_schema_errors_at_the_line(
