@@ -35,6 +35,7 @@ from pydantic import ValidationError
 from api.app import V1_PROBLEMS
 from api.dependencies import Caller, State
 from api.engine_calls import call, session, settled, source
+from api.json_body import decode_json
 from api.problems import ApiError, problem_content, problem_responses
 from api.routes_events import events_router
 from api.routes_sessions import SessionId
@@ -120,6 +121,8 @@ def read_ground_truth_body(body: bytes, media: str | None) -> tuple[Trajectory, 
                 doc = GroundTruth.model_validate_json(body)
             except ValidationError as e:
                 raise ApiError.from_validation_error(e, ("body",)) from None
+            # The parse above keeps the last of two equal keys: a repeated key is a 422 naming it.
+            decode_json(body)
             gt = results.ground_truth_from_poses(
                 [seconds_to_ns(p.t) for p in doc.poses],
                 [p.position for p in doc.poses],

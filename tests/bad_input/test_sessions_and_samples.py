@@ -16,6 +16,7 @@ import pytest
 
 from api import json_body, routes_samples
 from api.problems import PROBLEM_JSON
+from api.routes_results import results_router
 from api.schemas.common import MAX_BATCH_BYTES, MAX_BATCH_SAMPLES
 from api.service_app import build_service_app
 from api.settings import Settings
@@ -50,7 +51,9 @@ CSV = {"content-type": "text/csv"}
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]:
-    app = build_service_app(Settings(data_dir=tmp_path_factory.mktemp("bad_input") / "data"))
+    app = build_service_app(
+        Settings(data_dir=tmp_path_factory.mktemp("bad_input") / "data"), routers=[results_router]
+    )
     with ThreadedServer(app) as s:
         yield s
 
@@ -405,3 +408,26 @@ def test_samples_a_session_does_not_use_are_acknowledged_as_unused(
     ack = r.json()
     assert ack["appended"] == 1 and ack["used"] is False
     assert needle in ack["note"] and "stored, not used" in ack["note"]
+
+
+# ------------------------------------------------------------------------- ground truth as JSON
+def test_a_repeated_key_in_a_json_ground_truth_is_refused_and_nothing_is_stored(http: httpx.Client) -> None:
+    """It was stored with the last value of the key (the first silently replaced)."""
+    sid = session(http)
+    pose = '{"t": 1.0, "position": [0, 0, 0], "quaternion": [1, 0, 0, 0]}'
+    repeated = '{"t": 2.0, "t": 0.5, "position": [0, 0, 1], "quaternion": [1, 0, 0, 0]}'
+    body = problem(
+        http.put(
+            f"/v1/sessions/{sid}/ground-truth", content=f'{{"poses": [{pose}, {repeated}]}}', headers=JSON
+        ),
+        422,
+    )
+    assert "duplicate key 't'" in body["detail"] and ["body"] in [e["loc"] for e in body["errors"]]
+    # nothing was stored: the same poses without the repeated key are the session's first ground truth
+    r = http.put(
+        f"/v1/sessions/{sid}/ground-truth",
+        content=f'{{"poses": [{pose}, {pose.replace("1.0", "2.0")}]}}',
+        headers=JSON,
+    )
+    assert r.status_code == 201, r.text
+    assert r.json()["poses"] == 2
