@@ -2,7 +2,8 @@
 
 Python's ``json`` keeps the last of two equal keys and FastAPI reads bodies with it, so
 ``{"fu": 500, "fu": 5}`` would silently mean ``fu = 5``. Every JSON body the API parses goes through
-:func:`decode_json`, which refuses a repeated key with a 422 naming it: FastAPI-parsed bodies through
+:func:`decode_json`, which refuses a repeated key with a 422 naming it (and an integer longer than :data:`MAX_INT_DIGITS`
+digits, which Python's ``int`` would refuse with an error of its own): FastAPI-parsed bodies through
 :class:`StrictJsonRoute` (the ``route_class`` of a router), bodies a route reads itself by calling
 :func:`decode_json` / :func:`decode_json_array`.
 
@@ -52,7 +53,26 @@ def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return out
 
 
-_DECODER: Final = json.JSONDecoder(object_pairs_hook=_unique_pairs)
+MAX_INT_DIGITS: Final = 4300
+"""Digits a JSON integer may have (Python's ``int`` refuses longer decimal strings by default: a
+``ValueError`` from deep inside ``json``, not a decode error)."""
+
+
+class _NumberTooLong(ValueError):
+    def __init__(self, digits: int) -> None:
+        super().__init__(digits)
+        self.digits = digits
+
+
+def _bounded_int(text: str) -> int:
+    """``parse_int``: the integer, or :class:`_NumberTooLong` past :data:`MAX_INT_DIGITS` digits."""
+    digits = len(text) - text.startswith("-")
+    if digits > MAX_INT_DIGITS:
+        raise _NumberTooLong(digits)
+    return int(text)
+
+
+_DECODER: Final = json.JSONDecoder(object_pairs_hook=_unique_pairs, parse_int=_bounded_int)
 
 
 def _duplicate_problem(e: _DuplicateKey, loc: list[str | int]) -> ApiError:
@@ -61,6 +81,11 @@ def _duplicate_problem(e: _DuplicateKey, loc: list[str | int]) -> ApiError:
         f"duplicate key {e.key!r} in a JSON object (keys: {keys}); each key may appear once, "
         "a repeated one would silently replace the first"
     )
+    return ApiError.unprocessable(f"{'.'.join(map(str, loc))}: {msg}", [{"loc": loc, "msg": msg}])
+
+
+def _long_number_problem(e: _NumberTooLong, loc: list[str | int]) -> ApiError:
+    msg = f"a JSON integer of {e.digits} digits; integers may have at most {MAX_INT_DIGITS} digits"
     return ApiError.unprocessable(f"{'.'.join(map(str, loc))}: {msg}", [{"loc": loc, "msg": msg}])
 
 
@@ -84,6 +109,8 @@ def decode_json(body: bytes) -> Any:
         return _DECODER.decode(text)
     except _DuplicateKey as e:
         raise _duplicate_problem(e, ["body"]) from None
+    except _NumberTooLong as e:
+        raise _long_number_problem(e, ["body"]) from None
     except json.JSONDecodeError as e:
         raise _invalid(e, ["body"]) from None
 
@@ -121,6 +148,8 @@ def decode_json_array(body: bytes, max_items: int, what: str = "samples") -> lis
                 value, pos = decode_element(text, pos)
             except _DuplicateKey as e:
                 raise _duplicate_problem(e, ["body", len(items)]) from None
+            except _NumberTooLong as e:
+                raise _long_number_problem(e, ["body", len(items)]) from None
             except json.JSONDecodeError as e:
                 raise _invalid(e, ["body", len(items)]) from None
             items.append(value)
@@ -169,10 +198,12 @@ class StrictJsonRequest(Request):
         if not hasattr(self, "_json"):
             body = await self.body()
             try:
-                self._json = json.loads(body, object_pairs_hook=_unique_pairs)
+                self._json = json.loads(body, object_pairs_hook=_unique_pairs, parse_int=_bounded_int)
             except _DuplicateKey as e:
                 # FastAPI turns a JSONDecodeError into its 422; StrictJsonRoute puts this problem back.
                 raise JsonBodyError(_duplicate_problem(e, ["body"]), "", 0) from None
+            except _NumberTooLong as e:
+                raise JsonBodyError(_long_number_problem(e, ["body"]), "", 0) from None
         return self._json
 
 

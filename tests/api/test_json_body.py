@@ -57,6 +57,21 @@ def test_invalid_json_and_non_utf8_are_422() -> None:
         decode_json(b'{"a": "\xff"}')
 
 
+@pytest.mark.parametrize("sign", ["", "-"])
+def test_an_integer_past_the_digit_limit_is_a_422_in_every_reader(sign: str) -> None:
+    """Python's int() refuses > 4300 digits with a ValueError from inside json (a 500 before)."""
+    longest = sign + "7" * json_body.MAX_INT_DIGITS
+    assert decode_json(f'{{"a": {longest}}}'.encode()) == {"a": int(longest)}
+    too_long = sign + "7" * (json_body.MAX_INT_DIGITS + 1)
+    needle = f"a JSON integer of {json_body.MAX_INT_DIGITS + 1} digits"
+    with pytest.raises(ApiError, match=needle) as info:
+        decode_json(f'{{"a": {too_long}}}'.encode())
+    assert info.value.status == 422 and info.value.errors[0]["loc"] == ["body"]
+    with pytest.raises(ApiError, match=needle) as info:
+        decode_json_array(f"[1, 2, {too_long}]".encode(), 10)
+    assert info.value.errors[0]["loc"] == ["body", 2]
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(JSON_VALUES, max_size=8), st.sampled_from(["", " ", "\n\t "]))
 def test_arrays_decode_element_by_element_as_json_loads(items: list[Any], ws: str) -> None:
@@ -142,6 +157,10 @@ def test_strict_json_route_refuses_repeated_keys_and_keeps_fastapi_errors(client
     assert "duplicate key 'x'" in r.json()["detail"]
     r = client.post("/model", content=b'{"a": ', headers={"content-type": "application/json"})
     assert r.status_code == 422 and r.json()["errors"][0]["msg"].startswith("JSON decode error at character")
+    r = client.post(
+        "/model", content=b'{"a": ' + b"1" * 5000 + b"}", headers={"content-type": "application/json"}
+    )
+    assert r.status_code == 422 and "a JSON integer of 5000 digits" in r.json()["detail"]
     r = client.post("/model", json={"a": "x"})
     assert r.status_code == 422 and r.json()["errors"][0]["loc"] == ["body", "a"]
 

@@ -183,6 +183,13 @@ SETUP_CASES = [
         ["body"],
         ("duplicate key 'fu'", "keys: fu, fv, cu, cv"),
     ),
+    # an integer Python's int() refuses (> 4300 digits) was a 400 "error parsing the body"
+    SetupCase(
+        "a 5,000-digit integer",
+        _dumps(MONO).replace('"width": 640', '"width": ' + "6" * 5000),
+        ["body"],
+        ("a JSON integer of 5000 digits", "at most 4300 digits"),
+    ),
 ]
 
 
@@ -291,6 +298,17 @@ BATCH_CASES = [
         422,
         ["body", 0],
         ("duplicate key 'sigma'",),
+    ),
+    # a 5,000-digit JSON integer was a 500 (int()'s digit limit, raised inside the JSON decoder)
+    BatchCase(
+        "imu: 5,000-digit t",
+        "imu",
+        '[{"t": 1.0, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}, {"t": ' + "1" * 5000 + ', "gyro": [0, 0, 0], '
+        '"accel": [0, 0, 9.8]}]',
+        JSON,
+        422,
+        ["body", 1],
+        ("a JSON integer of 5000 digits",),
     ),
     BatchCase("json: not an array", "gps", '{"t": 1.0}', JSON, 422, ["body"], ("JSON array",)),
     BatchCase(
