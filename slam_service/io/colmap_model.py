@@ -1,9 +1,12 @@
-"""COLMAP models (cameras, images, points3D with tracks) written and read through pycolmap.
+"""COLMAP models (cameras, images, points3D with tracks) in our conventions, written by
+:mod:`.colmap_files` (numpy only) and read through pycolmap (imported by :func:`read_colmap_model` alone).
 
 Conventions converted here and nowhere else (DESIGN.md "Conventions"):
 
-- Poses: we keep ``T_w_c`` (camera -> world); COLMAP stores ``cam_from_world`` = ``T_c_w``
-  (:func:`cam_from_world`, :func:`T_w_c_from_colmap`).
+- Poses: we keep ``T_w_c`` (camera -> world); COLMAP stores ``cam_from_world`` = ``T_c_w`` as a unit
+  quaternion (w, x, y, z) and a translation (:func:`cam_from_world`, :func:`T_w_c_from_colmap`). The
+  quaternion is computed as Eigen computes it from a rotation matrix, so that the files are the bytes
+  pycolmap writes.
 - Pixels: our (0, 0) is the centre of the top-left pixel (OpenCV); COLMAP's is (0.5, 0.5). Principal
   points and 2D observations are shifted by +0.5 on the way out, -0.5 on the way in
   (:func:`colmap_from_pixels`, :func:`pixels_from_colmap`).
@@ -11,23 +14,33 @@ Conventions converted here and nowhere else (DESIGN.md "Conventions"):
   OPENCV_FISHEYE. COLMAP has no skew: a skewed camera is an error. SIMPLE_PINHOLE, SIMPLE_RADIAL and
   RADIAL are also read.
 
-One rig and one frame per image (pycolmap's "trivial" rig / frame); the ids are 1-based indices:
+One rig and one frame per image (COLMAP's "trivial" rig / frame); the ids are 1-based indices:
 camera i has id i + 1, image k id k + 1, point j id j + 1.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-import pycolmap
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import is_se3
+from slam_service.io.colmap_files import (
+    NO_ERROR,
+    ColmapCamera,
+    ColmapFileError,
+    ColmapTables,
+    binary_files,
+    text_files,
+    write_files,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -50,25 +63,58 @@ def pixels_from_colmap(xy: ArrayLike) -> FloatArray:
     return np.asarray(xy, dtype=np.float64) - PIXEL_OFFSET
 
 
-def cam_from_world(T_w_c: ArrayLike) -> pycolmap.Rigid3d:
-    """COLMAP's ``cam_from_world`` (T_c_w) of our camera pose T_w_c (4, 4)."""
+def _quat_wxyz(R: FloatArray) -> list[float]:
+    """The unit quaternion (w, x, y, z) of rotation matrix ``R`` (3, 3), computed operation by operation as
+    Eigen's ``Quaterniond(matrix).normalized()`` does (Shoemake's method), so that the written files hold
+    the same bits as pycolmap's."""
+    m = [[float(v) for v in row] for row in R]
+    trace = m[0][0] + (m[1][1] + m[2][2])  # Eigen's summation order
+    q = [0.0, 0.0, 0.0, 0.0]  # x, y, z, w (Eigen's coefficient order)
+    if trace > 0.0:
+        t = math.sqrt(trace + 1.0)
+        q[3] = 0.5 * t
+        t = 0.5 / t
+        q[0] = (m[2][1] - m[1][2]) * t
+        q[1] = (m[0][2] - m[2][0]) * t
+        q[2] = (m[1][0] - m[0][1]) * t
+    else:
+        i = 0
+        if m[1][1] > m[0][0]:
+            i = 1
+        if m[2][2] > m[i][i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        t = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
+        q[i] = 0.5 * t
+        t = 0.5 / t
+        q[3] = (m[k][j] - m[j][k]) * t
+        q[j] = (m[j][i] + m[i][j]) * t
+        q[k] = (m[k][i] + m[i][k]) * t
+    x, y, z, w = q
+    norm = math.sqrt((x * x + z * z) + (y * y + w * w))  # Eigen's pairwise (vectorised) sum
+    return [w / norm, x / norm, y / norm, z / norm]
+
+
+def cam_from_world(T_w_c: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """COLMAP's ``cam_from_world`` (T_c_w) of our camera pose T_w_c (4, 4): quaternion (w, x, y, z) and
+    translation."""
     T = np.asarray(T_w_c, dtype=np.float64)
     R_c_w = T[:3, :3].T
     t_c_w = -R_c_w @ T[:3, 3]
-    return pycolmap.Rigid3d(np.hstack([R_c_w, t_c_w[:, None]]))
+    return np.array(_quat_wxyz(R_c_w)), t_c_w
 
 
-def T_w_c_from_colmap(cam_from_world: pycolmap.Rigid3d) -> FloatArray:
-    """Our T_w_c (4, 4) from COLMAP's ``cam_from_world``."""
-    M = np.asarray(cam_from_world.matrix(), dtype=np.float64)
+def T_w_c_from_colmap(cam_from_world_3x4: ArrayLike) -> FloatArray:
+    """Our T_w_c (4, 4) from COLMAP's ``cam_from_world`` as a 3x4 matrix [R_c_w | t_c_w]."""
+    M = np.asarray(cam_from_world_3x4, dtype=np.float64)
     T = np.eye(4)
     T[:3, :3] = M[:, :3].T
     T[:3, 3] = -M[:, :3].T @ M[:, 3]
     return T
 
 
-def colmap_camera(camera: CameraModel, camera_id: int) -> pycolmap.Camera:
-    """pycolmap.Camera of our model (principal point shifted by +0.5)."""
+def colmap_camera(camera: CameraModel, camera_id: int) -> ColmapCamera:
+    """COLMAP's form of our camera model (principal point shifted by +0.5)."""
     if camera.skew != 0.0:
         raise ColmapModelError(f"COLMAP cameras have no skew: cannot write a camera with skew={camera.skew}")
     cx, cy = camera.cu + PIXEL_OFFSET, camera.cv + PIXEL_OFFSET
@@ -82,15 +128,15 @@ def colmap_camera(camera: CameraModel, camera_id: int) -> pycolmap.Camera:
         model, params = "FULL_OPENCV", [*base, d.k1, d.k2, d.p1, d.p2, d.k3, 0.0, 0.0, 0.0]
     else:
         model, params = "OPENCV_FISHEYE", [*base, d.k1, d.k2, d.k3, d.k4]
-    return pycolmap.Camera(
-        camera_id=camera_id, model=model, width=int(camera.width), height=int(camera.height), params=params
+    return ColmapCamera(
+        camera_id, model, int(camera.width), int(camera.height), tuple(float(p) for p in params)
     )
 
 
-def camera_from_colmap(cam: pycolmap.Camera) -> CameraModel:
-    """Our CameraModel from a pycolmap.Camera (principal point shifted by -0.5)."""
-    p = [float(x) for x in cam.params]
-    name = cam.model.name
+def camera_from_colmap(cam: ColmapCamera) -> CameraModel:
+    """Our CameraModel from COLMAP's form of a camera (principal point shifted by -0.5)."""
+    p = list(cam.params)
+    name = cam.model
     distortion: RadTan | Equidistant | None = None
     if name == "SIMPLE_PINHOLE":
         f, cx, cy = p
@@ -198,61 +244,73 @@ class ColmapModel:
                 raise ColmapModelError("a point is observed twice in the same image")
 
 
-def build_reconstruction(model: ColmapModel) -> pycolmap.Reconstruction:
-    """The pycolmap.Reconstruction of ``model`` (ids = index + 1; see the module docstring)."""
-    rec = pycolmap.Reconstruction()
-    for i, cam in enumerate(model.cameras):
-        rec.add_camera_with_trivial_rig(colmap_camera(cam, i + 1))
-    n_img = len(model.image_names)
+def colmap_tables(model: ColmapModel) -> ColmapTables:
+    """``model`` in COLMAP's conventions (ids = index + 1; see the module docstring). The 2D points of
+    image k are its observations in the given order; a point's track lists its observations in the given
+    order too."""
+    n_img, n_pts = len(model.image_names), model.points.shape[0]
     has_obs = model.obs_image is not None and model.obs_point is not None and model.obs_uv is not None
     obs_image = model.obs_image if has_obs and model.obs_image is not None else np.zeros(0, np.int64)
     obs_point = model.obs_point if has_obs and model.obs_point is not None else np.zeros(0, np.int64)
     obs_uv = model.obs_uv if has_obs and model.obs_uv is not None else np.zeros((0, 2))
-    # the 2D points of image k are its observations in the given order; idx2d[m] is the index of
-    # observation m among its image's points2D
+    # idx2d[m] is the index of observation m among its image's 2D points
     order = np.argsort(obs_image, kind="stable")
     idx2d = np.zeros(obs_image.shape[0], dtype=np.int64)
     counts = np.bincount(obs_image, minlength=n_img)
     starts = np.cumsum(counts) - counts
     idx2d[order] = np.arange(order.size) - np.repeat(starts, counts)
-    xy = colmap_from_pixels(obs_uv)
-    for k in range(n_img):
-        rows = order[starts[k] : starts[k] + counts[k]]
-        image = pycolmap.Image(
-            name=model.image_names[k],
-            keypoints=xy[rows].reshape(-1, 2),
-            camera_id=int(model.image_camera[k]) + 1,
-            image_id=k + 1,
-        )
-        rec.add_image_with_trivial_frame(image, cam_from_world(model.T_w_c[k]))
     by_point = np.argsort(obs_point, kind="stable")
-    p_counts = np.bincount(obs_point, minlength=model.points.shape[0])
-    p_starts = np.cumsum(p_counts) - p_counts
-    for j in range(model.points.shape[0]):
-        rows = by_point[p_starts[j] : p_starts[j] + p_counts[j]]
-        track = pycolmap.Track([pycolmap.TrackElement(int(obs_image[m]) + 1, int(idx2d[m])) for m in rows])
-        color = model.colors[j] if model.colors is not None else np.zeros(3, np.uint8)
-        point = pycolmap.Point3D(xyz=model.points[j], track=track, color=color)
-        rec.add_point3D_with_id(j + 1, point)
-    return rec
+    poses = [cam_from_world(T) for T in model.T_w_c]
+    return ColmapTables(
+        cameras=[colmap_camera(cam, i + 1) for i, cam in enumerate(model.cameras)],
+        image_ids=np.arange(1, n_img + 1, dtype=np.int64),
+        image_camera_ids=model.image_camera + 1,
+        image_names=list(model.image_names),
+        qvec=np.array([q for q, _ in poses], dtype=np.float64).reshape(-1, 4),
+        tvec=np.array([t for _, t in poses], dtype=np.float64).reshape(-1, 3),
+        points2D_start=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        xy=colmap_from_pixels(obs_uv[order]).reshape(-1, 2),
+        point2D_point3D_id=obs_point[order] + 1,
+        point_ids=np.arange(1, n_pts + 1, dtype=np.int64),
+        xyz=model.points,
+        rgb=model.colors if model.colors is not None else np.zeros((n_pts, 3), np.uint8),
+        error=np.full(n_pts, NO_ERROR),
+        track_start=np.concatenate([[0], np.cumsum(np.bincount(obs_point, minlength=n_pts))]).astype(
+            np.int64
+        ),
+        track_image_id=obs_image[by_point] + 1,
+        track_point2D_idx=idx2d[by_point],
+    )
+
+
+def colmap_model_files(model: ColmapModel, binary: bool = True) -> dict[str, bytes]:
+    """The files of ``model`` (name -> bytes), COLMAP binary or text."""
+    try:
+        tables = colmap_tables(model)
+    except ColmapFileError as e:
+        raise ColmapModelError(str(e)) from None
+    return binary_files(tables) if binary else text_files(tables)
 
 
 def write_colmap_model(path: str | os.PathLike[str], model: ColmapModel, binary: bool = True) -> None:
     """Write ``model`` into folder ``path`` (created if needed) as COLMAP binary or text files."""
-    out = Path(path)
-    out.mkdir(parents=True, exist_ok=True)
-    rec = build_reconstruction(model)
-    if binary:
-        rec.write_binary(str(out))
-    else:
-        rec.write_text(str(out))
+    write_files(path, colmap_model_files(model, binary))
 
 
-def model_from_reconstruction(rec: pycolmap.Reconstruction) -> ColmapModel:
-    """Our ColmapModel of a pycolmap.Reconstruction (cameras, images and points in id order)."""
+def model_from_reconstruction(rec: Any) -> ColmapModel:
+    """Our ColmapModel of a ``pycolmap.Reconstruction`` (cameras, images and points in id order)."""
     cam_ids = sorted(rec.cameras)
     cam_index = {cid: i for i, cid in enumerate(cam_ids)}
-    cameras = [camera_from_colmap(rec.cameras[cid]) for cid in cam_ids]
+    cameras = []
+    for cid in cam_ids:
+        c = rec.cameras[cid]
+        try:
+            cam = ColmapCamera(
+                cid, c.model.name, int(c.width), int(c.height), tuple(float(p) for p in c.params)
+            )
+        except ColmapFileError as e:
+            raise ColmapModelError(str(e)) from None
+        cameras.append(camera_from_colmap(cam))
     img_ids = sorted(rec.images)
     img_index = {iid: k for k, iid in enumerate(img_ids)}
     names: list[str] = []
@@ -264,7 +322,7 @@ def model_from_reconstruction(rec: pycolmap.Reconstruction) -> ColmapModel:
             raise ColmapModelError(f"image {iid} ({img.name!r}) has no pose")
         names.append(img.name)
         image_camera.append(cam_index[img.camera_id])
-        poses.append(T_w_c_from_colmap(img.cam_from_world()))
+        poses.append(T_w_c_from_colmap(img.cam_from_world().matrix()))
     pt_ids = sorted(rec.points3D)
     points = np.array([rec.points3D[pid].xyz for pid in pt_ids], dtype=np.float64).reshape(-1, 3)
     colors = np.array([rec.points3D[pid].color for pid in pt_ids], dtype=np.uint8).reshape(-1, 3)
@@ -291,6 +349,8 @@ def model_from_reconstruction(rec: pycolmap.Reconstruction) -> ColmapModel:
 
 def read_colmap_model(path: str | os.PathLike[str]) -> ColmapModel:
     """Read a COLMAP model folder (binary or text) with pycolmap, in our conventions."""
+    import pycolmap  # here only: a process that writes models never loads it (colmap_files docstring)
+
     p = Path(path)
     if not p.is_dir():
         raise ColmapModelError(f"{p}: not a folder")

@@ -10,7 +10,8 @@ layer only adds statuses, headers and media types).
   the other sensors. The COLMAP model comes from one engine query (``engine.KeyframeMap``): the camera the
   pipeline measures in (the rectified left camera for stereo), the keyframes as images
   (``kf_<id>_<t_ns>.png``, as ``slam-service run`` names them) with their observations, the landmarks with
-  their tracks. ``io.colmap_model`` (pycolmap) is imported on the first COLMAP request only.
+  their tracks, written by ``io.colmap_model`` without pycolmap: the API process never loads it (its glog
+  signal handlers would take SIGTERM, and with it the graceful shutdown, away from uvicorn).
 - Ground truth: a TUM file of ``T_w_c`` of the left camera under the session's ``exports/`` directory
   (``files.write_durable``: fsynced, atomic); a JSON body is stored as the TUM text ``format_tum`` writes.
 - Metrics: ``eval.evaluate`` (imported on the first request: it brings matplotlib) of the whole trajectory
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import io
 import re
-import tempfile
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.geometry.quaternion import quat_from_matrix, quat_to_matrix
+from slam_service.io.colmap_model import ColmapModelError, colmap_model_files, keyframe_model
 from slam_service.io.ply import format_ply
 from slam_service.io.timestamps import format_seconds
 from slam_service.io.trajectory_io import (
@@ -156,8 +157,6 @@ def map_ply(points: MapPoints, sensor: str) -> bytes:
 def colmap_zip(session_id: str, sensor: str, kmap: KeyframeMap) -> bytes:
     """A zip of the COLMAP text model at its root (module docstring); :class:`NotRepresentable` when the
     model has no COLMAP form."""
-    from slam_service.io.colmap_model import ColmapModelError, keyframe_model, write_colmap_model
-
     points = kmap.points
     model = keyframe_model(
         [kmap.camera],
@@ -171,15 +170,14 @@ def colmap_zip(session_id: str, sensor: str, kmap: KeyframeMap) -> bytes:
         obs_point=kmap.obs_point,
         obs_uv=kmap.obs_uv,
     )
+    try:
+        files = colmap_model_files(model, binary=False)
+    except ColmapModelError as e:
+        raise NotRepresentable(f"session {session_id!r}: no COLMAP model: {e}") from None
     buf = io.BytesIO()
-    with tempfile.TemporaryDirectory(prefix="slam-colmap-") as d:
-        try:
-            write_colmap_model(d, model, binary=False)
-        except ColmapModelError as e:
-            raise NotRepresentable(f"session {session_id!r}: no COLMAP model: {e}") from None
-        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-            for f in sorted(Path(d).iterdir()):
-                z.writestr(zipfile.ZipInfo(f.name, _ZIP_TIME), f.read_bytes(), zipfile.ZIP_DEFLATED)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for name in sorted(files):
+            z.writestr(zipfile.ZipInfo(name, _ZIP_TIME), files[name], zipfile.ZIP_DEFLATED)
     return buf.getvalue()
 
 

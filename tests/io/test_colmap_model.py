@@ -1,8 +1,10 @@
-"""slam_service.io.colmap_model: pose and pixel-centre conventions, written through pycolmap.
+"""slam_service.io.colmap_model: pose and pixel-centre conventions of the models it writes.
 
 Oracles: the observations are OpenCV projections (cv2.projectPoints / cv2.fisheye.projectPoints,
 pixel (0, 0) = centre of the top-left pixel); the written model is read back by pycolmap, whose own
-projection (``Image.project_point``) and reprojection error must agree with them after the +0.5 shift.
+projection (``Image.project_point``) and reprojection error must agree with them after the +0.5 shift;
+pycolmap's ``Rigid3d`` gives the quaternion of a pose. tests/io/test_colmap_files.py compares the bytes
+with pycolmap's own writer.
 """
 
 from __future__ import annotations
@@ -109,14 +111,17 @@ def test_pixel_and_pose_conversions() -> None:
     assert np.array_equal(colmap_from_pixels(uv), [[0.5, 0.5], [639.5, 479.5]])
     assert np.array_equal(pixels_from_colmap(colmap_from_pixels(uv)), uv)
     T = _look_at(np.array([1.0, 2.0, 3.0]), np.zeros(3))
-    rig = cam_from_world(T)
+    q, t = cam_from_world(T)
+    rig = pycolmap.Rigid3d(pycolmap.Rotation3d(q[[1, 2, 3, 0]]), t)  # pycolmap's quaternion is x, y, z, w
     assert np.allclose(rig.matrix(), np.linalg.inv(T)[:3], atol=1e-14)  # COLMAP stores T_c_w
-    assert np.allclose(T_w_c_from_colmap(rig), T, atol=1e-14)
+    assert np.allclose(T_w_c_from_colmap(rig.matrix()), T, atol=1e-14)
     for cam in CAMERAS:
         c = colmap_camera(cam, 7)
-        assert c.camera_id == 7 and (c.principal_point_x, c.principal_point_y) == (cam.cu + 0.5, cam.cv + 0.5)
+        assert c.camera_id == 7 and c.params[2:4] == (cam.cu + 0.5, cam.cv + 0.5)
         assert camera_from_colmap(c) == cam
-    assert [colmap_camera(c, 1).model.name for c in CAMERAS] == [
+        oracle = pycolmap.Camera(camera_id=7, model=c.model, width=c.width, height=c.height, params=c.params)
+        assert (oracle.principal_point_x, oracle.principal_point_y) == (cam.cu + 0.5, cam.cv + 0.5)
+    assert [colmap_camera(c, 1).model for c in CAMERAS] == [
         "PINHOLE",
         "OPENCV",
         "FULL_OPENCV",
@@ -229,9 +234,35 @@ def test_errors(tmp_path: Path) -> None:
 
 
 def test_colmap_reader_rotation_matches_scipy() -> None:
-    """cam_from_world's quaternion (xyzw in pycolmap) is the rotation R_c_w = R_w_c^T."""
+    """cam_from_world's quaternion (w, x, y, z) is the rotation R_c_w = R_w_c^T."""
     R = Rotation.from_rotvec([0.3, -0.2, 0.9])
     T = np.eye(4)
     T[:3, :3] = R.as_matrix()
-    q = np.asarray(cam_from_world(T).rotation.quat)
-    assert np.allclose(Rotation.from_quat(q).as_matrix(), R.as_matrix().T, atol=1e-14)
+    q, _ = cam_from_world(T)
+    assert np.allclose(Rotation.from_quat(q, scalar_first=True).as_matrix(), R.as_matrix().T, atol=1e-14)
+
+
+def _rotations(n: int, seed: int) -> list[np.ndarray]:
+    """Random rotations, with every branch of the matrix -> quaternion conversion: positive trace,
+    each diagonal entry the largest, half turns (trace -1) and products that are orthonormal only to
+    rounding."""
+    rng = np.random.default_rng(seed)
+    R = list(Rotation.random(n, random_state=seed).as_matrix())
+    R += [R[k] @ R[(k + 1) % n] @ R[(k + 2) % n] for k in range(n)]
+    R += [Rotation.from_rotvec(np.pi * v / np.linalg.norm(v)).as_matrix() for v in rng.normal(size=(20, 3))]
+    R += [np.diag(d) for d in ([1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0])]
+    return R
+
+
+def test_the_pose_quaternion_is_bit_for_bit_pycolmaps() -> None:
+    """The written files hold pycolmap's bits: the quaternion of cam_from_world is exactly the one
+    pycolmap.Rigid3d computes from the same 3x4 matrix (Eigen, normalised)."""
+    rng = np.random.default_rng(3)
+    for R in _rotations(3000, seed=3):
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = rng.normal(size=3)
+        q, t = cam_from_world(T)
+        oracle = pycolmap.Rigid3d(np.hstack([R.T, t[:, None]]))
+        assert np.array_equal(q, np.asarray(oracle.rotation.quat)[[3, 0, 1, 2]]), R
+        assert np.array_equal(t, np.asarray(oracle.translation))
