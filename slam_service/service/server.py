@@ -12,22 +12,54 @@ When the shutdown begins the server sets the app's ``app.state.stopping`` (a ``t
 has one: ``api.service_app`` does), so that long responses -- event streams -- end cleanly at once
 instead of being cut at the graceful-shutdown timeout.
 :class:`ThreadedServer` runs the same server in a background thread (end-to-end tests, benchmarks, demo).
+
+Connection limits (:class:`ServerLimits`; the defaults are the documented ones) keep slow or idle clients
+from holding the server: a request's line and headers must arrive within ``header_timeout_s`` of the
+connection opening or of the previous response (uvicorn has no such timeout: :class:`_H11Protocol` adds
+it; a client that sent part of a request gets ``408`` then the connection closes, one that sent nothing is
+closed), an idle keep-alive connection closes after ``keep_alive_s``, a request line and headers still
+incomplete after ``max_header_bytes`` get ``400`` (h11's bound on what it buffers), and beyond ``max_concurrency`` open connections or requests uvicorn
+answers ``503`` before the app sees the request. A request body is not timed here: the routes bound what
+they read.
 """
 
 from __future__ import annotations
 
+import asyncio
+import json
+import logging
 import os
 import signal
 import socket
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from types import FrameType, TracebackType
 from typing import Any, Final, Protocol
 
 import uvicorn
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 PIXEL_LIMIT_ENV: Final = "OPENCV_IO_MAX_IMAGE_PIXELS"
 GRACEFUL_SHUTDOWN_S: Final = 10
+
+logger = logging.getLogger("slam_service.server")
+
+
+@dataclass(frozen=True)
+class ServerLimits:
+    """How long and how much a client may take (module docstring); the defaults are the documented values."""
+
+    header_timeout_s: float = 10.0  # request line + headers, from connect or from the previous response
+    keep_alive_s: float = 5.0  # an idle keep-alive connection (uvicorn's timeout_keep_alive)
+    max_concurrency: int = 200  # open connections or running requests (uvicorn's limit_concurrency)
+    max_header_bytes: int = 16 * 1024  # an incomplete request head (h11_max_incomplete_event_size)
+
+    def __post_init__(self) -> None:
+        if not (self.header_timeout_s > 0 and self.keep_alive_s > 0):
+            raise ValueError(f"timeouts must be positive: {self}")
+        if self.max_concurrency < 1 or self.max_header_bytes < 1024:
+            raise ValueError(f"max_concurrency must be >= 1 and max_header_bytes >= 1024: {self}")
 
 
 class ServerError(RuntimeError):
@@ -75,6 +107,74 @@ def socket_url(sock: socket.socket) -> str:
     return f"http://{_format(host, port)}"
 
 
+class _Config(uvicorn.Config):
+    """uvicorn's configuration with the header timeout :class:`_H11Protocol` reads."""
+
+    def __init__(self, app: Any, *, header_timeout_s: float, **kwargs: Any) -> None:
+        super().__init__(app, **kwargs)
+        self.header_timeout_s = header_timeout_s
+
+
+class _H11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with a deadline for each request's line and headers: it runs while the
+    connection waits for a request (from connect, and again after each response) and stops once h11 has
+    parsed the request; partial data does not restart it (a byte at a time must not hold the connection)."""
+
+    _header_timer: asyncio.TimerHandle | None = None
+    _waiting_after: object = None  # the request cycle that was current when the wait began
+    _got_bytes = False
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._wait_for_request()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._stop_timer()
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        self._got_bytes = self._got_bytes or bool(data)
+        super().data_received(data)
+
+    def handle_events(self) -> None:
+        super().handle_events()
+        if self._header_timer is not None and self.cycle is not self._waiting_after:
+            self._stop_timer()  # h11 parsed a whole request line and headers: the app has it now
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()  # may start a pipelined request (a new, unfinished cycle)
+        if not self.transport.is_closing() and (self.cycle is None or self.cycle.response_complete):
+            self._wait_for_request()
+
+    def _wait_for_request(self) -> None:
+        self._stop_timer()
+        self._waiting_after, self._got_bytes = self.cycle, False
+        timeout = float(getattr(self.config, "header_timeout_s", ServerLimits.header_timeout_s))
+        self._header_timer = self.loop.call_later(timeout, self._headers_too_slow, timeout)
+
+    def _stop_timer(self) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def _headers_too_slow(self, timeout: float) -> None:
+        self._header_timer = None
+        if self.transport.is_closing():
+            return
+        if self._got_bytes:
+            # h11 cannot answer a request it has not parsed: the 408 is written as raw bytes, then closed
+            detail = f"the request line and headers did not arrive within {timeout:g} s"
+            logger.info("closing a connection from %s: %s", self.client, detail)
+            body = json.dumps(
+                {"type": "about:blank", "title": "Request Timeout", "status": 408, "detail": detail}
+            ).encode()
+            self.transport.write(
+                b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/problem+json\r\n"
+                b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(body), body)
+            )
+        self.timeout_keep_alive_handler()  # uvicorn's own close: h11 told, then the transport closed
+
+
 class _Server(uvicorn.Server):
     """uvicorn's server, telling ``on_ready`` its URL once the app's start-up succeeded."""
 
@@ -103,11 +203,18 @@ def make_server(
     log_level: str = "info",
     access_log: bool = False,
     on_ready: Callable[[str], None] | None = None,
+    limits: ServerLimits = ServerLimits(),
 ) -> _Server:
-    """A uvicorn server for the ASGI ``app`` on the bound ``sock`` (run it with ``server.run([sock])``)."""
+    """A uvicorn server for the ASGI ``app`` on the bound ``sock`` (run it with ``server.run([sock])``),
+    with the connection ``limits`` (module docstring)."""
     host, port = sock.getsockname()[:2]
-    config = uvicorn.Config(
+    config = _Config(
         app,
+        header_timeout_s=limits.header_timeout_s,
+        http=_H11Protocol,
+        timeout_keep_alive=limits.keep_alive_s,
+        limit_concurrency=limits.max_concurrency,
+        h11_max_incomplete_event_size=limits.max_header_bytes,
         host=host,
         port=port,
         lifespan="on",  # a failed start-up (store, recovery) stops the server instead of serving errors
@@ -161,11 +268,19 @@ class ThreadedServer:
     """The server of :func:`make_server` in a daemon thread: ``with ThreadedServer(app) as s: s.url``."""
 
     def __init__(
-        self, app: Any, host: str = "127.0.0.1", port: int = 0, *, log_level: str = "warning"
+        self,
+        app: Any,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        log_level: str = "warning",
+        limits: ServerLimits = ServerLimits(),
     ) -> None:
         self._sock = bind_socket(host, port)
         self._ready = threading.Event()
-        self.server = make_server(app, self._sock, log_level=log_level, on_ready=lambda _: self._ready.set())
+        self.server = make_server(
+            app, self._sock, log_level=log_level, on_ready=lambda _: self._ready.set(), limits=limits
+        )
         self.url = self.server.url
         self._thread = threading.Thread(target=self._run, name=f"uvicorn {self.url}", daemon=True)
         self._error: BaseException | None = None

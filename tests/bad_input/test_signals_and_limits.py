@@ -1,0 +1,271 @@
+"""Bad input and signals against a real server: SIGTERM after a COLMAP download, slow or oversized
+requests, too many connections, and `slam-service run` over a folder of symbolic links.
+
+Each row of the tables is one thing a client (or an operator) does, and what it must get. The servers are
+real: ``slam-service serve`` in a subprocess for the signal, uvicorn in a thread (``ThreadedServer``, the
+documented :class:`ServerLimits` shortened so the rows run quickly) for the connection limits. Waits are
+on conditions (a socket closing, a process exiting) with generous deadlines, never on sleeps.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tarfile
+import time
+import zipfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi import FastAPI
+
+from slam_service.client import SlamClient
+from slam_service.service.server import ServerLimits, ThreadedServer, bind_socket, make_server
+
+REPO = Path(__file__).resolve().parents[2]
+SAMPLE = REPO / "data" / "sample"
+DEADLINE_S = 60.0  # for conditions; the limits under test are far shorter
+
+
+# --------------------------------------------------------------------------------------- raw sockets
+def _connect(url: str) -> socket.socket:
+    host, port = url.removeprefix("http://").rsplit(":", 1)
+    s = socket.create_connection((host.strip("[]"), int(port)), timeout=DEADLINE_S)
+    return s
+
+
+def _read_until_closed(s: socket.socket) -> bytes:
+    """Everything the server sends until it closes the connection (socket.timeout if it never does)."""
+    chunks = []
+    while True:
+        try:
+            b = s.recv(65536)
+        except ConnectionResetError:
+            break
+        if not b:
+            break
+        chunks.append(b)
+    return b"".join(chunks)
+
+
+def _read_response(s: socket.socket) -> bytes:
+    """One whole HTTP response (head + content-length body) off a kept-alive connection."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        b = s.recv(65536)
+        assert b, f"closed before a response: {data!r}"
+        data += b
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = next(
+        int(line.split(b":", 1)[1])
+        for line in head.split(b"\r\n")
+        if line.lower().startswith(b"content-length")
+    )
+    while len(body) < length:
+        body += s.recv(65536)
+    return head + b"\r\n\r\n" + body
+
+
+def _status(response: bytes) -> int:
+    return int(response.split(b" ", 2)[1])
+
+
+# ------------------------------------------------------------------------------------ item 8: limits
+FAST = ServerLimits(header_timeout_s=0.5, keep_alive_s=30.0, max_concurrency=3, max_header_bytes=2048)
+GET = b"GET /ok HTTP/1.1\r\nhost: test\r\n\r\n"
+
+
+def _app() -> FastAPI:
+    app = FastAPI()
+
+    @app.get("/ok")
+    def ok() -> dict[str, bool]:
+        return {"ok": True}
+
+    @app.get("/slow")
+    async def slow() -> dict[str, bool]:
+        await asyncio.sleep(4 * FAST.header_timeout_s)  # longer than the header deadline
+        return {"slow": True}
+
+    return app
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[ThreadedServer]:
+    with ThreadedServer(_app(), limits=FAST) as s:
+        yield s
+
+
+def _partial_headers(s: socket.socket) -> bytes:
+    s.sendall(b"GET /ok HTTP/1.1\r\nhost: te")
+    return _read_until_closed(s)
+
+
+def _nothing(s: socket.socket) -> bytes:
+    return _read_until_closed(s)
+
+
+def _partial_after_a_response(s: socket.socket) -> bytes:
+    s.sendall(GET)
+    first = _read_response(s)
+    assert _status(first) == 200, first
+    s.sendall(b"GET /ok HTTP/1.1\r\n")
+    return _read_until_closed(s)
+
+
+def _headers_over_the_limit(s: socket.socket) -> bytes:
+    s.sendall(b"GET /ok HTTP/1.1\r\nhost: test\r\nx-pad: " + b"a" * 4096)  # still no end of headers
+    return _read_until_closed(s)
+
+
+def _whole_request_in_pieces(s: socket.socket) -> bytes:
+    s.sendall(b"GET /ok HTTP/1.1\r\nho")
+    s.sendall(b"st: test\r\nconnection: close\r\n\r\n")
+    return _read_until_closed(s)
+
+
+def _slow_handler(s: socket.socket) -> bytes:
+    s.sendall(b"GET /slow HTTP/1.1\r\nhost: test\r\nconnection: close\r\n\r\n")
+    return _read_until_closed(s)
+
+
+LIMIT_CASES: list[tuple[str, Callable[[socket.socket], bytes], int | None, bytes]] = [
+    # what the client does, the status it gets (None: closed without a response), words in the body
+    ("partial headers", _partial_headers, 408, b"did not arrive within 0.5 s"),
+    ("connects and sends nothing", _nothing, None, b""),
+    ("partial headers after a response", _partial_after_a_response, 408, b"did not arrive within 0.5 s"),
+    ("headers still incomplete past max_header_bytes", _headers_over_the_limit, 400, b"Invalid HTTP request"),
+    ("a whole request in two pieces", _whole_request_in_pieces, 200, b'{"ok":true}'),
+    ("a handler slower than the header deadline", _slow_handler, 200, b'{"slow":true}'),
+]
+
+
+@pytest.mark.parametrize(
+    ("client", "status", "words"), [c[1:] for c in LIMIT_CASES], ids=[c[0] for c in LIMIT_CASES]
+)
+def test_slow_and_oversized_requests(
+    server: ThreadedServer, client: Callable[[socket.socket], bytes], status: int | None, words: bytes
+) -> None:
+    with _connect(server.url) as s:
+        got = client(s)
+    if status is None:
+        assert got == b""
+    else:
+        assert _status(got) == status, got
+        assert words in got, got
+    if status == 408:
+        head, _, body = got.partition(b"\r\n\r\n")
+        assert b"content-type: application/problem+json" in head
+        assert json.loads(body)["status"] == 408
+
+
+def test_beyond_max_concurrency_new_requests_get_503(server: ThreadedServer) -> None:
+    connections = server.server.server_state.connections
+    idle = [_connect(server.url) for _ in range(FAST.max_concurrency)]
+    try:
+        deadline = time.monotonic() + DEADLINE_S
+        while len(connections) < FAST.max_concurrency and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(connections) >= FAST.max_concurrency
+        r = httpx.get(f"{server.url}/ok", timeout=DEADLINE_S)
+        assert r.status_code == 503, r.text
+    finally:
+        for s in idle:
+            s.close()
+
+
+def test_the_documented_limits_are_the_defaults(tmp_path: Path) -> None:
+    limits = ServerLimits()
+    assert (
+        limits.header_timeout_s,
+        limits.keep_alive_s,
+        limits.max_concurrency,
+        limits.max_header_bytes,
+    ) == (
+        10.0,
+        5.0,
+        200,
+        16 * 1024,
+    )
+    sock = bind_socket("127.0.0.1", 0)
+    try:
+        config = make_server(_app(), sock).config
+        assert (
+            config.timeout_keep_alive,
+            config.limit_concurrency,
+            config.h11_max_incomplete_event_size,
+        ) == (
+            5.0,
+            200,
+            16 * 1024,
+        )
+        assert vars(config)["header_timeout_s"] == 10.0
+    finally:
+        sock.close()
+    with pytest.raises(ValueError, match="timeouts must be positive"):
+        ServerLimits(header_timeout_s=0)
+
+
+# ------------------------------------------------------------------------- item 1: SIGTERM after COLMAP
+def _sample_archive(tmp_path: Path) -> Path:
+    archive = tmp_path / "sample.tar"
+    with tarfile.open(archive, "w") as t:
+        t.add(SAMPLE, arcname="sample")
+    return archive
+
+
+@pytest.mark.slow
+def test_sigterm_after_a_colmap_download_shuts_down_cleanly(tmp_path: Path) -> None:
+    """`docker stop` / systemd send SIGTERM: after a COLMAP download the server must still shut down
+    gracefully (uvicorn's shutdown, the app's lifespan closing the sessions), exit 0, no stack trace. The
+    same real server drops a client that sends partial headers within the documented header timeout."""
+    stderr_path = tmp_path / "stderr.log"
+    with open(stderr_path, "w") as stderr:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "slam_service.cli",
+                "serve",
+                "--data-dir",
+                str(tmp_path / "data"),
+                "--port",
+                "0",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+            cwd=REPO,
+        )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert "listening on http://" in line, stderr_path.read_text()
+        url = line.strip().rsplit(" ", 1)[-1]
+        slow = _connect(url)
+        slow.sendall(b"GET /healthz HTTP/1.1\r\nhost: te")  # and never the rest
+        with SlamClient(url) as c:
+            op = c.wait_operation(c.upload(_sample_archive(tmp_path), "rgbd").id, timeout_s=DEADLINE_S * 5)
+            assert op.metadata.state == "succeeded", op
+            sid = op.metadata.session_id
+            assert sid is not None
+            with zipfile.ZipFile(io.BytesIO(c.map_bytes(sid, format="colmap"))) as z:
+                assert {"cameras.txt", "images.txt", "points3D.txt"} <= set(z.namelist())
+        dropped = _read_until_closed(slow)  # the documented 10 s, well within DEADLINE_S
+        slow.close()
+        assert _status(dropped) == 408 and b"within 10 s" in dropped, dropped
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=DEADLINE_S)
+    log = stderr_path.read_text()
+    assert rc == 0, log
+    for words in ("Shutting down", "Waiting for application shutdown.", "Application shutdown complete."):
+        assert words in log, log
+    assert "Traceback" not in log and "SIGTERM" not in log and "Aborted" not in log, log
