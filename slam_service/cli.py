@@ -103,9 +103,15 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "run",
         help="run visual SLAM over a TUM RGB-D, EuRoC or KITTI sequence (folder or archive)",
         description="Track a sequence and write DIR/trajectory.tum, keyframes.tum, map.ply, colmap/, "
-        "config.yaml and report.json (and trajectory.png with ground truth).",
+        "config.yaml and report.json (and trajectory.png with ground truth). Symbolic links inside a "
+        "sequence folder are followed (a dataset kept as links into a shared store reads as is); inside "
+        "an archive they are refused.",
     )
-    p.add_argument("sequence", type=Path, help="sequence folder or .zip/.tar/.tar.gz archive")
+    p.add_argument(
+        "sequence",
+        type=Path,
+        help="sequence folder (symbolic links inside it are followed) or .zip/.tar/.tar.gz archive",
+    )
     p.add_argument("--sensor", choices=["mono", "stereo", "rgbd"], required=True)
     p.add_argument("--format", choices=["auto", "tum", "euroc", "kitti"], default="auto")
     p.add_argument("--camera", type=Path, default=None, help="camera.yaml for sequences without calibration")

@@ -5,7 +5,11 @@ Archives are read in place and never extracted. Everything that could make readi
 with an :class:`ArchiveError` naming the member and the limit (:class:`ArchiveLimits`):
 
 - only regular files: symbolic links, hard links, devices, FIFOs and sparse files are refused
-  (directories are simply structure); this holds for folders as well;
+  (directories are simply structure). A folder is the caller's own (``slam-service run`` reads the one
+  named on its command line; the service only ever opens archives), so symbolic links inside it are
+  followed by default: their targets must be regular files or folders, within the limits, and a link
+  to a folder that contains it (a cycle) is refused; ``follow_symlinks=False`` refuses them as archives
+  do, for a folder that is not trusted;
 - no absolute names (``/x``, ``C:x``), no ``..`` components, no backslashes, no NUL, no duplicates;
 - bounded member size, total size, member count and compression ratio; zip members that overlap
   (the "overlapping files" zip bomb) are refused.
@@ -263,26 +267,44 @@ class SequenceSource(ABC):
 
 
 class FolderSource(SequenceSource):
-    """A sequence in a folder; regular files only (symbolic links inside it are refused)."""
+    """A sequence in a folder; regular files, and symbolic links to regular files or folders unless
+    ``follow_symlinks`` is False (module docstring)."""
 
     kind: SourceKind = "folder"
 
-    def __init__(self, path: Path, limits: ArchiveLimits) -> None:
+    def __init__(self, path: Path, limits: ArchiveLimits, *, follow_symlinks: bool = True) -> None:
         super().__init__(path, limits)
+        self.follow_symlinks = follow_symlinks
         members: list[_Member] = []
-        self._walk(path, "", members)
+        root = os.stat(path)
+        self._walk(path, "", members, {(root.st_dev, root.st_ino)})
         self._set_index(members)
 
-    def _walk(self, folder: Path, rel: str, out: list[_Member]) -> None:
+    def _walk(self, folder: Path, rel: str, out: list[_Member], ancestors: set[tuple[int, int]]) -> None:
+        """List ``folder`` into ``out``; ``ancestors`` are the (device, inode) of the folders above it, so
+        that a link back to one of them is seen (a listing without end otherwise)."""
         with os.scandir(folder) as it:
             entries = sorted(it, key=lambda e: e.name)
         for e in entries:
             name = f"{rel}{e.name}"
             st = e.stat(follow_symlinks=False)
             if stat.S_ISLNK(st.st_mode):
-                raise ArchiveError(f"{self.path}: {name!r} is a symbolic link; only regular files are read")
+                if not self.follow_symlinks:
+                    raise ArchiveError(
+                        f"{self.path}: {name!r} is a symbolic link; only regular files are read"
+                    )
+                try:
+                    st = os.stat(e.path)
+                except OSError as err:
+                    raise ArchiveError(
+                        f"{self.path}: {name!r} is a symbolic link to {os.readlink(e.path)!r}, which cannot "
+                        f"be read ({err.strerror})"
+                    ) from None
             if stat.S_ISDIR(st.st_mode):
-                self._walk(Path(e.path), name + "/", out)
+                key = (st.st_dev, st.st_ino)
+                if key in ancestors:
+                    raise ArchiveError(f"{self.path}: {name!r} links to a folder that contains it (a cycle)")
+                self._walk(Path(e.path), name + "/", out, ancestors | {key})
             elif stat.S_ISREG(st.st_mode):
                 self._check_member(name, st.st_size)
                 out.append(_Member(name, st.st_size))
@@ -297,8 +319,10 @@ class FolderSource(SequenceSource):
         self.closed = True
 
     def _read(self, m: _Member) -> bytes:
-        # O_NOFOLLOW + fstat: the file read is the regular file that was listed, not a link swapped in.
-        flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+        # fstat: the file read is a regular file of the listed size; without links, O_NOFOLLOW also keeps
+        # a link swapped in after the listing from being read.
+        nofollow = 0 if self.follow_symlinks else getattr(os, "O_NOFOLLOW", 0)
+        flags = os.O_RDONLY | nofollow | getattr(os, "O_NONBLOCK", 0)
         label = self.describe(m.full_name[len(self.prefix) :])
         try:
             fd = os.open(self.path / m.full_name, flags)
@@ -589,12 +613,15 @@ class TarSource(SequenceSource):
             self._raw.close()
 
 
-def open_source(path: str | os.PathLike[str], limits: ArchiveLimits | None = None) -> SequenceSource:
-    """Open a folder, .zip, .tar or .tar.gz/.tgz (recognised by content, not by name) for reading."""
+def open_source(
+    path: str | os.PathLike[str], limits: ArchiveLimits | None = None, *, follow_symlinks: bool = True
+) -> SequenceSource:
+    """Open a folder, .zip, .tar or .tar.gz/.tgz (recognised by content, not by name) for reading.
+    ``follow_symlinks`` applies to a folder (module docstring); links in archives are always refused."""
     p = Path(path)
     lim = limits if limits is not None else ArchiveLimits()
     if p.is_dir():
-        return FolderSource(p, lim)
+        return FolderSource(p, lim, follow_symlinks=follow_symlinks)
     if not p.is_file():
         raise ArchiveError(f"{p}: no such file or folder")
     with open(p, "rb") as fh:

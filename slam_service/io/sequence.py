@@ -230,8 +230,13 @@ def open_sequence(
     format: Literal["auto", "tum", "euroc", "kitti"] = "auto",
     camera: str | os.PathLike[str] | None = None,
     limits: ArchiveLimits | None = None,
+    *,
+    follow_symlinks: bool = True,
 ) -> Sequence:
     """Open a TUM RGB-D, EuRoC/ASL or KITTI odometry sequence from a folder, .zip, .tar or .tar.gz.
+
+    Symbolic links inside a folder are followed unless ``follow_symlinks`` is False; inside an archive
+    they are always refused (``io.archive``).
 
     ``camera`` is a camera.yaml on disk: required for TUM without its own camera.yaml (and then
     preferred to it); for EuRoC and KITTI it replaces cam0's calibration. The returned sequence keeps
@@ -246,7 +251,9 @@ def open_sequence(
             config = read_camera_yaml(Path(camera))
         except CameraYamlError as e:
             raise SequenceError(str(e)) from e
-    source = open_source(path, limits if limits is not None else ArchiveLimits())
+    source = open_source(
+        path, limits if limits is not None else ArchiveLimits(), follow_symlinks=follow_symlinks
+    )
     try:
         fmt = detect_format(source) if format == "auto" else format
         name = sequence_name(source)

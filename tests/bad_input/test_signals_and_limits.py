@@ -269,3 +269,100 @@ def test_sigterm_after_a_colmap_download_shuts_down_cleanly(tmp_path: Path) -> N
     for words in ("Shutting down", "Waiting for application shutdown.", "Application shutdown complete."):
         assert words in log, log
     assert "Traceback" not in log and "SIGTERM" not in log and "Aborted" not in log, log
+
+
+# ------------------------------------------------------------------ item 13: links in a local folder
+def _linked_copy(src: Path, dest: Path) -> Path:
+    """``src`` as a folder of symbolic links: top-level files linked one by one, sub-folders linked whole
+    (``rgb/``) or rebuilt as folders of links (``depth/``)."""
+    dest.mkdir()
+    for p in sorted(src.iterdir()):
+        if p.is_dir() and p.name == "depth":
+            (dest / p.name).mkdir()
+            for f in sorted(p.iterdir()):
+                (dest / p.name / f.name).symlink_to(f)
+        else:
+            (dest / p.name).symlink_to(p)
+    return dest
+
+
+def test_run_follows_symbolic_links_in_the_folder_it_is_given(tmp_path: Path) -> None:
+    """The same outputs, byte for byte, from the folder and from a folder of links to it."""
+    from slam_service.cli import main
+
+    linked = _linked_copy(SAMPLE, tmp_path / "linked")
+    assert (linked / "rgb").is_symlink() and (
+        linked / "depth" / sorted(p.name for p in (SAMPLE / "depth").iterdir())[0]
+    ).is_symlink()
+    outs = {}
+    for name, folder in (("real", SAMPLE), ("linked", linked)):
+        out = tmp_path / f"out-{name}"
+        assert main(["run", str(folder), "--sensor", "rgbd", "--max-frames", "8", "--out", str(out)]) == 0
+        outs[name] = {
+            p.relative_to(out).as_posix(): p.read_bytes()
+            for p in sorted(out.rglob("*"))
+            if p.is_file() and (p.name == "trajectory.tum" or p.parent.name == "colmap")
+        }
+    assert "trajectory.tum" in outs["real"] and "colmap/images.bin" in outs["real"]
+    assert outs["linked"] == outs["real"]
+
+
+def _tar_with_link(path: Path) -> Path:
+    with tarfile.open(path, "w") as t:
+        t.add(SAMPLE, arcname="sample", filter=lambda ti: None if ti.name.endswith("rgb.txt") else ti)
+        ti = tarfile.TarInfo("sample/rgb.txt")
+        ti.type, ti.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        t.addfile(ti)
+    return path
+
+
+def _zip_with_link(path: Path) -> Path:
+    with zipfile.ZipFile(path, "w") as z:
+        for p in sorted(SAMPLE.rglob("*")):
+            if p.is_file() and p.name != "rgb.txt":
+                z.write(p, f"sample/{p.relative_to(SAMPLE).as_posix()}")
+        info = zipfile.ZipInfo("sample/rgb.txt")
+        info.external_attr = (0o120777) << 16  # S_IFLNK
+        z.writestr(info, "/etc/passwd")
+    return path
+
+
+LINK_CASES: list[tuple[str, Callable[[Path], Path], str | None]] = [
+    # where the link is, what opening the sequence gives (None: it opens; else words of the error)
+    ("a local folder of links", lambda tmp: _linked_copy(SAMPLE, tmp / "linked"), None),
+    (
+        "a tar member that is a link",
+        lambda tmp: _tar_with_link(tmp / "up.tar"),
+        "'sample/rgb.txt' is a symbolic link",
+    ),
+    (
+        "a zip member that is a link",
+        lambda tmp: _zip_with_link(tmp / "up.zip"),
+        "'sample/rgb.txt' is a symbolic link",
+    ),
+]
+
+
+@pytest.mark.parametrize(("make", "error"), [c[1:] for c in LINK_CASES], ids=[c[0] for c in LINK_CASES])
+def test_links_are_followed_in_folders_and_refused_in_archives(
+    tmp_path: Path, make: Callable[[Path], Path], error: str | None
+) -> None:
+    from slam_service.io.archive import ArchiveError
+    from slam_service.io.sequence import open_sequence
+
+    path = make(tmp_path)
+    if error is None:
+        with open_sequence(path) as seq:
+            assert len(seq.frame_list) == len(list((SAMPLE / "rgb").iterdir()))
+    else:
+        with pytest.raises(ArchiveError, match=error):
+            open_sequence(path)
+
+
+def test_run_help_says_links_are_followed(capsys: pytest.CaptureFixture[str]) -> None:
+    from slam_service.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "symbolic links inside it are followed" in out and "inside an archive they are refused" in out
