@@ -18,9 +18,11 @@ from holding the server: a request's line and headers must arrive within ``heade
 connection opening or of the previous response (uvicorn has no such timeout: :class:`_H11Protocol` adds
 it; a client that sent part of a request gets ``408`` then the connection closes, one that sent nothing is
 closed), an idle keep-alive connection closes after ``keep_alive_s``, a request line and headers still
-incomplete after ``max_header_bytes`` get ``400`` (h11's bound on what it buffers), and beyond ``max_concurrency`` open connections or requests uvicorn
-answers ``503`` before the app sees the request. A request body is not timed here: the routes bound what
-they read.
+incomplete after ``max_header_bytes`` (h11's bound on what it buffers) or not HTTP/1.1 get ``400``, and
+beyond ``max_concurrency`` open connections or running requests (uvicorn's ``limit_concurrency``) a request
+gets ``503`` with ``Retry-After: 1`` before the app sees it. These answers are ``application/problem+json``
+(``about:blank``, a ``detail`` saying which limit), as the app's own errors are. A request body is not timed
+here: the routes bound what they read.
 """
 
 from __future__ import annotations
@@ -34,9 +36,11 @@ import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from http import HTTPStatus
 from types import FrameType, TracebackType
 from typing import Any, Final, Protocol
 
+import h11
 import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
@@ -115,6 +119,13 @@ class _Config(uvicorn.Config):
         self.header_timeout_s = header_timeout_s
 
 
+def _problem_json(status: int, detail: str) -> bytes:
+    """An ``about:blank`` problem document (RFC 9457), as ``api.problems`` writes one, for the answers the
+    server gives before the app sees a request."""
+    title = HTTPStatus(status).phrase
+    return json.dumps({"type": "about:blank", "title": title, "status": status, "detail": detail}).encode()
+
+
 class _H11Protocol(H11Protocol):
     """uvicorn's h11 protocol with a deadline for each request's line and headers: it runs while the
     connection waits for a request (from connect, and again after each response) and stops once h11 has
@@ -123,6 +134,64 @@ class _H11Protocol(H11Protocol):
     _header_timer: asyncio.TimerHandle | None = None
     _waiting_after: object = None  # the request cycle that was current when the wait began
     _got_bytes = False
+    _bytes_waiting = 0  # bytes received since the wait for a request began
+
+    def __init__(self, config: uvicorn.Config, *args: Any, **kwargs: Any) -> None:
+        super().__init__(config, *args, **kwargs)
+        # uvicorn's own check answers a text/plain 503: the same check, made by _admit, answers a problem
+        limit, self.limit_concurrency = self.limit_concurrency, None
+        if limit is not None:
+            self.app = self._admit(self.app, limit)
+
+    def _admit(self, app: Any, limit: int) -> Any:
+        """``app`` behind uvicorn's ``limit_concurrency`` check, with a problem+json 503 beyond it."""
+
+        async def admitted(scope: Any, receive: Any, send: Any) -> None:
+            # uvicorn counts before it adds the request's task; this task is in self.tasks already
+            if scope["type"] != "http" or (len(self.connections) < limit and len(self.tasks) <= limit):
+                await app(scope, receive, send)
+                return
+            logger.warning("exceeded the concurrency limit (%d); answering 503", limit)
+            body = _problem_json(
+                503,
+                f"the server is at its limit of {limit} open connections or requests at once; retry later",
+            )
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 503,
+                    "headers": [
+                        (b"content-type", b"application/problem+json"),
+                        (b"content-length", str(len(body)).encode()),
+                        (b"retry-after", b"1"),
+                        (b"connection", b"close"),
+                    ],
+                }
+            )
+            await send({"type": "http.response.body", "body": body, "more_body": False})
+
+        return admitted
+
+    def send_400_response(self, msg: str) -> None:
+        """uvicorn's 400 for what h11 cannot parse, as a problem saying what was wrong."""
+        limit = self.config.h11_max_incomplete_event_size
+        if self._header_timer is not None and limit is not None and self._bytes_waiting > limit:
+            detail = f"the request line and headers are larger than {limit} bytes"
+        else:
+            detail = f"the request is not valid HTTP/1.1 ({msg.rstrip('.')})"
+        body = _problem_json(400, detail)
+        headers = [
+            (b"content-type", b"application/problem+json"),
+            (b"content-length", str(len(body)).encode()),
+            (b"connection", b"close"),
+        ]
+        for event in (
+            h11.Response(status_code=400, headers=headers, reason=b"Bad Request"),
+            h11.Data(data=body),
+            h11.EndOfMessage(),
+        ):
+            self.transport.write(self.conn.send(event) or b"")
+        self.transport.close()
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -134,6 +203,7 @@ class _H11Protocol(H11Protocol):
 
     def data_received(self, data: bytes) -> None:
         self._got_bytes = self._got_bytes or bool(data)
+        self._bytes_waiting += len(data)
         super().data_received(data)
 
     def handle_events(self) -> None:
@@ -148,7 +218,7 @@ class _H11Protocol(H11Protocol):
 
     def _wait_for_request(self) -> None:
         self._stop_timer()
-        self._waiting_after, self._got_bytes = self.cycle, False
+        self._waiting_after, self._got_bytes, self._bytes_waiting = self.cycle, False, 0
         timeout = float(getattr(self.config, "header_timeout_s", ServerLimits.header_timeout_s))
         self._header_timer = self.loop.call_later(timeout, self._headers_too_slow, timeout)
 
@@ -165,9 +235,7 @@ class _H11Protocol(H11Protocol):
             # h11 cannot answer a request it has not parsed: the 408 is written as raw bytes, then closed
             detail = f"the request line and headers did not arrive within {timeout:g} s"
             logger.info("closing a connection from %s: %s", self.client, detail)
-            body = json.dumps(
-                {"type": "about:blank", "title": "Request Timeout", "status": 408, "detail": detail}
-            ).encode()
+            body = _problem_json(408, detail)
             self.transport.write(
                 b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/problem+json\r\n"
                 b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(body), body)

@@ -125,6 +125,11 @@ def _headers_over_the_limit(s: socket.socket) -> bytes:
     return _read_until_closed(s)
 
 
+def _not_http(s: socket.socket) -> bytes:
+    s.sendall(b"HELLO THERE\r\n\r\n")
+    return _read_until_closed(s)
+
+
 def _whole_request_in_pieces(s: socket.socket) -> bytes:
     s.sendall(b"GET /ok HTTP/1.1\r\nho")
     s.sendall(b"st: test\r\nconnection: close\r\n\r\n")
@@ -141,7 +146,13 @@ LIMIT_CASES: list[tuple[str, Callable[[socket.socket], bytes], int | None, bytes
     ("partial headers", _partial_headers, 408, b"did not arrive within 0.5 s"),
     ("connects and sends nothing", _nothing, None, b""),
     ("partial headers after a response", _partial_after_a_response, 408, b"did not arrive within 0.5 s"),
-    ("headers still incomplete past max_header_bytes", _headers_over_the_limit, 400, b"Invalid HTTP request"),
+    (
+        "headers still incomplete past max_header_bytes",
+        _headers_over_the_limit,
+        400,
+        b"larger than 2048 bytes",
+    ),
+    ("a request line that is not HTTP", _not_http, 400, b"not valid HTTP/1.1"),
     ("a whole request in two pieces", _whole_request_in_pieces, 200, b'{"ok":true}'),
     ("a handler slower than the header deadline", _slow_handler, 200, b'{"slow":true}'),
 ]
@@ -160,10 +171,10 @@ def test_slow_and_oversized_requests(
     else:
         assert _status(got) == status, got
         assert words in got, got
-    if status == 408:
+    if status in (400, 408):  # what the server answers itself, before the app: problems too
         head, _, body = got.partition(b"\r\n\r\n")
         assert b"content-type: application/problem+json" in head
-        assert json.loads(body)["status"] == 408
+        assert json.loads(body)["status"] == status
 
 
 def test_beyond_max_concurrency_new_requests_get_503(server: ThreadedServer) -> None:
@@ -176,6 +187,8 @@ def test_beyond_max_concurrency_new_requests_get_503(server: ThreadedServer) -> 
         assert len(connections) >= FAST.max_concurrency
         r = httpx.get(f"{server.url}/ok", timeout=DEADLINE_S)
         assert r.status_code == 503, r.text
+        assert r.headers["content-type"] == "application/problem+json" and r.headers["retry-after"] == "1"
+        assert f"at its limit of {FAST.max_concurrency} open connections" in r.json()["detail"]
     finally:
         for s in idle:
             s.close()
