@@ -14,12 +14,14 @@ import io
 import json
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import tarfile
 import time
 import zipfile
 from collections.abc import Callable, Iterator
+from contextlib import closing
 from pathlib import Path
 
 import httpx
@@ -234,10 +236,21 @@ def _sample_archive(tmp_path: Path) -> Path:
     return archive
 
 
+def _latest_snapshot(data_dir: Path, sid: str) -> tuple[int, int] | None:
+    """(upto_seq, created_ns) of the session's newest snapshot, read-only beside the running server."""
+    with closing(sqlite3.connect(f"file:{data_dir / 'slam.db'}?mode=ro", uri=True)) as db:
+        row = db.execute(
+            "SELECT upto_seq, created_ns FROM snapshots WHERE session_id = ? ORDER BY created_ns DESC LIMIT 1",
+            (sid,),
+        ).fetchone()
+    return None if row is None else (int(row[0]), int(row[1]))
+
+
 @pytest.mark.slow
 def test_sigterm_after_a_colmap_download_shuts_down_cleanly(tmp_path: Path) -> None:
     """`docker stop` / systemd send SIGTERM: after a COLMAP download the server must still shut down
-    gracefully (uvicorn's shutdown, the app's lifespan closing the sessions), exit 0, no stack trace. The
+    gracefully (uvicorn's shutdown, the app's lifespan snapshotting and closing the live session), exit 0,
+    no stack trace. The
     same real server drops a client that sends partial headers within the documented header timeout."""
     stderr_path = tmp_path / "stderr.log"
     with open(stderr_path, "w") as stderr:
@@ -271,14 +284,20 @@ def test_sigterm_after_a_colmap_download_shuts_down_cleanly(tmp_path: Path) -> N
             assert sid is not None
             with zipfile.ZipFile(io.BytesIO(c.map_bytes(sid, format="colmap"))) as z:
                 assert {"cameras.txt", "images.txt", "points3D.txt"} <= set(z.namelist())
+            frames = c.get_session(sid).frames
         dropped = _read_until_closed(slow)  # the documented 10 s, well within DEADLINE_S
         slow.close()
         assert _status(dropped) == 408 and b"within 10 s" in dropped, dropped
+        before = _latest_snapshot(tmp_path / "data", sid)
     finally:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=DEADLINE_S)
     log = stderr_path.read_text()
     assert rc == 0, log
+    # the shutdown closed the live session: a snapshot of all its frames, written after the signal
+    after = _latest_snapshot(tmp_path / "data", sid)
+    assert after is not None and after[0] == frames - 1, (after, frames)
+    assert before is None or after[1] > before[1], (before, after)
     for words in ("Shutting down", "Waiting for application shutdown.", "Application shutdown complete."):
         assert words in log, log
     assert "Traceback" not in log and "SIGTERM" not in log and "Aborted" not in log, log
