@@ -632,8 +632,9 @@ def test_the_managers_errors_become_problems(
 
 
 def test_importing_the_routes_loads_no_gtsam_opencv_pycolmap_or_matplotlib() -> None:
-    """DESIGN.md, "Process model": pycolmap and matplotlib load on the first COLMAP / metrics request,
-    and neither of them, nor the API, ever loads gtsam or OpenCV."""
+    """DESIGN.md, "Process model": matplotlib loads on the first metrics request; the COLMAP writer
+    (io.colmap_model through io.colmap_files) never loads pycolmap, whose glog handler would take SIGTERM
+    from uvicorn; neither the API nor they ever load gtsam or OpenCV."""
     code = (
         "import sys\n"
         "import api.routes_results, api.export_openapi\n"
@@ -644,7 +645,7 @@ def test_importing_the_routes_loads_no_gtsam_opencv_pycolmap_or_matplotlib() -> 
     )
     repo = Path(__file__).resolve().parents[2]
     out = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, check=True)
-    assert out.stdout.split("\n")[:2] == ["[]", "['matplotlib', 'pycolmap']"]
+    assert out.stdout.split("\n")[:2] == ["[]", "['matplotlib']"]
 
 
 def test_a_ground_truth_over_the_body_limit_is_413(tmp_path: Path, fake: FakeResults) -> None:
