@@ -22,9 +22,18 @@ from api.dependencies import Caller, State
 from api.engine_calls import ResultSource, call, session, source
 from api.problems import ApiError, problem_content
 from api.routes_sessions import SessionId
-from api.schemas import Event, KeyframeEvent, PoseEvent, SessionEvent, TrackingEvent, ns_to_seconds
+from api.schemas import (
+    Event,
+    FrameErrorEvent,
+    KeyframeEvent,
+    PoseEvent,
+    SessionEvent,
+    TrackingEvent,
+    ns_to_seconds,
+)
 from api.state import ServiceState
 from slam_service.service.engine import Event as EngineEvent
+from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
 from slam_service.service.engine import PoseEvent as EnginePoseEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
@@ -36,7 +45,7 @@ log = logging.getLogger("api.routes_events")
 MAX_EVENT_ID: Final = 2**63 - 1
 EVENT_STREAM: Final = "text/event-stream"
 RETRY_MS: Final = 2000  # the SSE `retry:` a client waits before reconnecting
-_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, SessionEvent)
+_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, FrameErrorEvent, SessionEvent)
 
 
 @dataclass(frozen=True)
@@ -85,8 +94,9 @@ def sse_message(ev: EngineEvent) -> str | None:
     - keyframe -> ``KeyframeEvent`` of the new keyframe with its pose after the backend's update. The
       engine's corrections of earlier keyframes (in the same event) have no id of their own: re-read
       ``trajectory?keyframes=true``. ``landmarks``: those the keyframe observed when it was made;
-    - tracking -> ``TrackingEvent``; frame_error -> not sent (no schema type; the frame is skipped)."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent
+    - tracking -> ``TrackingEvent``; frame_error -> ``FrameErrorEvent`` (the engine's message is its
+      ``reason``): an acknowledged frame the worker could not process."""
+    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent
     if isinstance(ev, EnginePoseEvent):
         if ev.T_w_c is None:
             return None
@@ -108,6 +118,8 @@ def sse_message(ev: EngineEvent) -> str | None:
         )
     elif isinstance(ev, EngineTrackingEvent):
         model = TrackingEvent(id=ev.id, state=ev.state, reason=ev.reason or None, seq=ev.seq)
+    elif isinstance(ev, EngineFrameErrorEvent):
+        model = FrameErrorEvent(id=ev.id, seq=ev.seq, reason=ev.message)
     else:
         return None
     return _frame(model.id, model.type, model.model_dump_json())
@@ -142,14 +154,15 @@ events_router = APIRouter()
     "/sessions/{session_id}/events",
     response_model=Event,  # puts the event models into the components; the body is the stream below
     response_class=EventStreamResponse,
-    summary="Server-Sent Events: poses, keyframes, tracking state; resume with Last-Event-ID",
+    summary="Server-Sent Events: poses, keyframes, tracking state, frame errors; resume with Last-Event-ID",
     description=(
         "Each message has `id:` (the event id), `event:` (its type) and one `data:` line, the JSON of "
         "the event (`x-event-data`). Without Last-Event-ID the stream starts at the oldest event the "
         "service holds; with it, after that id (410 when events after it were dropped). `: keep-alive` "
         "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
-        "failed), or when the service stops (reconnect and resume). Not sent: poses of frames lost "
-        "before any map exists, frame errors, and the engine's corrections of earlier keyframes (re-read "
+        "failed), or when the service stops (reconnect and resume). A `frame_error` names an "
+        "acknowledged frame the worker could not process (`seq`, `reason`). Not sent: poses of frames lost "
+        "before any map exists, and the engine's corrections of earlier keyframes (re-read "
         "trajectory?keyframes=true); keyframe `landmarks`: those the keyframe observed when it was made."
     ),
     responses={

@@ -26,158 +26,57 @@ crossing is a wake-up that can wait for a CPU and for the GIL, which is what the
 acknowledgements wait for when SLAM workers share the cores (``benchmarks/bench_service.py``). A
 session deleted meanwhile is still a 404 (the insert finds no open session) and a closed one a 409.
 
-The API process never decodes an image (DESIGN.md, "Process model"): :func:`image_header` reads width,
-height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` segment, so the pixel limit
-(``settings.max_image_pixels``, 413) is enforced before a worker sees the bytes (the workers also run with
-``OPENCV_IO_MAX_IMAGE_PIXELS``). A part must match its camera's size (``depth`` the colour camera's) and a
-depth image is a 16-bit single-channel PNG (``api.schemas.Depth``), else 422 naming the part.
+The API process never decodes an image (DESIGN.md, "Process model"): ``slam_service.io.image_check``
+reads width, height, channels and bit depth from the PNG ``IHDR`` chunk or the JPEG ``SOF`` segment, so the
+pixel limit (``settings.max_image_pixels``, 413) is enforced before a worker sees the bytes (the workers
+also run with ``OPENCV_IO_MAX_IMAGE_PIXELS``), then walks the whole container (PNG chunks and their CRCs
+to ``IEND``, JPEG segments and scans to ``EOI``), so a truncated or corrupted file is a 422 naming the part
+and where it broke, not an acknowledged frame that no worker can decode. A part must match its camera's
+size (``depth`` the colour camera's) and a depth image is a 16-bit single-channel PNG
+(``api.schemas.Depth``), else 422 naming the part. A frame that passes and still fails in its worker is
+reported there: a ``frame_error`` event and the session's ``rejected_frames``.
+
+Live frames' timestamps increase with seq: a new seq whose timestamp is not after that of the latest
+stored seq is a 409 ``frame-timestamp-not-increasing`` problem naming both frames and stamps (``seq``,
+``t``, ``t_ns``, ``previous_seq``, ``previous_t``, ``previous_t_ns``); nothing is stored. As frames are
+stored in increasing seq, the latest stored frame is the one before it in seq and in time.
+
+``{seq}`` is canonical decimal digits (no sign, space, leading zero or fraction), 0 to 2^53 - 1
+(``api.schemas.MAX_SEQ``: exact in every JSON parser); anything else is a 422 naming ``seq``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import re
-import struct
 import time
-import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Annotated, Any, Final, Literal
+from typing import Annotated, Any, Final
 
 from fastapi import APIRouter, Path, Request, Response
+from pydantic import BeforeValidator
 from starlette.datastructures import FormData, UploadFile
 
 from api.dependencies import Caller, State
 from api.problems import ApiError, problem_responses
 from api.routes_sessions import SessionId
-from api.schemas import FRAME_PARTS, FrameAck, SchemaError, SessionCreate, ns_to_seconds, parse_timestamp
-from slam_service.service.files import PutResult
+from api.schemas import (
+    FRAME_PARTS,
+    MAX_SEQ,
+    FrameAck,
+    SchemaError,
+    SessionCreate,
+    ns_to_seconds,
+    parse_timestamp,
+)
+from slam_service.io.image_check import ImageHeaderError, check_image, image_header
+from slam_service.service.files import FrameTimeConflict, PutResult
 from slam_service.service.store import FrameOrderConflict, NotFoundError
 
-MAX_SEQ: Final = 2**63 - 1
 PART_NAMES: Final = ("image", "right", "depth")
 _FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}
 _MULTIPART: Final = "multipart/form-data"
-
-
-# ------------------------------------------------------------------------------------ image headers
-class ImageHeaderError(ValueError):
-    """Bytes that are not a PNG or JPEG image with a readable header (the message says where it broke)."""
-
-
-@dataclass(frozen=True)
-class ImageHeader:
-    """What an encoded image declares about itself, read without decoding it."""
-
-    format: Literal["png", "jpeg"]
-    width: int
-    height: int
-    channels: int  # samples per pixel in the file: PNG channels (a palette index is 1), JPEG components
-    bit_depth: int  # bits per sample (a JPEG's precision)
-
-    @property
-    def pixels(self) -> int:
-        return self.width * self.height
-
-
-PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
-# PNG colour type -> (allowed bit depths, channels): PNG specification, 11.2.2 (IHDR).
-_PNG_COLOUR: Final = {
-    0: ((1, 2, 4, 8, 16), 1),  # greyscale
-    2: ((8, 16), 3),  # truecolour
-    3: ((1, 2, 4, 8), 1),  # indexed: one palette index per pixel
-    4: ((8, 16), 2),  # greyscale with alpha
-    6: ((8, 16), 4),  # truecolour with alpha
-}
-_PNG_MAX_SIDE: Final = 2**31 - 1
-# JPEG start-of-frame markers (ITU T.81, Table B.1): every SOFn except DHT (C4), JPG (C8), DAC (CC).
-_JPEG_SOF: Final = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-# Markers without a length field: TEM, RST0-7, SOI (T.81, B.1.1.3).
-_JPEG_STANDALONE: Final = frozenset({0x01, *range(0xD0, 0xD9)})
-# Bounds the walk (this runs on the event loop): real files have a few dozen segments before SOFn.
-_JPEG_MAX_SEGMENTS: Final = 4096
-_NOT_FILL: Final = re.compile(rb"[^\xff]")
-
-
-def png_header(data: bytes) -> ImageHeader:
-    """The IHDR chunk of a PNG (the first chunk, 13 bytes, CRC checked)."""
-    if not data.startswith(PNG_SIGNATURE):
-        raise ImageHeaderError("not a PNG (bad signature)")
-    if len(data) < 33:
-        raise ImageHeaderError(f"PNG truncated in its IHDR chunk ({len(data)} bytes)")
-    length, ctype = struct.unpack(">I4s", data[8:16])
-    if ctype != b"IHDR" or length != 13:
-        raise ImageHeaderError(
-            f"PNG does not start with a 13-byte IHDR chunk (found {ctype!r}, {length} bytes)"
-        )
-    width, height, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", data[16:29])
-    (crc,) = struct.unpack(">I", data[29:33])
-    if zlib.crc32(data[12:29]) != crc:
-        raise ImageHeaderError("PNG IHDR chunk fails its CRC check")
-    if not (1 <= width <= _PNG_MAX_SIDE and 1 <= height <= _PNG_MAX_SIDE):
-        raise ImageHeaderError(f"PNG size {width}x{height} is invalid (sides are 1 to 2^31-1)")
-    if colour not in _PNG_COLOUR or depth not in _PNG_COLOUR[colour][0]:
-        raise ImageHeaderError(f"PNG colour type {colour} with bit depth {depth} is invalid")
-    if compression != 0 or filtering != 0 or interlace not in (0, 1):
-        raise ImageHeaderError(
-            f"PNG compression {compression} / filter {filtering} / interlace {interlace} method is invalid"
-        )
-    return ImageHeader("png", width, height, _PNG_COLOUR[colour][1], depth)
-
-
-def jpeg_header(data: bytes) -> ImageHeader:
-    """The first SOFn segment of a JPEG, walking the marker segments from SOI (T.81, Annex B)."""
-    if not data.startswith(b"\xff\xd8"):
-        raise ImageHeaderError("not a JPEG (no SOI marker)")
-    n, i, segments = len(data), 2, 0
-    while True:
-        if i >= n:
-            raise ImageHeaderError(f"JPEG ends at byte {n} before a start-of-frame segment")
-        if data[i] != 0xFF:
-            raise ImageHeaderError(f"JPEG: expected a marker at byte {i}, found 0x{data[i]:02x}")
-        segments += 1
-        if segments > _JPEG_MAX_SEGMENTS:
-            raise ImageHeaderError(
-                f"JPEG has more than {_JPEG_MAX_SEGMENTS} segments before its frame header"
-            )
-        fill_end = _NOT_FILL.search(data, i)  # any number of 0xFF fill bytes (B.1.1.2), skipped at C speed
-        if fill_end is None:
-            raise ImageHeaderError(f"JPEG ends at byte {n} inside a marker")
-        i = fill_end.start()
-        marker = data[i]
-        i += 1
-        if marker in _JPEG_STANDALONE:
-            continue
-        if marker == 0xD9:
-            raise ImageHeaderError("JPEG ends (EOI) before a start-of-frame segment")
-        if marker == 0xDA:
-            raise ImageHeaderError("JPEG: start of scan before any start-of-frame segment")
-        if i + 2 > n:
-            raise ImageHeaderError(f"JPEG truncated in the length of marker 0x{marker:02x} at byte {i}")
-        (length,) = struct.unpack(">H", data[i : i + 2])
-        if length < 2:
-            raise ImageHeaderError(f"JPEG segment 0x{marker:02x} at byte {i} has an invalid length {length}")
-        if marker in _JPEG_SOF:
-            if length < 8 or i + 8 > n:
-                raise ImageHeaderError(f"JPEG start-of-frame segment at byte {i} is truncated")
-            precision, height, width, components = struct.unpack(">BHHB", data[i + 2 : i + 8])
-            if height == 0:
-                raise ImageHeaderError("JPEG height 0 (defined later by a DNL marker) is not supported")
-            if width == 0:
-                raise ImageHeaderError("JPEG width is 0")
-            if components not in (1, 3, 4):
-                raise ImageHeaderError(f"JPEG has {components} components (1, 3 or 4 are decodable)")
-            return ImageHeader("jpeg", width, height, components, precision)
-        i += length
-
-
-def image_header(data: bytes) -> ImageHeader:
-    """The header of a PNG or JPEG image, by its magic number (anything else: :class:`ImageHeaderError`)."""
-    if data.startswith(PNG_SIGNATURE):
-        return png_header(data)
-    if data.startswith(b"\xff\xd8"):
-        return jpeg_header(data)
-    raise ImageHeaderError("not a PNG or JPEG image (unknown signature)")
 
 
 # ------------------------------------------------------------------------------------ server timing
@@ -275,7 +174,8 @@ def _summary(errors: list[dict[str, Any]]) -> str:
 
 
 def check_images(parts: dict[str, bytes], setup: SessionCreate, max_image_pixels: int) -> None:
-    """Headers of the parts against the pixel limit (413) and the session's cameras (422)."""
+    """Headers of the parts against the pixel limit (413), then each whole file's structure and the
+    session's cameras (422)."""
     errors: list[dict[str, Any]] = []
     for name, data in parts.items():
         loc = ["body", name]
@@ -292,6 +192,11 @@ def check_images(parts: dict[str, bytes], setup: SessionCreate, max_image_pixels
                 type_slug="image-too-large",
                 extensions={"part": name, "limit_pixels": max_image_pixels, "pixels": header.pixels},
             )
+        try:
+            check_image(data)  # after the limit: the walk's cost grows with the file
+        except ImageHeaderError as e:
+            errors.append({"loc": loc, "msg": f"part {name!r}: {e}"})
+            continue
         cam_index = 1 if name == "right" else 0
         cam = setup.cameras[cam_index]
         if (header.width, header.height) != (cam.width, cam.height):
@@ -357,7 +262,32 @@ _BODY_DOC: Final = {
 }
 
 
-Seq = Annotated[int, Path(ge=0, le=MAX_SEQ, description="frame sequence number (0, 1, 2, ...)")]
+_CANONICAL_SEQ: Final = re.compile(r"0|[1-9][0-9]*")
+
+
+def _canonical_seq(value: object) -> object:
+    """A path's ``seq`` as written: ASCII digits without sign, space or leading zero (int() alone takes
+    " 5", "+5", "05", "5_0" and other scripts' digits; the validator, "5.0")."""
+    if isinstance(value, str) and not _CANONICAL_SEQ.fullmatch(value):
+        raise SchemaError(
+            f"seq {value!r} is not a frame sequence number: decimal digits 0 to {MAX_SEQ} (2^53 - 1) without "
+            "sign, spaces, leading zeros or a fraction"
+        )
+    return value
+
+
+Seq = Annotated[
+    int,
+    Path(
+        ge=0,
+        le=MAX_SEQ,
+        description=(
+            "frame sequence number (0, 1, 2, ...): decimal digits without sign, spaces, leading zeros or "
+            "a fraction, at most 2^53 - 1"
+        ),
+    ),
+    BeforeValidator(_canonical_seq),
+]
 
 frames_router = APIRouter(tags=["frames"], responses=problem_responses(503))
 """The frame route (mounted under /v1)."""
@@ -373,7 +303,14 @@ frames_router = APIRouter(tags=["frames"], responses=problem_responses(503))
         "`duplicate: true` and no effect; other content for a stored seq is a 409. Live frames are "
         "processed in seq order: a new frame whose seq is below the session's latest stored seq is "
         "refused with a 409 `frame-out-of-order` problem naming both (`seq`, `latest_seq`), and "
-        "nothing is stored; gaps in seq are allowed. The `Server-Timing` header of a 202 gives the "
+        "nothing is stored; gaps in seq are allowed. A new frame's timestamp must be after that of the "
+        "latest stored seq: otherwise a 409 `frame-timestamp-not-increasing` problem naming both "
+        "frames and stamps (`seq`, `t`, `t_ns`, `previous_seq`, `previous_t`, `previous_t_ns`), and "
+        "nothing is stored. Each image is checked whole without being decoded (PNG chunks and CRCs to "
+        "IEND, JPEG segments and scans to EOI, the camera's size; depth a 16-bit single-channel PNG): "
+        "a 422 names the part and where it broke. A frame that passes and still fails in the worker is "
+        "reported by a `frame_error` event and listed in the session's `rejected_frames`. The "
+        "`Server-Timing` header of a 202 gives the "
         "time [ms] of the request's phases (`store.*`: wait for the session's segment, append + "
         "flush, database lock wait, commit)."
     ),
@@ -423,6 +360,20 @@ async def put_frame(
             str(e),
             type_slug="frame-out-of-order",
             extensions={"seq": e.seq, "latest_seq": e.latest_seq},
+        ) from None
+    except FrameTimeConflict as e:
+        raise ApiError(
+            409,
+            str(e),
+            type_slug="frame-timestamp-not-increasing",
+            extensions={
+                "seq": e.seq,
+                "t": ns_to_seconds(e.t_ns),
+                "t_ns": e.t_ns,
+                "previous_seq": e.previous_seq,
+                "previous_t": ns_to_seconds(e.previous_t_ns),
+                "previous_t_ns": e.previous_t_ns,
+            },
         ) from None
     steps = {f"store.{k}": v for k, v in result.timings_s.items()}
     if handoff_s is not None:

@@ -18,7 +18,16 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 
 from api.dependencies import Caller, State, current_principal
 from api.problems import ApiError, problem_responses
-from api.schemas import ID_PATTERN, Session, SessionCreate, SessionList, SessionListQuery, utc_from_ns
+from api.schemas import (
+    ID_PATTERN,
+    MAX_LISTED_REJECTED,
+    RejectedFrame,
+    Session,
+    SessionCreate,
+    SessionList,
+    SessionListQuery,
+    utc_from_ns,
+)
 from slam_service.service.store import SessionRecord, Store
 
 SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id (from POST /v1/sessions)")]
@@ -32,13 +41,17 @@ def session_location(session_id: str) -> str:
     return f"/v1/sessions/{session_id}"
 
 
-def session_resource(record: SessionRecord, frames: int) -> Session:
-    """The API resource of a stored session (its setup is the validated body it was created with)."""
+def session_resource(record: SessionRecord, frames: int, store: Store | None = None) -> Session:
+    """The API resource of a stored session (its setup is the validated body it was created with); with
+    ``store``, its rejected frames (none for a new session)."""
+    rejected = [] if store is None else store.rejected_frames(record.id, limit=MAX_LISTED_REJECTED)
     return Session(
         id=record.id,
         state=record.state,
         setup=SessionCreate.model_validate(record.setup),
         frames=frames,
+        frames_rejected=0 if store is None or not rejected else store.rejected_frame_count(record.id),
+        rejected_frames=[RejectedFrame(seq=r.seq, reason=r.reason) for r in rejected],
         created_at=utc_from_ns(record.created_ns),
         updated_at=utc_from_ns(record.updated_ns),
     )
@@ -71,7 +84,7 @@ def require_json(request: Request) -> None:
 
 def _read_session(store: Store, session_id: str, owner: str | None) -> Session:
     record = store.get_session(session_id, owner=owner)
-    return session_resource(record, store.frame_count(session_id))
+    return session_resource(record, store.frame_count(session_id), store)
 
 
 sessions_router = APIRouter(tags=["sessions"], responses=problem_responses(503))
@@ -104,7 +117,7 @@ async def list_sessions(
     def read() -> SessionList:
         store = state.store
         records = store.list_sessions(owner=caller.owner_key_id, state=query.state, limit=query.limit)
-        return SessionList(sessions=[session_resource(r, store.frame_count(r.id)) for r in records])
+        return SessionList(sessions=[session_resource(r, store.frame_count(r.id), store) for r in records])
 
     return await asyncio.to_thread(read)
 

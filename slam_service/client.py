@@ -550,7 +550,7 @@ def _parse_event(message: _Message) -> Event | RawEvent:
         doc.setdefault("type", message.event)
         if message.id is not None:
             doc.setdefault("id", message.id)
-        if doc.get("type") in ("pose", "keyframe", "tracking", "session"):
+        if doc.get("type") in ("pose", "keyframe", "tracking", "frame_error", "session"):
             try:
                 return _EVENT.validate_python(doc)
             except ValidationError as e:

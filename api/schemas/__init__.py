@@ -51,6 +51,7 @@ from api.schemas.common import (
 )
 from api.schemas.events import (
     Event,
+    FrameErrorEvent,
     KeyframeEvent,
     PoseEvent,
     SessionEvent,
@@ -58,6 +59,7 @@ from api.schemas.events import (
 )
 from api.schemas.frames import (
     FRAME_PARTS,
+    MAX_SEQ,
     FrameAck,
 )
 from api.schemas.health import (
@@ -115,11 +117,13 @@ from api.schemas.samples import (
     imu_csv_columns,
 )
 from api.schemas.sessions import (
+    MAX_LISTED_REJECTED,
     Camera,
     Depth,
     Distortion,
     Imu,
     Intrinsics,
+    RejectedFrame,
     Session,
     SessionCreate,
     SessionList,
@@ -136,6 +140,8 @@ __all__ = [
     "MAX_GPS_SIGMA_M",
     "MAX_GYRO_RAD_S",
     "MAX_IMAGE_SIDE",
+    "MAX_LISTED_REJECTED",
+    "MAX_SEQ",
     "MAX_SPEED_M_S",
     "MAX_TIMESTAMP_S",
     "MAX_YAW_RATE_RAD_S",
@@ -152,6 +158,7 @@ __all__ = [
     "ErrorStats",
     "Event",
     "FrameAck",
+    "FrameErrorEvent",
     "GpsBatch",
     "GpsSample",
     "GroundTruth",
@@ -187,6 +194,7 @@ __all__ = [
     "Problem",
     "ProblemItem",
     "Readiness",
+    "RejectedFrame",
     "Row3",
     "Row4",
     "Row6",

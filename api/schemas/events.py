@@ -49,6 +49,15 @@ class TrackingEvent(_Event):
     seq: int | None = Field(None, ge=0, description="frame at which the state changed")
 
 
+class FrameErrorEvent(_Event):
+    """An acknowledged frame its worker could not process (e.g. not decodable): the session goes on
+    without it, the trajectory leaves it out and the session lists it in ``rejected_frames``."""
+
+    type: Literal["frame_error"] = Field("frame_error", description="event type (also the SSE `event:` line)")
+    seq: int = Field(ge=0, description="the rejected frame's sequence number")
+    reason: str = Field(description="why the frame could not be processed")
+
+
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
@@ -57,4 +66,6 @@ class SessionEvent(_Event):
     detail: str | None = Field(None, description="why a session failed")
 
 
-Event = Annotated[PoseEvent | KeyframeEvent | TrackingEvent | SessionEvent, Field(discriminator="type")]
+Event = Annotated[
+    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SessionEvent, Field(discriminator="type")
+]

@@ -11,6 +11,10 @@ from api.schemas.common import (
     ResponseModel,
 )
 
+#: The largest frame seq: 2^53 - 1, so that every JSON parser (JavaScript's numbers are doubles) reads a
+#: seq exactly. Live frames come in increasing seq: a client numbers them 0, 1, 2, ...
+MAX_SEQ: Final = 2**53 - 1
+
 #: Multipart parts of ``PUT /v1/sessions/{id}/frames/{seq}`` by sensor (``image`` is the left camera).
 FRAME_PARTS: Final[dict[str, tuple[str, ...]]] = {
     "mono": ("image",),
@@ -26,7 +30,7 @@ class FrameAck(ResponseModel):
     """202 of ``PUT /v1/sessions/{id}/frames/{seq}``: the frame's bytes are fsynced and its row committed."""
 
     session_id: Id
-    seq: int = Field(ge=0, description="frame sequence number (the path's {seq})")
+    seq: int = Field(ge=0, le=MAX_SEQ, description="frame sequence number (the path's {seq})")
     t: float = Field(description="timestamp [s]")
     t_ns: int = Field(ge=0, description="timestamp [ns], exact")
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="content hash of the frame's parts")

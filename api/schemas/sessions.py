@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -196,13 +196,34 @@ class SessionCreate(RequestModel):
         return self
 
 
+#: ``Session.rejected_frames`` lists at most this many (the first in seq order); ``frames_rejected`` counts all.
+MAX_LISTED_REJECTED: Final = 100
+
+
+class RejectedFrame(ResponseModel):
+    """An acknowledged frame its worker could not process (also sent as a ``frame_error`` event)."""
+
+    seq: int = Field(ge=0, description="frame sequence number")
+    reason: str = Field(description="why the frame could not be processed")
+
+
 class Session(ResponseModel):
     """A session resource (``GET /v1/sessions/{id}``)."""
 
     id: Id
     state: SessionState = Field(description="open (accepts data) | closed | failed")
     setup: SessionCreate = Field(description="the sensor setup as created, defaults resolved")
-    frames: int = Field(ge=0, description="frames acknowledged so far")
+    frames: int = Field(ge=0, description="frames acknowledged so far (rejected ones included)")
+    frames_rejected: int = Field(
+        0,
+        ge=0,
+        description="acknowledged frames the worker could not process: left out of the trajectory",
+    )
+    rejected_frames: list[RejectedFrame] = Field(
+        default_factory=list,
+        max_length=MAX_LISTED_REJECTED,
+        description=f"the first {MAX_LISTED_REJECTED} rejected frames in seq order, with the reason",
+    )
     created_at: datetime = Field(description="creation time (UTC)")
     updated_at: datetime = Field(description="last change of the session's state (UTC)")
 

@@ -12,6 +12,8 @@
   (:class:`FrameOrderError`, HTTP 409).
 - Events go to a per-session :class:`EventLog` that outlives engine restarts; a restored engine re-emits
   the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID`` sees each once.
+  A ``frame_error`` event (a stored frame the worker could not process) is also recorded in the store
+  (``Store.reject_frame``), so the session lists its rejected frames after any restart.
 - Workers run below the API's priority (``worker.priority``: nice ``worker_nice``, a scheduling group of
   their own, SCHED_IDLE), so acknowledgements do not wait for a CPU behind SLAM. A batch upload's worker
   (its session id is its operation's) runs at ``batch_worker_nice`` (default 0): an upload is one job its
@@ -45,6 +47,7 @@ from slam_service.service.engine import (
     EngineStatus,
     Estimate,
     Event,
+    FrameErrorEvent,
     KeyframeMap,
     MapPoints,
     SessionEngine,
@@ -364,7 +367,7 @@ class SessionManager:
         config = record.setup.get("config")
         if config is not None and not isinstance(config, Mapping):
             raise SessionError(f"session {session_id!r}: stored config must be an object")
-        sink = self.events(session_id).append
+        sink = self._event_sink(session_id)
         engine: SessionEngine | None = None
         info: EngineInfo | None = None
         upto = -1
@@ -402,6 +405,21 @@ class SessionManager:
             self._live[session_id] = live
         log.info("session %s live (worker %s, restored up to seq %s)", session_id, info.pid, upto)
         return live
+
+    def _event_sink(self, session_id: str) -> Callable[[Event], bool]:
+        """Where the session's engine sends its events: the event log, after a frame error is recorded
+        as the frame's rejection (a replay's again is a no-op)."""
+        log_append = self.events(session_id).append
+
+        def sink(event: Event) -> bool:
+            if isinstance(event, FrameErrorEvent):
+                try:
+                    self.store.reject_frame(session_id, event.seq, event.message)
+                except StoreError as e:  # the event still reaches its subscribers
+                    log.warning("session %s: frame %d rejected, not recorded: %s", session_id, event.seq, e)
+            return log_append(event)
+
+        return sink
 
     def _snapshots_newest_first(self, session_id: str) -> list[SnapshotRecord]:
         return sorted(self.store.list_snapshots(session_id), key=lambda s: s.upto_seq, reverse=True)

@@ -71,10 +71,10 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
     messages = parse_sse(r.text)
     assert messages[0] == {"retry": "2000"}
     got = events_of(messages)
-    # the lost-before-any-map pose (1) and the frame error (7) have no schema form; ids are the engine's
+    # the lost-before-any-map pose (1) has no schema form; ids are the engine's
     assert [(e["id"], e["type"]) for e in got] == [
         (2, "pose"), (3, "tracking"), (4, "keyframe"), (5, "pose"),
-        (6, "tracking"), (8, "pose"), (9, "session"),
+        (6, "tracking"), (7, "frame_error"), (8, "pose"), (9, "session"),
     ]  # fmt: skip
     assert got[0] == {
         "id": 2,
@@ -91,6 +91,9 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
         "T_w_c": T[1].tolist(), "landmarks": 57,
     }  # fmt: skip
     assert got[4]["state"] == "weak" and got[4]["reason"] == "few PnP inliers"
+    assert got[5] == {
+        "id": 7, "type": "frame_error", "seq": 3, "reason": "frame seq 3: PipelineError: undecodable"
+    }  # fmt: skip
     assert got[-1] == {"id": 9, "type": "session", "state": "closed", "detail": "the session was deleted"}
     assert r.text.endswith("\n\n")
 
@@ -99,7 +102,7 @@ def test_events_map_the_engine_events_and_end_when_the_session_is_deleted(
 def test_events_resume_after_last_event_id(client: TestClient, fake: FakeResults) -> None:
     sid = create(client)
     fill(fake, sid)
-    for last, first_sent in [(0, 2), (2, 3), (4, 5), (6, 8), (8, 9), (100, 101)]:
+    for last, first_sent in [(0, 2), (2, 3), (4, 5), (6, 7), (7, 8), (8, 9), (100, 101)]:
         timer = delete_later(client, fake, sid) if last == 100 else None
         if timer is None:
             # end each stream with a state change instead of a deletion: closed, drained first

@@ -1,12 +1,11 @@
 """PUT /v1/sessions/{id}/frames/{seq} with TestClient: durable acknowledgement (read back through a second
 Store connection and compared with the bytes sent; content digest recomputed from its documented framing
-with hashlib), idempotent re-sends, 409 conflicts, every 4xx path, and the header sniffer of the pixel
-limit against Pillow's and OpenCV's readers (hypothesis), crafted headers and fuzzed bytes."""
+with hashlib), idempotent re-sends, 409 conflicts and every 4xx path (the image checks themselves:
+tests/io/test_image_check.py)."""
 
 from __future__ import annotations
 
 import hashlib
-import io
 import struct
 import zlib
 from collections.abc import Iterator
@@ -18,18 +17,13 @@ import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from PIL import Image
 
 from api.problems import PROBLEM_JSON
-from api.routes_frames import ImageHeaderError, image_header, jpeg_header, png_header
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.files import FrameStore
 from slam_service.service.store import SessionRecord
 
-FAST = settings(max_examples=200, deadline=None)
 W, H = 64, 48
 RNG = np.random.default_rng(7)
 
@@ -458,153 +452,3 @@ def test_a_failing_manager_does_not_lose_an_acknowledged_frame(tmp_path: Path) -
         assert r.status_code == 202 and r.json()["duplicate"] is False
         assert c.get(f"/v1/sessions/{sid}").json()["frames"] == 1
     assert ("frame", (sid, 0)) in hooks.calls
-
-
-# ------------------------------------------------------------------------------- header sniffing
-PIL_CHANNELS = {
-    "1": 1,
-    "L": 1,
-    "P": 1,
-    "I": 1,
-    "I;16": 1,
-    "I;16B": 1,
-    "LA": 2,
-    "RGB": 3,
-    "RGBA": 4,
-    "CMYK": 4,
-}
-
-
-@FAST
-@given(
-    h=st.integers(1, 200),
-    w=st.integers(1, 200),
-    channels=st.sampled_from([1, 3, 4]),
-    deep=st.booleans(),
-    seed=st.integers(0, 2**16),
-)
-def test_png_headers_match_pillow_and_opencv(h: int, w: int, channels: int, deep: bool, seed: int) -> None:
-    data = png(h, w, channels, np.uint16 if deep else np.uint8, seed)
-    header = image_header(data)
-    pil = Image.open(io.BytesIO(data))
-    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    assert decoded is not None
-    assert header.format == "png"
-    assert (header.width, header.height) == pil.size == (decoded.shape[1], decoded.shape[0])
-    assert header.channels == PIL_CHANNELS[pil.mode] == (1 if decoded.ndim == 2 else decoded.shape[2])
-    assert header.bit_depth == decoded.dtype.itemsize * 8
-
-
-@FAST
-@given(
-    h=st.integers(1, 200),
-    w=st.integers(1, 200),
-    grey=st.booleans(),
-    progressive=st.booleans(),
-    seed=st.integers(0, 2**16),
-)
-def test_jpeg_headers_match_pillow_and_opencv(
-    h: int, w: int, grey: bool, progressive: bool, seed: int
-) -> None:
-    data = jpeg(h, w, 1 if grey else 3, progressive, seed)
-    header = image_header(data)
-    pil = Image.open(io.BytesIO(data))
-    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    assert decoded is not None
-    assert header.format == "jpeg" and header.bit_depth == 8
-    assert (header.width, header.height) == pil.size == (decoded.shape[1], decoded.shape[0])
-    assert header.channels == PIL_CHANNELS[pil.mode]
-
-
-@pytest.mark.parametrize("mode", ["1", "L", "P", "LA", "RGB", "RGBA", "I;16"])
-def test_pillow_pngs_of_every_mode(mode: str) -> None:
-    img = Image.new(mode, (37, 21))
-    buf = io.BytesIO()
-    img.save(buf, "PNG")
-    header = png_header(buf.getvalue())
-    assert (header.width, header.height) == (37, 21)
-    assert header.channels == PIL_CHANNELS[mode]
-
-
-@pytest.mark.parametrize("mode", ["L", "RGB", "CMYK"])
-def test_pillow_jpegs_with_exif_icc_and_comments(mode: str) -> None:
-    img = Image.new(mode, (123, 45))
-    exif = Image.Exif()
-    exif[0x010F] = "slam-service test camera"  # Make
-    buf = io.BytesIO()
-    img.save(buf, "JPEG", exif=exif, icc_profile=b"\0" * 3000, comment=b"a comment segment", progressive=True)
-    data = buf.getvalue()
-    header = jpeg_header(data)
-    assert (header.width, header.height) == Image.open(io.BytesIO(data)).size == (123, 45)
-    assert header.channels == PIL_CHANNELS[mode]
-
-
-def test_a_jpeg_walk_is_bounded() -> None:
-    many = b"\xff\xe1\x00\x02" * 5000  # empty APP1 segments
-    with pytest.raises(ImageHeaderError, match="more than 4096 segments"):
-        jpeg_header(crafted_jpeg(10, 10, prefix=many))
-    long_fill = crafted_jpeg(10, 10).replace(b"\xff\xc0", b"\xff" * 1_000_000 + b"\xc0")
-    assert (jpeg_header(long_fill).width, jpeg_header(long_fill).height) == (10, 10)
-    with pytest.raises(ImageHeaderError, match="inside a marker"):
-        jpeg_header(b"\xff\xd8" + b"\xff" * 1000)
-
-
-def test_jpeg_fill_bytes_before_a_marker_are_skipped() -> None:
-    data = crafted_jpeg(640, 480, prefix=b"\xff\xe0\x00\x04ab")
-    filled = data.replace(b"\xff\xc0", b"\xff\xff\xff\xc0")
-    assert jpeg_header(filled) == jpeg_header(data)
-    assert (jpeg_header(data).width, jpeg_header(data).height) == (640, 480)
-
-
-@pytest.mark.parametrize(
-    ("data", "needle"),
-    [
-        (b"\x89PNG\r\n\x1a\n" + chunk(b"IEND", b""), "IHDR"),
-        (crafted_png(0, 10), "invalid"),
-        (crafted_png(10, 10, depth=16, colour=3), "colour type 3 with bit depth 16"),
-        (crafted_png(10, 10, depth=3, colour=0), "bit depth 3"),
-        (crafted_png(10, 10)[:29] + b"\0\0\0\0", "CRC"),
-        (crafted_png(10, 10)[:20], "truncated"),
-        (crafted_jpeg(10, 0), "DNL"),
-        (crafted_jpeg(0, 10), "width is 0"),
-        (crafted_jpeg(10, 10, components=2), "2 components"),
-        (b"\xff\xd8\xff\xda\x00\x02", "start of scan"),
-        (b"\xff\xd8\xff\xd9", "EOI"),
-        (b"\xff\xd8\x00\x00", "expected a marker"),
-        (b"\xff\xd8\xff\xe0\x00\x01", "invalid length"),
-        (b"\xff\xd8\xff\xe0\x00\x10abc", "ends at byte"),
-        (b"BM\x00\x00", "not a PNG or JPEG"),
-    ],
-)
-def test_malformed_headers_name_the_problem(data: bytes, needle: str) -> None:
-    with pytest.raises(ImageHeaderError, match=needle.replace("(", r"\(")):
-        image_header(data)
-
-
-@FAST
-@given(
-    prefix=st.sampled_from([b"", b"\x89PNG\r\n\x1a\n", b"\xff\xd8", b"\xff\xd8\xff"]),
-    tail=st.binary(max_size=80),
-)
-def test_arbitrary_bytes_give_a_header_or_a_header_error(prefix: bytes, tail: bytes) -> None:
-    try:
-        header = image_header(prefix + tail)
-    except ImageHeaderError:
-        return
-    assert header.width >= 1 and header.height >= 1
-
-
-@pytest.mark.parametrize(
-    "data", [png(h=17, w=29), jpeg(h=17, w=29), crafted_jpeg(29, 17, prefix=b"\xff\xfe\x00\x05abc")]
-)
-def test_every_truncation_before_the_size_fails_cleanly(data: bytes) -> None:
-    full = image_header(data)
-    outcomes = []
-    for n in range(len(data)):
-        try:
-            outcomes.append(image_header(data[:n]) == full)
-        except ImageHeaderError:
-            outcomes.append(False)
-    first_ok = outcomes.index(True) if True in outcomes else len(data)
-    assert all(outcomes[first_ok:])  # once the header is complete, every longer prefix reads the same
-    assert first_ok < 200  # the size is near the start: the sniffer never needs the pixels

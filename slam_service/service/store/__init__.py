@@ -22,7 +22,14 @@ from slam_service.service.store.errors import (
     StoreError,
     check_int,
 )
-from slam_service.service.store.frames import FramePart, FrameRecord, Frames, PutStatus, check_resend
+from slam_service.service.store.frames import (
+    FramePart,
+    FrameRecord,
+    Frames,
+    PutStatus,
+    RejectedFrame,
+    check_resend,
+)
 from slam_service.service.store.operations import DONE_STATES, OperationRecord, Operations, OperationState
 from slam_service.service.store.rows import ANY_OWNER, OwnerFilter
 from slam_service.service.store.samples import AppendResult, SampleLogs, Samples, SampleStream
@@ -57,6 +64,7 @@ __all__ = [
     "OperationState",
     "OwnerFilter",
     "PutStatus",
+    "RejectedFrame",
     "SampleStream",
     "Samples",
     "SessionRecord",

@@ -39,6 +39,14 @@ class FrameRecord:
     committed_ns: int = 0
 
 
+@dataclass(frozen=True)
+class RejectedFrame:
+    """A stored frame its worker could not process (``reason`` says why); the trajectory leaves it out."""
+
+    seq: int
+    reason: str
+
+
 def check_resend(stored: FrameRecord, new: FrameRecord) -> None:
     """Raise :class:`ConflictError` unless ``new`` is a re-send of ``stored`` (an idempotent PUT)."""
     problems = []
@@ -154,3 +162,34 @@ class Frames(Aggregate):
 
     def last_frame_seq(self, session_id: str) -> int | None:
         return self.db.rows("SELECT MAX(seq) FROM frames WHERE session_id = ?", (session_id,))[0][0]
+
+    # -- frames rejected by their worker ----------------------------------------------------------------
+
+    def reject_frame(self, session_id: str, seq: int, reason: str) -> bool:
+        """Record that stored frame ``seq`` could not be processed, and why (a replay records it again:
+        the first reason is kept). False when the frame is not stored (its session was deleted)."""
+        check_int(seq, "frame seq")
+        try:
+            with self.db.autocommit() as conn:
+                cur = conn.execute(
+                    "INSERT OR IGNORE INTO frame_rejections (session_id, seq, reason, rejected_ns) "
+                    "SELECT ?, ?, ?, ? WHERE EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND seq = ?)",
+                    (session_id, seq, str(reason), self.db.now(), session_id, seq),
+                )
+        except sqlite3.Error as e:
+            raise StoreError(
+                f"{self.db.path}: cannot record frame seq {seq} of session {session_id!r} as rejected: {e}"
+            ) from e
+        return cur.rowcount == 1 or self.find_frame(session_id, seq) is not None
+
+    def rejected_frames(self, session_id: str, *, limit: int | None = None) -> list[RejectedFrame]:
+        """The session's rejected frames in seq order (at most ``limit``)."""
+        lim = "" if limit is None else f" LIMIT {check_int(limit, 'limit')}"
+        rows = self.db.rows(
+            f"SELECT seq, reason FROM frame_rejections WHERE session_id = ? ORDER BY seq{lim}", (session_id,)
+        )
+        return [RejectedFrame(int(r["seq"]), str(r["reason"])) for r in rows]
+
+    def rejected_frame_count(self, session_id: str) -> int:
+        row = self.db.row("SELECT COUNT(*) FROM frame_rejections WHERE session_id = ?", (session_id,))
+        return 0 if row is None else int(row[0])

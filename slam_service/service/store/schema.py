@@ -1,6 +1,7 @@
 """The database schema: its tables, as migrations applied in order on open (DESIGN.md, "Process model").
 
-Tables: ``sessions``, ``frames`` (the index of the frame segments written by :mod:`..files`),
+Tables: ``sessions``, ``frames`` (the index of the frame segments written by :mod:`..files`) with
+``frame_rejections`` (stored frames their worker could not process),
 ``operations``, ``idempotency_keys``, ``api_keys`` (hashes only, see :mod:`...keys`), ``snapshots`` and
 the sample logs ``imu_samples`` / ``odometry_samples`` / ``gps_samples``, plus ``schema_migrations`` (one
 row per applied migration; the schema version is its largest ``version``).
@@ -123,9 +124,22 @@ _V2: Final = tuple(
     f"ALTER TABLE frames ADD COLUMN {p}_offset INTEGER NOT NULL DEFAULT 0" for p in FRAME_PARTS
 )
 
+# Frames acknowledged and then rejected by their worker (not decodable...): listed, never silently absent.
+_V3: Final = (
+    """CREATE TABLE frame_rejections (
+        session_id TEXT NOT NULL,
+        seq INTEGER NOT NULL,
+        reason TEXT NOT NULL,
+        rejected_ns INTEGER NOT NULL,
+        PRIMARY KEY (session_id, seq),
+        FOREIGN KEY (session_id, seq) REFERENCES frames (session_id, seq) ON DELETE CASCADE
+    ) STRICT, WITHOUT ROWID""",
+)
+
 MIGRATIONS: Final = (
     Migration(1, "initial schema", _V1),
     Migration(2, "frame parts as spans of a segment file", _V2),
+    Migration(3, "frames rejected by their worker", _V3),
 )
 SCHEMA_VERSION: Final = MIGRATIONS[-1].version
 
