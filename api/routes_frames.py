@@ -71,8 +71,8 @@ from api.schemas import (
     parse_timestamp,
 )
 from slam_service.io.image_check import ImageHeaderError, check_image, image_header
-from slam_service.service.files import FrameTimeConflict, PutResult
-from slam_service.service.store import FrameOrderConflict, NotFoundError
+from slam_service.service.files import PutResult
+from slam_service.service.store import FrameOrderConflict, FrameTimeConflict, NotFoundError
 
 PART_NAMES: Final = ("image", "right", "depth")
 _FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}

@@ -33,7 +33,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final, get_args
 
-from slam_service.io.timestamps import format_seconds
 from slam_service.messages import Frame, ImageRef, SensorKind
 from slam_service.service import segment
 from slam_service.service.store import (
@@ -43,6 +42,7 @@ from slam_service.service.store import (
     FrameOrderConflict,
     FramePart,
     FrameRecord,
+    FrameTimeConflict,
     OwnerFilter,
     PutStatus,
     SessionRecord,
@@ -182,24 +182,6 @@ class DataDir:
         return path
 
 
-class FrameTimeConflict(ConflictError):
-    """A new live frame whose timestamp is not after that of the frame before it in seq order (put with
-    ``in_order``): a live frame's timestamp must increase with seq, or the trajectory's times would repeat
-    or go backwards. Nothing was stored."""
-
-    def __init__(self, session_id: str, seq: int, t_ns: int, previous_seq: int, previous_t_ns: int) -> None:
-        super().__init__(
-            f"frame seq {seq} of session {session_id!r} has timestamp {format_seconds(t_ns)} s, not after "
-            f"seq {previous_seq}'s {format_seconds(previous_t_ns)} s: a live frame's timestamp must increase "
-            "with seq; nothing was stored"
-        )
-        self.session_id = session_id
-        self.seq = seq
-        self.t_ns = t_ns
-        self.previous_seq = previous_seq
-        self.previous_t_ns = previous_t_ns
-
-
 @dataclass(frozen=True)
 class PutResult:
     status: PutStatus  # "created" or "duplicate" (conflicts raise store.ConflictError)
@@ -299,7 +281,7 @@ class FrameStore:
         other content raises :class:`~.store.ConflictError` naming the session and seq. With ``in_order``
         (what a live stream must follow) a new seq below the session's largest stored one raises
         :class:`~.store.FrameOrderConflict`, and a new seq whose ``t_ns`` is not after that of the largest
-        stored seq :class:`FrameTimeConflict`; either stores nothing. A live stream's stored frames thus
+        stored seq :class:`~.store.FrameTimeConflict`; either stores nothing. A live stream's stored frames thus
         increase in seq and in time together, so the largest stored seq is the only one to compare with;
         a re-send of any stored seq is answered before either check, so it stays idempotent.
         """
@@ -330,11 +312,10 @@ class FrameStore:
             if stored is not None:  # a re-send: answer without writing anything
                 check_resend(stored, sent)
                 return PutResult("duplicate", stored, timings)
-            if in_order:  # refuse before writing anything; checked again by the insert
+            if in_order:  # refuse before writing anything; both are checked again by the insert
                 latest = self.store.last_frame_seq(session_id)
                 if latest is not None and seq < latest:
                     raise FrameOrderConflict(session_id, seq, latest)
-                # Race-free under the writer lock: every put of this session waits for it.
                 previous = None if latest is None else self.store.find_frame(session_id, latest)
                 if previous is not None and t_ns <= previous.t_ns:
                     raise FrameTimeConflict(session_id, seq, t_ns, previous.seq, previous.t_ns)

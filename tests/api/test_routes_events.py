@@ -219,11 +219,11 @@ def test_a_stream_ends_cleanly_once_told_the_service_is_stopping(tmp_path: Path,
         fill(fake, sid)
         reader = Reader(f"{srv.url}/v1/sessions/{sid}/events")
         reader.start()
-        reader.wait_for(lambda ms: len(events_of(ms)) == 6)
+        reader.wait_for(lambda ms: len(events_of(ms)) == 7)
         stopping.set()  # what the server's owner does before uvicorn waits for open responses
         reader.join(30)
         assert reader.ended == "clean"
         assert reader.messages[-1] == {
             "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
         }
-        assert [e["id"] for e in events_of(reader.messages)] == [2, 3, 4, 5, 6, 8]  # no session event
+        assert [e["id"] for e in events_of(reader.messages)] == [2, 3, 4, 5, 6, 7, 8]  # no session event

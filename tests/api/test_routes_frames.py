@@ -126,8 +126,9 @@ def new_session(c: TestClient, sensor: str = "mono") -> str:
     return str(r.json()["id"])
 
 
-def put(c: TestClient, sid: str, seq: int, files: dict[str, bytes], timestamp: str | None = "1.5") -> Any:
-    data = {} if timestamp is None else {"timestamp": timestamp}
+def put(c: TestClient, sid: str, seq: int, files: dict[str, bytes], timestamp: str | None = None) -> Any:
+    """PUT a frame; its timestamp defaults to ``seq + 1.5`` s (a live frame's stamp increases with seq)."""
+    data = {"timestamp": f"{seq + 1.5}" if timestamp is None else timestamp}
     return c.put(
         f"/v1/sessions/{sid}/frames/{seq}",
         files={k: (f"{k}.bin", v, "application/octet-stream") for k, v in files.items()},
@@ -212,7 +213,7 @@ def test_other_content_for_a_taken_seq_is_a_conflict(
     sid = new_session(client)
     parts = parts_for("mono")
     assert put(client, sid, 5, parts).status_code == 202
-    timestamp = change.pop("timestamp", "1.5")
+    timestamp = change.pop("timestamp", None)
     body = problem(put(client, sid, 5, {**parts, **change}, timestamp), 409)
     assert needle in body["detail"] and "seq 5" in body["detail"]
     # The stored frame is unchanged.

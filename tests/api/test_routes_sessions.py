@@ -110,10 +110,11 @@ def create(c: TestClient, sensor: str = "mono", key: str | None = None) -> dict[
     return body
 
 
-def png_frame() -> dict[str, Any]:
+def png_frame(seq: int = 0) -> dict[str, Any]:
+    """The multipart body of frame ``seq``, stamped ``seq + 0.5`` s (live stamps increase with seq)."""
     ok, buf = cv2.imencode(".png", np.zeros((48, 64), np.uint8))
     assert ok
-    return {"files": {"image": ("a.png", buf.tobytes(), "image/png")}, "data": {"timestamp": "0.5"}}
+    return {"files": {"image": ("a.png", buf.tobytes(), "image/png")}, "data": {"timestamp": f"{seq + 0.5}"}}
 
 
 # ---------------------------------------------------------------------------------------- create
@@ -203,7 +204,7 @@ def test_list_is_oldest_first_with_state_and_limit_filters(client: TestClient) -
 def test_frames_are_counted_in_the_resource(client: TestClient) -> None:
     sid = create(client)["id"]
     for seq in range(3):
-        assert client.put(f"/v1/sessions/{sid}/frames/{seq}", **png_frame()).status_code in (202,)
+        assert client.put(f"/v1/sessions/{sid}/frames/{seq}", **png_frame(seq)).status_code in (202,)
     assert client.get(f"/v1/sessions/{sid}").json()["frames"] == 3
     assert client.get("/v1/sessions").json()["sessions"][0]["frames"] == 3
 

@@ -37,8 +37,10 @@ from slam_service.service.files import (
 from slam_service.service.store import (
     ANY_OWNER,
     ConflictError,
+    FrameOrderConflict,
     FramePart,
     FrameRecord,
+    FrameTimeConflict,
     NotFoundError,
     StoreError,
 )
@@ -208,6 +210,22 @@ def test_put_frame_is_idempotent(fs: FrameStore) -> None:
     assert {p: (fs.data_dir.root / p).stat().st_mtime_ns for p in _frame_files(fs)} == files_before
     assert len(parse_segment(fs.data_dir.segment_path(s.id))) == 1
     assert fs.read_frame(s.id, 5).parts == parts
+
+
+def test_put_frame_in_order_refuses_a_lower_seq_or_a_stamp_not_later_before_writing(fs: FrameStore) -> None:
+    s = fs.store.create_session("mono", {}, owner_key_id=None)
+    assert fs.put_frame(s.id, 1, 1_000_000_000, {"image": PNG + b"1"}, in_order=True).status == "created"
+    segment_before = fs.data_dir.segment_path(s.id).read_bytes()
+    for t_ns in (500_000_000, 1_000_000_000):  # backwards; the same stamp
+        with pytest.raises(FrameTimeConflict, match=r"seq 2 .* not after seq 1's 1\.000000000 s"):
+            fs.put_frame(s.id, 2, t_ns, {"image": PNG + b"2"}, in_order=True)
+    with pytest.raises(FrameOrderConflict):
+        fs.put_frame(s.id, 0, 2_000_000_000, {"image": PNG + b"0"}, in_order=True)
+    # refused before a byte was written: the segment is as it was
+    assert fs.data_dir.segment_path(s.id).read_bytes() == segment_before
+    assert fs.put_frame(s.id, 1, 1_000_000_000, {"image": PNG + b"1"}, in_order=True).status == "duplicate"
+    assert fs.put_frame(s.id, 2, 1_000_000_001, {"image": PNG + b"2"}, in_order=True).status == "created"
+    assert [f.t_ns for f in fs.store.list_frames(s.id)] == [1_000_000_000, 1_000_000_001]
 
 
 def test_put_frame_input_errors(fs: FrameStore) -> None:

@@ -18,6 +18,7 @@ from slam_service.service.store.database import Database
 from slam_service.service.store.errors import (
     ConflictError,
     FrameOrderConflict,
+    FrameTimeConflict,
     NotFoundError,
     StoreError,
     check_int,
@@ -58,6 +59,7 @@ __all__ = [
     "FrameOrderConflict",
     "FramePart",
     "FrameRecord",
+    "FrameTimeConflict",
     "Migration",
     "NotFoundError",
     "OperationRecord",

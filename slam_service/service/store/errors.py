@@ -6,6 +6,8 @@ from typing import Any, Final
 
 import numpy as np
 
+from slam_service.io.timestamps import format_seconds
+
 INT64_MAX: Final = 2**63 - 1
 
 
@@ -33,6 +35,24 @@ class FrameOrderConflict(ConflictError):
         self.session_id = session_id
         self.seq = seq
         self.latest_seq = latest_seq
+
+
+class FrameTimeConflict(ConflictError):
+    """A new frame whose timestamp is not after that of the session's latest stored seq, put with
+    ``in_order``: a live frame's timestamp must increase with seq, or the trajectory's times would repeat
+    or go backwards. Nothing was stored."""
+
+    def __init__(self, session_id: str, seq: int, t_ns: int, previous_seq: int, previous_t_ns: int) -> None:
+        super().__init__(
+            f"frame seq {seq} of session {session_id!r} has timestamp {format_seconds(t_ns)} s, not after "
+            f"seq {previous_seq}'s {format_seconds(previous_t_ns)} s: a live frame's timestamp must increase "
+            "with seq; nothing was stored"
+        )
+        self.session_id = session_id
+        self.seq = seq
+        self.t_ns = t_ns
+        self.previous_seq = previous_seq
+        self.previous_t_ns = previous_t_ns
 
 
 def check_int(value: Any, what: str, lo: int = 0, hi: int = INT64_MAX) -> int:

@@ -11,6 +11,7 @@ from slam_service.service.store.database import Aggregate
 from slam_service.service.store.errors import (
     ConflictError,
     FrameOrderConflict,
+    FrameTimeConflict,
     NotFoundError,
     StoreError,
     check_int,
@@ -97,7 +98,8 @@ class Frames(Aggregate):
 
         Same content at a taken seq -> ``("duplicate", stored)``; other content -> :class:`ConflictError`.
         With ``in_order`` a new seq below the session's largest stored seq raises :class:`FrameOrderConflict`
-        (checked by the insert itself, so concurrent puts of one session commit in increasing seq order).
+        and a ``t_ns`` not after that seq's :class:`FrameTimeConflict` (both checked by the insert itself, so
+        concurrent puts of one session commit in increasing seq and time order).
         The insert is one autocommit statement (``Database.autocommit``, which fills ``timings``).
         ``sync=False`` commits without the WAL fsync, for a frame whose segment record is already durable
         and re-indexed by recovery (segment.py).
@@ -111,19 +113,39 @@ class Frames(Aggregate):
         cols = [frame.parts.get(p) for p in FRAME_PARTS]
         values = [v for c in cols for v in ((None, None, 0) if c is None else (c.path, c.size, c.offset))]
         taken = "seq >= ?" if in_order else "seq = ?"
+        sid = frame.session_id
+        # In order, the latest stored seq's stamp must also be before this one (the primary key finds it).
+        later = (
+            "AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND t_ns >= ? "
+            "AND seq = (SELECT MAX(seq) FROM frames WHERE session_id = ?))"
+            if in_order
+            else ""
+        )
+        later_args = (sid, frame.t_ns, sid) if in_order else ()
         names = ", ".join(f"{p}_path, {p}_bytes, {p}_offset" for p in FRAME_PARTS)
         sql = (
             f"INSERT INTO frames (session_id, seq, t_ns, sha256, {names}, committed_ns) "
             f"SELECT ?, ?, ?, ?, {', '.join('?' * 3 * len(FRAME_PARTS))}, ? "
             "WHERE EXISTS (SELECT 1 FROM sessions WHERE id = ? AND state = 'open') "
-            f"AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND {taken})"
+            f"AND NOT EXISTS (SELECT 1 FROM frames WHERE session_id = ? AND {taken}) {later}"
         )
-        sid = frame.session_id
         try:
             with self.db.autocommit(sync=sync, timings=timings) as conn:
                 now = frame.committed_ns or self.db.now()
                 cur = conn.execute(
-                    sql, (sid, frame.seq, frame.t_ns, frame.sha256, *values, now, sid, sid, frame.seq)
+                    sql,
+                    (
+                        sid,
+                        frame.seq,
+                        frame.t_ns,
+                        frame.sha256,
+                        *values,
+                        now,
+                        sid,
+                        sid,
+                        frame.seq,
+                        *later_args,
+                    ),
                 )
         except sqlite3.Error as e:
             raise StoreError(
@@ -142,6 +164,9 @@ class Frames(Aggregate):
         latest = self.last_frame_seq(sid)
         if in_order and latest is not None and frame.seq < latest:
             raise FrameOrderConflict(sid, frame.seq, latest)
+        previous = None if latest is None or not in_order else self.find_frame(sid, latest)
+        if previous is not None and frame.t_ns <= previous.t_ns:
+            raise FrameTimeConflict(sid, frame.seq, frame.t_ns, previous.seq, previous.t_ns)
         raise StoreError(
             f"frame seq {frame.seq} of session {sid!r} was not stored (a concurrent change); retry"
         )

@@ -32,6 +32,7 @@ def test_wal_mode_and_pragmas_are_set(db: Database) -> None:
         "schema_migrations",
         "sessions",
         "frames",
+        "frame_rejections",
         "operations",
         "idempotency_keys",
         "api_keys",
