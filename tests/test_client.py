@@ -39,7 +39,7 @@ import pytest
 
 from api.routes_results import results_router
 from api.routes_uploads import RunnerOptions, configure_uploads, uploads_router
-from api.schemas import KeyframeEvent, Operation, PoseEvent, SessionEvent, TrackingEvent
+from api.schemas import FrameErrorEvent, KeyframeEvent, Operation, PoseEvent, SessionEvent, TrackingEvent
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.client import ClientError, RawEvent, SlamClient, format_timestamp
@@ -114,10 +114,11 @@ def test_server_sent_events_are_parsed_and_resumed_with_last_event_id() -> None:
     )
     second = (
         f"id: 3\nevent: keyframe\ndata: {json.dumps({'id': 3, 'type': 'keyframe', 'kf_id': 0, 'seq': 1, 't': 1.0, 'T_w_c': T, 'landmarks': 5})}\n\n"
-        "id: 4\nevent: novelty\ndata: {}\n\n"
+        'id: 4\nevent: frame_error\ndata: {"id": 4, "type": "frame_error", "seq": 2, "reason": "not decodable"}\n\n'
+        "id: 5\nevent: novelty\ndata: {}\n\n"
     )  # ends without a session event: the service stopped; the client resumes
     last = (
-        'id: 5\nevent: session\ndata: {"id": 5, "type": "session", "state": "closed"}\n\nid: 6\ndata: {}\n\n'
+        'id: 6\nevent: session\ndata: {"id": 6, "type": "session", "state": "closed"}\n\nid: 7\ndata: {}\n\n'
     )
     seen: list[str | None] = []
 
@@ -134,13 +135,17 @@ def test_server_sent_events_are_parsed_and_resumed_with_last_event_id() -> None:
         return httpx.Response(200, content=body.encode(), headers={"content-type": "text/event-stream"})
 
     events = list(mock_client(handler).events("s1"))
-    assert seen == [None, "2", "4"]  # resumed after the last event received, each time
+    assert seen == [None, "2", "5"]  # resumed after the last event received, each time
     assert isinstance(events[0], PoseEvent) and events[0].seq == 0
     assert isinstance(events[1], TrackingEvent) and events[1].state == "weak"  # data lines joined
     assert isinstance(events[2], KeyframeEvent) and events[2].landmarks == 5
-    assert events[3] == RawEvent(4, "novelty", "{}")
-    assert isinstance(events[4], SessionEvent) and events[4].state == "closed"
-    assert len(events) == 5  # nothing after the session event
+    assert isinstance(events[3], FrameErrorEvent) and (events[3].seq, events[3].reason) == (
+        2,
+        "not decodable",
+    )
+    assert events[4] == RawEvent(5, "novelty", "{}")
+    assert isinstance(events[5], SessionEvent) and events[5].state == "closed"
+    assert len(events) == 6  # nothing after the session event
 
 
 def test_timestamps_are_sent_exactly() -> None:

@@ -15,7 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api.problems import PROBLEM_JSON
-from api.schemas import SessionCreate
+from api.schemas import MAX_LISTED_REJECTED, SessionCreate
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.store import ConflictError, SessionRecord
@@ -207,6 +207,25 @@ def test_frames_are_counted_in_the_resource(client: TestClient) -> None:
         assert client.put(f"/v1/sessions/{sid}/frames/{seq}", **png_frame(seq)).status_code in (202,)
     assert client.get(f"/v1/sessions/{sid}").json()["frames"] == 3
     assert client.get("/v1/sessions").json()["sessions"][0]["frames"] == 3
+
+
+def test_frames_rejected_by_the_worker_are_counted_and_listed(client: TestClient) -> None:
+    sid = create(client)["id"]
+    fresh = client.get(f"/v1/sessions/{sid}").json()
+    assert (fresh["frames_rejected"], fresh["rejected_frames"]) == (0, [])
+    n = MAX_LISTED_REJECTED + 3
+    for seq in range(n + 1):
+        assert client.put(f"/v1/sessions/{sid}/frames/{seq}", **png_frame(seq)).status_code == 202
+    store = service(client).store
+    for seq in reversed(range(1, n + 1)):  # what the session manager records of each frame_error event
+        assert store.reject_frame(sid, seq, f"frame seq {seq}: not a decodable image")
+    body = client.get(f"/v1/sessions/{sid}").json()
+    assert body["frames"] == n + 1 and body["frames_rejected"] == n  # rejected frames stay counted
+    listed = body["rejected_frames"]
+    assert [r["seq"] for r in listed] == list(range(1, MAX_LISTED_REJECTED + 1))  # the first, in seq order
+    assert listed[0] == {"seq": 1, "reason": "frame seq 1: not a decodable image"}
+    (item,) = client.get("/v1/sessions").json()["sessions"]
+    assert item["frames_rejected"] == n and item["rejected_frames"] == listed
 
 
 @pytest.mark.parametrize(

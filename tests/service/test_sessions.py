@@ -31,6 +31,7 @@ from slam_service.service.engine import (
     Estimate,
     Event,
     EventSink,
+    FrameErrorEvent,
     KeyframeMap,
     MapPoints,
     PoseEvent,
@@ -47,7 +48,13 @@ from slam_service.service.sessions import (
     SessionFailedError,
     SessionManager,
 )
-from slam_service.service.store import ConflictError, FrameOrderConflict, NotFoundError
+from slam_service.service.store import (
+    ConflictError,
+    FrameOrderConflict,
+    NotFoundError,
+    RejectedFrame,
+    StoreError,
+)
 from slam_service.service.worker import LocalProcessEngine
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -90,11 +97,14 @@ class FakeEngine:
         return EngineInfo(session_id, 1234, "rgbd", (), upto)
 
     def _process(self, seq: int) -> None:
-        rec = self.frames.store.get_frame(self.session_id, seq)
+        stored = self.frames.read_frame(self.session_id, seq)
         self.processed.append(seq)
         self._event_id += 1
+        event: Event = PoseEvent(self._event_id, seq, stored.record.t_ns, "ok", "fake", None, 0)
+        if stored.parts["image"].startswith(b"undecodable"):  # as the worker reports a frame it cannot decode
+            event = FrameErrorEvent(self._event_id, seq, f"frame seq {seq}: fake: not a decodable image")
         if self._sink is not None:
-            self._sink(PoseEvent(self._event_id, seq, rec.t_ns, "ok", "fake", None, 0))
+            self._sink(event)
 
     def _check(self) -> None:
         if not self._alive:
@@ -361,6 +371,41 @@ def test_a_dead_worker_is_restored_from_its_snapshot_and_the_later_frames(frames
     assert made[2].processed == list(range(9))
     ids = [e.id for e in m.events("a").after(0)]
     assert ids == list(range(1, 10))  # every event exactly once across three engines
+
+
+def test_a_frame_its_engine_cannot_process_is_recorded_as_rejected_once(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0)
+    assert (
+        m.put_frame("a", 1, 2_000_000, {"image": b"undecodable 1", "depth": b"depth 1"}).status == "created"
+    )
+    _put(m, "a", 2)
+    reason = "frame seq 1: fake: not a decodable image"
+    assert frames.store.rejected_frames("a") == [RejectedFrame(1, reason)]
+    errors = [e for e in m.events("a").after(0) if isinstance(e, FrameErrorEvent)]
+    assert [(e.id, e.seq, e.message) for e in errors] == [(2, 1, reason)]
+    # a restart replays the frame and its error: recorded once, in the event log once
+    made[0].kill()
+    assert m.maintain().restarted == ["a"]
+    assert made[1].processed == [0, 1, 2]
+    assert frames.store.rejected_frame_count("a") == 1 and frames.store.frame_count("a") == 3
+    assert [e.id for e in m.events("a").after(0)] == [1, 2, 3]
+
+
+def test_a_rejection_the_store_cannot_record_still_reaches_the_event_log(
+    frames: FrameStore, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(session_id: str, seq: int, reason: str) -> bool:
+        raise StoreError("database is locked")
+
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    monkeypatch.setattr(frames.store, "reject_frame", refuse)
+    with caplog.at_level(logging.WARNING, logger="slam_service.service.sessions"):
+        m.put_frame("a", 0, 1_000_000, {"image": b"undecodable 0", "depth": b"depth 0"})
+    assert [e.kind for e in m.events("a").after(0)] == ["frame_error"]
+    assert "frame 0 rejected, not recorded: database is locked" in caplog.text
 
 
 def test_a_session_whose_worker_keeps_dying_fails(frames: FrameStore) -> None:
