@@ -20,7 +20,8 @@ without a WAL fsync of its own: files.py), and the storing thread's ``store.cpu`
 ``store.runqueue`` wait for a CPU), ``handoff`` (inside ``store``: queueing the frame for its worker,
 never a wait on the worker) and ``app``, the whole handler.
 
-Each request crosses to a thread once (storing and the hand-over run in one ``asyncio.to_thread`` call)
+Each request crosses to a thread once (storing and the hand-over run in one ``asyncio.to_thread`` call;
+a frame over 1 MiB crosses first for its image check, whose walk would stall the event loop)
 and the session's sensor and setup are looked up once per session and caller, not per frame: every
 crossing is a wake-up that can wait for a CPU and for the GIL, which is what the slowest
 acknowledgements wait for when SLAM workers share the cores (``benchmarks/bench_service.py``). A
@@ -77,6 +78,9 @@ from slam_service.service.store import FrameOrderConflict, FrameTimeConflict, No
 PART_NAMES: Final = ("image", "right", "depth")
 _FORM_LIMITS: Final = {"max_files": 8, "max_fields": 8, "max_part_size": 1024}
 _MULTIPART: Final = "multipart/form-data"
+# Frames up to this size are checked on the event loop: the whole-file walk of 1 MiB takes about 2 ms
+# (a 640x480 noise PNG, 0.92 MB: 1.9 ms; 1920x1080, 6.2 MB: 8 ms), less than a thread crossing can wait.
+_CHECK_ON_LOOP_BYTES: Final = 1 << 20
 
 
 # ------------------------------------------------------------------------------------ server timing
@@ -337,7 +341,10 @@ async def put_frame(
     finally:
         await form.close()
     timing.mark("form")
-    check_images(frame.parts, setup, state.settings.max_image_pixels)
+    if sum(map(len, frame.parts.values())) <= _CHECK_ON_LOOP_BYTES:
+        check_images(frame.parts, setup, state.settings.max_image_pixels)
+    else:  # a walk of megabytes would stall every other request: worth a second thread crossing
+        await asyncio.to_thread(check_images, frame.parts, setup, state.settings.max_image_pixels)
     timing.mark("check")
 
     def store_and_hand_over() -> tuple[PutResult, float | None]:

@@ -150,6 +150,25 @@ def test_an_image_that_is_not_whole_is_a_422_naming_the_part(
     assert stored_seqs(client, sid) == []  # nothing acknowledged, nothing stored
 
 
+def test_a_frame_over_a_mebibyte_is_checked_whole_too(client: TestClient) -> None:
+    # over 1 MiB the check runs in a thread (api.routes_frames): the same 422, the same 202
+    side = 1100
+    big = cv2.imencode(".png", np.random.default_rng(5).integers(0, 255, (side, side), dtype=np.uint8))[1]
+    data = big.tobytes()
+    assert len(data) > 1 << 20
+    cam = {
+        **CAMERA,
+        "width": side,
+        "height": side,
+        "intrinsics": {"fu": 800.0, "fv": 800.0, "cu": 550.0, "cv": 550.0},
+    }
+    sid = new_session(client, {"sensor": "mono", "cameras": [cam]})
+    body = problem(put(client, sid, 0, {"image": data[: len(data) - 5000]}, "1.0"), 422)
+    assert [e["loc"] for e in body["errors"]] == [["body", "image"]] and "PNG truncated" in body["detail"]
+    assert stored_seqs(client, sid) == []
+    assert put(client, sid, 0, {"image": data}, "1.0").status_code == 202
+
+
 # ------------------------------------------------------------------- timestamps must increase with seq
 def test_a_repeated_or_earlier_timestamp_is_a_409_naming_both_stamps(client: TestClient) -> None:
     sid = new_session(client, MONO)
