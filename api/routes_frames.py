@@ -267,6 +267,7 @@ _BODY_DOC: Final = {
 
 
 _CANONICAL_SEQ: Final = re.compile(r"0|[1-9][0-9]*")
+_SEQ_DIGITS: Final = len(str(MAX_SEQ))
 
 
 def _canonical_seq(value: object) -> object:
@@ -276,6 +277,11 @@ def _canonical_seq(value: object) -> object:
         raise SchemaError(
             f"seq {value!r} is not a frame sequence number: decimal digits 0 to {MAX_SEQ} (2^53 - 1) without "
             "sign, spaces, leading zeros or a fraction"
+        )
+    # Past 4300 digits pydantic's own error ("exceeded maximum size") names no limit.
+    if isinstance(value, str) and len(value) > _SEQ_DIGITS:
+        raise SchemaError(
+            f"seq of {len(value)} digits ({value[:20]}...) must be less than or equal to {MAX_SEQ} (2^53 - 1)"
         )
     return value
 

@@ -206,10 +206,14 @@ SEQ_CASES = [
     ("0x5", "'0x5'"),
     (str(2**53), "less than or equal to 9007199254740991"),
     (str(2**63 - 1), "less than or equal to 9007199254740991"),
+    (
+        "9" * 5000,
+        "seq of 5000 digits (99999999999999999999...) must be less than or equal to 9007199254740991",
+    ),
 ]
 
 
-@pytest.mark.parametrize(("seq", "needle"), SEQ_CASES, ids=[c[0] for c in SEQ_CASES])
+@pytest.mark.parametrize(("seq", "needle"), SEQ_CASES, ids=[c[0][:20] for c in SEQ_CASES])
 def test_a_seq_out_of_range_or_not_canonical_is_a_422_naming_seq(
     client: TestClient, seq: str, needle: str
 ) -> None:
