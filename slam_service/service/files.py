@@ -42,6 +42,7 @@ from slam_service.service.store import (
     FrameOrderConflict,
     FramePart,
     FrameRecord,
+    FrameTimeConflict,
     OwnerFilter,
     PutStatus,
     SessionRecord,
@@ -277,9 +278,12 @@ class FrameStore:
         """Store a frame durably; idempotent per seq (module docstring).
 
         Returns ``created`` or ``duplicate`` (same seq, same t_ns and bytes again: no effect); a seq taken by
-        other content raises :class:`~.store.ConflictError` naming the session and seq. With ``in_order`` a
-        new seq below the session's largest stored one raises :class:`~.store.FrameOrderConflict` (and
-        stores nothing): what a live stream must follow.
+        other content raises :class:`~.store.ConflictError` naming the session and seq. With ``in_order``
+        (what a live stream must follow) a new seq below the session's largest stored one raises
+        :class:`~.store.FrameOrderConflict`, and a new seq whose ``t_ns`` is not after that of the largest
+        stored seq :class:`~.store.FrameTimeConflict`; either stores nothing. A live stream's stored frames thus
+        increase in seq and in time together, so the largest stored seq is the only one to compare with;
+        a re-send of any stored seq is answered before either check, so it stays idempotent.
         """
         clock = ThreadClock()
         seq = check_int(seq, "frame seq")
@@ -308,10 +312,13 @@ class FrameStore:
             if stored is not None:  # a re-send: answer without writing anything
                 check_resend(stored, sent)
                 return PutResult("duplicate", stored, timings)
-            if in_order:  # refuse before writing anything; checked again by the insert
+            if in_order:  # refuse before writing anything; both are checked again by the insert
                 latest = self.store.last_frame_seq(session_id)
                 if latest is not None and seq < latest:
                     raise FrameOrderConflict(session_id, seq, latest)
+                previous = None if latest is None else self.store.find_frame(session_id, latest)
+                if previous is not None and t_ns <= previous.t_ns:
+                    raise FrameTimeConflict(session_id, seq, t_ns, previous.seq, previous.t_ns)
             try:
                 fd = self._open_segment(session_id, path)
             except OSError as e:

@@ -18,11 +18,19 @@ from slam_service.service.store.database import Database
 from slam_service.service.store.errors import (
     ConflictError,
     FrameOrderConflict,
+    FrameTimeConflict,
     NotFoundError,
     StoreError,
     check_int,
 )
-from slam_service.service.store.frames import FramePart, FrameRecord, Frames, PutStatus, check_resend
+from slam_service.service.store.frames import (
+    FramePart,
+    FrameRecord,
+    Frames,
+    PutStatus,
+    RejectedFrame,
+    check_resend,
+)
 from slam_service.service.store.operations import DONE_STATES, OperationRecord, Operations, OperationState
 from slam_service.service.store.rows import ANY_OWNER, OwnerFilter
 from slam_service.service.store.samples import AppendResult, SampleLogs, Samples, SampleStream
@@ -51,12 +59,14 @@ __all__ = [
     "FrameOrderConflict",
     "FramePart",
     "FrameRecord",
+    "FrameTimeConflict",
     "Migration",
     "NotFoundError",
     "OperationRecord",
     "OperationState",
     "OwnerFilter",
     "PutStatus",
+    "RejectedFrame",
     "SampleStream",
     "Samples",
     "SessionRecord",
