@@ -1,8 +1,7 @@
-"""Monocular tracking: KLT feature tracks from frame to frame, two-view
-initialisation, RANSAC PnP against the tracked landmarks, and new landmarks triangulated from tracks
-once their rays differ enough (notes 7.2 PnP, 7.2.1 RANSAC with errata 13, 7.3 triangulation: DLT +
-refinement in ``geometry/triangulation.py``, each point checked for parallax, cheirality and
-reprojection error).
+"""Monocular tracking (notes 7.2 PnP, 7.2.1 RANSAC with errata 13, 7.3 triangulation): the
+:class:`MonoTracker` state machine, initialising -> tracking -> lost -> re-initialising; the steps it
+calls live in ``frontend/tracks.py`` (the track set), ``frontend/initial_map.py`` (the reference frame
+and the initial map) and ``frontend/candidates.py`` (candidates checked and triangulated).
 
 Every feature point the tracker follows is a *track*: a landmark track (its landmark is in the map)
 or a candidate track (started at a keyframe's feature, no landmark yet). Each frame, pyramidal KLT with
@@ -29,14 +28,19 @@ baseline of the motion model's speed, so the run stays in one world frame at abo
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
-
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from slam_service.config import TrackingConfig
+from slam_service.frontend.candidates import check_candidates, triangulate_candidates
+from slam_service.frontend.initial_map import (
+    InitState,
+    build_initial_map,
+    initial_scale,
+    next_attempt,
+    strongest_points,
+)
 from slam_service.frontend.initialization import (
     InitStatus,
     initialize_two_view,
@@ -45,68 +49,17 @@ from slam_service.frontend.initialization import (
 from slam_service.frontend.local_map import KeyframeRecord
 from slam_service.frontend.matching import track_klt
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
+from slam_service.frontend.tracks import Tracks, features_at, free_features, median_depth, predict_pixels
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_exp, se3_inverse, se3_log
-from slam_service.geometry.triangulation import TriangulationStatus, triangulate
 from slam_service.messages import KeyframeMsg, TrackingState
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
 
 
 class MonoTrackingError(ValueError):
     """A frame monocular tracking cannot use (the message names the frame and the field)."""
-
-
-@dataclass
-class _Tracks:
-    """Points followed from frame to frame (one row each): pixel in the last frame, landmark id (-1 for a
-    candidate), and for candidates the keyframe they started at, their pixel there and descriptor."""
-
-    uv: FloatArray
-    lm: IntArray
-    kf0: IntArray
-    uv0: FloatArray
-    desc: NDArray
-    uid: IntArray
-
-    @staticmethod
-    def empty(dim: int, dtype: type) -> _Tracks:
-        z = np.zeros(0, np.int64)
-        return _Tracks(np.zeros((0, 2)), z, z.copy(), np.zeros((0, 2)), np.zeros((0, dim), dtype), z.copy())
-
-    def __len__(self) -> int:
-        return int(self.lm.shape[0])
-
-    def take(self, idx: NDArray) -> _Tracks:
-        return _Tracks(
-            self.uv[idx], self.lm[idx], self.kf0[idx], self.uv0[idx], self.desc[idx], self.uid[idx]
-        )
-
-    def concat(self, other: _Tracks) -> _Tracks:
-        return _Tracks(
-            np.concatenate([self.uv, other.uv]),
-            np.concatenate([self.lm, other.lm]),
-            np.concatenate([self.kf0, other.kf0]),
-            np.concatenate([self.uv0, other.uv0]),
-            np.concatenate([self.desc, other.desc]),
-            np.concatenate([self.uid, other.uid]),
-        )
-
-
-@dataclass
-class _InitState:
-    """The reference frame of an initialisation and its features' KLT tracks since then."""
-
-    ref: FrameObservation
-    uv: FloatArray  # (N, 2) in the last frame, NaN once lost
-    frames: list[tuple[int, int, FloatArray]] = field(default_factory=list)  # (seq, t_ns, uv) after ref
-    next_attempt: int = 1  # frames after ref before the next two-view attempt
-
-
-def _skew(t: FloatArray) -> FloatArray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
 
 
 class MonoTracker(Tracker):
@@ -123,9 +76,9 @@ class MonoTracker(Tracker):
         self.init_options = self.config.mono.init
         self._desc_dim = 32 if binary else 128
         self._desc_dtype: type = np.uint8 if binary else np.float32
-        self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
+        self._tracks = Tracks.empty(self._desc_dim, self._desc_dtype)
         self._next_uid = 0
-        self._init: _InitState | None = None
+        self._init: InitState | None = None
         self._prev_image: NDArray[np.uint8] | None = None
         self._ref_T_w_c = np.eye(4)
         self._reinit_speed: float | None = None  # step length [map units / frame] carried over a loss
@@ -175,25 +128,14 @@ class MonoTracker(Tracker):
         self._last_T_w_c = None
         self._velocity = np.eye(4)
         self._init = None
-        self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
+        self._tracks = Tracks.empty(self._desc_dim, self._desc_dtype)
         self._cand_obs = {}
 
     def _try_initialise(self, obs: FrameObservation) -> TrackingResult:
         st, opt, cfg = self._init, self.init_options, self.config
         if st is None or self._prev_image is None:
             return self._new_reference(obs)
-        alive = np.flatnonzero(np.isfinite(st.uv[:, 0]))
-        uv1, ok = track_klt(
-            self._prev_image,
-            obs.image,  # type: ignore[arg-type]
-            st.uv[alive],
-            window=cfg.mono.klt_window_px,
-            levels=cfg.mono.klt_levels,
-            fb_threshold=cfg.mono.klt_fb_threshold_px,
-        )
-        st.uv[:] = np.nan
-        st.uv[alive[ok]] = uv1[ok]
-        alive = alive[ok]
+        alive = st.follow(self._prev_image, obs.image, cfg.mono)  # type: ignore[arg-type]
         if len(alive) < 2 * opt.min_points or len(st.frames) >= cfg.mono.max_init_frames:
             # the view changed too much for the reference (or never gave parallax): start again here
             return self._new_reference(obs, f"{len(alive)} tracks left of the reference frame")
@@ -208,18 +150,9 @@ class MonoTracker(Tracker):
         if not init.success or init.T_c1_c0 is None:
             p = init.median_parallax_deg
             if init.status == InitStatus.LOW_PARALLAX and p > 0.0:
-                # parallax grows about linearly with the baseline: try again when it should be enough
-                # (a two-view attempt costs far more than tracking a frame)
-                st.next_attempt = math.ceil(
-                    len(st.frames) * min(max(opt.min_median_parallax_deg / p, 1.1), 2.0)
-                )
+                st.next_attempt = next_attempt(len(st.frames), p, opt.min_median_parallax_deg)
             return self._lost(obs, f"initialising: {init.reason}")
-        sel, points = alive[init.indices], init.points
-        cap = cfg.mono.init_max_points
-        if cap and len(sel) > cap:
-            # the lowest feature indices: the strongest of each image cell, so the kept points stay spread
-            keep = np.sort(np.argsort(sel, kind="stable")[:cap])
-            sel, points = sel[keep], points[keep]
+        sel, points = strongest_points(alive[init.indices], init.points, cfg.mono.init_max_points)
         return self._create_initial_map(obs, sel, points, init.T_c1_c0)
 
     def _new_reference(self, obs: FrameObservation, why: str = "") -> TrackingResult:
@@ -231,7 +164,7 @@ class MonoTracker(Tracker):
             seq, T, v = self._anchor
             self._ref_T_w_c = T @ np.linalg.matrix_power(v, max(obs.seq - seq, 0))
         # every feature is tracked until the two-view initialisation (``init_max_points`` bounds the map)
-        self._init = _InitState(obs, obs.features.uv.copy())
+        self._init = InitState(obs, obs.features.uv.copy())
         return self._lost(obs, "initialising: reference frame" + (f" ({why})" if why else ""))
 
     def _create_initial_map(
@@ -241,63 +174,28 @@ class MonoTracker(Tracker):
         the frames in between localised by PnP, and the tracks that go on from here."""
         st = self._init
         assert st is not None
-        ref = st.ref
-        frames = max(obs.seq - ref.seq, 1)
-        s = 1.0  # the first map keeps the initialiser's scale (median depth 1)
-        if self._reinit_speed is not None:
-            # after a loss: the baseline the motion model's speed gives, so the scale stays about the same
-            s = self._reinit_speed * frames / max(float(np.linalg.norm(T_c1_c0[:3, 3])), 1e-12)
-        T_c1_c0 = T_c1_c0.copy()
-        T_c1_c0[:3, 3] *= s
-        T_w_c0 = self._ref_T_w_c
-        T_w_c1 = T_w_c0 @ se3_inverse(T_c1_c0)
-        p_w = (points_c0 * s) @ T_w_c0[:3, :3].T + T_w_c0[:3, 3]
+        s = initial_scale(self._reinit_speed, max(obs.seq - st.ref.seq, 1), T_c1_c0)
         first = self._ref_inliers == 0 and not self.map.keyframes
         self.segments += 1 if first else 0
-        uv0, uv1 = ref.features.uv[sel], st.uv[sel]
-        # landmarks take the descriptor of this frame's feature at their track (the latest appearance)
-        desc = ref.features.descriptors[sel].copy()
-        near = self._features_at(obs, uv1)
-        desc[near >= 0] = obs.features.descriptors[near[near >= 0]]
         kf0_id = self._next_kf
-        kf1_id = kf0_id + 1
         self._next_kf += 2
-        ids = self.map.add_landmarks(p_w, desc, kf0_id, ref.seq, None)
-        self.map.num_obs[ids] = 2
-        kf0 = KeyframeRecord(kf0_id, ref.seq, ref.t_ns, T_w_c0.copy(), ids.copy(), uv0.copy())
-        kf1 = KeyframeRecord(kf1_id, obs.seq, obs.t_ns, T_w_c1.copy(), ids.copy(), uv1.copy())
-        self.map.keyframes[kf0_id] = kf0
-        self.map.keyframes[kf1_id] = kf1
-        nan = np.full(len(ids), np.nan)
-        msg0 = KeyframeMsg(
-            kf0_id, ref.t_ns, T_w_c0.copy(), ids.copy(), uv0.copy(), nan, ids.copy(), p_w.copy()
-        )
-        msg1 = KeyframeMsg(
-            kf1_id, obs.t_ns, T_w_c1.copy(), ids.copy(), uv1.copy(), nan.copy(), np.zeros(0, np.int64),
-            np.zeros((0, 3)),
+        m = build_initial_map(
+            self.map, st, obs, sel, points_c0, T_c1_c0, self._ref_T_w_c, s, kf0_id,
+            self.config.mono.descriptor_radius_px, self._pnp_uv,
         )  # fmt: skip
-        # the frames between the two keyframes: PnP against the new map on their tracks
-        recovered: list[tuple[int, int, int, FloatArray]] = [(ref.seq, ref.t_ns, kf0_id, np.eye(4))]
-        T_prev = T_w_c0
-        prev_seq = ref.seq
-        for seq, t_ns, uv in st.frames[:-1]:
-            ok = np.isfinite(uv[sel, 0])
-            T, _inl = self._pnp_uv(ids[ok], uv[sel][ok])
-            if T is not None:
-                recovered.append((seq, t_ns, kf0_id, se3_inverse(T_w_c0) @ T))
-                T_prev, prev_seq = T, seq
+        ids, T_w_c1 = m.ids, m.kf1.T_w_c
         # the motion model: the last localised frame to this one
-        self._velocity = self._step(se3_inverse(T_prev) @ T_w_c1, obs.seq - prev_seq)
+        self._velocity = self._step(se3_inverse(m.T_w_last) @ T_w_c1, obs.seq - m.last_seq)
         # tracks: the landmarks, then candidates at this frame's free features. The reference's other tracks
         # are not kept: triangulated later, they would tie hundreds more landmarks to keyframe 0, each a
         # variable of every backend update while keyframe 0 is in the window (``init_max_points`` bounds
         # the initial map for the same reason)
-        self._tracks = _Tracks.empty(self._desc_dim, self._desc_dtype)
-        self._add_tracks(uv1, ids, np.full(len(ids), -1), uv1, desc)
+        self._tracks = Tracks.empty(self._desc_dim, self._desc_dtype)
+        self._add_tracks(m.uv1, ids, np.full(len(ids), -1), m.uv1, m.desc)
         self._cand_obs = {}
-        self._seed_tracks(obs, kf1_id)
-        self._last_kf = kf1
-        self._keyframe_msg = msg1
+        self._seed_tracks(obs, m.kf1.kf_id)
+        self._last_kf = m.kf1
+        self._keyframe_msg = m.msg1
         self._ref_inliers = len(ids)
         self._frames_since_kf = 0
         self._last_T_w_c = T_w_c1
@@ -309,11 +207,11 @@ class MonoTracker(Tracker):
         self._init = None
         self._update_median_depth(T_w_c1)
         res = TrackingResult(
-            obs.seq, obs.t_ns, "ok", f"initialised ({len(ids)} points)", T_w_c1, kf1_id, np.eye(4),
-            num_matches=len(ids), num_inliers=len(ids), keyframe=msg1, new_segment=first,
+            obs.seq, obs.t_ns, "ok", f"initialised ({len(ids)} points)", T_w_c1, m.kf1.kf_id, np.eye(4),
+            num_matches=len(ids), num_inliers=len(ids), keyframe=m.msg1, new_segment=first,
         )  # fmt: skip
-        res.earlier_keyframes = (msg0,)
-        res.recovered_frames = tuple(recovered)
+        res.earlier_keyframes = (m.msg0,)
+        res.recovered_frames = m.recovered
         return res
 
     @staticmethod
@@ -327,62 +225,18 @@ class MonoTracker(Tracker):
     # --- tracks -----------------------------------------------------------------------------------------
 
     def _add_tracks(self, uv: FloatArray, lm: NDArray, kf0: NDArray, uv0: FloatArray, desc: NDArray) -> None:
-        n = len(uv)
-        uid = np.arange(self._next_uid, self._next_uid + n, dtype=np.int64)
-        self._next_uid += n
-        new = _Tracks(
-            np.asarray(uv, np.float64).reshape(-1, 2), np.asarray(lm, np.int64), np.asarray(kf0, np.int64),
-            np.asarray(uv0, np.float64).reshape(-1, 2), np.asarray(desc), uid,
-        )  # fmt: skip
-        self._tracks = self._tracks.concat(new)
-
-    def _features_at(self, obs: FrameObservation, uv: FloatArray, tree: cKDTree | None = None) -> IntArray:
-        """Index of the detected feature within ``descriptor_radius_px`` of each pixel, -1 where none."""
-        if len(uv) == 0 or len(obs.features) == 0:
-            return np.full(len(uv), -1, np.int64)
-        d, i = (tree or cKDTree(obs.features.uv)).query(
-            uv, distance_upper_bound=self.config.mono.descriptor_radius_px
-        )
-        return np.where(np.isfinite(d), i, -1).astype(np.int64)
+        self._tracks = self._tracks.append(uv, lm, kf0, uv0, desc, self._next_uid)
+        self._next_uid += len(uv)
 
     def _seed_tracks(self, obs: FrameObservation, kf_id: int) -> None:
         """New candidates at the features of keyframe ``kf_id`` that are far from every track, until there
-        are as many tracks as features (the features come strongest-per-cell first: they stay spread)."""
+        are as many tracks as features (``max_tracks`` at most)."""
         feats = obs.features
         cap = self.config.mono.max_tracks or len(feats)
         room = min(cap, len(feats)) - len(self._tracks)
         if room <= 0 or len(feats) == 0:
             return
-        free = np.ones(len(feats), bool)
-        if len(self._tracks):
-            d, _ = cKDTree(self._tracks.uv).query(
-                feats.uv, distance_upper_bound=self.config.mono.track_spacing_px
-            )
-            free = ~np.isfinite(d)
-        idx = np.flatnonzero(free)
-        # thin the free features among themselves too
-        keep: list[int] = []
-        if len(idx):
-            pts = feats.uv[idx]
-            pairs = cKDTree(pts).query_pairs(self.config.mono.track_spacing_px, output_type="ndarray")
-            taken = np.zeros(len(idx), bool)
-            blocked = np.zeros(len(idx), bool)
-            nbrs: dict[int, list[int]] = {}
-            for a, b in pairs.tolist():
-                nbrs.setdefault(a, []).append(b)
-                nbrs.setdefault(b, []).append(a)
-            count = 0
-            for i in range(len(idx)):  # greedy in feature order: the stronger of two close features wins
-                if blocked[i]:
-                    continue
-                taken[i] = True
-                count += 1
-                for j in nbrs.get(i, ()):
-                    blocked[j] = True
-                if count >= room:
-                    break
-            keep = np.flatnonzero(taken).tolist()
-        sel = idx[np.asarray(keep, np.int64)]
+        sel = free_features(feats, self._tracks, self.config.mono.track_spacing_px, room)
         n = len(sel)
         self._add_tracks(
             feats.uv[sel], np.full(n, -1), np.full(n, kf_id), feats.uv[sel], feats.descriptors[sel]
@@ -390,36 +244,10 @@ class MonoTracker(Tracker):
         cand = self._tracks.lm < 0
         self._cand_obs[kf_id] = (self._tracks.uid[cand], self._tracks.uv[cand])
 
-    def _predict(self, tr: _Tracks, T_w_prev: FloatArray, T_w_pred: FloatArray) -> FloatArray:
-        """Where the tracks should be in the new frame (KLT starts there): landmarks projected with the
-        predicted pose, candidates moved as points at the scene's median depth in the previous frame."""
-        guess = tr.uv.copy()
-        if len(tr) == 0:
-            return guess
-        p_w = np.empty((len(tr), 3))
-        lm = tr.lm >= 0
-        p_w[lm] = self.map.p_w[tr.lm[lm]]
-        rays, ok = self.camera.unproject(tr.uv[~lm])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            p_prev = rays * (self._median_depth / rays[:, 2:3])
-        p_w[~lm] = p_prev @ T_w_prev[:3, :3].T + T_w_prev[:3, 3]
-        T_c_w = se3_inverse(T_w_pred)
-        uv, valid = self.camera.project(p_w @ T_c_w[:3, :3].T + T_c_w[:3, 3])
-        cand_ok = np.ones(len(tr), bool)
-        cand_ok[~lm] = ok & (rays[:, 2] > 0)
-        valid = valid & cand_ok & np.all(np.isfinite(uv), axis=1)
-        guess[valid] = uv[valid]
-        return guess
-
     def _update_median_depth(self, T_w_c: FloatArray) -> None:
-        lm = self._tracks.lm[self._tracks.lm >= 0]
-        if len(lm) == 0:
-            return
-        T_c_w = se3_inverse(T_w_c)
-        z = (self.map.p_w[lm] @ T_c_w[:3, :3].T + T_c_w[:3, 3])[:, 2]
-        z = z[z > 0]
-        if len(z):
-            self._median_depth = float(np.median(z))
+        d = median_depth(self.map.p_w[self._tracks.lm[self._tracks.lm >= 0]], T_w_c)
+        if d is not None:
+            self._median_depth = d
 
     # --- tracking ---------------------------------------------------------------------------------------
 
@@ -435,7 +263,7 @@ class MonoTracker(Tracker):
             self._prev_image,
             obs.image,
             tr.uv,
-            self._predict(tr, prev, pred),
+            predict_pixels(tr, self.map.p_w, self.camera, self._median_depth, prev, pred),
             window=cfg.mono.klt_window_px,
             levels=cfg.mono.klt_levels,
             fb_threshold=cfg.mono.klt_fb_threshold_px,
@@ -464,13 +292,13 @@ class MonoTracker(Tracker):
             keep[lm_rows[~inl]] = False
             tr = tr.take(keep)
         T, tr = self._search_local_map(obs, T, tr, tree)
-        tr = self._check_candidates(tr, T)
+        tr = check_candidates(tr, T, self.map.keyframes, self.camera, cfg.pnp_threshold_px)
         self._tracks = tr
         return self._tracked(obs, T, reason, n_klt, tree)
 
     def _relocate_by_search(
-        self, obs: FrameObservation, pred: FloatArray, tr: _Tracks, tree: cKDTree | None
-    ) -> tuple[FloatArray | None, _Tracks]:
+        self, obs: FrameObservation, pred: FloatArray, tr: Tracks, tree: cKDTree | None
+    ) -> tuple[FloatArray | None, Tracks]:
         """The tracks failed: match the local map by descriptor around the prediction (the tracker's
         windowed search, then a wider one); the landmark tracks restart from the matches."""
         cfg = self.config
@@ -491,8 +319,8 @@ class MonoTracker(Tracker):
         return T, self._tracks
 
     def _search_local_map(
-        self, obs: FrameObservation, T: FloatArray, tr: _Tracks, tree: cKDTree | None
-    ) -> tuple[FloatArray, _Tracks]:
+        self, obs: FrameObservation, T: FloatArray, tr: Tracks, tree: cKDTree | None
+    ) -> tuple[FloatArray, Tracks]:
         """Landmarks of the local map that no track follows, searched by projection with the pose ``T``;
         the pose is re-estimated with them and the matches become landmark tracks."""
         cfg = self.config
@@ -538,36 +366,6 @@ class MonoTracker(Tracker):
         n = len(ids)
         self._add_tracks(feats.uv[feat], ids, np.full(n, -1), feats.uv[feat], feats.descriptors[feat])
         return T2, self._tracks
-
-    def _check_candidates(self, tr: _Tracks, T_w_c: FloatArray) -> _Tracks:
-        """Drop candidates whose pixel left the epipolar line of their first keyframe's ray (a KLT drift
-        or a track that slid onto another point)."""
-        cand = np.flatnonzero(tr.lm < 0)
-        if len(cand) == 0:
-            return tr
-        kfs = self.map.keyframes
-        known = np.array([int(k) in kfs for k in tr.kf0[cand].tolist()], bool)
-        bad = np.zeros(len(tr), bool)
-        bad[cand[~known]] = True
-        cand = cand[known]
-        T_c1_w = se3_inverse(T_w_c)
-        thr = self.config.pnp_threshold_px / self.camera.fu
-        for k0 in np.unique(tr.kf0[cand]).tolist():
-            rows = cand[tr.kf0[cand] == k0]
-            T_c1_c0 = T_c1_w @ kfs[k0].T_w_c
-            t = T_c1_c0[:3, 3]
-            if np.linalg.norm(t) < 1e-9:
-                continue
-            E = _skew(t / np.linalg.norm(t)) @ T_c1_c0[:3, :3]
-            r0, ok0 = self.camera.unproject(tr.uv0[rows])
-            r1, ok1 = self.camera.unproject(tr.uv[rows])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                x0 = r0 / r0[:, 2:3]
-                x1 = r1 / r1[:, 2:3]
-            line = x0 @ E.T
-            d = np.abs(np.sum(line * x1, axis=1)) / np.maximum(np.linalg.norm(line[:, :2], axis=1), 1e-12)
-            bad[rows] = ~(ok0 & ok1 & (d < thr))
-        return tr.take(~bad)
 
     def _tracked(
         self, obs: FrameObservation, T: FloatArray, reason: str, n_matches: int, tree: cKDTree | None
@@ -624,14 +422,19 @@ class MonoTracker(Tracker):
         rows = np.flatnonzero(tr.lm >= 0)
         ids, uv = tr.lm[rows], tr.uv[rows]
         # matched landmarks take this view's descriptor (the most recent appearance matches best next)
-        near = self._features_at(obs, uv, tree)
+        near = features_at(feats, uv, self.config.mono.descriptor_radius_px, tree)
         self.map.descriptors[ids[near >= 0]] = feats.descriptors[near[near >= 0]]
         self.map.num_obs[ids] += 1
         kf = KeyframeRecord(kf_id, obs.seq, obs.t_ns, T_w_c.copy(), ids.copy(), uv.copy())
         self.map.keyframes[kf_id] = kf
-        new_ids, new_uv, new_p, earlier = self._triangulate_candidates(obs, kf, tree)
-        kf.landmark_ids = np.concatenate([kf.landmark_ids, new_ids])
-        kf.uv = np.concatenate([kf.uv, new_uv])
+        cfg = self.config
+        self._tracks, new = triangulate_candidates(
+            tr, kf, self.map, self.camera, self._cand_obs, feats, tree, frame_seq=obs.seq,
+            min_parallax_deg=cfg.mono.min_parallax_deg, max_error_px=cfg.pnp_threshold_px,
+            descriptor_radius_px=cfg.mono.descriptor_radius_px,
+        )  # fmt: skip
+        kf.landmark_ids = np.concatenate([kf.landmark_ids, new.ids])
+        kf.uv = np.concatenate([kf.uv, new.uv])
         self._seed_tracks(obs, kf_id)
         # candidate observations are only needed for the keyframes a new landmark can still be seen from
         for k in [
@@ -652,91 +455,8 @@ class MonoTracker(Tracker):
             landmark_ids=kf.landmark_ids.copy(),
             uv=kf.uv.copy(),
             u_right=np.full(n, np.nan),
-            new_landmark_ids=new_ids,
-            new_landmark_p_w=new_p,
-            earlier_observations=earlier,
+            new_landmark_ids=new.ids,
+            new_landmark_p_w=new.p_w,
+            earlier_observations=new.earlier,
         )
         return kf
-
-    def _triangulate_candidates(
-        self, obs: FrameObservation, kf: KeyframeRecord, tree: cKDTree | None
-    ) -> tuple[IntArray, FloatArray, FloatArray, tuple[tuple[int, IntArray, FloatArray, FloatArray], ...]]:
-        """Candidates whose rays in their first keyframe and in ``kf`` differ by ``min_parallax_deg``:
-        triangulated (checked for parallax, cheirality, reprojection); the landmarks, their pixels in kf,
-        positions, and their observations in the earlier keyframes the tracks passed."""
-        cfg = self.config
-        tr = self._tracks
-        empty: tuple[IntArray, FloatArray, FloatArray, tuple[tuple[int, IntArray, FloatArray, FloatArray], ...]] = (
-            np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3)), (),
-        )  # fmt: skip
-        cand = np.flatnonzero((tr.lm < 0) & (tr.kf0 != kf.kf_id))
-        if len(cand) == 0:
-            return empty
-        kfs = self.map.keyframes
-        T_w_0 = np.stack([kfs[int(k)].T_w_c for k in tr.kf0[cand].tolist()])
-        r0, ok0 = self.camera.unproject(tr.uv0[cand])
-        r1, ok1 = self.camera.unproject(tr.uv[cand])
-        w0 = np.einsum("nij,nj->ni", T_w_0[:, :3, :3], r0)
-        w1 = r1 @ kf.T_w_c[:3, :3].T
-        cos = np.sum(w0 * w1, axis=1) / np.maximum(
-            np.linalg.norm(w0, axis=1) * np.linalg.norm(w1, axis=1), 1e-12
-        )
-        ready = ok0 & ok1 & (cos < math.cos(math.radians(cfg.mono.min_parallax_deg)))
-        cand, T_w_0 = cand[ready], T_w_0[ready]
-        if len(cand) == 0:
-            return empty
-        T_c_w = np.stack([se3_inverse(T_w_0), np.broadcast_to(se3_inverse(kf.T_w_c), T_w_0.shape)], axis=1)
-        pix = np.stack([tr.uv0[cand], tr.uv[cand]], axis=1)
-        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-            tri = triangulate(
-                self.camera,
-                T_c_w,
-                pix,
-                min_parallax_rad=math.radians(cfg.mono.min_parallax_deg),
-                max_reprojection_error_px=cfg.pnp_threshold_px,
-            )
-        ok = tri.ok
-        # a track that triangulates badly for any reason but its parallax slid between two points: drop it
-        drop = cand[~ok & (tri.status != TriangulationStatus.LOW_PARALLAX)]
-        rows = cand[ok]
-        p_w = tri.points[ok]
-        desc = tr.desc[rows].copy()
-        near = self._features_at(obs, tr.uv[rows], tree)
-        desc[near >= 0] = obs.features.descriptors[near[near >= 0]]
-        new_ids = self.map.add_landmarks(p_w, desc, kf.kf_id, obs.seq, None)
-        # observations in earlier keyframes: the first one, and those in between where the track was seen
-        # and the point reprojects within the PnP threshold
-        earlier: list[tuple[int, IntArray, FloatArray, FloatArray]] = []
-        k0s = tr.kf0[rows]
-        uid = tr.uid[rows]
-        nobs = np.ones(len(rows), np.int64)
-        for k, (c_uid, c_uv) in sorted(self._cand_obs.items()):
-            if k == kf.kf_id or k not in kfs:
-                continue
-            pos = {u: i for i, u in enumerate(c_uid.tolist())}
-            at = np.array([pos.get(u, -1) for u in uid.tolist()], np.int64)
-            sel = (at >= 0) & (k0s <= k)
-            first = k0s == k
-            if not sel.any():
-                continue
-            o_uv = c_uv[np.maximum(at, 0)]
-            T_c = se3_inverse(kfs[k].T_w_c)
-            proj, valid = self.camera.project(p_w @ T_c[:3, :3].T + T_c[:3, 3])
-            err = np.linalg.norm(proj - o_uv, axis=1)
-            sel &= first | (valid & (err < cfg.pnp_threshold_px))
-            if not sel.any():
-                continue
-            o_ids, o_uv = new_ids[sel], o_uv[sel]
-            earlier.append((int(k), o_ids, o_uv.copy(), np.full(len(o_ids), np.nan)))
-            rec = kfs[k]
-            rec.landmark_ids = np.concatenate([rec.landmark_ids, o_ids])
-            rec.uv = np.concatenate([rec.uv, o_uv])
-            nobs[sel] += 1
-        self.map.num_obs[new_ids] = nobs
-        tr.lm[rows] = new_ids
-        tr.kf0[rows] = -1
-        if len(drop):
-            keep = np.ones(len(tr), bool)
-            keep[drop] = False
-            self._tracks = tr.take(keep)
-        return new_ids, tr.uv[rows].copy(), p_w, tuple(earlier)
