@@ -1,7 +1,7 @@
 """Monocular two-view initialisation with ORB-SLAM's model selection (notes 7.2.1 RANSAC with errata
 13, 7.3 triangulation, 6.2 refinement); its parameters are ``config.TwoViewConfig``.
 
-Both an essential matrix (``geometry.estimators.estimate_essential``) and a homography
+Both an essential matrix (``geometry.essential.estimate_essential``) and a homography
 (``cv2.findHomography``, RANSAC) are fitted to the matches; each is scored with ORB-SLAM's symmetric
 transfer-error score (Mur-Artal et al. 2015, IV.A): for every match and each image the squared error
 over sigma^2, chi2, adds ``T_H - chi2`` when chi2 <= T (T_H = 5.991, chi-square 95 % with 2 dof, for
@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from slam_service.config import TwoViewConfig
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.estimators import estimate_essential
+from slam_service.geometry.essential import estimate_essential
 from slam_service.geometry.lie import make_se3, so3_exp
 from slam_service.geometry.triangulation import TriangulationStatus, triangulate
 

@@ -19,14 +19,9 @@ from slam_service.config import TrackingConfig
 from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.local_map import KeyframeRecord, LocalMap
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.estimators import (
-    EstimatorError,
-    PnPResult,
-    estimate_pnp,
-    pose_covariance,
-    refine_pnp,
-)
+from slam_service.geometry.estimator_common import EstimatorError
 from slam_service.geometry.lie import se3_inverse
+from slam_service.geometry.pnp import PnPResult, estimate_pnp, pose_covariance, refine_pnp
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
 FloatArray = NDArray[np.float64]
@@ -65,7 +60,7 @@ class TrackingResult:
     new_segment: bool = False
     timings_ms: dict[str, float] = field(default_factory=dict)
     # 6x6 covariance of T_w_c from the PnP inliers (rx ry rz tx ty tz, right perturbation as gtsam's
-    # Pose3; geometry.estimators.pose_covariance); None when the frame was not tracked by PnP
+    # Pose3; geometry.pnp.pose_covariance); None when the frame was not tracked by PnP
     covariance: FloatArray | None = None
     # keyframes to hand to the backend before ``keyframe`` (mono initialisation creates two at once)
     earlier_keyframes: tuple[KeyframeMsg, ...] = ()
