@@ -41,15 +41,12 @@ from slam_service.frontend.initial_map import (
     next_attempt,
     strongest_points,
 )
-from slam_service.frontend.initialization import (
-    InitStatus,
-    initialize_two_view,
-    median_ray_angle_deg,
-)
+from slam_service.frontend.initialization import InitStatus, initialize_two_view
 from slam_service.frontend.local_map import KeyframeRecord
 from slam_service.frontend.matching import track_klt
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.frontend.tracks import Tracks, features_at, free_features, median_depth, predict_pixels
+from slam_service.frontend.two_view_scores import median_ray_angle_deg
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_exp, se3_inverse, se3_log
 from slam_service.messages import KeyframeMsg, TrackingState

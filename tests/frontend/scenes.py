@@ -1,5 +1,5 @@
 """What the frontend tests share: the EuRoC calibration files, a textured plane for the simulator to
-render, frames of encoded images."""
+render, frames of encoded images, matches of two views with known truth."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import yaml
 
 from slam_service.geometry.camera import CameraModel, RadTan
+from slam_service.geometry.lie import make_se3, so3_exp
 from slam_service.messages import Frame, ImageRef
 from slam_service.sim.world import TexturedPlane, World, surface_texture
 
@@ -67,3 +68,53 @@ def plane_depth(rays_c: np.ndarray, centre: np.ndarray, normal: np.ndarray) -> n
     """z-depth where rays (N, 3) from the camera centre meet the plane through ``centre`` with ``normal``."""
     s = float(normal @ centre) / (rays_c @ normal)
     return np.asarray(rays_c[:, 2] * s)
+
+
+# --- two views of a scene (the two-view initialisation) ---------------------------------------------------
+
+#: the camera of the two-view scenes, distorted so that the undistortion takes part
+TWO_VIEW_CAM = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0, distortion=RadTan(-0.1, 0.01))
+TWO_VIEW_ROT = np.array([0.03, 0.08, 0.02])
+
+
+def plane_points(rng: np.random.Generator, n: int, normal: tuple[float, float, float]) -> np.ndarray:
+    """n points of the plane through (0, 0, 4) with this normal, 8 x 8 m around that point."""
+    nrm = np.asarray(normal) / np.linalg.norm(normal)
+    e1 = np.cross(nrm, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(nrm, e1)
+    a = rng.uniform(-4.0, 4.0, (n, 2))
+    return np.array([0.0, 0.0, 4.0]) + a[:, :1] * e1 + a[:, 1:] * e2
+
+
+def two_view_matches(
+    seed: int,
+    planar: bool,
+    *,
+    noise: float,
+    outliers: float = 0.2,
+    n: int = 400,
+    t: tuple[float, float, float] = (0.6, 0.1, 0.15),
+    rot: np.ndarray = TWO_VIEW_ROT,
+    normal: tuple[float, float, float] = (0.3, -0.2, -1.0),
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Matches (uv0, uv1) in TWO_VIEW_CAM of n points seen by both views, the truth T_c1_c0, the points
+    (frame 0) and the indices of the outliers (uv1 replaced by a uniform random pixel)."""
+    rng = np.random.default_rng(seed)
+    T = make_se3(so3_exp(rot), np.asarray(t, dtype=np.float64))
+    if planar:
+        X = plane_points(rng, 10 * n, normal)
+    else:
+        X = np.column_stack(
+            [rng.uniform(-3, 3, 10 * n), rng.uniform(-2, 2, 10 * n), rng.uniform(2, 6, 10 * n)]
+        )
+    uv0, ok0 = TWO_VIEW_CAM.project(X)
+    uv1, ok1 = TWO_VIEW_CAM.project(X @ T[:3, :3].T + T[:3, 3])
+    keep = np.flatnonzero(ok0 & ok1)[:n]
+    assert keep.size == n
+    X, uv0, uv1 = X[keep], uv0[keep], uv1[keep]
+    uv0 = uv0 + rng.normal(0.0, noise, uv0.shape)
+    uv1 = uv1 + rng.normal(0.0, noise, uv1.shape)
+    bad = rng.choice(n, int(outliers * n), replace=False)
+    uv1[bad] = rng.uniform([0.0, 0.0], [640.0, 480.0], (bad.size, 2))
+    return uv0, uv1, T, X, bad

@@ -1,5 +1,6 @@
-"""Two-view initialisation on synthetic scenes with known truth (general and planar, noise, outliers),
-its failure reasons, ORB-SLAM's scores in closed form, and the two-view BA against scipy."""
+"""Two-view initialisation (frontend/initialization.py) on synthetic scenes with known truth (general
+and planar, noise, outliers) and its failure reasons; its scores are tests/frontend/test_two_view_scores.py,
+its bundle adjustment tests/frontend/test_two_view_ba.py."""
 
 from __future__ import annotations
 
@@ -9,72 +10,17 @@ import cv2
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from scipy.optimize import least_squares
 
 from slam_service.config import TwoViewConfig
-from slam_service.frontend.initialization import (
-    CHI2_1DOF_95,
-    CHI2_2DOF_95,
-    InitializationError,
-    InitResult,
-    InitStatus,
-    fundamental_score,
-    homography_score,
-    initialize_two_view,
-    median_ray_angle_deg,
-    parallax_ok,
-    refine_two_view,
-)
-from slam_service.geometry.camera import CameraModel, RadTan
-from slam_service.geometry.lie import make_se3, so3_exp, so3_log
+from slam_service.frontend.initialization import InitResult, InitStatus, initialize_two_view
+from slam_service.frontend.two_view_scores import InitializationError, median_ray_angle_deg, parallax_ok
+from slam_service.geometry.lie import so3_log
+from tests.frontend.scenes import TWO_VIEW_CAM, two_view_matches
 
-CAM = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0, distortion=RadTan(-0.1, 0.01))
-ROT = np.array([0.03, 0.08, 0.02])
+CAM = TWO_VIEW_CAM
 # The paper's model selection, R_H > 0.45. On an exact plane both models explain every point and R_H is
 # 0.5, which the pipeline's default rule (R_H > 0.5, TwoViewConfig) does not take for a plane.
 PAPER_RULE = TwoViewConfig(rh_threshold=0.45)
-
-
-def _plane_points(rng: np.random.Generator, n: int, normal: tuple[float, float, float]) -> np.ndarray:
-    nrm = np.asarray(normal) / np.linalg.norm(normal)
-    e1 = np.cross(nrm, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(nrm, e1)
-    a = rng.uniform(-4.0, 4.0, (n, 2))
-    return np.array([0.0, 0.0, 4.0]) + a[:, :1] * e1 + a[:, 1:] * e2
-
-
-def _two_view(
-    seed: int,
-    planar: bool,
-    *,
-    noise: float,
-    outliers: float = 0.2,
-    n: int = 400,
-    t: tuple[float, float, float] = (0.6, 0.1, 0.15),
-    rot: np.ndarray = ROT,
-    normal: tuple[float, float, float] = (0.3, -0.2, -1.0),
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Matches (uv0, uv1) of n points seen by both views, the truth T_c1_c0, the points (frame 0) and
-    the indices of the outliers (uv1 replaced by a uniform random pixel)."""
-    rng = np.random.default_rng(seed)
-    T = make_se3(so3_exp(rot), np.asarray(t, dtype=np.float64))
-    if planar:
-        X = _plane_points(rng, 10 * n, normal)
-    else:
-        X = np.column_stack(
-            [rng.uniform(-3, 3, 10 * n), rng.uniform(-2, 2, 10 * n), rng.uniform(2, 6, 10 * n)]
-        )
-    uv0, ok0 = CAM.project(X)
-    uv1, ok1 = CAM.project(X @ T[:3, :3].T + T[:3, 3])
-    keep = np.flatnonzero(ok0 & ok1)[:n]
-    assert keep.size == n
-    X, uv0, uv1 = X[keep], uv0[keep], uv1[keep]
-    uv0 = uv0 + rng.normal(0.0, noise, uv0.shape)
-    uv1 = uv1 + rng.normal(0.0, noise, uv1.shape)
-    bad = rng.choice(n, int(outliers * n), replace=False)
-    uv1[bad] = rng.uniform([0.0, 0.0], [640.0, 480.0], (bad.size, 2))
-    return uv0, uv1, T, X, bad
 
 
 def _errors_deg(T_est: np.ndarray | None, T_true: np.ndarray) -> tuple[float, float]:
@@ -106,7 +52,7 @@ def _check_map(result: InitResult, T: np.ndarray, X: np.ndarray, bad: np.ndarray
 @pytest.mark.parametrize(("noise", "sigma"), [(0.5, 1.0), (1.0, 2.0)])
 def test_general_scene_selects_the_essential_matrix(noise: float, sigma: float) -> None:
     for seed in range(3):
-        uv0, uv1, T, X, bad = _two_view(seed, planar=False, noise=noise)
+        uv0, uv1, T, X, bad = two_view_matches(seed, planar=False, noise=noise)
         r = initialize_two_view(uv0, uv1, CAM, TwoViewConfig(sigma_px=sigma))
         assert r.model == "essential" and r.rh < 0.3
         dR, dt = _errors_deg(r.T_c1_c0, T)
@@ -120,7 +66,7 @@ def test_planar_scene_selects_the_homography(noise: float, sigma: float) -> None
     # Translation direction from a plane is less certain than from a general scene (the ML estimate
     # spreads to ~1.3 deg at 1 px, 0.9 m baseline, 500 points): a larger baseline and more points here.
     for seed in range(3):
-        uv0, uv1, T, X, bad = _two_view(seed, planar=True, noise=noise, n=800, t=(1.2, 0.15, 0.2))
+        uv0, uv1, T, X, bad = two_view_matches(seed, planar=True, noise=noise, n=800, t=(1.2, 0.15, 0.2))
         r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE.model_copy(update={"sigma_px": sigma}))
         assert r.model == "homography" and r.rh > 0.45
         dR, dt = _errors_deg(r.T_c1_c0, T)
@@ -129,7 +75,7 @@ def test_planar_scene_selects_the_homography(noise: float, sigma: float) -> None
 
 
 def test_an_exact_plane_sits_on_the_default_rule_and_falls_to_the_essential_matrix() -> None:
-    uv0, uv1, T, _X, _bad = _two_view(4, planar=True, noise=0.0, outliers=0.0, n=200)
+    uv0, uv1, T, _X, _bad = two_view_matches(4, planar=True, noise=0.0, outliers=0.0, n=200)
     r = initialize_two_view(uv0, uv1, CAM)
     assert r.rh == pytest.approx(0.5, abs=1e-9) and r.model == "essential"
     dR, dt = _errors_deg(r.T_c1_c0, T)
@@ -138,7 +84,7 @@ def test_an_exact_plane_sits_on_the_default_rule_and_falls_to_the_essential_matr
 
 def test_noise_free_data_are_reconstructed_exactly() -> None:
     for planar in (False, True):
-        uv0, uv1, T, X, _bad = _two_view(4, planar=planar, noise=0.0, outliers=0.0, n=200)
+        uv0, uv1, T, X, _bad = two_view_matches(4, planar=planar, noise=0.0, outliers=0.0, n=200)
         r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE)
         assert r.model == ("homography" if planar else "essential")
         dR, dt = _errors_deg(r.T_c1_c0, T)
@@ -150,7 +96,7 @@ def test_noise_free_data_are_reconstructed_exactly() -> None:
 
 
 def test_pure_rotation_fails_with_low_parallax() -> None:
-    uv0, uv1, _T, _X, _bad = _two_view(
+    uv0, uv1, _T, _X, _bad = two_view_matches(
         5, planar=False, noise=0.5, t=(0.0, 0.0, 0.0), rot=np.array([0.05, 0.1, 0.0])
     )
     r = initialize_two_view(uv0, uv1, CAM)
@@ -162,18 +108,18 @@ def test_pure_rotation_fails_with_low_parallax() -> None:
 
 
 def test_too_little_translation_fails_with_low_parallax() -> None:
-    uv0, uv1, _T, _X, _bad = _two_view(6, planar=False, noise=0.5, t=(0.03, 0.0, 0.0), rot=np.zeros(3))
+    uv0, uv1, _T, _X, _bad = two_view_matches(6, planar=False, noise=0.5, t=(0.03, 0.0, 0.0), rot=np.zeros(3))
     r = initialize_two_view(uv0, uv1, CAM)
     assert r.status is InitStatus.LOW_PARALLAX and r.median_parallax_deg < 1.0
     assert not parallax_ok(uv0, uv1, CAM)
-    uv0, uv1, _T, _X, _bad = _two_view(6, planar=False, noise=0.5)
+    uv0, uv1, _T, _X, _bad = two_view_matches(6, planar=False, noise=0.5)
     assert parallax_ok(uv0, uv1, CAM, min_displacement_px=5.0)
     assert not parallax_ok(uv0[:20], uv1[:20], CAM)  # too few matches
     assert not parallax_ok(uv0, uv1, CAM, min_displacement_px=1000.0)
 
 
 def test_too_few_matches_and_bad_input() -> None:
-    uv0, uv1, _T, _X, _bad = _two_view(7, planar=False, noise=0.5, n=40)
+    uv0, uv1, _T, _X, _bad = two_view_matches(7, planar=False, noise=0.5, n=40)
     r = initialize_two_view(uv0, uv1, CAM)
     assert r.status is InitStatus.TOO_FEW_MATCHES and "40 usable matches" in r.reason
     with pytest.raises(InitializationError, match="same shape"):
@@ -190,7 +136,7 @@ def test_twofold_homography_ambiguity_is_reported() -> None:
     """A steep plane where both physical decompositions of H keep (nearly) every point in front of both
     cameras: two views cannot tell them apart, so initialisation must refuse rather than guess."""
     normal = (0.5, -0.3, -1.0)
-    uv0, uv1, T, X, _bad = _two_view(
+    uv0, uv1, T, X, _bad = two_view_matches(
         8, planar=True, noise=0.0, outliers=0.0, n=300, t=(0.9, 0.15, 0.2), normal=normal
     )
     r = initialize_two_view(uv0, uv1, CAM, PAPER_RULE)
@@ -214,54 +160,3 @@ def test_twofold_homography_ambiguity_is_reported() -> None:
         in_front.append(int(np.sum((Xe[:, 2] > 0) & ((Xe @ R.T + t.reshape(3))[:, 2] > 0))))
     best, second = sorted(in_front)[-1], sorted(in_front)[-2]
     assert best == 300 and second >= 0.75 * best  # ORB-SLAM's rule: no clear winner
-
-
-def test_scores_match_orb_slam_in_closed_form() -> None:
-    rng = np.random.default_rng(9)
-    x0 = rng.uniform(0, 640, (50, 2))
-    # H = I with a horizontal offset e: both transfer errors are e^2 / sigma^2 per image.
-    for e, sigma in ((1.0, 1.0), (2.0, 1.0), (3.0, 1.0), (1.5, 2.0)):
-        chi2 = (e / sigma) ** 2
-        score, inliers = homography_score(np.eye(3), x0, x0 + np.array([e, 0.0]), sigma)
-        expected = 2 * 50 * (CHI2_2DOF_95 - chi2) if chi2 <= CHI2_2DOF_95 else 0.0
-        assert score == pytest.approx(expected)
-        assert inliers.all() == (chi2 <= CHI2_2DOF_95)
-        # Pure x-translation, E = [t]x with t = x: epipolar lines are the rows, a vertical offset e is
-        # the distance to the line in both images; inlier bound 3.841, score offset 5.991.
-        F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
-        score_f, in_f = fundamental_score(F, x0, x0 + np.array([7.0, e]), sigma)
-        expected_f = 2 * 50 * (CHI2_2DOF_95 - chi2) if chi2 <= CHI2_1DOF_95 else 0.0
-        assert score_f == pytest.approx(expected_f)
-        assert in_f.all() == (chi2 <= CHI2_1DOF_95)
-
-
-def test_two_view_bundle_adjustment_matches_scipy() -> None:
-    """Same minimum as scipy's least_squares on the plain (non-robust) reprojection cost."""
-    uv0, uv1, T, X, _bad = _two_view(10, planar=False, noise=1.0, outliers=0.0, n=30)
-    s = float(np.linalg.norm(T[:3, 3]))
-    R0 = so3_exp(np.array([0.01, -0.01, 0.005])) @ T[:3, :3]
-    t0 = T[:3, 3] / s + np.array([0.05, 0.02, -0.03])
-    X0 = X / s * 1.03
-    opt = TwoViewConfig(refine_iterations=100, huber_px=1e9)
-    R, t = refine_two_view(CAM, uv0, uv1, R0, t0, X0, opt)
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        Rp = so3_exp(p[:3]) @ T[:3, :3]
-        tp = p[3:6] / np.linalg.norm(p[3:6])
-        P = p[6:].reshape(-1, 3)
-        a, _ = CAM.project(P)
-        b, _ = CAM.project(P @ Rp.T + tp)
-        return np.concatenate([(a - uv0).ravel(), (b - uv1).ravel()])
-
-    p0 = np.concatenate([so3_log(R0 @ T[:3, :3].T), t0, X0.ravel()])
-    ref = least_squares(residuals, p0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
-    R_ref = so3_exp(ref.x[:3]) @ T[:3, :3]
-    t_ref = ref.x[3:6] / np.linalg.norm(ref.x[3:6])
-    assert np.linalg.norm(so3_log(R @ R_ref.T)) < 1e-6
-    np.testing.assert_allclose(t, t_ref, atol=1e-6)
-    # And from the noise-free truth's neighbourhood on noise-free data it returns the truth.
-    uv0, uv1, T, X, _bad = _two_view(11, planar=False, noise=0.0, outliers=0.0, n=30)
-    s = float(np.linalg.norm(T[:3, 3]))
-    R, t = refine_two_view(CAM, uv0, uv1, R0, t0, X / s * 1.03, opt)
-    assert np.linalg.norm(so3_log(R @ T[:3, :3].T)) < 1e-9
-    np.testing.assert_allclose(t, T[:3, 3] / s, atol=1e-9)
