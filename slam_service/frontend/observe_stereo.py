@@ -21,7 +21,8 @@ import cv2
 from slam_service.config import PipelineConfig
 from slam_service.frontend.features import FeatureDetector
 from slam_service.frontend.observer import ObserveError, Observer, SensorSetup, decode_image, required_part
-from slam_service.frontend.stereo import match_stereo, match_stereo_klt, stereo_rectify_from_body
+from slam_service.frontend.rectification import stereo_rectify_from_body
+from slam_service.frontend.stereo import match_stereo, match_stereo_klt
 from slam_service.frontend.tracker import FrameObservation
 from slam_service.messages import Frame
 

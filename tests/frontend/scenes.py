@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import yaml
 
+from slam_service.frontend.rectification import RectifiedStereo, stereo_rectify_from_body
 from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import make_se3, so3_exp
 from slam_service.messages import Frame, ImageRef
@@ -24,6 +25,13 @@ def euroc_camera(path: Path) -> tuple[CameraModel, np.ndarray]:
     cam = CameraModel(w, h, fu, fv, cu, cv, distortion=RadTan(*y["distortion_coefficients"]))
     T = np.asarray(y["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
     return cam, T
+
+
+def euroc_pair(shared_data: Path) -> tuple[CameraModel, np.ndarray, CameraModel, np.ndarray, RectifiedStereo]:
+    """EuRoC's cam0 and cam1 with their T_b_c, and the pair rectified."""
+    cam0, T_b_c0 = euroc_camera(shared_data / "euroc_v102" / "cam0" / "sensor.yaml")
+    cam1, T_b_c1 = euroc_camera(shared_data / "euroc_v102" / "cam1" / "sensor.yaml")
+    return cam0, T_b_c0, cam1, T_b_c1, stereo_rectify_from_body(cam0, T_b_c0, cam1, T_b_c1)
 
 
 def plane_world(

@@ -11,7 +11,7 @@ import pytest
 from slam_service.config import PipelineConfig
 from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, SensorSetup
-from slam_service.frontend.stereo import stereo_rectify_from_body
+from slam_service.frontend.rectification import stereo_rectify_from_body
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import Frame
