@@ -1,0 +1,1 @@
+"""The service benchmark's parts (``benchmarks.bench_service`` runs them)."""
