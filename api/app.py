@@ -1,4 +1,4 @@
-"""The FastAPI application factory (issue 3, "API"; DESIGN.md, "Process model": this process never imports
+"""The FastAPI application factory (DESIGN.md, "Process model": this process never imports
 gtsam, never decodes an image and never runs a pipeline).
 
 ``create_app(settings)`` builds the app: the request body limit (FastAPI's ``max_body_size``, 413), the

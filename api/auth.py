@@ -1,5 +1,4 @@
-"""Who makes a request, and how often: the ``X-API-Key`` dependency and per-key rate limits (issue 3,
-"Security and bad input").
+"""Who makes a request, and how often: the ``X-API-Key`` dependency and per-key rate limits.
 
 :func:`principal_dependency` builds the FastAPI dependency every ``/v1`` route takes: the header is
 checked by :meth:`slam_service.service.keys.KeyRing.authenticate` (open mode while no key was ever created;
@@ -64,7 +63,7 @@ class RateLimitError(Exception):
 
 
 class RateLimiter:
-    """Token buckets per key: ``rate_per_s`` tokens a second, at most ``burst`` (issue 3: per-key rate
+    """Token buckets per key: ``rate_per_s`` tokens a second, at most ``burst`` (per-key rate
     limits). ``clock`` is monotonic seconds (injectable so tests step time instead of sleeping)."""
 
     def __init__(

@@ -1,4 +1,4 @@
-"""Print the service's OpenAPI document (issue 3: the schema is checked in as ``api/openapi.json``).
+"""Print the service's OpenAPI document (the schema is checked in as ``api/openapi.json``).
 
     python -m api.export_openapi > api/openapi.json
 

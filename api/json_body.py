@@ -1,4 +1,4 @@
-"""The one JSON reader of request bodies (DESIGN.md, "Conventions"; issue 3, "Security and bad input").
+"""The one JSON reader of request bodies (DESIGN.md, "Conventions").
 
 Python's ``json`` keeps the last of two equal keys and FastAPI reads bodies with it, so
 ``{"fu": 500, "fu": 5}`` would silently mean ``fu = 5``. Every JSON body the API parses goes through

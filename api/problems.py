@@ -1,5 +1,5 @@
-"""RFC 9457 problem bodies for every error (issue 3, "Security and bad input": every error is a JSON
-problem body whose message says what was wrong; a bad request never breaks the server).
+"""RFC 9457 problem bodies for every error (every error is a JSON problem
+body whose message says what was wrong; a bad request never breaks the server).
 
 Bodies are ``{"type", "title", "status", "detail", "instance", "errors": [{"loc", "msg"}]}`` served as
 ``application/problem+json``. ``type`` is ``about:blank`` when the status says it all (RFC 9457, 4.2.1),

@@ -1,5 +1,5 @@
 """``GET /v1/sessions/{id}/events``: Server-Sent Events mapped 1:1 from the engine's (``engine.Event``) with
-the same ids, so a client resumes with ``Last-Event-ID`` (issue 3, "API"). See :func:`sse_message` for what
+the same ids, so a client resumes with ``Last-Event-ID``. See :func:`sse_message` for what
 each carries and what is left out, and :class:`EventStreamOptions` for the loop (no thread per subscriber,
 bounded memory). The route is part of ``routes_results.results_router``.
 """

@@ -1,5 +1,5 @@
-"""``PUT /v1/sessions/{id}/frames/{seq}``: a frame, acknowledged (202) once durable (issue 3, "API",
-"Security and bad input"; DESIGN.md, "Durability").
+"""``PUT /v1/sessions/{id}/frames/{seq}``: a frame, acknowledged (202) once durable (DESIGN.md,
+"Durability").
 
 The body is ``multipart/form-data`` with the file parts of the session's sensor (``api.schemas.FRAME_PARTS``:
 ``image``, plus ``right`` for stereo or ``depth`` for RGB-D) and the field ``timestamp`` in decimal seconds.

@@ -1,5 +1,5 @@
 """What a live session has computed: ``/v1/sessions/{id}/pose``, ``/trajectory``, ``/map``, ``/events``,
-``/ground-truth`` and ``/metrics`` (issue 3, "API").
+``/ground-truth`` and ``/metrics``.
 
 The data comes from the session manager plugged in as the service's hooks (``ServiceState.hooks``, a
 ``slam_service.service.sessions.SessionManager``); the formats are produced by

@@ -1,4 +1,4 @@
-"""``POST /v1/sessions/{id}/imu``, ``/odometry``, ``/gps``: batches of timestamped samples (issue 3, "API").
+"""``POST /v1/sessions/{id}/imu``, ``/odometry``, ``/gps``: batches of timestamped samples.
 
 Bodies are JSON arrays (``api.schemas.ImuBatch`` / ``OdometryBatch`` / ``GpsBatch``: finite values, sane
 magnitudes, timestamps strictly increasing), or for IMU a ``text/csv`` body in EuRoC column order

@@ -1,4 +1,4 @@
-"""``/v1/sessions``: create, list, read and delete sessions (issue 3, "API"; "Security and bad input": a key
+"""``/v1/sessions``: create, list, read and delete sessions (a key
 sees only its own sessions).
 
 Every route is scoped to the caller: the store is asked with ``owner=principal.owner_key_id``, so another

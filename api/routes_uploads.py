@@ -1,5 +1,5 @@
 """``POST /v1/uploads``, ``GET /v1/operations/{id}``, ``POST /v1/operations/{id}:cancel``: batch uploads as
-long-running operations (issue 3, "API"; AIP-151; the runner is ``slam_service.service.operations``).
+long-running operations (AIP-151; the runner is ``slam_service.service.operations``).
 
 The upload is ``multipart/form-data`` with the file ``archive`` (zip, tar or tar.gz of a TUM RGB-D, EuRoC or
 KITTI sequence), the fields ``sensor`` and optional ``format``, and an optional file ``camera``

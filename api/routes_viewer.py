@@ -1,4 +1,4 @@
-"""``GET /viewer``: the web viewer served by the service itself (issue 3, "API": trajectory, keyframes and
+"""``GET /viewer``: the web viewer served by the service itself (trajectory, keyframes and
 landmarks in 3D with three.js, live from the events stream, a 2D fallback without WebGL; DESIGN.md,
 "Layers": api/ holds the viewer assets).
 

@@ -1,4 +1,4 @@
-"""The service's app: the durable store behind the /v1 routes (issue 3, "Embedded default", "API").
+"""The service's app: the durable store behind the /v1 routes.
 
 ``build_service_app(settings)`` is :func:`api.app.create_app` with the session, frame and sample routers
 mounted, the store's typed errors mapped to statuses (``NotFoundError`` 404, ``ConflictError`` 409,

@@ -1,5 +1,4 @@
-"""Settings of the HTTP service, passed to :func:`api.app.create_app` (issue 3, "Embedded default",
-"Security and bad input").
+"""Settings of the HTTP service, passed to :func:`api.app.create_app`.
 
 Only ``cli.py`` and ``service/`` read environment variables (DESIGN.md, Layers): they build a
 :class:`Settings` and hand it over; nothing here reads the environment. Invalid values raise pydantic's

@@ -1,4 +1,4 @@
-"""What the /v1 routers share (issue 3, "Embedded default"): :class:`ServiceState` holds the settings, the
+"""What the /v1 routers share: :class:`ServiceState` holds the settings, the
 durable store (open between start-up and shutdown), the key ring, the rate limiter, the ingest counters
 and the optional session hooks. The routers reach it through the dependencies of :mod:`api.dependencies`
 (``request.app.state.service``).

@@ -1,4 +1,4 @@
-"""Throughput of our vectorised project / unproject next to OpenCV on the same points (issue 2, section 6).
+"""Throughput of our vectorised project / unproject next to OpenCV on the same points.
 
 Run: ``.venv/bin/python -m benchmarks.bench_camera [--points 1000000] [--repeats 5] [--seed 0]``.
 Prints a markdown table (median wall time over the repeats, throughput, time relative to ours, and the

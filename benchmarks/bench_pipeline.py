@@ -1,4 +1,4 @@
-"""Accuracy and speed of `slam-service run` on the target sequences of issue 4.
+"""Accuracy and speed of `slam-service run` on the target sequences.
 
 Run: ``.venv/bin/python -m benchmarks.bench_pipeline [--only NAME ...] [--out data/bench]``.
 

@@ -1,4 +1,4 @@
-"""Pose-graph benchmark (issue 4, "Pose graphs"): every graph in ../shared/data/pose_graphs with every
+"""Pose-graph benchmark: every graph in ../shared/data/pose_graphs with every
 batch method (lm, gn, dogleg) and initialisation that applies, plus iSAM2 (odometry: poses arrive in
 key order, as an online system sees them), printed as markdown tables with gtsam 4.3.0's reference
 (EXPECTED.md) beside our LM results, and iSAM2 against batch LM.

@@ -1,4 +1,4 @@
-"""A synchronous Python client of the slam-service HTTP API (issue 3, "Client, CLI, demo, container").
+"""A synchronous Python client of the slam-service HTTP API.
 
 ``SlamClient(url, api_key=...)`` covers the API: sessions, frames (multipart PUT), IMU / odometry / GPS
 batches, pose, trajectory, map, events (Server-Sent Events, resumed with ``Last-Event-ID``), ground truth,

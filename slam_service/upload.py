@@ -1,5 +1,4 @@
-"""``slam-service upload SEQUENCE --server URL --sensor ... --out DIR``: a sequence through the service
-(issue 3, "Client, CLI, demo, container").
+"""``slam-service upload SEQUENCE --server URL --sensor ... --out DIR``: a sequence through the service.
 
 :func:`upload_sequence` zips a folder (streaming, to a temporary file; an archive is sent as it is),
 uploads it (``POST /v1/uploads`` with an Idempotency-Key, so a retried upload cannot run twice), follows

@@ -1,4 +1,4 @@
-"""Umeyama alignment of an estimated trajectory to a reference, SE(3) or Sim(3) (issue 2, section 4).
+"""Umeyama alignment of an estimated trajectory to a reference, SE(3) or Sim(3).
 
 Umeyama, "Least-squares estimation of transformation parameters between two point patterns", IEEE
 PAMI 13(4), 1991, eqs. 34-43: the (R, t, s) minimising ``sum |dst_i - (s R src_i + t)|^2``. As evo's

@@ -1,4 +1,4 @@
-"""Matching estimated poses to reference poses: by nearest timestamp or by index (issue 2, section 4).
+"""Matching estimated poses to reference poses: by nearest timestamp or by index.
 
 :func:`associate` reproduces evo 1.38.1 ``sync.associate_trajectories(ref, est, max_diff, offset_2)``
 (nearest time, ``SyncMethod.nearest_time``): it walks the trajectory with fewer poses (the estimate

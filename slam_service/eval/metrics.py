@@ -1,4 +1,4 @@
-"""Trajectory error metrics: APE, RPE and KITTI drift (issue 2, section 4).
+"""Trajectory error metrics: APE, RPE and KITTI drift.
 
 Definitions follow evo 1.38.1 (``evo/core/metrics.py``) so that its figures are reproduced:
 

@@ -1,5 +1,5 @@
-"""PNG plot of an evaluation: top view of reference and aligned estimate, and the error over time
-(issue 2, section 4). Matplotlib's Agg canvas only (no pyplot, no global state, no display).
+"""PNG plot of an evaluation: top view of reference and aligned estimate, and the error over time.
+Matplotlib's Agg canvas only (no pyplot, no global state, no display).
 
 The top view is x-y (a gravity-aligned world, z up). ``plane="auto"`` picks instead the two axes along
 which the reference spreads most: x-z for KITTI, whose world is the first camera frame (y down).

@@ -1,4 +1,4 @@
-"""One call from two trajectories to a JSON-ready evaluation report (issue 2, section 4).
+"""One call from two trajectories to a JSON-ready evaluation report.
 
 ``evaluate`` associates (nearest time as evo, or by index for KITTI poses without time), aligns
 (Umeyama SE(3) / Sim(3) / none), and measures ATE (APE of the translation, metres), RPE

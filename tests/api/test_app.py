@@ -400,7 +400,7 @@ def test_settings_defaults_and_bounds(tmp_path: Path) -> None:
     from slam_service.io.archive import ArchiveLimits
 
     s = Settings(data_dir=tmp_path)
-    assert (s.host, s.port) == ("127.0.0.1", 8000)  # loopback by default (issue 3)
+    assert (s.host, s.port) == ("127.0.0.1", 8000)  # loopback by default
     limits = ArchiveLimits()
     assert (s.max_archive_member_bytes, s.max_archive_total_bytes, s.max_archive_members) == (
         limits.max_member_bytes,

@@ -1,4 +1,4 @@
-"""The checked-in api/openapi.json is the app's schema (issue 3: a test fails when it drifts)."""
+"""The checked-in api/openapi.json is the app's schema (a test fails when it drifts)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Every shared sequence in ../shared/data reads as a folder, a zip of it (at the root and with one
-top-level folder) and a tar.gz; plus malicious archives built from it (issue 2, section 3).
+top-level folder) and a tar.gz; plus malicious archives built from it.
 
 Oracles: the files themselves (np.loadtxt + scipy for the ground truth, the bytes on disk for the
 images, OpenCV for the image size), and the figures of the folders' SOURCE.md files.

@@ -1,4 +1,4 @@
-"""The web viewer (issue 3, "GET /viewer"; "Tests and measurements": the viewer in headless Chromium).
+"""The web viewer (the viewer in headless Chromium).
 
 The routes are checked with TestClient (content types, ETags, gzip, cache policy, no path traversal, the
 CSP hash of the import map). The page runs in Debian's chromium driven by Playwright against a real uvicorn
