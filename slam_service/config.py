@@ -14,6 +14,9 @@ validation. The tree::
       rgbd                   depth reading and its noise model (RgbdConfig)
     backend                  the online iSAM2 window (BackendConfig)
       bundle_adjustment      the final global bundle adjustment
+      imu                    IMU preintegration noise and priors (ImuConfig)
+      odometry               wheel-odometry noise (OdometryConfig)
+      gps                    GPS robust kernel and pairing (GpsConfig)
 
 Names of an older, flat ``tracking`` (``mono_max_tracks``, ``stereo_matcher``, ...) and the root's
 ``rgbd_depth_noise`` are still read, with a FutureWarning naming the field that replaced each
@@ -411,6 +414,76 @@ class BundleAdjustmentConfig(_Strict):
     )
 
 
+class ImuConfig(_Strict):
+    """The IMU between keyframes (backend/factors/imu.py): preintegration noise and the anchor's priors.
+    Densities are continuous-time, in EuRoC sensor.yaml units (defaults: EuRoC's ADIS16448)."""
+
+    gravity: float = Field(9.81, gt=0.0, description="|g| [m/s^2], along -z of the gravity-aligned W")
+    accel_noise_density: float = Field(
+        2.0e-3, gt=0.0, description="accelerometer white noise [m/s^2/sqrt(Hz)]"
+    )
+    gyro_noise_density: float = Field(1.6968e-4, gt=0.0, description="gyroscope white noise [rad/s/sqrt(Hz)]")
+    accel_random_walk: float = Field(
+        3.0e-3, gt=0.0, description="accelerometer bias random walk [m/s^3/sqrt(Hz)]"
+    )
+    gyro_random_walk: float = Field(
+        1.9393e-5, gt=0.0, description="gyroscope bias random walk [rad/s^2/sqrt(Hz)]"
+    )
+    integration_sigma: float = Field(
+        1e-4,
+        gt=0.0,
+        description="continuous-time sigma of integrating velocity into position (gtsam's integration "
+        "covariance = sigma^2 I), which covers the error of the discrete integration",
+    )
+    prior_velocity_sigma: float = Field(
+        1.0, gt=0.0, description="prior on the first keyframe's velocity [m/s] (unknown until the IMU tells)"
+    )
+    prior_accel_bias_sigma: float = Field(
+        0.1, gt=0.0, description="prior on the first keyframe's accelerometer bias, about zero [m/s^2]"
+    )
+    prior_gyro_bias_sigma: float = Field(
+        0.01, gt=0.0, description="prior on the first keyframe's gyroscope bias, about zero [rad/s]"
+    )
+    anchor_velocity_sigma: float = Field(
+        0.01,
+        gt=0.0,
+        description="the window's anchor: its velocity is held at its estimate this tightly [m/s]",
+    )
+    anchor_accel_bias_sigma: float = Field(1e-3, gt=0.0, description="... its accelerometer bias [m/s^2]")
+    anchor_gyro_bias_sigma: float = Field(1e-4, gt=0.0, description="... its gyroscope bias [rad/s]")
+
+
+class OdometryConfig(_Strict):
+    """Wheel odometry between keyframes (backend/factors/odometry.py): per-sample noise of the readings and
+    the planar-motion constraint on what a unicycle does not measure."""
+
+    sigma_v: float = Field(0.02, gt=0.0, description="forward speed noise of one sample [m/s]")
+    sigma_omega: float = Field(0.01, gt=0.0, description="yaw rate noise of one sample [rad/s]")
+    out_of_plane_sigma_rot: float = Field(
+        0.01, gt=0.0, description="roll and pitch change over one keyframe interval [rad] (flat ground)"
+    )
+    out_of_plane_sigma_trans: float = Field(
+        0.01, gt=0.0, description="height change over one keyframe interval [m] (flat ground)"
+    )
+
+
+class GpsConfig(_Strict):
+    """GPS fixes on keyframe poses (backend/factors/gps.py)."""
+
+    huber_k: float = Field(
+        math.sqrt(7.815),
+        gt=0.0,
+        description="Huber threshold in sigmas of the whitened 3-dof residual (default sqrt(7.815): the 95% "
+        "chi2 bound of 3 dof); a fix further off pulls with a constant force",
+    )
+    max_dt_s: float = Field(
+        0.01, gt=0.0, description="a fix joins the keyframe whose stamp is at most this far from its own [s]"
+    )
+    min_alignment_fixes: int = Field(
+        5, ge=3, description="fixes paired with keyframes before the world-to-ENU alignment is estimated"
+    )
+
+
 class BackendConfig(_Strict):
     """The online backend: iSAM2 over a sliding window of keyframe poses and the landmarks they see."""
 
@@ -489,6 +562,13 @@ class BackendConfig(_Strict):
     bundle_adjustment: BundleAdjustmentConfig = Field(
         default_factory=BundleAdjustmentConfig, description="final global bundle adjustment"
     )
+    imu: ImuConfig = Field(
+        default_factory=ImuConfig, description="IMU factors (used only by an inertial rig)"
+    )
+    odometry: OdometryConfig = Field(
+        default_factory=OdometryConfig, description="wheel-odometry factors (used only with odometry)"
+    )
+    gps: GpsConfig = Field(default_factory=GpsConfig, description="GPS factors (used only with GPS)")
 
     @model_validator(mode="after")
     def _check_lag(self) -> Self:
