@@ -17,8 +17,17 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.backend.factors.imu import (
+    BiasAnchor,
+    BiasPrior,
+    ImuFactor,
+    VelocityAnchor,
+    VelocityPrior,
+    imu_params,
+)
 from slam_service.backend.factors.kind import FactorError, FactorKind, pose_sigmas, robust
 from slam_service.backend.factors.observation import PixelObservation
+from slam_service.backend.factors.odometry import OdometryFactor
 from slam_service.backend.factors.priors import (
     Anchor,
     DistanceMeasurement,
@@ -41,7 +50,7 @@ BoolArray = NDArray[np.bool_]
 class FactorBuilder:
     """The kinds of factor of the graph for one rig, with calibrations and noise models built once."""
 
-    def __init__(self, rig: Rig, config: BackendConfig) -> None:
+    def __init__(self, rig: Rig, config: BackendConfig, T_b_c: ArrayLike | None = None) -> None:
         if rig.kind not in ("mono", "stereo"):
             raise FactorError(f"Rig.kind must be 'mono' or 'stereo', got {rig.kind!r}")
         if not isinstance(rig.camera, CameraModel):
@@ -64,6 +73,13 @@ class FactorBuilder:
         self.anchor_kind = Anchor()
         self.scale_prior_kind = ScalePrior()
         self.landmark_prior_kind = LandmarkPrior()
+        # The other sensors' kinds need the camera's pose in the body (= IMU): given only by a rig that
+        # opts in, so a visual-only backend builds exactly the kinds it did before.
+        self.imu_kind = ImuFactor(T_b_c) if T_b_c is not None else None
+        self.odometry_kind = OdometryFactor(T_b_c) if T_b_c is not None else None
+        self.imu_params = imu_params(config.imu) if T_b_c is not None else None
+        self.velocity_prior_kind, self.velocity_anchor_kind = VelocityPrior(), VelocityAnchor()
+        self.bias_prior_kind, self.bias_anchor_kind = BiasPrior(), BiasAnchor()
         # The first keyframe is the world frame: its prior removes the 6 gauge freedoms.
         self.gauge_sigmas = pose_sigmas(config.gauge_sigma_rot, config.gauge_sigma_trans)
         # A keyframe that sees too few landmarks in the graph keeps its tracking guess, loosely, so the

@@ -215,3 +215,14 @@ def test_config_rejects_unknown_keys_and_bad_lags() -> None:
         BackendConfig(lag=1)
     assert BackendConfig(lag_unit="seconds", lag=0.3).lag == 0.3
     assert BackendConfig.model_validate(BackendConfig().model_dump()) == BackendConfig()
+
+
+def test_the_other_sensors_kinds_only_with_the_extrinsic() -> None:
+    visual = FactorBuilder(rig(), BackendConfig())
+    assert visual.imu_kind is None and visual.odometry_kind is None and visual.imu_params is None
+    T_b_c = se3_exp(np.array([0.1, 0.2, -0.3, 0.1, 0.0, -0.03]))
+    inertial = FactorBuilder(rig(), BackendConfig(), T_b_c=T_b_c)
+    assert inertial.imu_kind is not None and inertial.odometry_kind is not None
+    np.testing.assert_array_equal(inertial.imu_kind.T_b_c, T_b_c)
+    assert inertial.imu_params is not None
+    assert inertial.imu_params.n_gravity == pytest.approx(np.array([0.0, 0.0, -9.81]))
