@@ -16,7 +16,7 @@ validation. The tree::
       bundle_adjustment      the final global bundle adjustment
       imu                    IMU preintegration noise and priors (ImuConfig)
       odometry               wheel-odometry noise (OdometryConfig)
-      gps                    GPS robust kernel and pairing (GpsConfig)
+      gps                    GPS robust kernel (GpsConfig)
 
 Names of an older, flat ``tracking`` (``mono_max_tracks``, ``stereo_matcher``, ...) and the root's
 ``rgbd_depth_noise`` are still read, with a FutureWarning naming the field that replaced each
@@ -415,7 +415,7 @@ class BundleAdjustmentConfig(_Strict):
 
 
 class ImuConfig(_Strict):
-    """The IMU between keyframes (backend/factors/imu.py): preintegration noise and the anchor's priors.
+    """The IMU between keyframes (backend/factors/imu.py): preintegration noise, first-keyframe priors.
     Densities are continuous-time, in EuRoC sensor.yaml units (defaults: EuRoC's ADIS16448)."""
 
     gravity: float = Field(9.81, gt=0.0, description="|g| [m/s^2], along -z of the gravity-aligned W")
@@ -444,13 +444,6 @@ class ImuConfig(_Strict):
     prior_gyro_bias_sigma: float = Field(
         0.01, gt=0.0, description="prior on the first keyframe's gyroscope bias, about zero [rad/s]"
     )
-    anchor_velocity_sigma: float = Field(
-        0.01,
-        gt=0.0,
-        description="the window's anchor: its velocity is held at its estimate this tightly [m/s]",
-    )
-    anchor_accel_bias_sigma: float = Field(1e-3, gt=0.0, description="... its accelerometer bias [m/s^2]")
-    anchor_gyro_bias_sigma: float = Field(1e-4, gt=0.0, description="... its gyroscope bias [rad/s]")
 
 
 class OdometryConfig(_Strict):
@@ -475,12 +468,6 @@ class GpsConfig(_Strict):
         gt=0.0,
         description="Huber threshold in sigmas of the whitened 3-dof residual (default sqrt(7.815): the 95% "
         "chi2 bound of 3 dof); a fix further off pulls with a constant force",
-    )
-    max_dt_s: float = Field(
-        0.01, gt=0.0, description="a fix joins the keyframe whose stamp is at most this far from its own [s]"
-    )
-    min_alignment_fixes: int = Field(
-        5, ge=3, description="fixes paired with keyframes before the world-to-ENU alignment is estimated"
     )
 
 
