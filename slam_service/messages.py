@@ -67,7 +67,9 @@ class OdometrySample:
 
 @dataclass(frozen=True)
 class GpsSample:
-    """A position fix of the body in W [m] with its standard deviation [m]."""
+    """A position fix of the GPS antenna [m] in the fixes' own world frame (a local ENU frame; the
+    simulator's world), with its standard deviation [m]. The backend estimates that frame's alignment to
+    its map (``backend/factors/gps.py``)."""
 
     t_ns: int
     p_w: FloatArray  # (3,)
