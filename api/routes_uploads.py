@@ -59,17 +59,10 @@ from api.state import ServiceState
 from api.upload_form import UploadForm, check_archive_head, limited, too_large
 from slam_service.io.archive import ArchiveLimits
 from slam_service.io.camera_yaml import CameraYamlError, parse_camera_yaml
-from slam_service.service.operations import (
-    INVALID_ARGUMENT,
-    KIND,
-    BatchSessions,
-    FrameCheck,
-    OperationRunner,
-    SetupValidator,
-    StagedUpload,
-    UploadError,
-)
+from slam_service.service.operations import BatchSessions, FrameCheck, OperationRunner, SetupValidator
 from slam_service.service.store import NotFoundError, OperationRecord
+from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
+from slam_service.service.upload_staging import KIND, StagedUpload
 
 log = logging.getLogger("api.routes_uploads")
 

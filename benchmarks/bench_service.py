@@ -297,10 +297,10 @@ class LiveFrame:
 
 
 def load_live_frames(sequence: Path, n: int) -> tuple[dict[str, Any], list[LiveFrame]]:
-    """The rgbd session setup of ``sequence`` (``operations.session_setup``: what an upload creates) and
+    """The rgbd session setup of ``sequence`` (``upload_input.session_setup``: what an upload creates) and
     its first ``n`` frames' encoded bytes."""
     from slam_service.io.sequence import open_sequence
-    from slam_service.service.operations import frame_parts, session_setup
+    from slam_service.service.upload_input import frame_parts, session_setup
 
     with open_sequence(sequence) as seq:
         setup = session_setup(seq, "rgbd")

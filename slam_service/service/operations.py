@@ -39,26 +39,21 @@ This module imports neither gtsam nor OpenCV (the API process imports it).
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
-import os
 import queue
-import re
-import secrets
 import shutil
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Final, Literal, Protocol, TypeVar, get_args, runtime_checkable
+from typing import Any, Final, Literal, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
 from slam_service.io.archive import ArchiveError, ArchiveLimits
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
-from slam_service.messages import Frame, SensorKind, Trajectory
+from slam_service.messages import SensorKind, Trajectory
 from slam_service.service import results
 from slam_service.service.engine import (
     EngineError,
@@ -66,9 +61,8 @@ from slam_service.service.engine import (
     EngineTimeout,
     SessionSetup,
     WorkerDied,
-    camera_to_document,
 )
-from slam_service.service.files import FrameStore, PutResult, ensure_dir, fsync_dir, write_durable
+from slam_service.service.files import FrameStore, PutResult, fsync_dir, write_durable
 from slam_service.service.sessions import CapacityError, SessionError
 from slam_service.service.store import (
     ANY_OWNER,
@@ -78,38 +72,32 @@ from slam_service.service.store import (
     SessionRecord,
     StoreError,
 )
+from slam_service.service.upload_errors import (
+    ABORTED,
+    CANCELLED,
+    FAILED_PRECONDITION,
+    INTERNAL,
+    INVALID_ARGUMENT,
+    UploadError,
+)
+from slam_service.service.upload_input import frame_parts, session_setup
+from slam_service.service.upload_job import Stage, UploadJob
+from slam_service.service.upload_staging import (
+    ARCHIVE_DIR,
+    CAMERA_NAME,
+    KIND,
+    UPLOADS_DIR,
+    RequestedFormat,
+    StagedUpload,
+    UploadFolders,
+    initial_metadata,
+)
 
 log = logging.getLogger(__name__)
 
-KIND: Final = "upload"
-UPLOADS_DIR: Final = "uploads"
-ARCHIVE_DIR: Final = "archive"
-CAMERA_NAME: Final = "camera.yaml"
-_STAGING_PREFIX: Final = ".tmp-"
-_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
-_MAX_NAME: Final = 120
 _IMU_BATCH: Final = 50_000
 
-# google.rpc.Code values (api.schemas.RpcCode; this layer does not import the API).
-CANCELLED: Final = 1
-INVALID_ARGUMENT: Final = 3
-FAILED_PRECONDITION: Final = 9
-ABORTED: Final = 10
-INTERNAL: Final = 13
-
 _T = TypeVar("_T")
-Stage = Literal["queued", "unpacking", "tracking", "optimizing", "exporting", "finished"]
-RequestedFormat = Literal["auto", "tum", "euroc", "kitti"]
-
-
-class UploadError(Exception):
-    """An upload that cannot become a session: ``code`` (google.rpc.Code) and a message naming what was
-    wrong (the archive member, the field, the limit)."""
-
-    def __init__(self, code: int, message: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.message = message
 
 
 class _Stopped(Exception):
@@ -153,141 +141,6 @@ def _default_validate(doc: dict[str, Any]) -> dict[str, Any]:
     return doc
 
 
-def safe_filename(name: str | None) -> str:
-    """A client's file name reduced to ``[A-Za-z0-9._-]`` (no folders, no leading dot), or ``archive``."""
-    base = (name or "").replace("\\", "/").rsplit("/", 1)[-1]
-    clean = _SAFE_NAME.sub("_", base).lstrip(".")[:_MAX_NAME]
-    return clean or "archive"
-
-
-def initial_metadata(sensor: SensorKind, format: RequestedFormat) -> dict[str, Any]:
-    """The stored metadata of a new upload (``api.schemas.OperationMetadata`` without the record's fields:
-    state, cancel_requested, create_time and update_time come from the operation's row)."""
-    if sensor not in get_args(SensorKind):
-        raise UploadError(INVALID_ARGUMENT, f"sensor must be one of {', '.join(get_args(SensorKind))}")
-    if format not in get_args(RequestedFormat):
-        raise UploadError(INVALID_ARGUMENT, f"format must be one of {', '.join(get_args(RequestedFormat))}")
-    return {
-        "kind": KIND,
-        "stage": "queued",
-        "frames_total": None,
-        "frames_done": 0,
-        "fps": None,
-        "session_id": None,
-        "sensor": sensor,
-        "format": None if format == "auto" else format,
-    }
-
-
-@dataclass(frozen=True)
-class StagedUpload:
-    """An upload being received in ``uploads/.tmp-<token>/``: the archive is spooled to ``spool_path``
-    (placed as ``archive/<name>`` by :meth:`OperationRunner.submit`), the camera part to ``camera_path``."""
-
-    directory: Path
-
-    @property
-    def spool_path(self) -> Path:
-        return self.directory / ".archive.part"
-
-    @property
-    def camera_path(self) -> Path:
-        return self.directory / CAMERA_NAME
-
-
-# ------------------------------------------------------------------------------------- the session setup
-def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
-    """The session setup JSON (``POST /v1/sessions``) of a sequence run with ``sensor``.
-
-    Cameras, ``T_b_c`` and the depth encoding are those ``pipeline.run.sensor_setup`` gives the pipeline,
-    so an upload tracks exactly as ``slam-service run`` on the same frames; an inertial sensor also needs
-    the sequence's IMU noise (EuRoC ``imu0/sensor.yaml``) and samples."""
-    stereo = sensor.startswith("stereo")
-    n = 2 if stereo else 1
-    if len(seq.cameras) < n:
-        raise UploadError(
-            INVALID_ARGUMENT,
-            f"sensor {sensor!r} needs two cameras; the {seq.format} sequence has {len(seq.cameras)}",
-        )
-    first = seq.frame_list[0] if seq.frame_list else None
-    if stereo and first is not None and first.right is None:
-        raise UploadError(INVALID_ARGUMENT, f"sensor {sensor!r} needs right images; the sequence has none")
-    doc: dict[str, Any] = {
-        "sensor": sensor,
-        "name": seq.name[:200] or None,
-        "cameras": [camera_to_document(seq.cameras[i], np.asarray(seq.T_b_c[i])) for i in range(n)],
-    }
-    if sensor == "rgbd":
-        if first is not None and first.depth is None:
-            raise UploadError(INVALID_ARGUMENT, "sensor 'rgbd' needs depth images; the sequence has none")
-        if seq.depth_scale is None:
-            raise UploadError(
-                INVALID_ARGUMENT, "sensor 'rgbd' needs depth_scale in camera.yaml (depth value per metre)"
-            )
-        doc["depth"] = {
-            "scale": float(seq.depth_scale),
-            "invalid": [int(v) for v in seq.depth_invalid] or [0],
-        }
-    if sensor.endswith("-inertial"):
-        if seq.imu_noise is None or len(seq.imu_t_ns) == 0:
-            raise UploadError(
-                INVALID_ARGUMENT,
-                f"sensor {sensor!r} needs IMU samples and noise parameters (EuRoC imu0/); the sequence has none",
-            )
-        noise = seq.imu_noise
-        doc["imu"] = {
-            "gyro_noise_density": noise.gyro_noise_density,
-            "gyro_random_walk": noise.gyro_random_walk,
-            "accel_noise_density": noise.accel_noise_density,
-            "accel_random_walk": noise.accel_random_walk,
-            "rate_hz": noise.rate_hz,
-        }
-    return doc
-
-
-def frame_parts(frame: Frame, sensor: SensorKind) -> dict[str, bytes]:
-    """The encoded parts of a frame for ``sensor`` (``image``, plus ``right`` or ``depth``), read from the
-    archive without decoding them."""
-    parts = {"image": frame.image.load()}
-    if sensor.startswith("stereo"):
-        if frame.right is None:
-            raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no right image")
-        parts["right"] = frame.right.load()
-    elif sensor == "rgbd":
-        if frame.depth is None:
-            raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no depth image")
-        parts["depth"] = frame.depth.load()
-    return parts
-
-
-# ------------------------------------------------------------------------------------------ progress
-class _Job:
-    """One running operation: its metadata (as stored) and the recent processing rate."""
-
-    def __init__(self, op: OperationRecord, clock: Callable[[], float], window_s: float = 5.0) -> None:
-        self.id = op.id
-        self.metadata = dict(op.metadata)
-        self._clock = clock
-        self._window_s = window_s
-        self._samples: collections.deque[tuple[float, int]] = collections.deque()
-        self.last_write = -float("inf")
-
-    def processed(self, frames_processed: int) -> None:
-        """Record the worker's count (monotone across restarts: a replay re-counts its frames)."""
-        total = self.metadata.get("frames_total")
-        done = max(int(self.metadata.get("frames_done") or 0), frames_processed)
-        if total is not None:
-            done = min(done, int(total))
-        now = self._clock()
-        self._samples.append((now, frames_processed))
-        while len(self._samples) > 2 and self._samples[0][0] < now - self._window_s:
-            self._samples.popleft()
-        t0, n0 = self._samples[0]
-        if now > t0 and frames_processed >= n0:
-            self.metadata["fps"] = (frames_processed - n0) / (now - t0)
-        self.metadata["frames_done"] = done
-
-
 # -------------------------------------------------------------------------------------------- runner
 class OperationRunner:
     """Runs upload operations in ``max_parallel`` background threads (module docstring).
@@ -325,7 +178,7 @@ class OperationRunner:
         self.poll_s = poll_s
         self.capacity_retry_s = capacity_retry_s
         self.clock = clock
-        self.uploads_dir = frames.data_dir.root / UPLOADS_DIR
+        self.folders = UploadFolders(frames.data_dir.root / UPLOADS_DIR)
         self._queue: queue.Queue[str | None] = queue.Queue()
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
@@ -377,13 +230,14 @@ class OperationRunner:
 
     def _cleanup(self) -> None:
         """Remove staging folders (interrupted uploads) and the folders of finished or unknown operations."""
-        if not self.uploads_dir.is_dir():
+        root = self.folders.root
+        if not root.is_dir():
             return
         unfinished = {
             op.id for op in self.store.list_operations(owner=ANY_OWNER, states=("pending", "running"))
         }
         changed = False
-        for entry in self.uploads_dir.iterdir():
+        for entry in root.iterdir():
             if entry.name in unfinished and entry.is_dir():
                 continue
             log.info("removing leftover upload files %s", entry)
@@ -393,20 +247,17 @@ class OperationRunner:
                 entry.unlink(missing_ok=True)
             changed = True
         if changed:
-            fsync_dir(self.uploads_dir)
+            fsync_dir(root)
 
     # --- receiving an upload (the API's request handler calls these from worker threads) --------------
 
     def stage(self) -> StagedUpload:
         """A fresh staging folder for an upload being received."""
-        ensure_dir(self.uploads_dir)
-        staged = StagedUpload(self.uploads_dir / f"{_STAGING_PREFIX}{secrets.token_hex(8)}")
-        staged.directory.mkdir()
-        return staged
+        return self.folders.stage()
 
     def discard(self, staged: StagedUpload) -> None:
         """Remove a staging folder (the request failed, or it repeated an idempotent request)."""
-        shutil.rmtree(staged.directory, ignore_errors=True)
+        self.folders.discard(staged)
 
     def submit(
         self,
@@ -429,15 +280,7 @@ class OperationRunner:
             if not staged.spool_path.is_file():
                 raise UploadError(INVALID_ARGUMENT, "the upload has no archive")
             metadata = initial_metadata(sensor, format)
-            archive_dir = staged.directory / ARCHIVE_DIR
-            archive_dir.mkdir()
-            for path in (staged.spool_path, staged.camera_path):
-                if path.is_file():
-                    with open(path, "rb") as f:
-                        os.fsync(f.fileno())
-            os.replace(staged.spool_path, archive_dir / safe_filename(archive_name))
-            fsync_dir(archive_dir)
-            fsync_dir(staged.directory)
+            self.folders.seal(staged, archive_name)
         except BaseException:
             self.discard(staged)
             raise
@@ -455,15 +298,9 @@ class OperationRunner:
         if not created:
             self.discard(staged)
             return op, False
-        os.replace(staged.directory, self.upload_dir(op.id))
-        fsync_dir(self.uploads_dir)
+        self.folders.place(staged, op.id)
         self._enqueue(op.id)
         return op, True
-
-    def upload_dir(self, op_id: str) -> Path:
-        if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", op_id):
-            raise StoreError(f"operation id must match [A-Za-z0-9_-]{{1,64}}, got {op_id!r}")
-        return self.uploads_dir / op_id
 
     def cancel(self, op_id: str, *, owner: OwnerFilter) -> OperationRecord:
         """Ask an operation to stop (cooperative); a finished one is unchanged."""
@@ -496,7 +333,7 @@ class OperationRunner:
         op = self.store.get_operation(op_id, owner=ANY_OWNER)
         if op.done:
             return op
-        job = _Job(op, self.clock)
+        job = UploadJob(op, self.clock)
         try:
             if op.cancel_requested:
                 raise _Cancelled
@@ -532,8 +369,8 @@ class OperationRunner:
             self._finish(job, "failed", error={"code": INTERNAL, "message": f"{type(e).__name__}: {e}"})
         return self.store.get_operation(op_id, owner=ANY_OWNER)
 
-    def _run(self, op: OperationRecord, job: _Job) -> None:
-        directory = self.upload_dir(op.id)
+    def _run(self, op: OperationRecord, job: UploadJob) -> None:
+        directory = self.folders.path(op.id)
         archives = sorted((directory / ARCHIVE_DIR).iterdir()) if (directory / ARCHIVE_DIR).is_dir() else []
         if len(archives) != 1:
             raise UploadError(
@@ -584,7 +421,7 @@ class OperationRunner:
         if not path.is_file():
             write_durable(path, results.ground_truth_tum(gt))
 
-    def _session(self, op: OperationRecord, job: _Job, setup: dict[str, Any]) -> str:
+    def _session(self, op: OperationRecord, job: UploadJob, setup: dict[str, Any]) -> str:
         """The operation's session: created (id = the operation's id) or, on resume, found again."""
         sid = op.id
         try:
@@ -618,7 +455,7 @@ class OperationRunner:
         self._update(job, force=True, session_id=sid)
         return sid
 
-    def _append_imu(self, job: _Job, sid: str, seq: Sequence) -> None:
+    def _append_imu(self, job: UploadJob, sid: str, seq: Sequence) -> None:
         """Store the sequence's IMU samples (a re-append after a restart is a no-op: store.append_samples)."""
         values = np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1)
         for i in range(0, len(seq.imu_t_ns), _IMU_BATCH):
@@ -632,7 +469,7 @@ class OperationRunner:
 
     def _track(
         self,
-        job: _Job,
+        job: UploadJob,
         sid: str,
         seq: Sequence,
         sensor: SensorKind,
@@ -686,7 +523,7 @@ class OperationRunner:
         except (SessionError, StoreError) as e:
             raise UploadError(ABORTED, f"frame {seq}: {e}") from None
 
-    def _wait(self, job: _Job, sid: str, seq: int) -> None:
+    def _wait(self, job: UploadJob, sid: str, seq: int) -> None:
         """Wait until the worker processed every frame up to ``seq``, updating progress, checking cancel."""
         while True:
             self._check(job.id)
@@ -715,7 +552,7 @@ class OperationRunner:
             return False
         return False
 
-    def _progress(self, job: _Job, sid: str) -> None:
+    def _progress(self, job: UploadJob, sid: str) -> None:
         try:
             job.processed(self.sessions.status(sid).frames_processed)
         except NotFoundError:
@@ -735,7 +572,7 @@ class OperationRunner:
 
     def _update(
         self,
-        job: _Job,
+        job: UploadJob,
         *,
         stage: Stage | None = None,
         state: Literal["running"] | None = None,
@@ -754,7 +591,7 @@ class OperationRunner:
 
     def _finish(
         self,
-        job: _Job,
+        job: UploadJob,
         state: Literal["succeeded", "failed", "cancelled"],
         *,
         response: dict[str, Any] | None = None,
@@ -771,9 +608,7 @@ class OperationRunner:
                 except NotFoundError:  # deleted after its last frame: nothing is left to report
                     raise _SessionDeleted from None
             self.store.finish_operation(job.id, state, response=response, error=error)
-        shutil.rmtree(self.upload_dir(job.id), ignore_errors=True)
-        if self.uploads_dir.is_dir():
-            fsync_dir(self.uploads_dir)
+        self.folders.remove(job.id)
         log.info("upload operation %s %s", job.id, state)
 
     @staticmethod

@@ -5,8 +5,8 @@ frames already stored, idempotency keys, and bad archives failing with an error 
 
 The runner drives a real ``SessionManager`` and ``FrameStore`` over an in-process fake engine (the
 SessionEngine protocol without a pipeline; a gate holds it at one frame so that a test can act mid-batch).
-The oracles are the archives themselves (``zipfile`` / ``tarfile``), ``pipeline.run.sensor_setup`` for the
-session setup, and the store. The real pipeline through the service is tested in ``tests/test_client.py``.
+The oracles are the archives themselves (``zipfile`` / ``tarfile``) and the store. The real pipeline
+through the service is tested in ``tests/test_client.py``.
 """
 
 from __future__ import annotations
@@ -21,88 +21,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
 
-from api.schemas import SessionCreate
 from slam_service.io.archive import ArchiveLimits
 from slam_service.io.sequence import open_sequence
-from slam_service.pipeline.run import ground_truth_cam0, sensor_setup
+from slam_service.pipeline.run import ground_truth_cam0
 from slam_service.service import results
-from slam_service.service.engine import SessionSetup
 from slam_service.service.files import FrameStore, PutResult
-from slam_service.service.operations import (
-    ABORTED,
-    CANCELLED,
-    INVALID_ARGUMENT,
-    OperationRunner,
-    UploadError,
-    safe_filename,
-    session_setup,
-)
+from slam_service.service.operations import OperationRunner
 from slam_service.service.sessions import CapacityError, SessionDeletedError, SessionManager
 from slam_service.service.store import ANY_OWNER, ConflictError, NotFoundError, OperationRecord
+from slam_service.service.upload_errors import ABORTED, CANCELLED, INVALID_ARGUMENT, UploadError
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 from tests.support.fake_engine import FakeEngine, Gate
-
-W, H = 64, 48
-CAMERA_YAML = f"""model: pinhole
-width: {W}
-height: {H}
-fu: 50.0
-fv: 51.0
-cu: 31.5
-cv: 23.5
-distortion: {{model: radtan, k1: 0.01, k2: 0.0, p1: 0.0, p2: 0.0}}
-depth_scale: 1000.0
-depth_invalid: [0]
-"""
-
-
-# ---------------------------------------------------------------------------------------- test data
-def png(seed: int, depth: bool = False) -> bytes:
-    rng = np.random.default_rng(seed)
-    img = (
-        rng.integers(500, 4000, (H, W), dtype=np.uint16)
-        if depth
-        else rng.integers(0, 255, (H, W, 3), np.uint8)
-    )
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
-
-
-def tum_folder(root: Path, n: int, *, camera: bool = True, size: tuple[int, int] = (W, H)) -> Path:
-    """A TUM RGB-D sequence of ``n`` random frames (PNG colour + 16-bit depth) with ground truth."""
-    (root / "rgb").mkdir(parents=True)
-    (root / "depth").mkdir()
-    rgb, depth, gt = ["# rgb"], ["# depth"], ["# gt"]
-    for i in range(n):
-        t = f"{1.0 + i / 30:.6f}"
-        img = (
-            png(i)
-            if size == (W, H)
-            else cv2.imencode(".png", np.zeros((size[1], size[0]), np.uint8))[1].tobytes()
-        )
-        (root / f"rgb/{i:04d}.png").write_bytes(img)
-        (root / f"depth/{i:04d}.png").write_bytes(png(1000 + i, depth=True))
-        rgb.append(f"{t} rgb/{i:04d}.png")
-        depth.append(f"{t} depth/{i:04d}.png")
-        gt.append(f"{t} {i * 0.01} 0 0 0 0 0 1")
-    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
-        (root / name).write_text("\n".join(lines) + "\n")
-    if camera:
-        (root / "camera.yaml").write_text(CAMERA_YAML)
-    return root
-
-
-def zip_folder(folder: Path, dest: Path) -> Path:
-    with zipfile.ZipFile(dest, "w") as z:
-        for p in sorted(folder.rglob("*")):
-            if p.is_file():
-                z.write(p, f"{folder.name}/{p.relative_to(folder).as_posix()}")
-    return dest
+from tests.support.upload_data import CAMERA_YAML, png, tum_folder, zip_folder
 
 
 # ------------------------------------------------------------------------------------- a fake engine
@@ -165,7 +98,7 @@ def test_an_upload_becomes_a_session_with_the_archives_frames_in_order(tmp_path:
     archive = zip_folder(tum_folder(tmp_path / "seq", 7), tmp_path / "seq.zip")
     op, created = submit(svc.runner, archive, owner="key1")
     assert created and op.state == "pending" and op.metadata["stage"] == "queued"
-    assert (svc.runner.upload_dir(op.id) / "archive" / "seq.zip").read_bytes() == archive.read_bytes()
+    assert (svc.runner.folders.path(op.id) / "archive" / "seq.zip").read_bytes() == archive.read_bytes()
     done = svc.runner.run_operation(op.id)
     assert done.state == "succeeded", done.error
     sid = done.response["session_id"]  # type: ignore[index]
@@ -185,33 +118,7 @@ def test_an_upload_becomes_a_session_with_the_archives_frames_in_order(tmp_path:
             }
             assert data.record.t_ns == 1_000_000_000 + round(i / 30 * 1e6) * 1000
     assert svc.made[-1].processed == list(range(7))
-    assert not svc.runner.upload_dir(op.id).exists()  # the archive goes once done
-
-
-def test_the_setup_is_what_slam_service_run_gives_the_pipeline(tmp_path: Path) -> None:
-    """The session's setup parses (SessionSetup, as the worker does) into run's SensorSetup; it is also a
-    valid body of POST /v1/sessions."""
-    folder = tum_folder(tmp_path / "seq", 2)
-    cfg = SimulationConfig.model_validate(
-        {"layout": "euroc", "sensor": "stereo", "duration_s": 0.15, "camera": {"width": 64, "height": 48}}
-    )
-    simulate_sequence(cfg, tmp_path / "sim")
-    for path, sensor in (
-        (folder, "rgbd"),
-        (folder, "mono"),
-        (tmp_path / "sim", "stereo"),
-        (tmp_path / "sim", "mono"),
-    ):
-        with open_sequence(path) as seq:
-            doc = session_setup(seq, sensor)  # type: ignore[arg-type]
-            ours = SessionSetup.from_document(SessionCreate.model_validate(doc).model_dump(mode="json"))
-            run = sensor_setup(seq, sensor)  # type: ignore[arg-type]
-        assert ours.pipeline_mode == run.mode
-        assert ours.cameras == run.cameras
-        for a, b in zip(ours.T_b_c, run.T_b_c, strict=True):
-            np.testing.assert_array_equal(a, b)
-        if sensor == "rgbd":
-            assert (ours.depth_scale, ours.depth_invalid) == (run.depth_scale, run.depth_invalid)
+    assert not svc.runner.folders.path(op.id).exists()  # the archive goes once done
 
 
 def test_an_inertial_upload_stores_the_imu_samples(tmp_path: Path, svc: Service) -> None:
@@ -398,12 +305,12 @@ def test_the_same_idempotency_key_returns_the_same_operation(tmp_path: Path, svc
     a, created_a = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1")
     b, created_b = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1")
     assert created_a and not created_b and a.id == b.id
-    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == [a.id]  # the repeat was discarded
+    assert sorted(p.name for p in svc.runner.folders.root.iterdir()) == [a.id]  # the repeat was discarded
     with pytest.raises(ConflictError, match="different request"):
         submit(svc.runner, archive, idempotency_key="k1", request_sha256="r2")
     c, created_c = submit(svc.runner, archive, idempotency_key="k1", request_sha256="r1", owner="other")
     assert created_c and c.id != a.id  # keys are per owner
-    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == sorted([a.id, c.id])
+    assert sorted(p.name for p in svc.runner.folders.root.iterdir()) == sorted([a.id, c.id])
 
 
 def _zip(members: dict[str, bytes], dest: Path, **kw: Any) -> Path:
@@ -517,16 +424,8 @@ def test_start_up_removes_leftovers_and_keeps_unfinished_uploads(tmp_path: Path,
     pending, _ = submit(svc.runner, archive)
     finished, _ = submit(svc.runner, archive)
     svc.runner.run_operation(finished.id)
-    (svc.runner.uploads_dir / finished.id).mkdir()  # as if the crash came before its removal
+    (svc.runner.folders.root / finished.id).mkdir()  # as if the crash came before its removal
     staging = svc.runner.stage()  # an upload interrupted while it was received
     staging.spool_path.write_bytes(b"partial")
     svc.runner._cleanup()
-    assert sorted(p.name for p in svc.runner.uploads_dir.iterdir()) == [pending.id]
-
-
-def test_client_file_names_are_reduced_to_safe_names() -> None:
-    assert safe_filename("../../etc/passwd") == "passwd"
-    assert safe_filename("C:\\x\\my seq.zip") == "my_seq.zip"
-    assert safe_filename(".hidden.tar") == "hidden.tar"
-    assert safe_filename(None) == safe_filename("") == safe_filename("...") == "archive"
-    assert len(safe_filename("a" * 500)) == 120
+    assert sorted(p.name for p in svc.runner.folders.root.iterdir()) == [pending.id]
