@@ -1,38 +1,37 @@
-"""Batch uploads as long-running operations (``POST /v1/uploads``; AIP-151).
+"""Batch uploads as long-running operations (``POST /v1/uploads``; AIP-151): the :class:`OperationRunner`.
 
-An upload is an archive (zip, tar, tar.gz of a TUM RGB-D, EuRoC or KITTI sequence) saved durably under the
-data directory, plus the sensor to run it with, an optional format and an optional camera.yaml. The
-:class:`OperationRunner` turns it into an ordinary session, in background threads (never on the event loop):
+An upload (an archive of a TUM RGB-D, EuRoC or KITTI sequence, the sensor, an optional format and
+camera.yaml; received in :mod:`~slam_service.service.upload_staging`) becomes an ordinary session, in
+background threads (never on the event loop):
 
 - ``unpacking``: :func:`slam_service.io.sequence.open_sequence` opens the archive in place within the
   :class:`~slam_service.io.archive.ArchiveLimits` (path traversal, links, zip bombs, sizes), detects the
-  layout and reads the calibration (the camera part, else the layout's own); the session's setup is built
-  from it as ``slam-service run`` builds its ``SensorSetup`` (``pipeline.run.sensor_setup``).
+  layout and reads the calibration (the camera part, else the layout's own); the session's setup is
+  :func:`~slam_service.service.upload_input.session_setup`.
 - ``tracking``: every frame's encoded bytes go through ``SessionManager.put_frame`` (fsynced, committed,
   then ingested by the session's worker, which decodes them: this process never does); the runner stays
   at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
   pipeline's rate. IMU samples of an inertial sensor are appended to the store first.
-- the sequence's ground truth (TUM ``groundtruth.txt``, EuRoC ``state_groundtruth_estimate0``, KITTI poses), if it has
-  one, is stored as the session's, as ``PUT .../ground-truth`` would: its metrics answer like any session's.
-- once every frame is processed the operation finishes with ``response {session_id}`` (stage ``finished``;
-  the session's trajectory, map, events and metrics are served from its engine like any session's) and the
-  session is closed in the same transaction: it holds the upload's result, so a later frame or sample
-  sent to it is refused (409, "session ... is closed"), never mixed into that result; or
-  with ``error {code, message}`` (google.rpc codes; the stage says where it stopped). The stages
-  ``optimizing`` and ``exporting`` of ``api.schemas.OperationStage`` are not used: the engine runs no
-  final optimisation and writes no files.
+- the sequence's ground truth, if it has one, is stored as the session's, as ``PUT .../ground-truth``
+  would: its metrics answer like any session's.
+- once every frame is processed the operation finishes with ``response {session_id}`` (stage ``finished``)
+  and the session is closed in the same transaction: it holds the upload's result, so a later frame or
+  sample sent to it is refused (409, "session ... is closed"); or with ``error {code, message}``
+  (google.rpc codes; the stage says where it stopped). The stages ``optimizing`` and ``exporting`` of
+  ``api.schemas.OperationStage`` are not used: the engine runs no final optimisation and writes no files.
 
-Crash safety. The upload's files live in ``uploads/<op>/`` (``archive/<name>``, ``camera.yaml``), staged
-in a temporary folder, fsynced and renamed there right after the operation's row is committed; the
-session's id is the operation's id, so a restarted runner finds it. :meth:`OperationRunner.start` (at
-start-up) resumes every unfinished operation: frames already stored are not stored again (the session's
-worker replays them, ``SessionManager``), the rest follow; a crash in the instant between the row's commit
-and the rename leaves an operation without its files, which fails with ``ABORTED`` (upload again).
+Crash safety. The upload's files are renamed into ``uploads/<op>/`` right after the operation's row is
+committed; the session's id is the operation's id, so a restarted runner finds it. :meth:`OperationRunner.start`
+(at start-up) resumes every unfinished operation: frames already stored are not stored again (the
+session's worker replays them, ``SessionManager``), the rest follow; a crash in the instant between the
+row's commit and the rename leaves an operation without its files, which fails with ``ABORTED``.
 Cancelling (``request_cancel``) is cooperative: checked between frames and while waiting for the worker.
 Deleting the session mid-run stops its worker at once (``SessionManager.session_deleted``); the runner
-stops at its next call to the manager and the operation ends ``cancelled`` (code ``CANCELLED``), its
-error naming the deleted session.
-The upload's folder is removed once the operation is done.
+stops at its next call to the manager and the operation ends ``cancelled``, its error naming the deleted
+session. The upload's folder is removed once the operation is done.
+
+The runner is one module past 500 lines because its stages share the private stop, cancel and
+session-deleted exits and the store updates that end every operation exactly once.
 
 This module imports neither gtsam nor OpenCV (the API process imports it).
 """
@@ -53,7 +52,7 @@ import numpy as np
 
 from slam_service.io.archive import ArchiveError, ArchiveLimits
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
-from slam_service.messages import SensorKind, Trajectory
+from slam_service.messages import SensorKind
 from slam_service.service import results
 from slam_service.service.engine import (
     EngineError,
@@ -80,7 +79,7 @@ from slam_service.service.upload_errors import (
     INVALID_ARGUMENT,
     UploadError,
 )
-from slam_service.service.upload_input import frame_parts, session_setup
+from slam_service.service.upload_input import frame_parts, ground_truth_cam0, session_setup
 from slam_service.service.upload_job import Stage, UploadJob
 from slam_service.service.upload_staging import (
     ARCHIVE_DIR,
@@ -91,6 +90,7 @@ from slam_service.service.upload_staging import (
     StagedUpload,
     UploadFolders,
     initial_metadata,
+    member_names,
 )
 
 log = logging.getLogger(__name__)
@@ -390,7 +390,7 @@ class OperationRunner:
                 limits=self.limits,
             )
         except (ArchiveError, SequenceError) as e:
-            raise UploadError(INVALID_ARGUMENT, self._clean(str(e), directory)) from None
+            raise UploadError(INVALID_ARGUMENT, member_names(str(e), directory)) from None
         with seq:
             if not seq.frame_list:
                 raise UploadError(
@@ -412,11 +412,9 @@ class OperationRunner:
         """Store the sequence's ground truth as the session's (what ``PUT .../ground-truth`` stores), so
         that its metrics answer: the left camera's ``T_w_c``, as ``pipeline.run.ground_truth_cam0`` gives
         ``slam-service run``. One already there (a resumed operation's, or the client's) is kept."""
-        gt = seq.ground_truth
-        if gt is None or len(gt) == 0:
+        gt = ground_truth_cam0(seq)
+        if gt is None:
             return
-        if seq.ground_truth_frame == "body":
-            gt = Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
         path = results.ground_truth_path(self.frames.data_dir.exports_dir(sid))
         if not path.is_file():
             write_durable(path, results.ground_truth_tum(gt))
@@ -486,13 +484,13 @@ class OperationRunner:
             try:
                 parts = frame_parts(frames[k], sensor)
             except ArchiveError as e:
-                raise UploadError(INVALID_ARGUMENT, self._clean(str(e), directory)) from None
+                raise UploadError(INVALID_ARGUMENT, member_names(str(e), directory)) from None
             if self.check_frame is not None:
                 try:
                     self.check_frame(setup, parts)
                 except UploadError as e:
                     raise UploadError(
-                        e.code, f"frame {k} ({self._clean(frames[k].image.name, directory)}): {e}"
+                        e.code, f"frame {k} ({member_names(frames[k].image.name, directory)}): {e}"
                     ) from None
             result = self._put(job.id, sid, k, frames[k].t_ns, parts)
             if self.on_frame is not None:
@@ -610,15 +608,3 @@ class OperationRunner:
             self.store.finish_operation(job.id, state, response=response, error=error)
         self.folders.remove(job.id)
         log.info("upload operation %s %s", job.id, state)
-
-    @staticmethod
-    def _clean(message: str, directory: Path) -> str:
-        """Name archive members as ``<archive name>/<member>``, not by the server's data directory."""
-        for prefix in (
-            directory / ARCHIVE_DIR,
-            directory,
-            directory.resolve() / ARCHIVE_DIR,
-            directory.resolve(),
-        ):
-            message = message.replace(f"{prefix}/", "")
-        return message

@@ -72,6 +72,18 @@ class StagedUpload:
         return self.directory / CAMERA_NAME
 
 
+def member_names(message: str, directory: Path) -> str:
+    """Name archive members as ``<archive name>/<member>``, not by the server's data directory."""
+    for prefix in (
+        directory / ARCHIVE_DIR,
+        directory,
+        directory.resolve() / ARCHIVE_DIR,
+        directory.resolve(),
+    ):
+        message = message.replace(f"{prefix}/", "")
+    return message
+
+
 class UploadFolders:
     """``uploads/``: staging folders of uploads being received, and ``<op>/`` of each unfinished operation
     (``archive/<name>``, ``camera.yaml``)."""
