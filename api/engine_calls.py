@@ -22,8 +22,9 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
 )
+from slam_service.service.event_log import EventLog
 from slam_service.service.keys import Principal
-from slam_service.service.sessions import CapacityError, EventLog, SessionError, SessionFailedError
+from slam_service.service.session_errors import CapacityError, SessionError, SessionFailedError
 from slam_service.service.store import SessionRecord
 
 _T = TypeVar("_T")

@@ -37,7 +37,7 @@ from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
 from slam_service.service.engine import PoseEvent as EnginePoseEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
-from slam_service.service.sessions import EventLog
+from slam_service.service.event_log import EventLog
 from slam_service.service.store import ANY_OWNER, NotFoundError, SessionRecord
 
 log = logging.getLogger("api.routes_events")

@@ -259,7 +259,7 @@ def serve_main(args: argparse.Namespace) -> int:
     from api.settings import Settings
     from slam_service.cli import session_manager_factory
     from slam_service.service.server import serve
-    from slam_service.service.sessions import CapacityError
+    from slam_service.service.session_errors import CapacityError
 
     settings = Settings(
         data_dir=args.data_dir,

@@ -406,7 +406,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from api.routes_viewer import mount_viewer
     from api.service_app import build_service_app
     from slam_service.service.server import ServerError, serve
-    from slam_service.service.sessions import CapacityError
+    from slam_service.service.session_errors import CapacityError
 
     settings = serve_settings(args)
     manager = session_manager_factory(settings)

@@ -49,7 +49,8 @@ from slam_service.io.trajectory_io import parse_tum, read_trajectory
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.files import FrameStore
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 from slam_service.service.store import ANY_OWNER
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 from slam_service.upload import UploadError, upload_sequence, zip_folder
@@ -419,7 +420,8 @@ from api.routes_uploads import RunnerOptions, configure_uploads, uploads_router
 from api.service_app import build_service_app
 from api.settings import Settings
 from slam_service.service.server import serve
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 
 class SlowManager(SessionManager):
     # frames after the fifth take 0.2 s each to store: the kill lands mid-batch on a slow machine too

@@ -62,7 +62,7 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore, PutResult, fsync_dir, write_durable
-from slam_service.service.sessions import CapacityError, SessionError
+from slam_service.service.session_errors import CapacityError, SessionError
 from slam_service.service.store import (
     ANY_OWNER,
     NotFoundError,

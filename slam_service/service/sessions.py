@@ -10,7 +10,7 @@
 - Frames are processed in seq order, live and in a replay, so both give the same result: :meth:`put_frame`
   stores and ingests a frame under the session's lock and refuses a seq below the last stored one
   (:class:`FrameOrderError`, HTTP 409).
-- Events go to a per-session :class:`EventLog` that outlives engine restarts; a restored engine re-emits
+- Events go to a per-session :class:`~.event_log.EventLog` that outlives engine restarts; a restored engine re-emits
   the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID`` sees each once.
   A ``frame_error`` event (a stored frame the worker could not process) is also recorded in the store
   (``Store.reject_frame``), so the session lists its rejected frames after any restart.
@@ -22,13 +22,14 @@
   (its session id is its operation's) runs at ``batch_worker_nice`` (default 0): an upload is one job its
   client waits for as a whole, like an offline ``slam-service run``, and a group at +10 would yield the
   CPUs to every other process of the machine. A warm spare worker (``worker.SparePool``) is kept ready.
-- :meth:`frame_committed`, the API's hook, only queues the frame: the hand-over to the worker (which may
-  open, restore or evict sessions) runs in background threads, in seq order per session, so an
-  acknowledgement never waits on a worker. A frame that cannot be handed over now (cap reached, session
-  failed) stays durable and is processed when the session is next live, logged once per episode.
+- :meth:`frame_committed`, the API's hook, only queues the frame (:class:`~.handover.FrameHandOver`): the
+  hand-over to the worker may open, restore or evict sessions, and an acknowledgement never waits on it.
 
 Calls block (engine round trips, fsync): the asyncio API calls them through ``asyncio.to_thread``.
 ``maintain()`` does the periodic work (restarts, evictions, snapshots); ``start()`` runs it in a thread.
+
+One module past 500 lines: opening, restoring, ingesting, snapshots, eviction and maintenance are one
+state machine over the live sessions, under the same locks.
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ import os
 import threading
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,7 +57,16 @@ from slam_service.service.engine import (
     SessionSetup,
     WorkerDied,
 )
+from slam_service.service.event_log import EventLog
 from slam_service.service.files import FrameStore, PutResult
+from slam_service.service.handover import FrameHandOver
+from slam_service.service.session_errors import (
+    CapacityError,
+    FrameOrderError,
+    SessionDeletedError,
+    SessionError,
+    SessionFailedError,
+)
 from slam_service.service.store import (
     ANY_OWNER,
     NotFoundError,
@@ -77,75 +86,6 @@ from slam_service.service.worker import (
 log = logging.getLogger(__name__)
 
 EngineFactory = Callable[[], SessionEngine]
-
-
-class SessionError(Exception):
-    """The manager cannot do what was asked for a session; the message names the session and the reason."""
-
-
-class CapacityError(SessionError):
-    """Every live session is busy and the cap is reached (retry later)."""
-
-
-class FrameOrderError(SessionError):
-    """A frame's seq is below the last one stored: frames are processed in seq order."""
-
-
-class SessionFailedError(SessionError):
-    """The session's worker kept dying; the session is marked failed."""
-
-
-class SessionDeletedError(NotFoundError):
-    """The session is being deleted (``session_deleted``): no worker starts for it again, so a caller still
-    running for it (a batch upload, a frame hand-over) stops instead of reopening it."""
-
-
-class EventLog:
-    """The latest ``maxlen`` events of a session, in id order; ids at or below the last one are dropped."""
-
-    def __init__(self, maxlen: int = 10_000) -> None:
-        self._events: collections.deque[Event] = collections.deque(maxlen=check_int(maxlen, "maxlen", 1))
-        self._cond = threading.Condition()
-        self._closed = False
-
-    @property
-    def last_id(self) -> int:
-        with self._cond:
-            return self._events[-1].id if self._events else 0
-
-    @property
-    def first_id(self) -> int | None:
-        """The oldest id still held (an older Last-Event-ID has lost events in between)."""
-        with self._cond:
-            return self._events[0].id if self._events else None
-
-    def append(self, event: Event) -> bool:
-        """Add ``event`` unless its id was seen (a replay); returns whether it was added."""
-        with self._cond:
-            if self._events and event.id <= self._events[-1].id:
-                return False
-            self._events.append(event)
-            self._cond.notify_all()
-            return True
-
-    def after(self, after_id: int = 0, *, timeout: float = 0.0, limit: int | None = None) -> list[Event]:
-        """Events with id > ``after_id`` (at most ``limit``), waiting up to ``timeout`` s for one."""
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                if self._events and self._events[-1].id > after_id:
-                    out = [e for e in self._events if e.id > after_id]
-                    return out if limit is None else out[:limit]
-                left = deadline - time.monotonic()
-                if left <= 0 or self._closed:
-                    return []
-                self._cond.wait(left)
-
-    def close(self) -> None:
-        """Wake every waiter (the session is gone)."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
 
 
 @dataclass
@@ -227,13 +167,9 @@ class SessionManager:
         self._deaths: dict[str, collections.deque[float]] = collections.defaultdict(collections.deque)
         self._monitor: threading.Thread | None = None
         self._stop = threading.Event()
-        # frame hand-over (module docstring): seqs queued per session, drained by one task at a time
-        self._handoff_done = threading.Condition(self._lock)
-        self._handoff_queue: dict[str, collections.deque[int]] = {}
-        self._handoff_pool = ThreadPoolExecutor(
-            max_workers=max(2, self.max_live), thread_name_prefix="handoff"
+        self._handover = FrameHandOver(
+            self.ingest, lock=self._lock, stop=self._stop, max_workers=max(2, self.max_live)
         )
-        self._deferred: dict[str, int] = {}  # session -> frames not handed over since it was last live
         # sessions told deleted whose row may still exist: never opened again (pruned by maintain())
         self._deleted: set[str] = set()
 
@@ -283,10 +219,7 @@ class SessionManager:
             self._monitor = None
         if self.spares is not None:
             self.spares.close()
-        self._handoff_pool.shutdown(wait=True, cancel_futures=True)
-        with self._lock:
-            self._handoff_queue.clear()
-            self._handoff_done.notify_all()
+        self._handover.shutdown()
         for sid in self.live_sessions():
             try:
                 self.evict(sid)
@@ -613,76 +546,12 @@ class SessionManager:
 
     def frame_committed(self, session_id: str, seq: int) -> None:
         """A frame the route stored: queue its hand-over (module docstring) and return at once."""
-        seq = check_int(seq, "frame seq")
-        with self._lock:
-            if self._stop.is_set():
-                return  # shutting down: the frame is durable, a restore replays it
-            queue = self._handoff_queue.get(session_id)
-            if queue is not None:  # a drain of this session is running: it takes this seq after the others
-                queue.append(seq)
-                return
-            self._handoff_queue[session_id] = collections.deque([seq])
-        try:
-            self._handoff_pool.submit(self._drain, session_id)
-        except RuntimeError:  # the pool shut down meanwhile
-            with self._lock:
-                self._handoff_queue.pop(session_id, None)
-                self._handoff_done.notify_all()
+        self._handover.submit(session_id, check_int(seq, "frame seq"))
 
     def wait_handed_over(self, session_id: str, timeout: float = 60.0) -> bool:
         """Wait until the frames queued by :meth:`frame_committed` for the session were handed over (or
         failed to be); False after ``timeout`` seconds."""
-        with self._lock:
-            return self._handoff_done.wait_for(lambda: session_id not in self._handoff_queue, timeout)
-
-    def _drain(self, session_id: str) -> None:
-        """Hand the session's queued seqs to its engine, in order (one drain per session at a time)."""
-        while True:
-            with self._lock:
-                queue = self._handoff_queue.get(session_id)
-                if not queue or self._stop.is_set():
-                    self._handoff_queue.pop(session_id, None)
-                    self._handoff_done.notify_all()
-                    return
-                seq = queue[0]
-            try:
-                self._hand_over(session_id, seq)
-            finally:
-                with self._lock:
-                    queue.popleft()
-
-    def _hand_over(self, session_id: str, seq: int) -> None:
-        """Ingest one queued frame; a frame that cannot be processed now is logged once per episode."""
-        try:
-            self.ingest(session_id, seq)
-        except NotFoundError:
-            return  # the session (or the frame with it) was deleted meanwhile
-        except (SessionError, EngineError, StoreError) as e:
-            with self._lock:
-                first = session_id not in self._deferred
-                self._deferred[session_id] = self._deferred.get(session_id, 0) + 1
-            if first:
-                log.warning(
-                    "session %s: frame %d is stored but not processed now (%s); stored frames are processed "
-                    "when the session is next live (logged once until then)",
-                    session_id,
-                    seq,
-                    e,
-                )
-            return
-        except Exception:
-            log.exception(
-                "session %s: handing frame %d to its worker failed (it stays stored)", session_id, seq
-            )
-            return
-        with self._lock:
-            deferred = self._deferred.pop(session_id, 0)
-        if deferred:
-            log.info(
-                "session %s is live again; %d frames were stored meanwhile without a worker",
-                session_id,
-                deferred,
-            )
+        return self._handover.wait(session_id, timeout)
 
     def session_deleted(self, session_id: str) -> None:
         """Stop the session's worker now, before its rows and files go, and keep it stopped: a caller
@@ -691,7 +560,7 @@ class SessionManager:
         with self._session_locks[session_id]:
             with self._lock:
                 self._deleted.add(session_id)
-                self._deferred.pop(session_id, None)
+                self._handover.forget(session_id)
             self.forget(session_id)
 
     def close(self) -> None:

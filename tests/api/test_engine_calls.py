@@ -16,7 +16,7 @@ from api.problems import TYPE_BASE, ApiError
 from api.settings import Settings
 from api.state import ServiceNotReady, ServiceState
 from slam_service.service.engine import EngineError
-from slam_service.service.sessions import CapacityError, SessionError, SessionFailedError
+from slam_service.service.session_errors import CapacityError, SessionError, SessionFailedError
 
 
 def raising(e: Exception) -> Any:

@@ -37,7 +37,8 @@ from slam_service.eval import evaluate
 from slam_service.io.trajectory_io import parse_euroc_csv, parse_kitti, parse_tum
 from slam_service.messages import Trajectory
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 
 REPO = Path(__file__).resolve().parents[2]
 SCHEMA = REPO / "api" / "openapi.json"

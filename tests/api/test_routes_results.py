@@ -49,7 +49,7 @@ from slam_service.io.trajectory_io import (
 from slam_service.messages import Trajectory
 from slam_service.service.engine import EngineError, Estimate
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, SessionFailedError
+from slam_service.service.session_errors import CapacityError, SessionFailedError
 from tests.support.fake_results import (
     FakeResults,
     FloatArray,

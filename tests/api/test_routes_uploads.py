@@ -30,7 +30,8 @@ from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.files import FrameStore
 from slam_service.service.operations import OperationRunner
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 from slam_service.service.store import ANY_OWNER
 from tests.support.fake_engine import FakeEngine, Gate
 

@@ -15,7 +15,8 @@ from api.routers import SERVICE_ROUTERS
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 
 
 @pytest.fixture(scope="module")

@@ -42,7 +42,8 @@ from slam_service.client import ClientError, SlamClient
 from slam_service.io.trajectory_io import parse_tum
 from slam_service.service import results
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import CapacityError, SessionManager
+from slam_service.service.session_errors import CapacityError
+from slam_service.service.sessions import SessionManager
 from slam_service.upload import zip_folder
 
 REPO = Path(__file__).resolve().parents[2]

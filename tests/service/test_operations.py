@@ -30,7 +30,8 @@ from slam_service.pipeline.run import ground_truth_cam0
 from slam_service.service import results
 from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.operations import OperationRunner
-from slam_service.service.sessions import CapacityError, SessionDeletedError, SessionManager
+from slam_service.service.session_errors import CapacityError, SessionDeletedError
+from slam_service.service.sessions import SessionManager
 from slam_service.service.store import ANY_OWNER, ConflictError, NotFoundError, OperationRecord
 from slam_service.service.upload_errors import ABORTED, CANCELLED, INVALID_ARGUMENT, UploadError
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence

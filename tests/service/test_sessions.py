@@ -1,4 +1,4 @@
-"""service.sessions: the cap, idle eviction, restarts and restores, frame order, event logs.
+"""service.sessions: the cap, idle eviction, restarts and restores, frame order, the frame hand-over.
 
 The policy tests run the manager over an in-process fake engine (a deterministic stand-in for the
 SessionEngine protocol, so they need no worker); the crash test kills a real worker with SIGKILL and
@@ -41,14 +41,13 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore
-from slam_service.service.sessions import (
+from slam_service.service.session_errors import (
     CapacityError,
-    EventLog,
     FrameOrderError,
     SessionDeletedError,
     SessionFailedError,
-    SessionManager,
 )
+from slam_service.service.sessions import SessionManager
 from slam_service.service.store import (
     ANY_OWNER,
     ConflictError,
@@ -492,29 +491,6 @@ def test_shutdown_snapshots_every_live_session(frames: FrameStore) -> None:
         _put(m, "b", 0, 1)
     assert m.live_sessions() == [] and not any(e.alive for e in made)
     assert [frames.store.latest_snapshot(s).upto_seq for s in "ab"] == [0, 1]  # type: ignore[union-attr]
-
-
-def _pose_event(i: int) -> PoseEvent:
-    return PoseEvent(i, i, i, "ok", "", None, 0)
-
-
-def test_event_log_drops_replays_and_keeps_the_latest() -> None:
-    log = EventLog(maxlen=3)
-    assert [log.append(_pose_event(i)) for i in (1, 2, 2, 1, 3, 4)] == [True, True, False, False, True, True]
-    assert [e.id for e in log.after(0)] == [2, 3, 4]
-    assert log.first_id == 2 and log.last_id == 4
-    assert [e.id for e in log.after(2, limit=1)] == [3]
-    assert log.after(4, timeout=0.01) == []
-
-
-def test_event_log_wakes_a_waiter() -> None:
-    log = EventLog()
-    got: list[list[Event]] = []
-    t = threading.Thread(target=lambda: got.append(log.after(0, timeout=60)))
-    t.start()
-    log.append(_pose_event(1))
-    t.join(60)
-    assert [[e.id for e in g] for g in got] == [[1]]
 
 
 # --- a real worker killed with SIGKILL ----------------------------------------------------------------

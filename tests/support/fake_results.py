@@ -38,7 +38,7 @@ from slam_service.service.engine import (
     camera_from_document,
 )
 from slam_service.service.engine import Event as EngineEvent
-from slam_service.service.sessions import EventLog
+from slam_service.service.event_log import EventLog
 from slam_service.service.store import ANY_OWNER, SessionRecord
 
 FloatArray = NDArray[np.float64]
