@@ -57,8 +57,8 @@ from api.schemas import (
 from api.settings import Settings
 from api.state import ServiceState
 from api.upload_form import UploadForm, check_archive_head, limited, too_large
-from slam_service.io.archive import ArchiveLimits
 from slam_service.io.camera_yaml import CameraYamlError, parse_camera_yaml
+from slam_service.io.sequence_source import ArchiveLimits
 from slam_service.service.operations import BatchSessions, FrameCheck, OperationRunner, SetupValidator
 from slam_service.service.store import NotFoundError, OperationRecord
 from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
@@ -234,7 +234,7 @@ def frame_checker(max_image_pixels: int) -> FrameCheck:
 
 
 def archive_limits(settings: Settings) -> ArchiveLimits:
-    """``io.archive.ArchiveLimits`` from the service settings."""
+    """``io.sequence_source.ArchiveLimits`` from the service settings."""
     return ArchiveLimits(
         max_member_bytes=settings.max_archive_member_bytes,
         max_total_bytes=settings.max_archive_total_bytes,

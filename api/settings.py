@@ -73,7 +73,7 @@ class Settings(BaseModel):
     idle_evict_s: float = Field(
         300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
     )
-    # Archive bounds of uploads (io.archive.ArchiveLimits; the defaults are its defaults).
+    # Archive bounds of uploads (io.sequence_source.ArchiveLimits; the defaults are its defaults).
     max_archive_member_bytes: int = Field(512 * MiB, ge=1, description="one archive member, uncompressed")
     max_archive_total_bytes: int = Field(
         16 * GiB, ge=1, description="all members of an archive, uncompressed"

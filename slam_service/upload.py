@@ -27,8 +27,8 @@ import numpy as np
 
 from api.schemas import Operation
 from slam_service.client import ClientError, Progress, SlamClient
-from slam_service.io.archive import ArchiveError
 from slam_service.io.sequence import SequenceError, open_sequence
+from slam_service.io.sequence_source import ArchiveError
 from slam_service.io.trajectory_io import format_tum
 from slam_service.messages import Trajectory
 

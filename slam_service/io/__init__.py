@@ -6,7 +6,7 @@
   :mod:`.ply` point clouds; :mod:`.colmap_model` COLMAP models through pycolmap.
 """
 
-from slam_service.io.archive import ArchiveError, ArchiveLimits, SequenceSource, open_source
+from slam_service.io.archive import open_source
 from slam_service.io.camera_yaml import (
     CameraConfig,
     CameraYamlError,
@@ -16,6 +16,7 @@ from slam_service.io.camera_yaml import (
     write_camera_yaml,
 )
 from slam_service.io.sequence import ImuNoise, Sequence, SequenceError, detect_format, open_sequence
+from slam_service.io.sequence_source import ArchiveError, ArchiveLimits, SequenceSource
 
 __all__ = [
     "ArchiveError",

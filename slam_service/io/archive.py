@@ -1,23 +1,9 @@
-"""Safe, read-only access to a sequence stored as a folder, .zip, .tar or .tar.gz.
+"""A sequence in a .zip, .tar or .tar.gz archive, read in place and never extracted, and
+:func:`open_source` for any sequence (a folder or an archive, recognised by content).
 
-One interface, :class:`SequenceSource`, lists the regular files of the sequence and reads their bytes.
-Archives are read in place and never extracted. Everything that could make reading unsafe is refused
-with an :class:`ArchiveError` naming the member and the limit (:class:`ArchiveLimits`):
-
-- only regular files: symbolic links, hard links, devices, FIFOs and sparse files are refused
-  (directories are simply structure). A folder is the caller's own (``slam-service run`` reads the one
-  named on its command line; the service only ever opens archives), so symbolic links inside it are
-  followed by default: their targets must be regular files or folders, within the limits, and a link
-  to a folder that contains it (a cycle) is refused; ``follow_symlinks=False`` refuses them as archives
-  do, for a folder that is not trusted;
-- no absolute names (``/x``, ``C:x``), no ``..`` components, no backslashes, no NUL, no duplicates;
-- bounded member size, total size, member count and compression ratio; zip members that overlap
-  (the "overlapping files" zip bomb) are refused.
-
-A sequence may sit at the root of the archive or inside one top-level folder; that folder is detected
-and stripped (``prefix``): ``rgb.txt`` names the same file whether the zip holds ``rgb.txt`` or
-``seq/rgb.txt``; error messages name the full member (``/path/seq.zip/seq/rgb.txt``). ``__MACOSX/``
-resource-fork members are ignored.
+The checks are :mod:`.sequence_source`'s; archives add: links of any kind are refused, zip members that
+overlap (the "overlapping files" zip bomb) are refused, and ``__MACOSX/`` resource-fork members are
+ignored.
 
 Thread safety: Python's ``zipfile`` and ``tarfile`` readers keep one file position per handle and are
 not safe to use from several threads at once. Every read of a zip or tar member therefore holds a
@@ -28,312 +14,41 @@ across processes.
 tar.gz: a gzip stream has no random access; naively, reading a member restarts decompression from the
 start of the file, which makes reading all members in an order other than the archive's O(n^2). On open
 the whole stream is decompressed once (it has to be, to list and check the members), and every
-``span`` bytes of output a copy of the zlib state is kept (a checkpoint, as zlib's ``zran.c``: about
-40 KB each). A member read then resumes at the nearest checkpoint before it and decompresses at most
-``span`` bytes it does not need. ``span`` is ``max(1 MiB, compressed size / 1024)``, so the index of
-any archive holds at most ~1024 checkpoints (~40 MB, 4 % of the data below 1 GB); a 1 GB tar.gz costs
-one full decompression on open (~10 s) and then at most 1 MiB (~10 ms) of extra decompression per
-member read (benchmarks/RESULTS.md has the times on a real sequence).
+``span`` bytes of output a copy of the zlib state is kept (a checkpoint, as zlib's ``zran.c``). A member
+read then resumes at the nearest checkpoint before it and decompresses at most ``span`` bytes it does
+not need. ``span`` is ``max(1 MiB, compressed size / 1024)``, so the index of any archive holds at most
+~1024 checkpoints (benchmarks/RESULTS.md has the costs on a real sequence).
 """
 
 from __future__ import annotations
 
 import bisect
-import functools
 import itertools
 import os
-import re
 import stat
 import tarfile
 import threading
 import zipfile
 import zlib
-from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, BinaryIO, Literal, cast
+from typing import IO, BinaryIO, cast
 
-from slam_service.messages import ImageRef
-
-MiB = 1 << 20
-GiB = 1 << 30
-
-SourceKind = Literal["folder", "zip", "tar", "tar.gz"]
+from slam_service.io.folder_source import FolderSource
+from slam_service.io.sequence_source import (
+    ArchiveError,
+    ArchiveLimits,
+    Member,
+    MiB,
+    SequenceSource,
+    SourceKind,
+    check_dir_name,
+    safe_member_name,
+)
 
 GZIP_MIN_SPAN = 1 * MiB  # bytes of decompressed output between two tar.gz checkpoints (at least)
 GZIP_MAX_CHECKPOINTS = 1024  # the span grows with the archive so that the index stays this small
 _READ_CHUNK = 64 * 1024
 _SKIP_CHUNK = 1 * MiB
-
-
-class ArchiveError(ValueError):
-    """An archive or folder that is unsafe, corrupt or over an :class:`ArchiveLimits` bound."""
-
-
-@dataclass(frozen=True)
-class ArchiveLimits:
-    """Bounds on a sequence's folder or archive; every violation raises :class:`ArchiveError`.
-
-    The defaults fit sequences of a few GB: the rendered EuRoC V1_02 is 764 MB in 3.3 k images, KITTI
-    odometry 00 (stereo grayscale) about 9 k images and 4.5 GB, a TUM RGB-D sequence a few thousand
-    images; the largest single files are ground-truth / IMU csv files of a few MB.
-    """
-
-    max_member_bytes: int = 512 * MiB  # one file, uncompressed
-    max_total_bytes: int = 16 * GiB  # all files, uncompressed
-    max_members: int = 200_000  # regular files (directories are not counted)
-    max_compression_ratio: float = 100.0  # uncompressed / compressed (JPEG/PNG ~1, csv/text ~3-10)
-    ratio_min_bytes: int = 1 * MiB  # the ratio is checked only once this many bytes are uncompressed
-
-    def __post_init__(self) -> None:
-        for name in ("max_member_bytes", "max_total_bytes", "max_members", "ratio_min_bytes"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value <= 0:
-                raise ArchiveError(f"ArchiveLimits.{name} must be a positive int (got {value!r})")
-        if not self.max_compression_ratio >= 1.0:
-            raise ArchiveError(
-                f"ArchiveLimits.max_compression_ratio must be >= 1 (got {self.max_compression_ratio!r})"
-            )
-
-
-@dataclass(frozen=True)
-class _Member:
-    """One regular file: its full name in the container, size, and where its bytes are."""
-
-    full_name: str
-    size: int
-    offset: int = 0  # tar: offset of the data in the (decompressed) tar stream
-    info: zipfile.ZipInfo | None = None
-
-
-_DRIVE = re.compile(r"^[A-Za-z]:")
-
-
-def safe_member_name(raw: str, label: str) -> str:
-    """Normalised relative name of an archive member; raises ArchiveError for an unsafe name."""
-    if "\x00" in raw:
-        raise ArchiveError(f"{label}: member {raw!r} has a NUL character in its name")
-    if "\\" in raw:
-        raise ArchiveError(f"{label}: member {raw!r} uses a backslash (ambiguous path separator)")
-    if raw.startswith("/") or _DRIVE.match(raw):
-        raise ArchiveError(f"{label}: member {raw!r} has an absolute path")
-    parts = [p for p in raw.split("/") if p not in ("", ".")]
-    if ".." in parts:
-        raise ArchiveError(f"{label}: member {raw!r} has a '..' component (path traversal)")
-    if not parts:
-        raise ArchiveError(f"{label}: member {raw!r} has an empty name")
-    return "/".join(parts)
-
-
-def _check_dir_name(raw: str, label: str) -> None:
-    """A directory entry is never created, but an absolute or '..' one marks a hostile archive."""
-    if "\x00" in raw or raw.startswith("/") or _DRIVE.match(raw) or ".." in raw.split("/"):
-        raise ArchiveError(f"{label}: directory entry {raw!r} has an absolute path or a '..' component")
-
-
-class SequenceSource(ABC):
-    """The regular files of a sequence in a folder or an archive, by name relative to its root."""
-
-    kind: SourceKind
-
-    def __init__(self, path: Path, limits: ArchiveLimits) -> None:
-        self.path = path
-        self.limits = limits
-        self.prefix = ""  # the stripped top-level folder ("" or "name/")
-        self._members: dict[str, _Member] = {}
-        self._dirs: dict[str, list[str]] = {}
-        self.closed = False
-
-    # -- index --------------------------------------------------------------------------------------
-    def _set_index(self, members: list[_Member]) -> None:
-        """Check the member list against the limits, strip one top-level folder and index it."""
-        label = str(self.path)
-        seen: set[str] = set()
-        total = 0
-        for m in members:
-            if m.full_name in seen:
-                raise ArchiveError(f"{label}: member {m.full_name!r} appears twice")
-            seen.add(m.full_name)
-            total += m.size
-        if total > self.limits.max_total_bytes:
-            raise ArchiveError(
-                f"{label}: total size {total} bytes exceeds ArchiveLimits.max_total_bytes "
-                f"= {self.limits.max_total_bytes}"
-            )
-        tops = {m.full_name.split("/", 1)[0] if "/" in m.full_name else "" for m in members}
-        if len(tops) == 1 and "" not in tops:
-            self.prefix = next(iter(tops)) + "/"
-        n = len(self.prefix)
-        self._members = {m.full_name[n:]: m for m in members}
-        dirs: dict[str, list[str]] = {}
-        for name in sorted(self._members):
-            parent = name.rsplit("/", 1)[0] if "/" in name else ""
-            dirs.setdefault(parent, []).append(name)
-            while parent:  # register every ancestor, so empty intermediate folders are folders too
-                up = parent.rsplit("/", 1)[0] if "/" in parent else ""
-                dirs.setdefault(up, [])
-                parent = up
-        self._dirs = dirs
-
-    def _check_member(self, name: str, size: int) -> None:
-        if size > self.limits.max_member_bytes:
-            raise ArchiveError(
-                f"{self.path}: member {name!r} is {size} bytes, over ArchiveLimits.max_member_bytes "
-                f"= {self.limits.max_member_bytes}"
-            )
-
-    def _check_count(self, count: int, name: str) -> None:
-        if count > self.limits.max_members:
-            raise ArchiveError(
-                f"{self.path}: more than ArchiveLimits.max_members = {self.limits.max_members} files "
-                f"(at member {name!r})"
-            )
-
-    # -- queries ------------------------------------------------------------------------------------
-    def names(self) -> list[str]:
-        """All regular files, sorted, relative to the sequence root."""
-        return sorted(self._members)
-
-    def __contains__(self, name: object) -> bool:
-        return isinstance(name, str) and name in self._members
-
-    def __len__(self) -> int:
-        return len(self._members)
-
-    def is_dir(self, name: str) -> bool:
-        """True if ``name`` (relative, no trailing slash; "" is the root) is a folder of the sequence."""
-        return name.strip("/") in self._dirs
-
-    def list_dir(self, name: str) -> list[str]:
-        """Regular files directly inside folder ``name`` (full relative names, sorted)."""
-        return list(self._dirs.get(name.strip("/"), []))
-
-    def size(self, name: str) -> int:
-        """Uncompressed size in bytes of member ``name``."""
-        return self._member(name).size
-
-    def describe(self, name: str) -> str:
-        """How errors name member ``name``: the archive (or folder) path joined with its full name."""
-        return f"{self.path}/{self.prefix}{name}"
-
-    def _member(self, name: str) -> _Member:
-        try:
-            return self._members[name]
-        except KeyError:
-            raise ArchiveError(f"{self.describe(name)}: no such file in the sequence") from None
-
-    # -- reads --------------------------------------------------------------------------------------
-    def read_bytes(self, name: str) -> bytes:
-        """The bytes of member ``name`` (checked against its listed size)."""
-        m = self._member(name)
-        if self.closed:
-            raise ArchiveError(f"{self.describe(name)}: the sequence source has been closed")
-        data = self._read(m)
-        if len(data) != m.size:
-            raise ArchiveError(
-                f"{self.describe(name)}: read {len(data)} bytes, expected {m.size} (truncated?)"
-            )
-        return data
-
-    def read_text(self, name: str) -> str:
-        """Member ``name`` decoded as UTF-8 (a BOM is dropped); bad bytes are an error with their line."""
-        data = self.read_bytes(name)
-        try:
-            return data.decode("utf-8-sig")
-        except UnicodeDecodeError as e:
-            line = data[: e.start].count(b"\n") + 1
-            raise ArchiveError(f"{self.describe(name)}:{line}: not UTF-8 text ({e.reason})") from None
-
-    def image_ref(self, name: str) -> ImageRef:
-        """A lazy reference to member ``name``: ``load()`` reads its encoded bytes when needed."""
-        self._member(name)
-        return ImageRef(name=self.describe(name), load=functools.partial(self.read_bytes, name))
-
-    @abstractmethod
-    def _read(self, m: _Member) -> bytes: ...
-
-    @abstractmethod
-    def close(self) -> None:
-        """Release the open file handles (folders hold none)."""
-
-    def __enter__(self) -> SequenceSource:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}({str(self.path)!r}, prefix={self.prefix!r}, files={len(self)})"
-
-
-class FolderSource(SequenceSource):
-    """A sequence in a folder; regular files, and symbolic links to regular files or folders unless
-    ``follow_symlinks`` is False (module docstring)."""
-
-    kind: SourceKind = "folder"
-
-    def __init__(self, path: Path, limits: ArchiveLimits, *, follow_symlinks: bool = True) -> None:
-        super().__init__(path, limits)
-        self.follow_symlinks = follow_symlinks
-        members: list[_Member] = []
-        root = os.stat(path)
-        self._walk(path, "", members, {(root.st_dev, root.st_ino)})
-        self._set_index(members)
-
-    def _walk(self, folder: Path, rel: str, out: list[_Member], ancestors: set[tuple[int, int]]) -> None:
-        """List ``folder`` into ``out``; ``ancestors`` are the (device, inode) of the folders above it, so
-        that a link back to one of them is seen (a listing without end otherwise)."""
-        with os.scandir(folder) as it:
-            entries = sorted(it, key=lambda e: e.name)
-        for e in entries:
-            name = f"{rel}{e.name}"
-            st = e.stat(follow_symlinks=False)
-            if stat.S_ISLNK(st.st_mode):
-                if not self.follow_symlinks:
-                    raise ArchiveError(
-                        f"{self.path}: {name!r} is a symbolic link; only regular files are read"
-                    )
-                try:
-                    st = os.stat(e.path)
-                except OSError as err:
-                    raise ArchiveError(
-                        f"{self.path}: {name!r} is a symbolic link to {os.readlink(e.path)!r}, which cannot "
-                        f"be read ({err.strerror})"
-                    ) from None
-            if stat.S_ISDIR(st.st_mode):
-                key = (st.st_dev, st.st_ino)
-                if key in ancestors:
-                    raise ArchiveError(f"{self.path}: {name!r} links to a folder that contains it (a cycle)")
-                self._walk(Path(e.path), name + "/", out, ancestors | {key})
-            elif stat.S_ISREG(st.st_mode):
-                self._check_member(name, st.st_size)
-                out.append(_Member(name, st.st_size))
-                self._check_count(len(out), name)
-            else:
-                raise ArchiveError(f"{self.path}: {name!r} is not a regular file (device, FIFO or socket)")
-
-    def describe(self, name: str) -> str:
-        return str(self.path / (self.prefix + name))
-
-    def close(self) -> None:
-        self.closed = True
-
-    def _read(self, m: _Member) -> bytes:
-        # fstat: the file read is a regular file of the listed size; without links, O_NOFOLLOW also keeps
-        # a link swapped in after the listing from being read.
-        nofollow = 0 if self.follow_symlinks else getattr(os, "O_NOFOLLOW", 0)
-        flags = os.O_RDONLY | nofollow | getattr(os, "O_NONBLOCK", 0)
-        label = self.describe(m.full_name[len(self.prefix) :])
-        try:
-            fd = os.open(self.path / m.full_name, flags)
-        except OSError as e:
-            raise ArchiveError(f"{label}: cannot open ({e.strerror})") from None
-        with os.fdopen(fd, "rb") as fh:
-            st = os.fstat(fh.fileno())
-            if not stat.S_ISREG(st.st_mode):
-                raise ArchiveError(f"{label}: is no longer a regular file")
-            self._check_member(m.full_name, st.st_size)
-            return fh.read(m.size + 1)  # one byte more shows a file that grew since it was listed
 
 
 class ZipSource(SequenceSource):
@@ -354,16 +69,16 @@ class ZipSource(SequenceSource):
             self._zf.close()
             raise
 
-    def _scan(self) -> list[_Member]:
+    def _scan(self) -> list[Member]:
         label = str(self.path)
         archive_size = self.path.stat().st_size
-        members: list[_Member] = []
+        members: list[Member] = []
         spans: list[tuple[int, int, str]] = []
         for info in self._zf.infolist():
             if info.filename.startswith("__MACOSX/"):
                 continue
             if info.is_dir():
-                _check_dir_name(info.filename, label)
+                check_dir_name(info.filename, label)
                 continue
             name = safe_member_name(info.filename, label)
             mode = info.external_attr >> 16
@@ -392,7 +107,7 @@ class ZipSource(SequenceSource):
                     f"ArchiveLimits.max_compression_ratio = {lim.max_compression_ratio:g}"
                 )
             spans.append((info.header_offset, info.compress_size, name))
-            members.append(_Member(name, info.file_size, info=info))
+            members.append(Member(name, info.file_size, info=info))
             self._check_count(len(members), name)
         # Overlapping members (one compressed kernel referenced many times) are a known zip bomb:
         # each local header is >= 30 bytes followed by its own compressed data.
@@ -404,7 +119,7 @@ class ZipSource(SequenceSource):
             raise ArchiveError(f"{label}: member {spans[-1][2]!r} extends past the end of the archive")
         return members
 
-    def _read(self, m: _Member) -> bytes:
+    def _read(self, m: Member) -> bytes:
         assert m.info is not None
         label = self.describe(m.full_name[len(self.prefix) :])
         with self._lock:
@@ -560,9 +275,9 @@ class TarSource(SequenceSource):
             self._raw.close()
             raise
 
-    def _scan(self) -> list[_Member]:
+    def _scan(self) -> list[Member]:
         label = str(self.path)
-        members: list[_Member] = []
+        members: list[Member] = []
         last = "(start)"
         try:
             tf = tarfile.open(fileobj=cast(IO[bytes], self._stream), mode="r:")
@@ -576,7 +291,7 @@ class TarSource(SequenceSource):
                 if ti.name.startswith("__MACOSX/"):
                     continue
                 if ti.isdir():
-                    _check_dir_name(ti.name, label)
+                    check_dir_name(ti.name, label)
                     continue
                 name = safe_member_name(ti.name, label)
                 last = name
@@ -589,7 +304,7 @@ class TarSource(SequenceSource):
                     )
                 # checked before tarfile seeks past the data, so a huge declared size is never read
                 self._check_member(name, ti.size)
-                members.append(_Member(name, ti.size, offset=ti.offset_data))
+                members.append(Member(name, ti.size, offset=ti.offset_data))
                 self._check_count(len(members), name)
         except tarfile.TarError as e:
             raise ArchiveError(f"{label}: not a readable tar archive ({e}; after member {last!r})") from None
@@ -602,7 +317,7 @@ class TarSource(SequenceSource):
         """Number of zlib checkpoints in the tar.gz index (0 for a plain tar)."""
         return 0 if self._gz is None else self._gz.checkpoints
 
-    def _read(self, m: _Member) -> bytes:
+    def _read(self, m: Member) -> bytes:
         with self._lock:
             self._stream.seek(m.offset)
             return self._stream.read(m.size)

@@ -25,7 +25,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.geometry.camera import CameraError, CameraModel, Equidistant, RadTan
-from slam_service.io.archive import SequenceSource
 from slam_service.io.camera_yaml import (
     CameraConfig,
     CameraYamlError,
@@ -42,6 +41,7 @@ from slam_service.io.sequence import (
     check_increasing,
     integer_ns,
 )
+from slam_service.io.sequence_source import SequenceSource
 from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_euroc_csv
 from slam_service.messages import Frame

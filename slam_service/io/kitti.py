@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.geometry.camera import CameraError, CameraModel
-from slam_service.io.archive import SequenceSource
 from slam_service.io.camera_yaml import CameraConfig
 from slam_service.io.sequence import Sequence, SequenceError
+from slam_service.io.sequence_source import SequenceSource
 from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_kitti, parse_kitti_times
 from slam_service.messages import Frame

@@ -7,8 +7,8 @@ which returns a :class:`Sequence`. Images are never decoded here: frames carry l
 
 Errors: content problems (unknown layout, a missing file, a malformed line) raise
 :class:`SequenceError` or the reader's subclass of it, naming the file (archive member) and 1-based
-line; an unsafe or corrupt archive raises :class:`~slam_service.io.archive.ArchiveError`, also from
-``ImageRef.load()``.
+line; an unsafe or corrupt archive raises :class:`~slam_service.io.sequence_source.ArchiveError`, also
+from ``ImageRef.load()``.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.geometry.camera import CameraModel
-from slam_service.io.archive import ArchiveLimits, SequenceSource, open_source
+from slam_service.io.archive import open_source
+from slam_service.io.sequence_source import ArchiveLimits, SequenceSource
 from slam_service.io.timestamps import TimestampError
 from slam_service.io.timestamps import integer_ns as _integer_ns
 from slam_service.io.timestamps import seconds_to_ns as _seconds_to_ns

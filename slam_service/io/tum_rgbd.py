@@ -19,9 +19,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from slam_service.io.archive import SequenceSource
 from slam_service.io.camera_yaml import CameraConfig, CameraYamlError, parse_camera_yaml
 from slam_service.io.sequence import Sequence, SequenceError, check_increasing, seconds_to_ns
+from slam_service.io.sequence_source import SequenceSource
 from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_tum
 from slam_service.messages import Frame

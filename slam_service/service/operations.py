@@ -5,9 +5,9 @@ camera.yaml; received in :mod:`~slam_service.service.upload_staging`) becomes an
 background threads (never on the event loop):
 
 - ``unpacking``: :func:`slam_service.io.sequence.open_sequence` opens the archive in place within the
-  :class:`~slam_service.io.archive.ArchiveLimits` (path traversal, links, zip bombs, sizes), detects the
-  layout and reads the calibration (the camera part, else the layout's own); the session's setup is
-  :func:`~slam_service.service.upload_input.session_setup`.
+  :class:`~slam_service.io.sequence_source.ArchiveLimits` (path traversal, links, zip bombs, sizes),
+  detects the layout and reads the calibration (the camera part, else the layout's own); the session's
+  setup is :func:`~slam_service.service.upload_input.session_setup`.
 - ``tracking``: every frame's encoded bytes go through ``SessionManager.put_frame`` (fsynced, committed,
   then ingested by the session's worker, which decodes them: this process never does); the runner stays
   at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
@@ -21,10 +21,11 @@ background threads (never on the event loop):
   ``api.schemas.OperationStage`` are not used: the engine runs no final optimisation and writes no files.
 
 Crash safety. The upload's files are renamed into ``uploads/<op>/`` right after the operation's row is
-committed; the session's id is the operation's id, so a restarted runner finds it. :meth:`OperationRunner.start`
-(at start-up) resumes every unfinished operation: frames already stored are not stored again (the
-session's worker replays them, ``SessionManager``), the rest follow; a crash in the instant between the
-row's commit and the rename leaves an operation without its files, which fails with ``ABORTED``.
+committed; the session's id is the operation's id, so a restarted runner finds it.
+:meth:`OperationRunner.start` (at start-up) resumes every unfinished operation: frames already stored are
+not stored again (the session's worker replays them, ``SessionManager``), the rest follow; a crash in the
+instant between the row's commit and the rename leaves an operation without its files, which fails with
+``ABORTED``.
 Cancelling (``request_cancel``) is cooperative: checked between frames and while waiting for the worker.
 Deleting the session mid-run stops its worker at once (``SessionManager.session_deleted``); the runner
 stops at its next call to the manager and the operation ends ``cancelled``, its error naming the deleted
@@ -50,8 +51,8 @@ from typing import Any, Final, Literal, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
-from slam_service.io.archive import ArchiveError, ArchiveLimits
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
+from slam_service.io.sequence_source import ArchiveError, ArchiveLimits
 from slam_service.messages import SensorKind
 from slam_service.service import results
 from slam_service.service.engine import (

@@ -10,8 +10,9 @@
 - Frames are processed in seq order, live and in a replay, so both give the same result: :meth:`put_frame`
   stores and ingests a frame under the session's lock and refuses a seq below the last stored one
   (:class:`FrameOrderError`, HTTP 409).
-- Events go to a per-session :class:`~.event_log.EventLog` that outlives engine restarts; a restored engine re-emits
-  the ids of its replay, which the log drops, so a client resuming from ``Last-Event-ID`` sees each once.
+- Events go to a per-session :class:`~.event_log.EventLog` that outlives engine restarts; a restored
+  engine re-emits the ids of its replay, which the log drops, so a client resuming from
+  ``Last-Event-ID`` sees each once.
   A ``frame_error`` event (a stored frame the worker could not process) is also recorded in the store
   (``Store.reject_frame``), so the session lists its rejected frames after any restart.
 - Deleting a session (:meth:`SessionManager.session_deleted`) stops its worker at once and keeps it

@@ -397,7 +397,7 @@ def test_the_api_never_imports_gtsam() -> None:
 def test_settings_defaults_and_bounds(tmp_path: Path) -> None:
     from pydantic import ValidationError
 
-    from slam_service.io.archive import ArchiveLimits
+    from slam_service.io.sequence_source import ArchiveLimits
 
     s = Settings(data_dir=tmp_path)
     assert (s.host, s.port) == ("127.0.0.1", 8000)  # loopback by default (issue 3)

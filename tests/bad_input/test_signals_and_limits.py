@@ -379,8 +379,8 @@ LINK_CASES: list[tuple[str, Callable[[Path], Path], str | None]] = [
 def test_links_are_followed_in_folders_and_refused_in_archives(
     tmp_path: Path, make: Callable[[Path], Path], error: str | None
 ) -> None:
-    from slam_service.io.archive import ArchiveError
     from slam_service.io.sequence import open_sequence
+    from slam_service.io.sequence_source import ArchiveError
 
     path = make(tmp_path)
     if error is None:

@@ -1,4 +1,5 @@
-"""slam_service.io.archive: one interface over folder / zip / tar / tar.gz, and its safety limits.
+"""slam_service.io.archive: zip, tar and tar.gz read in place within the limits, and open_source over every
+kind of sequence source (a folder too).
 
 Oracles: the bytes written to disk / into the archive by the standard library, read back here.
 """
@@ -7,49 +8,21 @@ from __future__ import annotations
 
 import gzip
 import io
-import os
 import random
 import stat
 import struct
 import tarfile
 import threading
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from slam_service.io.archive import (
-    ArchiveError,
-    ArchiveLimits,
-    FolderSource,
-    SequenceSource,
-    TarSource,
-    open_source,
-    safe_member_name,
-)
+from slam_service.io.archive import TarSource, open_source
+from slam_service.io.sequence_source import ArchiveError, ArchiveLimits, SequenceSource
+from tests.support.trees import random_tree
 
 MiB = 1 << 20
-
-
-def _tree(root: Path, seed: int = 0, big: int = 0) -> dict[str, bytes]:
-    """A small sequence-like tree of random files; ``big`` adds an incompressible file of that size."""
-    rng = np.random.default_rng(seed)
-    files = {
-        "rgb.txt": b"# colour\n0.0 rgb/0.png\n0.1 rgb/1.png\n",
-        "rgb/0.png": rng.bytes(3000),
-        "rgb/1.png": rng.bytes(5000),
-        "depth/a/b/0.png": rng.bytes(100),
-        "empty.txt": b"",
-    }
-    if big:
-        files["big.bin"] = rng.bytes(big)
-    for name, data in files.items():
-        p = root / name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(data)
-    return files
 
 
 def _zip(folder: Path, out: Path, top: str = "", method: int = zipfile.ZIP_DEFLATED) -> Path:
@@ -69,7 +42,7 @@ def _tar(folder: Path, out: Path, top: str = "", mode: str = "w") -> Path:
 @pytest.fixture()
 def tree(tmp_path: Path) -> tuple[Path, dict[str, bytes]]:
     root = tmp_path / "seq"
-    return root, _tree(root)
+    return root, random_tree(root)
 
 
 @pytest.mark.parametrize("kind", ["folder", "zip", "zip-stored", "tar", "tar.gz", "zip-top", "tar.gz-top"])
@@ -137,7 +110,7 @@ def test_top_level_folder_is_not_stripped_when_the_root_has_files(tmp_path: Path
 
 def test_tar_gz_random_access_uses_checkpoints_and_multi_member_gzip(tmp_path: Path) -> None:
     root = tmp_path / "seq"
-    files = _tree(root, seed=3, big=3 * MiB)  # incompressible: ~3 checkpoints of 1 MiB
+    files = random_tree(root, seed=3, big=3 * MiB)  # incompressible: ~3 checkpoints of 1 MiB
     plain = _tar(root, tmp_path / "a.tar")
     data = plain.read_bytes()
     # the same tar split over two gzip members (as `cat a.gz b.gz`), plus zero padding at the end
@@ -155,7 +128,7 @@ def test_tar_gz_random_access_uses_checkpoints_and_multi_member_gzip(tmp_path: P
 
 def test_concurrent_reads_from_one_source_are_correct(tmp_path: Path) -> None:
     root = tmp_path / "seq"
-    files = _tree(root, seed=5, big=2 * MiB)
+    files = random_tree(root, seed=5, big=2 * MiB)
     for path in (_zip(root, tmp_path / "a.zip"), _tar(root, tmp_path / "a.tgz", mode="w:gz")):
         src = open_source(path)
         errors: list[str] = []
@@ -180,25 +153,6 @@ def test_concurrent_reads_from_one_source_are_correct(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------- unsafe names
-@pytest.mark.parametrize(
-    ("raw", "what"),
-    [
-        ("../evil.txt", "traversal"),
-        ("a/../../evil.txt", "traversal"),
-        ("/etc/passwd", "absolute"),
-        ("C:/windows/evil", "absolute"),
-        ("a\\..\\evil", "backslash"),
-        ("a\x00b", "NUL"),
-        ("./", "empty"),
-    ],
-)
-def test_unsafe_member_names_are_refused(raw: str, what: str) -> None:
-    with pytest.raises(ArchiveError, match=what):
-        safe_member_name(raw, "x.zip")
-
-
-def test_member_names_are_normalised() -> None:
-    assert safe_member_name("./a//b/./c.png", "x") == "a/b/c.png"
 
 
 def test_zip_with_path_traversal_is_refused(tmp_path: Path) -> None:
@@ -253,86 +207,6 @@ def test_zip_symlink_member_is_refused(tmp_path: Path) -> None:
         zf.writestr(info, "/etc/passwd")
     with pytest.raises(ArchiveError, match=r"'rgb/0.png' is a symbolic link"):
         open_source(p)
-
-
-def test_folder_with_symlink_is_refused_when_links_are_not_followed(tmp_path: Path) -> None:
-    root = tmp_path / "seq"
-    _tree(root)
-    os.symlink("/etc/passwd", root / "rgb" / "2.png")
-    with pytest.raises(ArchiveError, match=r"'rgb/2.png' is a symbolic link"):
-        FolderSource(root, ArchiveLimits(), follow_symlinks=False)
-    with pytest.raises(ArchiveError, match=r"'rgb/2.png' is a symbolic link"):
-        open_source(root, follow_symlinks=False)
-
-
-def test_folder_symlinks_to_files_and_folders_are_followed(tmp_path: Path) -> None:
-    """A dataset kept as links into a shared store reads as if the files were there."""
-    store = tmp_path / "store"
-    files = _tree(store)
-    seq = tmp_path / "seq"
-    (seq / "rgb").mkdir(parents=True)
-    os.symlink(store / "rgb.txt", seq / "rgb.txt")
-    for name in ("0.png", "1.png"):
-        os.symlink(os.path.relpath(store / "rgb" / name, seq / "rgb"), seq / "rgb" / name)  # relative
-    os.symlink(store / "depth", seq / "depth")  # a link to a folder
-    (seq / "empty.txt").write_bytes(b"")
-    src = open_source(seq)
-    assert sorted(src.names()) == sorted(files)
-    for name, data in files.items():
-        assert src.read_bytes(name) == data
-    assert src.size("depth/a/b/0.png") == 100
-
-
-@pytest.mark.parametrize(
-    ("make", "message"),
-    [
-        (
-            lambda seq: os.symlink(seq / "missing.png", seq / "rgb" / "2.png"),
-            r"'rgb/2.png' is a symbolic link to",
-        ),
-        (lambda seq: os.symlink(seq, seq / "rgb" / "loop"), r"'rgb/loop' links to a folder that contains it"),
-        (lambda seq: os.symlink("/dev/null", seq / "rgb" / "2.png"), r"'rgb/2.png' is not a regular file"),
-    ],
-    ids=["broken link", "cycle", "link to a device"],
-)
-def test_followed_folder_links_that_cannot_be_read_are_named(
-    tmp_path: Path, make: Callable[[Path], None], message: str
-) -> None:
-    seq = tmp_path / "seq"
-    _tree(seq)
-    make(seq)
-    with pytest.raises(ArchiveError, match=message):
-        open_source(seq)
-
-
-def test_followed_links_count_against_the_limits(tmp_path: Path) -> None:
-    store = tmp_path / "store"
-    _tree(store, big=4096)
-    seq = tmp_path / "seq"
-    seq.mkdir()
-    os.symlink(store / "big.bin", seq / "big.bin")
-    with pytest.raises(ArchiveError, match=r"'big.bin'.*max_member_bytes"):
-        open_source(seq, ArchiveLimits(max_member_bytes=1024))
-
-
-def test_folder_file_replaced_by_a_link_after_listing_is_refused(tmp_path: Path) -> None:
-    root = tmp_path / "seq"
-    _tree(root)
-    src = open_source(root, follow_symlinks=False)
-    (root / "rgb" / "0.png").unlink()
-    os.symlink("/etc/passwd", root / "rgb" / "0.png")
-    with pytest.raises(ArchiveError, match="cannot open"):
-        src.read_bytes("rgb/0.png")
-
-
-def test_folder_file_that_grew_after_listing_is_an_error(tmp_path: Path) -> None:
-    root = tmp_path / "seq"
-    _tree(root)
-    src = open_source(root)
-    with open(root / "rgb.txt", "ab") as fh:
-        fh.write(b"more\n")
-    with pytest.raises(ArchiveError, match="expected"):
-        src.read_bytes("rgb.txt")
 
 
 # -------------------------------------------------------------------------------------- size limits
@@ -393,7 +267,7 @@ def test_encrypted_zip_member_is_refused(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kind", ["folder", "zip", "tar", "tar.gz"])
 def test_member_count_size_and_total_limits(tmp_path: Path, kind: str) -> None:
     root = tmp_path / "seq"
-    files = _tree(root)  # 5 files, largest 5000 bytes, total ~8.1 kB
+    files = random_tree(root)  # 5 files, largest 5000 bytes, total ~8.1 kB
     total = sum(len(v) for v in files.values())
     path = {
         "folder": lambda: root,
@@ -426,15 +300,6 @@ def test_duplicate_members_are_refused(tmp_path: Path) -> None:
         open_source(p)
 
 
-def test_limits_are_validated() -> None:
-    with pytest.raises(ArchiveError, match="max_members"):
-        ArchiveLimits(max_members=0)
-    with pytest.raises(ArchiveError, match="max_compression_ratio"):
-        ArchiveLimits(max_compression_ratio=0.5)
-    d = ArchiveLimits()
-    assert d.max_total_bytes >= 8 * (1 << 30) and d.max_members >= 10_000  # a few-GB sequence fits
-
-
 # ----------------------------------------------------------------------------------- corrupt input
 def test_corrupt_zip_member_fails_on_read(tmp_path: Path) -> None:
     p = tmp_path / "crc.zip"
@@ -451,7 +316,7 @@ def test_corrupt_zip_member_fails_on_read(tmp_path: Path) -> None:
 
 def test_truncated_tar_gz_is_refused(tmp_path: Path) -> None:
     root = tmp_path / "seq"
-    _tree(root, big=MiB)
+    random_tree(root, big=MiB)
     p = _tar(root, tmp_path / "a.tgz", mode="w:gz")
     (tmp_path / "cut.tgz").write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     with pytest.raises(ArchiveError, match=r"truncated|corrupt|unexpected end"):
@@ -461,7 +326,7 @@ def test_truncated_tar_gz_is_refused(tmp_path: Path) -> None:
 def test_tar_gz_with_trailing_garbage_after_the_tar_still_reads(tmp_path: Path) -> None:
     """tarfile stops at the end-of-archive blocks, so bytes after them are never looked at."""
     root = tmp_path / "seq"
-    files = _tree(root)
+    files = random_tree(root)
     p = _tar(root, tmp_path / "a.tgz", mode="w:gz")
     (tmp_path / "g.tgz").write_bytes(p.read_bytes() + b"garbage")
     src = open_source(tmp_path / "g.tgz")
@@ -471,7 +336,7 @@ def test_tar_gz_with_trailing_garbage_after_the_tar_still_reads(tmp_path: Path) 
 @pytest.mark.parametrize(("mode", "match"), [("w:bz2", "bzip2/xz"), ("w:xz", "bzip2/xz")])
 def test_other_compressions_are_refused(tmp_path: Path, mode: str, match: str) -> None:
     root = tmp_path / "seq"
-    _tree(root)
+    random_tree(root)
     with pytest.raises(ArchiveError, match=match):
         open_source(_tar(root, tmp_path / "a.tar.x", mode=mode))
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from slam_service.geometry.camera import CameraModel
-from slam_service.io.archive import ArchiveError, open_source
+from slam_service.io.archive import open_source
 from slam_service.io.camera_yaml import CameraConfig, format_camera_yaml
 from slam_service.io.kitti import KittiError
 from slam_service.io.sequence import (
@@ -29,6 +29,7 @@ from slam_service.io.sequence import (
     open_sequence,
     sequence_name,
 )
+from slam_service.io.sequence_source import ArchiveError
 from slam_service.messages import Frame, GroundTruthPose, ImuSample
 from tests.support.cameras import EUROC_CAM0
 

@@ -19,10 +19,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slam_service.geometry.camera import CameraModel, RadTan
-from slam_service.io.archive import ArchiveError, ArchiveLimits, SequenceSource, open_source
+from slam_service.io.archive import open_source
 from slam_service.io.euroc import read_calibration
 from slam_service.io.kitti import parse_calib
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
+from slam_service.io.sequence_source import ArchiveError, ArchiveLimits, SequenceSource
 from slam_service.io.trajectory_io import parse_euroc_csv, parse_tum
 from tests.support.cameras import EUROC_CAM0
 

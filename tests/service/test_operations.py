@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from slam_service.io.archive import ArchiveLimits
 from slam_service.io.sequence import open_sequence
+from slam_service.io.sequence_source import ArchiveLimits
 from slam_service.pipeline.run import ground_truth_cam0
 from slam_service.service import results
 from slam_service.service.files import FrameStore, PutResult
