@@ -56,11 +56,11 @@ from api.schemas import (
 from api.state import ServiceState
 from slam_service.messages import Trajectory
 from slam_service.service import results
+from slam_service.service.durable import write_durable
 from slam_service.service.engine import (
     Estimate,
     KeyframeMap,
 )
-from slam_service.service.files import write_durable
 from slam_service.service.keys import Principal
 from slam_service.service.results import GROUND_TRUTH_FILE, MAX_DT_S
 from slam_service.service.store import NotFoundError, SessionRecord

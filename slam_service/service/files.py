@@ -1,13 +1,5 @@
-"""The data directory and durable frame / snapshot files (DESIGN.md, "Process model").
-
-Layout under ``DATA_DIR``::
-
-    slam.db (+ -wal, -shm)                  the SQLite index (store.Store)
-    sessions/<id>/frames/frames.seg          the session's frame segment: every frame's parts, appended
-                                             (segment.py); a frame's row names the spans of its parts
-    sessions/<id>/snapshots/<upto_seq>-<token>.snap   engine snapshots (unique names: never overwritten)
-    sessions/<id>/logs/                      worker process logs (text); sample logs are rows in the store
-    sessions/<id>/exports/                   trajectories, maps, metrics written for download
+"""Durable frame and snapshot files under the data directory (:mod:`.data_dir`), indexed by the store
+(DESIGN.md, "Process model").
 
 Durability rule: a frame is acknowledged only after its bytes are fsynced and its row is committed.
 ``put_frame`` appends the frame as one record to its session's segment and flushes it (one
@@ -35,9 +27,16 @@ from typing import Final, get_args
 
 from slam_service.messages import Frame, ImageRef, SensorKind
 from slam_service.service import segment
+from slam_service.service.data_dir import SEGMENT_NAME, DataDir
+from slam_service.service.durable import (
+    ensure_dir,
+    fsync_dir,
+    is_temporary,
+    stage_file,
+    unlink_quietly,
+)
 from slam_service.service.store import (
     ANY_OWNER,
-    SESSION_ID_PATTERN,
     ConflictError,
     FrameOrderConflict,
     FramePart,
@@ -53,10 +52,7 @@ from slam_service.service.store import (
     check_resend,
 )
 
-DB_NAME: Final = "slam.db"
-_TMP_MARK: Final = ".tmp-"
 _SEQ_DIGITS: Final = 10
-SEGMENT_NAME: Final = "frames.seg"
 
 # The parts a frame of each sensor carries: `image`, plus `right` or `depth` by sensor.
 SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
@@ -78,108 +74,6 @@ def content_sha256(parts: Mapping[str, bytes]) -> str:
         h.update(name.encode("ascii") + b"\0" + len(data).to_bytes(8, "big"))
         h.update(data)
     return h.hexdigest()
-
-
-def fsync_dir(path: Path) -> None:
-    """fsync a directory, making the names created, renamed or removed in it durable."""
-    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def ensure_dir(path: Path) -> None:
-    """Create ``path`` and its missing parents, fsyncing each new directory's parent."""
-    if path.is_dir():
-        return
-    ensure_dir(path.parent)
-    try:
-        path.mkdir()
-    except FileExistsError:
-        if not path.is_dir():
-            raise
-        return
-    fsync_dir(path.parent)
-
-
-def _stage(path: Path, data: bytes) -> Path:
-    """Write ``data`` to a fresh temporary file beside ``path`` and fsync it; returns the temporary path."""
-    tmp = path.with_name(f".{path.name}{_TMP_MARK}{secrets.token_hex(6)}")
-    with open(tmp, "xb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    return tmp
-
-
-def _unlink_quietly(paths: list[Path]) -> None:
-    for p in paths:
-        p.unlink(missing_ok=True)
-
-
-def write_durable(path: str | Path, data: bytes) -> None:
-    """Atomically replace ``path`` by ``data``: temp file in the same directory, flush + fsync, os.replace,
-    fsync the directory. A crash leaves the old content or the new one, never a mix."""
-    path = Path(path)
-    ensure_dir(path.parent)
-    tmp = _stage(path, data)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
-
-
-def is_temporary(path: Path) -> bool:
-    return path.name.startswith(".") and _TMP_MARK in path.name
-
-
-class DataDir:
-    """Paths of the data directory (module docstring); session ids are checked, so no path escapes it."""
-
-    def __init__(self, root: str | Path) -> None:
-        self.root = Path(root).resolve()
-
-    @property
-    def db_path(self) -> Path:
-        return self.root / DB_NAME
-
-    @property
-    def sessions_dir(self) -> Path:
-        return self.root / "sessions"
-
-    def session_dir(self, session_id: str) -> Path:
-        if not SESSION_ID_PATTERN.fullmatch(session_id):
-            raise StoreError(f"session id must match {SESSION_ID_PATTERN.pattern}, got {session_id!r}")
-        return self.sessions_dir / session_id
-
-    def frames_dir(self, session_id: str) -> Path:
-        return self.session_dir(session_id) / "frames"
-
-    def segment_path(self, session_id: str) -> Path:
-        """The session's frame segment (segment.py): every frame's parts, appended."""
-        return self.frames_dir(session_id) / SEGMENT_NAME
-
-    def snapshots_dir(self, session_id: str) -> Path:
-        return self.session_dir(session_id) / "snapshots"
-
-    def logs_dir(self, session_id: str) -> Path:
-        return self.session_dir(session_id) / "logs"
-
-    def exports_dir(self, session_id: str) -> Path:
-        return self.session_dir(session_id) / "exports"
-
-    def relative(self, path: Path) -> str:
-        """``path`` relative to the root, as stored in the database (the data directory may move)."""
-        return path.relative_to(self.root).as_posix()
-
-    def resolve(self, relative: str) -> Path:
-        path = (self.root / relative).resolve()
-        if not path.is_relative_to(self.root):
-            raise StoreError(f"stored path {relative!r} escapes the data directory {self.root}")
-        return path
 
 
 @dataclass(frozen=True)
@@ -412,7 +306,7 @@ class FrameStore:
         self.store.get_session(session_id, owner=ANY_OWNER)
         ensure_dir(snap_dir)
         path = snap_dir / f"{upto_seq:0{_SEQ_DIGITS}d}-{secrets.token_hex(4)}.snap"
-        staged = [_stage(path, data)]
+        staged = [stage_file(path, data)]
 
         def publish() -> None:
             os.replace(staged.pop(), path)
@@ -428,7 +322,7 @@ class FrameStore:
                 publish,
             )
         finally:
-            _unlink_quietly(staged)
+            unlink_quietly(staged)
         if replaced is not None and replaced.path != record.path:
             self.data_dir.resolve(replaced.path).unlink(missing_ok=True)
         return record

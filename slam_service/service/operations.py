@@ -55,6 +55,7 @@ from slam_service.io.sequence import Sequence, SequenceError, open_sequence
 from slam_service.io.sequence_source import ArchiveError, ArchiveLimits
 from slam_service.messages import SensorKind
 from slam_service.service import results
+from slam_service.service.durable import fsync_dir, write_durable
 from slam_service.service.engine import (
     EngineError,
     EngineStatus,
@@ -62,7 +63,7 @@ from slam_service.service.engine import (
     SessionSetup,
     WorkerDied,
 )
-from slam_service.service.files import FrameStore, PutResult, fsync_dir, write_durable
+from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.session_errors import CapacityError, SessionError
 from slam_service.service.store import (
     ANY_OWNER,

@@ -13,7 +13,7 @@ layer only adds statuses, headers and media types).
   their tracks, written by ``io.colmap_model`` without pycolmap: the API process never loads it (its glog
   signal handlers would take SIGTERM, and with it the graceful shutdown, away from uvicorn).
 - Ground truth: a TUM file of ``T_w_c`` of the left camera under the session's ``exports/`` directory
-  (``files.write_durable``: fsynced, atomic); a JSON body is stored as the TUM text ``format_tum`` writes.
+  (``durable.write_durable``: fsynced, atomic); a JSON body is stored as the TUM text ``format_tum`` writes.
 - Metrics: ``eval.evaluate`` (imported on the first request: it brings matplotlib) of the whole trajectory
   against the ground truth, SE(3) alignment or Sim(3) for monocular sensors.
 

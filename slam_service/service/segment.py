@@ -66,7 +66,7 @@ _locks_guard = threading.Lock()
 
 def writer_lock(path: Path) -> threading.Lock:
     """The process-wide lock of the segment ``path`` (module docstring: writers are serialised). Keyed by
-    the path as given: callers name segments under a resolved data directory (files.DataDir)."""
+    the path as given: callers name segments under a resolved data directory (data_dir.DataDir)."""
     key = str(path)
     with _locks_guard:
         return _locks.setdefault(key, threading.Lock())

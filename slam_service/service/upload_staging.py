@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Final, Literal, get_args
 
 from slam_service.messages import SensorKind
-from slam_service.service.files import ensure_dir, fsync_dir
+from slam_service.service.durable import ensure_dir, fsync_dir
 from slam_service.service.store import StoreError
 from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
 

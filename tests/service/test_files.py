@@ -1,9 +1,8 @@
-"""slam_service.service.files and .segment: data directory layout, write_durable's fsync/rename order
-(observed through os), the segment's record format (parsed here independently with struct / zlib / json),
-put_frame's idempotency (same bytes -> duplicate, other bytes -> ConflictError, racing threads -> one
-'created'), record-flushed-before-row (checked from an independent sqlite3 connection), recover() (torn
-tails, lost rows indexed again, void records, closed sessions) and crash tests: child processes killed with
-SIGKILL at random and at chosen points, then recovered."""
+"""slam_service.service.files and .segment: the segment's record format (parsed here independently with
+struct / zlib / json), put_frame's idempotency (same bytes -> duplicate, other bytes -> ConflictError,
+racing threads -> one 'created'), record-flushed-before-row (checked from an independent sqlite3
+connection), recover() (torn tails, lost rows indexed again, void records, closed sessions) and crash
+tests: child processes killed with SIGKILL at random and at chosen points, then recovered."""
 
 from __future__ import annotations
 
@@ -27,13 +26,7 @@ import numpy as np
 import pytest
 
 from slam_service.service import segment
-from slam_service.service.files import (
-    DataDir,
-    FrameStore,
-    RecoveryReport,
-    content_sha256,
-    write_durable,
-)
+from slam_service.service.files import FrameStore, RecoveryReport, content_sha256
 from slam_service.service.store import (
     ANY_OWNER,
     ConflictError,
@@ -113,50 +106,6 @@ def test_content_digest() -> None:
     assert content_sha256(parts) == oracle_sha256(parts)
     # The framing keeps part boundaries: moving a byte from one part to the other changes the digest.
     assert content_sha256({"image": b"ab", "right": b"c"}) != content_sha256({"image": b"a", "right": b"bc"})
-
-
-def test_data_dir_paths_and_session_id_check(tmp_path: Path) -> None:
-    d = DataDir(tmp_path)
-    root = tmp_path.resolve()
-    assert d.db_path == root / "slam.db"
-    assert d.segment_path("s1") == root / "sessions/s1/frames/frames.seg"
-    assert d.snapshots_dir("s1") == root / "sessions/s1/snapshots"
-    assert d.logs_dir("s1") == root / "sessions/s1/logs"
-    assert d.exports_dir("s1") == root / "sessions/s1/exports"
-    for bad in ("../etc", "a/b", "", "x" * 65, "a b"):
-        with pytest.raises(StoreError, match="session id must match"):
-            d.session_dir(bad)
-    with pytest.raises(StoreError, match="escapes the data directory"):
-        d.resolve("../outside")
-
-
-def test_write_durable_fsyncs_file_then_renames_then_fsyncs_dir(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    target = tmp_path / "deep" / "dir" / "out.bin"
-    events: list[tuple[str, str]] = []
-    real_fsync, real_replace = os.fsync, os.replace
-
-    def fsync(fd: int) -> None:
-        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
-        real_fsync(fd)
-
-    def replace(src: str | Path, dst: str | Path) -> None:
-        events.append(("replace", f"{src} -> {dst}"))
-        real_replace(src, dst)
-
-    monkeypatch.setattr(os, "fsync", fsync)
-    monkeypatch.setattr(os, "replace", replace)
-    write_durable(target, b"first")
-    write_durable(target, b"second")
-    assert target.read_bytes() == b"second"
-    assert os.listdir(target.parent) == ["out.bin"]  # no temporary file left
-    last = events[-3:]
-    assert last[0][0] == "fsync" and ".out.bin.tmp-" in last[0][1]  # the data, under its temporary name
-    assert last[1][0] == "replace" and last[1][1].endswith(f"-> {target}")
-    assert last[2] == ("fsync", str(target.parent))  # the rename itself made durable
-    # The directories created on the way were fsynced in their parents.
-    assert ("fsync", str(tmp_path)) in events and ("fsync", str(tmp_path / "deep")) in events
 
 
 # -- put_frame --------------------------------------------------------------------------------------------

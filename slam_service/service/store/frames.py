@@ -25,7 +25,7 @@ PutStatus = Literal["created", "duplicate"]
 
 @dataclass(frozen=True)
 class FramePart:
-    path: str  # relative to the data directory (files.DataDir)
+    path: str  # relative to the data directory (data_dir.DataDir)
     size: int
     offset: int = 0  # of the part's first byte in the file (segment.py)
 

@@ -29,7 +29,7 @@ SAMPLE_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = {
     "odometry": ("v", "omega"),  # m/s, rad/s (messages.OdometrySample)
     "gps": ("x", "y", "z", "sigma"),  # p_w [m], sigma [m] (messages.GpsSample)
 }
-SESSION_ID_PATTERN: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")  # also a directory name (files.DataDir)
+SESSION_ID_PATTERN: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")  # also a directory name (data_dir.DataDir)
 
 # Each migration is a list of statements applied in one transaction; never edit a released one, append.
 _V1: Final = (

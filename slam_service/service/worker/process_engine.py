@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any, Final
 
 from slam_service.messages import Trajectory
+from slam_service.service.data_dir import DataDir
+from slam_service.service.durable import ensure_dir
 from slam_service.service.engine import (
     CloseRequest,
     EngineError,
@@ -47,7 +49,6 @@ from slam_service.service.engine import (
     WaitRequest,
     WorkerDied,
 )
-from slam_service.service.files import DataDir, ensure_dir
 from slam_service.service.store import check_int
 from slam_service.service.worker.main import worker_main
 from slam_service.service.worker.priority import DEFAULT_WORKER_BACKGROUND, DEFAULT_WORKER_NICE, MAX_NICE
