@@ -3,7 +3,7 @@
 :func:`upload_sequence` zips a folder (streaming, to a temporary file; an archive is sent as it is),
 uploads it (``POST /v1/uploads`` with an Idempotency-Key, so a retried upload cannot run twice), follows
 the operation with a progress callback, stores the sequence's ground truth in the session when it has one
-(``PUT .../ground-truth``: the left camera's ``T_w_c``, as ``pipeline.run.ground_truth_cam0``), then
+(``PUT .../ground-truth``: the left camera's ``T_w_c``, as ``Sequence.ground_truth_cam0``), then
 downloads ``trajectory.tum``, ``keyframes.tum``, ``map.ply`` and, with ground truth, ``metrics.json`` into
 the output folder. It needs more than the client (:mod:`slam_service.io` reads the ground truth), hence a
 module of its own.
@@ -22,14 +22,12 @@ from pathlib import Path
 from typing import Any, Final, Literal, get_args
 
 import httpx
-import numpy as np
 
 from api.schemas import Operation
 from slam_service.client import ClientError, Progress, SlamClient
 from slam_service.io.sequence import SequenceError, open_sequence
 from slam_service.io.sequence_source import ArchiveError
 from slam_service.io.trajectory_io import format_tum
-from slam_service.messages import Trajectory
 
 # Already compressed (images): stored as they are; everything else (text, csv, yaml) deflated.
 _STORED: Final = frozenset({".png", ".jpg", ".jpeg", ".tif", ".tiff", ".webp", ".zip", ".gz"})
@@ -68,14 +66,10 @@ def zip_folder(folder: str | os.PathLike[str], dest: str | os.PathLike[str]) -> 
 
 def ground_truth_tum(sequence: str | os.PathLike[str], format: Format, camera: str | None) -> str | None:
     """The sequence's ground truth as TUM text of the left camera (``T_w_c0 = T_w_b T_b_c0`` when it is
-    given for the body, as ``pipeline.run.ground_truth_cam0``), or None without one."""
+    given for the body, as ``Sequence.ground_truth_cam0``), or None without one."""
     with open_sequence(sequence, format=format, camera=camera) as seq:
-        gt = seq.ground_truth
-        if gt is None or len(gt) == 0:
-            return None
-        if seq.ground_truth_frame == "body":
-            gt = Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
-        return format_tum(gt, "ground truth")
+        gt = seq.ground_truth_cam0()
+        return None if gt is None else format_tum(gt, "ground truth")
 
 
 def _upload(

@@ -133,6 +133,16 @@ class Sequence:
             for t, T in zip(gt.t_ns, gt.poses, strict=True)
         ]
 
+    def ground_truth_cam0(self) -> Trajectory | None:
+        """The ground truth of the left camera, ``T_w_c0 = T_w_b T_b_c0`` when it is given for the body;
+        None without one."""
+        gt = self.ground_truth
+        if gt is None or len(gt) == 0:
+            return None
+        if self.ground_truth_frame == "body":
+            return Trajectory(gt.t_ns, gt.poses @ np.asarray(self.T_b_c[0]))
+        return gt
+
     def measurements(self) -> Iterator[Measurement]:
         """Frames, IMU samples and ground-truth poses merged into one stream ordered by time.
 

@@ -32,7 +32,7 @@ from slam_service.io.colmap_model import keyframe_model, write_colmap_model
 from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
-from slam_service.messages import Frame, TimedSample, Trajectory
+from slam_service.messages import Frame, TimedSample
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
@@ -75,16 +75,6 @@ def sensor_stream(seq: Sequence, frames: list[Frame]) -> list[Frame | TimedSampl
     items += frames
     # stable: within one kind, the input order (both are in time order already)
     return sorted(items, key=lambda x: (x.t_ns, isinstance(x, Frame)))
-
-
-def ground_truth_cam0(seq: Sequence) -> Trajectory | None:
-    """Ground truth of the left camera: T_w_c0 = T_w_b T_b_c0 when it is given for the body."""
-    gt = seq.ground_truth
-    if gt is None or len(gt) == 0:
-        return None
-    if seq.ground_truth_frame == "body":
-        return Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
-    return gt
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -214,7 +204,7 @@ def run_sequence(
             "peak_memory_mb": peak_memory_mb(),
             "final_ba": ba_report,
         }
-        gt = ground_truth_cam0(seq)
+        gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
             align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
             ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")

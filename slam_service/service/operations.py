@@ -81,7 +81,7 @@ from slam_service.service.upload_errors import (
     INVALID_ARGUMENT,
     UploadError,
 )
-from slam_service.service.upload_input import frame_parts, ground_truth_cam0, session_setup
+from slam_service.service.upload_input import frame_parts, session_setup
 from slam_service.service.upload_job import Stage, UploadJob
 from slam_service.service.upload_staging import (
     ARCHIVE_DIR,
@@ -412,9 +412,9 @@ class OperationRunner:
 
     def _store_ground_truth(self, sid: str, seq: Sequence) -> None:
         """Store the sequence's ground truth as the session's (what ``PUT .../ground-truth`` stores), so
-        that its metrics answer: the left camera's ``T_w_c``, as ``pipeline.run.ground_truth_cam0`` gives
+        that its metrics answer: the left camera's ``T_w_c``, as ``Sequence.ground_truth_cam0`` gives
         ``slam-service run``. One already there (a resumed operation's, or the client's) is kept."""
-        gt = ground_truth_cam0(seq)
+        gt = seq.ground_truth_cam0()
         if gt is None:
             return
         path = results.ground_truth_path(self.frames.data_dir.exports_dir(sid))

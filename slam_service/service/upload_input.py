@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from slam_service.io.sequence import Sequence
-from slam_service.messages import Frame, SensorKind, Trajectory
+from slam_service.messages import Frame, SensorKind
 from slam_service.service.session_setup import camera_to_document
 from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
 
@@ -77,14 +77,3 @@ def frame_parts(frame: Frame, sensor: SensorKind) -> dict[str, bytes]:
             raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no depth image")
         parts["depth"] = frame.depth.load()
     return parts
-
-
-def ground_truth_cam0(seq: Sequence) -> Trajectory | None:
-    """The sequence's ground truth as the left camera's ``T_w_c`` (``pipeline.run.ground_truth_cam0``,
-    which this layer cannot import), or None without one."""
-    gt = seq.ground_truth
-    if gt is None or len(gt) == 0:
-        return None
-    if seq.ground_truth_frame == "body":
-        return Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
-    return gt

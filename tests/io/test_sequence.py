@@ -30,7 +30,7 @@ from slam_service.io.sequence import (
     sequence_name,
 )
 from slam_service.io.sequence_source import ArchiveError
-from slam_service.messages import Frame, GroundTruthPose, ImuSample
+from slam_service.messages import Frame, GroundTruthPose, ImuSample, Trajectory
 from tests.support.cameras import EUROC_CAM0
 
 T0 = 1_403_715_524_907_143_168  # EuRoC-like nanoseconds (not representable as a float)
@@ -310,3 +310,27 @@ def test_check_increasing_names_the_line() -> None:
         SequenceError, match=r"f.txt:6: timestamp 2 ns is not after the previous one \(2 ns, line 5\)"
     ):
         check_increasing([1, 2, 2], [4, 5, 6], "f.txt")
+
+
+def test_ground_truth_cam0_composes_the_body_extrinsic() -> None:
+    """T_w_c0 = T_w_b T_b_c0 for a body ground truth (closed form: a pure translation pair), the ground
+    truth itself when it is already cam0's, None without one."""
+    T_b_c0 = np.eye(4)
+    T_b_c0[:3, 3] = [0.1, -0.2, 0.3]
+    T_w_b = np.stack([np.eye(4), np.eye(4)])
+    T_w_b[1, :3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # 90 deg about z
+    T_w_b[1, :3, 3] = [1.0, 2.0, 3.0]
+    gt = Trajectory(np.array([T0, T0 + CAM_DT], np.int64), T_w_b)
+
+    def seq(frame: str, ground_truth: Trajectory | None) -> Sequence:
+        return Sequence(
+            "s", "euroc", [PINHOLE], [T_b_c0], [], ground_truth=ground_truth, ground_truth_frame=frame
+        )
+
+    body = seq("body", gt).ground_truth_cam0()
+    assert body is not None
+    np.testing.assert_array_equal(body.t_ns, gt.t_ns)
+    np.testing.assert_allclose(body.poses[0, :3, 3], [0.1, -0.2, 0.3])
+    np.testing.assert_allclose(body.poses[1, :3, 3], [1.0 + 0.2, 2.0 + 0.1, 3.3])
+    assert seq("cam0", gt).ground_truth_cam0() is gt
+    assert seq("body", None).ground_truth_cam0() is None

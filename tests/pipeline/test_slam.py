@@ -20,7 +20,7 @@ from slam_service.geometry.camera import CameraModel, RadTan
 from slam_service.geometry.lie import se3_inverse
 from slam_service.io.sequence import open_sequence
 from slam_service.messages import BackendUpdate, Frame, ImageRef, KeyframeMsg, OdometrySample, Trajectory
-from slam_service.pipeline.run import ground_truth_cam0, sensor_setup
+from slam_service.pipeline.run import sensor_setup
 from slam_service.pipeline.slam import PipelineError, SensorSetup, SlamPipeline
 from slam_service.sim.render import cast_rays
 from slam_service.sim.sequence import SimulationConfig, plan_simulation, simulate_sequence
@@ -64,7 +64,7 @@ def _run(path: Path, frames: slice | None = None, blank: range = range(0)) -> Sl
 
 def _truth(path: Path) -> Trajectory:
     with open_sequence(path) as seq:
-        gt = ground_truth_cam0(seq)
+        gt = seq.ground_truth_cam0()
     assert gt is not None
     return gt
 

@@ -26,7 +26,6 @@ import pytest
 
 from slam_service.io.sequence import open_sequence
 from slam_service.io.sequence_source import ArchiveLimits
-from slam_service.pipeline.run import ground_truth_cam0
 from slam_service.service import results
 from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.operations import OperationRunner
@@ -144,7 +143,10 @@ def test_an_inertial_upload_stores_the_imu_samples(tmp_path: Path, svc: Service)
         assert svc.frames.read_frame(sid, 0).parts["right"] == right.load()
         assert svc.frames.store.get_session(sid, owner=ANY_OWNER).setup["imu"]["rate_hz"] == noise.rate_hz
         # EuRoC's ground truth is the body's: stored as the left camera's, as slam-service run uses it
-        gt, expected = results.read_ground_truth(svc.frames.data_dir.exports_dir(sid)), ground_truth_cam0(seq)
+        gt, expected = (
+            results.read_ground_truth(svc.frames.data_dir.exports_dir(sid)),
+            seq.ground_truth_cam0(),
+        )
         assert gt is not None and expected is not None
         np.testing.assert_array_equal(gt.t_ns, expected.t_ns)
         np.testing.assert_allclose(gt.poses, expected.poses, rtol=0, atol=1e-8)
