@@ -6,14 +6,11 @@ tests/io/test_image_check.py)."""
 from __future__ import annotations
 
 import hashlib
-import struct
-import zlib
 from collections.abc import Iterator
 from decimal import Decimal
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -23,8 +20,8 @@ from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.files import FrameStore
 from slam_service.service.store import SessionRecord
+from tests.support.images import H, W, crafted_jpeg, crafted_png, jpeg, png
 
-W, H = 64, 48
 RNG = np.random.default_rng(7)
 
 
@@ -45,39 +42,6 @@ SETUPS: dict[str, dict[str, Any]] = {
     "stereo": {"sensor": "stereo", "cameras": [camera(), camera(T_b_c=RIGHT_T)]},
     "rgbd": {"sensor": "rgbd", "cameras": [camera()], "depth": {"scale": 5000.0}},
 }
-
-
-def png(h: int = H, w: int = W, channels: int = 1, dtype: type = np.uint8, seed: int = 0) -> bytes:
-    rng = np.random.default_rng(seed)
-    shape = (h, w) if channels == 1 else (h, w, channels)
-    img = rng.integers(0, np.iinfo(dtype).max, size=shape, dtype=dtype)
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
-
-
-def jpeg(h: int = H, w: int = W, channels: int = 3, progressive: bool = False, seed: int = 0) -> bytes:
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 255, size=(h, w) if channels == 1 else (h, w, channels), dtype=np.uint8)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive)])
-    assert ok
-    return buf.tobytes()
-
-
-def chunk(kind: bytes, payload: bytes) -> bytes:
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
-
-
-def crafted_png(w: int, h: int, depth: int = 8, colour: int = 0) -> bytes:
-    """A PNG header declaring w x h (no pixel data: the sniffer must not need any)."""
-    ihdr = struct.pack(">IIBBBBB", w, h, depth, colour, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
-
-
-def crafted_jpeg(w: int, h: int, components: int = 3, prefix: bytes = b"") -> bytes:
-    sof = struct.pack(">HBHHB", 8 + 3 * components, 8, h, w, components)
-    sof += b"".join(bytes([i + 1, 0x11, 0]) for i in range(components))
-    return b"\xff\xd8" + prefix + b"\xff\xc0" + sof + b"\xff\xd9"
 
 
 def frame_digest(parts: dict[str, bytes]) -> str:

@@ -13,9 +13,7 @@ field and the values it names), and that nothing was stored for a refused frame.
 
 from __future__ import annotations
 
-import struct
 import time
-import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -34,6 +32,7 @@ from api.settings import Settings
 from slam_service.client import SlamClient
 from slam_service.service.server import ThreadedServer
 from slam_service.service.sessions import SessionManager
+from tests.support.images import chunk
 
 W, H = 64, 48
 CAMERA = {
@@ -57,10 +56,6 @@ def jpeg(seed: int = 0) -> bytes:
     ok, buf = cv2.imencode(".jpg", np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8))
     assert ok
     return buf.tobytes()
-
-
-def chunk(kind: bytes, payload: bytes) -> bytes:
-    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
 
 
 def inflates_to_garbage(data: bytes) -> bytes:
