@@ -57,20 +57,44 @@ def norm_error(v: list[float], limit: float, what: str, unit: str) -> str | None
     return f"|{what}| = {n:.6g} {unit} is not below the limit of {limit:g} {unit}"
 
 
-def _timestamp(field: str, no: int) -> int:
+def ascii_ns(field: str) -> int:
     """A timestamp field -> int ns: 1 to 20 ASCII digits (``isdigit`` also admits other scripts' digits,
-    and ``int`` of thousands of digits is slow or refused), within int64."""
+    and ``int`` of thousands of digits is slow or refused), within int64; ValueError says why not (the
+    readers of sample files, ``io/sample_csv.py``, share this grammar)."""
     if not _TIMESTAMP.fullmatch(field):
         shown = field if len(field) <= _SHOWN_CHARS else field[:_SHOWN_CHARS] + "..."
-        raise ImuCsvError(
-            f"line {no}: timestamp {shown!r} is not a non-negative integer of ns (1 to "
-            f"{MAX_TIMESTAMP_DIGITS} ASCII digits 0-9; got {len(field)} characters)",
-            no,
+        raise ValueError(
+            f"timestamp {shown!r} is not a non-negative integer of ns (1 to "
+            f"{MAX_TIMESTAMP_DIGITS} ASCII digits 0-9; got {len(field)} characters)"
         )
     t = int(field)
     if t > _INT64_MAX:
-        raise ImuCsvError(f"line {no}: timestamp {t} ns is outside the int64 range", no)
+        raise ValueError(f"timestamp {t} ns is outside the int64 range")
     return t
+
+
+def ascii_floats(fields: list[str]) -> list[float] | None:
+    """Value fields -> floats, or None when one is not an ASCII decimal (``float`` also reads other
+    scripts' digits and ``1_0``); 'nan' and 'inf' are read: the caller checks finiteness."""
+    if not all(f.isascii() and "_" not in f for f in fields):
+        return None
+    try:
+        return [float(f) for f in fields]
+    except ValueError:
+        return None
+
+
+def shown_fields(fields: list[str]) -> list[str]:
+    """Fields as an error message shows them (each cut to a few dozen characters)."""
+    return [f if len(f) <= _SHOWN_CHARS else f[:_SHOWN_CHARS] + "..." for f in fields]
+
+
+def _timestamp(field: str, no: int) -> int:
+    """A timestamp field -> int ns (:func:`ascii_ns`), as an error on line ``no``."""
+    try:
+        return ascii_ns(field)
+    except ValueError as e:
+        raise ImuCsvError(f"line {no}: {e}", no) from None
 
 
 def _sample(no: int, s: str, bounds: ImuCsvBounds) -> tuple[int, list[float]]:
@@ -79,15 +103,12 @@ def _sample(no: int, s: str, bounds: ImuCsvBounds) -> tuple[int, list[float]]:
     if len(fields) != 7:
         raise ImuCsvError(f"line {no}: expected 7 comma-separated columns, got {len(fields)}", no)
     t = _timestamp(fields[0], no)
-    try:
-        if not all(f.isascii() and "_" not in f for f in fields[1:]):
-            raise ValueError
-        v = [float(f) for f in fields[1:]]
-    except ValueError:
-        shown = [f if len(f) <= _SHOWN_CHARS else f[:_SHOWN_CHARS] + "..." for f in fields[1:]]
+    v = ascii_floats(fields[1:])
+    if v is None:
         raise ImuCsvError(
-            f"line {no}: a gyro / accel value is not a number (ASCII decimal): {shown}", no
-        ) from None
+            f"line {no}: a gyro / accel value is not a number (ASCII decimal): {shown_fields(fields[1:])}",
+            no,
+        )
     if not all(math.isfinite(x) for x in v):
         raise ImuCsvError(f"line {no}: values must be finite, got {v}", no)
     why = norm_error(v[:3], bounds.max_gyro_rad_s, "gyro", "rad/s") or norm_error(
