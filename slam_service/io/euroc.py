@@ -10,6 +10,12 @@ Layout (``mav0/`` or its contents at the root; ``../shared/tools/render_euroc`` 
     imu0/data.csv        "timestamp [ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s^2]" (optional)
     imu0/sensor.yaml     noise densities and random walks, rate_hz; T_BS must be the identity
     state_groundtruth_estimate0/data.csv   T_w_b (body = IMU) + velocity + biases (optional)
+    odometry0/data.csv   "timestamp [ns], v_x [m/s], omega_z [rad/s]" (optional; ``slam-service simulate``)
+    gps0/data.csv        "timestamp [ns], p_x, p_y, p_z [m], sigma [m]" (optional; the simulator's)
+    ../simulation.json   a simulated sequence's configuration: the odometry noise (io/simulation_json.py)
+
+The sample csv files (imu0, odometry0, gps0) are read by ``io/sample_csv.py``: strict, stamps increasing
+strictly, a gap longer than ``gap_factor`` median periods a warning.
 
 Stereo frames pair cam0 and cam1 images with identical timestamps; images of one camera without a
 partner are left out (counted in ``Sequence.warnings``). Unknown keys of sensor.yaml are ignored (the
@@ -35,13 +41,16 @@ from slam_service.io.camera_yaml import (
     get_transform,
     load_yaml,
 )
+from slam_service.io.sample_csv import DEFAULT_GAP_FACTOR, read_sample_streams
 from slam_service.io.sequence import (
     ImuNoise,
+    OdometryNoise,
     Sequence,
     SequenceError,
     check_increasing,
     integer_ns,
 )
+from slam_service.io.simulation_json import odometry_noise, read_simulation_json
 from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_euroc_csv
 from slam_service.messages import Frame
@@ -223,31 +232,6 @@ def parse_image_csv(text: str, name: str) -> tuple[list[int], list[str], list[in
     return t_ns, files, lines
 
 
-def parse_imu_csv(text: str, name: str) -> tuple[IntArray, FloatArray, FloatArray]:
-    """imu0/data.csv -> (t_ns (N,), gyro (N, 3) [rad/s], accel (N, 3) [m/s^2])."""
-    t_ns: list[int] = []
-    values: list[list[float]] = []
-    lines: list[int] = []
-    for line, s in data_lines(text):
-        fields = s.split(",")
-        if len(fields) != 7:
-            raise EurocError(f"{name}:{line}: expected 7 fields (timestamp, w_xyz, a_xyz), got {len(fields)}")
-        t_ns.append(integer_ns(fields[0].strip(), f"{name}:{line}"))
-        try:
-            row = [float(f) for f in fields[1:]]
-        except ValueError:
-            raise EurocError(f"{name}:{line}: a field is not a number") from None
-        if not all(np.isfinite(row)):
-            raise EurocError(f"{name}:{line}: a field is not finite")
-        values.append(row)
-        lines.append(line)
-    if not t_ns:
-        raise EurocError(f"{name}: no IMU samples")
-    check_increasing(t_ns, lines, name)
-    v = np.array(values, dtype=np.float64)
-    return np.array(t_ns, dtype=np.int64), v[:, :3], v[:, 3:]
-
-
 def _camera_stream(source: SequenceSource, b: str, cam: str) -> dict[int, str]:
     csv = f"{b}{cam}/data.csv"
     t_ns, files, lines = parse_image_csv(source.read_text(csv), source.describe(csv))
@@ -260,7 +244,12 @@ def _camera_stream(source: SequenceSource, b: str, cam: str) -> dict[int, str]:
     return out
 
 
-def read_euroc(source: SequenceSource, name: str, camera: CameraConfig | None = None) -> Sequence:
+def read_euroc(
+    source: SequenceSource,
+    name: str,
+    camera: CameraConfig | None = None,
+    gap_factor: float = DEFAULT_GAP_FACTOR,
+) -> Sequence:
     """Read a EuRoC/ASL sequence from ``source`` (see the module docstring)."""
     b = _base(source)
     if f"{b}cam0/data.csv" not in source:
@@ -301,11 +290,15 @@ def read_euroc(source: SequenceSource, name: str, camera: CameraConfig | None = 
         cameras[0] = camera.camera
         if camera.T_b_c is not None:
             T_b_c[0] = np.array(camera.T_b_c, dtype=np.float64)
-    imu_t = np.zeros(0, np.int64)
-    gyro = accel = np.zeros((0, 3))
-    imu_csv = f"{b}imu0/data.csv"
-    if imu_csv in source:
-        imu_t, gyro, accel = parse_imu_csv(source.read_text(imu_csv), source.describe(imu_csv))
+    samples = read_sample_streams(
+        source, f"{b}imu0/data.csv", f"{b}odometry0/data.csv", f"{b}gps0/data.csv", gap_factor
+    )
+    warnings += samples.warnings
+    odometry: OdometryNoise | None = None
+    if samples.odometry_t_ns.size:
+        # simulation.json sits beside mav0/ (the simulator's output folder)
+        doc = read_simulation_json(source)
+        odometry = odometry_noise(doc, source.describe("simulation.json")) if doc is not None else None
     ground_truth = None
     gt_csv = f"{b}{GROUND_TRUTH}"
     if gt_csv in source:
@@ -319,12 +312,19 @@ def read_euroc(source: SequenceSource, name: str, camera: CameraConfig | None = 
         cameras=cameras,
         T_b_c=T_b_c,
         frame_list=frames,
-        imu_noise=calib.imu_noise if imu_t.size else None,
+        imu_noise=calib.imu_noise if samples.imu_t_ns.size else None,
         ground_truth=ground_truth,
         ground_truth_frame="body",
-        imu_t_ns=imu_t,
-        imu_gyro=gyro,
-        imu_accel=accel,
+        imu_t_ns=samples.imu_t_ns,
+        imu_gyro=samples.imu_gyro,
+        imu_accel=samples.imu_accel,
+        odometry_noise=odometry,
+        odometry_t_ns=samples.odometry_t_ns,
+        odometry_v=samples.odometry_v,
+        odometry_omega=samples.odometry_omega,
+        gps_t_ns=samples.gps_t_ns,
+        gps_p_w=samples.gps_p_w,
+        gps_sigma=samples.gps_sigma,
         warnings=warnings,
         source=source,
     )

@@ -29,7 +29,16 @@ from slam_service.io.archive import ArchiveLimits, SequenceSource, open_source
 from slam_service.io.timestamps import TimestampError
 from slam_service.io.timestamps import integer_ns as _integer_ns
 from slam_service.io.timestamps import seconds_to_ns as _seconds_to_ns
-from slam_service.messages import Frame, GroundTruthPose, ImuSample, Measurement, SensorKind, Trajectory
+from slam_service.messages import (
+    Frame,
+    GpsSample,
+    GroundTruthPose,
+    ImuSample,
+    Measurement,
+    OdometrySample,
+    SensorKind,
+    Trajectory,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -40,6 +49,9 @@ _NS_PER_S = 1_000_000_000
 _INT64_MAX = int(np.iinfo(np.int64).max)
 _DECIMAL = decimal.Context(prec=60, traps=[decimal.InvalidOperation, decimal.Overflow])
 _ARCHIVE_SUFFIXES = (".tar.gz", ".tgz", ".tar", ".zip")
+DEFAULT_GAP_FACTOR = 3.0
+"""In a sample file (IMU, odometry, GPS) a step longer than this many median periods is a warning: two or
+more samples missing in a row (one missing sample, a gap of 2 periods, is within a jittery clock's reach)."""
 
 
 class SequenceError(ValueError):
@@ -57,11 +69,22 @@ class ImuNoise:
     rate_hz: float
 
 
+@dataclass(frozen=True)
+class OdometryNoise:
+    """White-noise standard deviations of wheel odometry (``simulation.json``'s ``odometry``)."""
+
+    sigma_v: float  # m / s
+    sigma_omega: float  # rad / s
+    rate_hz: float
+
+
 @dataclass(eq=False)
 class Sequence:
-    """A read sequence: calibration, ground truth and the frames / IMU samples in time order.
+    """A read sequence: calibration, ground truth and the frames / IMU, odometry and GPS samples in time
+    order.
 
-    ``T_b_c[i]`` maps camera i to the body frame B (EuRoC: B = IMU; TUM and KITTI: B = cam0).
+    ``T_b_c[i]`` maps camera i to the body frame B (EuRoC: B = IMU; TUM and KITTI: B = cam0, or the body
+    of camera.yaml's T_b_c).
     ``ground_truth`` holds ``T_w_x`` of frame ``ground_truth_frame`` ('body' for EuRoC, 'cam0' for
     TUM and KITTI). ``warnings`` says what the reader left out (e.g. frames without a partner).
     """
@@ -79,6 +102,13 @@ class Sequence:
     imu_t_ns: IntArray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     imu_gyro: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
     imu_accel: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    odometry_noise: OdometryNoise | None = None
+    odometry_t_ns: IntArray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    odometry_v: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)  # m / s
+    odometry_omega: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)  # rad / s
+    gps_t_ns: IntArray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    gps_p_w: FloatArray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)  # m, the fixes' frame
+    gps_sigma: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)  # m
     warnings: list[str] = field(default_factory=list)
     source: SequenceSource | None = field(default=None, repr=False)
 
@@ -91,6 +121,18 @@ class Sequence:
         n = self.imu_t_ns.shape[0]
         if self.imu_gyro.shape[0] != n or self.imu_accel.shape[0] != n:
             raise SequenceError(f"{self.name}: IMU arrays have different lengths")
+        self.odometry_t_ns = np.asarray(self.odometry_t_ns, dtype=np.int64).reshape(-1)
+        self.odometry_v = np.asarray(self.odometry_v, dtype=np.float64).reshape(-1)
+        self.odometry_omega = np.asarray(self.odometry_omega, dtype=np.float64).reshape(-1)
+        n = self.odometry_t_ns.shape[0]
+        if self.odometry_v.shape[0] != n or self.odometry_omega.shape[0] != n:
+            raise SequenceError(f"{self.name}: odometry arrays have different lengths")
+        self.gps_t_ns = np.asarray(self.gps_t_ns, dtype=np.int64).reshape(-1)
+        self.gps_p_w = np.asarray(self.gps_p_w, dtype=np.float64).reshape(-1, 3)
+        self.gps_sigma = np.asarray(self.gps_sigma, dtype=np.float64).reshape(-1)
+        n = self.gps_t_ns.shape[0]
+        if self.gps_p_w.shape[0] != n or self.gps_sigma.shape[0] != n:
+            raise SequenceError(f"{self.name}: GPS arrays have different lengths")
 
     def __len__(self) -> int:
         """Number of frames."""
@@ -98,13 +140,14 @@ class Sequence:
 
     @property
     def sensor_kind(self) -> SensorKind:
-        """mono, stereo, rgbd, mono-inertial or stereo-inertial."""
+        """mono, stereo, rgbd, mono-inertial or stereo-inertial (RGB-D with an IMU is rgbd: there is no
+        RGB-D-inertial kind; its samples are in ``imu()`` all the same)."""
         stereo = len(self.cameras) >= 2
+        if not stereo and self.frame_list and self.frame_list[0].depth is not None:
+            return "rgbd"
         if len(self.imu_t_ns):
             return "stereo-inertial" if stereo else "mono-inertial"
-        if stereo:
-            return "stereo"
-        return "rgbd" if self.frame_list and self.frame_list[0].depth is not None else "mono"
+        return "stereo" if stereo else "mono"
 
     @property
     def frame_t_ns(self) -> IntArray:
@@ -122,6 +165,20 @@ class Sequence:
             for t, g, a in zip(self.imu_t_ns, self.imu_gyro, self.imu_accel, strict=True)
         ]
 
+    def odometry(self) -> list[OdometrySample]:
+        """The wheel-odometry samples in time order (empty without odometry)."""
+        return [
+            OdometrySample(t_ns=int(t), v=float(v), omega=float(w))
+            for t, v, w in zip(self.odometry_t_ns, self.odometry_v, self.odometry_omega, strict=True)
+        ]
+
+    def gps(self) -> list[GpsSample]:
+        """The GPS fixes in time order (empty without GPS)."""
+        return [
+            GpsSample(t_ns=int(t), p_w=p, sigma=float(s))
+            for t, p, s in zip(self.gps_t_ns, self.gps_p_w, self.gps_sigma, strict=True)
+        ]
+
     def ground_truth_poses(self) -> list[GroundTruthPose]:
         """The ground truth as messages (frame = ``ground_truth_frame``)."""
         gt = self.ground_truth
@@ -133,21 +190,22 @@ class Sequence:
         ]
 
     def measurements(self) -> Iterator[Measurement]:
-        """Frames, IMU samples and ground-truth poses merged into one stream ordered by time.
+        """Frames, IMU, odometry and GPS samples and ground-truth poses merged into one stream ordered by
+        time.
 
-        At equal timestamps IMU samples come first, then the ground truth, then the frame: everything
-        measured at t is known before the frame taken at t is processed.
+        At equal timestamps the IMU sample comes first, then odometry, GPS, the ground truth and last the
+        frame: everything measured at t is known before the frame taken at t is processed. Each stream's
+        stamps increase strictly (the readers check it), so (time, rank) orders the stream totally.
         """
-        imu: Iterator[tuple[int, int, int, Measurement]] = (
-            (s.t_ns, 0, i, s) for i, s in enumerate(self.imu())
-        )
-        gt: Iterator[tuple[int, int, int, Measurement]] = (
-            (g.t_ns, 1, i, g) for i, g in enumerate(self.ground_truth_poses())
-        )
-        frames: Iterator[tuple[int, int, int, Measurement]] = (
-            (f.t_ns, 2, i, f) for i, f in enumerate(self.frame_list)
-        )
-        for _, _, _, m in heapq.merge(imu, gt, frames, key=lambda x: (x[0], x[1], x[2])):
+        streams: list[list[Measurement]] = [
+            [*self.imu()],
+            [*self.odometry()],
+            [*self.gps()],
+            [*self.ground_truth_poses()],
+            [*self.frame_list],
+        ]
+        keyed = [_ranked(rank, ms) for rank, ms in enumerate(streams)]
+        for *_, m in heapq.merge(*keyed, key=lambda x: (x[0], x[1], x[2])):
             yield m
 
     def close(self) -> None:
@@ -160,6 +218,12 @@ class Sequence:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _ranked(rank: int, ms: list[Measurement]) -> Iterator[tuple[int, int, int, Measurement]]:
+    """(time, rank, index, message) of one stream (a function: a generator in a comprehension would
+    see the comprehension's last rank)."""
+    return ((m.t_ns, rank, i, m) for i, m in enumerate(ms))
 
 
 # ------------------------------------------------------------------------ text helpers for readers
@@ -232,11 +296,14 @@ def open_sequence(
     limits: ArchiveLimits | None = None,
     *,
     follow_symlinks: bool = True,
+    gap_factor: float = DEFAULT_GAP_FACTOR,
 ) -> Sequence:
     """Open a TUM RGB-D, EuRoC/ASL or KITTI odometry sequence from a folder, .zip, .tar or .tar.gz.
 
     Symbolic links inside a folder are followed unless ``follow_symlinks`` is False; inside an archive
-    they are always refused (``io.archive``).
+    they are always refused (``io.archive``). In the IMU, odometry and GPS files a step longer than
+    ``gap_factor`` (> 1) times the file's median period is a warning in ``Sequence.warnings``
+    (``io/sample_csv.py``).
 
     ``camera`` is a camera.yaml on disk: required for TUM without its own camera.yaml (and then
     preferred to it); for EuRoC and KITTI it replaces cam0's calibration. The returned sequence keeps
@@ -245,6 +312,8 @@ def open_sequence(
     from slam_service.io import euroc, kitti, tum_rgbd  # the readers import this module
     from slam_service.io.camera_yaml import CameraYamlError, read_camera_yaml
 
+    if not gap_factor > 1.0:
+        raise ValueError(f"gap_factor must be > 1 (a multiple of the median period), got {gap_factor}")
     config = None
     if camera is not None:
         try:
@@ -258,9 +327,9 @@ def open_sequence(
         fmt = detect_format(source) if format == "auto" else format
         name = sequence_name(source)
         if fmt == "tum":
-            return tum_rgbd.read_tum(source, name, camera=config)
+            return tum_rgbd.read_tum(source, name, camera=config, gap_factor=gap_factor)
         if fmt == "euroc":
-            return euroc.read_euroc(source, name, camera=config)
+            return euroc.read_euroc(source, name, camera=config, gap_factor=gap_factor)
         if fmt == "kitti":
             return kitti.read_kitti(source, name, camera=config)
         raise SequenceError(f"unknown format {format!r} (expected auto, tum, euroc or kitti)")

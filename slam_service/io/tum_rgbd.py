@@ -6,6 +6,14 @@ Layout (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats)::
     depth.txt         the same for the depth images (optional: without it the frames are mono)
     groundtruth.txt   "t tx ty tz qx qy qz qw", T_w_c of the camera (optional; read by trajectory_io)
     camera.yaml       the calibration (slam_service.io.camera_yaml), unless one is passed in
+    imu.csv           IMU samples in EuRoC imu0/data.csv columns, in the body frame (optional)
+    odometry.csv      wheel odometry "timestamp [ns], v_x [m/s], omega_z [rad/s]" (optional)
+    gps.csv           GPS fixes "timestamp [ns], p_x, p_y, p_z [m], sigma [m]" (optional)
+    simulation.json   a simulated sequence's configuration: the IMU and odometry noise (optional)
+
+The three sample files are not TUM RGB-D's own: ``slam-service simulate`` writes them, and
+``io/sample_csv.py`` reads them (strict; stamps increase strictly; long gaps are warnings); the IMU and
+odometry noise come from simulation.json when the sequence has one (``io/simulation_json.py``).
 
 Colour and depth are associated as TUM's ``associate.py`` does: every pair with |t_rgb - t_depth| <
 max_dt is a candidate, candidates are taken greedily in order of increasing |dt| (ties by rgb time,
@@ -21,7 +29,16 @@ from numpy.typing import NDArray
 
 from slam_service.io.archive import SequenceSource
 from slam_service.io.camera_yaml import CameraConfig, CameraYamlError, parse_camera_yaml
-from slam_service.io.sequence import Sequence, SequenceError, check_increasing, seconds_to_ns
+from slam_service.io.sample_csv import DEFAULT_GAP_FACTOR, read_sample_streams
+from slam_service.io.sequence import (
+    ImuNoise,
+    OdometryNoise,
+    Sequence,
+    SequenceError,
+    check_increasing,
+    seconds_to_ns,
+)
+from slam_service.io.simulation_json import SIMULATION_JSON, imu_noise, odometry_noise, read_simulation_json
 from slam_service.io.timestamps import data_lines
 from slam_service.io.trajectory_io import TrajectoryFormatError, parse_tum
 from slam_service.messages import Frame
@@ -120,6 +137,7 @@ def read_tum(
     name: str,
     camera: CameraConfig | None = None,
     max_dt_ns: int = DEFAULT_MAX_DT_NS,
+    gap_factor: float = DEFAULT_GAP_FACTOR,
 ) -> Sequence:
     """Read a TUM RGB-D sequence from ``source`` (see the module docstring)."""
     if "rgb.txt" not in source:
@@ -164,6 +182,17 @@ def read_tum(
             ground_truth = parse_tum(source.read_text("groundtruth.txt"), source.describe("groundtruth.txt"))
         except TrajectoryFormatError as e:
             raise TumError(str(e)) from e
+    samples = read_sample_streams(source, "imu.csv", "odometry.csv", "gps.csv", gap_factor)
+    warnings += samples.warnings
+    imu: ImuNoise | None = None
+    odometry: OdometryNoise | None = None
+    if samples.imu_t_ns.size or samples.odometry_t_ns.size:
+        doc = read_simulation_json(source)
+        where = source.describe(SIMULATION_JSON)
+        if doc is not None and samples.imu_t_ns.size:
+            imu = imu_noise(doc, where)
+        if doc is not None and samples.odometry_t_ns.size:
+            odometry = odometry_noise(doc, where)
     T_b_c = np.eye(4) if config.T_b_c is None else np.array(config.T_b_c, dtype=np.float64)
     return Sequence(
         name=name,
@@ -173,8 +202,19 @@ def read_tum(
         frame_list=frames,
         depth_scale=config.depth_scale if "depth.txt" in source else None,
         depth_invalid=config.depth_invalid,
+        imu_noise=imu,
         ground_truth=ground_truth,
         ground_truth_frame="cam0",
+        imu_t_ns=samples.imu_t_ns,
+        imu_gyro=samples.imu_gyro,
+        imu_accel=samples.imu_accel,
+        odometry_noise=odometry,
+        odometry_t_ns=samples.odometry_t_ns,
+        odometry_v=samples.odometry_v,
+        odometry_omega=samples.odometry_omega,
+        gps_t_ns=samples.gps_t_ns,
+        gps_p_w=samples.gps_p_w,
+        gps_sigma=samples.gps_sigma,
         warnings=warnings,
         source=source,
     )
