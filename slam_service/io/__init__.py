@@ -1,7 +1,8 @@
 """slam_service.io: dataset readers and map/model writers (DESIGN.md, Layers).
 
 - :func:`open_sequence` reads a TUM RGB-D, EuRoC/ASL or KITTI odometry sequence from a folder or a
-  .zip / .tar / .tar.gz archive (read in place, with the safety limits of :class:`ArchiveLimits`).
+  .zip / .tar / .tar.gz archive (read in place, with the safety limits of :class:`ArchiveLimits`),
+  with its IMU, wheel-odometry and GPS sample files (:mod:`.sample_csv`).
 - :mod:`.camera_yaml` reads and writes ``camera.yaml``; :mod:`.trajectory_io` the trajectory files;
   :mod:`.ply` point clouds; :mod:`.colmap_model` COLMAP models through pycolmap.
 """
@@ -15,7 +16,14 @@ from slam_service.io.camera_yaml import (
     read_camera_yaml,
     write_camera_yaml,
 )
-from slam_service.io.sequence import ImuNoise, Sequence, SequenceError, detect_format, open_sequence
+from slam_service.io.sequence import (
+    ImuNoise,
+    OdometryNoise,
+    Sequence,
+    SequenceError,
+    detect_format,
+    open_sequence,
+)
 
 __all__ = [
     "ArchiveError",
@@ -23,6 +31,7 @@ __all__ = [
     "CameraConfig",
     "CameraYamlError",
     "ImuNoise",
+    "OdometryNoise",
     "Sequence",
     "SequenceError",
     "SequenceSource",
