@@ -20,7 +20,8 @@ def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
 
     Cameras, ``T_b_c`` and the depth encoding are those ``pipeline.run.sensor_setup`` gives the pipeline,
     so an upload tracks exactly as ``slam-service run`` on the same frames; an inertial sensor also needs
-    the sequence's IMU noise (EuRoC ``imu0/sensor.yaml``) and samples."""
+    the sequence's IMU noise and samples (EuRoC ``imu0/``, or a TUM layout's ``imu.csv`` with the
+    noise in ``simulation.json``)."""
     stereo = sensor.startswith("stereo")
     n = 2 if stereo else 1
     if len(seq.cameras) < n:
@@ -51,7 +52,8 @@ def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
         if seq.imu_noise is None or len(seq.imu_t_ns) == 0:
             raise UploadError(
                 INVALID_ARGUMENT,
-                f"sensor {sensor!r} needs IMU samples and noise parameters (EuRoC imu0/); the sequence has none",
+                f"sensor {sensor!r} needs IMU samples and noise parameters (EuRoC imu0/, or imu.csv and "
+                "simulation.json beside rgb.txt); the sequence has none",
             )
         noise = seq.imu_noise
         doc["imu"] = {
