@@ -1,6 +1,6 @@
 """Settings of the HTTP service, passed to :func:`api.app.create_app`.
 
-Only ``cli.py`` and ``service/`` read environment variables (DESIGN.md, Layers): they build a
+Only ``cli/`` and ``service/`` read environment variables (DESIGN.md, Layers): they build a
 :class:`Settings` and hand it over; nothing here reads the environment. Invalid values raise pydantic's
 ``ValidationError`` naming the field and the bound.
 """

@@ -1,0 +1,103 @@
+"""``slam-service run``: visual SLAM over a recorded sequence, written to an output folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from slam_service.cli.errors import EXIT_OK, CliError
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run visual SLAM over a TUM RGB-D, EuRoC or KITTI sequence (folder or archive)",
+        description="Track a sequence and write DIR/trajectory.tum, keyframes.tum, map.ply, colmap/, "
+        "config.yaml and report.json (and trajectory.png with ground truth). Symbolic links inside a "
+        "sequence folder are followed (a dataset kept as links into a shared store reads as is); inside "
+        "an archive they are refused.",
+    )
+    p.add_argument(
+        "sequence",
+        type=Path,
+        help="sequence folder (symbolic links inside it are followed) or .zip/.tar/.tar.gz archive",
+    )
+    p.add_argument("--sensor", choices=["mono", "stereo", "rgbd"], required=True)
+    p.add_argument("--format", choices=["auto", "tum", "euroc", "kitti"], default="auto")
+    p.add_argument("--camera", type=Path, default=None, help="camera.yaml for sequences without calibration")
+    p.add_argument("--config", type=Path, default=None, help="pipeline configuration (YAML)")
+    p.add_argument("--detector", choices=["orb", "sift", "harris", "harris-multiscale"], default=None)
+    p.add_argument("--final-ba", action="store_true", help="global bundle adjustment at the end")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(func=_cmd_run)
+
+
+def _load_pipeline_config(path: Path | None, detector: str | None):  # type: ignore[no-untyped-def]
+    import yaml
+
+    from slam_service.config import PipelineConfig
+
+    data: dict = {}
+    if path is not None:
+        if not path.is_file():
+            raise CliError(f"{path}: no such config file")
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise CliError(f"{path}: not valid YAML ({e})") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise CliError(f"{path}: the configuration must be a mapping")
+        data = loaded or {}
+    if detector is not None:
+        features = dict(data.get("features") or {})
+        features["name"] = detector
+        data["features"] = features
+    import pydantic
+
+    try:
+        return PipelineConfig.model_validate(data)
+    except pydantic.ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"])
+        raise CliError(f"{path or 'config'}: {loc}: {err['msg']}") from None
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from slam_service.pipeline.run import run_sequence
+
+    if not args.sequence.exists():
+        raise CliError(f"{args.sequence}: no such file or folder")
+    config = _load_pipeline_config(args.config, args.detector)
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int, fps: float) -> None:
+        if tty and (done % 5 == 0 or done == total):
+            bar = "#" * int(30 * done / max(total, 1))
+            sys.stderr.write(f"\r[{bar:<30}] {done}/{total} frames  {fps:5.1f} frames/s")
+            if done == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    report = run_sequence(
+        args.sequence,
+        args.sensor,
+        args.out,
+        format=args.format,
+        camera=args.camera,
+        config=config,
+        final_ba=args.final_ba,
+        progress=progress,
+        max_frames=args.max_frames,
+        observe="auto",  # a second process for long runs (pipeline/observe.py)
+    )
+    print(
+        f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "
+        f"{report['landmarks']} landmarks, {report['fps']:.1f} frames/s, peak {report['peak_memory_mb']:.0f} MB"
+    )
+    ev = report.get("evaluation")
+    if ev:
+        print(f"ATE rmse {ev['ate']['rmse']:.4f} m ({ev['alignment']}, {ev['matched']} poses)")
+    print(f"outputs in {args.out}/")
+    return EXIT_OK
