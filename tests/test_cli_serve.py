@@ -15,7 +15,8 @@ import httpx
 import pytest
 
 from api.service_app import ServiceState
-from slam_service.cli import build_parser, main, serve_settings, session_manager_factory
+from slam_service.cli import build_parser, main
+from slam_service.cli.serve import serve_settings, session_manager_factory
 from slam_service.io.sequence import open_sequence
 from slam_service.service.sessions import SessionManager
 from slam_service.service.upload_input import session_setup

@@ -117,13 +117,14 @@ def start_server(
 
 
 def serve_main(args: argparse.Namespace) -> int:
-    """The app of ``slam-service serve`` (cli.py ``_cmd_serve``) with a different live-session cap, or
-    without a session manager at all (no worker processes: frames are only stored and acknowledged)."""
+    """The app of ``slam-service serve`` (``_cmd_serve`` in slam_service/cli/serve.py) with a different
+    live-session cap, or without a session manager at all (no worker processes: frames are only stored and
+    acknowledged)."""
     from api.routes_results import results_router
     from api.routes_uploads import uploads_router
     from api.service_app import build_service_app
     from api.settings import Settings
-    from slam_service.cli import session_manager_factory
+    from slam_service.cli.serve import session_manager_factory
     from slam_service.service.server import serve
     from slam_service.service.session_errors import CapacityError
 
