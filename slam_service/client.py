@@ -15,6 +15,9 @@ most ``max_retry_wait_s``) when they are safe to repeat: GET, PUT, DELETE, and a
         op = c.upload("seq.zip", sensor="rgbd")
         op = c.wait_operation(op.id, progress=lambda op: print(op.metadata.frames_done))
         text = c.trajectory_text(op.response.session_id, format="tum")
+
+One module on purpose, though over 500 lines: one client class whose methods mirror the API, with the
+Server-Sent Events reader it needs.
 """
 
 from __future__ import annotations

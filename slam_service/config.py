@@ -21,6 +21,9 @@ validation. The tree::
 Names of an older, flat ``tracking`` (``mono_max_tracks``, ``stereo_matcher``, ...) and the root's
 ``rgbd_depth_noise`` are still read, with a FutureWarning naming the field that replaced each
 (``_moved_fields``); giving both an old name and its new field is an error.
+
+One module on purpose, though over 500 lines: the whole configuration tree, every tunable with its
+default, reads in one file.
 """
 
 from __future__ import annotations

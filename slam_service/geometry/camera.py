@@ -6,6 +6,9 @@ the top-left pixel (as in OpenCV), so the image covers u in [-0.5, width - 0.5).
 
 Every function is vectorised over leading dimensions: points ``(..., 3)``, pixels ``(..., 2)``.
 Only numpy is used here (OpenCV, gtsam and pycolmap are oracles in the tests and live in other modules).
+
+One module on purpose, though over 500 lines: the camera model and its two distortions, with projection,
+unprojection and their Jacobians, are one thing.
 """
 
 from __future__ import annotations
