@@ -445,6 +445,47 @@ class ImuConfig(_Strict):
         0.01, gt=0.0, description="prior on the first keyframe's gyroscope bias, about zero [rad/s]"
     )
 
+    # --- the inertial window and its initialisation (backend/inertial.py, backend/inertial_init.py) ------
+    relinearize_threshold: float = Field(
+        1e-3,
+        gt=0.0,
+        description="iSAM2 relinearizes a velocity [m/s] or bias whose delta exceeds this (DESIGN.md, "
+        "Measured: 0.1 left a velocity wrong, 1e-3 with relinearizeSkip=1 matched LM)",
+    )
+    init_time_s: float = Field(
+        1.0, gt=0.0, description="vision only until the keyframes span this [s]; then the IMU is initialised"
+    )
+    init_retry_s: float = Field(
+        0.5, gt=0.0, description="a failed initialisation is retried this much later [s]"
+    )
+    init_span_s: float = Field(
+        2.0, gt=0.0, description="the initialisation uses the keyframes of the last init_span_s [s] (at most)"
+    )
+    init_max_tilt_sigma_deg: float = Field(
+        0.1,
+        gt=0.0,
+        description="an initialisation whose gravity tilt has a larger marginal sigma [deg] fails (too "
+        "little rotation to tell accelerometer bias from tilt)",
+    )
+    init_max_accel_bias: float = Field(
+        0.5, gt=0.0, description="an initialisation estimating a larger accelerometer bias [m/s^2] fails"
+    )
+    init_max_gyro_bias: float = Field(
+        0.1, gt=0.0, description="an initialisation estimating a larger gyroscope bias [rad/s] fails"
+    )
+    anchor_velocity_sigma: float = Field(
+        0.05, gt=0.0, description="the window's oldest keyframe: prior on its velocity at its estimate [m/s]"
+    )
+    anchor_accel_bias_sigma: float = Field(
+        0.02, gt=0.0, description="... on its accelerometer bias at its estimate [m/s^2]"
+    )
+    anchor_gyro_bias_sigma: float = Field(
+        1e-3, gt=0.0, description="... on its gyroscope bias at its estimate [rad/s]"
+    )
+    max_interval_s: float = Field(
+        1.0, gt=0.0, description="keyframes further apart [s] get no IMU factor (the IMU drifts too far)"
+    )
+
 
 class OdometryConfig(_Strict):
     """Wheel odometry between keyframes (backend/factors/odometry.py): per-sample noise of the readings and

@@ -2,7 +2,8 @@
 
 Each update constrains the ordering to eliminate landmarks before poses (``Window.ordering_groups``),
 so every clique is one landmark over the poses that see it and the root holds the window's poses.
-Each variable kind has its own relinearization threshold (the symbol's character).
+Each variable kind has its own relinearization threshold (the symbol's character); velocities and
+biases (inertial rigs) have theirs.
 """
 
 from __future__ import annotations
@@ -25,10 +26,18 @@ X_CHR = ord("x")
 class Isam:
     """One ``gtsam.ISAM2`` at a time (``reset`` starts a new one with the same parameters)."""
 
-    def __init__(self, pose_threshold: float, landmark_threshold: float, relinearize_skip: int) -> None:
+    def __init__(
+        self,
+        pose_threshold: float,
+        landmark_threshold: float,
+        relinearize_skip: int,
+        inertial_threshold: float | None = None,
+    ) -> None:
         self.pose_threshold = pose_threshold
         self.landmark_threshold = landmark_threshold
         self.relinearize_skip = relinearize_skip
+        self.inertial_threshold = inertial_threshold
+        self.values = gtsam.Values()  # the last ``estimate``
         self.smoother = self.new_smoother()
 
     def new_smoother(self) -> gtsam.ISAM2:
@@ -37,6 +46,10 @@ class Isam:
         thresholds = gtsam.ISAM2ThresholdMap()  # per variable kind: the symbol's character
         thresholds.insert(("x", np.full(6, self.pose_threshold)))
         thresholds.insert(("l", np.full(3, self.landmark_threshold)))
+        if self.inertial_threshold is not None:
+            thresholds.insert(("v", np.full(3, self.inertial_threshold)))
+            thresholds.insert(("b", np.full(6, self.inertial_threshold)))
+            thresholds.insert(("g", np.full(3, self.inertial_threshold)))
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self.relinearize_skip
         return gtsam.ISAM2(params)
@@ -68,12 +81,13 @@ class Isam:
 
     def estimate(self) -> tuple[list[int], list[FloatArray], list[int], FloatArray]:
         """(keyframe ids, their T_w_c, landmark ids, their points (n, 3)) of the current estimate (the
-        only Pose3 variables are the keyframes')."""
-        est = self.smoother.calculateEstimate()
+        only Pose3 variables are the keyframes'); the whole estimate stays in ``values``."""
+        est = self.values = self.smoother.calculateEstimate()
         keys = np.array(est.keys(), dtype=np.uint64)
         chars = keys >> np.uint64(56)  # a key is the symbol's character over its 56-bit index
         l_keys, x_keys = keys[chars == np.uint64(L_CHR)], keys[chars == np.uint64(X_CHR)]
-        points = gtsam.utilities.extractPoint3(est) if l_keys.size else np.zeros((0, 3))
+        # extractPoint3 also takes the velocities (a Point3 is a Vector3), in key order: 'l' < 'v'
+        points = gtsam.utilities.extractPoint3(est)[: l_keys.size] if l_keys.size else np.zeros((0, 3))
         poses = gtsam.utilities.extractPose3(est)
         Ts = []
         for row in poses:

@@ -3,7 +3,8 @@
 The smoother is rebuilt from the current estimate, anchored at the window's oldest keyframe(s) in
 place of what the old smoother held; while gtsam still raises, the landmark it names is dropped (and
 reported as removed) or the keyframe it names is held by a weak prior; last, the window is kept with
-its poses only and the landmarks re-enter with their next observations. It never ends a run; the
+its poses only and the landmarks re-enter with their next observations. An initialised IMU's velocities,
+biases and factors are rebuilt with the window (``InertialWindow.rebuild``). It never ends a run; the
 update's status says what happened.
 """
 
@@ -145,6 +146,8 @@ class Recovery:
             for k in w.observers[j]:
                 m = PixelObservation(k, j, *lm.obs[k])
                 batch.add(b.observation_kind(m), m)
+        if w.inertial is not None and w.inertial.active:
+            w.inertial.rebuild(batch, kfs, [k for k in kfs if k in w.anchors])
         self.isam.reset()
         w.ledger = FactorLedger()
         # Each update builds the ordering groups anew: the window does not change between them.

@@ -15,6 +15,10 @@ Per keyframe: the new values (its pose guess, the landmarks that enter), the new
 anchors the window, ``recovery`` rebuilds the smoother when gtsam raises, and ``global_map`` keeps every
 keyframe, landmark and observation of the run.
 
+Inertial rigs (``T_b_c`` given): vision only until the IMU is initialised, then each keyframe also has
+V(k), B(k) and the IMU factor from the previous keyframe (``inertial``); a visual rig builds exactly the
+graph it did before.
+
 Why a window with anchors, not marginalisation (gtsam's ``IncrementalFixedLagSmoother``)? Its ordering
 eliminates a leaving keyframe first, and iSAM2's default ordering puts the keys of new factors last: both
 fill in dense cliques among the hundreds of landmarks a stereo keyframe sees. Eliminating landmarks
@@ -28,7 +32,7 @@ from typing import Final
 
 import numpy as np
 from gtsam.symbol_shorthand import L, X
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.bundle_adjustment import MapProblem
 from slam_service.backend.factors import FactorBuilder
@@ -36,6 +40,7 @@ from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch, GraphPriors
+from slam_service.backend.inertial import InertialWindow
 from slam_service.backend.isam import Isam
 from slam_service.backend.landmark_policy import OutlierPolicy, admissions
 from slam_service.backend.recovery import Recovery
@@ -60,14 +65,23 @@ DEPTH_LANDMARK_RELINEARIZE_M: Final = 0.1
 class VisualBackend:
     """iSAM2 over a sliding window of keyframes and their landmarks; one instance per map (module docstring)."""
 
-    def __init__(self, rig: Rig, config: BackendConfig | None = None) -> None:
+    def __init__(self, rig: Rig, config: BackendConfig | None = None, T_b_c: ArrayLike | None = None) -> None:
+        """``T_b_c``: the pose of the rig's camera (stereo: the rectified left one) in the IMU's body frame,
+        for an inertial rig; None: visual only."""
         self.rig = rig
         self.config = c = config if config is not None else BackendConfig()
-        self.builder = FactorBuilder(rig, c)
+        self.builder = FactorBuilder(rig, c, T_b_c)
         self.global_map = GlobalMap()
         self.window = Window(self.window_lag, c.lag_unit == "keyframes", mono=rig.kind == "mono")
+        self.inertial = InertialWindow(self.builder, c.imu, T_b_c) if T_b_c is not None else None
+        self.window.inertial = self.inertial
         self.priors = GraphPriors()
-        self.isam = Isam(c.relinearize_threshold, self.landmark_relinearize_threshold, c.relinearize_skip)
+        self.isam = Isam(
+            c.relinearize_threshold,
+            self.landmark_relinearize_threshold,
+            c.relinearize_skip,
+            c.imu.relinearize_threshold if self.inertial is not None else None,
+        )
         self.outlier_policy = OutlierPolicy(self.builder, c)
         self.recovery = Recovery(self.isam, self.window, self.global_map, self.priors, self.builder, c)
         self._last_t_ns: int | None = None
@@ -103,10 +117,13 @@ class VisualBackend:
         kf, t_ns, T_guess = int(msg.kf_id), int(msg.t_ns), np.array(msg.T_w_c, dtype=np.float64)
         self._last_t_ns = t_ns
         batch, removed = Batch(), list[int]()
+        prev = next(reversed(self.window.keyframes), None)
         # New values: the keyframe's pose guess (the landmarks that enter bring theirs).
         self.window.add_keyframe(kf, t_ns)
         self.global_map.add_keyframe(kf, t_ns, T_guess)
         batch.values.insert(X(kf), pose_to_gtsam(T_guess))
+        if self.inertial is not None:
+            self._add_inertial(batch, msg, prev)
         # New factors: gauge or scale, observations of the graph's landmarks, landmarks that enter.
         self._add_gauge_or_scale(batch, kf, T_guess)
         in_graph, pending = self._record_observations(msg)
@@ -120,7 +137,48 @@ class VisualBackend:
         # isam.update and the estimate; the outliers it reveals leave in a second update.
         statuses = [self._commit(batch, self.config.iterations_per_keyframe, removed)]
         statuses += self._remove_outliers(removed)
+        statuses += self._initialise_inertial(t_ns, removed)
         return self._update_message(statuses, removed, t_start)
+
+    # --- inertial ------------------------------------------------------------------------------------------
+
+    def _add_inertial(self, batch: Batch, msg: KeyframeMsg, prev: int | None) -> None:
+        """Keep the keyframe's IMU samples; once initialised, its V, B and IMU factor from ``prev``."""
+        assert self.inertial is not None
+        kf, t_ns = int(msg.kf_id), int(msg.t_ns)
+        self.inertial.record(kf, t_ns, msg.samples)
+        if self.inertial.active:
+            T_prev = self.global_map.keyframes[prev].T_w_c if prev is not None else None
+            self.inertial.add_keyframe(batch, kf, prev, T_prev)
+        oldest = self.inertial.kf_t_ns[next(iter(self.window.keyframes))]
+        keep = self.inertial.keep_from_ns
+        self.inertial.forget_before(oldest if keep is None else min(oldest, keep))
+
+    def _initialise_inertial(self, t_ns: int, removed: list[int]) -> list[str]:
+        """Vision only until due: then the inertial-only estimate, and its variables and factors enter."""
+        ine = self.inertial
+        if ine is None or not ine.due(t_ns):
+            return []
+        poses = {k: kf.T_w_c for k, kf in self.global_map.keyframes.items() if k in ine.kf_t_ns}
+        kfs = list(self.window.keyframes)
+        batch = ine.initialise(kfs, poses)
+        if batch is None:
+            return []
+        return [self._commit(batch, self.config.iterations_per_keyframe, removed)]
+
+    def inertial_report(self) -> dict[str, object] | None:
+        """The IMU's initialisation (when, gravity, biases, attempts) and latest bias; None if visual."""
+        return self.inertial.report() if self.inertial is not None else None
+
+    def velocities_biases(self) -> tuple[IntArray, FloatArray, FloatArray]:
+        """(kf_ids, v_w (K, 3), biases (K, 6): accelerometer then gyroscope) of the window's inertial
+        keyframes."""
+        ine = self.inertial
+        if ine is None or not ine.velocity:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 6))
+        ks = list(ine.velocity)
+        b = [np.concatenate([ine.bias[k].accelerometer(), ine.bias[k].gyroscope()]) for k in ks]
+        return np.array(ks, dtype=np.int64), np.stack([ine.velocity[k] for k in ks]), np.stack(b)
 
     def _check(self, msg: KeyframeMsg) -> None:
         gm = self.global_map
@@ -238,6 +296,8 @@ class VisualBackend:
         except RuntimeError as e:
             status = self.recovery.recover(e, removed)
         self.global_map.set_estimate(*self.isam.estimate())
+        if self.inertial is not None:
+            self.inertial.set_estimate(self.isam.values)
         return status
 
     def _remove_outliers(self, removed: list[int]) -> list[str]:

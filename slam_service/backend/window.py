@@ -6,20 +6,23 @@ newest time minus the lag; every factor on it goes with it, and a landmark leave
 (iSAM2 deletes a variable once no factor is left on it). Once the first keyframe (the gauge) has left,
 the oldest keyframe of the window (mono: the two oldest, which also keep the scale) is held at its
 current estimate by a tight prior, as ORB-SLAM's local bundle adjustment keeps the keyframes outside
-its window fixed: the active problem stays the window's, whatever the length of the run.
+its window fixed: the active problem stays the window's, whatever the length of the run. With the IMU
+initialised (``inertial``), V(k) and B(k) leave with their keyframe and the oldest keyframe is anchored
+in velocity and bias as well.
 """
 
 from __future__ import annotations
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import B, L, V, X
 from numpy.typing import NDArray
 
 from slam_service.backend.factors import FactorBuilder
 from slam_service.backend.factors.priors import PoseMeasurement
 from slam_service.backend.global_map import GlobalMap
 from slam_service.backend.graph import Batch, FactorLedger
+from slam_service.backend.inertial import InertialWindow
 
 FloatArray = NDArray[np.float64]
 
@@ -41,6 +44,7 @@ class Window:
         self.anchors: dict[int, FloatArray] = {}  # kf -> the pose it is held at
         self.ledger = FactorLedger()
         self.first_kf: int | None = None  # the gauge: the world frame
+        self.inertial: InertialWindow | None = None  # V(k), B(k) and IMU factors (inertial rigs)
         self._t0_ns = 0
         self._newest = 0.0
 
@@ -92,6 +96,10 @@ class Window:
         h = self.horizon
         for k in [k for k in self.keyframes if self.times[k] < h]:
             batch.remove.extend(self.ledger.pop_on(X(k)))
+            if self.inertial is not None:
+                # the IMU factors went with X(k); the velocity and bias priors are on V(k), B(k) only
+                batch.remove.extend(self.ledger.pop_on(V(k)) + self.ledger.pop_on(B(k)))
+                self.inertial.forget(k)
             for j in self.seen[k]:
                 observers = self.observers[j]
                 observers.pop(k, None)
@@ -106,7 +114,7 @@ class Window:
 
     def anchor_oldest(self, batch: Batch, builder: FactorBuilder, global_map: GlobalMap) -> None:
         """Once the first keyframe (the gauge) has left, hold the oldest keyframe(s) of the window at their
-        estimate with the gauge's tight prior."""
+        estimate with the gauge's tight prior (and, inertial, at their velocity and bias)."""
         if self.first_kf is None or self.first_kf in self.keyframes:
             return
         kfs = list(self.keyframes)
@@ -114,12 +122,18 @@ class Window:
             if k not in self.anchors:
                 self.anchors[k] = global_map.keyframes[k].T_w_c.copy()
                 batch.add(builder.anchor_kind, PoseMeasurement(k, self.anchors[k], builder.gauge_sigmas))
+                if self.inertial is not None:
+                    self.inertial.anchor(batch, k)
 
     def ordering_groups(self) -> gtsam.KeyGroupMap:
-        """The ordering constraint: the window's landmarks first, its poses last."""
+        """The ordering constraint: the window's landmarks first, its poses (and velocities and biases)
+        last."""
         groups = gtsam.KeyGroupMap()
         for j in self.landmarks:
             groups.insert2(L(j), 0)
         for k in self.keyframes:
             groups.insert2(X(k), 1)
+        if self.inertial is not None:
+            for key in self.inertial.keys():
+                groups.insert2(key, 1)
         return groups

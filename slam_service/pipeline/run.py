@@ -5,7 +5,8 @@ DIR/keyframes.tum    the keyframes
 DIR/map.ply          the landmarks (coloured when the images have colour)
 DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
-DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth
+DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth;
+                     stereo-inertial: when the IMU was initialised, its gravity and biases
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
 The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
@@ -42,10 +43,18 @@ from slam_service.pipeline.slam import (
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
+RunSensor = Literal["mono", "stereo", "rgbd", "stereo-inertial"]
 
 
-def sensor_setup(seq: Sequence, sensor: Literal["mono", "stereo", "rgbd"]) -> SensorSetup:
-    """Check that the sequence has what the sensor needs and describe its cameras."""
+def sensor_setup(seq: Sequence, sensor: RunSensor) -> SensorSetup:
+    """Check that the sequence has what the sensor needs and describe its cameras (stereo-inertial: the
+    stereo cameras; the IMU goes to the backend)."""
+    if sensor == "stereo-inertial":
+        if len(seq.imu_t_ns) == 0:
+            raise PipelineError(
+                f"{seq.name}: --sensor stereo-inertial needs IMU samples; the sequence has none"
+            )
+        sensor = "stereo"
     if sensor == "stereo" and len(seq.cameras) < 2:
         raise PipelineError(
             f"{seq.name}: --sensor stereo needs two cameras; the sequence has {len(seq.cameras)}"
@@ -85,6 +94,18 @@ def ground_truth_cam0(seq: Sequence) -> Trajectory | None:
     if seq.ground_truth_frame == "body":
         return Trajectory(gt.t_ns, gt.poses @ np.asarray(seq.T_b_c[0]))
     return gt
+
+
+def imu_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
+    """The configuration with the sequence's IMU noise (imu0/sensor.yaml) for the fields the user left
+    at their defaults."""
+    noise, imu = seq.imu_noise, config.backend.imu
+    if noise is None:
+        return config
+    fields = ("gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk")
+    update = {f: getattr(noise, f) for f in fields if f not in imu.model_fields_set}
+    backend = config.backend.model_copy(update={"imu": imu.model_copy(update=update)})
+    return config.model_copy(update={"backend": backend})
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -147,7 +168,7 @@ def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: Pipe
 
 def run_sequence(
     path: str | os.PathLike[str],
-    sensor: Literal["mono", "stereo", "rgbd"],
+    sensor: RunSensor,
     out: str | os.PathLike[str],
     *,
     format: Literal["auto", "tum", "euroc", "kitti"] = "auto",
@@ -166,7 +187,10 @@ def run_sequence(
     t_start = time.perf_counter()
     with open_sequence(path, format=format, camera=Path(camera) if camera else None) as seq:
         setup = sensor_setup(seq, sensor)
-        pipeline = SlamPipeline(setup, cfg)
+        inertial = sensor == "stereo-inertial"
+        if inertial:
+            cfg = imu_config(cfg, seq)
+        pipeline = SlamPipeline(setup, cfg, inertial=inertial)
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
         stream = sensor_stream(seq, frames)
@@ -214,6 +238,8 @@ def run_sequence(
             "peak_memory_mb": peak_memory_mb(),
             "final_ba": ba_report,
         }
+        if inertial:
+            report["inertial"] = pipeline.backend.inertial_report()
         gt = ground_truth_cam0(seq)
         if gt is not None and files["trajectory"] >= 3:
             align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"

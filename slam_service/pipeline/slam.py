@@ -9,6 +9,9 @@
 The pipeline records each tracked frame relative to its reference keyframe, so that backend corrections
 of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
 camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
+
+Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
+observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from slam_service.frontend.observe_rgbd import RgbdObserver
 from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
-from slam_service.geometry.lie import se3_covariance_through
+from slam_service.geometry.lie import se3_covariance_through, se3_inverse
 from slam_service.messages import Frame, KeyframeMsg, TimedSample, Trajectory
 
 __all__ = [
@@ -105,7 +108,9 @@ class SlamPipeline:
     """Routes frames and timed samples through the sensor's observer, the tracker and the backend;
     holds the trajectory and the map."""
 
-    def __init__(self, setup: SensorSetup, config: PipelineConfig | None = None) -> None:
+    def __init__(
+        self, setup: SensorSetup, config: PipelineConfig | None = None, inertial: bool = False
+    ) -> None:
         self.setup = setup
         self.config = config or PipelineConfig()
         cfg = self.config
@@ -120,7 +125,10 @@ class SlamPipeline:
         self.tracker: Tracker = tracker_type(
             self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
         )
-        self.backend = VisualBackend(self.rig, cfg.backend)
+        T_b_c = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0) if inertial else None
+        if inertial and self.rig.kind != "stereo":
+            raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
+        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added

@@ -3,7 +3,9 @@ keyframe's velocity and bias (DESIGN.md, "Sensor fusion"; notes 1.2, 1.3, 3.1.2)
 
 Variables: ``X(k)`` stays the keyframe's camera pose ``T_w_c`` (as for every other kind), ``V(k)`` is the
 velocity ``_W v_WB`` of the body (= IMU) origin in W and ``B(k)`` the IMU bias (gtsam's order:
-accelerometer, then gyroscope). W must be gravity-aligned, gravity along -z (DESIGN "Conventions").
+accelerometer, then gyroscope). Gravity is along -z of W (DESIGN "Conventions") unless ``imu_params`` is
+given gravity in W: the visual map's W is its first camera, and the initialisation's gravity enters the
+factors as that vector (backend/inertial.py says why).
 
 Why the preintegration stays in the body frame. gtsam can move the IMU to the camera
 (``PreintegrationParams.setBodyPSensor``), but it then drops the lever arm's tangential acceleration
@@ -13,6 +15,11 @@ measurements are preintegrated in B, the factor is gtsam's own ``CombinedImuFact
 a thin ``CustomFactor`` evaluates it at ``T_w_b = T_w_c T_c_b``: exact, with the Jacobian of a pose
 chained through ``Ad(T_b_c)`` (a perturbation T_w_c exp(xi) is T_w_b exp(Ad(T_b_c) xi)). With
 ``T_b_c = I`` the plain gtsam factor is used.
+
+Gravity as a variable (``gravity_key``): the map's W need not be gravity-aligned. The factor then also
+constrains G = R_w_g, the rotation of a z-up gravity frame into W, and evaluates gtsam's factor in G:
+``T_g_b = R_g_w T_w_c T_c_b``, ``v_g = R_g_w v_w``. With R_w_g exp(phi), T_g_b moves by the left
+perturbation (-phi, 0), i.e. the right one Ad(T_b_g) (-phi, 0), and v_g by [v_g]x phi.
 
 Integration (``timed``): the readings are linear between samples and each step uses its midpoint
 reading; gtsam rotates the step's specific force with the attitude at the start of the step, so the
@@ -25,27 +32,32 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, overload
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, G, V, X
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.factors.kind import FactorError, FactorKind, FactorName
 from slam_service.backend.factors.timed import step_weights
 from slam_service.config import ImuConfig
 from slam_service.geometry.gtsam_interop import pose_from_gtsam, pose_to_gtsam
-from slam_service.geometry.lie import se3_inverse, so3_exp
+from slam_service.geometry.lie import hat, se3_inverse, so3_exp
 from slam_service.messages import ImuSample
 
 FloatArray = NDArray[np.float64]
 
+GRAVITY_KEY = G(0)  # R_w_g: the rotation of the z-up gravity frame into the map's W
 
-def imu_params(config: ImuConfig) -> gtsam.PreintegrationCombinedParams:
-    """gtsam's preintegration parameters: W z up (``MakeSharedU``), the configured continuous-time
-    densities squared as covariances."""
-    p = gtsam.PreintegrationCombinedParams.MakeSharedU(config.gravity)
+
+def imu_params(config: ImuConfig, g_w: ArrayLike | None = None) -> gtsam.PreintegrationCombinedParams:
+    """gtsam's preintegration parameters: gravity ``g_w`` in W [m/s^2] (None: W z up, ``MakeSharedU``),
+    the configured continuous-time densities squared as covariances."""
+    if g_w is None:
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(config.gravity)
+    else:
+        p = gtsam.PreintegrationCombinedParams(np.asarray(g_w, dtype=np.float64))
     I3 = np.eye(3)
     p.setAccelerometerCovariance(config.accel_noise_density**2 * I3)
     p.setGyroscopeCovariance(config.gyro_noise_density**2 * I3)
@@ -55,17 +67,48 @@ def imu_params(config: ImuConfig) -> gtsam.PreintegrationCombinedParams:
     return p
 
 
-def preintegrate(
+def imu_params_no_bias_walk(config: ImuConfig) -> gtsam.PreintegrationParams:
+    """The parameters of gtsam's plain ``ImuFactor`` (one bias for all intervals, as the initialisation
+    estimates it): W z up, the white-noise densities of ``imu_params``."""
+    p = gtsam.PreintegrationParams.MakeSharedU(config.gravity)
+    I3 = np.eye(3)
+    p.setAccelerometerCovariance(config.accel_noise_density**2 * I3)
+    p.setGyroscopeCovariance(config.gyro_noise_density**2 * I3)
+    p.setIntegrationCovariance(config.integration_sigma**2 * I3)
+    return p
+
+
+@overload
+def preintegrate(  # type: ignore[overload-overlap]  # the combined params are plain params too
     samples: Sequence[ImuSample],
     t_i_ns: int,
     t_j_ns: int,
     params: gtsam.PreintegrationCombinedParams,
     bias: gtsam.imuBias.ConstantBias,
-) -> gtsam.PreintegratedCombinedMeasurements:
+) -> gtsam.PreintegratedCombinedMeasurements: ...
+
+
+@overload
+def preintegrate(
+    samples: Sequence[ImuSample],
+    t_i_ns: int,
+    t_j_ns: int,
+    params: gtsam.PreintegrationParams,
+    bias: gtsam.imuBias.ConstantBias,
+) -> gtsam.PreintegratedImuMeasurements: ...
+
+
+def preintegrate(
+    samples: Sequence[ImuSample],
+    t_i_ns: int,
+    t_j_ns: int,
+    params: gtsam.PreintegrationParams,
+    bias: gtsam.imuBias.ConstantBias,
+) -> gtsam.PreintegratedCombinedMeasurements | gtsam.PreintegratedImuMeasurements:
     """The IMU's motion from t_i to t_j, preintegrated in B with the bias estimate ``bias`` (module
     docstring). ``samples`` should start at or before t_i (the last sample of the previous interval) so
     that the reading at t_i is interpolated; a sample after t_j is used to interpolate at t_j, else the
-    last reading is held."""
+    last reading is held. Plain ``PreintegrationParams`` give gtsam's ``PreintegratedImuMeasurements``."""
     t = np.array([s.t_ns for s in samples], dtype=np.int64)
     dt, M = step_weights(t, t_i_ns, t_j_ns)
     gyro = M @ np.array([s.gyro for s in samples], dtype=np.float64).reshape(-1, 3)
@@ -73,7 +116,11 @@ def preintegrate(
     b_a, b_g = bias.accelerometer(), bias.gyroscope()
     # The specific force at the step's mid attitude (gtsam applies the start attitude to it).
     f_mid = np.einsum("sij,sj->si", so3_exp(0.5 * dt[:, None] * (gyro - b_g)), accel - b_a) + b_a
-    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    pim: gtsam.PreintegratedCombinedMeasurements | gtsam.PreintegratedImuMeasurements = (
+        gtsam.PreintegratedCombinedMeasurements(params, bias)
+        if isinstance(params, gtsam.PreintegrationCombinedParams)
+        else gtsam.PreintegratedImuMeasurements(params, bias)
+    )
     for a, w, h in zip(f_mid, gyro, dt.tolist(), strict=True):
         if h > 0.0:
             pim.integrateMeasurement(a, w, h)
@@ -106,11 +153,13 @@ class ImuInterval:
 
 
 class ImuFactor(FactorKind[ImuInterval]):
-    """gtsam's CombinedImuFactor on X(i), V(i), X(j), V(j), B(i), B(j), through the camera extrinsic."""
+    """gtsam's CombinedImuFactor on X(i), V(i), X(j), V(j), B(i), B(j) (and the gravity rotation
+    ``gravity_key``, if given), through the camera extrinsic."""
 
     tag: ClassVar[str] = "imu"
 
-    def __init__(self, T_b_c: ArrayLike) -> None:
+    def __init__(self, T_b_c: ArrayLike, gravity_key: int | None = None) -> None:
+        self.gravity_key = gravity_key
         T = np.asarray(T_b_c, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise FactorError(f"T_b_c must be a finite 4x4 pose, got shape {T.shape}")
@@ -123,15 +172,18 @@ class ImuFactor(FactorKind[ImuInterval]):
         return (self.tag, m.kf_i, m.kf_j)
 
     def keys(self, m: ImuInterval) -> tuple[int, ...]:
-        return (X(m.kf_i), V(m.kf_i), X(m.kf_j), V(m.kf_j), B(m.kf_i), B(m.kf_j))
+        keys = (X(m.kf_i), V(m.kf_i), X(m.kf_j), V(m.kf_j), B(m.kf_i), B(m.kf_j))
+        return keys if self.gravity_key is None else (*keys, self.gravity_key)
 
     def body_factor(self, m: ImuInterval) -> gtsam.CombinedImuFactor:
         """gtsam's factor with the same keys, on body poses T_w_b."""
-        x_i, v_i, x_j, v_j, b_i, b_j = self.keys(m)
+        x_i, v_i, x_j, v_j, b_i, b_j = self.keys(m)[:6]
         return gtsam.CombinedImuFactor(x_i, v_i, x_j, v_j, b_i, b_j, m.pim)
 
     def factor(self, m: ImuInterval) -> gtsam.NonlinearFactor:
         inner = self.body_factor(m)
+        if self.gravity_key is not None:
+            return self._gravity_factor(m, inner)
         if self.identity:
             return inner
         T_c_b, Ad = self.T_c_b, self.Ad_b_c
@@ -153,6 +205,34 @@ class ImuFactor(FactorKind[ImuInterval]):
             e = np.asarray(inner.evaluateError(*args, *Hs), dtype=np.float64)
             H[0], H[2] = Hs[0] @ Ad, Hs[2] @ Ad
             H[1], H[3], H[4], H[5] = Hs[1], Hs[3], Hs[4], Hs[5]
+            return e
+
+        return gtsam.CustomFactor(inner.noiseModel(), list(self.keys(m)), error)
+
+    def _gravity_factor(self, m: ImuInterval, inner: gtsam.CombinedImuFactor) -> gtsam.NonlinearFactor:
+        """The factor in the gravity frame G, with G = R_w_g a variable (module docstring)."""
+        T_c_b, Ad = self.T_c_b, self.Ad_b_c
+        x_i, v_i, x_j, v_j, b_i, b_j, g = self.keys(m)
+
+        def error(_: gtsam.CustomFactor, values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+            R_g_w = values.atRot3(g).inverse()
+            Rgw, T_g_w = R_g_w.matrix(), gtsam.Pose3(R_g_w, np.zeros(3))
+            Ti = T_g_w.compose(values.atPose3(x_i).compose(T_c_b))
+            Tj = T_g_w.compose(values.atPose3(x_j).compose(T_c_b))
+            vi, vj = Rgw @ values.atVector(v_i), Rgw @ values.atVector(v_j)
+            args = (Ti, vi, Tj, vj, values.atConstantBias(b_i), values.atConstantBias(b_j))
+            if H is None:
+                return np.asarray(inner.evaluateError(*args), dtype=np.float64)
+            Hs = [np.zeros((15, d), order="F") for d in (6, 3, 6, 3, 6, 6)]
+            e = np.asarray(inner.evaluateError(*args, *Hs), dtype=np.float64)
+            H[0], H[2] = Hs[0] @ Ad, Hs[2] @ Ad
+            H[1], H[3], H[4], H[5] = Hs[1] @ Rgw, Hs[3] @ Rgw, Hs[4], Hs[5]
+            H[6] = (
+                -Hs[0] @ Ti.inverse().AdjointMap()[:, :3]
+                + Hs[1] @ hat(vi)
+                - Hs[2] @ Tj.inverse().AdjointMap()[:, :3]
+                + Hs[3] @ hat(vj)
+            )
             return e
 
         return gtsam.CustomFactor(inner.noiseModel(), list(self.keys(m)), error)
@@ -226,3 +306,30 @@ class BiasAnchor(BiasPrior):
     """The bias prior that holds the window's oldest keyframe at its estimate."""
 
     tag: ClassVar[str] = "banchor"
+
+
+@dataclass(frozen=True)
+class GravityMeasurement:
+    """R_w_g with a sigma [rad] on its two tilts and one on the rotation about gravity (unobservable)."""
+
+    R_w_g: ArrayLike
+    sigma_tilt: float
+    sigma_yaw: float
+
+
+class GravityPrior(FactorKind[GravityMeasurement]):
+    """A prior on G = R_w_g: the initialisation's gravity, and the gauge of the rotation about it."""
+
+    tag: ClassVar[str] = "gprior"
+
+    def name(self, m: GravityMeasurement) -> FactorName:
+        return (self.tag, 0, 0)
+
+    def keys(self, m: GravityMeasurement) -> tuple[int, ...]:
+        return (GRAVITY_KEY,)
+
+    def factor(self, m: GravityMeasurement) -> gtsam.PriorFactorRot3:
+        # gtsam's error is Logmap(R0^-1 R): x, y tilt G's z axis, z turns about it
+        sigmas = np.array([m.sigma_tilt, m.sigma_tilt, m.sigma_yaw], dtype=np.float64)
+        R = gtsam.Rot3(np.asarray(m.R_w_g, dtype=np.float64))
+        return gtsam.PriorFactorRot3(GRAVITY_KEY, R, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
