@@ -78,7 +78,7 @@ class InertialWindow:
         self.init_t_ns: int | None = None
         self.attempts: list[dict[str, Any]] = []
         self._next_attempt_ns: int | None = None
-        self._v_init: dict[int, FloatArray] = {}  # the last estimate's velocities
+        self._v_init: dict[int, FloatArray] = {}  # the last estimate's velocities, by keyframe
         self.velocity: dict[int, FloatArray] = {}  # kf -> estimate of V(kf)
         self.bias: dict[int, gtsam.imuBias.ConstantBias] = {}  # kf -> estimate of B(kf)
         self.intervals: dict[int, ImuInterval] = {}  # kf_j -> the IMU factor's interval i -> j
@@ -177,11 +177,17 @@ class InertialWindow:
         adds the window's V, B and IMU factors, else None (retried ``init_retry_s`` later)."""
         c = self.config
         res = self._estimate(window_kfs, T_w_c, c.init_span_s)
-        t_new = max(self.kf_t_ns[k] for k in window_kfs)
         if res is None:
+            t_new = max(self.kf_t_ns[k] for k in window_kfs)
             self._next_attempt_ns = t_new + int(c.init_retry_s * 1e9)
             return None
-        self.init, self.init_kf, self.init_t_ns = res, window_kfs[-1], t_new
+        return self.start(res, window_kfs, self._v_init)
+
+    def start(self, res: InertialInit, window_kfs: list[int], v_w: dict[int, FloatArray]) -> Batch:
+        """Switch the IMU on with the estimate ``res``: the batch of the window's V (at ``v_w``, by
+        keyframe), B, IMU factors, gravity and the oldest keyframe's priors."""
+        self.init, self.init_kf = res, window_kfs[-1]
+        self.init_t_ns = self.kf_t_ns[window_kfs[-1]]
         bias = gtsam.imuBias.ConstantBias(res.accel_bias, res.gyro_bias)
         batch = Batch()
         self.R_w_g = res.R_w_g.copy()
@@ -191,7 +197,7 @@ class InertialWindow:
         batch.add(self.gravity_kind, self.gravity_prior)
         prev: int | None = None
         for k in window_kfs:
-            self._insert(batch, k, self._v_init.get(k, np.zeros(3)), bias)
+            self._insert(batch, k, v_w.get(k, np.zeros(3)), bias)
             if prev is None:
                 self._prior(batch, k)
             else:
