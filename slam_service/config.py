@@ -455,6 +455,15 @@ class ImuConfig(_Strict):
     init_time_s: float = Field(
         1.0, gt=0.0, description="vision only until the keyframes span this [s]; then the IMU is initialised"
     )
+    init_min_keyframes: int = Field(
+        10, ge=3, description="... and number at least this (ORB-SLAM3's InitializeIMU: 10)"
+    )
+    gravity_prior_sigma_deg: float = Field(
+        1.0,
+        gt=0.0,
+        description="the window's prior on gravity's tilt [deg], at the initialisation's estimate: no tighter "
+        "than this (the estimate's own sigma leaves out the error of the visual poses it holds fixed)",
+    )
     init_retry_s: float = Field(
         0.5, gt=0.0, description="a failed initialisation is retried this much later [s]"
     )

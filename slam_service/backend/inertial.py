@@ -1,7 +1,7 @@
 """The inertial part of the window: V(k), B(k) and the IMU factor of each keyframe, once the IMU is
 initialised (DESIGN.md, "Sensor fusion"; ORB-SLAM3's visual-inertial start).
 
-Vision only first: the keyframes' IMU samples are kept. Once the keyframes span ``init_time_s``, an
+Vision only first: the keyframes' IMU samples are kept. Once the keyframes span ``init_time_s`` and number ``init_min_keyframes``, an
 inertial-only estimate with the visual trajectory fixed (``inertial_init``) gives gravity, velocities and
 the bias; a failed one is retried ``init_retry_s`` later, never fatal. On success every keyframe of the
 window gets V(k), B(k) and the IMU factor from the previous keyframe, the oldest a prior on its velocity
@@ -117,6 +117,8 @@ class InertialWindow:
         """Whether to try the initialisation at keyframe time ``t_ns``."""
         if self.active or not self.kf_t_ns:
             return False
+        if len(self.kf_t_ns) < self.config.init_min_keyframes:
+            return False
         if self._next_attempt_ns is None:
             self._next_attempt_ns = next(iter(self.kf_t_ns.values())) + int(self.config.init_time_s * 1e9)
         return t_ns >= self._next_attempt_ns
@@ -192,8 +194,9 @@ class InertialWindow:
         batch = Batch()
         self.R_w_g = res.R_w_g.copy()
         batch.values.insert(GRAVITY_KEY, gtsam.Rot3(self.R_w_g))
-        # the yaw gauge as tight as the estimate's (inertial_init)
-        self.gravity_prior = GravityMeasurement(res.R_w_g.copy(), np.radians(res.tilt_sigma_deg), 1e-6)
+        # the yaw gauge as tight as the estimate's (inertial_init); the tilt no tighter than configured
+        tilt = np.radians(max(res.tilt_sigma_deg, self.config.gravity_prior_sigma_deg))
+        self.gravity_prior = GravityMeasurement(res.R_w_g.copy(), float(tilt), 1e-6)
         batch.add(self.gravity_kind, self.gravity_prior)
         prev: int | None = None
         for k in window_kfs:
