@@ -32,7 +32,7 @@ SHARED = REPO.parent / "shared" / "data"
 class Case:
     name: str
     path: Path
-    sensor: Literal["mono", "stereo", "rgbd"]
+    sensor: Literal["mono", "stereo", "rgbd", "stereo-inertial"]
     target: str
     make: str = ""
 
@@ -49,6 +49,13 @@ def cases(data: Path) -> list[Case]:
             data / "euroc_v102_rendered",
             "stereo",
             "<= 0.05 m SE(3), >= 20 fps",
+            "PYTHON=.venv/bin/python ../shared/tools/render_euroc_v102.sh data/euroc_v102_rendered",
+        ),
+        Case(
+            "euroc_v102_rendered stereo-inertial",
+            data / "euroc_v102_rendered",
+            "stereo-inertial",
+            "<= 0.012 m SE(3), >= 25 fps",
             "PYTHON=.venv/bin/python ../shared/tools/render_euroc_v102.sh data/euroc_v102_rendered",
         ),
         Case(
