@@ -1,12 +1,13 @@
 """The inertial part of the window: V(k), B(k) and the IMU factor of each keyframe, once the IMU is
 initialised (DESIGN.md, "Sensor fusion"; ORB-SLAM3's visual-inertial start).
 
-Vision only first: the keyframes' IMU samples are kept. Once the keyframes span ``init_time_s`` and number ``init_min_keyframes``, an
-inertial-only estimate with the visual trajectory fixed (``inertial_init``) gives gravity, velocities and
-the bias; a failed one is retried ``init_retry_s`` later, never fatal. On success every keyframe of the
-window gets V(k), B(k) and the IMU factor from the previous keyframe, the oldest a prior on its velocity
-and bias; each new keyframe then brings its own. When keyframes leave, the window's new oldest keyframe
-is anchored in velocity and bias too (``Window.anchor_oldest``).
+Vision only first: the keyframes' IMU samples are kept. Once the keyframes span ``init_time_s`` and
+number ``init_min_keyframes``, an inertial-only estimate with the visual trajectory fixed
+(``inertial_init``) gives gravity, velocities and the bias; a failed one is retried ``init_retry_s``
+later, never fatal. On success every keyframe of the window gets V(k), B(k) and the IMU factor from the
+previous keyframe, the oldest a prior on its velocity and bias; each new keyframe then brings its own.
+When keyframes leave, the window's new oldest keyframe is anchored in velocity and bias too
+(``Window.anchor_oldest``).
 
 Why gravity is a variable of the window, G = R_w_g (the rotation of a z-up gravity frame into W), and
 the map is not rotated to be gravity-aligned: the map's W is the first keyframe's camera, as in the
@@ -15,10 +16,11 @@ relative to keyframes, the global map, the window's anchors and priors); rotatin
 means rotating all of them in one step, in the frontend too. The IMU factor needs gravity only in the
 frame of its poses and velocities, so it takes R_w_g as one more variable (``ImuFactor(gravity_key)``).
 A variable, not a fixed transform: the anchored keyframes hold the map's tilt as vision left it, and
-vision's rotation drift moves W's tilt away from the initialisation's gravity (on the rendered V1_02, a
-fixed gravity 0.15-0.2 deg off made the stereo-inertial ATE worse than the visual one). The window
-re-estimates it; a prior at the initialisation (its marginal tilt sigma) and on the unobservable rotation
-about gravity keeps it determinate. The report gives R_w_g for a gravity-aligned export.
+vision's rotation drift moves W's tilt away from the initialisation's gravity; a fixed gravity a fraction
+of a degree off then fights the anchors (the commit that made it a variable has the figures). The window
+re-estimates it; a prior at the initialisation's estimate (tilt sigma ``gravity_prior_sigma_deg`` at
+least) and a tight one on the unobservable rotation about gravity keep it determinate. The report gives
+R_w_g for a gravity-aligned export.
 """
 
 from __future__ import annotations

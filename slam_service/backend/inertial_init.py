@@ -11,8 +11,8 @@ prior on the rotation about gravity, which no measurement sees (ORB-SLAM3 update
 directions only).
 
 Why it can fail: while the body barely rotates, an accelerometer bias and a tilt of gravity explain the
-same readings, and the tilt is then only as good as the bias prior (0.1 m/s^2 of bias is 0.6 deg of
-tilt; the rendered V1_02 rests for its first seconds). The estimate is accepted only once the tilt's
+same readings, and the tilt is then only as good as the bias prior (a bias b reads as a tilt of b / |g|
+rad; the rendered V1_02 rests for its first seconds). The estimate is accepted only once the tilt's
 marginal sigma is below ``init_max_tilt_sigma_deg``: the window refines gravity (it is a variable there,
 with this estimate as its prior), but a bias taken for a tilt would bend the first keyframes.
 
