@@ -96,6 +96,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "
         f"{report['landmarks']} landmarks, {report['fps']:.1f} frames/s, peak {report['peak_memory_mb']:.0f} MB"
     )
+    for warning in report["warnings"]:
+        print(f"warning: {warning}", file=sys.stderr)
     ev = report.get("evaluation")
     if ev:
         print(f"ATE rmse {ev['ate']['rmse']:.4f} m ({ev['alignment']}, {ev['matched']} poses)")

@@ -5,7 +5,8 @@ DIR/keyframes.tum    the keyframes
 DIR/map.ply          the landmarks (coloured when the images have colour)
 DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
-DIR/report.json      counts, per-stage timings, speed, memory, and ATE / RPE when there is ground truth;
+DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
+                     is ground truth;
                      stereo-inertial: when the IMU was initialised, its gravity and biases
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
@@ -227,6 +228,8 @@ def run_sequence(
             "fps": st.frames_in / max(loop_s, 1e-9),
             "peak_memory_mb": peak_memory_mb(),
             "final_ba": ba_report,
+            # what the readers left out or found odd (frames without a partner, gaps in sample files)
+            "warnings": list(seq.warnings),
         }
         if inertial:
             report["inertial"] = pipeline.backend.inertial_report()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -201,3 +202,23 @@ def test_a_run_routes_the_sequence_imu(stereo_sequence: Path, tmp_path: Path) ->
     assert want > 20 * 5  # the simulated IMU runs faster than the cameras
     report = run_sequence(stereo_sequence, "stereo", tmp_path / "out", max_frames=20)
     assert report["samples_in"] == want and report["frames_in"] == 20
+
+
+def test_reader_warnings_reach_the_report_and_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A gap cut into the bundled sample's imu.csv (lines 100-139: 0.2 s at 200 Hz) is a reader warning
+    naming the file and the line after the gap; the run goes on, report.json lists the warning and
+    ``slam-service run`` prints it on stderr."""
+    from slam_service.cli import main
+
+    seq = tmp_path / "sample"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "data" / "sample", seq)
+    lines = (seq / "imu.csv").read_text().splitlines(keepends=True)
+    (seq / "imu.csv").write_text("".join(lines[:99] + lines[139:]))
+    out = tmp_path / "out"
+    assert main(["run", str(seq), "--sensor", "rgbd", "--max-frames", "8", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    gaps = [w for w in report["warnings"] if "imu.csv" in w]
+    assert len(gaps) == 1 and ":100:" in gaps[0], report["warnings"]
+    assert f"warning: {gaps[0]}" in capsys.readouterr().err
