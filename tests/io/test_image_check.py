@@ -263,8 +263,8 @@ def test_a_flipped_byte_in_any_png_chunk_fails_its_crc() -> None:
             "not consecutive",
         ),
         (
-            crafted_png(10, 10)[:-12] + chunk(b"XXXX", b"") + chunk(b"IEND", b""),
-            "unknown critical chunk XXXX",
+            crafted_png(10, 10)[:-12] + chunk(b"QRST", b"") + chunk(b"IEND", b""),
+            "unknown critical chunk QRST",
         ),
         (crafted_png(10, 10)[:-12] + chunk(b"a1cd", b"") + chunk(b"IEND", b""), "invalid type"),
         (crafted_png(10, 10, colour=3)[:-12] + chunk(b"IDAT", b"x") + chunk(b"IEND", b""), "no PLTE"),

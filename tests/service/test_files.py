@@ -8,17 +8,14 @@ from __future__ import annotations
 
 import hashlib
 import inspect
-import json
 import os
 import signal
 import sqlite3
-import struct
 import subprocess
 import sys
 import textwrap
 import threading
 import time
-import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -37,6 +34,7 @@ from slam_service.service.store import (
     NotFoundError,
     StoreError,
 )
+from tests.support.segment_records import parse_records
 
 REPO = Path(__file__).resolve().parents[2]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -74,22 +72,8 @@ def _frame_files(fs: FrameStore) -> set[str]:
 
 
 def parse_segment(path: Path) -> list[dict[str, object]]:
-    """The documented record format (segment.py), read independently: magic, u32-be header length, JSON
-    header, u32-be CRC-32 of the header, the parts' bytes in the header's order."""
-    blob, out, at = path.read_bytes(), [], 0
-    while at < len(blob):
-        magic, n = struct.unpack(">4sI", blob[at : at + 8])
-        header = blob[at + 8 : at + 8 + n]
-        (crc,) = struct.unpack(">I", blob[at + 8 + n : at + 12 + n])
-        assert magic in (b"SSF1", b"SSFX") and crc == zlib.crc32(header)
-        h = json.loads(header)
-        at += 12 + n
-        parts = {}
-        for name, size in h["parts"]:
-            parts[name] = blob[at : at + size]
-            at += size
-        out.append({"live": magic == b"SSF1", **h, "bytes": parts})
-    return out
+    """The segment's records read by the independent parser, without their end offsets."""
+    return [{k: v for k, v in r.items() if k != "end"} for r in parse_records(path.read_bytes())]
 
 
 def read_part(root: Path, part: object) -> bytes:

@@ -6,35 +6,15 @@ a gap the scan resumes after, a void record stays void, a failed append is taken
 
 from __future__ import annotations
 
-import json
 import os
 import struct
-import zlib
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from slam_service.service import segment
-
-
-def _parse(blob: bytes) -> list[dict[str, object]]:
-    """The documented record format, read independently: magic, u32-be header length, JSON header,
-    u32-be CRC-32 of the header, the parts' bytes in the header's order."""
-    out, at = [], 0
-    while at < len(blob):
-        magic, n = struct.unpack(">4sI", blob[at : at + 8])
-        header = blob[at + 8 : at + 8 + n]
-        (crc,) = struct.unpack(">I", blob[at + 8 + n : at + 12 + n])
-        assert magic in (b"SSF1", b"SSFX") and crc == zlib.crc32(header)
-        h = json.loads(header)
-        at += 12 + n
-        parts = {}
-        for name, size in h["parts"]:
-            parts[name] = blob[at : at + size]
-            at += size
-        out.append({"offset": None, "live": magic == b"SSF1", **h, "bytes": parts, "end": at})
-    return out
+from tests.support.segment_records import parse_records
 
 
 def _parts(seq: int) -> dict[str, bytes]:
@@ -57,7 +37,7 @@ def _append(fd: int, seq: int) -> segment.Record:
 def test_records_round_trip_in_the_documented_format(seg: tuple[Path, int]) -> None:
     path, fd = seg
     written = [_append(fd, seq) for seq in (0, 1, 5)]
-    parsed = _parse(path.read_bytes())
+    parsed = parse_records(path.read_bytes())
     assert [p["seq"] for p in parsed] == [0, 1, 5]
     assert [p["end"] for p in parsed] == [r.end for r in written]
     assert written[0].offset == 0 and [r.offset for r in written[1:]] == [r.end for r in written[:-1]]
@@ -118,7 +98,7 @@ def test_a_void_record_is_scanned_as_void(seg: tuple[Path, int]) -> None:
     records, _ = segment.scan(path)
     assert [r.live for r in records] == [True, False]
     assert records[1].seq == 1 and records[1].parts == voided.parts  # still whole: the scan skips it
-    assert _parse(path.read_bytes())[1]["live"] is False
+    assert parse_records(path.read_bytes())[1]["live"] is False
     assert records[0] == kept
 
 
@@ -150,7 +130,7 @@ def test_a_short_write_is_completed(seg: tuple[Path, int], monkeypatch: pytest.M
     monkeypatch.setattr(segment.os, "pwritev", short)
     record = _append(fd, 3)
     assert segment.scan(path) == ([record], [])
-    assert _parse(path.read_bytes())[0]["bytes"] == _parts(3)
+    assert parse_records(path.read_bytes())[0]["bytes"] == _parts(3)
 
 
 def test_a_span_shorter_than_the_index_says_is_an_error(seg: tuple[Path, int]) -> None:
