@@ -2,6 +2,8 @@
 # from the lock (uv.lock, every direct and transitive dependency pinned with hashes) and are
 # idempotent: the venv is synced again only when pyproject.toml or uv.lock change (stamp files).
 # uv itself is bootstrapped into .uv/ with pip from tools/requirements-uv.txt (pinned, hashed).
+# --compile-bytecode writes the .pyc files at install: where PYTHONDONTWRITEBYTECODE is set (this CI
+# machine), every process (server, worker, observer, CLI) would otherwise compile its imports again.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -22,11 +24,11 @@ $(UV): tools/requirements-uv.txt
 	touch $@
 
 $(STAMP_RUN): pyproject.toml uv.lock | $(UV)
-	$(UV) sync --frozen --quiet
+	$(UV) sync --frozen --quiet --compile-bytecode
 	touch $@
 
 $(STAMP_DEV): pyproject.toml uv.lock | $(UV)
-	$(UV) sync --frozen --quiet --extra dev --extra eval
+	$(UV) sync --frozen --quiet --compile-bytecode --extra dev --extra eval
 	touch $(STAMP_RUN) $@
 
 demo: $(STAMP_RUN)
