@@ -72,6 +72,14 @@ class Settings(BaseModel):
     idle_evict_s: float = Field(
         300.0, gt=0.0, description="a live session idle this long is snapshotted and evicted"
     )
+    imu_wait_s: float = Field(
+        0.5,
+        ge=0.0,
+        le=60.0,
+        description="a frame of a session that fuses the IMU waits this long [s] after it was acknowledged "
+        "for IMU samples covering its timestamp, then is tracked with the IMU stored by then (its pose "
+        "event says imu_covered: false)",
+    )
     # Archive bounds of uploads (io.sequence_source.ArchiveLimits; the defaults are its defaults).
     max_archive_member_bytes: int = Field(512 * MiB, ge=1, description="one archive member, uncompressed")
     max_archive_total_bytes: int = Field(

@@ -56,6 +56,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="niceness (0-19) added to the worker of a batch upload (default: the settings', 0)",
     )
+    p.add_argument(
+        "--imu-wait",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds a frame of an IMU-fusing session waits for IMU covering it (default: the settings', 0.5)",
+    )
     p.add_argument("--log-level", choices=["critical", "error", "warning", "info", "debug"], default="info")
     p.set_defaults(func=_cmd_serve)
 
@@ -72,6 +79,7 @@ def serve_settings(args: argparse.Namespace) -> Settings:
         "worker_nice": args.worker_nice,
         "worker_background": args.worker_background,
         "batch_worker_nice": args.batch_worker_nice,
+        "imu_wait_s": args.imu_wait,
     }
     try:
         return Settings(
@@ -99,6 +107,7 @@ def session_manager_factory(settings: Settings) -> Callable[[ServiceState], Sess
             worker_background=settings.worker_background,
             warm_spares=settings.warm_spare_workers,
             batch_worker_nice=settings.batch_worker_nice,
+            imu_wait_s=settings.imu_wait_s,
         )
         m.start()
         return m

@@ -190,6 +190,9 @@ class PoseEvent:
     reason: str
     T_w_c: FloatArray | None
     num_inliers: int
+    # a session that fuses the IMU: whether its samples covered the frame's time when it was tracked (False:
+    # the frame waited the worker's horizon and was tracked with the IMU stored by then); None: no IMU fused
+    imu_covered: bool | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -200,6 +203,7 @@ class PoseEvent:
             "reason": self.reason,
             "T_w_c": None if self.T_w_c is None else np.asarray(self.T_w_c).tolist(),
             "num_inliers": self.num_inliers,
+            "imu_covered": self.imu_covered,
         }
 
 
@@ -266,7 +270,32 @@ class FrameErrorEvent:
         return {"id": self.id, "seq": self.seq, "message": self.message}
 
 
-Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent
+@dataclass(frozen=True)
+class SamplesEvent:
+    """Samples of ``stream`` stored after a later frame was tracked reached the pipeline before frame
+    ``seq``: ``late`` of them, of which ``dropped`` the pipeline could not take any more (older than its
+    last keyframe, or than a sample it holds; ``message`` says why). They stay stored."""
+
+    kind: ClassVar[str] = "samples"
+    id: int
+    seq: int
+    stream: str
+    late: int
+    dropped: int
+    message: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "seq": self.seq,
+            "stream": self.stream,
+            "late": self.late,
+            "dropped": self.dropped,
+            "message": self.message,
+        }
+
+
+Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
 EventSink = Callable[[Event], object]  # its return value is ignored
 
 
@@ -289,6 +318,7 @@ class OpenRequest:
         None  # a warm spare's output goes to the session's log from now on (worker/main.py)
     )
     priority: tuple[int, bool] | None = None  # a warm spare lowers its priority now: (nice, background)
+    imu_wait_s: float = 0.5  # how long a frame of an IMU-fusing session waits for IMU covering it [s]
 
 
 @dataclass(frozen=True)
@@ -333,6 +363,18 @@ class Reply:
 
 
 @dataclass(frozen=True)
+class SampleCut:
+    """Frames ``first_seq..last_seq`` (processed one after the other) were fed ``stream`` only up to
+    ``cut_ns`` (the stream's clock; -1: none), below their time: the store did not cover them yet
+    (``worker.sample_feed``). A replay feeds them the same."""
+
+    stream: Literal["imu", "odometry", "gps"]
+    cut_ns: int
+    first_seq: int
+    last_seq: int
+
+
+@dataclass(frozen=True)
 class ReplaySnapshot:
     """A replay snapshot (module docstring): the frames processed, their digest, the event counter and the
     latest estimate. JSON on disk: small, safe to read, readable by people."""
@@ -345,6 +387,7 @@ class ReplaySnapshot:
     estimate: Estimate
     pipeline_mode: str = ""
     versions: dict[str, str] = field(default_factory=dict)  # library versions the digest was made with
+    sample_cuts: tuple[SampleCut, ...] = ()
 
     def encode(self) -> bytes:
         return json.dumps(
@@ -359,6 +402,7 @@ class ReplaySnapshot:
                 "estimate": self.estimate.to_json(),
                 "pipeline_mode": self.pipeline_mode,
                 "versions": self.versions,
+                "sample_cuts": [[c.stream, c.cut_ns, c.first_seq, c.last_seq] for c in self.sample_cuts],
             },
             sort_keys=True,
             allow_nan=False,
@@ -385,6 +429,7 @@ class ReplaySnapshot:
                 estimate=Estimate.from_json(doc["estimate"]),
                 pipeline_mode=str(doc.get("pipeline_mode", "")),
                 versions={str(k): str(v) for k, v in doc.get("versions", {}).items()},
+                sample_cuts=tuple(_sample_cut(c) for c in doc.get("sample_cuts", [])),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise EngineError(f"snapshot field missing or invalid: {e!r}") from None
@@ -393,6 +438,13 @@ class ReplaySnapshot:
         if snap.upto_seq < -1 or snap.frames_processed < 0 or snap.last_event_id < 0:
             raise EngineError("snapshot counters must be >= 0 (upto_seq >= -1)")
         return snap
+
+
+def _sample_cut(row: Any) -> SampleCut:
+    stream, cut, first, last = row
+    if stream not in ("imu", "odometry", "gps") or not int(first) <= int(last):
+        raise ValueError(f"sample cut {row!r}: stream must be imu, odometry or gps and first <= last")
+    return SampleCut(stream, int(cut), int(first), int(last))
 
 
 class ProcessDigest:
@@ -406,6 +458,17 @@ class ProcessDigest:
         self._h.update(int(seq).to_bytes(8, "little", signed=True) + state.encode() + b"\0")
         if T_w_c is not None:
             self._h.update(np.ascontiguousarray(T_w_c, dtype="<f8").tobytes())
+
+    def samples(self, seq: int, stream: str, count: int, last_t_ns: int) -> None:
+        """``count`` samples of ``stream`` up to ``last_t_ns`` were fed before frame ``seq``."""
+        self._h.update(
+            int(seq).to_bytes(8, "little", signed=True)
+            + b"samples\0"
+            + stream.encode()
+            + b"\0"
+            + int(count).to_bytes(8, "little")
+            + int(last_t_ns).to_bytes(8, "little", signed=True)
+        )
 
     def error(self, seq: int, message: str) -> None:
         self._h.update(int(seq).to_bytes(8, "little", signed=True) + b"error\0" + message.encode() + b"\0")

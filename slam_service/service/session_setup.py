@@ -10,7 +10,7 @@ import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Final, Literal, get_args
+from typing import Any, ClassVar, Final, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -210,6 +210,12 @@ def distortion_fault(camera: CameraModel) -> DistortionFault | None:
 
 SampleStreamName = Literal["imu", "odometry", "gps"]
 
+SAMPLE_STREAMS: Final[tuple[SampleStreamName, ...]] = ("imu", "odometry", "gps")
+
+FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"stereo-inertial"})
+"""The sensors whose pipeline fuses the IMU (``SlamPipeline(inertial=True)``): the one place that says so;
+the other inertial sensors run their visual mode and store their IMU samples."""
+
 _STREAM_NAMES: Final[dict[str, str]] = {
     "imu": "IMU samples",
     "odometry": "wheel odometry",
@@ -217,34 +223,111 @@ _STREAM_NAMES: Final[dict[str, str]] = {
 }
 
 
+def fuses_imu(sensor: str) -> bool:
+    """Whether the pipeline of a ``sensor`` session fuses its IMU samples (:data:`FUSED_IMU_SENSORS`)."""
+    return sensor in FUSED_IMU_SENSORS
+
+
 def unused_samples_reason(sensor: SensorKind, stream: SampleStreamName) -> str | None:
     """Why the pipeline of a ``sensor`` session does not use a sample ``stream``, or None when it does.
 
     Samples are stored either way (all-or-nothing, in order), so a client can send them before the
-    pipeline reads them; the API says so in each batch's acknowledgement. The tracking pipeline is
-    visual today (``SessionSetup.warnings``): no stream is used by any sensor."""
+    pipeline reads them; the API says so in each batch's acknowledgement. Every stored stream reaches the
+    pipeline in time order with the frames (DESIGN.md, "Sensor fusion"); the IMU of a sensor in
+    :data:`FUSED_IMU_SENSORS` is fused, odometry and GPS reach the keyframes (``KeyframeMsg.samples``)
+    but no backend factor reads them yet."""
     what = _STREAM_NAMES[stream]
-    if stream == "imu" and not sensor.endswith("-inertial"):
+    if stream == "imu":
+        if fuses_imu(sensor):
+            return None
+        if not sensor.endswith("-inertial"):
+            return (
+                f"sensor {sensor!r} has no IMU in its setup (only mono-inertial / stereo-inertial sessions "
+                f"declare one): the {what} are stored, not used"
+            )
         return (
-            f"sensor {sensor!r} has no IMU in its setup (only mono-inertial / stereo-inertial sessions "
-            f"declare one): the {what} are stored, not used"
+            f"the pipeline fuses no IMU for sensor {sensor!r} yet (it runs {_visual_mode(sensor)} tracking; "
+            f"only {', '.join(sorted(FUSED_IMU_SENSORS))} fuses it): the {what} are stored, not used"
         )
-    mode = "stereo" if sensor.startswith("stereo") else "rgbd" if sensor == "rgbd" else "mono"
-    return f"the pipeline takes no {what} yet (sensor {sensor!r} runs {mode} tracking): they are stored, not used"
+    return (
+        f"the backend has no factor for {what} yet (sensor {sensor!r} runs {_visual_mode(sensor)} "
+        f"tracking): they are stored and reach the keyframes, not the estimate"
+    )
+
+
+def _visual_mode(sensor: str) -> Literal["mono", "stereo", "rgbd"]:
+    return "stereo" if sensor.startswith("stereo") else "rgbd" if sensor == "rgbd" else "mono"
+
+
+@dataclass(frozen=True)
+class ImuSetup:
+    """The IMU of an inertial session (``setup.imu``; EuRoC / Kalibr ``imu0/sensor.yaml`` units): the
+    noise densities and random walks the backend's preintegration takes (``config.ImuConfig``), the sample
+    rate, and Kalibr's time shift ``t_imu = t_cam + time_offset_s``. The camera-to-IMU extrinsics are the
+    cameras' ``T_b_c`` (B is the IMU frame)."""
+
+    gyro_noise_density: float  # rad / s / sqrt(Hz)
+    gyro_random_walk: float  # rad / s^2 / sqrt(Hz)
+    accel_noise_density: float  # m / s^2 / sqrt(Hz)
+    accel_random_walk: float  # m / s^3 / sqrt(Hz)
+    rate_hz: float
+    time_offset_s: float = 0.0
+
+    NOISE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "gyro_noise_density",
+        "gyro_random_walk",
+        "accel_noise_density",
+        "accel_random_walk",
+    )
+
+    @property
+    def noise(self) -> dict[str, float]:
+        """The fields of ``config.ImuConfig`` this setup gives (``pipeline.run.with_imu_noise``)."""
+        return {f: getattr(self, f) for f in self.NOISE_FIELDS}
+
+    @property
+    def time_offset_ns(self) -> int:
+        return round(self.time_offset_s * 1e9)
+
+    @classmethod
+    def from_document(cls, doc: Any, where: str = "setup.imu") -> ImuSetup:
+        """Parse ``setup.imu``; a missing, unknown or out-of-range field raises :class:`EngineError` naming it."""
+        if not isinstance(doc, Mapping):
+            raise EngineError(f"{where} must be an object, got {type(doc).__name__}")
+        known = (*cls.NOISE_FIELDS, "rate_hz", "time_offset_s")
+        unknown = sorted(set(doc) - set(known))
+        if unknown:
+            raise EngineError(f"{where}.{unknown[0]} is not a field (the fields: {', '.join(known)})")
+        values = {}
+        for name in (*cls.NOISE_FIELDS, "rate_hz"):
+            value = _number(_field(doc, name, where), f"{where}.{name}")
+            if value <= 0.0:
+                raise EngineError(f"{where}.{name} must be > 0, got {value!r}")
+            values[name] = value
+        offset = _number(doc.get("time_offset_s", 0.0), f"{where}.time_offset_s")
+        if not abs(offset) < 1.0:
+            raise EngineError(f"{where}.time_offset_s must lie in (-1, 1) s, got {offset!r}")
+        return cls(**values, time_offset_s=offset)
+
+    def to_document(self) -> dict[str, float]:
+        return {**self.noise, "rate_hz": self.rate_hz, "time_offset_s": self.time_offset_s}
 
 
 @dataclass(frozen=True)
 class SessionSetup:
-    """The cameras of a session (what ``pipeline.slam.SensorSetup`` needs, without importing gtsam).
+    """The cameras of a session (what ``pipeline.slam.SensorSetup`` needs, without importing gtsam), and the
+    IMU of an inertial one.
 
-    ``pipeline_mode`` is the visual mode the pipeline runs: an inertial sensor runs its visual part (the
-    pipeline takes no IMU yet; ``warnings`` says so)."""
+    ``pipeline_mode`` is the visual mode the pipeline runs; ``inertial`` says whether it also fuses the IMU
+    (:data:`FUSED_IMU_SENSORS`). An inertial sensor the pipeline does not fuse yet runs its visual part;
+    ``warnings`` says so."""
 
     sensor: SensorKind
     cameras: tuple[CameraModel, ...]
     T_b_c: tuple[FloatArray, ...]
     depth_scale: float = 1000.0
     depth_invalid: tuple[float, ...] = (0.0,)
+    imu: ImuSetup | None = None  # None: the configuration's ImuConfig noise (the API requires it)
 
     def __post_init__(self) -> None:
         if self.sensor not in get_args(SensorKind):
@@ -257,16 +340,24 @@ class SessionSetup:
             )
         if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
             raise EngineError(f"depth scale must be a positive number, got {self.depth_scale!r}")
+        if self.imu is not None and not self.sensor.endswith("-inertial"):
+            raise EngineError(f"setup.imu is only for the inertial sensors, not {self.sensor!r}")
 
     @property
     def pipeline_mode(self) -> Literal["mono", "stereo", "rgbd"]:
-        return "stereo" if self.sensor.startswith("stereo") else "rgbd" if self.sensor == "rgbd" else "mono"
+        return _visual_mode(self.sensor)
+
+    @property
+    def inertial(self) -> bool:
+        """Whether the pipeline fuses the IMU (``SlamPipeline(inertial=True)``)."""
+        return fuses_imu(self.sensor)
 
     @property
     def warnings(self) -> tuple[str, ...]:
-        if self.sensor.endswith("-inertial"):
+        if self.sensor.endswith("-inertial") and not self.inertial:
             return (
-                f"sensor {self.sensor!r}: the pipeline takes no IMU yet; it runs {self.pipeline_mode} only",
+                f"sensor {self.sensor!r}: the pipeline fuses no IMU for it yet; it runs {self.pipeline_mode} "
+                "only (its IMU samples are stored)",
             )
         return ()
 
@@ -282,6 +373,7 @@ class SessionSetup:
         if sensor == "rgbd" and not depth:
             raise EngineError("setup.depth is missing (sensor 'rgbd' needs its scale)")
         invalid = depth.get("invalid", [0])
+        imu = doc.get("imu")
         return cls(
             sensor=sensor,
             cameras=tuple(c for c, _ in parsed),
@@ -289,6 +381,7 @@ class SessionSetup:
             depth_scale=_number(depth.get("scale", 1000.0), "setup.depth.scale"),
             depth_invalid=tuple(_number(v, f"setup.depth.invalid[{i}]") for i, v in enumerate(invalid))
             or (0.0,),
+            imu=None if imu is None else ImuSetup.from_document(imu),
         )
 
     def to_document(self) -> dict[str, Any]:
@@ -299,4 +392,6 @@ class SessionSetup:
         }
         if self.sensor == "rgbd":
             doc["depth"] = {"scale": self.depth_scale, "invalid": [int(v) for v in self.depth_invalid]}
+        if self.imu is not None:
+            doc["imu"] = self.imu.to_document()
         return doc

@@ -77,6 +77,7 @@ from slam_service.service.store import (
     check_int,
 )
 from slam_service.service.worker import (
+    DEFAULT_IMU_WAIT_S,
     DEFAULT_WORKER_BACKGROUND,
     DEFAULT_WORKER_NICE,
     MAX_NICE,
@@ -132,6 +133,7 @@ class SessionManager:
         worker_background: bool = DEFAULT_WORKER_BACKGROUND,
         warm_spares: int = 1,
         batch_worker_nice: int = 0,
+        imu_wait_s: float = DEFAULT_IMU_WAIT_S,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.frames = frames
@@ -143,6 +145,7 @@ class SessionManager:
         if engine_factory is None and check_int(warm_spares, "warm_spares", 0, 64) > 0:
             self.spares = SparePool(frames.data_dir.root, size=warm_spares)
         self.batch_worker_nice = check_int(batch_worker_nice, "batch_worker_nice", 0, MAX_NICE)
+        self.imu_wait_s = imu_wait_s  # a frame waits this long for its IMU (worker.child_session)
         self._custom_factory = engine_factory is not None
         self.engine_factory: EngineFactory = engine_factory or (
             lambda: LocalProcessEngine(
@@ -150,6 +153,7 @@ class SessionManager:
                 nice=self.worker_nice,
                 background=self.worker_background,
                 spares=self.spares,
+                imu_wait_s=self.imu_wait_s,
             )
         )
         self.max_live = check_int(max_live if max_live is not None else (os.cpu_count() or 1), "max_live", 1)
@@ -191,6 +195,7 @@ class SessionManager:
             nice=self.batch_worker_nice,
             background=self.worker_background,
             spares=self.spares,
+            imu_wait_s=self.imu_wait_s,
         )
 
     def start(self, poll_interval_s: float = 0.5) -> None:

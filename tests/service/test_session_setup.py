@@ -14,10 +14,12 @@ from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.geometry.lie import se3_exp
 from slam_service.service.engine_errors import EngineError
 from slam_service.service.session_setup import (
+    FUSED_IMU_SENSORS,
     SessionSetup,
     camera_from_document,
     camera_to_document,
     distortion_fault,
+    fuses_imu,
     unused_samples_reason,
 )
 from tests.support.cameras import EUROC_CAM0
@@ -122,13 +124,58 @@ def test_setup_document_round_trip_and_api_schema() -> None:
     )
 
 
-def test_inertial_sensors_run_their_visual_mode_with_a_warning() -> None:
-    doc = _stereo_doc() | {"sensor": "stereo-inertial"}
+IMU_DOC = {
+    "gyro_noise_density": 1.6968e-4,
+    "gyro_random_walk": 1.9393e-5,
+    "accel_noise_density": 2.0e-3,
+    "accel_random_walk": 3.0e-3,
+    "rate_hz": 200.0,
+}
+
+
+def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> None:
+    doc = _stereo_doc() | {"sensor": "stereo-inertial", "imu": IMU_DOC}
     setup = SessionSetup.from_document(doc)
-    assert setup.pipeline_mode == "stereo"
-    assert len(setup.warnings) == 1 and "IMU" in setup.warnings[0]
-    mono = SessionSetup.from_document({"sensor": "mono-inertial", "cameras": doc["cameras"][:1]})
-    assert mono.pipeline_mode == "mono"
+    assert setup.pipeline_mode == "stereo" and setup.inertial and setup.warnings == ()
+    assert FUSED_IMU_SENSORS == {"stereo-inertial"} and fuses_imu("stereo-inertial")
+    assert setup.imu is not None and setup.imu.noise == {k: v for k, v in IMU_DOC.items() if k != "rate_hz"}
+    assert setup.imu.time_offset_ns == 0
+    back = SessionSetup.from_document(json.loads(json.dumps(setup.to_document())))
+    assert back.imu == setup.imu
+    mono = SessionSetup.from_document(
+        {"sensor": "mono-inertial", "cameras": doc["cameras"][:1], "imu": IMU_DOC}
+    )
+    assert mono.pipeline_mode == "mono" and not mono.inertial
+    assert len(mono.warnings) == 1 and "fuses no IMU for it yet; it runs mono only" in mono.warnings[0]
+    # the API's schema takes the same block, with the same values (time_offset_s defaults to 0)
+    try:
+        from api.schemas import SessionCreate
+    except ImportError:
+        pytest.skip("api.schemas is not importable here")
+    doc["cameras"][0] = doc["cameras"][0] | {"T_b_c": np.eye(4).tolist()}  # the API wants it explicit
+    parsed = SessionCreate.model_validate(doc).model_dump(mode="json")
+    assert SessionSetup.from_document(parsed).imu == setup.imu
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d["imu"].pop("gyro_noise_density"), "setup.imu.gyro_noise_density is missing"),
+        (lambda d: d["imu"].update(accel_random_walk=0.0), "setup.imu.accel_random_walk must be > 0"),
+        (lambda d: d["imu"].update(rate_hz=float("nan")), "setup.imu.rate_hz must be a finite number"),
+        (lambda d: d["imu"].update(gyro_random_walk="1e-5"), "setup.imu.gyro_random_walk must be a finite"),
+        (lambda d: d["imu"].update(time_offset_s=2.0), "setup.imu.time_offset_s must lie in (-1, 1) s"),
+        (lambda d: d["imu"].update(gravity=9.81), "setup.imu.gravity is not a field"),
+        (lambda d: d.update(imu=[1, 2]), "setup.imu must be an object"),
+        (lambda d: d.update(sensor="stereo"), "setup.imu is only for the inertial sensors, not 'stereo'"),
+    ],
+)
+def test_bad_imu_blocks_name_the_field(change: Any, message: str) -> None:
+    doc = json.loads(json.dumps(_stereo_doc() | {"sensor": "stereo-inertial", "imu": IMU_DOC}))
+    change(doc)
+    with pytest.raises(EngineError) as e:
+        SessionSetup.from_document(doc)
+    assert message in str(e.value)
 
 
 @pytest.mark.parametrize(
@@ -231,8 +278,11 @@ def test_real_calibrations_invert_and_huge_coefficients_do_not() -> None:
 # --------------------------------------------------------------------------------- sample streams
 def test_unused_sample_streams_say_why() -> None:
     assert "sensor 'rgbd' has no IMU in its setup" in str(unused_samples_reason("rgbd", "imu"))
-    inertial = str(unused_samples_reason("stereo-inertial", "imu"))
-    assert "takes no IMU samples yet (sensor 'stereo-inertial' runs stereo tracking)" in inertial
+    assert unused_samples_reason("stereo-inertial", "imu") is None  # fused
+    mono = str(unused_samples_reason("mono-inertial", "imu"))
+    assert "fuses no IMU for sensor 'mono-inertial' yet (it runs mono tracking" in mono
+    assert "stored, not used" in mono
     for sensor in ("mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"):
-        for stream in ("imu", "odometry", "gps"):
-            assert "stored, not used" in str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
+        for stream in ("odometry", "gps"):
+            why = str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
+            assert "the backend has no factor for" in why and "reach the keyframes, not the estimate" in why

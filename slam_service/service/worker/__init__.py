@@ -5,6 +5,7 @@
   worker) and ``SparePool`` (workers spawned ahead);
 - :mod:`.main`: the worker process's entry point, ``worker_main``;
 - :mod:`.child_session`: the session inside the worker (pipeline, frame queue, published state);
+- :mod:`.sample_feed`: the session's stored samples, fed in time order with its frames;
 - :mod:`.priority`: how a worker lowers its CPU priority below the API's.
 """
 
@@ -19,11 +20,17 @@ from slam_service.service.worker.priority import (
     lower_priority,
     set_autogroup_niceness,
 )
-from slam_service.service.worker.process_engine import LOG_NAME, LocalProcessEngine, SparePool
+from slam_service.service.worker.process_engine import (
+    DEFAULT_IMU_WAIT_S,
+    LOG_NAME,
+    LocalProcessEngine,
+    SparePool,
+)
 
 __all__ = [
     "AUTOGROUP_ATTEMPTS",
     "AUTOGROUP_RETRY_S",
+    "DEFAULT_IMU_WAIT_S",
     "DEFAULT_WORKER_BACKGROUND",
     "DEFAULT_WORKER_NICE",
     "LOG_NAME",

@@ -7,6 +7,11 @@ pipeline lock). The processing thread takes queued seqs in order and runs ``Slam
 is tracked the next queued one is observed (decoded, features, depth) ahead in a helper thread; a long
 queue (a batch, a replay) goes to an observer process instead (``pipeline/observe.py``), which does not
 share the GIL. ``observe`` is a pure function of the frame, so where it runs does not change the output.
+
+The session's stored samples reach the pipeline in one time-ordered stream with its frames, as in
+``slam-service run`` (``sample_feed``). A frame of a session that fuses the IMU waits until the store holds
+IMU samples up to its time, at most ``imu_wait_s`` after it was ingested; then it is tracked with what is
+stored, and its pose event says whether the IMU covered it (``PoseEvent.imu_covered``).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import importlib.metadata
 import logging
 import os
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -25,7 +31,14 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from slam_service.messages import Frame, ImageRef, Trajectory
+from slam_service.messages import (
+    Frame,
+    GpsSample,
+    ImageRef,
+    ImuSample,
+    OdometrySample,
+    Trajectory,
+)
 from slam_service.service.engine import (
     EngineError,
     EngineStatus,
@@ -44,11 +57,14 @@ from slam_service.service.engine import (
     ReplaySnapshot,
     Reply,
     RestoreCheck,
+    SampleCut,
+    SamplesEvent,
     Snapshot,
     TrackingEvent,
     WaitRequest,
 )
 from slam_service.service.files import FrameStore
+from slam_service.service.worker.sample_feed import SampleFeed
 
 if TYPE_CHECKING:  # imported inside the worker process only (main.open_session)
     from slam_service.frontend.tracker import FrameObservation, TrackingResult
@@ -60,6 +76,9 @@ if TYPE_CHECKING:  # imported inside the worker process only (main.open_session)
 _OBSERVER_MIN_QUEUE: Final = 8
 _OBSERVER_AHEAD: Final = 16
 _VERSIONED: Final = ("slam-service", "gtsam", "opencv-python-headless", "numpy", "scipy", "pycolmap")
+# how often a frame waiting for IMU looks at the store again [s] (a look is one indexed query)
+_IMU_POLL_S: Final = 0.005
+_STREAM_OF: Final[dict[type, str]] = {ImuSample: "imu", OdometrySample: "odometry", GpsSample: "gps"}
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +136,14 @@ class ChildSession:
         self.stopping = False
         self._kf_sent: dict[int, FloatArray] = {}
         self.versions = library_versions()
+        self.fuses_imu = request.setup.inertial and pipeline.backend.inertial is not None
+        self.imu_wait_s = float(request.imu_wait_s)
+        imu = request.setup.imu
+        self.imu_offset_ns = 0 if imu is None else imu.time_offset_ns
+        self.feed = SampleFeed(self.frames.store, self.session_id, imu_offset_ns=self.imu_offset_ns)
+        self._ingested_at: dict[int, float] = {}  # seq -> when it was ingested (monotonic), until its turn
+        self._stream_t_ns: int | None = None  # of the last frame or in-order sample routed
+        self.sample_cuts: tuple[SampleCut, ...] = ()  # the feed's, as of the last frame processed
         self.thread = threading.Thread(target=self._process_loop, name="process", daemon=True)
 
     # --- pipe ------------------------------------------------------------------------------------------
@@ -140,6 +167,9 @@ class ChildSession:
             snap = ReplaySnapshot.decode(snapshot, self.session_id)
             self.restore = _Restore(snap, snapshot)
             upto = snap.upto_seq
+            self.feed = SampleFeed(
+                self.frames.store, self.session_id, imu_offset_ns=self.imu_offset_ns, replay=snap.sample_cuts
+            )
             seqs = [r.seq for r in self.frames.store.list_frames(self.session_id) if r.seq <= snap.upto_seq]
             with self.cond:
                 self.restoring = True
@@ -189,6 +219,7 @@ class ChildSession:
                 return
             self.last_ingested = seq
             self.queue.append(seq)
+            self._ingested_at[seq] = time.monotonic()
             self.cond.notify_all()
 
     def status(self) -> EngineStatus:
@@ -247,6 +278,7 @@ class ChildSession:
                 estimate=self.estimate,
                 pipeline_mode=self.pipeline.setup.mode,
                 versions=self.versions,
+                sample_cuts=self.sample_cuts,
             )
         return Snapshot(snap.upto_seq, snap.encode())
 
@@ -389,15 +421,22 @@ class ChildSession:
                     wait = ahead.pop(seq)
                     for stale in [s for s in ahead if s < seq]:
                         del ahead[stale]
+                    events: list[Event] = []
                     try:
                         obs = wait()
+                        replaying = self._replaying(seq)
+                        if self.fuses_imu and not replaying:
+                            self._wait_for_imu(seq, obs.t_ns)
                         with self.pipeline_lock:
-                            res = self.pipeline.track(obs)
-                            events = self._frame_done(res)
+                            events, imu_covered = self._feed(seq, obs.t_ns, replaying)
+                            res = self.pipeline.route(obs)
+                            assert res is not None  # a frame's result
+                            self._stream_t_ns = obs.t_ns
+                            events += self._frame_done(res, imu_covered)
                     except Exception as e:  # a bad frame never ends the session (DESIGN.md)
                         message = f"frame seq {seq}: {type(e).__name__}: {e}"
                         log.warning("%s\n%s", message, traceback.format_exc())
-                        events = self._frame_failed(seq, message)
+                        events += self._frame_failed(seq, message)
                     for ev in events:
                         self.send(ev)
                     with self.cond:  # only now: a waiter's reply must follow the frame's events down the pipe
@@ -411,6 +450,64 @@ class ChildSession:
         self.event_id += 1
         return self.event_id
 
+    # --- samples ---------------------------------------------------------------------------------------
+
+    def _replaying(self, seq: int) -> bool:
+        """Whether frame ``seq`` is replayed from the restored snapshot (it gets the samples it got then)."""
+        with self.cond:
+            return self.restoring and self.restore is not None and seq <= self.restore.snapshot.upto_seq
+
+    def _wait_for_imu(self, seq: int, t_ns: int) -> None:
+        """Wait until the store holds IMU up to ``t_ns``, at most ``imu_wait_s`` after frame seq's ingest."""
+        with self.cond:
+            start = self._ingested_at.pop(seq, None)
+        deadline = (time.monotonic() if start is None else start) + self.imu_wait_s
+        while not self.feed.imu_covers(t_ns):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return
+            with self.cond:
+                if self.stopping:
+                    return
+                self.cond.wait(min(_IMU_POLL_S, remaining))
+
+    def _feed(self, seq: int, t_ns: int, replaying: bool) -> tuple[list[Event], bool | None]:
+        """Route the stored samples due before frame ``seq`` (``SampleFeed.take``); returns the events of
+        late samples and whether the IMU covered the frame (None: the session fuses no IMU). A sample older
+        than one already routed is late: the pipeline keeps it for its next keyframe if it can, else it
+        stays stored only (called with the pipeline lock held)."""
+        from slam_service.pipeline.slam import PipelineError
+
+        fed = self.feed.take(seq, t_ns, replaying=replaying)
+        late: dict[str, list[int]] = {}
+        why: dict[str, str] = {}
+        for sample in fed.samples:
+            stream = _STREAM_OF[type(sample)]
+            is_late = self._stream_t_ns is not None and sample.t_ns < self._stream_t_ns
+            if is_late:
+                late.setdefault(stream, [0, 0])[0] += 1
+            try:
+                if is_late:
+                    self.pipeline.add_sample(sample)
+                else:
+                    self.pipeline.route(sample)
+                    self._stream_t_ns = sample.t_ns
+            except PipelineError as e:
+                late.setdefault(stream, [0, 0])[1] += 1
+                why.setdefault(stream, str(e))
+        events: list[Event] = []
+        with self.cond:
+            for stream, n in fed.counts.items():
+                if n:
+                    self.digest.samples(seq, stream, n, self.feed.fed_ns[stream])
+            for stream, (n_late, n_dropped) in late.items():
+                message = f"{n_late} {stream} samples stored after a later frame was tracked; " + (
+                    f"{n_dropped} not used: {why[stream]}" if n_dropped else "all used"
+                )
+                events.append(SamplesEvent(self._next_id(), seq, stream, n_late, n_dropped, message))
+            self.sample_cuts = tuple(self.feed.cuts)
+        return events, (fed.covered["imu"] if self.fuses_imu else None)
+
     def _frame_failed(self, seq: int, message: str) -> list[Event]:
         with self.cond:
             self.digest.error(seq, message)
@@ -419,7 +516,7 @@ class ChildSession:
             self.last_processed = seq
             return [FrameErrorEvent(self._next_id(), seq, message)]
 
-    def _frame_done(self, res: TrackingResult) -> list[Event]:
+    def _frame_done(self, res: TrackingResult, imu_covered: bool | None = None) -> list[Event]:
         """Publish a tracked frame: estimate, digest, events (called with the pipeline lock held)."""
         p = self.pipeline
         T_rect_c0 = p.T_rect_c0
@@ -460,7 +557,9 @@ class ChildSession:
             self.frames_processed += 1
             self.last_processed = res.seq
             events: list[Event] = [
-                PoseEvent(self._next_id(), res.seq, res.t_ns, res.state, res.reason, T, res.num_inliers)
+                PoseEvent(
+                    self._next_id(), res.seq, res.t_ns, res.state, res.reason, T, res.num_inliers, imu_covered
+                )
             ]
             if previous != state and state != "initializing":
                 events.append(TrackingEvent(self._next_id(), res.seq, res.state, previous, res.reason))

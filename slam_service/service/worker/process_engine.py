@@ -54,9 +54,20 @@ from slam_service.service.worker.main import worker_main
 from slam_service.service.worker.priority import DEFAULT_WORKER_BACKGROUND, DEFAULT_WORKER_NICE, MAX_NICE
 
 LOG_NAME: Final = "worker.log"
+DEFAULT_IMU_WAIT_S: Final = 0.5
+MAX_IMU_WAIT_S: Final = 60.0
 _LOG_TAIL_BYTES: Final = 2000
 
 log = logging.getLogger(__name__)
+
+
+def check_wait(imu_wait_s: float) -> float:
+    """``imu_wait_s`` as a float in [0, MAX_IMU_WAIT_S]; EngineError naming it otherwise."""
+    if isinstance(imu_wait_s, bool) or not isinstance(imu_wait_s, int | float):
+        raise EngineError(f"imu_wait_s must be a number of seconds, got {imu_wait_s!r}")
+    if not 0.0 <= imu_wait_s <= MAX_IMU_WAIT_S:
+        raise EngineError(f"imu_wait_s must lie in [0, {MAX_IMU_WAIT_S:g}] s, got {imu_wait_s!r}")
+    return float(imu_wait_s)
 
 
 def _log_tail(path: Path | None) -> str:
@@ -195,7 +206,8 @@ class LocalProcessEngine:
     ``data_dir`` is the service's data directory (the worker opens its own store on it). Timeouts [s]:
     ``open_timeout`` covers the spawn and the import of gtsam and OpenCV; ``request_timeout``
     every query; ``close_timeout`` the worker's clean exit before it is terminated. ``nice`` (0..19) is
-    added to the worker's niceness (``priority.py``)."""
+    added to the worker's niceness (``priority.py``). ``imu_wait_s``: how long a frame of an IMU-fusing session
+    waits for IMU samples covering it (``child_session``)."""
 
     def __init__(
         self,
@@ -208,8 +220,10 @@ class LocalProcessEngine:
         nice: int = DEFAULT_WORKER_NICE,
         background: bool = DEFAULT_WORKER_BACKGROUND,
         spares: SparePool | None = None,
+        imu_wait_s: float = DEFAULT_IMU_WAIT_S,
     ) -> None:
         self.nice = check_int(nice, "worker niceness increment", 0, MAX_NICE)
+        self.imu_wait_s = check_wait(imu_wait_s)
         self.background = bool(background)
         self.spares = spares
         self.warm: bool | None = None  # after open: whether the session got a warm spare
@@ -380,7 +394,15 @@ class LocalProcessEngine:
         try:
             info: EngineInfo = self._call(
                 lambda rid: OpenRequest(
-                    rid, session_id, str(self.data_dir.root), setup, cfg, snapshot, log_path, priority
+                    rid,
+                    session_id,
+                    str(self.data_dir.root),
+                    setup,
+                    cfg,
+                    snapshot,
+                    log_path,
+                    priority,
+                    self.imu_wait_s,
                 ),
                 "open",
                 self.open_timeout,
