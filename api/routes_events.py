@@ -27,6 +27,7 @@ from api.schemas import (
     FrameErrorEvent,
     KeyframeEvent,
     PoseEvent,
+    SamplesEvent,
     SessionEvent,
     TrackingEvent,
     ns_to_seconds,
@@ -36,6 +37,7 @@ from slam_service.service.engine import Event as EngineEvent
 from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
 from slam_service.service.engine import PoseEvent as EnginePoseEvent
+from slam_service.service.engine import SamplesEvent as EngineSamplesEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
 from slam_service.service.event_log import EventLog
 from slam_service.service.store import ANY_OWNER, NotFoundError, SessionRecord
@@ -45,7 +47,7 @@ log = logging.getLogger("api.routes_events")
 MAX_EVENT_ID: Final = 2**63 - 1
 EVENT_STREAM: Final = "text/event-stream"
 RETRY_MS: Final = 2000  # the SSE `retry:` a client waits before reconnecting
-_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, FrameErrorEvent, SessionEvent)
+_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, FrameErrorEvent, SamplesEvent, SessionEvent)
 
 
 @dataclass(frozen=True)
@@ -95,13 +97,20 @@ def sse_message(ev: EngineEvent) -> str | None:
       engine's corrections of earlier keyframes (in the same event) have no id of their own: re-read
       ``trajectory?keyframes=true``. ``landmarks``: those the keyframe observed when it was made;
     - tracking -> ``TrackingEvent``; frame_error -> ``FrameErrorEvent`` (the engine's message is its
-      ``reason``): an acknowledged frame the worker could not process."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent
+      ``reason``): an acknowledged frame the worker could not process;
+    - samples -> ``SamplesEvent``: late samples (stored after a later frame was tracked) and what the
+      pipeline did with them."""
+    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
     if isinstance(ev, EnginePoseEvent):
         if ev.T_w_c is None:
             return None
         model = PoseEvent(
-            id=ev.id, seq=ev.seq, t=ns_to_seconds(ev.t_ns), tracking=ev.state, T_w_c=ev.T_w_c.tolist()
+            id=ev.id,
+            seq=ev.seq,
+            t=ns_to_seconds(ev.t_ns),
+            tracking=ev.state,
+            T_w_c=ev.T_w_c.tolist(),
+            imu_covered=ev.imu_covered,
         )
     elif isinstance(ev, EngineKeyframeEvent):
         mine = np.flatnonzero(np.asarray(ev.updated_kf_ids) == ev.kf_id)
@@ -120,6 +129,10 @@ def sse_message(ev: EngineEvent) -> str | None:
         model = TrackingEvent(id=ev.id, state=ev.state, reason=ev.reason or None, seq=ev.seq)
     elif isinstance(ev, EngineFrameErrorEvent):
         model = FrameErrorEvent(id=ev.id, seq=ev.seq, reason=ev.message)
+    elif isinstance(ev, EngineSamplesEvent):
+        model = SamplesEvent(
+            id=ev.id, seq=ev.seq, stream=ev.stream, late=ev.late, dropped=ev.dropped, reason=ev.message
+        )
     else:
         return None
     return _frame(model.id, model.type, model.model_dump_json())
@@ -161,7 +174,9 @@ events_router = APIRouter()
         "service holds; with it, after that id (410 when events after it were dropped). `: keep-alive` "
         "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
         "failed), or when the service stops (reconnect and resume). A `frame_error` names an "
-        "acknowledged frame the worker could not process (`seq`, `reason`). Not sent: poses of frames lost "
+        "acknowledged frame the worker could not process (`seq`, `reason`); a `samples` event, samples stored "
+        "after a later frame was tracked (`late`, of which `dropped` could not be used). A `pose` of a "
+        "session that fuses the IMU says whether IMU covered its frame (`imu_covered`). Not sent: poses of frames lost "
         "before any map exists, and the engine's corrections of earlier keyframes (re-read "
         "trajectory?keyframes=true); keyframe `landmarks`: those the keyframe observed when it was made."
     ),

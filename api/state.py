@@ -23,6 +23,7 @@ from typing import Any, Final, Protocol, get_args
 from api.app import MetricFamily, Sample
 from api.auth import PrincipalDependency, RateLimiter, principal_dependency
 from api.schemas import SessionCreate
+from api.session_metrics import gauge_source, session_families
 from api.settings import Settings
 from slam_service.service.files import FrameStore, PutResult, RecoveryReport
 from slam_service.service.keys import KeyRing
@@ -277,7 +278,8 @@ class ServiceState:
         self.store.schema_version()
 
     def collect(self) -> Iterable[MetricFamily]:
-        """Metric families: the ingest counters, rate-limited requests, sessions by state, recovery."""
+        """Metric families: the ingest counters, rate-limited requests, sessions by state, the live sessions'
+        pipelines (``api.session_metrics``), recovery."""
         families = self.counters.families()
         families.append(
             MetricFamily(
@@ -301,6 +303,9 @@ class ServiceState:
                     [Sample("slam_sessions", {"state": k}, n) for k, n in counts.items()],
                 )
             )
+        source = gauge_source(self.hooks)
+        if source is not None:
+            families += session_families(source())
         report = self.recovery
         if report is not None:
             kinds = {

@@ -54,6 +54,7 @@ from api.schemas.events import (
     FrameErrorEvent,
     KeyframeEvent,
     PoseEvent,
+    SamplesEvent,
     SessionEvent,
     TrackingEvent,
 )
@@ -203,6 +204,7 @@ __all__ = [
     "SampleBatchAck",
     "SampleColumns",
     "SampleStream",
+    "SamplesEvent",
     "SchemaError",
     "Seconds",
     "SequenceFormat",

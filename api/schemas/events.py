@@ -27,6 +27,12 @@ class PoseEvent(_Event):
     t: float = Field(description="timestamp [s]")
     tracking: Literal["ok", "weak", "lost"] = Field(description="tracking state of this frame")
     T_w_c: Matrix4 = Field(description="camera -> world, 4 rows of 4")
+    imu_covered: bool | None = Field(
+        None,
+        description="a session that fuses the IMU: whether IMU samples covered the frame's timestamp when it "
+        "was tracked (false: none came within the server's imu_wait_s, the frame was tracked with the IMU "
+        "stored by then); null: the session fuses no IMU",
+    )
 
 
 class KeyframeEvent(_Event):
@@ -58,6 +64,19 @@ class FrameErrorEvent(_Event):
     reason: str = Field(description="why the frame could not be processed")
 
 
+class SamplesEvent(_Event):
+    """Samples stored after a later frame was tracked reached the pipeline before frame ``seq``: it keeps
+    them for its next keyframe, or (``dropped``) they are older than what it already optimised; they stay
+    stored either way."""
+
+    type: Literal["samples"] = Field("samples", description="event type (also the SSE `event:` line)")
+    seq: int = Field(ge=0, description="the frame before which they reached the pipeline")
+    stream: Literal["imu", "odometry", "gps"] = Field(description="the sample stream")
+    late: int = Field(ge=1, description="samples older than a frame already tracked")
+    dropped: int = Field(ge=0, description="of those, samples the pipeline could not take any more")
+    reason: str = Field(description="what happened to them")
+
+
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
@@ -67,5 +86,6 @@ class SessionEvent(_Event):
 
 
 Event = Annotated[
-    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SessionEvent, Field(discriminator="type")
+    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | SessionEvent,
+    Field(discriminator="type"),
 ]

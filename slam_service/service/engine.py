@@ -129,6 +129,23 @@ class EngineStatus:
 
 
 @dataclass(frozen=True)
+class PipelineGauges:
+    """What a session's pipeline did so far, for ``/metrics``: the worker sends it after each frame (no
+    reply: it is never waited for). ``backend_*`` are the backend's updates (one per keyframe frame, its
+    time [s]); ``imu_initialised`` is None when the session fuses no IMU."""
+
+    session_id: str
+    frames_processed: int
+    frames_tracked: int
+    keyframes: int
+    state: EstimateState
+    backend_updates: int
+    backend_seconds_total: float
+    backend_seconds_last: float | None
+    imu_initialised: bool | None
+
+
+@dataclass(frozen=True)
 class EngineInfo:
     """What ``open`` answers: the worker, the mode the pipeline runs, warnings, the snapshot it restores."""
 

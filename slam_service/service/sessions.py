@@ -54,6 +54,7 @@ from slam_service.service.engine import (
     FrameErrorEvent,
     KeyframeMap,
     MapPoints,
+    PipelineGauges,
     SessionEngine,
     SessionSetup,
     WorkerDied,
@@ -242,6 +243,14 @@ class SessionManager:
     def live_sessions(self) -> list[str]:
         with self._lock:
             return list(self._live)
+
+    def pipeline_gauges(self) -> list[PipelineGauges]:
+        """The latest figures of each live session's pipeline (``/metrics``; no engine call: the workers
+        send them after each frame)."""
+        with self._lock:
+            engines = [live.engine for live in self._live.values()]
+        gauges = [getattr(e, "gauges", None) for e in engines]
+        return [g for g in gauges if isinstance(g, PipelineGauges)]
 
     def events(self, session_id: str) -> EventLog:
         """The session's event log (created on first use; kept across restarts and evictions)."""

@@ -404,14 +404,19 @@ def test_a_body_over_the_byte_limit_is_413_before_it_is_parsed(
             {"sensor": "mono-inertial", "cameras": [{**CAMERA, "T_b_c": IDENTITY}], "imu": IMU_NOISE},
             "imu",
             imu_rows(1)[0],
-            "the pipeline takes no IMU samples yet (sensor 'mono-inertial' runs mono tracking)",
+            "the pipeline fuses no IMU for sensor 'mono-inertial' yet (it runs mono tracking",
         ),
-        (MONO, "odometry", {"t": 1.0, "v": 1.0, "omega": 0.1}, "the pipeline takes no wheel odometry yet"),
+        (
+            MONO,
+            "odometry",
+            {"t": 1.0, "v": 1.0, "omega": 0.1},
+            "the backend has no factor for wheel odometry",
+        ),
         (
             MONO,
             "gps",
             {"t": 1.0, "p_w": [1.0, 2.0, 3.0], "sigma": 1.0},
-            "the pipeline takes no GPS fixes yet",
+            "the backend has no factor for GPS fixes yet",
         ),
     ],
     ids=["imu to mono", "imu to mono-inertial", "odometry", "gps"],
@@ -425,7 +430,70 @@ def test_samples_a_session_does_not_use_are_acknowledged_as_unused(
     assert r.status_code == 202, r.text
     ack = r.json()
     assert ack["appended"] == 1 and ack["used"] is False
-    assert needle in ack["note"] and "stored, not used" in ack["note"]
+    assert needle in ack["note"]
+    assert (
+        "stored, not used" in ack["note"] or "stored and reach the keyframes, not the estimate" in ack["note"]
+    )
+
+
+STEREO_INERTIAL = {
+    "sensor": "stereo-inertial",
+    "cameras": [
+        {**CAMERA, "T_b_c": IDENTITY},
+        {**CAMERA, "T_b_c": [[1.0, 0.0, 0.0, 0.1], *IDENTITY[1:]]},
+    ],
+    "imu": IMU_NOISE,
+}
+
+
+@pytest.mark.parametrize(
+    ("body", "headers", "status", "needle"),
+    [
+        (
+            '[{"t": 2.0, "gyro": [0, 0, NaN], "accel": [0, 0, 9.8]}]',
+            JSON,
+            422,
+            "body.0.gyro.2: Input should be a finite number",
+        ),
+        ("2000000000,0,0,nan,0,0,9.8\n", CSV, 422, "line 1: values must be finite"),
+        (
+            '[{"t": 0.5, "gyro": [0, 0, 0], "accel": [0, 0, 9.8]}]',
+            JSON,
+            409,
+            "not after the last stored sample",
+        ),
+        ("1500000000,0,0,0,0,0,9.8\n1400000000,0,0,0,0,0,9.8\n", CSV, 422, "line 2: timestamp"),
+        ('[{"t": 2.0, "gyro": [0, 0], "accel": [0, 0, 9.8]}]', JSON, 422, "gyro"),
+        ("2000000000,0,0,0,0,9.8\n", CSV, 422, "line 1: expected 7"),
+    ],
+    ids=[
+        "json NaN",
+        "csv nan",
+        "older than stored",
+        "csv not increasing",
+        "json 2 gyro values",
+        "csv 6 columns",
+    ],
+)
+def test_a_bad_batch_to_an_inertial_session_keeps_what_was_stored(
+    http: httpx.Client, body: str, headers: dict[str, str], status: int, needle: str
+) -> None:
+    """A stereo-inertial session fuses its IMU: a bad batch after good ones is refused naming what is
+    wrong, and the stored samples are exactly those before it (the batch is all-or-nothing)."""
+    sid = session(http, STEREO_INERTIAL)
+    good = "".join(
+        f"{t},0.01,0.02,0.03,0.1,0.2,9.8\n" for t in range(1_000_000_000, 1_100_000_000, 5_000_000)
+    )
+    ack = http.post(f"/v1/sessions/{sid}/imu", content=good, headers=CSV)
+    assert ack.status_code == 202 and ack.json()["used"] is True and ack.json()["note"] is None
+    r = http.post(f"/v1/sessions/{sid}/imu", content=body, headers=headers)
+    refused = problem(r, status)
+    assert needle in json.dumps(refused), refused
+    # what is stored: the good batch only, as a re-send of it proves (all 20 duplicates, none appended)
+    again = http.post(f"/v1/sessions/{sid}/imu", content=good, headers=CSV).json()
+    assert (again["appended"], again["duplicates"]) == (0, 20)
+    later = "1200000000,0,0,0,0,0,9.8\n"
+    assert http.post(f"/v1/sessions/{sid}/imu", content=later, headers=CSV).json()["appended"] == 1
 
 
 # ------------------------------------------------------------------------- ground truth as JSON

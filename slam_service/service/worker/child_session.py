@@ -51,6 +51,7 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
     OpenRequest,
+    PipelineGauges,
     PoseEvent,
     ProcessDigest,
     QueryKind,
@@ -144,11 +145,14 @@ class ChildSession:
         self._ingested_at: dict[int, float] = {}  # seq -> when it was ingested (monotonic), until its turn
         self._stream_t_ns: int | None = None  # of the last frame or in-order sample routed
         self.sample_cuts: tuple[SampleCut, ...] = ()  # the feed's, as of the last frame processed
+        self._backend_seen = 0  # entries of the pipeline's backend timings counted in the gauges so far
+        self._backend_s = 0.0
+        self._backend_last_s: float | None = None
         self.thread = threading.Thread(target=self._process_loop, name="process", daemon=True)
 
     # --- pipe ------------------------------------------------------------------------------------------
 
-    def send(self, message: Reply | Event) -> None:
+    def send(self, message: Reply | Event | PipelineGauges) -> None:
         with self.send_lock:
             try:
                 self.conn.send(message)
@@ -439,6 +443,7 @@ class ChildSession:
                         events += self._frame_failed(seq, message)
                     for ev in events:
                         self.send(ev)
+                    self.send(self._gauges())
                     with self.cond:  # only now: a waiter's reply must follow the frame's events down the pipe
                         self.in_progress = None
                         self._release_waiters()
@@ -449,6 +454,29 @@ class ChildSession:
     def _next_id(self) -> int:
         self.event_id += 1
         return self.event_id
+
+    def _gauges(self) -> PipelineGauges:
+        """The pipeline's figures after a frame (``/metrics``), read between two frames."""
+        with self.pipeline_lock:
+            p = self.pipeline
+            backend = p.stats.stage_ms.get("backend", [])
+            for ms in backend[self._backend_seen :]:
+                self._backend_s += ms / 1e3
+                self._backend_last_s = ms / 1e3
+            self._backend_seen = len(backend)
+            ine = p.backend.inertial
+            with self.cond:
+                return PipelineGauges(
+                    self.session_id,
+                    self.frames_processed,
+                    p.stats.frames_tracked,
+                    p.stats.keyframes,
+                    self.estimate.state,
+                    self._backend_seen,
+                    self._backend_s,
+                    self._backend_last_s,
+                    None if ine is None or not self.fuses_imu else bool(ine.active),
+                )
 
     # --- samples ---------------------------------------------------------------------------------------
 

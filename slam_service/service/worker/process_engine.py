@@ -40,6 +40,7 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
     OpenRequest,
+    PipelineGauges,
     QueryKind,
     QueryRequest,
     Reply,
@@ -244,6 +245,7 @@ class LocalProcessEngine:
         self._dead: str | None = None  # why the worker is gone
         self._log_path: Path | None = None
         self._closing = False
+        self.gauges: PipelineGauges | None = None  # the worker's latest (after each frame)
 
     # --- process ---------------------------------------------------------------------------------------
 
@@ -302,7 +304,9 @@ class LocalProcessEngine:
             except Exception:  # an unpicklable message: a bug; keep reading
                 log.exception("%s: unreadable message from the worker", self._what())
                 continue
-            if isinstance(msg, Reply):
+            if isinstance(msg, PipelineGauges):
+                self.gauges = msg
+            elif isinstance(msg, Reply):
                 with self._lock:
                     fut = self._pending.pop(msg.rid, None)
                 if fut is None or fut.done():
