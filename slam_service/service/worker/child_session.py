@@ -426,11 +426,13 @@ class ChildSession:
                     for stale in [s for s in ahead if s < seq]:
                         del ahead[stale]
                     events: list[Event] = []
+                    with self.cond:
+                        ingested_at = self._ingested_at.pop(seq, None)
                     try:
                         obs = wait()
                         replaying = self._replaying(seq)
                         if self.fuses_imu and not replaying:
-                            self._wait_for_imu(seq, obs.t_ns)
+                            self._wait_for_imu(obs.t_ns, ingested_at)
                         with self.pipeline_lock:
                             events, imu_covered = self._feed(seq, obs.t_ns, replaying)
                             res = self.pipeline.route(obs)
@@ -485,11 +487,10 @@ class ChildSession:
         with self.cond:
             return self.restoring and self.restore is not None and seq <= self.restore.snapshot.upto_seq
 
-    def _wait_for_imu(self, seq: int, t_ns: int) -> None:
-        """Wait until the store holds IMU up to ``t_ns``, at most ``imu_wait_s`` after frame seq's ingest."""
-        with self.cond:
-            start = self._ingested_at.pop(seq, None)
-        deadline = (time.monotonic() if start is None else start) + self.imu_wait_s
+    def _wait_for_imu(self, t_ns: int, ingested_at: float | None) -> None:
+        """Wait until the store holds IMU up to ``t_ns``, at most ``imu_wait_s`` after the frame's ingest
+        (``ingested_at``, monotonic; None: from now)."""
+        deadline = (time.monotonic() if ingested_at is None else ingested_at) + self.imu_wait_s
         while not self.feed.imu_covers(t_ns):
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
