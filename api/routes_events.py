@@ -135,7 +135,9 @@ def sse_message(ev: EngineEvent) -> str | None:
         )
     else:
         return None
-    return _frame(model.id, model.type, model.model_dump_json())
+    # a session that fuses no IMU sends the pose events it always did (no imu_covered member)
+    visual = isinstance(model, PoseEvent) and model.imu_covered is None
+    return _frame(model.id, model.type, model.model_dump_json(exclude={"imu_covered"} if visual else None))
 
 
 def _frame(event_id: int, kind: str, data: str) -> str:

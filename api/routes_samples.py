@@ -14,8 +14,9 @@ its ``Content-Length`` (or once a chunked body passes it), and the sample past `
 422 naming it. Parsing a large batch takes a while, so it runs in a worker thread, as the store calls do.
 
 Samples are stored whether or not the session's pipeline uses the stream; the acknowledgement's ``used``
-and ``note`` say which (``service.session_setup.unused_samples_reason``: a mono session's IMU, or any
-stream the visual pipeline does not take yet).
+and ``note`` say which (``service.session_setup.unused_samples_reason``: the IMU of a stereo-inertial
+session is fused; a mono session's IMU, a mono-inertial one's, and odometry and GPS are not yet). The
+session's worker reads every stored stream in time order with its frames (``worker.sample_feed``).
 """
 
 from __future__ import annotations

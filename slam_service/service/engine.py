@@ -458,6 +458,8 @@ class ReplaySnapshot:
 
 
 def _sample_cut(row: Any) -> SampleCut:
+    if not isinstance(row, list) or len(row) != 4:
+        raise ValueError(f"sample cut {row!r} must be [stream, cut_ns, first_seq, last_seq]")
     stream, cut, first, last = row
     if stream not in ("imu", "odometry", "gps") or not int(first) <= int(last):
         raise ValueError(f"sample cut {row!r}: stream must be imu, odometry or gps and first <= last")

@@ -11,7 +11,8 @@ background threads (never on the event loop):
 - ``tracking``: every frame's encoded bytes go through ``SessionManager.put_frame`` (fsynced, committed,
   then ingested by the session's worker, which decodes them: this process never does); the runner stays
   at most ``max_ahead`` frames ahead of the worker, so cancelling stops the work soon and ``fps`` is the
-  pipeline's rate. IMU samples of an inertial sensor are appended to the store first.
+  pipeline's rate. IMU samples of an inertial sensor are appended to the store first (the session's worker
+  fuses them for the sensors of ``session_setup.FUSED_IMU_SENSORS``, as ``slam-service run`` does).
 - the sequence's ground truth, if it has one, is stored as the session's, as ``PUT .../ground-truth``
   would: its metrics answer like any session's.
 - once every frame is processed the operation finishes with ``response {session_id}`` (stage ``finished``)

@@ -69,8 +69,11 @@ def quad(tmp_path_factory: pytest.TempPathFactory) -> Quad:
     simulate_sequence(cfg, folder)
     run = folder.parent / "run"
     report = run_sequence(folder, "stereo-inertial", run)
-    # the IMU is initialised within the sequence: the later keyframes have IMU factors
+    # the IMU is initialised within the sequence and changes the estimate: equal to this run means fused
     assert report["inertial"]["initialised"] and report["frames_tracked"] == report["frames_in"]
+    visual = folder.parent / "visual"
+    run_sequence(folder, "stereo", visual)
+    assert (visual / "trajectory.tum").read_text() != (run / "trajectory.tum").read_text()
     lines = (folder / "mav0/imu0/data.csv").read_text().splitlines()
     imu = [(int(line.split(",", 1)[0]), line) for line in lines if line and not line.startswith("#")]
     with open_sequence(folder) as seq:

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -227,3 +228,28 @@ def test_a_stream_ends_cleanly_once_told_the_service_is_stopping(tmp_path: Path,
             "comment": "the service is stopping; reconnect with Last-Event-ID to resume"
         }
         assert [e["id"] for e in events_of(reader.messages)] == [2, 3, 4, 5, 6, 7, 8]  # no session event
+
+
+def test_an_inertial_pose_says_whether_the_imu_covered_it_and_late_samples_are_an_event() -> None:
+    """Pose events of a session that fuses the IMU carry imu_covered (a visual session's have no such
+    member, as before); a samples event says how many late samples reached the pipeline and were dropped."""
+    from api.routes_events import sse_message
+    from api.schemas import SamplesEvent as SamplesModel
+    from slam_service.service.engine import SamplesEvent
+
+    T = np.eye(4)
+    for covered in (True, False):
+        message = sse_message(PoseEvent(3, 2, 1_500_000_000, "ok", "", T, 80, covered))
+        assert message is not None
+        (ev,) = events_of(parse_sse(message))
+        assert ev == {"id": 3, "type": "pose", "seq": 2, "t": 1.5, "tracking": "ok", "T_w_c": T.tolist(),
+                      "imu_covered": covered}  # fmt: skip
+    visual = sse_message(PoseEvent(3, 2, 1_500_000_000, "ok", "", T, 80))
+    assert visual is not None and "imu_covered" not in visual
+    message = sse_message(SamplesEvent(4, 10, "imu", 9, 3, "9 imu samples ...; 3 not used: older"))
+    assert message is not None and message.startswith("id: 4\nevent: samples\n")
+    (ev,) = events_of(parse_sse(message))
+    assert SamplesModel.model_validate(ev).model_dump() == {
+        "id": 4, "type": "samples", "seq": 10, "stream": "imu", "late": 9, "dropped": 3,
+        "reason": "9 imu samples ...; 3 not used: older",
+    }  # fmt: skip

@@ -22,6 +22,7 @@ from slam_service.service.engine import (
     PoseEvent,
     ProcessDigest,
     ReplaySnapshot,
+    SampleCut,
     TrackingEvent,
 )
 
@@ -64,11 +65,15 @@ def test_digest_sees_order_and_the_last_bit_of_a_pose() -> None:
 def _snapshot() -> ReplaySnapshot:
     T = _pose(np.random.default_rng(2))
     est = Estimate("s-1", "weak", "tracked", 41, 1_000_000_123, T, None, 42, 7)
-    return ReplaySnapshot("s-1", 41, 42, "ab" * 32, 57, est, "rgbd", {"gtsam": "4.3.0"})
+    cuts = (SampleCut("imu", 1_000_000_000, 3, 9), SampleCut("gps", -1, 0, 41))
+    return ReplaySnapshot("s-1", 41, 42, "ab" * 32, 57, est, "rgbd", {"gtsam": "4.3.0"}, cuts)
 
 
 def test_snapshot_round_trip_is_exact() -> None:
     snap = _snapshot()
+    # a snapshot of a version without sample cuts reads as none
+    old = {k: v for k, v in json.loads(snap.encode()).items() if k != "sample_cuts"}
+    assert ReplaySnapshot.decode(json.dumps(old).encode()).sample_cuts == ()
     back = ReplaySnapshot.decode(snap.encode(), "s-1")
     assert dataclasses.replace(back, estimate=snap.estimate) == snap
     np.testing.assert_array_equal(back.estimate.T_w_c, snap.estimate.T_w_c)  # bit-exact through JSON
@@ -84,6 +89,9 @@ def test_snapshot_round_trip_is_exact() -> None:
         (lambda d: json.dumps({k: v for k, v in d.items() if k != "digest"}).encode(), "'digest'"),
         (lambda d: json.dumps(d | {"upto_seq": -5}).encode(), "counters must be >= 0"),
         (lambda d: json.dumps(d | {"session_id": "other"}).encode(), "of session 'other', not 's-1'"),
+        (lambda d: json.dumps(d | {"sample_cuts": [["lidar", 5, 0, 1]]}).encode(), "sample cut ['lidar'"),
+        (lambda d: json.dumps(d | {"sample_cuts": [["imu", 5, 4, 1]]}).encode(), "first <= last"),
+        (lambda d: json.dumps(d | {"sample_cuts": [["imu", 5]]}).encode(), "must be [stream, cut_ns"),
     ],
 )
 def test_bad_snapshots_are_refused(mutate: Any, message: str) -> None:
