@@ -631,3 +631,11 @@ class PipelineConfig(_Strict):
     @classmethod
     def _moved(cls, data: Any) -> Any:
         return _moved_fields(data, _MOVED_ROOT, "")
+
+    def with_imu_noise(self, noise: dict[str, float]) -> PipelineConfig:
+        """This configuration with a sensor's IMU noise (``imu0/sensor.yaml``, a session's ``setup.imu``)
+        in the ``backend.imu`` fields the user left at their defaults: what the user set wins."""
+        imu = self.backend.imu
+        update = {k: v for k, v in noise.items() if k not in imu.model_fields_set}
+        backend = self.backend.model_copy(update={"imu": imu.model_copy(update=update)})
+        return self.model_copy(update={"backend": backend})

@@ -90,13 +90,11 @@ def sensor_stream(seq: Sequence, frames: list[Frame]) -> list[Frame | TimedSampl
 def imu_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
     """The configuration with the sequence's IMU noise (imu0/sensor.yaml) for the fields the user left
     at their defaults."""
-    noise, imu = seq.imu_noise, config.backend.imu
+    noise = seq.imu_noise
     if noise is None:
         return config
     fields = ("gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk")
-    update = {f: getattr(noise, f) for f in fields if f not in imu.model_fields_set}
-    backend = config.backend.model_copy(update={"imu": imu.model_copy(update=update)})
-    return config.model_copy(update={"backend": backend})
+    return config.with_imu_noise({f: getattr(noise, f) for f in fields})
 
 
 def _stats(values: list[float]) -> dict[str, float]:

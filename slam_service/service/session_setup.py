@@ -282,7 +282,7 @@ class ImuSetup:
 
     @property
     def noise(self) -> dict[str, float]:
-        """The fields of ``config.ImuConfig`` this setup gives (``pipeline.run.with_imu_noise``)."""
+        """The fields of ``config.ImuConfig`` this setup gives (``config.PipelineConfig.with_imu_noise``)."""
         return {f: getattr(self, f) for f in self.NOISE_FIELDS}
 
     @property

@@ -78,12 +78,7 @@ def open_session(conn: Connection, request: OpenRequest) -> ChildSession:
         depth_invalid=setup.depth_invalid,
     )
     if setup.inertial and setup.imu is not None:
-        # the setup's noise for the fields the config leaves at their defaults, as `slam-service run` takes
-        # imu0/sensor.yaml's (pipeline.run.imu_config)
-        imu = config.backend.imu
-        update = {k: v for k, v in setup.imu.noise.items() if k not in imu.model_fields_set}
-        backend = config.backend.model_copy(update={"imu": imu.model_copy(update=update)})
-        config = config.model_copy(update={"backend": backend})
+        config = config.with_imu_noise(setup.imu.noise)  # as `slam-service run` takes imu0/sensor.yaml's
     try:
         pipeline = SlamPipeline(sensor_setup, config, inertial=setup.inertial)
     except PipelineError as e:
