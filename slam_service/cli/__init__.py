@@ -2,7 +2,8 @@
 
 Subcommands, one module each: ``eval`` (trajectory accuracy), ``run`` (SLAM over a sequence), ``simulate``
 (a seeded sequence with ground truth), ``optimize`` (a pose graph), ``serve`` (the HTTP service), ``keys``
-(API keys of a data directory) and ``upload`` (a sequence through a server). Invalid input ends with one
+(API keys of a data directory), ``upload`` (a sequence through a server) and ``vocabulary`` (visual words for
+place recognition). Invalid input ends with one
 clear line on stderr and exit status 2; ``--debug`` shows the traceback instead.
 """
 
@@ -20,6 +21,7 @@ from slam_service.cli.run import _add_run
 from slam_service.cli.serve import _add_serve, serve_settings, session_manager_factory
 from slam_service.cli.simulate import _add_simulate
 from slam_service.cli.upload import _add_upload
+from slam_service.cli.vocabulary import _add_vocabulary
 
 __all__ = [
     "EXIT_INPUT",
@@ -45,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_serve(sub)
     _add_keys(sub)
     _add_upload(sub)
+    _add_vocabulary(sub)
     return parser
 
 
