@@ -21,6 +21,7 @@ an inconsistent tree with a :class:`VocabularyFileError` naming the file and wha
 
 from __future__ import annotations
 
+import importlib.resources
 import io
 import json
 import os
@@ -37,6 +38,7 @@ from slam_service.frontend.vocabulary import BINARY_BYTES, FLOAT_DIM, Vocabulary
 
 FORMAT: Final = "slam-service-vocabulary"
 VERSION: Final = 1
+DEFAULT_VOCABULARY: Final = "orb_k10_l4.vocab"
 _MEMBERS: Final = ("header.json", "parent.npy", "centres.npy", "word.npy", "idf.npy")
 _EPOCH: Final = (1980, 1, 1, 0, 0, 0)  # zip's earliest date: no build time in the file
 # what zipfile raises on a damaged archive besides BadZipFile: a cut or altered deflate stream, an
@@ -218,3 +220,9 @@ def load_vocabulary(path: str | os.PathLike[str]) -> Vocabulary:
     except OSError as e:
         raise VocabularyFileError(f"{p}: cannot read ({e.strerror})") from None
     return vocabulary_from_bytes(data, str(p))
+
+
+def default_vocabulary_path() -> Path:
+    """The vocabulary shipped in the package (``slam_service/data/``, for the pipeline's default features:
+    Harris corners with ORB descriptors; ``tools/make_vocabulary.py`` says how it was made)."""
+    return Path(str(importlib.resources.files("slam_service").joinpath("data", DEFAULT_VOCABULARY)))

@@ -6,21 +6,28 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import zipfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
+from slam_service.config import DetectorConfig
+from slam_service.frontend.features import FeatureDetector
 from slam_service.frontend.vocabulary import Vocabulary, VocabularyError
 from slam_service.frontend.vocabulary_file import (
     VocabularyFileError,
+    default_vocabulary_path,
     load_vocabulary,
     save_vocabulary,
     vocabulary_bytes,
     vocabulary_from_bytes,
 )
 from slam_service.frontend.vocabulary_training import train_vocabulary
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _flip(rng: np.random.Generator, packed: np.ndarray, n_bits: int) -> np.ndarray:
@@ -250,3 +257,18 @@ def test_wrong_version_format_or_content_is_named() -> None:
 def test_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(VocabularyFileError, match=r"nope\.vocab: cannot read"):
         load_vocabulary(tmp_path / "nope.vocab")
+
+
+def test_shipped_vocabulary_fits_the_pipelines_features() -> None:
+    path = default_vocabulary_path()
+    assert path.stat().st_size < 1_000_000
+    vocab = load_vocabulary(path)
+    assert (vocab.k, vocab.depth, vocab.metric, vocab.n_words) == (10, 4, "hamming", 10_000)
+    assert vocab.meta["features"] == DetectorConfig().model_dump(mode="json")
+    assert np.isfinite(vocab.idf).all() and (vocab.idf > 0).mean() > 0.99
+    # a sample image (simulated, not in the training set) spreads over many words
+    img = cv2.imread(
+        str(REPO / "data" / "sample" / "rgb" / sorted(os.listdir(REPO / "data" / "sample" / "rgb"))[0])
+    )
+    v = vocab.transform(FeatureDetector().detect(img).descriptors)
+    assert len(v) > 200
