@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slam_service.frontend import place_index
 from slam_service.frontend.place_index import PlaceIndex, PlaceIndexError, l1_score
 from slam_service.frontend.vocabulary import BowVector
 
@@ -99,6 +100,33 @@ def test_remove_and_reuse_of_slots() -> None:
     assert [m.kf_id for m in got] == _ranked(expected, len(vectors))
     assert all(m.kf_id in vectors for m in got)
     assert got[0].kf_id == 1003
+
+
+def test_adds_and_removes_across_merges(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a small merge bound: the flat part is merged into the main part every few keyframes
+    monkeypatch.setattr(place_index, "_MIN_MERGE", 150)
+    rng = np.random.default_rng(4)
+    index = PlaceIndex(N_WORDS)
+    vectors: dict[int, BowVector] = {}
+    next_id = 0
+    for step in range(300):
+        if vectors and rng.random() < 0.3:
+            kf = int(rng.choice(sorted(vectors)))
+            index.remove(kf)
+            del vectors[kf]
+        else:
+            vectors[next_id] = _random_vector(rng, int(rng.integers(5, 40)))
+            index.add(next_id, vectors[next_id])
+            next_id += 1
+        if step % 10 == 0 and vectors:
+            q = vectors[int(rng.choice(sorted(vectors)))] if rng.random() < 0.5 else _random_vector(rng)
+            expected = _brute_force(q, vectors)
+            got = index.query(q, k=len(vectors))
+            assert [m.kf_id for m in got] == _ranked(expected, len(vectors))
+            for m in got:
+                assert m.score == pytest.approx(expected[m.kf_id], abs=1e-12)
+    assert index._slots.shape[0] > 0  # merges happened
+    assert len(index) == len(vectors)
 
 
 def test_no_shared_word_no_match() -> None:
