@@ -196,7 +196,8 @@ def _perturbed(rng: np.random.Generator, base: BowVector, word_p: NDArray, n_wor
 def _speed_frames(seq_path: Path) -> tuple[list[NDArray], list[NDArray]]:
     """ORB descriptors of frames 0, 5, 10, ... (the index's) and 2, 7, 12, ... (its queries)."""
     orb_det = FeatureDetector(detector_config("orb"))
-    base, queries = [], []
+    base: list[NDArray] = []
+    queries: list[NDArray] = []
     with open_sequence(seq_path) as seq:
         for i, frame in enumerate(seq.frames()):
             if i % 5 in (0, 2):
@@ -207,7 +208,8 @@ def _speed_frames(seq_path: Path) -> tuple[list[NDArray], list[NDArray]]:
 
 def _speed(vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed: int) -> dict[str, float]:
     transform_ms = []
-    base, queries = [], []
+    base: list[BowVector] = []
+    queries: list[BowVector] = []
     for descriptors, out in [(d, base) for d in frames[0]] + [(d, queries) for d in frames[1]]:
         t0 = time.perf_counter()
         out.append(vocab.transform(descriptors))
@@ -256,12 +258,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sequence", type=Path, default=Path("data/euroc_v102_rendered"))
     p.add_argument(
-        "--training", type=Path, nargs="+", required=True, help="sequences pycolmap's tree is trained on"
+        "--training", type=Path, nargs="*", default=[], help="sequences pycolmap's tree is trained on"
     )
-    p.add_argument("--vocabulary", type=Path, default=None, help="ORB vocabulary (default: the shipped one)")
     p.add_argument(
-        "--sift-vocabulary", type=Path, required=True, help="our SIFT vocabulary of the same training"
+        "--vocabulary", type=Path, nargs="+", default=None, help="ORB vocabularies (default: the shipped one)"
     )
+    p.add_argument(
+        "--sift-vocabulary", type=Path, default=None, help="our SIFT vocabulary of the same training"
+    )
+    p.add_argument("--skip-colmap", action="store_true", help="leave pycolmap's retrieval out")
     p.add_argument("--every", type=int, default=10)
     p.add_argument("--training-every", type=int, default=1)
     p.add_argument("--radius", type=float, default=0.5)
@@ -307,14 +312,13 @@ def main(argv: list[str] | None = None) -> int:
                 ranked, pair_s = _colmap(kf, tree, Path(tmp) / "db.db", excluded, k)
             name = f"pycolmap VocabTreePairGenerator, SIFT ({args.colmap_words} words)"
             results[name] = _scores(ranked, truth, excluded)
-        speeds = (
-            []
-            if args.skip_speed
-            else [
-                (path, _speed(vocab, args.sequence, args.seed))
+        speeds = []
+        if not args.skip_speed:
+            frames = _speed_frames(args.sequence)
+            speeds = [
+                (path, _speed(vocab, frames, args.seed))
                 for path, vocab in zip(orb_paths, orb_vocabs, strict=True)
             ]
-        )
         total_s = time.perf_counter() - t0
 
     print(
