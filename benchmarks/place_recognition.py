@@ -18,10 +18,11 @@ SIFT vocabulary, with as many visual words (10,000), and queried with ``VocabTre
 ``pycolmap.Database`` of the keyframes (``VisualIndex.query`` returns nothing to Python in 4.2.1); it
 cannot exclude, so it is asked for more images and the excluded ones are dropped from its ranking.
 
-The speed part fills an index with 10,000 keyframe vectors made from real ones: the ORB vectors of every
-fifth frame of the sequence, each replicated with a fifth of its words replaced by words drawn from the
-words' frequency in the real vectors and its weights scaled by log-normal noise (sigma 0.3), then
-queried with the vectors of other frames (k = 10, 20 ids excluded).
+The speed part fills an index with ``--keyframes`` (10,000) keyframe vectors made from real ones: the ORB
+vectors of every fifth frame of the sequence, each replicated with a fifth of its words replaced by
+words drawn from the words' frequency in the real vectors and its weights scaled by log-normal noise
+(sigma 0.3), then queried with the vectors of other frames (k = 10, 20 ids excluded). One room seen
+thirty times over is a worst case for an inverted file: every query word has long lists.
 """
 
 from __future__ import annotations
@@ -206,7 +207,9 @@ def _speed_frames(seq_path: Path) -> tuple[list[NDArray], list[NDArray]]:
     return base, queries
 
 
-def _speed(vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed: int) -> dict[str, float]:
+def _speed(
+    vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed: int, n_keyframes: int = N_SPEED
+) -> dict[str, float]:
     transform_ms = []
     base: list[BowVector] = []
     queries: list[BowVector] = []
@@ -222,8 +225,8 @@ def _speed(vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed:
     index = PlaceIndex(vocab.n_words)
     entries = [
         b if i < len(base) else _perturbed(rng, b, word_p, vocab.n_words)
-        for i, b in enumerate(base * (N_SPEED // len(base) + 1))
-    ][:N_SPEED]
+        for i, b in enumerate(base * (n_keyframes // len(base) + 1))
+    ][:n_keyframes]
     posting_length = np.zeros(vocab.n_words, np.int64)
     t0 = time.perf_counter()
     for i, v in enumerate(entries):
@@ -234,7 +237,7 @@ def _speed(vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed:
     picks = rng.choice(len(queries), min(200, len(queries)), replace=False)
     query_ms = []
     for qi in picks.tolist():
-        exclude = set(rng.choice(N_SPEED, 20, replace=False).tolist())
+        exclude = set(rng.choice(n_keyframes, 20, replace=False).tolist())
         t0 = time.perf_counter()
         index.query(queries[qi], 10, exclude=exclude)
         query_ms.append((time.perf_counter() - t0) * 1e3)
@@ -246,7 +249,7 @@ def _speed(vocab: Vocabulary, frames: tuple[list[NDArray], list[NDArray]], seed:
         ),
         "real_vectors": float(len(base)),
         "words_per_vector": float(np.mean([len(v) for v in base])),
-        "add_ms": add_s * 1e3 / N_SPEED,
+        "add_ms": add_s * 1e3 / n_keyframes,
         "query_p50_ms": float(np.percentile(q, 50)),
         "query_p90_ms": float(np.percentile(q, 90)),
         "query_max_ms": float(q.max()),
@@ -276,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--colmap-max-descriptors", type=int, default=100_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-speed", action="store_true", help="leave the index speed out")
+    p.add_argument(
+        "--keyframes", type=int, default=N_SPEED, help=f"keyframes in the index (default {N_SPEED})"
+    )
     args = p.parse_args(argv)
 
     orb_paths = args.vocabulary or [default_vocabulary_path()]
@@ -316,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_speed:
             frames = _speed_frames(args.sequence)
             speeds = [
-                (path, _speed(vocab, frames, args.seed))
+                (path, _speed(vocab, frames, args.seed, args.keyframes))
                 for path, vocab in zip(orb_paths, orb_vocabs, strict=True)
             ]
         total_s = time.perf_counter() - t0
@@ -338,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if speeds:
         print(
-            f"\nIndex with {N_SPEED} keyframes (real ORB vectors of every fifth frame, replicated and perturbed), "
+            f"\nIndex with {args.keyframes} keyframes (real ORB vectors of every fifth frame, replicated and perturbed), "
             "queried with 200 vectors of other frames (k = 10, 20 ids excluded):\n"
         )
         print(
