@@ -511,6 +511,11 @@ class OdometryConfig(_Strict):
     out_of_plane_sigma_trans: float = Field(
         0.01, gt=0.0, description="height change over one keyframe interval [m] (flat ground)"
     )
+    max_gap_s: float = Field(
+        0.2,
+        gt=0.0,
+        description="an interval with a longer gap between samples (or to a keyframe) gets no factor",
+    )
 
 
 class GpsConfig(_Strict):
@@ -519,8 +524,36 @@ class GpsConfig(_Strict):
     huber_k: float = Field(
         math.sqrt(7.815),
         gt=0.0,
-        description="Huber threshold in sigmas of the whitened 3-dof residual (default sqrt(7.815): the 95% "
-        "chi2 bound of 3 dof); a fix further off pulls with a constant force",
+        description="threshold k of the kernel in sigmas of the whitened 3-dof residual (default sqrt(7.815): "
+        "the 95% chi2 bound of 3 dof); a fix further off pulls with a constant (Huber) or decaying (Cauchy) "
+        "force",
+    )
+    kernel: Literal["huber", "cauchy"] = Field("huber", description="robust kernel of the fixes")
+    outlier_chi2: float = Field(
+        16.27,
+        gt=0.0,
+        description="a fix with chi2 above this at the estimate is reported rejected (99.9%, 3 dof)",
+    )
+    max_dt_s: float = Field(
+        0.1, gt=0.0, description="a keyframe takes the fix closest in time within this [s]"
+    )
+    align_min_fixes: int = Field(
+        10, ge=3, description="fixes (on keyframes) before the alignment is estimated"
+    )
+    align_max_rot_sigma_deg: float = Field(
+        5.0,
+        gt=0.0,
+        description="... and until their spread would fix its rotation to this sigma [deg] (Umeyama's "
+        "first-order covariance: sigma / sqrt of the spread's moment about each axis)",
+    )
+    align_prior_sigma_rot: float = Field(
+        0.2, gt=0.0, description="weak prior on the alignment: rotation [rad]"
+    )
+    align_prior_sigma_trans: float = Field(
+        2.0, gt=0.0, description="weak prior on the alignment: translation [m]"
+    )
+    antenna_b: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the antenna's position in the body frame [m] (lever arm)"
     )
 
 

@@ -19,8 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from slam_service.eval import evaluate
-from slam_service.filters.ekf import ExtendedKalmanFilter
-from slam_service.filters.models import GpsPosition, UnicycleOdometry, wrap_heading
+from slam_service.filters.ground_robot import fuse_odometry_gps
 from slam_service.geometry.rotations import C_z
 from slam_service.io.trajectory_io import write_tum
 from slam_service.messages import Trajectory
@@ -51,31 +50,10 @@ def run_demo(out: Path, seed: int = 0) -> dict:
 
     yaw0 = float(np.arctan2(truth.R_w_b[0, 1, 0], truth.R_w_b[0, 0, 0]))
     x0 = np.array([truth.p_w[0, 0], truth.p_w[0, 1], yaw0])
-    P0 = np.diag([0.01, 0.01, 0.001])
-    motion = UnicycleOdometry(sigma_v, sigma_w)
-    ekf = ExtendedKalmanFilter(motion, x0, P0, normalise=wrap_heading)
-    gps_model = GpsPosition(sigma_gps)
-    dead = x0.copy()
-    gi = 0
-    t_prev = odo[0].t_ns
-    est_t, est_x, dr_x = [], [], []
-    for s in odo:
-        dt = (s.t_ns - t_prev) * 1e-9
-        t_prev = s.t_ns
-        u = np.array([s.v, s.omega])
-        if dt > 0:
-            ekf.predict(u, dt)
-            dead = wrap_heading(motion.f(dead, u, dt))
-        while gi < len(gps) and gps[gi].t_ns <= s.t_ns:
-            ekf.update(gps[gi].p_w[:2], gps_model)
-            gi += 1
-        est_t.append(s.t_ns)
-        est_x.append(ekf.x.copy())
-        dr_x.append(dead.copy())
-    t = np.array(est_t, np.int64)
+    run = fuse_odometry_gps(odo, gps, x0, np.diag([0.01, 0.01, 0.001]), sigma_v, sigma_w)
     ref = truth.to_trajectory()
-    ekf_traj = _planar_trajectory(t, np.array(est_x))
-    dr_traj = _planar_trajectory(t, np.array(dr_x))
+    ekf_traj = _planar_trajectory(run.t_ns, run.ekf)
+    dr_traj = _planar_trajectory(run.t_ns, run.dead_reckoning)
     write_tum(out / "ground_truth.tum", ref)
     write_tum(out / "ekf.tum", ekf_traj)
     write_tum(out / "dead_reckoning.tum", dr_traj)

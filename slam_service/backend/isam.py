@@ -46,6 +46,7 @@ class Isam:
         thresholds = gtsam.ISAM2ThresholdMap()  # per variable kind: the symbol's character
         thresholds.insert(("x", np.full(6, self.pose_threshold)))
         thresholds.insert(("l", np.full(3, self.landmark_threshold)))
+        thresholds.insert(("e", np.full(6, self.pose_threshold)))  # the GPS alignment (a Pose3)
         if self.inertial_threshold is not None:
             thresholds.insert(("v", np.full(3, self.inertial_threshold)))
             thresholds.insert(("b", np.full(6, self.inertial_threshold)))
@@ -80,15 +81,16 @@ class Isam:
             self.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups)
 
     def estimate(self) -> tuple[list[int], list[FloatArray], list[int], FloatArray]:
-        """(keyframe ids, their T_w_c, landmark ids, their points (n, 3)) of the current estimate (the
-        only Pose3 variables are the keyframes'); the whole estimate stays in ``values``."""
+        """(keyframe ids, their T_w_c, landmark ids, their points (n, 3)) of the current estimate; the whole
+        estimate stays in ``values``."""
         est = self.values = self.smoother.calculateEstimate()
         keys = np.array(est.keys(), dtype=np.uint64)
         chars = keys >> np.uint64(56)  # a key is the symbol's character over its 56-bit index
         l_keys, x_keys = keys[chars == np.uint64(L_CHR)], keys[chars == np.uint64(X_CHR)]
         # extractPoint3 also takes the velocities (a Point3 is a Vector3), in key order: 'l' < 'v'
         points = gtsam.utilities.extractPoint3(est)[: l_keys.size] if l_keys.size else np.zeros((0, 3))
-        poses = gtsam.utilities.extractPose3(est)
+        poses = gtsam.utilities.extractPose3(est)  # every Pose3 in key order: 'e' (GPS alignment) < 'x'
+        poses = poses[poses.shape[0] - x_keys.size :]
         Ts = []
         for row in poses:
             T = np.eye(4)

@@ -11,6 +11,7 @@ update's status says what happened.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 
 import gtsam
 from gtsam.symbol_shorthand import L, X
@@ -61,6 +62,8 @@ class Recovery:
     ) -> None:
         self.isam, self.window, self.map, self.priors = isam, window, global_map, priors
         self.builder, self.config = builder, config
+        # other parts of the window that rebuild their variables and factors (odometry, GPS)
+        self.rebuilders: list[Callable[[Batch, list[int]], None]] = []
 
     def recover(self, error: RuntimeError, removed: list[int]) -> str:
         """Rebuild after ``error``; landmarks dropped on the way are appended to ``removed``. The status."""
@@ -148,6 +151,8 @@ class Recovery:
                 batch.add(b.observation_kind(m), m)
         if w.inertial is not None and w.inertial.active:
             w.inertial.rebuild(batch, kfs, [k for k in kfs if k in w.anchors])
+        for rebuild in self.rebuilders:
+            rebuild(batch, kfs)
         self.isam.reset()
         w.ledger = FactorLedger()
         # Each update builds the ordering groups anew: the window does not change between them.

@@ -34,6 +34,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.backend.aiding import Aiding, AidingSetup
 from slam_service.backend.bundle_adjustment import MapProblem
 from slam_service.backend.factors import FactorBuilder
 from slam_service.backend.factors.observation import PixelObservation
@@ -65,9 +66,15 @@ DEPTH_LANDMARK_RELINEARIZE_M: Final = 0.1
 class VisualBackend:
     """iSAM2 over a sliding window of keyframes and their landmarks; one instance per map (module docstring)."""
 
-    def __init__(self, rig: Rig, config: BackendConfig | None = None, T_b_c: ArrayLike | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        config: BackendConfig | None = None,
+        T_b_c: ArrayLike | None = None,
+        aiding: AidingSetup | None = None,
+    ) -> None:
         """``T_b_c``: the pose of the rig's camera (stereo: the rectified left one) in the IMU's body frame,
-        for an inertial rig; None: visual only."""
+        for an inertial rig; None: visual only. ``aiding``: wheel odometry and GPS (``aiding.py``)."""
         self.rig = rig
         self.config = c = config if config is not None else BackendConfig()
         self.builder = FactorBuilder(rig, c, T_b_c)
@@ -84,6 +91,9 @@ class VisualBackend:
         )
         self.outlier_policy = OutlierPolicy(self.builder, c)
         self.recovery = Recovery(self.isam, self.window, self.global_map, self.priors, self.builder, c)
+        self.aiding = Aiding(aiding, c) if aiding is not None else None
+        if self.aiding is not None:
+            self.recovery.rebuilders.append(self.aiding.rebuild)
         self._last_t_ns: int | None = None
 
     @property
@@ -124,6 +134,9 @@ class VisualBackend:
         batch.values.insert(X(kf), pose_to_gtsam(T_guess))
         if self.inertial is not None:
             self._add_inertial(batch, msg, prev)
+        if self.aiding is not None:
+            poses = {k: r.T_w_c for k, r in self.global_map.keyframes.items()}
+            self.aiding.add_keyframe(batch, msg, prev, self.window.staying(), poses)
         # New factors: gauge or scale, observations of the graph's landmarks, landmarks that enter.
         self._add_gauge_or_scale(batch, kf, T_guess)
         in_graph, pending = self._record_observations(msg)
@@ -134,6 +147,8 @@ class VisualBackend:
         # keyframe sees stays.
         for j in self.window.slide(batch, self.builder, self.global_map):
             self.global_map.landmarks[j].state = "dormant"
+        if self.aiding is not None:
+            self.aiding.forget(set(self.window.keyframes))
         # isam.update and the estimate; the outliers it reveals leave in a second update.
         statuses = [self._commit(batch, self.config.iterations_per_keyframe, removed)]
         statuses += self._remove_outliers(removed)
@@ -202,7 +217,10 @@ class VisualBackend:
             self._add_pose_prior(batch, kf, T_guess, self.builder.gauge_sigmas)
         elif self.rig.kind == "mono" and self.priors.scale is None and w.first_kf is not None:
             # Mono: the images fix the map only up to scale; keep the frontend's scale as the length of the
-            # first baseline (between the first keyframe and the first one that moved away from it).
+            # first baseline (between the first keyframe and the first one that moved away from it) --
+            # unless odometry measures the baselines: then the map is metric.
+            if self.aiding is not None and self.aiding.metric:
+                return
             first = w.first_kf
             d = float(np.linalg.norm(T_guess[:3, 3] - self.global_map.keyframes[first].T_w_c[:3, 3]))
             if d > 1e-9 and first in w.keyframes and w.times[first] >= w.horizon:
@@ -298,6 +316,8 @@ class VisualBackend:
         self.global_map.set_estimate(*self.isam.estimate())
         if self.inertial is not None:
             self.inertial.set_estimate(self.isam.values)
+        if self.aiding is not None:
+            self.aiding.set_estimate(self.isam.values, list(self.window.keyframes))
         return status
 
     def _remove_outliers(self, removed: list[int]) -> list[str]:
@@ -351,6 +371,15 @@ class VisualBackend:
             removed_landmark_ids=self.removed_landmark_ids(),
             update_ms=0.0,
         )
+
+    def T_out_w(self, kf_id: int) -> FloatArray:
+        """The output frame of keyframe ``kf_id``'s pose from W: with GPS the fixes' frame once aligned
+        (``gps_window``), else W (identity)."""
+        return self.aiding.T_out_w(kf_id) if self.aiding is not None else np.eye(4)
+
+    def aiding_report(self) -> dict[str, object] | None:
+        """Odometry intervals used and GPS fixes used and rejected, the alignment; None without them."""
+        return self.aiding.report() if self.aiding is not None else None
 
     def window_size(self) -> tuple[int, int]:
         """(variables, factors) in the smoother's active problem."""

@@ -30,6 +30,15 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--detector", choices=["orb", "sift", "harris", "harris-multiscale"], default=None)
     p.add_argument("--final-ba", action="store_true", help="global bundle adjustment at the end")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
+    p.add_argument(
+        "--odometry", action="store_true", help="fuse the sequence's wheel odometry (odometry.csv; any mode)"
+    )
+    p.add_argument(
+        "--gps",
+        action="store_true",
+        help="fuse the sequence's GPS fixes (gps.csv; any mode, mono with --odometry); the outputs are then "
+        "in the fixes' frame",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=_cmd_run)
 
@@ -91,6 +100,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         progress=progress,
         max_frames=args.max_frames,
         observe="auto",  # a second process for long runs (pipeline/observe.py)
+        odometry=args.odometry,
+        gps=args.gps,
     )
     print(
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "

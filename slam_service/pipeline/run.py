@@ -7,10 +7,13 @@ DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
-                     stereo-inertial: when the IMU was initialised, its gravity and biases
+                     stereo-inertial: when the IMU was initialised, its gravity and biases;
+                     --odometry / --gps: the odometry intervals used, the GPS fixes used and rejected,
+                     the alignment of the map to the fixes' frame (the outputs are then in that frame)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
-The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
+The pipeline gets the frames and the sequence's IMU samples (and odometry, GPS when asked) in one
+time-ordered stream (``sensor_stream``).
 Frames are observed (decoded, features, depth) ahead of tracking, in a second process for long runs or a
 thread (``pipeline/observe.py``); the output does not depend on it.
 """
@@ -75,16 +78,51 @@ def sensor_setup(seq: Sequence, sensor: RunSensor) -> SensorSetup:
     )
 
 
-def sensor_stream(seq: Sequence, frames: list[Frame]) -> list[Frame | TimedSample]:
-    """The frames and the sequence's IMU samples up to the last frame, in time order; a sample at a frame's
-    time comes before the frame (it is known when the frame is processed, as ``Sequence.measurements``)."""
+def sensor_stream(
+    seq: Sequence, frames: list[Frame], odometry: bool = False, gps: bool = False
+) -> list[Frame | TimedSample]:
+    """The frames and the sequence's IMU samples (and odometry, GPS samples when asked) up to the last
+    frame, in time order; a sample at a frame's time comes before the frame (it is known when the frame is
+    processed, as ``Sequence.measurements``)."""
     if not frames:
         return []
     end = frames[-1].t_ns
-    items: list[Frame | TimedSample] = [s for s in seq.imu() if s.t_ns <= end]
+    samples: list[TimedSample] = [*seq.imu()]
+    if odometry:
+        samples += seq.odometry()
+    if gps:
+        samples += seq.gps()
+    # stable: at equal times IMU, odometry, GPS (``Sequence.measurements``' order)
+    samples.sort(key=lambda x: x.t_ns)
+    items: list[Frame | TimedSample] = [s for s in samples if s.t_ns <= end]
     items += frames
     # stable: within one kind, the input order (both are in time order already)
     return sorted(items, key=lambda x: (x.t_ns, isinstance(x, Frame)))
+
+
+def check_aiding(seq: Sequence, odometry: bool, gps: bool) -> None:
+    """A clear error when ``--odometry`` or ``--gps`` asks for samples the sequence does not have."""
+    if odometry and len(seq.odometry_t_ns) == 0:
+        raise PipelineError(
+            f"{seq.name}: --odometry needs wheel-odometry samples (odometry.csv beside rgb.txt, or "
+            "mav0/odometry0/data.csv); the sequence has none"
+        )
+    if gps and len(seq.gps_t_ns) == 0:
+        raise PipelineError(
+            f"{seq.name}: --gps needs GPS fixes (gps.csv beside rgb.txt, or mav0/gps0/data.csv); the sequence "
+            "has none"
+        )
+
+
+def odometry_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
+    """The configuration with the sequence's odometry noise (simulation.json) for the sigmas the user left
+    at their defaults."""
+    noise, odo = seq.odometry_noise, config.backend.odometry
+    if noise is None:
+        return config
+    update = {f: getattr(noise, f) for f in ("sigma_v", "sigma_omega") if f not in odo.model_fields_set}
+    backend = config.backend.model_copy(update={"odometry": odo.model_copy(update=update)})
+    return config.model_copy(update={"backend": backend})
 
 
 def imu_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
@@ -169,6 +207,8 @@ def run_sequence(
     progress: Progress | None = None,
     max_frames: int | None = None,
     observe: ObserveMode = "auto",
+    odometry: bool = False,
+    gps: bool = False,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
     ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
@@ -181,10 +221,13 @@ def run_sequence(
         inertial = sensor == "stereo-inertial"
         if inertial:
             cfg = imu_config(cfg, seq)
-        pipeline = SlamPipeline(setup, cfg, inertial=inertial)
+        check_aiding(seq, odometry, gps)
+        if odometry:
+            cfg = odometry_config(cfg, seq)
+        pipeline = SlamPipeline(setup, cfg, inertial=inertial, odometry=odometry, gps=gps)
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
-        stream = sensor_stream(seq, frames)
+        stream = sensor_stream(seq, frames, odometry, gps)
         tune_malloc()
         t_loop = time.perf_counter()
         done = 0
@@ -233,9 +276,15 @@ def run_sequence(
         }
         if inertial:
             report["inertial"] = pipeline.backend.inertial_report()
+        if odometry or gps:
+            report["aiding"] = pipeline.backend.aiding_report()
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
-            align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
+            align: Literal["none", "se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
+            if gps:
+                align = "none"  # the trajectory is in the fixes' frame, as the ground truth of a simulation
+            elif odometry:
+                align = "se3"  # metric
             ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")
             report["evaluation"] = ev.to_dict()
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))

@@ -11,7 +11,9 @@ of keyframes move the frames that were tracked from them. Poses are reported for
 camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
 
 Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
-observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it.
+observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Wheel
+odometry and GPS (``odometry``, ``gps``; any mode) use the same extrinsic (``backend/aiding.py``); with
+GPS the poses are reported in the fixes' frame, each keyframe through the backend's ``T_out_w``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.backend.aiding import AidingSetup
 from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
 from slam_service.config import PipelineConfig
@@ -109,7 +112,12 @@ class SlamPipeline:
     holds the trajectory and the map."""
 
     def __init__(
-        self, setup: SensorSetup, config: PipelineConfig | None = None, inertial: bool = False
+        self,
+        setup: SensorSetup,
+        config: PipelineConfig | None = None,
+        inertial: bool = False,
+        odometry: bool = False,
+        gps: bool = False,
     ) -> None:
         self.setup = setup
         self.config = config or PipelineConfig()
@@ -125,10 +133,15 @@ class SlamPipeline:
         self.tracker: Tracker = tracker_type(
             self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
         )
-        T_b_c = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0) if inertial else None
+        T_b_rect = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0)
+        T_b_c = T_b_rect if inertial else None
         if inertial and self.rig.kind != "stereo":
             raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
-        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
+        if gps and self.rig.kind == "mono" and not odometry:
+            raise PipelineError("GPS with a mono camera needs odometry too: the map must be metric to align")
+        aiding = AidingSetup(T_b_rect, odometry, gps) if odometry or gps else None
+        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c, aiding)
+        self._gps = gps
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added
@@ -242,7 +255,14 @@ class SlamPipeline:
         kfs = sorted(self.tracker.map.keyframes.values(), key=lambda k: k.t_ns)
         if not kfs:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-        return Trajectory(np.array([k.t_ns for k in kfs]), np.stack([k.T_w_c @ self.T_rect_c0 for k in kfs]))
+        return Trajectory(
+            np.array([k.t_ns for k in kfs]),
+            np.stack([self._out(k.kf_id, k.T_w_c) @ self.T_rect_c0 for k in kfs]),
+        )
+
+    def _out(self, kf_id: int, T_w_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A keyframe's pose in the output frame: W, or with GPS the fixes' frame (module docstring)."""
+        return self.backend.T_out_w(kf_id) @ T_w_c if self._gps else T_w_c
 
     def trajectory(self) -> Trajectory:
         """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_c_c0), with the latest keyframe estimates."""
@@ -253,7 +273,7 @@ class SlamPipeline:
             if kf is None:
                 continue
             t.append(r.t_ns)
-            poses.append(kf.T_w_c @ r.T_kf_c @ self.T_rect_c0)
+            poses.append(self._out(r.ref_kf_id, kf.T_w_c) @ r.T_kf_c @ self.T_rect_c0)
         if not t:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
         return Trajectory(np.array(t), np.stack(poses))

@@ -10,6 +10,13 @@ The factor is gtsam's ``GPSFactorArm`` on X(k) = T_w_c: the antenna at ``p_b_a``
 ``p_c_a = T_c_b p_b_a`` in the camera, and the error is ``p_w_c + R_w_c p_c_a - p_w(fix)``. Its noise
 is isotropic, in a Huber kernel: a fix further than k sigmas off (multipath, a jump) pulls with a
 constant force instead of a growing one.
+
+``AlignedGpsFactor`` is the same residual taken in E with the alignment as a variable of the graph,
+E(0) = T_e_w (SE(3): the map is metric), so that the fixes keep correcting the alignment as the map
+grows and drifts: ``T_e_w (p_w_c + R_w_c p_c_a) - p_e``. GPSFactorArm has no alignment key, so the
+factor is a ``gtsam.CustomFactor`` with the analytic Jacobians (gtsam's right perturbations):
+d/dX = R_e_w [-R_w_c [p_c_a]x, R_w_c], d/dE = [-R_e_w [a_w]x, R_e_w], a_w the antenna in W. With
+T_e_w = I it is GPSFactorArm's residual (the tests hold it to that).
 """
 
 from __future__ import annotations
@@ -23,9 +30,10 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from numpy.typing import ArrayLike, NDArray
 
-from slam_service.backend.factors.kind import FactorError, FactorKind, FactorName
+from slam_service.backend.factors.kind import FactorError, FactorKind, FactorName, robust
 from slam_service.eval.alignment import umeyama
-from slam_service.geometry.lie import se3_inverse
+from slam_service.geometry.gtsam_interop import pose_to_gtsam
+from slam_service.geometry.lie import hat, se3_inverse
 from slam_service.messages import GpsSample
 
 FloatArray = NDArray[np.float64]
@@ -107,3 +115,89 @@ class GpsFactor(FactorKind[GpsFix]):
         base = gtsam.noiseModel.Isotropic.Sigma(3, float(m.sigma) / self.alignment.s)
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.huber_k), base)
         return gtsam.GPSFactorArm(X(m.kf_id), self.alignment.to_world(m.p_e), self.p_c_a, noise)
+
+
+# E(0): T_e_w, the map's world frame in the fixes' frame, a variable of the window once aligned.
+ALIGNMENT_KEY = gtsam.Symbol("e", 0).key()
+
+
+def antenna_in_camera(T_b_c: ArrayLike, p_b_a: ArrayLike) -> FloatArray:
+    """The antenna's position in the camera, ``p_c_a = T_c_b p_b_a`` (FactorError for a bad T_b_c)."""
+    T = np.asarray(T_b_c, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise FactorError(f"T_b_c must be a finite 4x4 pose, got shape {T.shape}")
+    T_c_b = se3_inverse(T)
+    return np.asarray(T_c_b[:3, :3] @ np.asarray(p_b_a, dtype=np.float64) + T_c_b[:3, 3], dtype=np.float64)
+
+
+class AlignedGpsFactor(FactorKind[GpsFix]):
+    """A fix on X(kf_id) and the alignment E(0) = T_e_w, robust (module docstring)."""
+
+    tag: ClassVar[str] = "gps_e"
+
+    def __init__(self, T_b_c: ArrayLike, kernel: str, k: float, p_b_a: ArrayLike = (0.0, 0.0, 0.0)) -> None:
+        if kernel not in ("huber", "cauchy"):
+            raise FactorError(f"kernel must be 'huber' or 'cauchy', got {kernel!r}")
+        if not (np.isfinite(k) and k > 0.0):
+            raise FactorError(f"the kernel's k must be > 0, got {k}")
+        self.p_c_a = antenna_in_camera(T_b_c, p_b_a)
+        self.kernel, self.k = kernel, float(k)
+
+    def name(self, m: GpsFix) -> FactorName:
+        return (self.tag, m.kf_id, m.t_ns)
+
+    def keys(self, m: GpsFix) -> tuple[int, ...]:
+        return (X(m.kf_id), ALIGNMENT_KEY)
+
+    def residual(self, T_w_c: ArrayLike, T_e_w: ArrayLike, p_e: ArrayLike) -> FloatArray:
+        """The unwhitened error [m] in E, numpy (for the report's residuals)."""
+        T, A = np.asarray(T_w_c, dtype=np.float64), np.asarray(T_e_w, dtype=np.float64)
+        a_w = T[:3, :3] @ self.p_c_a + T[:3, 3]
+        return np.asarray(A[:3, :3] @ a_w + A[:3, 3] - np.asarray(p_e, dtype=np.float64), dtype=np.float64)
+
+    def factor(self, m: GpsFix) -> gtsam.CustomFactor:
+        if not (np.isfinite(m.sigma) and m.sigma > 0.0):
+            raise FactorError(f"GpsFix.sigma must be > 0, got {m.sigma}")
+        z = np.asarray(m.p_e, dtype=np.float64).reshape(3).copy()
+        c = self.p_c_a.copy()
+        c_hat = hat(c)
+
+        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+            T = values.atPose3(this.keys()[0])
+            A = values.atPose3(this.keys()[1])
+            R, Ra = T.rotation().matrix(), A.rotation().matrix()
+            a_w = R @ c + T.translation()
+            if H is not None:
+                H[0] = Ra @ np.hstack([-R @ c_hat, R])
+                H[1] = np.hstack([-Ra @ hat(a_w), Ra])
+            return np.asarray(Ra @ a_w + A.translation() - z, dtype=np.float64)
+
+        noise = robust(gtsam.noiseModel.Isotropic.Sigma(3, float(m.sigma)), self.kernel, self.k)
+        return gtsam.CustomFactor(noise, [X(m.kf_id), ALIGNMENT_KEY], error)
+
+
+@dataclass(frozen=True)
+class AlignmentMeasurement:
+    """T_e_w held near ``T_e_w`` with 6 sigmas (rotation [rad] first)."""
+
+    T_e_w: ArrayLike
+    sigmas: ArrayLike
+
+
+class AlignmentPrior(FactorKind[AlignmentMeasurement]):
+    """A weak prior on E(0) at the first estimate: keeps the alignment determinate when the window's fixes
+    do not (a dropout, fixes along a line)."""
+
+    tag: ClassVar[str] = "align_prior"
+
+    def name(self, m: AlignmentMeasurement) -> FactorName:
+        return (self.tag, 0, 0)
+
+    def keys(self, m: AlignmentMeasurement) -> tuple[int, ...]:
+        return (ALIGNMENT_KEY,)
+
+    def factor(self, m: AlignmentMeasurement) -> gtsam.PriorFactorPose3:
+        sig = np.asarray(m.sigmas, dtype=np.float64)
+        return gtsam.PriorFactorPose3(
+            ALIGNMENT_KEY, pose_to_gtsam(m.T_e_w), gtsam.noiseModel.Diagonal.Sigmas(sig)
+        )
