@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.gps_window import GpsWindow
-from slam_service.backend.graph import Batch
+from slam_service.backend.graph import Batch, FactorLedger
 from slam_service.backend.odometry_window import OdometryWindow
 from slam_service.config import BackendConfig
 from slam_service.messages import KeyframeMsg
@@ -42,7 +42,7 @@ class Aiding:
 
     def __init__(self, setup: AidingSetup, config: BackendConfig) -> None:
         self.odometry = OdometryWindow(config.odometry, setup.T_b_c, setup.T_b_o) if setup.odometry else None
-        self.gps = GpsWindow(config.gps, setup.T_b_c) if setup.gps else None
+        self.gps = GpsWindow(config.gps, setup.T_b_c, self.odometry) if setup.gps else None
 
     @property
     def metric(self) -> bool:
@@ -67,11 +67,14 @@ class Aiding:
             self.gps.record(kf, t_ns, msg.samples)
             self.gps.add_keyframe(batch, staying, T_w_c)
 
-    def forget(self, window_kfs: set[int]) -> None:
-        """The window slid: only ``window_kfs`` are left."""
-        for part in (self.odometry, self.gps):
-            if part is not None:
-                part.forget(window_kfs)
+    def forget(
+        self, batch: Batch, ledger: FactorLedger, window_kfs: set[int], T_w_c: Mapping[int, FloatArray]
+    ) -> None:
+        """The window slid: only ``window_kfs`` are left (``T_w_c``: the estimates the others left with)."""
+        if self.odometry is not None:
+            self.odometry.forget(window_kfs)
+        if self.gps is not None:
+            self.gps.forget(batch, ledger, window_kfs, T_w_c)
 
     def set_estimate(self, values: gtsam.Values, window_kfs: list[int]) -> None:
         if self.gps is not None:
@@ -83,9 +86,9 @@ class Aiding:
             if part is not None:
                 part.rebuild(batch, window_kfs)
 
-    def T_out_w(self, kf: int) -> FloatArray:
-        """Keyframe ``kf``'s output frame from W: the fixes' frame E once aligned, else W (identity)."""
-        return self.gps.T_out_w(kf) if self.gps is not None else np.eye(4)
+    def T_out_w(self) -> FloatArray:
+        """The output frame from W: the fixes' frame E once aligned, else W (identity)."""
+        return self.gps.T_out_w() if self.gps is not None else np.eye(4)
 
     def report(self) -> dict[str, Any]:
         out: dict[str, Any] = {}

@@ -1,22 +1,28 @@
 """The GPS part of the window: the alignment of the map to the fixes' frame, and a robust fix on each
 keyframe with one near its time (DESIGN.md, "Sensor fusion"; notes 1.1, 4.3, 6).
 
-Before the alignment: each keyframe is paired with the fix closest to its time within ``max_dt_s``
-(decided once fixes or keyframes past that time have arrived); once ``align_min_fixes`` pairs spread
-enough that Umeyama's rotation would have a sigma below ``align_max_rot_sigma_deg``, T_e_w is estimated
-from the antenna's estimated positions in W and the fixes (SE(3): the map is metric; one refit without
-the pairs off by more than the outlier bound), and enters the window as the variable E(0) with a weak
-prior, together with the fixes of the window's keyframes (``AlignedGpsFactor``, robust kernel). Every
-later keyframe with a fix gets its factor; a keyframe without one (a dropout) gets none.
+Pairs: with odometry, every fix belongs to the keyframe before it, with the antenna moved by the odometry
+from the keyframe to the fix's time (a lever arm in that keyframe's camera, the fix's sigma grown by the
+motion's), decided when the next keyframe arrives; without odometry a keyframe takes the fix closest to
+its time within ``max_dt_s`` (decided once the stream has passed that time). Once ``align_min_fixes``
+pairs spread enough that Umeyama's rotation would have a sigma below ``align_max_rot_sigma_deg``, T_e_w
+is estimated from the antenna's estimated positions in W and the fixes (SE(3): the map is metric; one
+refit without the pairs off by more than the outlier bound) and enters the window as the variable E(0)
+with a weak prior, together with the fixes of the window's keyframes (``AlignedGpsFactor``, robust
+kernel). Every later pair gets its factor; a keyframe without a fix (a dropout) gets none. When a
+keyframe leaves, its fixes stay as information on E(0) alone, its pose held where the window left it
+(as the anchors hold it): they are folded, linearised with their kernel weights at the current estimate,
+into the prior on E(0), which so summarises every fix that left.
 
 Why the alignment is a variable of the window and the map stays in W: as with gravity (``inertial``),
 the map's W is the first keyframe's camera and every pose of the run lives in it (the tracker's map, its
 frames recorded relative to keyframes, the window's anchors); moving W into E means moving all of them in
 one step. The fixes need E only in their own factor, so E(0) is one more variable, which every fix keeps
 correcting: the anchored keyframes hold W where vision and odometry left it, and the drift of W against
-E goes into E(0). Hence the output in E is exported per keyframe: ``T_e_c(k) = T_e_w(k) T_w_c(k)`` with
-the alignment's estimate the last time keyframe k was in the window (keyframes before the alignment: its
-first estimate), so that each pose is in E as its own fixes placed it (``T_out_w``).
+E goes into E(0). The output in E is the map in W through the latest estimate of E(0) (``T_out_w``), which every fix
+improves; the map's W drifts slowly (the fixes in the window pull its poses too, and the anchors carry
+that on), so one transform for all keyframes beats exporting each with the alignment of its own time,
+which would carry the first estimates (a few fixes) into the output.
 """
 
 from __future__ import annotations
@@ -38,10 +44,12 @@ from slam_service.backend.factors.gps import (
     fix_near,
 )
 from slam_service.backend.factors.kind import pose_sigmas
-from slam_service.backend.graph import Batch
+from slam_service.backend.graph import Batch, FactorLedger
+from slam_service.backend.odometry_window import OdometryWindow
 from slam_service.config import GpsConfig
 from slam_service.eval.alignment import AlignmentError, umeyama
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
+from slam_service.geometry.lie import hat
 from slam_service.messages import GpsSample, TimedSample
 
 FloatArray = NDArray[np.float64]
@@ -60,20 +68,20 @@ def rotation_sigma(q_w: ArrayLike, sigma: float) -> float:
 class GpsWindow:
     """Fixes, the alignment E(0) and the fixes' factors on the window's keyframes (module docstring)."""
 
-    def __init__(self, config: GpsConfig, T_b_c: ArrayLike) -> None:
+    def __init__(self, config: GpsConfig, T_b_c: ArrayLike, odometry: OdometryWindow | None = None) -> None:
         self.config = c = config
         self.kind = AlignedGpsFactor(T_b_c, c.kernel, c.huber_k, c.antenna_b)
         self.prior_kind = AlignmentPrior()
+        self.odometry = odometry
         self._fixes: list[GpsSample] = []
         self._latest_ns: int | None = None  # the newest time the stream has reached
-        self.kf_t_ns: dict[int, int] = {}
-        self.undecided: list[int] = []  # keyframes whose fix may still arrive
-        self.pairs: dict[int, GpsFix] = {}  # kf -> its fix (before and after the alignment)
-        self.in_graph: dict[int, GpsFix] = {}  # kf -> the fix with a factor in the window
+        self.kf_t_ns: dict[int, int] = {}  # in arrival order
+        self.undecided: list[int] = []  # keyframes whose fixes may still arrive
+        self.pairs: dict[int, list[GpsFix]] = {}  # kf -> its fixes (kept until the alignment, then in window)
+        self.in_graph: dict[int, list[GpsFix]] = {}  # kf -> the fixes with a factor in the window
         self.T_e_w: FloatArray | None = None  # the estimate of E(0)
         self.prior: AlignmentMeasurement | None = None
-        self.T_e_w_at: dict[int, FloatArray] = {}  # kf -> E(0)'s estimate when it was last in the window
-        self.chi2: dict[int, float] = {}  # kf -> its fix's chi2 at the last estimate it had a factor
+        self.chi2: dict[tuple[int, int], float] = {}  # (kf, t_ns) -> the fix's chi2 at its last estimate
         self.alignment: dict[str, Any] = {}
         self.without_fix = 0
         self.received = 0
@@ -93,21 +101,53 @@ class GpsWindow:
                 self.received += 1
         self._latest_ns = max(t_ns, self._latest_ns or t_ns)
 
+    def _fix(self, kf: int, f: GpsSample) -> GpsFix | None:
+        """Fix ``f`` on keyframe ``kf``: moved by the odometry since the keyframe when it is later (None when
+        the odometry does not cover it and it is further than ``max_dt_s``)."""
+        t_k = self.kf_t_ns[kf]
+        p_e, sigma = np.asarray(f.p_w, dtype=np.float64), float(f.sigma)
+        if abs(f.t_ns - t_k) <= self.config.max_dt_s * 1e9 and (self.odometry is None or f.t_ns == t_k):
+            return GpsFix(kf, f.t_ns, p_e, sigma)
+        if self.odometry is None or f.t_ns < t_k:
+            return None
+        motion = self.odometry.motion_since(kf, f.t_ns)
+        if motion is None:
+            return GpsFix(kf, f.t_ns, p_e, sigma) if f.t_ns - t_k <= self.config.max_dt_s * 1e9 else None
+        dT, C = motion
+        kind = self.odometry.kind
+        p_o_a = kind.T_o_c[:3, :3] @ self.kind.p_c_a + kind.T_o_c[:3, 3]
+        p_c_a = kind.T_c_o[:3, :3] @ (dT[:3, :3] @ p_o_a + dT[:3, 3]) + kind.T_c_o[:3, 3]
+        # the fix's sigma grown by the antenna's uncertainty from the keyframe (translation, and rotation
+        # through the lever arm), to first order
+        var = (np.trace(C[3:, 3:]) + np.trace(C[:3, :3]) * float(p_o_a @ p_o_a)) / 3.0
+        return GpsFix(kf, f.t_ns, p_e, float(np.sqrt(sigma**2 + var)), p_c_a)
+
     def _decide(self, window_kfs: set[int]) -> list[int]:
-        """Pair the keyframes whose time window of ``max_dt_s`` has passed with their fix; the new pairs."""
+        """Pair the keyframes whose fixes are all known now (module docstring); those that got fixes."""
         max_dt = int(self.config.max_dt_s * 1e9)
+        order = list(self.kf_t_ns)
         new: list[int] = []
         keep: list[int] = []
         for k in self.undecided:
             t = self.kf_t_ns[k]
-            if self._latest_ns is not None and self._latest_ns < t + max_dt:
-                keep.append(k)
-                continue
-            f = fix_near(self._fixes, t, max_dt)
-            if f is None:
+            i = order.index(k)
+            nxt = self.kf_t_ns[order[i + 1]] if i + 1 < len(order) else None
+            if self.odometry is not None:
+                if nxt is None:
+                    keep.append(k)
+                    continue
+                fixes = [f for f in self._fixes if t - max_dt <= f.t_ns < nxt and (f.t_ns >= t or i == 0)]
+            else:
+                if self._latest_ns is None or self._latest_ns < t + max_dt:
+                    keep.append(k)
+                    continue
+                near = fix_near(self._fixes, t, max_dt)
+                fixes = [near] if near is not None else []
+            ms = [m for m in (self._fix(k, f) for f in fixes) if m is not None]
+            if not ms:
                 self.without_fix += 1
             elif k in window_kfs or not self.aligned:
-                self.pairs[k] = GpsFix(k, f.t_ns, np.asarray(f.p_w, dtype=np.float64), float(f.sigma))
+                self.pairs[k] = ms
                 new.append(k)
         self.undecided = keep
         return new
@@ -119,23 +159,24 @@ class GpsWindow:
         if self.aligned:
             for k in new:
                 if k in window_kfs:
-                    self._add_fix(batch, k)
+                    self._add_fixes(batch, k)
             return
         self._try_align(batch, window_kfs, T_w_c)
 
-    def _add_fix(self, batch: Batch, k: int) -> None:
+    def _add_fixes(self, batch: Batch, k: int) -> None:
         self.in_graph[k] = self.pairs[k]
-        self.used += 1
-        batch.add(self.kind, self.pairs[k])
+        for m in self.pairs[k]:
+            self.used += 1
+            batch.add(self.kind, m)
 
     def _try_align(self, batch: Batch, window_kfs: set[int], T_w_c: Mapping[int, FloatArray]) -> None:
         c = self.config
-        ks = [k for k in self.pairs if k in T_w_c]
-        if len(ks) < c.align_min_fixes:
+        ms = [m for k, fixes in self.pairs.items() if k in T_w_c for m in fixes]
+        if len(ms) < c.align_min_fixes:
             return
-        a_w = np.stack([T_w_c[k][:3, :3] @ self.kind.p_c_a + T_w_c[k][:3, 3] for k in ks])
-        p_e = np.stack([np.asarray(self.pairs[k].p_e) for k in ks])
-        sigma = float(np.sqrt(np.mean([self.pairs[k].sigma ** 2 for k in ks])))
+        a_w = np.stack([self.kind.antenna_w(T_w_c[m.kf_id], m) for m in ms])
+        p_e = np.stack([np.asarray(m.p_e, dtype=np.float64) for m in ms])
+        sigma = float(np.sqrt(np.mean([m.sigma**2 for m in ms])))
         rot_sigma = rotation_sigma(a_w, sigma)
         if rot_sigma > np.radians(c.align_max_rot_sigma_deg):
             return
@@ -152,19 +193,23 @@ class GpsWindow:
         T[:3, :3], T[:3, 3] = R, t
         self.T_e_w = T
         batch.values.insert(ALIGNMENT_KEY, pose_to_gtsam(T))
-        self.prior = AlignmentMeasurement(
-            T.copy(), pose_sigmas(c.align_prior_sigma_rot, c.align_prior_sigma_trans)
-        )
+        sig = pose_sigmas(c.align_prior_sigma_rot, c.align_prior_sigma_trans)
+        self.prior = AlignmentMeasurement(T.copy(), np.diag(1.0 / sig**2))
+        gone = [m for k, fixes in self.pairs.items() if k not in window_kfs for m in fixes]
+        if gone:
+            # keyframes that left before the alignment: their fixes go into the prior, as if they left now
+            self.used += len(gone)
+            self.prior = self._folded(gone, T_w_c)
         batch.add(self.prior_kind, self.prior)
-        for k in ks:
-            if k in window_kfs:
-                self._add_fix(batch, k)
-        first = min(self.kf_t_ns[k] for k in ks)
+        for k in [k for k in self.pairs if k in window_kfs]:
+            self._add_fixes(batch, k)
+        self.pairs = {k: v for k, v in self.pairs.items() if k in window_kfs}
+        ts = [m.t_ns for m in ms]
         self.alignment = {
-            "t_ns": max(self.kf_t_ns[k] for k in ks),
-            "fixes": len(ks),
+            "t_ns": max(self.kf_t_ns[m.kf_id] for m in ms),
+            "fixes": len(ms),
             "fixes_outside_bound": int((~inl).sum()),
-            "span_s": (max(self.kf_t_ns[k] for k in ks) - first) * 1e-9,
+            "span_s": (max(ts) - min(ts)) * 1e-9,
             "rotation_sigma_deg": float(np.degrees(rot_sigma)),
             "T_e_w": T.tolist(),
         }
@@ -176,15 +221,25 @@ class GpsWindow:
         A = values.atPose3(ALIGNMENT_KEY).matrix()
         self.T_e_w = A
         for k in window_kfs:
-            self.T_e_w_at[k] = A
-            m = self.in_graph.get(k)
-            if m is not None and values.exists(X(k)):
-                e = self.kind.residual(values.atPose3(X(k)).matrix(), A, m.p_e)
-                self.chi2[k] = float(e @ e) / m.sigma**2
+            if k in self.in_graph and values.exists(X(k)):
+                T = values.atPose3(X(k)).matrix()
+                for m in self.in_graph[k]:
+                    e = self.kind.residual(T, A, m)
+                    self.chi2[(k, m.t_ns)] = float(e @ e) / m.sigma**2
 
-    def forget(self, window_kfs: set[int]) -> None:
-        """Keyframes not in ``window_kfs`` left (their fixes' factors went with X(k))."""
-        for k in [k for k in self.in_graph if k not in window_kfs]:
+    def forget(
+        self, batch: Batch, ledger: FactorLedger, window_kfs: set[int], T_w_c: Mapping[int, FloatArray]
+    ) -> None:
+        """Keyframes not in ``window_kfs`` left (their fixes' factors went with X(k)): their fixes are folded
+        into the prior on E(0), at the poses ``T_w_c`` they left with (module docstring)."""
+        left = [k for k in self.in_graph if k not in window_kfs]
+        if left and self.T_e_w is not None and self.prior is not None:
+            self.prior = self._folded([m for k in left for m in self.in_graph[k]], T_w_c)
+            i = ledger.pop((self.prior_kind.tag, 0, 0))
+            if i is not None:
+                batch.remove.append(i)
+            batch.add(self.prior_kind, self.prior)
+        for k in left:
             del self.in_graph[k]
         if self.aligned:  # before, every pair waits for the alignment
             for k in [k for k in self.pairs if k not in window_kfs]:
@@ -192,6 +247,26 @@ class GpsWindow:
         if window_kfs:
             oldest = min(self.kf_t_ns[k] for k in window_kfs) - int(self.config.max_dt_s * 1e9)
             self._fixes = [f for f in self._fixes if f.t_ns >= oldest] or self._fixes[-1:]
+
+    def _folded(self, ms: list[GpsFix], T_w_c: Mapping[int, FloatArray]) -> AlignmentMeasurement:
+        """The prior on E(0) with the fixes ``ms`` added, their poses fixed at ``T_w_c``: one Gauss-Newton
+        step of prior plus fixes from the current estimate A, information summed (each fix weighted by its
+        kernel at A)."""
+        assert self.T_e_w is not None and self.prior is not None
+        A = self.T_e_w
+        A_g = pose_to_gtsam(A)
+        P0 = pose_to_gtsam(np.asarray(self.prior.T_e_w, dtype=np.float64))
+        info = np.asarray(self.prior.information, dtype=np.float64).copy()
+        g = info @ gtsam.Pose3.Logmap(P0.between(A_g))  # the prior's residual at A (its Jacobian ~ I)
+        Ra = A[:3, :3]
+        for m in ms:
+            a_w = self.kind.antenna_w(T_w_c[m.kf_id], m)
+            e = Ra @ a_w + A[:3, 3] - np.asarray(m.p_e, dtype=np.float64)
+            H = np.hstack([-Ra @ hat(a_w), Ra])
+            w = self.kind.weight(float(np.linalg.norm(e)) / m.sigma) / m.sigma**2
+            info += w * H.T @ H
+            g += w * H.T @ e
+        return AlignmentMeasurement(A_g.retract(-np.linalg.solve(info, g)).matrix(), info)
 
     def rebuild(self, batch: Batch, window_kfs: list[int]) -> None:
         """Recovery: E(0) at its estimate with its prior, and the fixes of the window's keyframes."""
@@ -201,16 +276,13 @@ class GpsWindow:
         batch.values.insert(ALIGNMENT_KEY, pose_to_gtsam(self.T_e_w))
         batch.add(self.prior_kind, self.prior)
         for k in window_kfs:
-            if k in self.in_graph:
-                batch.add(self.kind, self.in_graph[k])
+            for m in self.in_graph.get(k, []):
+                batch.add(self.kind, m)
 
-    def T_out_w(self, kf: int) -> FloatArray:
-        """The transform that takes keyframe ``kf``'s pose from W to the output frame E (module docstring);
-        identity before the alignment."""
-        if self.T_e_w is None:
-            return np.eye(4)
-        first = np.asarray(self.alignment["T_e_w"], dtype=np.float64)
-        return self.T_e_w_at.get(kf, first)
+    def T_out_w(self) -> FloatArray:
+        """The transform that takes the map from W to the output frame E: the latest estimate of E(0)
+        (module docstring); identity before the alignment."""
+        return np.eye(4) if self.T_e_w is None else self.T_e_w.copy()
 
     def report(self) -> dict[str, Any]:
         """The alignment (when, from how many fixes, its first and last estimate) and the fixes used and

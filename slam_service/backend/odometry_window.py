@@ -17,12 +17,14 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.factors.odometry import OdometryFactor, OdometryInterval, integrate_odometry
 from slam_service.backend.graph import Batch
 from slam_service.config import OdometryConfig
 from slam_service.messages import OdometrySample, TimedSample
+
+FloatArray = NDArray[np.float64]
 
 
 class OdometryWindow:
@@ -77,6 +79,18 @@ class OdometryWindow:
         self.intervals[kf] = m
         self.used += 1
         batch.add(self.kind, m)
+
+    def motion_since(self, kf: int, t_ns: int) -> tuple[FloatArray, FloatArray] | None:
+        """(T_ok_o(t), its 6x6 covariance): the odometry frame's motion from keyframe ``kf`` to ``t_ns`` (at
+        or after it, before the next keyframe's interval ends); None when the samples do not cover it."""
+        t_k = self.kf_t_ns[kf]
+        if t_ns == t_k:
+            return np.eye(4), np.zeros((6, 6))
+        samples = self.samples_between(t_k, t_ns)
+        if t_ns < t_k or self._gap_reason(samples, t_k, t_ns) is not None:
+            return None
+        d = integrate_odometry(samples, t_k, t_ns, self.config)
+        return d.T_oi_oj, d.covariance
 
     def forget(self, window_kfs: set[int]) -> None:
         """Keyframes not in ``window_kfs`` left (their factors went with X(k)); drop what they need."""

@@ -148,7 +148,8 @@ class VisualBackend:
         for j in self.window.slide(batch, self.builder, self.global_map):
             self.global_map.landmarks[j].state = "dormant"
         if self.aiding is not None:
-            self.aiding.forget(set(self.window.keyframes))
+            poses = {k: r.T_w_c for k, r in self.global_map.keyframes.items()}
+            self.aiding.forget(batch, self.window.ledger, set(self.window.keyframes), poses)
         # isam.update and the estimate; the outliers it reveals leave in a second update.
         statuses = [self._commit(batch, self.config.iterations_per_keyframe, removed)]
         statuses += self._remove_outliers(removed)
@@ -372,10 +373,10 @@ class VisualBackend:
             update_ms=0.0,
         )
 
-    def T_out_w(self, kf_id: int) -> FloatArray:
-        """The output frame of keyframe ``kf_id``'s pose from W: with GPS the fixes' frame once aligned
-        (``gps_window``), else W (identity)."""
-        return self.aiding.T_out_w(kf_id) if self.aiding is not None else np.eye(4)
+    def T_out_w(self) -> FloatArray:
+        """The output frame from W: with GPS the fixes' frame once aligned (``gps_window``), else W
+        (identity)."""
+        return self.aiding.T_out_w() if self.aiding is not None else np.eye(4)
 
     def aiding_report(self) -> dict[str, object] | None:
         """Odometry intervals used and GPS fixes used and rejected, the alignment; None without them."""

@@ -181,7 +181,7 @@ def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: Pipe
                 obs_uv.append(uv)
     model = keyframe_model(
         [pipeline.camera],
-        np.stack([k.T_w_c for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
+        np.stack([pipeline.output_pose(k.T_w_c) for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
         p_w,
         image_names=[f"kf_{k.kf_id:06d}_{k.t_ns}.png" for k in kf_list],
         colors=rgb,

@@ -13,7 +13,7 @@ camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = 
 Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
 observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Wheel
 odometry and GPS (``odometry``, ``gps``; any mode) use the same extrinsic (``backend/aiding.py``); with
-GPS the poses are reported in the fixes' frame, each keyframe through the backend's ``T_out_w``.
+GPS the poses and the map are reported in the fixes' frame, through the backend's ``T_out_w``.
 """
 
 from __future__ import annotations
@@ -257,12 +257,12 @@ class SlamPipeline:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
         return Trajectory(
             np.array([k.t_ns for k in kfs]),
-            np.stack([self._out(k.kf_id, k.T_w_c) @ self.T_rect_c0 for k in kfs]),
+            np.stack([self.output_pose(k.T_w_c) @ self.T_rect_c0 for k in kfs]),
         )
 
-    def _out(self, kf_id: int, T_w_c: NDArray[np.float64]) -> NDArray[np.float64]:
-        """A keyframe's pose in the output frame: W, or with GPS the fixes' frame (module docstring)."""
-        return self.backend.T_out_w(kf_id) @ T_w_c if self._gps else T_w_c
+    def output_pose(self, T_w_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A pose of the map in the output frame: W, or with GPS the fixes' frame (module docstring)."""
+        return self.backend.T_out_w() @ T_w_c if self._gps else T_w_c
 
     def trajectory(self) -> Trajectory:
         """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_c_c0), with the latest keyframe estimates."""
@@ -273,16 +273,21 @@ class SlamPipeline:
             if kf is None:
                 continue
             t.append(r.t_ns)
-            poses.append(self._out(r.ref_kf_id, kf.T_w_c) @ r.T_kf_c @ self.T_rect_c0)
+            poses.append(self.output_pose(kf.T_w_c) @ r.T_kf_c @ self.T_rect_c0)
         if not t:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
         return Trajectory(np.array(t), np.stack(poses))
 
     def landmarks(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.uint8]]:
-        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera), colours."""
+        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera; with GPS
+        the fixes' frame), colours."""
         m = self.tracker.map
         ids = m.ids_alive()
-        return ids, m.p_w[ids].copy(), m.colour[ids].copy()
+        p = m.p_w[ids].copy()
+        if self._gps:
+            T = self.backend.T_out_w()
+            p = p @ T[:3, :3].T + T[:3, 3]
+        return ids, p, m.colour[ids].copy()
 
     def final_bundle_adjustment(self) -> BundleAdjustmentResult:
         """Global BA over all keyframes and landmarks; the map takes its result."""

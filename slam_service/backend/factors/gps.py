@@ -68,12 +68,15 @@ def fix_near(samples: Sequence[GpsSample], t_ns: int, max_dt_ns: int) -> GpsSamp
 
 @dataclass(frozen=True)
 class GpsFix:
-    """A fix ``p_e`` [m] in E with its sigma [m], taken at ``t_ns``, for keyframe ``kf_id``."""
+    """A fix ``p_e`` [m] in E with its sigma [m], taken at ``t_ns``, for keyframe ``kf_id``; ``p_c_a``:
+    where the antenna was at ``t_ns`` in the keyframe's camera, when the vehicle moved since the keyframe
+    (None: the kind's lever arm, a fix at the keyframe's time)."""
 
     kf_id: int
     t_ns: int
     p_e: ArrayLike
     sigma: float
+    p_c_a: ArrayLike | None = None
 
 
 class GpsFactor(FactorKind[GpsFix]):
@@ -149,17 +152,33 @@ class AlignedGpsFactor(FactorKind[GpsFix]):
     def keys(self, m: GpsFix) -> tuple[int, ...]:
         return (X(m.kf_id), ALIGNMENT_KEY)
 
-    def residual(self, T_w_c: ArrayLike, T_e_w: ArrayLike, p_e: ArrayLike) -> FloatArray:
+    def lever_arm(self, m: GpsFix) -> FloatArray:
+        """The antenna in the keyframe's camera at the fix's time."""
+        return self.p_c_a if m.p_c_a is None else np.asarray(m.p_c_a, dtype=np.float64).reshape(3)
+
+    def antenna_w(self, T_w_c: ArrayLike, m: GpsFix) -> FloatArray:
+        """The antenna in W at the fix's time, for the keyframe at ``T_w_c``."""
+        T = np.asarray(T_w_c, dtype=np.float64)
+        return np.asarray(T[:3, :3] @ self.lever_arm(m) + T[:3, 3], dtype=np.float64)
+
+    def residual(self, T_w_c: ArrayLike, T_e_w: ArrayLike, m: GpsFix) -> FloatArray:
         """The unwhitened error [m] in E, numpy (for the report's residuals)."""
-        T, A = np.asarray(T_w_c, dtype=np.float64), np.asarray(T_e_w, dtype=np.float64)
-        a_w = T[:3, :3] @ self.p_c_a + T[:3, 3]
-        return np.asarray(A[:3, :3] @ a_w + A[:3, 3] - np.asarray(p_e, dtype=np.float64), dtype=np.float64)
+        A = np.asarray(T_e_w, dtype=np.float64)
+        a_w = self.antenna_w(T_w_c, m)
+        return np.asarray(A[:3, :3] @ a_w + A[:3, 3] - np.asarray(m.p_e, dtype=np.float64), dtype=np.float64)
+
+    def weight(self, whitened_norm: float) -> float:
+        """The kernel's weight of a residual of this many sigmas (iteratively reweighted least squares)."""
+        r, k = whitened_norm, self.k
+        if self.kernel == "huber":
+            return 1.0 if r <= k else k / r
+        return 1.0 / (1.0 + (r / k) ** 2)
 
     def factor(self, m: GpsFix) -> gtsam.CustomFactor:
         if not (np.isfinite(m.sigma) and m.sigma > 0.0):
             raise FactorError(f"GpsFix.sigma must be > 0, got {m.sigma}")
         z = np.asarray(m.p_e, dtype=np.float64).reshape(3).copy()
-        c = self.p_c_a.copy()
+        c = self.lever_arm(m).copy()
         c_hat = hat(c)
 
         def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
@@ -178,15 +197,15 @@ class AlignedGpsFactor(FactorKind[GpsFix]):
 
 @dataclass(frozen=True)
 class AlignmentMeasurement:
-    """T_e_w held near ``T_e_w`` with 6 sigmas (rotation [rad] first)."""
+    """T_e_w held near ``T_e_w`` with a 6x6 information matrix (gtsam's tangent: rotation first)."""
 
     T_e_w: ArrayLike
-    sigmas: ArrayLike
+    information: ArrayLike
 
 
 class AlignmentPrior(FactorKind[AlignmentMeasurement]):
-    """A weak prior on E(0) at the first estimate: keeps the alignment determinate when the window's fixes
-    do not (a dropout, fixes along a line)."""
+    """The prior on E(0): weak at the first estimate, then the summary of the fixes that left the window
+    (``gps_window``)."""
 
     tag: ClassVar[str] = "align_prior"
 
@@ -197,7 +216,9 @@ class AlignmentPrior(FactorKind[AlignmentMeasurement]):
         return (ALIGNMENT_KEY,)
 
     def factor(self, m: AlignmentMeasurement) -> gtsam.PriorFactorPose3:
-        sig = np.asarray(m.sigmas, dtype=np.float64)
+        info = np.asarray(m.information, dtype=np.float64)
         return gtsam.PriorFactorPose3(
-            ALIGNMENT_KEY, pose_to_gtsam(m.T_e_w), gtsam.noiseModel.Diagonal.Sigmas(sig)
+            ALIGNMENT_KEY,
+            pose_to_gtsam(m.T_e_w),
+            gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T)),
         )
