@@ -7,7 +7,7 @@ The sequence is simulated once (``slam-service simulate --vehicle ground --senso
 (``run_sequence``) three ways: mono (visual only, scored after a Sim(3) fit), mono + odometry (metric:
 scored after an SE(3) fit, and the scale a Sim(3) fit still finds), mono + odometry + GPS (scored with no
 alignment: the output is in the fixes' frame, the simulator's world). The EKF of ``make demo``
-(``filters/ground_robot``) fuses the same odometry and fixes, started at the true first pose (which only
+(``filters/ground_robot``, ``demo.ekf_on_sequence``) fuses the same odometry and fixes, started at the true first pose (which only
 favours it), and is scored the same way on the camera (its planar body pose through T_b_c, at z = 0).
 Figures are measured in this run; frames/s of the runs compare only with each other.
 """
@@ -19,15 +19,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from slam_service.demo import ekf_on_sequence
 from slam_service.eval import evaluate
-from slam_service.filters.ground_robot import fuse_odometry_gps
-from slam_service.geometry.lie import se3_inverse
-from slam_service.geometry.rotations import C_z
-from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import parse_tum
-from slam_service.messages import Trajectory
 from slam_service.pipeline.run import run_sequence
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -51,25 +45,6 @@ def simulated(path: Path, duration_s: float, seed: int) -> Path:
     return path
 
 
-def ekf_camera_trajectory(seq_path: Path) -> tuple[Trajectory, Trajectory, int]:
-    """(EKF's camera trajectory, ground truth of the camera, fixes used) on the sequence's odometry and
-    fixes, the EKF started at the true first pose with the demo's P0."""
-    with open_sequence(seq_path) as seq:
-        gt = seq.ground_truth_cam0()
-        assert gt is not None and seq.odometry_noise is not None
-        T_b_c = np.asarray(seq.T_b_c[0])
-        T_w_b0 = gt.poses[0] @ se3_inverse(T_b_c)
-        x0 = np.array([T_w_b0[0, 3], T_w_b0[1, 3], np.arctan2(T_w_b0[1, 0], T_w_b0[0, 0])])
-        n = seq.odometry_noise
-        r = fuse_odometry_gps(
-            seq.odometry(), seq.gps(), x0, np.diag([0.01, 0.01, 0.001]), n.sigma_v, n.sigma_omega
-        )
-    P = np.tile(np.eye(4), (len(r.t_ns), 1, 1))
-    P[:, :3, :3] = C_z(r.ekf[:, 2])
-    P[:, :2, 3] = r.ekf[:, :2]
-    return Trajectory(r.t_ns, P @ T_b_c), gt, r.fixes_used
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=REPO / "data" / "fusion_ground", help="the sequence folder")
@@ -78,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     seq = simulated(args.data, args.duration, args.seed)
-    ekf, gt, n_fixes = ekf_camera_trajectory(seq)
+    ekf, gt, n_fixes = ekf_on_sequence(seq)
     results: dict[str, Any] = {}
     modes = {
         "mono": ({}, "sim3"),

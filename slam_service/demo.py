@@ -7,6 +7,9 @@
 2. The notes' filtering example at full scale: a ground robot drives a waypoint loop under PID control
    (notes 5.1), its wheel odometry and GPS are simulated with noise, an EKF fuses them (notes 4,
    errata 11), and dead reckoning and the EKF are scored against the exact ground truth.
+3. The same sensors in the factor graph: a ground robot with a forward mono camera, wheel odometry and
+   GPS is simulated (a short sequence), run as ``slam-service run --sensor mono --odometry --gps`` runs
+   it, and scored with no alignment in the fixes' frame beside the EKF on the same odometry and fixes.
 """
 
 from __future__ import annotations
@@ -77,6 +80,63 @@ def run_demo(out: Path, seed: int = 0) -> dict:
 SAMPLE = Path(__file__).resolve().parents[1] / "data" / "sample"
 
 
+def ekf_on_sequence(seq_path: Path) -> tuple[Trajectory, Trajectory, int]:
+    """(the EKF's camera trajectory, the camera's ground truth, fixes used): the EKF of part 2 on a
+    sequence's odometry and fixes, started at the true first pose; its planar body pose (z = 0) goes to
+    the camera through the sequence's T_b_c."""
+    from slam_service.io.sequence import open_sequence
+
+    with open_sequence(seq_path) as seq:
+        gt = seq.ground_truth_cam0()
+        if gt is None or seq.odometry_noise is None:
+            raise ValueError(f"{seq_path}: needs ground truth and simulation.json's odometry noise")
+        T_b_c = np.asarray(seq.T_b_c[0])
+        T_w_b0 = gt.poses[0] @ np.linalg.inv(T_b_c)
+        x0 = np.array([T_w_b0[0, 3], T_w_b0[1, 3], np.arctan2(T_w_b0[1, 0], T_w_b0[0, 0])])
+        n = seq.odometry_noise
+        run = fuse_odometry_gps(
+            seq.odometry(), seq.gps(), x0, np.diag([0.01, 0.01, 0.001]), n.sigma_v, n.sigma_omega
+        )
+    body = _planar_trajectory(run.t_ns, run.ekf)
+    return Trajectory(body.t_ns, body.poses @ T_b_c), gt, run.fixes_used
+
+
+def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 15.0) -> dict:
+    """Part 3: simulate the ground robot with camera, odometry and GPS, run the factor graph and the EKF
+    on it and score both with no alignment; returns the summary (also ``out/report.json``)."""
+    from slam_service.pipeline.run import run_sequence
+    from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+    seq = out / "sequence"
+    if not (seq / "rgb.txt").is_file():
+        config = SimulationConfig.model_validate(
+            {
+                "layout": "tum",
+                "sensor": "mono",
+                "vehicle": "ground",
+                "duration_s": duration_s,
+                "seed": seed,
+                "camera": {"width": 376, "height": 240},
+            }
+        )
+        simulate_sequence(config, seq)
+    report = run_sequence(seq, "mono", out / "slam", odometry=True, gps=True)
+    ekf, gt, fixes = ekf_on_sequence(seq)
+    r_ekf = evaluate(ekf, gt, align="none", max_dt_s=0.003, plot_path=out / "ekf.png").to_dict()
+    write_tum(out / "ekf.tum", ekf)
+    summary = {
+        "frames": report["frames_in"],
+        "fps": report["fps"],
+        "graph": report["evaluation"],
+        "ekf": r_ekf,
+        "gps": report["aiding"]["gps"],
+        "odometry": report["aiding"]["odometry"],
+        "ekf_fixes": fixes,
+    }
+    (out / "report.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
 def run_slam_demo(sample: Path, out: Path) -> dict:
     """The sample through a real ``slam-service serve`` subprocess and the upload client."""
     import signal
@@ -145,6 +205,20 @@ def main(argv: list[str] | None = None) -> int:
         a = s[name]["ate"]
         print(f"{name:15s} ATE rmse {a['rmse']:.3f} m  max {a['max']:.3f} m  ({s[name]['matched']} poses)")
     print(f"EKF outputs in {args.out / 'ekf'}/ (trajectories in TUM format, plots, report.json)")
+    f = run_fusion_demo(args.out / "fusion", args.seed)
+    g, e = f["graph"]["ate"], f["ekf"]["ate"]
+    print(
+        f"ground robot, mono camera + wheel odometry + GPS in the factor graph: {f['frames']} frames at "
+        f"{f['fps']:.1f} frames/s, {f['gps']['fixes_used']} fixes, {f['odometry']['intervals_used']} "
+        "odometry intervals"
+    )
+    print(
+        f"factor graph    ATE rmse {g['rmse']:.3f} m  max {g['max']:.3f} m  (no alignment, {f['graph']['matched']} poses)"
+    )
+    print(
+        f"EKF             ATE rmse {e['rmse']:.3f} m  max {e['max']:.3f} m  (no alignment, same odometry and fixes)"
+    )
+    print(f"fusion outputs in {args.out / 'fusion'}/")
     return 0
 
 

@@ -28,3 +28,9 @@ def test_demo_runs_and_reports_measured_accuracy(tmp_path: Path, capsys) -> None
         assert (tmp_path / "slam" / name).stat().st_size > 0
     ekf = json.loads((tmp_path / "ekf" / "report.json").read_text())
     assert ekf["ekf"]["ate"]["rmse"] < ekf["dead_reckoning"]["ate"]["rmse"]
+    fusion = json.loads((tmp_path / "fusion" / "report.json").read_text())
+    g, e = fusion["graph"]["ate"]["rmse"], fusion["ekf"]["ate"]["rmse"]
+    assert f"factor graph    ATE rmse {g:.3f} m" in out and f"EKF             ATE rmse {e:.3f} m" in out
+    assert fusion["graph"]["alignment"] == "none" and fusion["gps"]["aligned"]
+    assert g < 0.3 and e < 0.3  # both in the fixes' frame (unaligned W would be metres off)
+    assert (tmp_path / "fusion" / "slam" / "trajectory.tum").stat().st_size > 0

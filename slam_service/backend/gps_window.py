@@ -62,7 +62,7 @@ def rotation_sigma(q_w: ArrayLike, sigma: float) -> float:
     q = q - q.mean(axis=0)
     info = (np.sum(q * q) * np.eye(3) - q.T @ q) / sigma**2
     w = np.linalg.eigvalsh(info)
-    return float(np.inf if w[0] <= 0.0 else 1.0 / np.sqrt(w[0]))
+    return float(np.inf if w[0] <= 1e-12 * max(w[-1], 0.0) else 1.0 / np.sqrt(w[0]))  # collinear: free
 
 
 class GpsWindow:

@@ -98,3 +98,38 @@ def test_the_world_to_enu_alignment_from_the_simulators_fixes() -> None:
     assert np.sqrt(np.mean(err**2)) < 0.15  # 3-D rms of 0.05 m per axis is 0.087 m
     assert fix_near(fixes, int(t[3]) + 4_000_000, 10_000_000) is fixes[3]
     assert fix_near(fixes, int(t[3]) + 40_000_000, 10_000_000) is None
+
+
+def test_the_aligned_factor_is_gtsams_gps_factor_arm_through_the_alignment() -> None:
+    """With E(0) = T_e_w the residual is R_e_w times GPSFactorArm's on the fix brought into W (so the
+    same whitened norm: isotropic noise), and its Jacobians are the central differences of its error."""
+    from slam_service.backend.factors.gps import ALIGNMENT_KEY, AlignedGpsFactor
+
+    T_b_c = se3_exp(np.array([0.2, -0.1, 0.3, 0.1, 0.05, -0.2]))
+    p_b_a = np.array([0.3, -0.2, 0.5])
+    kind = AlignedGpsFactor(T_b_c, "huber", 1e6, p_b_a)
+    T_w_c = se3_exp(np.array([0.3, -0.4, 1.0, 2.0, 1.0, 0.5]))
+    T_e_w = se3_exp(np.array([0.1, 0.2, 0.7, 5.0, -3.0, 1.0]))
+    m = GpsFix(4, 9, np.array([4.0, -2.0, 5.0]), 0.4)
+    values = gtsam.Values()
+    values.insert(X(4), pose_to_gtsam(T_w_c))
+    values.insert(ALIGNMENT_KEY, pose_to_gtsam(T_e_w))
+    f = kind.factor(m)
+    z_w = se3_inverse(T_e_w)[:3, :3] @ m.p_e + se3_inverse(T_e_w)[:3, 3]
+    arm = gtsam.GPSFactorArm(X(4), z_w, kind.p_c_a, gtsam.noiseModel.Isotropic.Sigma(3, 0.4))
+    np.testing.assert_allclose(
+        f.unwhitenedError(values), T_e_w[:3, :3] @ arm.unwhitenedError(values), atol=1e-12
+    )
+    np.testing.assert_allclose(kind.residual(T_w_c, T_e_w, m), f.unwhitenedError(values), atol=1e-12)
+    J = f.linearize(values).jacobian()[0] * 0.4  # unwhitened
+    h, cols = 1e-6, []
+    for key in (X(4), ALIGNMENT_KEY):
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = h
+            plus, minus = gtsam.Values(values), gtsam.Values(values)
+            plus.update(key, values.atPose3(key).retract(d))
+            minus.update(key, values.atPose3(key).retract(-d))
+            cols.append((f.unwhitenedError(plus) - f.unwhitenedError(minus)) / (2 * h))
+    np.testing.assert_allclose(J, np.stack(cols, axis=1), atol=1e-7)
+    assert kind.keys(m) == (X(4), ALIGNMENT_KEY)

@@ -1,0 +1,89 @@
+"""`slam-service run --odometry --gps` on a simulated ground robot with a forward mono camera (exact
+ground truth): odometry gives mono its metric scale, GPS puts the trajectory in the fixes' frame, and a
+sequence without the samples asked for is a clear error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_service.eval import evaluate
+from slam_service.io.sequence import open_sequence
+from slam_service.io.trajectory_io import read_trajectory
+from slam_service.pipeline.run import run_sequence
+from slam_service.pipeline.slam import PipelineError
+from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+pytestmark = pytest.mark.slow
+SAMPLE = Path(__file__).resolve().parents[2] / "data" / "sample"
+
+
+@pytest.fixture(scope="module")
+def ground_mono(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim_ground") / "seq"
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "tum",
+            "sensor": "mono",
+            "vehicle": "ground",
+            "duration_s": 14.0,
+            "seed": 5,
+            "camera": {"width": 376, "height": 240},
+        }
+    )
+    simulate_sequence(cfg, out)
+    return out
+
+
+def _scored(out: Path, seq: Path, align: str) -> dict:
+    with open_sequence(seq) as s:
+        gt = s.ground_truth_cam0()
+    assert gt is not None
+    return evaluate(read_trajectory(out / "trajectory.tum", "tum"), gt, align=align, max_dt_s=0.003).to_dict()  # type: ignore[arg-type]
+
+
+def test_odometry_gives_mono_its_metric_scale(ground_mono: Path, tmp_path: Path) -> None:
+    report = run_sequence(ground_mono, "mono", tmp_path / "mo", odometry=True)
+    odo = report["aiding"]["odometry"]
+    assert odo["intervals_used"] == report["keyframes"] - 1 and odo["intervals_skipped"] == {}
+    sim3 = _scored(tmp_path / "mo", ground_mono, "sim3")
+    assert abs(sim3["scale"] - 1.0) < 0.02  # metric: a similarity fit finds no scale to correct
+    assert _scored(tmp_path / "mo", ground_mono, "se3")["ate"]["rmse"] < 0.05
+    # without odometry the scale is the frontend's first baseline, not metres
+    visual = run_sequence(ground_mono, "mono", tmp_path / "m")
+    assert abs(_scored(tmp_path / "m", ground_mono, "sim3")["scale"] - 1.0) > 0.1
+    assert visual["keyframes"] > 10
+
+
+def test_gps_puts_the_trajectory_in_the_fixes_frame(ground_mono: Path, tmp_path: Path) -> None:
+    report = run_sequence(ground_mono, "mono", tmp_path / "mog", odometry=True, gps=True)
+    gps = report["aiding"]["gps"]
+    assert gps["aligned"] and gps["fixes_used"] > 30 and gps["fixes_rejected"] <= 2
+    # scored with no alignment at all: the simulator's world is the fixes' frame
+    none = report["evaluation"]
+    assert none["alignment"] == "none" and none["ate"]["rmse"] < 0.3
+    # the frame is the fixes', not W (the first camera's): W's output is metres off
+    w = _scored(tmp_path / "mog", ground_mono, "se3")
+    assert w["ate"]["rmse"] < none["ate"]["rmse"]
+    assert np.linalg.norm(w["translation"]) < 0.5
+    saved = json.loads((tmp_path / "mog" / "report.json").read_text())
+    assert saved["aiding"]["gps"]["T_e_w"] == gps["T_e_w"]
+
+
+def test_a_sequence_without_the_samples_asked_for_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(PipelineError, match=r"--odometry needs wheel-odometry samples .*odometry\.csv"):
+        run_sequence(SAMPLE, "rgbd", tmp_path / "o", odometry=True, max_frames=3)
+    with pytest.raises(PipelineError, match="GPS with a mono camera needs odometry"):
+        run_sequence(SAMPLE, "mono", tmp_path / "g", gps=True, max_frames=3)
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_command_line_names_the_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from slam_service.cli import main
+
+    code = main(["run", str(SAMPLE), "--sensor", "rgbd", "--odometry", "--out", str(tmp_path / "o")])
+    assert code != 0
+    assert "--odometry needs wheel-odometry samples" in capsys.readouterr().err
