@@ -3,13 +3,16 @@
 Run: ``.venv/bin/python -m benchmarks.fusion_ground [--data data/fusion_ground] [--duration 60] [--seed 0]``
 
 The sequence is simulated once (``slam-service simulate --vehicle ground --sensor mono --layout tum``,
-376 x 240 at 20 Hz; odometry 50 Hz, GPS 5 Hz with sigma 0.3 m) and run as ``slam-service run`` runs it
+376 x 240 at 20 Hz, with the sensors of ``make demo``'s ground robot: odometry at 50 Hz with sigmas
+0.1 m/s and 0.1 rad/s, GPS at 1 Hz with sigma 0.5 m) and run as ``slam-service run`` runs it
 (``run_sequence``) three ways: mono (visual only, scored after a Sim(3) fit), mono + odometry (metric:
 scored after an SE(3) fit, and the scale a Sim(3) fit still finds), mono + odometry + GPS (scored with no
 alignment: the output is in the fixes' frame, the simulator's world). The EKF of ``make demo``
 (``filters/ground_robot``, ``demo.ekf_on_sequence``) fuses the same odometry and fixes, started at the true first pose (which only
 favours it), and is scored the same way on the camera (its planar body pose through T_b_c, at z = 0).
-Figures are measured in this run; frames/s of the runs compare only with each other.
+Beside them, a bound no estimate of the absolute frame beats by much: the exact ground truth moved
+rigidly (Umeyama, SE(3)) onto all the fixes, as if the trajectory's shape were perfect and only the
+alignment came from GPS. Figures are measured in this run; frames/s compare only with each other.
 """
 
 from __future__ import annotations
@@ -19,9 +22,15 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from slam_service.demo import ekf_on_sequence
 from slam_service.eval import evaluate
+from slam_service.eval.alignment import umeyama
+from slam_service.geometry.lie import se3_inverse
+from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import parse_tum
+from slam_service.messages import Trajectory
 from slam_service.pipeline.run import run_sequence
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
@@ -39,10 +48,30 @@ def simulated(path: Path, duration_s: float, seed: int) -> Path:
                 "duration_s": duration_s,
                 "seed": seed,
                 "camera": {"width": 376, "height": 240},
+                # the sensors of make demo's ground robot
+                "odometry": {"sigma_v": 0.1, "sigma_omega": 0.1},
+                "gps": {"rate_hz": 1.0, "sigma": 0.5},
             }
         )
         simulate_sequence(config, path)
     return path
+
+
+def rigid_fit_bound(seq_path: Path) -> float:
+    """ATE [m] of the ground truth moved by the SE(3) that fits its antenna positions to all the fixes."""
+    with open_sequence(seq_path) as seq:
+        gt = seq.ground_truth_cam0()
+        assert gt is not None
+        T_c_b = se3_inverse(np.asarray(seq.T_b_c[0]))
+        at = {t: i for i, t in enumerate(gt.t_ns.tolist())}
+        fixes = [f for f in seq.gps() if f.t_ns in at]  # the simulator's fixes fall on ground-truth stamps
+        src = np.array([(gt.poses[at[f.t_ns]] @ T_c_b)[:3, 3] for f in fixes])
+        R, t, _ = umeyama(src, np.array([f.p_w for f in fixes]), with_scale=False)
+        frames = np.array([at[t] for t in seq.frame_t_ns.tolist()])
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, t
+    est = Trajectory(gt.t_ns[frames], A @ gt.poses[frames])
+    return float(evaluate(est, gt, align="none", max_dt_s=0.003).to_dict()["ate"]["rmse"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "data" / "fusion_ground_runs", help="run outputs")
     ap.add_argument("--duration", type=float, default=60.0, help="sequence length [s] when simulating")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--modes", nargs="*", default=None, help="run only these modes (mono, mono+odometry, ...)"
+    )
     args = ap.parse_args(argv)
     seq = simulated(args.data, args.duration, args.seed)
     ekf, gt, n_fixes = ekf_on_sequence(seq)
@@ -61,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         "mono+odometry+gps": ({"odometry": True, "gps": True}, "none"),
     }
     for name, (flags, align) in modes.items():
+        if args.modes is not None and name not in args.modes:
+            continue
         out = args.out / name.replace("+", "_")
         report = run_sequence(seq, "mono", out, observe="thread", **flags)
         est = parse_tum((out / "trajectory.tum").read_text(), str(out / "trajectory.tum"))
@@ -76,19 +110,17 @@ def main(argv: list[str] | None = None) -> int:
         }
     e = evaluate(ekf, gt, align="none", max_dt_s=0.003).to_dict()
     results["ekf"] = {"ate_rmse_m": e["ate"]["rmse"], "alignment": "none", "fixes_used": n_fixes}
+    results["rigid fit bound"] = {"ate_rmse_m": rigid_fit_bound(seq), "alignment": "none"}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    fused, ekf_ate = results["mono+odometry+gps"]["ate_rmse_m"], results["ekf"]["ate_rmse_m"]
-    print(f"sequence {seq} ({results['mono']['frames']} frames)")
+    print(f"sequence {seq}")
     for name, r in results.items():
         extra = f"  {r['fps']:.1f} frames/s" if "fps" in r else ""
         if name == "mono+odometry":
             extra += f"  scale error {abs(r['sim3_scale'] - 1.0) * 100:.2f} %"
         print(f"{name:18s} ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}){extra}")
-    print(
-        f"factor graph / EKF ATE {fused / ekf_ate:.2f} (target <= 0.5); fused frames/s / visual "
-        f"{results['mono+odometry+gps']['fps'] / results['mono']['fps']:.2f}"
-    )
+    if "mono+odometry+gps" in results:
+        print(f"factor graph / EKF ATE {results['mono+odometry+gps']['ate_rmse_m'] / e['ate']['rmse']:.2f}")
     return 0
 
 

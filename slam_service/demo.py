@@ -117,6 +117,9 @@ def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 15.0) -> dict:
                 "duration_s": duration_s,
                 "seed": seed,
                 "camera": {"width": 376, "height": 240},
+                # the sensors of part 2's robot (the notes' filtering example)
+                "odometry": {"sigma_v": 0.1, "sigma_omega": 0.1},
+                "gps": {"rate_hz": 1.0, "sigma": 0.5},
             }
         )
         simulate_sequence(config, seq)
