@@ -1,10 +1,11 @@
 """Ground robot with a forward mono camera, wheel odometry and GPS: the factor graph against the EKF.
 
-Run: ``.venv/bin/python -m benchmarks.fusion_ground [--data data/fusion_ground] [--duration 60] [--seed 0]``
+Run: ``.venv/bin/python -m benchmarks.fusion_ground [--seeds 0 1 2 3 4] [--duration 20] [--sensors default]``
 
-The sequence is simulated once (``slam-service simulate --vehicle ground --sensor mono --layout tum``,
-376 x 240 at 20 Hz, with the sensors of ``make demo``'s ground robot: odometry at 50 Hz with sigmas
-0.1 m/s and 0.1 rad/s, GPS at 1 Hz with sigma 0.5 m) and run as ``slam-service run`` runs it
+Each seed's sequence is simulated once (``slam-service simulate --vehicle ground --sensor mono --layout
+tum``, 376 x 240 at 20 Hz; ``--sensors default``: the simulator's odometry at 50 Hz with sigmas 0.02 m/s
+and 0.01 rad/s and GPS at 5 Hz with sigma 0.3 m; ``demo``: those of ``make demo``'s EKF robot, 0.1 m/s,
+0.1 rad/s, 1 Hz, 0.5 m) and run as ``slam-service run`` runs it
 (``run_sequence``) three ways: mono (visual only, scored after a Sim(3) fit), mono + odometry (metric:
 scored after an SE(3) fit, and the scale a Sim(3) fit still finds), mono + odometry + GPS (scored with no
 alignment: the output is in the fixes' frame, the simulator's world). The EKF of ``make demo``
@@ -37,7 +38,14 @@ from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 REPO = Path(__file__).resolve().parents[1]
 
 
-def simulated(path: Path, duration_s: float, seed: int) -> Path:
+# the sensors: the simulator's defaults, or those of make demo's EKF robot (the notes' example)
+SENSORS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "demo": {"odometry": {"sigma_v": 0.1, "sigma_omega": 0.1}, "gps": {"rate_hz": 1.0, "sigma": 0.5}},
+}
+
+
+def simulated(path: Path, duration_s: float, seed: int, sensors: str) -> Path:
     """The benchmark's sequence at ``path`` (simulated when absent)."""
     if not (path / "rgb.txt").is_file():
         config = SimulationConfig.model_validate(
@@ -48,9 +56,7 @@ def simulated(path: Path, duration_s: float, seed: int) -> Path:
                 "duration_s": duration_s,
                 "seed": seed,
                 "camera": {"width": 376, "height": 240},
-                # the sensors of make demo's ground robot
-                "odometry": {"sigma_v": 0.1, "sigma_omega": 0.1},
-                "gps": {"rate_hz": 1.0, "sigma": 0.5},
+                **SENSORS[sensors],
             }
         )
         simulate_sequence(config, path)
@@ -74,28 +80,20 @@ def rigid_fit_bound(seq_path: Path) -> float:
     return float(evaluate(est, gt, align="none", max_dt_s=0.003).to_dict()["ate"]["rmse"])
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=REPO / "data" / "fusion_ground", help="the sequence folder")
-    ap.add_argument("--out", type=Path, default=REPO / "data" / "fusion_ground_runs", help="run outputs")
-    ap.add_argument("--duration", type=float, default=60.0, help="sequence length [s] when simulating")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument(
-        "--modes", nargs="*", default=None, help="run only these modes (mono, mono+odometry, ...)"
-    )
-    args = ap.parse_args(argv)
-    seq = simulated(args.data, args.duration, args.seed)
+MODES: dict[str, tuple[dict[str, bool], str]] = {
+    "mono": ({}, "sim3"),
+    "mono+odometry": ({"odometry": True}, "se3"),
+    "mono+odometry+gps": ({"odometry": True, "gps": True}, "none"),
+}
+
+
+def bench_sequence(seq: Path, out_dir: Path, modes: list[str]) -> dict[str, Any]:
+    """Every mode of ``modes``, the EKF and the bound on one sequence (module docstring)."""
     ekf, gt, n_fixes = ekf_on_sequence(seq)
     results: dict[str, Any] = {}
-    modes = {
-        "mono": ({}, "sim3"),
-        "mono+odometry": ({"odometry": True}, "se3"),
-        "mono+odometry+gps": ({"odometry": True, "gps": True}, "none"),
-    }
-    for name, (flags, align) in modes.items():
-        if args.modes is not None and name not in args.modes:
-            continue
-        out = args.out / name.replace("+", "_")
+    for name in modes:
+        flags, align = MODES[name]
+        out = out_dir / name.replace("+", "_")
         report = run_sequence(seq, "mono", out, observe="thread", **flags)
         est = parse_tum((out / "trajectory.tum").read_text(), str(out / "trajectory.tum"))
         ev = evaluate(est, gt, align=align, max_dt_s=0.003).to_dict()  # type: ignore[arg-type]
@@ -111,16 +109,40 @@ def main(argv: list[str] | None = None) -> int:
     e = evaluate(ekf, gt, align="none", max_dt_s=0.003).to_dict()
     results["ekf"] = {"ate_rmse_m": e["ate"]["rmse"], "alignment": "none", "fixes_used": n_fixes}
     results["rigid fit bound"] = {"ate_rmse_m": rigid_fit_bound(seq), "alignment": "none"}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=2))
-    print(f"sequence {seq}")
-    for name, r in results.items():
-        extra = f"  {r['fps']:.1f} frames/s" if "fps" in r else ""
-        if name == "mono+odometry":
-            extra += f"  scale error {abs(r['sim3_scale'] - 1.0) * 100:.2f} %"
-        print(f"{name:18s} ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}){extra}")
-    if "mono+odometry+gps" in results:
-        print(f"factor graph / EKF ATE {results['mono+odometry+gps']['ate_rmse_m'] / e['ate']['rmse']:.2f}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--data", type=Path, default=REPO / "data" / "fusion_ground", help="sequences (one per seed)"
+    )
+    ap.add_argument("--out", type=Path, default=REPO / "data" / "fusion_ground_runs", help="run outputs")
+    ap.add_argument("--duration", type=float, default=20.0, help="sequence length [s] when simulating")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--sensors", choices=sorted(SENSORS), default="default")
+    ap.add_argument("--modes", nargs="*", choices=list(MODES), default=list(MODES))
+    args = ap.parse_args(argv)
+    ratios = []
+    for seed in args.seeds:
+        name = f"{args.sensors}_{args.duration:g}s_seed{seed}"
+        seq = simulated(args.data / name, args.duration, seed, args.sensors)
+        results = bench_sequence(seq, args.out / name, args.modes)
+        print(f"sequence {seq}")
+        for mode, r in results.items():
+            extra = f"  {r['fps']:.1f} frames/s" if "fps" in r else ""
+            if mode == "mono+odometry":
+                extra += f"  scale error {abs(r['sim3_scale'] - 1.0) * 100:.2f} %"
+            print(f"  {mode:18s} ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}){extra}")
+        if "mono+odometry+gps" in results:
+            ratios.append(results["mono+odometry+gps"]["ate_rmse_m"] / results["ekf"]["ate_rmse_m"])
+            print(f"  factor graph / EKF ATE {ratios[-1]:.2f}")
+    if ratios:
+        print(
+            f"factor graph / EKF ATE over {len(ratios)} seeds: mean {np.mean(ratios):.2f}, max {np.max(ratios):.2f}"
+        )
     return 0
 
 

@@ -101,7 +101,7 @@ def ekf_on_sequence(seq_path: Path) -> tuple[Trajectory, Trajectory, int]:
     return Trajectory(body.t_ns, body.poses @ T_b_c), gt, run.fixes_used
 
 
-def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 15.0) -> dict:
+def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 20.0) -> dict:
     """Part 3: simulate the ground robot with camera, odometry and GPS, run the factor graph and the EKF
     on it and score both with no alignment; returns the summary (also ``out/report.json``)."""
     from slam_service.pipeline.run import run_sequence
@@ -117,10 +117,7 @@ def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 15.0) -> dict:
                 "duration_s": duration_s,
                 "seed": seed,
                 "camera": {"width": 376, "height": 240},
-                # the sensors of part 2's robot (the notes' filtering example)
-                "odometry": {"sigma_v": 0.1, "sigma_omega": 0.1},
-                "gps": {"rate_hz": 1.0, "sigma": 0.5},
-            }
+            }  # the simulator's sensors: odometry 50 Hz (0.02 m/s, 0.01 rad/s), GPS 5 Hz (0.3 m)
         )
         simulate_sequence(config, seq)
     report = run_sequence(seq, "mono", out / "slam", odometry=True, gps=True)
