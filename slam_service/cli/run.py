@@ -109,6 +109,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     for warning in report["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
+    aiding = report.get("aiding") or {}
+    if "odometry" in aiding:
+        o = aiding["odometry"]
+        print(
+            f"odometry: {o['intervals_used']} intervals used, {sum(o['intervals_skipped'].values())} without samples"
+        )
+    if "gps" in aiding:
+        g = aiding["gps"]
+        state = "outputs in the fixes' frame" if g["aligned"] else "not aligned: outputs in the map's frame"
+        print(
+            f"GPS: {g['fixes_used']}/{g['fixes_received']} fixes used, {g['fixes_rejected']} rejected; {state}"
+        )
     ev = report.get("evaluation")
     if ev:
         print(f"ATE rmse {ev['ate']['rmse']:.4f} m ({ev['alignment']}, {ev['matched']} poses)")

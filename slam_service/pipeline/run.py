@@ -281,9 +281,9 @@ def run_sequence(
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
             align: Literal["none", "se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
-            if gps:
+            if gps and report["aiding"]["gps"]["aligned"]:
                 align = "none"  # the trajectory is in the fixes' frame, as the ground truth of a simulation
-            elif odometry:
+            elif odometry or gps:
                 align = "se3"  # metric
             ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")
             report["evaluation"] = ev.to_dict()

@@ -87,3 +87,39 @@ def test_the_command_line_names_the_missing_file(tmp_path: Path, capsys: pytest.
     code = main(["run", str(SAMPLE), "--sensor", "rgbd", "--odometry", "--out", str(tmp_path / "o")])
     assert code != 0
     assert "--odometry needs wheel-odometry samples" in capsys.readouterr().err
+
+
+def test_the_stream_carries_odometry_and_gps_only_when_asked() -> None:
+    from slam_service.geometry.camera import CameraModel
+    from slam_service.io.sequence import Sequence
+    from slam_service.messages import Frame, GpsSample, ImageRef, OdometrySample
+    from slam_service.pipeline.run import sensor_stream
+
+    frames = [Frame(t, i, ImageRef(f"{i}.png", lambda: b"")) for i, t in enumerate((100, 200))]
+    seq = Sequence(
+        "s",
+        "tum",
+        [CameraModel(10, 10, 5.0, 5.0, 5.0, 5.0)],
+        [np.eye(4)],
+        frames,
+        odometry_t_ns=np.array([50, 100, 150, 250]),
+        odometry_v=np.ones(4),
+        odometry_omega=np.zeros(4),
+        gps_t_ns=np.array([100, 180]),
+        gps_p_w=np.zeros((2, 3)),
+        gps_sigma=np.ones(2),
+    )
+    assert [type(x).__name__ for x in sensor_stream(seq, frames)] == ["Frame", "Frame"]
+    kinds = [(type(x).__name__, x.t_ns) for x in sensor_stream(seq, frames, odometry=True, gps=True)]
+    assert kinds == [
+        ("OdometrySample", 50),
+        ("OdometrySample", 100),
+        ("GpsSample", 100),  # at equal times odometry, GPS, then the frame (Sequence.measurements)
+        ("Frame", 100),
+        ("OdometrySample", 150),
+        ("GpsSample", 180),
+        ("Frame", 200),
+    ]
+    assert all(
+        isinstance(x, OdometrySample | GpsSample | Frame) for x in sensor_stream(seq, frames, True, True)
+    )
