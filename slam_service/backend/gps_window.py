@@ -18,11 +18,13 @@ Why the alignment is a variable of the window and the map stays in W: as with gr
 the map's W is the first keyframe's camera and every pose of the run lives in it (the tracker's map, its
 frames recorded relative to keyframes, the window's anchors); moving W into E means moving all of them in
 one step. The fixes need E only in their own factor, so E(0) is one more variable, which every fix keeps
-correcting: the anchored keyframes hold W where vision and odometry left it, and the drift of W against
-E goes into E(0). The output in E is the map in W through the latest estimate of E(0) (``T_out_w``), which every fix
-improves; the map's W drifts slowly (the fixes in the window pull its poses too, and the anchors carry
-that on), so one transform for all keyframes beats exporting each with the alignment of its own time,
-which would carry the first estimates (a few fixes) into the output.
+correcting, and the map is exported through it: the output in E is the map in W through the latest
+estimate of E(0) (``T_out_w``). One transform for all keyframes, not each keyframe's with the alignment
+of its own time: the early estimates rest on a few fixes, and a metric map's W drifts slowly (the fixes
+in the window pull its poses too, and the anchors carry that on); the commit that chose it has the
+figures. The limit of the design: the anchors hold the past where it left the window, so the fixes
+correct the drift of W only through the window and E(0), not along the whole trajectory (a global pose
+graph over all keyframes and fixes would).
 """
 
 from __future__ import annotations
