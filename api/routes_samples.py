@@ -149,7 +149,10 @@ async def ingest(
         state.store.append_samples, session_id, stream, columns.t_ns, columns.values
     )
     state.counters.batch(stream, result.appended, result.duplicates)
-    unused = unused_samples_reason(record.sensor, stream)
+    aiding = record.setup.get("aiding") or {}
+    unused = unused_samples_reason(
+        record.sensor, stream, odometry=bool(aiding.get("odometry")), gps=bool(aiding.get("gps"))
+    )
     return SampleBatchAck(
         session_id=session_id,
         stream=stream,

@@ -119,6 +119,7 @@ from api.schemas.samples import (
 )
 from api.schemas.sessions import (
     MAX_LISTED_REJECTED,
+    Aiding,
     Camera,
     Depth,
     Distortion,
@@ -148,6 +149,7 @@ __all__ = [
     "MAX_YAW_RATE_RAD_S",
     "RIGID_TOL",
     "SAMPLE_COLUMNS",
+    "Aiding",
     "ApiKey",
     "ApiKeyCreate",
     "ApiKeyCreated",

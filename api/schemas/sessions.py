@@ -165,6 +165,15 @@ class Depth(RequestModel):
     )
 
 
+class Aiding(RequestModel):
+    """Aiding sensors fused beside the cameras, in any mode (``POST .../odometry``, ``.../gps``): wheel odometry
+    between keyframes (it makes mono metric), GPS fixes on keyframe poses (the trajectory is then in the fixes'
+    frame once aligned). Off by default: their samples are stored either way."""
+
+    odometry: bool = Field(False, description="fuse the session's wheel odometry (forward speed, yaw rate)")
+    gps: bool = Field(False, description="fuse the session's GPS fixes (mono needs odometry too)")
+
+
 class SessionCreate(RequestModel):
     """Body of ``POST /v1/sessions``: the sensor setup of a live session."""
 
@@ -177,6 +186,7 @@ class SessionCreate(RequestModel):
     )
     imu: Imu | None = Field(None, description="IMU noise: required exactly when the sensor is *-inertial")
     depth: Depth | None = Field(None, description="depth encoding: required exactly when the sensor is rgbd")
+    aiding: Aiding = Field(default_factory=Aiding, description="wheel odometry and GPS to fuse (any sensor)")
     config: dict[str, Any] | None = Field(
         None,
         description="pipeline configuration overrides (the slam_service.config tree, as in config.yaml); "
@@ -200,6 +210,11 @@ class SessionCreate(RequestModel):
             )
         if self.sensor == "rgbd" and self.depth is None:
             raise SchemaError("sensor 'rgbd' needs 'depth' (its scale in depth values per metre)")
+        if self.aiding.gps and self.sensor.startswith("mono") and not self.aiding.odometry:
+            raise SchemaError(
+                f"aiding.gps with sensor {self.sensor!r} needs aiding.odometry too: a mono map must be metric "
+                "to be aligned to the fixes"
+            )
         if self.sensor != "rgbd" and self.depth is not None:
             raise SchemaError(f"'depth' is only for the rgbd sensor, not {self.sensor!r}")
         for i, cam in enumerate(self.cameras):

@@ -228,14 +228,16 @@ def fuses_imu(sensor: str) -> bool:
     return sensor in FUSED_IMU_SENSORS
 
 
-def unused_samples_reason(sensor: SensorKind, stream: SampleStreamName) -> str | None:
+def unused_samples_reason(
+    sensor: SensorKind, stream: SampleStreamName, *, odometry: bool = False, gps: bool = False
+) -> str | None:
     """Why the pipeline of a ``sensor`` session does not use a sample ``stream``, or None when it does.
 
     Samples are stored either way (all-or-nothing, in order), so a client can send them before the
     pipeline reads them; the API says so in each batch's acknowledgement. Every stored stream reaches the
     pipeline in time order with the frames (DESIGN.md, "Sensor fusion"); the IMU of a sensor in
-    :data:`FUSED_IMU_SENSORS` is fused, odometry and GPS reach the keyframes (``KeyframeMsg.samples``)
-    but no backend factor reads them yet."""
+    :data:`FUSED_IMU_SENSORS` is fused; odometry and GPS are fused when the setup's ``aiding`` says so
+    (``odometry``, ``gps``)."""
     what = _STREAM_NAMES[stream]
     if stream == "imu":
         if fuses_imu(sensor):
@@ -249,10 +251,9 @@ def unused_samples_reason(sensor: SensorKind, stream: SampleStreamName) -> str |
             f"the pipeline fuses no IMU for sensor {sensor!r} yet (it runs {_visual_mode(sensor)} tracking; "
             f"only {', '.join(sorted(FUSED_IMU_SENSORS))} fuses it): the {what} are stored, not used"
         )
-    return (
-        f"the backend has no factor for {what} yet (sensor {sensor!r} runs {_visual_mode(sensor)} "
-        f"tracking): they are stored and reach the keyframes, not the estimate"
-    )
+    if (stream == "odometry" and odometry) or (stream == "gps" and gps):
+        return None
+    return f"the session's setup does not fuse {what} (aiding.{stream} is false): they are stored, not used"
 
 
 def _visual_mode(sensor: str) -> Literal["mono", "stereo", "rgbd"]:
@@ -328,6 +329,8 @@ class SessionSetup:
     depth_scale: float = 1000.0
     depth_invalid: tuple[float, ...] = (0.0,)
     imu: ImuSetup | None = None  # None: the configuration's ImuConfig noise (the API requires it)
+    odometry: bool = False  # fuse wheel odometry (setup.aiding.odometry)
+    gps: bool = False  # fuse GPS fixes (setup.aiding.gps)
 
     def __post_init__(self) -> None:
         if self.sensor not in get_args(SensorKind):
@@ -374,6 +377,13 @@ class SessionSetup:
             raise EngineError("setup.depth is missing (sensor 'rgbd' needs its scale)")
         invalid = depth.get("invalid", [0])
         imu = doc.get("imu")
+        aiding = doc.get("aiding") or {}
+        if not isinstance(aiding, Mapping):
+            raise EngineError("setup.aiding must be an object with 'odometry' and 'gps'")
+        flags = {k: aiding.get(k, False) for k in ("odometry", "gps")}
+        for k, v in flags.items():
+            if not isinstance(v, bool):
+                raise EngineError(f"setup.aiding.{k} must be true or false, got {v!r}")
         return cls(
             sensor=sensor,
             cameras=tuple(c for c, _ in parsed),
@@ -382,6 +392,8 @@ class SessionSetup:
             depth_invalid=tuple(_number(v, f"setup.depth.invalid[{i}]") for i, v in enumerate(invalid))
             or (0.0,),
             imu=None if imu is None else ImuSetup.from_document(imu),
+            odometry=flags["odometry"],
+            gps=flags["gps"],
         )
 
     def to_document(self) -> dict[str, Any]:
@@ -394,4 +406,6 @@ class SessionSetup:
             doc["depth"] = {"scale": self.depth_scale, "invalid": [int(v) for v in self.depth_invalid]}
         if self.imu is not None:
             doc["imu"] = self.imu.to_document()
+        if self.odometry or self.gps:
+            doc["aiding"] = {"odometry": self.odometry, "gps": self.gps}
         return doc

@@ -285,4 +285,28 @@ def test_unused_sample_streams_say_why() -> None:
     for sensor in ("mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"):
         for stream in ("odometry", "gps"):
             why = str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
-            assert "the backend has no factor for" in why and "reach the keyframes, not the estimate" in why
+            assert f"aiding.{stream} is false" in why and "stored, not used" in why
+            assert unused_samples_reason(sensor, stream, **{stream: True}) is None  # type: ignore[arg-type]
+            other = "gps" if stream == "odometry" else "odometry"
+            assert unused_samples_reason(sensor, stream, **{other: True}) is not None  # type: ignore[arg-type]
+
+
+def test_aiding_in_the_setup_document() -> None:
+    doc = {
+        "sensor": "mono",
+        "cameras": [
+            {
+                "model": "pinhole",
+                "width": 64,
+                "height": 48,
+                "intrinsics": {"fu": 50, "fv": 50, "cu": 32, "cv": 24},
+            }
+        ],
+    }
+    assert (SessionSetup.from_document(doc).odometry, SessionSetup.from_document(doc).gps) == (False, False)
+    aided = SessionSetup.from_document({**doc, "aiding": {"odometry": True, "gps": True}})
+    assert (aided.odometry, aided.gps) == (True, True)
+    assert SessionSetup.from_document(aided.to_document()).to_document() == aided.to_document()
+    assert "aiding" not in SessionSetup.from_document(doc).to_document()
+    with pytest.raises(EngineError, match=r"setup\.aiding\.gps must be true or false, got 'yes'"):
+        SessionSetup.from_document({**doc, "aiding": {"gps": "yes"}})

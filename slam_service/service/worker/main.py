@@ -80,7 +80,9 @@ def open_session(conn: Connection, request: OpenRequest) -> ChildSession:
     if setup.inertial and setup.imu is not None:
         config = config.with_imu_noise(setup.imu.noise)  # as `slam-service run` takes imu0/sensor.yaml's
     try:
-        pipeline = SlamPipeline(sensor_setup, config, inertial=setup.inertial)
+        pipeline = SlamPipeline(
+            sensor_setup, config, inertial=setup.inertial, odometry=setup.odometry, gps=setup.gps
+        )
     except PipelineError as e:
         raise EngineError(f"session {request.session_id!r}: {e}") from None
     return ChildSession(conn, request, pipeline)
