@@ -458,6 +458,16 @@ class ImuConfig(_Strict):
     init_time_s: float = Field(
         1.0, gt=0.0, description="vision only until the keyframes span this [s]; then the IMU is initialised"
     )
+    mono_init_time_s: float = Field(
+        2.0,
+        gt=0.0,
+        description="mono: vision only until the keyframes span this [s] (the scale needs more motion)",
+    )
+    refine_at_s: tuple[float, ...] = Field(
+        (5.0, 15.0),
+        description="the initialisation is estimated again once the keyframes since the first span each "
+        "of these [s] (ORB-SLAM3's refinements); mono rescales the map by it",
+    )
     init_min_keyframes: int = Field(
         10, ge=3, description="... and number at least this (ORB-SLAM3's InitializeIMU: 10)"
     )
@@ -478,6 +488,12 @@ class ImuConfig(_Strict):
         gt=0.0,
         description="an initialisation whose gravity tilt has a larger marginal sigma [deg] fails (too "
         "little rotation to tell accelerometer bias from tilt)",
+    )
+    init_max_scale_sigma: float = Field(
+        0.01,
+        gt=0.0,
+        description="mono: an initialisation whose log-scale has a larger marginal sigma (the scale's "
+        "relative sigma) fails (too little acceleration to measure the scale)",
     )
     init_max_accel_bias: float = Field(
         0.5, gt=0.0, description="an initialisation estimating a larger accelerometer bias [m/s^2] fails"

@@ -44,7 +44,8 @@ _TILT_SIGMA = 1e3
 @dataclass(frozen=True)
 class InertialInit:
     """The initialisation's estimate: R_w_g (gravity g_w = R_w_g (0, 0, -|g|)), each keyframe's body
-    velocity v_w (K, 3), the bias (accelerometer, gyroscope), LM's final error and whether it passed."""
+    velocity v_w (K, 3), the bias (accelerometer, gyroscope), LM's final error and whether it passed;
+    mono (``inertial_scale``): the scale s that takes the map's units to metres and its relative sigma."""
 
     R_w_g: FloatArray
     g_w: FloatArray
@@ -56,6 +57,8 @@ class InertialInit:
     tilt_sigma_deg: float
     ok: bool
     reason: str
+    scale: float = 1.0
+    scale_sigma: float = 0.0
 
 
 def gravity_rotation(dir_g_w: ArrayLike) -> FloatArray:
