@@ -463,6 +463,9 @@ class ImuConfig(_Strict):
         gt=0.0,
         description="mono: vision only until the keyframes span this [s] (the scale needs more motion)",
     )
+    mono_init_min_keyframes: int = Field(
+        5, ge=3, description="mono: ... and number at least this (a mono map's keyframes come ~0.5 s apart)"
+    )
     refine_at_s: tuple[float, ...] = Field(
         (5.0, 15.0),
         description="the initialisation is estimated again once the keyframes since the first span each "

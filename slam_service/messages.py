@@ -173,3 +173,6 @@ class BackendUpdate:
     removed_landmark_ids: IntArray  # landmarks dropped as outliers (reprojection error over threshold)
     update_ms: float
     status: str = "ok"  # or a short reason when GTSAM raised and the update was recovered
+    # mono-inertial: the backend scaled its map by this about W's origin (map units to metres) before
+    # this update; the frontend scales what it holds first, then applies the update
+    scale: float = 1.0

@@ -9,6 +9,14 @@ previous keyframe, the oldest a prior on its velocity and bias; each new keyfram
 When keyframes leave, the window's new oldest keyframe is anchored in velocity and bias too
 (``Window.anchor_oldest``).
 
+Mono (``estimate_scale``): the estimate also measures the map's unit in metres (``inertial_scale``), over
+the keyframes after the last gap (the map's reference view may be seconds before the others), once they
+span ``mono_init_time_s`` and number ``mono_init_min_keyframes``; the backend then scales its map by it
+and rebuilds the smoother (``rescale``). Refined as ORB-SLAM3 does, once the keyframes since then span
+each of ``refine_at_s``: the estimate again over all of them at their current poses (their IMU samples
+are kept until then), gravity, velocities and bias taken from it and the map scaled by its scale.
+Stereo and RGB-D have no separate refinement: gravity and biases are variables of the window.
+
 Why gravity is a variable of the window, G = R_w_g (the rotation of a z-up gravity frame into W), and
 the map is not rotated to be gravity-aligned: the map's W is the first keyframe's camera, as in the
 visual modes, and every pose of the run is held in it (the tracker's map and the frames it recorded
@@ -51,6 +59,7 @@ from slam_service.backend.factors.imu import (
 from slam_service.backend.factors.kind import FactorError
 from slam_service.backend.graph import Batch
 from slam_service.backend.inertial_init import InertialInit, initialise_inertial
+from slam_service.backend.inertial_scale import initialise_inertial_scaled
 from slam_service.config import ImuConfig
 from slam_service.geometry.lie import se3_inverse
 from slam_service.messages import ImuSample, TimedSample
@@ -61,10 +70,18 @@ FloatArray = NDArray[np.float64]
 class InertialWindow:
     """IMU samples, the initialisation, and the inertial variables and factors of the window."""
 
-    def __init__(self, builder: FactorBuilder, config: ImuConfig, T_b_c: ArrayLike) -> None:
+    def __init__(
+        self, builder: FactorBuilder, config: ImuConfig, T_b_c: ArrayLike, estimate_scale: bool = False
+    ) -> None:
+        """``estimate_scale``: a mono map, whose unit the initialisation measures (``inertial_scale``) and
+        the backend then takes to metres (``rescale``)."""
         if builder.imu_kind is None:
             raise ValueError("InertialWindow: the factor builder has no IMU kind (no T_b_c)")
         self.builder, self.config = builder, config
+        self.estimate_scale = estimate_scale
+        self.refinements: list[dict[str, Any]] = []  # the accepted refinements, as in the report
+        self._refine_at = sorted(config.refine_at_s)  # still to come [s since _t0_ns]
+        self._t0_ns = 0  # mono: the first keyframe of the initialisation's span
         self.kind = ImuFactor(T_b_c, gravity_key=GRAVITY_KEY)
         self.params = imu_params(config)  # gtsam's z-up G: gravity enters through R_w_g
         self.gravity_kind = GravityPrior()
@@ -119,11 +136,26 @@ class InertialWindow:
         """Whether to try the initialisation at keyframe time ``t_ns``."""
         if self.active or not self.kf_t_ns:
             return False
+        if self.estimate_scale:
+            # mono: the span counts from the first keyframe after the last gap (``_since_last_gap``)
+            kfs = self._since_last_gap(list(self.kf_t_ns))
+            t0 = self._t0_ns = self.kf_t_ns[kfs[0]]
+            return len(kfs) >= self.config.mono_init_min_keyframes and t_ns >= max(
+                t0 + int(self.config.mono_init_time_s * 1e9), self._next_attempt_ns or 0
+            )
         if len(self.kf_t_ns) < self.config.init_min_keyframes:
             return False
         if self._next_attempt_ns is None:
             self._next_attempt_ns = next(iter(self.kf_t_ns.values())) + int(self.config.init_time_s * 1e9)
         return t_ns >= self._next_attempt_ns
+
+    def refine_due(self, t_ns: int) -> bool:
+        """Whether to estimate the initialisation again (mono: scale, gravity, velocities, bias over every
+        keyframe since the initialisation's first) at keyframe time ``t_ns``: once they span each of
+        ``refine_at_s``."""
+        if not (self.active and self.estimate_scale and self._refine_at):
+            return False
+        return (t_ns - self._t0_ns) * 1e-9 >= self._refine_at[0]
 
     @property
     def keep_from_ns(self) -> int | None:
@@ -131,6 +163,8 @@ class InertialWindow:
         if not self.kf_t_ns:
             return None
         t_new = next(reversed(self.kf_t_ns.values()))
+        if self.active and self.estimate_scale and self._refine_at:
+            return self._t0_ns  # the refinements use every keyframe since the initialisation's first
         return t_new if self.active else t_new - int(self.config.init_span_s * 1e9)
 
     def _estimate(
@@ -142,6 +176,8 @@ class InertialWindow:
         t_new = max(self.kf_t_ns[k] for k in window_kfs)
         t_from = min(t_new - int(span_s * 1e9), min(self.kf_t_ns[k] for k in window_kfs))
         kfs = [k for k, t in self.kf_t_ns.items() if t >= t_from and k in T_w_c]
+        if self.estimate_scale:
+            kfs = self._since_last_gap(kfs)
         attempt: dict[str, Any] = {"t_ns": t_new, "kf": kfs[-1], "keyframes": len(kfs)}
         self.attempts.append(attempt)
         ts = [self.kf_t_ns[k] for k in kfs]
@@ -159,8 +195,10 @@ class InertialWindow:
         except FactorError as e:
             attempt.update(ok=False, reason=str(e))
             return None
-        T_w_b = np.stack([T_w_c[k] @ self.T_c_b for k in kfs])
-        res = initialise_inertial(ts, T_w_b, pims, c)
+        if self.estimate_scale:
+            res = initialise_inertial_scaled(ts, np.stack([T_w_c[k] for k in kfs]), self.T_c_b, pims, c)
+        else:
+            res = initialise_inertial(ts, np.stack([T_w_c[k] @ self.T_c_b for k in kfs]), pims, c)
         attempt.update(
             ok=res.ok,
             reason=res.reason,
@@ -171,10 +209,19 @@ class InertialWindow:
             error=res.error,
             tilt_sigma_deg=res.tilt_sigma_deg,
         )
+        if self.estimate_scale:
+            attempt.update(scale=res.scale, scale_sigma=res.scale_sigma)
         if not res.ok:
             return None
         self._v_init = dict(zip(kfs, res.v_w, strict=True))
         return res
+
+    def _since_last_gap(self, kfs: list[int]) -> list[int]:
+        """The keyframes after the last gap over ``max_interval_s`` (a mono map's first keyframe is often
+        its reference view, seconds before the second one while the camera gains parallax)."""
+        ts = np.array([self.kf_t_ns[k] for k in kfs], dtype=np.int64)
+        gaps = np.flatnonzero(np.diff(ts) * 1e-9 > self.config.max_interval_s)
+        return kfs[int(gaps[-1]) + 1 :] if gaps.size else kfs
 
     def initialise(self, window_kfs: list[int], T_w_c: dict[int, FloatArray]) -> Batch | None:
         """Try the inertial-only estimate (``_estimate`` over ``init_span_s``); on success the batch that
@@ -186,6 +233,38 @@ class InertialWindow:
             self._next_attempt_ns = t_new + int(c.init_retry_s * 1e9)
             return None
         return self.start(res, window_kfs, self._v_init)
+
+    def refine(self, window_kfs: list[int], T_w_c: dict[int, FloatArray]) -> InertialInit | None:
+        """The refinement due (``refine_due``): the estimate over every keyframe since the first at their
+        current poses; on success gravity, the window's velocities and biases take it (the caller rescales
+        the map by its scale), else None (tried again at the next keyframe)."""
+        t_new = max(self.kf_t_ns[k] for k in window_kfs)
+        res = self._estimate(window_kfs, T_w_c, (t_new - self._t0_ns) * 1e-9)
+        self.attempts[-1]["refinement"] = self._refine_at[0]
+        if res is None:
+            return None
+        self._refine_at.pop(0)
+        self.refinements.append(dict(self.attempts[-1]))
+        self.R_w_g = res.R_w_g.copy()
+        tilt = np.radians(max(res.tilt_sigma_deg, self.config.gravity_prior_sigma_deg))
+        self.gravity_prior = GravityMeasurement(res.R_w_g.copy(), float(tilt), 1e-6)
+        bias = gtsam.imuBias.ConstantBias(res.accel_bias, res.gyro_bias)
+        for k in self.velocity:
+            if k in self._v_init:
+                self.velocity[k], self.bias[k] = self._v_init[k].copy(), bias
+        c = self.config
+        for k, (vm, _) in list(self.priors.items()):
+            self.priors[k] = (
+                VelocityMeasurement(k, self.velocity[k].copy(), vm.sigma),
+                BiasMeasurement(
+                    k,
+                    bias.accelerometer(),
+                    bias.gyroscope(),
+                    c.prior_accel_bias_sigma,
+                    c.prior_gyro_bias_sigma,
+                ),
+            )
+        return res
 
     def start(self, res: InertialInit, window_kfs: list[int], v_w: dict[int, FloatArray]) -> Batch:
         """Switch the IMU on with the estimate ``res``: the batch of the window's V (at ``v_w``, by
@@ -337,7 +416,11 @@ class InertialWindow:
     def report(self) -> dict[str, Any]:
         """When the IMU was initialised, its gravity and biases, the attempts, and the latest bias."""
         out: dict[str, Any] = {"initialised": self.active, "attempts": self.attempts}
+        if self.estimate_scale:
+            out["refinements"] = self.refinements
         if self.init is not None:
+            if self.estimate_scale:
+                out.update(init_scale=self.init.scale, init_scale_sigma=self.init.scale_sigma)
             out.update(
                 init_t_ns=self.init_t_ns,
                 init_kf=self.init_kf,

@@ -17,7 +17,8 @@ keyframe, landmark and observation of the run.
 
 Inertial rigs (``T_b_c`` given): vision only until the IMU is initialised, then each keyframe also has
 V(k), B(k) and the IMU factor from the previous keyframe (``inertial``); a visual rig builds exactly the
-graph it did before.
+graph it did before. Mono-inertial: the initialisation measures the map's scale, the map is scaled to
+metres and the smoother rebuilt (``rescale``); the update says by how much (``BackendUpdate.scale``).
 
 Why a window with anchors, not marginalisation (gtsam's ``IncrementalFixedLagSmoother``)? Its ordering
 eliminates a leaving keyframe first, and iSAM2's default ordering puts the keys of new factors last: both
@@ -44,6 +45,7 @@ from slam_service.backend.inertial import InertialWindow
 from slam_service.backend.isam import Isam
 from slam_service.backend.landmark_policy import OutlierPolicy, admissions
 from slam_service.backend.recovery import Recovery
+from slam_service.backend.rescale import rescale_map
 from slam_service.backend.validation import BackendError, check_keyframe
 from slam_service.backend.window import Window
 from slam_service.config import BackendConfig
@@ -73,7 +75,10 @@ class VisualBackend:
         self.builder = FactorBuilder(rig, c, T_b_c)
         self.global_map = GlobalMap()
         self.window = Window(self.window_lag, c.lag_unit == "keyframes", mono=rig.kind == "mono")
-        self.inertial = InertialWindow(self.builder, c.imu, T_b_c) if T_b_c is not None else None
+        mono = rig.kind == "mono"
+        self.inertial = (
+            InertialWindow(self.builder, c.imu, T_b_c, estimate_scale=mono) if T_b_c is not None else None
+        )
         self.window.inertial = self.inertial
         self.priors = GraphPriors()
         self.isam = Isam(
@@ -85,6 +90,7 @@ class VisualBackend:
         self.outlier_policy = OutlierPolicy(self.builder, c)
         self.recovery = Recovery(self.isam, self.window, self.global_map, self.priors, self.builder, c)
         self._last_t_ns: int | None = None
+        self._scale = 1.0  # the map's scaling in this update (mono-inertial: map units to metres)
 
     @property
     def window_lag(self) -> float:
@@ -157,6 +163,10 @@ class VisualBackend:
     def _initialise_inertial(self, t_ns: int, removed: list[int]) -> list[str]:
         """Vision only until due: then the inertial-only estimate, and its variables and factors enter."""
         ine = self.inertial
+        if ine is not None and ine.refine_due(t_ns):
+            poses = {k: kf.T_w_c for k, kf in self.global_map.keyframes.items() if k in ine.kf_t_ns}
+            res = ine.refine(list(self.window.keyframes), poses)
+            return [] if res is None else [self._rescale(res.scale, removed)]
         if ine is None or not ine.due(t_ns):
             return []
         poses = {k: kf.T_w_c for k, kf in self.global_map.keyframes.items() if k in ine.kf_t_ns}
@@ -164,7 +174,24 @@ class VisualBackend:
         batch = ine.initialise(kfs, poses)
         if batch is None:
             return []
+        if ine.estimate_scale and ine.init is not None:
+            # the batch is in metres, the smoother in map units: rebuilt from the scaled map instead
+            return [self._rescale(ine.init.scale, removed)]
         return [self._commit(batch, self.config.iterations_per_keyframe, removed)]
+
+    def _rescale(self, s: float, removed: list[int]) -> str:
+        """Mono-inertial: the map scaled by ``s`` (``rescale``), the smoother rebuilt from it with the IMU."""
+        assert self.inertial is not None
+        rescale_map(s, self.global_map, self.window, self.priors)
+        self._scale *= s
+        try:
+            self.recovery.rebuild(poses_only=False)
+            status = "ok"
+        except RuntimeError as e:
+            status = self.recovery.recover(e, removed)
+        self.global_map.set_estimate(*self.isam.estimate())
+        self.inertial.set_estimate(self.isam.values)
+        return status
 
     def inertial_report(self) -> dict[str, object] | None:
         """The IMU's initialisation (when, gravity, biases, attempts) and latest bias; None if visual."""
@@ -200,7 +227,12 @@ class VisualBackend:
         if kf == w.first_kf:
             # The first keyframe is the world frame: a tight prior on it fixes the gauge.
             self._add_pose_prior(batch, kf, T_guess, self.builder.gauge_sigmas)
-        elif self.rig.kind == "mono" and self.priors.scale is None and w.first_kf is not None:
+        elif (
+            self.rig.kind == "mono"
+            and self.priors.scale is None
+            and w.first_kf is not None
+            and (self.inertial is None or not self.inertial.active)  # the IMU holds the scale
+        ):
             # Mono: the images fix the map only up to scale; keep the frontend's scale as the length of the
             # first baseline (between the first keyframe and the first one that moved away from it).
             first = w.first_kf
@@ -322,7 +354,12 @@ class VisualBackend:
             removed_landmark_ids=np.array(removed, dtype=np.int64),
             update_ms=(time.perf_counter() - t_start) * 1e3,
             status="; ".join(s for s in statuses if s != "ok") or "ok",
+            scale=self._take_scale(),
         )
+
+    def _take_scale(self) -> float:
+        s, self._scale = self._scale, 1.0
+        return s
 
     # --- queries ---------------------------------------------------------------------------------------------
 

@@ -23,7 +23,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         type=Path,
         help="sequence folder (symbolic links inside it are followed) or .zip/.tar/.tar.gz archive",
     )
-    p.add_argument("--sensor", choices=["mono", "stereo", "rgbd", "stereo-inertial"], required=True)
+    p.add_argument(
+        "--sensor",
+        choices=["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial", "rgbd-inertial"],
+        required=True,
+    )
     p.add_argument("--format", choices=["auto", "tum", "euroc", "kitti"], default="auto")
     p.add_argument("--camera", type=Path, default=None, help="camera.yaml for sequences without calibration")
     p.add_argument("--config", type=Path, default=None, help="pipeline configuration (YAML)")

@@ -110,6 +110,14 @@ class LocalMap:
         ids = ids[(ids >= 0) & (ids < self._n)]
         self.alive[ids] = False
 
+    def rescale(self, s: float) -> None:
+        """Every landmark and keyframe position times ``s`` (BackendUpdate.scale: a mono-inertial map taken
+        to metres, DESIGN.md "Sensor fusion")."""
+        self.p_w[: self._n] *= s
+        for kf in self.keyframes.values():
+            kf.T_w_c = kf.T_w_c.copy()
+            kf.T_w_c[:3, 3] *= s
+
     def apply_update(self, update: BackendUpdate) -> None:
         """Copy the backend's optimised keyframe poses and landmark positions in; drop its outliers."""
         for kf_id, T in zip(update.kf_ids.tolist(), update.T_w_c, strict=True):

@@ -44,7 +44,7 @@ from slam_service.frontend.initial_map import (
 from slam_service.frontend.initialization import InitStatus, initialize_two_view
 from slam_service.frontend.local_map import KeyframeRecord
 from slam_service.frontend.matching import track_klt
-from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
+from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult, scaled_translation
 from slam_service.frontend.tracks import Tracks, features_at, free_features, median_depth, predict_pixels
 from slam_service.frontend.two_view_scores import median_ray_angle_deg
 from slam_service.geometry.camera import CameraModel
@@ -109,6 +109,17 @@ class MonoTracker(Tracker):
                 self._lost_frames = 0
         self._prev_image = obs.image
         return res
+
+    def rescale(self, s: float) -> None:
+        """As :meth:`Tracker.rescale`, with the depths and poses a monocular tracker keeps besides."""
+        super().rescale(s)
+        self._ref_T_w_c = scaled_translation(self._ref_T_w_c, s)
+        self._median_depth *= s
+        if self._reinit_speed is not None:
+            self._reinit_speed *= s
+        if self._anchor is not None:
+            seq, T, vel = self._anchor
+            self._anchor = (seq, scaled_translation(T, s), scaled_translation(vel, s))
 
     # --- initialisation -------------------------------------------------------------------------------
 

@@ -68,6 +68,13 @@ class TrackingResult:
     recovered_frames: tuple[tuple[int, int, int, FloatArray], ...] = ()
 
 
+def scaled_translation(T: FloatArray, s: float) -> FloatArray:
+    """A copy of the pose or motion T with its translation times s."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, 3] *= s
+    return out
+
+
 def hamming_rows(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> NDArray[np.int64]:
     """Hamming distance between corresponding rows (..., D) of two uint8 descriptor arrays."""
     if a.shape[-1] % 8 == 0:
@@ -144,6 +151,16 @@ class Tracker:
             kf = self.map.keyframes.get(self._last_kf.kf_id)
             if kf is not None:
                 self._last_T_w_c = kf.T_w_c @ self._last_T_kf_c
+
+    def rescale(self, s: float) -> None:
+        """The backend scaled its map by ``s`` (``BackendUpdate.scale``): so do the local map and the poses
+        and motion the tracker keeps; called before that update is applied."""
+        self.map.rescale(s)
+        # new arrays: a TrackingResult of this frame may hold the old ones
+        if self._last_T_w_c is not None:
+            self._last_T_w_c = scaled_translation(self._last_T_w_c, s)
+        self._velocity = scaled_translation(self._velocity, s)
+        self._last_T_kf_c = scaled_translation(self._last_T_kf_c, s)
 
     # --- steps --------------------------------------------------------------------------------------
 

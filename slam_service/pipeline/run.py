@@ -7,7 +7,8 @@ DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
-                     stereo-inertial: when the IMU was initialised, its gravity and biases
+                     inertial sensors: when the IMU was initialised, its gravity and biases (mono: and
+                     the map's scale, with each refinement)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
 The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
@@ -23,7 +24,7 @@ import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import yaml
@@ -38,36 +39,35 @@ from slam_service.messages import Frame, TimedSample
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
+    SensorMode,
     SensorSetup,
     SlamPipeline,
 )
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
-RunSensor = Literal["mono", "stereo", "rgbd", "stereo-inertial"]
+RunSensor = Literal["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial", "rgbd-inertial"]
 
 
 def sensor_setup(seq: Sequence, sensor: RunSensor) -> SensorSetup:
-    """Check that the sequence has what the sensor needs and describe its cameras (stereo-inertial: the
-    stereo cameras; the IMU goes to the backend)."""
-    if sensor == "stereo-inertial":
+    """Check that the sequence has what the sensor needs and describe its cameras (an inertial sensor: its
+    visual rig's cameras; the IMU goes to the backend)."""
+    if sensor.endswith("-inertial"):
         if len(seq.imu_t_ns) == 0:
-            raise PipelineError(
-                f"{seq.name}: --sensor stereo-inertial needs IMU samples; the sequence has none"
-            )
-        sensor = "stereo"
-    if sensor == "stereo" and len(seq.cameras) < 2:
+            raise PipelineError(f"{seq.name}: --sensor {sensor} needs IMU samples; the sequence has none")
+    mode = cast(SensorMode, sensor.removesuffix("-inertial"))
+    if mode == "stereo" and len(seq.cameras) < 2:
         raise PipelineError(
             f"{seq.name}: --sensor stereo needs two cameras; the sequence has {len(seq.cameras)}"
         )
-    if sensor == "rgbd":
+    if mode == "rgbd":
         if not seq.frame_list or seq.frame_list[0].depth is None:
             raise PipelineError(f"{seq.name}: --sensor rgbd needs depth images; the sequence has none")
         if seq.depth_scale is None:
             raise PipelineError(f"{seq.name}: --sensor rgbd needs depth_scale in camera.yaml")
-    n = 2 if sensor == "stereo" else 1
+    n = 2 if mode == "stereo" else 1
     return SensorSetup(
-        mode=sensor,
+        mode=mode,
         cameras=tuple(seq.cameras[:n]),
         T_b_c=tuple(np.asarray(T) for T in seq.T_b_c[:n]),
         depth_scale=float(seq.depth_scale or 1000.0),
@@ -178,7 +178,7 @@ def run_sequence(
     t_start = time.perf_counter()
     with open_sequence(path, format=format, camera=Path(camera) if camera else None) as seq:
         setup = sensor_setup(seq, sensor)
-        inertial = sensor == "stereo-inertial"
+        inertial = sensor.endswith("-inertial")
         if inertial:
             cfg = imu_config(cfg, seq)
         pipeline = SlamPipeline(setup, cfg, inertial=inertial)

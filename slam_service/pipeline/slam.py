@@ -10,8 +10,10 @@ The pipeline records each tracked frame relative to its reference keyframe, so t
 of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
 camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
 
-Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
-observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it.
+Inertial (``inertial=True``, any rig): the backend fuses the keyframes' IMU samples; its extrinsic is the
+observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Mono: when
+the IMU gives the map its metric scale, the backend's update says by how much it scaled the map
+(``BackendUpdate.scale``), and the tracker and the frame records scale theirs before taking it.
 """
 
 from __future__ import annotations
@@ -126,8 +128,6 @@ class SlamPipeline:
             self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
         )
         T_b_c = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0) if inertial else None
-        if inertial and self.rig.kind != "stereo":
-            raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
         self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
@@ -210,10 +210,14 @@ class SlamPipeline:
         t0 = time.perf_counter()
         res = self.tracker.track(obs)
         t0 = self._timed("track", t0)
+        scale = 1.0
         if res.keyframe is not None:
             for msg in (*res.earlier_keyframes, res.keyframe):
                 update = self.backend.add_keyframe(self._with_samples(msg))
                 self.stats.backend_status[update.status] += 1
+                if update.scale != 1.0:
+                    scale *= update.scale
+                    self.tracker.rescale(update.scale)
                 self.tracker.apply_update(update)
                 self.stats.keyframes += 1
             self._timed("backend", t0)
@@ -223,6 +227,10 @@ class SlamPipeline:
         if res.state != "lost":
             self.stats.frames_tracked += 1
             self.records.append(FrameRecord(res.seq, res.t_ns, res.ref_kf_id, res.T_kf_c.copy(), res.state))
+        if scale != 1.0:
+            # the records, this frame's among them, were tracked in the old unit
+            for r in self.records:
+                r.T_kf_c[:3, 3] *= scale
         self.stats.losses = self.tracker.losses
         self.stats.segments = self.tracker.segments
         return res
