@@ -17,11 +17,11 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from slam_service.config import PipelineConfig
 from slam_service.io.sequence import open_sequence
-from slam_service.pipeline.run import run_sequence
+from slam_service.pipeline.run import RunSensor, run_sequence
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,7 +32,7 @@ SHARED = REPO.parent / "shared" / "data"
 class Case:
     name: str
     path: Path
-    sensor: Literal["mono", "stereo", "rgbd", "stereo-inertial"]
+    sensor: RunSensor
     target: str
     make: str = ""
 
@@ -56,6 +56,13 @@ def cases(data: Path) -> list[Case]:
             data / "euroc_v102_rendered",
             "stereo-inertial",
             "<= 0.012 m SE(3), >= 25 fps",
+            "PYTHON=.venv/bin/python ../shared/tools/render_euroc_v102.sh data/euroc_v102_rendered",
+        ),
+        Case(
+            "euroc_v102_rendered mono-inertial",
+            data / "euroc_v102_rendered",
+            "mono-inertial",
+            "<= 0.030 m SE(3), scale error <= 1 %, initialised within 3 s, >= 25 fps",
             "PYTHON=.venv/bin/python ../shared/tools/render_euroc_v102.sh data/euroc_v102_rendered",
         ),
         Case(

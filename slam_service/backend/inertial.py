@@ -418,9 +418,15 @@ class InertialWindow:
         out: dict[str, Any] = {"initialised": self.active, "attempts": self.attempts}
         if self.estimate_scale:
             out["refinements"] = self.refinements
-        if self.init is not None:
+        if self.init is not None and self.init_t_ns is not None:
+            out["init_after_s"] = (self.init_t_ns - next(iter(self.kf_t_ns.values()))) * 1e-9
             if self.estimate_scale:
-                out.update(init_scale=self.init.scale, init_scale_sigma=self.init.scale_sigma)
+                out.update(
+                    init_scale=self.init.scale,
+                    init_scale_sigma=self.init.scale_sigma,
+                    # since the first keyframe after the last gap: the map's start (``_since_last_gap``)
+                    init_after_map_start_s=(self.init_t_ns - self._t0_ns) * 1e-9,
+                )
             out.update(
                 init_t_ns=self.init_t_ns,
                 init_kf=self.init_kf,

@@ -238,5 +238,9 @@ def run_sequence(
             align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
             ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")
             report["evaluation"] = ev.to_dict()
+            if sensor == "mono-inertial":
+                # how metric the IMU made it: the scale of the best Sim(3) fit (1 when exact)
+                sim3 = evaluate(pipeline.trajectory(), gt, align="sim3")
+                report["evaluation"]["sim3_scale"] = float(sim3.alignment.s)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
     return report

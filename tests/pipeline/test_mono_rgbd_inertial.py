@@ -72,6 +72,10 @@ def test_mono_inertial_report_says_when_scale_and_refinements(sim_mono: Path, tm
     ine = r["inertial"]
     assert r["sensor"] == "mono-inertial" and ine["initialised"]
     assert r["evaluation"]["alignment"] == "se3"  # metric: scored without a scale fit
+    assert r["evaluation"]["sim3_scale"] == pytest.approx(1.0, abs=0.02)
+    assert (
+        2.0 <= ine["init_after_map_start_s"] <= 3.0 and ine["init_after_s"] >= ine["init_after_map_start_s"]
+    )
     assert set(ine) >= {
         "init_t_ns",
         "init_scale",
