@@ -142,3 +142,27 @@ def test_rebuild_brings_back_the_window_inertial_part(run: _Run) -> None:
     for k in kfs:
         assert b.values.exists(V(k)) and b.values.exists(B(k))
     assert b.values.exists(GRAVITY_KEY)
+
+
+def test_mono_initialisation_waits_for_the_keyframes_after_the_last_gap() -> None:
+    """A mono map's reference keyframe comes seconds before the others: the span and the count start
+    after that gap (``mono_init_time_s``, ``mono_init_min_keyframes``), and the refinements count from
+    there too."""
+    c = CONFIG.imu
+    ine = InertialWindow(BUILDER, c, T_B_C, estimate_scale=True)
+    ine.record(0, T0, ())
+    t_start = T0 + 7_000_000_000  # 7 s later (over max_interval_s): the map's second keyframe
+    step = 400_000_000
+    k, t = 1, t_start
+    due_at = None
+    while t <= t_start + 4_000_000_000:
+        ine.record(k, t, ())
+        if due_at is None and ine.due(t):
+            due_at = (k, t)
+        k, t = k + 1, t + step
+    assert due_at is not None
+    kf, t_due = due_at
+    # the first keyframe time at or after 2 s since the map's start, with >= 5 keyframes since then
+    assert t_due == t_start + 5 * step and kf >= c.mono_init_min_keyframes
+    assert ine._since_last_gap(list(ine.kf_t_ns))[0] == 1
+    assert not ine.refine_due(t_start + 6 * step)  # not initialised: nothing to refine
