@@ -37,8 +37,8 @@ from slam_service.geometry.lie import hat, so3_exp
 FloatArray = NDArray[np.float64]
 
 # The rotation about gravity is unobservable: held at its guess, 1e-6 rad; the two tilts are free.
-_YAW_SIGMA = 1e-6
-_TILT_SIGMA = 1e3
+YAW_SIGMA = 1e-6
+TILT_SIGMA = 1e3
 
 
 @dataclass(frozen=True)
@@ -151,7 +151,7 @@ def initialise_inertial(
         )
     )
     # gtsam's Rot3 prior error is Logmap(R0^-1 R): its z is the rotation about G's z, i.e. about gravity.
-    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([_TILT_SIGMA, _TILT_SIGMA, _YAW_SIGMA]))
+    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([TILT_SIGMA, TILT_SIGMA, YAW_SIGMA]))
     graph.add(gtsam.PriorFactorRot3(G(0), gtsam.Rot3(R0), yaw))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)

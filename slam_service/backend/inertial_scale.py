@@ -25,8 +25,8 @@ from gtsam.symbol_shorthand import B, G, S, V
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.inertial_init import (
-    _TILT_SIGMA,
-    _YAW_SIGMA,
+    TILT_SIGMA,
+    YAW_SIGMA,
     InertialInit,
     gravity_rotation,
     tilt_sigma_deg,
@@ -165,7 +165,7 @@ def initialise_inertial_scaled(
         )
     )
     # the rotation about gravity is unobservable: held at the guess (inertial_init)
-    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([_TILT_SIGMA, _TILT_SIGMA, _YAW_SIGMA]))
+    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([TILT_SIGMA, TILT_SIGMA, YAW_SIGMA]))
     graph.add(gtsam.PriorFactorRot3(G(0), gtsam.Rot3(R0), yaw))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
