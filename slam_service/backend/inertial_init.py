@@ -37,14 +37,15 @@ from slam_service.geometry.lie import hat, so3_exp
 FloatArray = NDArray[np.float64]
 
 # The rotation about gravity is unobservable: held at its guess, 1e-6 rad; the two tilts are free.
-_YAW_SIGMA = 1e-6
-_TILT_SIGMA = 1e3
+YAW_SIGMA = 1e-6
+TILT_SIGMA = 1e3
 
 
 @dataclass(frozen=True)
 class InertialInit:
     """The initialisation's estimate: R_w_g (gravity g_w = R_w_g (0, 0, -|g|)), each keyframe's body
-    velocity v_w (K, 3), the bias (accelerometer, gyroscope), LM's final error and whether it passed."""
+    velocity v_w (K, 3), the bias (accelerometer, gyroscope), LM's final error and whether it passed;
+    mono (``inertial_scale``): the scale s that takes the map's units to metres and its relative sigma."""
 
     R_w_g: FloatArray
     g_w: FloatArray
@@ -56,6 +57,8 @@ class InertialInit:
     tilt_sigma_deg: float
     ok: bool
     reason: str
+    scale: float = 1.0
+    scale_sigma: float = 0.0
 
 
 def gravity_rotation(dir_g_w: ArrayLike) -> FloatArray:
@@ -148,7 +151,7 @@ def initialise_inertial(
         )
     )
     # gtsam's Rot3 prior error is Logmap(R0^-1 R): its z is the rotation about G's z, i.e. about gravity.
-    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([_TILT_SIGMA, _TILT_SIGMA, _YAW_SIGMA]))
+    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([TILT_SIGMA, TILT_SIGMA, YAW_SIGMA]))
     graph.add(gtsam.PriorFactorRot3(G(0), gtsam.Rot3(R0), yaw))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
