@@ -212,7 +212,7 @@ SampleStreamName = Literal["imu", "odometry", "gps"]
 
 SAMPLE_STREAMS: Final[tuple[SampleStreamName, ...]] = ("imu", "odometry", "gps")
 
-FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"stereo-inertial"})
+FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"mono-inertial", "stereo-inertial"})
 """The sensors whose pipeline fuses the IMU (``SlamPipeline(inertial=True)``): the one place that says so;
 the other inertial sensors run their visual mode and store their IMU samples."""
 

@@ -401,25 +401,19 @@ def test_a_body_over_the_byte_limit_is_413_before_it_is_parsed(
     [
         (MONO, "imu", imu_rows(1)[0], "sensor 'mono' has no IMU in its setup"),
         (
-            {"sensor": "mono-inertial", "cameras": [{**CAMERA, "T_b_c": IDENTITY}], "imu": IMU_NOISE},
-            "imu",
-            imu_rows(1)[0],
-            "the pipeline fuses no IMU for sensor 'mono-inertial' yet (it runs mono tracking",
-        ),
-        (
             MONO,
             "odometry",
             {"t": 1.0, "v": 1.0, "omega": 0.1},
-            "the backend has no factor for wheel odometry",
+            "the session's setup does not fuse wheel odometry (aiding.odometry is false)",
         ),
         (
             MONO,
             "gps",
             {"t": 1.0, "p_w": [1.0, 2.0, 3.0], "sigma": 1.0},
-            "the backend has no factor for GPS fixes yet",
+            "the session's setup does not fuse GPS fixes (aiding.gps is false)",
         ),
     ],
-    ids=["imu to mono", "imu to mono-inertial", "odometry", "gps"],
+    ids=["imu to mono", "odometry", "gps"],
 )
 def test_samples_a_session_does_not_use_are_acknowledged_as_unused(
     http: httpx.Client, setup: dict[str, Any], stream: str, sample: dict[str, Any], needle: str

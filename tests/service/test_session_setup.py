@@ -137,7 +137,7 @@ def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> N
     doc = _stereo_doc() | {"sensor": "stereo-inertial", "imu": IMU_DOC}
     setup = SessionSetup.from_document(doc)
     assert setup.pipeline_mode == "stereo" and setup.inertial and setup.warnings == ()
-    assert FUSED_IMU_SENSORS == {"stereo-inertial"} and fuses_imu("stereo-inertial")
+    assert FUSED_IMU_SENSORS == {"mono-inertial", "stereo-inertial"} and fuses_imu("stereo-inertial")
     assert setup.imu is not None and setup.imu.noise == {k: v for k, v in IMU_DOC.items() if k != "rate_hz"}
     assert setup.imu.time_offset_ns == 0
     back = SessionSetup.from_document(json.loads(json.dumps(setup.to_document())))
@@ -145,8 +145,7 @@ def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> N
     mono = SessionSetup.from_document(
         {"sensor": "mono-inertial", "cameras": doc["cameras"][:1], "imu": IMU_DOC}
     )
-    assert mono.pipeline_mode == "mono" and not mono.inertial
-    assert len(mono.warnings) == 1 and "fuses no IMU for it yet; it runs mono only" in mono.warnings[0]
+    assert mono.pipeline_mode == "mono" and mono.inertial and mono.warnings == ()
     # the API's schema takes the same block, with the same values (time_offset_s defaults to 0)
     try:
         from api.schemas import SessionCreate
@@ -279,9 +278,7 @@ def test_real_calibrations_invert_and_huge_coefficients_do_not() -> None:
 def test_unused_sample_streams_say_why() -> None:
     assert "sensor 'rgbd' has no IMU in its setup" in str(unused_samples_reason("rgbd", "imu"))
     assert unused_samples_reason("stereo-inertial", "imu") is None  # fused
-    mono = str(unused_samples_reason("mono-inertial", "imu"))
-    assert "fuses no IMU for sensor 'mono-inertial' yet (it runs mono tracking" in mono
-    assert "stored, not used" in mono
+    assert unused_samples_reason("mono-inertial", "imu") is None  # fused: the IMU gives it metric scale
     for sensor in ("mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"):
         for stream in ("odometry", "gps"):
             why = str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
