@@ -100,7 +100,14 @@ _BODY_DOC: Final = {
                         },
                         "sensor": {
                             "type": "string",
-                            "enum": ["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"],
+                            "enum": [
+                                "mono",
+                                "stereo",
+                                "rgbd",
+                                "mono-inertial",
+                                "stereo-inertial",
+                                "rgbd-inertial",
+                            ],
                             "description": "which streams of the sequence to use",
                         },
                         "format": {

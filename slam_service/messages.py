@@ -21,7 +21,7 @@ from slam_service.geometry.camera import CameraModel
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-SensorKind = Literal["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"]
+SensorKind = Literal["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial", "rgbd-inertial"]
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ FRAME_PARTS: Final[dict[str, tuple[str, ...]]] = {
     "stereo": ("image", "right"),
     "stereo-inertial": ("image", "right"),
     "rgbd": ("image", "depth"),
+    "rgbd-inertial": ("image", "depth"),
 }
 
 

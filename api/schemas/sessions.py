@@ -177,7 +177,9 @@ class Aiding(RequestModel):
 class SessionCreate(RequestModel):
     """Body of ``POST /v1/sessions``: the sensor setup of a live session."""
 
-    sensor: SensorKind = Field(description="mono | stereo | rgbd | mono-inertial | stereo-inertial")
+    sensor: SensorKind = Field(
+        description="mono | stereo | rgbd | mono-inertial | stereo-inertial | rgbd-inertial"
+    )
     name: str | None = Field(None, min_length=1, max_length=200, description="a label for people; not unique")
     cameras: list[Camera] = Field(
         min_length=1,
@@ -205,18 +207,17 @@ class SessionCreate(RequestModel):
         if inertial and self.imu is None:
             raise SchemaError(f"sensor {self.sensor!r} needs 'imu' (noise densities and random walks)")
         if not inertial and self.imu is not None:
-            raise SchemaError(
-                f"'imu' is only for mono-inertial / stereo-inertial sensors, not {self.sensor!r}"
-            )
-        if self.sensor == "rgbd" and self.depth is None:
-            raise SchemaError("sensor 'rgbd' needs 'depth' (its scale in depth values per metre)")
+            raise SchemaError(f"'imu' is only for the *-inertial sensors, not {self.sensor!r}")
+        rgbd = self.sensor.startswith("rgbd")
+        if rgbd and self.depth is None:
+            raise SchemaError(f"sensor {self.sensor!r} needs 'depth' (its scale in depth values per metre)")
         if self.aiding.gps and self.sensor.startswith("mono") and not self.aiding.odometry:
             raise SchemaError(
                 f"aiding.gps with sensor {self.sensor!r} needs aiding.odometry too: a mono map must be metric "
                 "to be aligned to the fixes"
             )
-        if self.sensor != "rgbd" and self.depth is not None:
-            raise SchemaError(f"'depth' is only for the rgbd sensor, not {self.sensor!r}")
+        if not rgbd and self.depth is not None:
+            raise SchemaError(f"'depth' is only for the rgbd sensors, not {self.sensor!r}")
         for i, cam in enumerate(self.cameras):
             if cam.T_b_c is None and (inertial or i > 0):
                 why = (

@@ -21,7 +21,9 @@ def _add_upload(sub: argparse._SubParsersAction) -> None:
     p.add_argument("sequence", type=Path, help="sequence folder or .zip/.tar/.tar.gz archive")
     p.add_argument("--server", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000")
     p.add_argument(
-        "--sensor", choices=["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"], required=True
+        "--sensor",
+        choices=["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial", "rgbd-inertial"],
+        required=True,
     )
     p.add_argument("--format", choices=["auto", "tum", "euroc", "kitti"], default="auto")
     p.add_argument("--camera", type=Path, default=None, help="camera.yaml for sequences without calibration")

@@ -61,6 +61,7 @@ SENSOR_PARTS: Final[Mapping[str, frozenset[str]]] = {
     "stereo": frozenset({"image", "right"}),
     "stereo-inertial": frozenset({"image", "right"}),
     "rgbd": frozenset({"image", "depth"}),
+    "rgbd-inertial": frozenset({"image", "depth"}),
 }
 assert set(SENSOR_PARTS) == set(get_args(SensorKind))
 

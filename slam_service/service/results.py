@@ -118,7 +118,7 @@ def trajectory_text(traj: Trajectory, fmt: TextFormat, name: str) -> str:
 # ----------------------------------------------------------------------------------------------- map
 def rgb_of(points: MapPoints, sensor: str) -> NDArray[np.uint8] | None:
     """RGB colours (N, 3) of RGB-D landmarks (the pipeline samples BGR images), None for other sensors."""
-    if sensor != "rgbd":
+    if not sensor.startswith("rgbd"):
         return None
     return np.ascontiguousarray(np.asarray(points.colour, dtype=np.uint8).reshape(-1, 3)[:, ::-1])
 

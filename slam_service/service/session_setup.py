@@ -212,7 +212,7 @@ SampleStreamName = Literal["imu", "odometry", "gps"]
 
 SAMPLE_STREAMS: Final[tuple[SampleStreamName, ...]] = ("imu", "odometry", "gps")
 
-FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"mono-inertial", "stereo-inertial"})
+FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"mono-inertial", "stereo-inertial", "rgbd-inertial"})
 """The sensors whose pipeline fuses the IMU (``SlamPipeline(inertial=True)``): the one place that says so;
 the other inertial sensors run their visual mode and store their IMU samples."""
 
@@ -244,7 +244,7 @@ def unused_samples_reason(
             return None
         if not sensor.endswith("-inertial"):
             return (
-                f"sensor {sensor!r} has no IMU in its setup (only mono-inertial / stereo-inertial sessions "
+                f"sensor {sensor!r} has no IMU in its setup (only the *-inertial sessions "
                 f"declare one): the {what} are stored, not used"
             )
         return (
@@ -257,7 +257,7 @@ def unused_samples_reason(
 
 
 def _visual_mode(sensor: str) -> Literal["mono", "stereo", "rgbd"]:
-    return "stereo" if sensor.startswith("stereo") else "rgbd" if sensor == "rgbd" else "mono"
+    return "stereo" if sensor.startswith("stereo") else "rgbd" if sensor.startswith("rgbd") else "mono"
 
 
 @dataclass(frozen=True)
@@ -373,8 +373,8 @@ class SessionSetup:
             raise EngineError("setup.cameras must be a non-empty list")
         parsed = [camera_from_document(c, f"setup.cameras[{i}]") for i, c in enumerate(cams)]
         depth = doc.get("depth") or {}
-        if sensor == "rgbd" and not depth:
-            raise EngineError("setup.depth is missing (sensor 'rgbd' needs its scale)")
+        if str(sensor).startswith("rgbd") and not depth:
+            raise EngineError(f"setup.depth is missing (sensor {sensor!r} needs its scale)")
         invalid = depth.get("invalid", [0])
         imu = doc.get("imu")
         aiding = doc.get("aiding") or {}
@@ -402,7 +402,7 @@ class SessionSetup:
             "sensor": self.sensor,
             "cameras": [camera_to_document(c, T) for c, T in zip(self.cameras, self.T_b_c, strict=True)],
         }
-        if self.sensor == "rgbd":
+        if self.sensor.startswith("rgbd"):
             doc["depth"] = {"scale": self.depth_scale, "invalid": [int(v) for v in self.depth_invalid]}
         if self.imu is not None:
             doc["imu"] = self.imu.to_document()

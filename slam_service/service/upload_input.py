@@ -37,12 +37,15 @@ def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
         "name": seq.name[:200] or None,
         "cameras": [camera_to_document(seq.cameras[i], np.asarray(seq.T_b_c[i])) for i in range(n)],
     }
-    if sensor == "rgbd":
+    if sensor.startswith("rgbd"):
         if first is not None and first.depth is None:
-            raise UploadError(INVALID_ARGUMENT, "sensor 'rgbd' needs depth images; the sequence has none")
+            raise UploadError(
+                INVALID_ARGUMENT, f"sensor {sensor!r} needs depth images; the sequence has none"
+            )
         if seq.depth_scale is None:
             raise UploadError(
-                INVALID_ARGUMENT, "sensor 'rgbd' needs depth_scale in camera.yaml (depth value per metre)"
+                INVALID_ARGUMENT,
+                f"sensor {sensor!r} needs depth_scale in camera.yaml (depth value per metre)",
             )
         doc["depth"] = {
             "scale": float(seq.depth_scale),
@@ -74,7 +77,7 @@ def frame_parts(frame: Frame, sensor: SensorKind) -> dict[str, bytes]:
         if frame.right is None:
             raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no right image")
         parts["right"] = frame.right.load()
-    elif sensor == "rgbd":
+    elif sensor.startswith("rgbd"):
         if frame.depth is None:
             raise UploadError(INVALID_ARGUMENT, f"frame {frame.seq} has no depth image")
         parts["depth"] = frame.depth.load()

@@ -74,6 +74,12 @@ def test_every_sensor_has_a_valid_setup_and_defaults_are_resolved() -> None:
             "cameras": [pinhole(T_b_c=np.eye(4).tolist()), pinhole(T_b_c=RIGHT)],
             "imu": IMU,
         },
+        "rgbd-inertial": {
+            "sensor": "rgbd-inertial",
+            "cameras": [pinhole(T_b_c=RIGHT)],
+            "imu": IMU,
+            "depth": {"scale": 5000.0},
+        },
     }
     assert set(setups) == set(get_args(SensorKind))
     for sensor, body in setups.items():
