@@ -35,6 +35,7 @@ from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.bundle_adjustment import MapProblem
+from slam_service.backend.covariance import KeyframeCovariances
 from slam_service.backend.factors import FactorBuilder
 from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
@@ -85,6 +86,7 @@ class VisualBackend:
         self.outlier_policy = OutlierPolicy(self.builder, c)
         self.recovery = Recovery(self.isam, self.window, self.global_map, self.priors, self.builder, c)
         self._last_t_ns: int | None = None
+        self.covariances = KeyframeCovariances()  # on demand only (``keyframe_covariances``)
 
     @property
     def window_lag(self) -> float:
@@ -351,6 +353,20 @@ class VisualBackend:
             removed_landmark_ids=self.removed_landmark_ids(),
             update_ms=0.0,
         )
+
+    def keyframe_covariances(self, latest_only: bool = False) -> dict[int, FloatArray]:
+        """Marginal covariances (6x6, rx ry rz tx ty tz, right perturbation as gtsam's Pose3) of the window's
+        keyframes, or of the latest one, computed now; relative to ``reference_keyframe`` (covariance.py)."""
+        kfs = list(self.window.keyframes)
+        return self.covariances.compute(self.isam.smoother, kfs[-1:] if latest_only else kfs)
+
+    def reference_keyframe(self) -> int | None:
+        """The keyframe the window's covariances are relative to: the first one (the world) while it is in the
+        window, else the oldest anchored one."""
+        w = self.window
+        if w.first_kf is not None and w.first_kf in w.keyframes:
+            return w.first_kf
+        return next((k for k in w.keyframes if k in w.anchors), None)
 
     def window_size(self) -> tuple[int, int]:
         """(variables, factors) in the smoother's active problem."""
