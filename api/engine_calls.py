@@ -21,6 +21,7 @@ from slam_service.service.engine import (
     Estimate,
     KeyframeMap,
     MapPoints,
+    PoseCovariances,
 )
 from slam_service.service.event_log import EventLog
 from slam_service.service.keys import Principal
@@ -45,6 +46,8 @@ class ResultSource(Protocol):
     def landmarks(self, session_id: str) -> MapPoints: ...
 
     def keyframe_map(self, session_id: str) -> KeyframeMap: ...
+
+    def keyframe_covariances(self, session_id: str) -> PoseCovariances: ...
 
     def events(self, session_id: str) -> EventLog: ...
 

@@ -12,7 +12,8 @@ session is a 404, as in ``routes_sessions``.
 - pose: the engine's latest estimate. ``covariance`` is the tracker's covariance of that frame's pose
   (``engine.Estimate``), null for a lost frame or when the tracker gives none.
 - trajectory: JSON (``TrajectoryResponse``), or TUM / KITTI text (text/plain) or EuRoC csv (text/csv) as an
-  attachment named as ``slam-service run`` names its files.
+  attachment named as ``slam-service run`` names its files; ``covariance=true`` adds the keyframes'
+  covariances to the JSON (a 422 with a text format: it has no column for them).
 - map: JSON (``MapResponse``, with limit and bbox), binary PLY (application/octet-stream) or the zipped
   COLMAP text model (application/zip; 409 when the camera has no COLMAP form).
 - events: Server-Sent Events, :mod:`api.routes_events` (its router is included here).
@@ -175,7 +176,8 @@ async def get_pose(session_id: SessionId, state: State, caller: Caller) -> Pose:
     description=(
         "tum / kitti / euroc are the text `slam-service run` writes (trajectory.tum, keyframes.tum); "
         "kitti carries no time. Before the first tracked frame: no poses (the text formats' header "
-        "only). `kf_id` is null: the engine gives keyframe poses without their ids."
+        "only). `kf_id` is null: the engine gives keyframe poses without their ids. `covariance=true` "
+        "(json only) adds each keyframe pose's 6x6 covariance from the backend's window."
     ),
     responses={
         200: {
@@ -191,19 +193,30 @@ async def get_pose(session_id: SessionId, state: State, caller: Caller) -> Pose:
 async def get_trajectory(
     session_id: SessionId, query: Annotated[TrajectoryQuery, Query()], state: State, caller: Caller
 ) -> Response:
-    return await trajectory_response(state, session_id, caller, query.format, query.keyframes)
+    return await trajectory_response(
+        state, session_id, caller, query.format, query.keyframes, query.covariance
+    )
 
 
 async def trajectory_response(
-    state: ServiceState, session_id: str, caller: Principal, fmt: TrajectoryFormat, keyframes: bool
+    state: ServiceState,
+    session_id: str,
+    caller: Principal,
+    fmt: TrajectoryFormat,
+    keyframes: bool,
+    covariance: bool = False,
 ) -> Response:
     """The trajectory of ``session_id`` in ``fmt``; the text formats as an attachment named as
-    ``slam-service run`` names its files."""
+    ``slam-service run`` names its files. ``covariance``: JSON only (422 for a text format)."""
+    if covariance and fmt != "json":
+        msg = f"covariance=true needs format=json: {fmt} has no column for a covariance"
+        raise ApiError.unprocessable(msg, [{"loc": ["query", "covariance"], "msg": msg}])
     await session(state, session_id, caller)
     src = await settled(state, session_id)
     traj = await call(session_id, src.trajectory, session_id, keyframes=keyframes)
     if fmt == "json":
-        doc = results.trajectory_document(session_id, traj, keyframes)
+        covs = await call(session_id, src.keyframe_covariances, session_id) if covariance else None
+        doc = results.trajectory_document(session_id, traj, keyframes, covs)
         return Response(_json(doc), media_type=JSON_MEDIA)
     base = "keyframes" if keyframes else "trajectory"
     text = await asyncio.to_thread(results.trajectory_text, traj, fmt, f"{base} of {session_id}")

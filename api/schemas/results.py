@@ -83,6 +83,13 @@ class TrajectoryPose(ResponseModel):
         description="R_w_c as a unit Hamilton quaternion (w, x, y, z)"
     )
     kf_id: int | None = Field(None, ge=0, description="keyframe id when the pose is a keyframe's")
+    covariance: list[list[float]] | None = Field(
+        None,
+        description="with `covariance=true` only: the backend window's 6x6 marginal covariance of the keyframe "
+        "pose at this timestamp (rx ry rz tx ty tz, right perturbation as gtsam's Pose3, relative to the "
+        "window's gauge: the first keyframe while it is in the window, then the oldest one); null for a frame that is no keyframe, or a keyframe that left "
+        "the window before any covariance was computed",
+    )
 
     @field_validator("quaternion")
     @classmethod
@@ -91,6 +98,11 @@ class TrajectoryPose(ResponseModel):
         if abs(n - 1.0) > 1e-6:
             raise SchemaError(f"quaternion norm is {n:.9g}, not 1")
         return q
+
+    @field_validator("covariance")
+    @classmethod
+    def _cov(cls, v: list[list[float]] | None) -> list[list[float]] | None:
+        return None if v is None else _check_covariance(v)
 
 
 class TrajectoryResponse(ResponseModel):
@@ -117,6 +129,10 @@ class TrajectoryQuery(BaseModel):
         description="json | tum (text/plain, 't x y z qx qy qz qw') | kitti (12 numbers a line) | euroc (csv)",
     )
     keyframes: bool = Field(False, description="keyframe poses only")
+    covariance: bool = Field(
+        False,
+        description="add each keyframe pose's covariance (format=json only: a 422 for the text formats)",
+    )
 
 
 # ---------------------------------------------------------------------------------------------- map

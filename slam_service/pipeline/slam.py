@@ -235,6 +235,24 @@ class SlamPipeline:
             return None
         return se3_covariance_through(res.covariance, self.T_rect_c0)
 
+    def keyframe_covariances(self) -> dict[int, NDArray[np.float64]]:
+        """Covariance of keyframe poses T_w_c0 (left camera; rx ry rz tx ty tz, right perturbation as gtsam's
+        Pose3) by keyframe t_ns, in time order: the window's computed now, those that left with their last
+        one (``backend/covariance.py``, also for the gauge they are relative to)."""
+        self.backend.keyframe_covariances()
+        kfs = self.tracker.map.keyframes
+        known = self.backend.covariances.known()
+        return {
+            kfs[k].t_ns: se3_covariance_through(known[k], self.T_rect_c0)
+            for k in sorted((k for k in known if k in kfs), key=lambda k: kfs[k].t_ns)
+        }
+
+    def covariance_reference_t_ns(self) -> int | None:
+        """The t_ns of the keyframe the window's covariances are relative to (``reference_keyframe``)."""
+        k = self.backend.reference_keyframe()
+        kf = self.tracker.map.keyframes.get(k) if k is not None else None
+        return None if kf is None else kf.t_ns
+
     # --- results ------------------------------------------------------------------------------------
 
     def keyframe_trajectory(self) -> Trajectory:

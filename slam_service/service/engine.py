@@ -166,6 +166,17 @@ class KeyframeMap:
     obs_uv: FloatArray
 
 
+@dataclass(frozen=True, eq=False)
+class PoseCovariances:
+    """Keyframe pose covariances from the backend's window (``backend/covariance.py``): keyframe timestamps
+    (K,) in time order and the 6x6 covariance of each keyframe's ``T_w_c`` of the left camera (K, 6, 6), tangent
+    order rx ry rz tx ty tz, right perturbation as gtsam's Pose3. The window's keyframes are computed at the
+    query; keyframes that left keep their last one; a keyframe without any is absent."""
+
+    t_ns: IntArray
+    covariance: FloatArray
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """An engine snapshot covering the frames up to ``upto_seq`` (-1: none), stored by ``files.put_snapshot``."""
@@ -272,7 +283,16 @@ EventSink = Callable[[Event], object]  # its return value is ignored
 
 # --- requests and replies (what an engine's transport carries: a pipe today, an actor call later) ------
 
-QueryKind = Literal["estimate", "status", "trajectory", "keyframes", "landmarks", "keyframe_map", "snapshot"]
+QueryKind = Literal[
+    "estimate",
+    "status",
+    "trajectory",
+    "keyframes",
+    "landmarks",
+    "keyframe_map",
+    "keyframe_covariances",
+    "snapshot",
+]
 
 
 @dataclass(frozen=True)
@@ -449,6 +469,8 @@ class SessionEngine(Protocol):
     def landmarks(self) -> MapPoints: ...
 
     def keyframe_map(self) -> KeyframeMap: ...
+
+    def keyframe_covariances(self) -> PoseCovariances: ...
 
     def snapshot(self) -> Snapshot: ...
 

@@ -6,6 +6,9 @@ layer only adds statuses, headers and media types).
 - Trajectory: ``T_w_c`` of the left camera; the text forms are ``io.trajectory_io``'s writers, so they are
   byte for byte what ``slam-service run`` writes (``trajectory.tum``, ``keyframes.tum``). KITTI text has no
   time. Quaternions are (w, x, y, z) as ``format_tum`` computes them.
+- Covariance (JSON only: the text formats have no column for it): the window's 6x6 marginal covariance of
+  each keyframe pose (``engine.PoseCovariances``; rx ry rz tx ty tz, right perturbation as gtsam's Pose3),
+  relative to the window's gauge keyframe (``backend/covariance.py``).
 - Map: landmarks in W. Colours are the RGB-D pipeline's (BGR in ``engine.MapPoints``, RGB here), none for
   the other sensors. The COLMAP model comes from one engine query (``engine.KeyframeMap``): the camera the
   pipeline measures in (the rectified left camera for stereo), the keyframes as images
@@ -48,7 +51,7 @@ from slam_service.io.trajectory_io import (
     parse_tum,
 )
 from slam_service.messages import Trajectory
-from slam_service.service.engine import KeyframeMap, MapPoints
+from slam_service.service.engine import KeyframeMap, MapPoints, PoseCovariances
 
 if TYPE_CHECKING:
     from slam_service.eval import AlignMethod
@@ -93,9 +96,13 @@ def seconds(t_ns: int) -> float:
 
 
 # ---------------------------------------------------------------------------------------- trajectory
-def trajectory_document(session_id: str, traj: Trajectory, keyframes: bool) -> dict[str, Any]:
+def trajectory_document(
+    session_id: str, traj: Trajectory, keyframes: bool, covariances: PoseCovariances | None = None
+) -> dict[str, Any]:
     """The trajectory as the API's ``TrajectoryResponse`` document (plain dicts: a long trajectory is not
-    validated pose by pose). The engine gives keyframe poses without their ids: ``kf_id`` is null."""
+    validated pose by pose). The engine gives keyframe poses without their ids: ``kf_id`` is null. With
+    ``covariances`` each pose has a ``covariance`` column: the 6x6 of the keyframe at its timestamp, null for
+    a frame that is no keyframe or a keyframe without one (``engine.PoseCovariances``)."""
     if len(traj) == 0:
         return {"session_id": session_id, "keyframes": keyframes, "poses": []}
     q = quat_from_matrix(traj.poses[:, :3, :3], tol=ROTATION_TOL)
@@ -103,6 +110,10 @@ def trajectory_document(session_id: str, traj: Trajectory, keyframes: bool) -> d
         {"t": seconds(ns), "t_ns": ns, "position": p, "quaternion": qq, "kf_id": None}
         for ns, p, qq in zip(traj.t_ns.tolist(), traj.poses[:, :3, 3].tolist(), q.tolist(), strict=True)
     ]
+    if covariances is not None:
+        by_t = dict(zip(covariances.t_ns.tolist(), np.asarray(covariances.covariance).tolist(), strict=True))
+        for pose in poses:
+            pose["covariance"] = by_t.get(pose["t_ns"])
     return {"session_id": session_id, "keyframes": keyframes, "poses": poses}
 
 

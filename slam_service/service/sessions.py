@@ -54,6 +54,7 @@ from slam_service.service.engine import (
     FrameErrorEvent,
     KeyframeMap,
     MapPoints,
+    PoseCovariances,
     SessionEngine,
     SessionSetup,
     WorkerDied,
@@ -488,6 +489,10 @@ class SessionManager:
 
     def keyframe_map(self, session_id: str) -> KeyframeMap:
         value: KeyframeMap = self._call(session_id, lambda e: e.keyframe_map())
+        return value
+
+    def keyframe_covariances(self, session_id: str) -> PoseCovariances:
+        value: PoseCovariances = self._call(session_id, lambda e: e.keyframe_covariances())
         return value
 
     # --- snapshots, eviction -----------------------------------------------------------------------------

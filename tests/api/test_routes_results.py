@@ -110,6 +110,36 @@ def test_trajectory_json_against_scipy(client: TestClient, fake: FakeResults, ke
     assert all(p.kf_id is None for p in body.poses)  # the engine gives no keyframe ids
 
 
+@pytest.mark.parametrize("keyframes", [False, True])
+def test_trajectory_covariance_column(client: TestClient, fake: FakeResults, keyframes: bool) -> None:
+    """Each pose carries the covariance of the keyframe at its timestamp, null where there is none."""
+    sid = create(client)
+    assert "covariance" not in client.get(f"/v1/sessions/{sid}/trajectory").json()["poses"][0]
+    r = client.get(f"/v1/sessions/{sid}/trajectory", params={"keyframes": keyframes, "covariance": True})
+    assert r.status_code == 200, r.text
+    body = TrajectoryResponse.model_validate(r.json())
+    covs = fake.sessions[sid].covariances
+    assert covs is not None
+    expected = dict(zip(covs.t_ns.tolist(), covs.covariance, strict=True))
+    with_cov = 0
+    for p in body.poses:
+        if p.t_ns in expected:
+            np.testing.assert_array_equal(p.covariance, expected[p.t_ns])
+            with_cov += 1
+        else:
+            assert p.covariance is None  # a frame that is no keyframe, or the keyframe without one
+    assert with_cov == len(expected)
+    assert sum(p.covariance is None for p in body.poses) == len(body.poses) - len(expected)
+
+
+@pytest.mark.parametrize("fmt", ["tum", "kitti", "euroc"])
+def test_covariance_needs_json(client: TestClient, fmt: str) -> None:
+    sid = create(client)
+    body = problem(client.get(f"/v1/sessions/{sid}/trajectory?format={fmt}&covariance=true"), 422)
+    assert body["errors"][0]["loc"] == ["query", "covariance"]
+    assert f"covariance=true needs format=json: {fmt} has no column" in body["detail"]
+
+
 def test_trajectory_text_formats_are_the_offline_writers_bytes(client: TestClient, fake: FakeResults) -> None:
     sid = create(client)
     traj, kfs = fake.sessions[sid].trajectory, fake.sessions[sid].keyframes

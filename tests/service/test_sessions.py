@@ -34,6 +34,7 @@ from slam_service.service.engine import (
     FrameErrorEvent,
     KeyframeMap,
     MapPoints,
+    PoseCovariances,
     PoseEvent,
     SessionEngine,
     SessionSetup,
@@ -149,6 +150,9 @@ class FakeEngine:
         raise EngineError(
             "the fake engine keeps no keyframes (the real one: tests/service/worker/test_child_session.py)"
         )
+
+    def keyframe_covariances(self) -> PoseCovariances:
+        return PoseCovariances(np.zeros(0, np.int64), np.zeros((0, 6, 6)))
 
     def snapshot(self) -> Snapshot:
         self._check()

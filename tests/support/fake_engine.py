@@ -26,6 +26,7 @@ from slam_service.service.engine import (
     EventSink,
     KeyframeMap,
     MapPoints,
+    PoseCovariances,
     SessionSetup,
     Snapshot,
 )
@@ -97,6 +98,9 @@ class FakeEngine:
 
     def keyframe_map(self) -> KeyframeMap:
         raise EngineError("the fake engine keeps no keyframes (the real one: tests/service/test_worker.py)")
+
+    def keyframe_covariances(self) -> PoseCovariances:
+        return PoseCovariances(np.zeros(0, np.int64), np.zeros((0, 6, 6)))
 
     def snapshot(self) -> Snapshot:
         return Snapshot(self.processed[-1] if self.processed else -1, json.dumps(self.processed).encode())

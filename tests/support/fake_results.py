@@ -33,6 +33,7 @@ from slam_service.service.engine import (
     KeyframeEvent,
     KeyframeMap,
     MapPoints,
+    PoseCovariances,
     PoseEvent,
     TrackingEvent,
     camera_from_document,
@@ -143,6 +144,7 @@ class Canned:
     landmarks: MapPoints
     log: RecordingLog
     kmap: KeyframeMap
+    covariances: PoseCovariances | None = None  # the keyframes' (random SPD; the last keyframe has none)
     restoring: bool = False
 
 
@@ -167,8 +169,10 @@ class FakeResults:
         log = RecordingLog()
         points = MapPoints(ids, p_w, colour)
         kmap = observed_map(session, kf, traj.t_ns[kf], traj.poses[kf], points)
+        A = self.rng.normal(size=(kf.size - 1, 6, 6)) * 1e-2
+        covs = PoseCovariances(traj.t_ns[kf[:-1]], A @ np.swapaxes(A, 1, 2) + 1e-6 * np.eye(6))
         self.sessions[session.id] = Canned(
-            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), points, log, kmap
+            est, traj, Trajectory(traj.t_ns[kf], traj.poses[kf]), points, log, kmap, covs
         )
 
     def frame_committed(self, session_id: str, seq: int) -> None:
@@ -211,6 +215,11 @@ class FakeResults:
 
     def keyframe_map(self, session_id: str) -> KeyframeMap:
         return self._get(session_id).kmap
+
+    def keyframe_covariances(self, session_id: str) -> PoseCovariances:
+        covs = self._get(session_id).covariances
+        assert covs is not None
+        return covs
 
     def events(self, session_id: str) -> EventLog:
         log = self._get(session_id).log

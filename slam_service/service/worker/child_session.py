@@ -38,6 +38,7 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
     OpenRequest,
+    PoseCovariances,
     PoseEvent,
     ProcessDigest,
     QueryKind,
@@ -231,6 +232,11 @@ class ChildSession:
                 return MapPoints(ids, p_w, colour)
             if what == "keyframe_map":
                 return keyframe_map_of(self.pipeline)
+            if what == "keyframe_covariances":
+                covs = self.pipeline.keyframe_covariances()
+                return PoseCovariances(
+                    np.array(list(covs), dtype=np.int64), np.array(list(covs.values())).reshape(-1, 6, 6)
+                )
         raise EngineError(f"unknown query {what!r}")
 
     def snapshot(self) -> Snapshot:

@@ -40,6 +40,7 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
     OpenRequest,
+    PoseCovariances,
     QueryKind,
     QueryRequest,
     Reply,
@@ -424,6 +425,10 @@ class LocalProcessEngine:
 
     def keyframe_map(self) -> KeyframeMap:
         value: KeyframeMap = self._query("keyframe_map")
+        return value
+
+    def keyframe_covariances(self) -> PoseCovariances:
+        value: PoseCovariances = self._query("keyframe_covariances")
         return value
 
     def snapshot(self) -> Snapshot:

@@ -137,6 +137,42 @@ def test_a_tracked_frame_serves_a_positive_definite_pose_covariance(setting: Set
     np.testing.assert_array_equal(C, expected)
 
 
+def test_keyframe_covariances_are_served_and_the_query_changes_nothing(setting: Setting) -> None:
+    """A query halfway and one at the end; the oracle: the same pipeline in this process."""
+    engine = LocalProcessEngine(setting.root)
+    mid = setting.n // 2
+    try:
+        engine.open("w1", setting.setup, None)
+        for seq in range(setting.n):
+            engine.ingest(seq)
+            if seq == mid:
+                engine.wait_processed(mid, timeout=120)
+                early = engine.keyframe_covariances()
+        engine.wait_processed(setting.n - 1, timeout=120)
+        traj = engine.trajectory()
+        kf_t = engine.trajectory(keyframes=True).t_ns
+        covs = engine.keyframe_covariances()
+    finally:
+        engine.close()
+    # the covariances are computed from the smoother without changing it: the results stay bit for bit
+    np.testing.assert_array_equal(traj.poses, setting.ref.trajectory.poses)
+    assert early.t_ns.size >= 1 and covs.t_ns.size >= 2
+    assert np.all(np.diff(covs.t_ns) > 0) and set(covs.t_ns.tolist()) <= set(kf_t.tolist())
+    assert covs.covariance.shape == (covs.t_ns.size, 6, 6)
+    assert np.linalg.eigvalsh(covs.covariance).min() > 0
+    with open_sequence(setting.seq_dir) as seq:
+        pipeline = SlamPipeline(sensor_setup(seq, "rgbd"))
+        for f in seq.frame_list:
+            pipeline.process(f)
+    want = pipeline.keyframe_covariances()
+    got = dict(zip(covs.t_ns.tolist(), covs.covariance, strict=True))
+    before = dict(zip(early.t_ns.tolist(), early.covariance, strict=True))
+    for t, C in got.items():
+        # the window's keyframes as this process computes them; one that left keeps the halfway value
+        np.testing.assert_array_equal(C, want[t] if t in want else before[t])
+    assert set(want) <= set(got)
+
+
 def test_bad_frames_are_reported_and_the_session_goes_on(setting: Setting) -> None:
     frames = setting.frames
     good = frames.read_frame("w1", 0).parts
