@@ -7,7 +7,8 @@ DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
-                     stereo-inertial: when the IMU was initialised, its gravity and biases
+                     stereo-inertial: when the IMU was initialised, its gravity and biases;
+                     the window's keyframe pose covariance (``backend/covariance.py``)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
 The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
@@ -28,6 +29,7 @@ from typing import Any, Literal
 import numpy as np
 import yaml
 
+from slam_service.backend.covariance import covariance_summary
 from slam_service.config import PipelineConfig
 from slam_service.eval import evaluate
 from slam_service.io.colmap_model import keyframe_model, write_colmap_model
@@ -233,6 +235,9 @@ def run_sequence(
         }
         if inertial:
             report["inertial"] = pipeline.backend.inertial_report()
+        report["pose_covariance"] = covariance_summary(
+            pipeline.keyframe_covariances(), pipeline.covariance_reference_t_ns()
+        )
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
             align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
