@@ -1,7 +1,8 @@
 """Consistency of the window's pose covariance: the NEES of the latest keyframe pose over seeded simulated
 stereo-inertial quadrotor runs (notes 4; ``slam_service/filters/consistency.py``).
 
-Run: ``.venv/bin/python -m benchmarks.nees [--runs 25] [--duration 8] [--lag 40] [--data data/nees]``.
+Run: ``.venv/bin/python -m benchmarks.nees [--runs 25] [--duration 8] [--lag 40] [--pixel-sigma PX]
+[--data data/nees] [--out FILE.json]``.
 
 Each run simulates (once; kept under ``--data``) a quadrotor sequence with seed 0, 1, ..., runs the
 stereo-inertial pipeline over it as ``slam-service run`` does (the IMU noise the backend is told comes from
@@ -22,8 +23,14 @@ anchor's pose, velocity and bias, which the anchor's error is not; that figure i
 The error, in the covariance's chart: ``e = Local(T_r_k_est, T_r_k_true)`` (gtsam Pose3, rx ry rz tx ty tz,
 right perturbation), NEES = e^T C^-1 e, chi-square with 6 dof for a consistent estimate; averaged over N
 runs, its 95 % band is chi2.ppf(0.025 / 0.975, 6N) / N (``chi2_bounds``). The rotation and translation
-parts (3 dof each, their own marginal blocks) say which part is off. Nothing is asserted: the figures go to
-benchmarks/RESULTS.md.
+parts (3 dof each, their own marginal blocks) say which part is off.
+
+The measurement model. A covariance is as right as the noise the factors are told: the IMU's is the
+simulator's own; the image factors' is ``pixel_sigma``, which no file gives. The run's a-posteriori
+variance factor of the image factors (``backend.covariance.image_variance_factor``: their whitened squares
+over their redundancy) measures it: about 1 when ``pixel_sigma`` is the features' actual noise, else the ratio of the
+variances, so ``pixel_sigma * sqrt(factor)`` is the actual noise, and ``--pixel-sigma`` runs the backend
+with it. Nothing is asserted: the figures go to benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -39,7 +46,12 @@ from typing import Any
 
 import numpy as np
 
-from slam_service.backend.covariance import joint_marginal, position_sigma, relative_pose_covariance
+from slam_service.backend.covariance import (
+    image_variance_factor,
+    joint_marginal,
+    position_sigma,
+    relative_pose_covariance,
+)
 from slam_service.config import PipelineConfig
 from slam_service.filters.consistency import chi2_bounds, consistency_test, nees
 from slam_service.geometry.gtsam_interop import pose_to_gtsam
@@ -82,11 +94,16 @@ class Run:
     loop_s: float
 
 
-def run_pipeline(path: Path, lag: int) -> Run:
-    """The stereo-inertial pipeline over ``path`` as ``slam-service run`` runs it (lag 0: the default)."""
+def run_pipeline(path: Path, lag: int, pixel_sigma: float | None = None) -> Run:
+    """The stereo-inertial pipeline over ``path`` as ``slam-service run`` runs it (lag 0, pixel_sigma None:
+    the backend's defaults)."""
     cfg = PipelineConfig()
+    update: dict[str, float] = {}
     if lag > 0:
-        cfg = cfg.model_copy(update={"backend": cfg.backend.model_copy(update={"lag": float(lag)})})
+        update["lag"] = float(lag)
+    if pixel_sigma is not None:
+        update["pixel_sigma"] = pixel_sigma
+    cfg = cfg.model_copy(update={"backend": cfg.backend.model_copy(update=update)})
     with open_sequence(path) as seq:
         cfg = imu_config(cfg, seq)
         pipeline = SlamPipeline(sensor_setup(seq, "stereo-inertial"), cfg, inertial=True)
@@ -125,6 +142,7 @@ def latest_nees(run: Run) -> dict[str, Any]:
 
     e = pose_error(se3_inverse(T_ref) @ T_k, se3_inverse(true_pose(gm[ref].t_ns)) @ true_pose(gm[k].t_ns))
     imu = pipeline.config.backend.imu
+    vf, redundancy = image_variance_factor(backend.isam.smoother)
     return {
         "path": str(path),
         "reference_is_first": ref == backend.window.first_kf,
@@ -144,6 +162,9 @@ def latest_nees(run: Run) -> dict[str, Any]:
             for f in ("gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk")
         },
         "loop_s": run.loop_s,
+        "pixel_sigma": pipeline.config.backend.pixel_sigma,
+        "pixel_variance_factor": vf,
+        "pixel_redundancy": redundancy,
     }
 
 
@@ -157,6 +178,10 @@ def summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out["median_nees"] = float(np.median([r["nees"] for r in runs]))
     out["median_position_error_m"] = float(np.median([r["position_error_m"] for r in runs]))
     out["median_position_sigma_m"] = float(np.median([r["position_sigma_m"] for r in runs]))
+    vf = float(np.sum([r["pixel_variance_factor"] * r["pixel_redundancy"] for r in runs]))
+    vf /= max(int(np.sum([r["pixel_redundancy"] for r in runs])), 1)
+    out["pixel_variance_factor"] = vf
+    out["pixel_sigma_actual_px"] = float(runs[0]["pixel_sigma"] * np.sqrt(vf))
     return out
 
 
@@ -170,6 +195,12 @@ def main(argv: list[str] | None = None) -> int:
         default=40,
         help="window length in keyframes (long enough to keep the first keyframe); 0: the backend's default",
     )
+    ap.add_argument(
+        "--pixel-sigma",
+        type=float,
+        default=None,
+        help="the backend's pixel sigma [px] (default: its default)",
+    )
     ap.add_argument("--data", type=Path, default=REPO / "data" / "nees", help="simulated sequences (kept)")
     ap.add_argument("--out", type=Path, default=None, help="write every run and the summary as JSON here")
     args = ap.parse_args(argv)
@@ -179,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.runs):
         path = simulated(args.data, seed, args.duration)
         try:
-            r = latest_nees(run_pipeline(path, args.lag))
+            r = latest_nees(run_pipeline(path, args.lag, args.pixel_sigma))
         except NeesError as e:
             print(f"seed {seed}: {e}", file=sys.stderr)
             continue
@@ -188,13 +219,18 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"seed {seed:2d}: NEES {r['nees']:7.2f} (rot {r['nees_rotation']:6.2f}, trans "
             f"{r['nees_translation']:6.2f}); |dp| {r['position_error_m']:.4f} m, sigma_p "
-            f"{r['position_sigma_m']:.4f} m, ref first kf: {r['reference_is_first']}",
+            f"{r['position_sigma_m']:.4f} m, ref first kf: {r['reference_is_first']}, pixel variance factor "
+            f"{r['pixel_variance_factor']:.3f}",
             flush=True,
         )
     if not runs:
         print("no run gave a NEES", file=sys.stderr)
         return 1
     s = summary(runs)
+    print(
+        f"image factors: variance factor {s['pixel_variance_factor']:.3f} at pixel sigma "
+        f"{runs[0]['pixel_sigma']:g} px: the measurements' noise is about {s['pixel_sigma_actual_px']:.2f} px"
+    )
     for key in ("nees", "nees_rotation", "nees_translation"):
         v = s[key]
         print(

@@ -19,6 +19,7 @@ left before any was computed has none.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from typing import Final
 
 import gtsam
 import numpy as np
@@ -76,6 +77,37 @@ def position_sigma(C: FloatArray) -> float:
     return float(np.sqrt(np.trace(np.asarray(C)[3:, 3:]) / 3.0))
 
 
+# the image factors of the backend (factors/projection.py, factors/stereo.py): what pixel_sigma weighs
+IMAGE_FACTORS: Final = (
+    gtsam.GenericStereoFactor3D,
+    gtsam.GenericProjectionFactorCal3_S2,
+    gtsam.GenericProjectionFactorCal3DS2,
+    gtsam.GenericProjectionFactorCal3Fisheye,
+)
+
+
+def image_variance_factor(smoother: gtsam.ISAM2) -> tuple[float, int]:
+    """The a-posteriori variance factor of the window's image factors and its redundancy r: their whitened
+    squares over r = measurements - 3 per landmark - 6 per keyframe they involve. About 1 when
+    ``pixel_sigma`` is the features' actual noise, else (actual / pixel_sigma)^2: the covariances scale
+    with it."""
+    values = smoother.calculateEstimate()
+    factors = smoother.getFactorsUnsafe()
+    chi2, m = 0.0, 0
+    keys: set[int] = set()
+    for i in range(factors.size()):
+        if not factors.exists(i):
+            continue
+        f = factors.at(i)
+        if isinstance(f, IMAGE_FACTORS):
+            chi2 += 2.0 * f.error(values)  # an inlier's whitened square (the Huber kernel is quadratic there)
+            m += f.dim()
+            keys.update(f.keys())
+    chars = np.array(sorted(keys), dtype=np.uint64) >> np.uint64(56)  # a key's symbol character
+    r = m - 3 * int(np.sum(chars == ord("l"))) - 6 * int(np.sum(chars == ord("x")))
+    return (chi2 / r if r > 0 else float("nan")), r
+
+
 class KeyframeCovariances:
     """The last marginal covariance computed for each keyframe (module docstring), by keyframe id."""
 
@@ -93,12 +125,16 @@ class KeyframeCovariances:
         return dict(self.last)
 
 
-def covariance_summary(covariances: dict[int, FloatArray], reference_t_ns: int | None) -> dict[str, object]:
+def covariance_summary(
+    covariances: dict[int, FloatArray], reference_t_ns: int | None, variance_factor: tuple[float, int]
+) -> dict[str, object]:
     """report.json's summary of keyframe covariances (by keyframe t_ns, time order): the latest keyframe's
-    sigmas (rx ry rz [rad], tx ty tz [m]), the median position sigma, and the keyframe they are relative
-    to (``reference_t_ns``: the gauge, module docstring)."""
+    sigmas (rx ry rz [rad], tx ty tz [m]), the median position sigma, the keyframe they are relative to
+    (``reference_t_ns``: the gauge, module docstring) and the image factors' ``image_variance_factor``."""
+    vf, r = variance_factor
+    fit = {"image_variance_factor": vf if np.isfinite(vf) else None, "image_redundancy": r}
     if not covariances:
-        return {"keyframes": 0}
+        return {"keyframes": 0, **fit}
     t_last = next(reversed(covariances))
     C = covariances[t_last]
     return {
@@ -112,4 +148,5 @@ def covariance_summary(covariances: dict[int, FloatArray], reference_t_ns: int |
             "rotation_sigma_deg": float(np.degrees(np.sqrt(np.trace(C[:3, :3]) / 3.0))),
         },
         "median_position_sigma_m": float(np.median([position_sigma(c) for c in covariances.values()])),
+        **fit,
     }

@@ -35,7 +35,7 @@ from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.bundle_adjustment import MapProblem
-from slam_service.backend.covariance import KeyframeCovariances
+from slam_service.backend.covariance import KeyframeCovariances, image_variance_factor
 from slam_service.backend.factors import FactorBuilder
 from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
@@ -359,6 +359,10 @@ class VisualBackend:
         keyframes, or of the latest one, computed now; relative to ``reference_keyframe`` (covariance.py)."""
         kfs = list(self.window.keyframes)
         return self.covariances.compute(self.isam.smoother, kfs[-1:] if latest_only else kfs)
+
+    def image_variance_factor(self) -> tuple[float, int]:
+        """(variance factor, redundancy) of the window's image factors: how well ``pixel_sigma`` fits."""
+        return image_variance_factor(self.isam.smoother)
 
     def reference_keyframe(self) -> int | None:
         """The keyframe the window's covariances are relative to: the first one (the world) while it is in the

@@ -236,7 +236,9 @@ def run_sequence(
         if inertial:
             report["inertial"] = pipeline.backend.inertial_report()
         report["pose_covariance"] = covariance_summary(
-            pipeline.keyframe_covariances(), pipeline.covariance_reference_t_ns()
+            pipeline.keyframe_covariances(),
+            pipeline.covariance_reference_t_ns(),
+            pipeline.backend.image_variance_factor(),
         )
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:

@@ -124,3 +124,16 @@ def test_relative_pose_covariance_matches_numerical_jacobian() -> None:
     np.testing.assert_allclose(relative_pose_covariance(T_a, T_b, C), J @ C @ J.T, rtol=1e-6, atol=1e-10)
     with pytest.raises(CovarianceError, match=r"\(12, 12\)"):
         relative_pose_covariance(T_a, T_b, np.eye(6))
+
+
+@pytest.mark.parametrize("sigma_px", [0.35, 0.7])
+def test_image_variance_factor_measures_the_actual_pixel_noise(sigma_px: float) -> None:
+    """Pixels with noise sigma_px under pixel_sigma 1: the factor is sigma_px^2 (the scene's own noise)."""
+    scene = simulate("stereo", n_kf=10, max_obs=80, seed=4, sigma_px=sigma_px, n_outliers=0)
+    backend = VisualBackend(scene.rig, BackendConfig(pixel_sigma=1.0))
+    for msg in scene.msgs:
+        backend.add_keyframe(msg)
+    vf, r = backend.image_variance_factor()
+    assert r > 1000
+    # chi-square over r: relative sd sqrt(2 / r) < 0.045
+    assert vf == pytest.approx(sigma_px**2, rel=0.1)
