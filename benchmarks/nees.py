@@ -94,9 +94,9 @@ class Run:
     loop_s: float
 
 
-def run_pipeline(path: Path, lag: int, pixel_sigma: float | None = None) -> Run:
+def run_pipeline(path: Path, lag: int, pixel_sigma: float | None = None, inertial: bool = True) -> Run:
     """The stereo-inertial pipeline over ``path`` as ``slam-service run`` runs it (lag 0, pixel_sigma None:
-    the backend's defaults)."""
+    the backend's defaults; ``inertial`` False: stereo alone, to tell vision's part from the IMU's)."""
     cfg = PipelineConfig()
     update: dict[str, float] = {}
     if lag > 0:
@@ -106,9 +106,10 @@ def run_pipeline(path: Path, lag: int, pixel_sigma: float | None = None) -> Run:
     cfg = cfg.model_copy(update={"backend": cfg.backend.model_copy(update=update)})
     with open_sequence(path) as seq:
         cfg = imu_config(cfg, seq)
-        pipeline = SlamPipeline(sensor_setup(seq, "stereo-inertial"), cfg, inertial=True)
+        pipeline = SlamPipeline(sensor_setup(seq, "stereo-inertial"), cfg, inertial=inertial)
         t0 = time.perf_counter()
-        for item in sensor_stream(seq, seq.frame_list):
+        stream = sensor_stream(seq, seq.frame_list) if inertial else seq.frame_list
+        for item in stream:
             pipeline.route(pipeline.observe(item) if isinstance(item, Frame) else item)
         loop_s = time.perf_counter() - t0
         gt = seq.ground_truth_cam0()
@@ -123,7 +124,7 @@ def latest_nees(run: Run) -> dict[str, Any]:
     path, pipeline, gt = run.path, run.pipeline, run.gt
     backend = pipeline.backend
     ine = backend.inertial
-    if ine is None or not ine.active:
+    if ine is not None and not ine.active:
         raise NeesError(f"{path}: the IMU was not initialised")
     window = list(backend.window.keyframes)
     ref, k = backend.reference_keyframe(), window[-1]
@@ -148,7 +149,9 @@ def latest_nees(run: Run) -> dict[str, Any]:
         "reference_is_first": ref == backend.window.first_kf,
         "keyframes": len(gm),
         "seconds_ref_to_latest": (gm[k].t_ns - gm[ref].t_ns) * 1e-9,
-        "imu_init_t_s": None if ine.init_t_ns is None else (ine.init_t_ns - gm[window[0]].t_ns) * 1e-9,
+        "imu_init_t_s": None
+        if ine is None or ine.init_t_ns is None
+        else (ine.init_t_ns - gm[window[0]].t_ns) * 1e-9,
         "error": e.tolist(),
         "sigma": np.sqrt(np.diag(C)).tolist(),
         "position_sigma_m": position_sigma(C),
@@ -201,6 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="the backend's pixel sigma [px] (default: its default)",
     )
+    ap.add_argument("--visual", action="store_true", help="stereo alone (no IMU): vision's part")
     ap.add_argument("--data", type=Path, default=REPO / "data" / "nees", help="simulated sequences (kept)")
     ap.add_argument("--out", type=Path, default=None, help="write every run and the summary as JSON here")
     args = ap.parse_args(argv)
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.runs):
         path = simulated(args.data, seed, args.duration)
         try:
-            r = latest_nees(run_pipeline(path, args.lag, args.pixel_sigma))
+            r = latest_nees(run_pipeline(path, args.lag, args.pixel_sigma, not args.visual))
         except NeesError as e:
             print(f"seed {seed}: {e}", file=sys.stderr)
             continue

@@ -60,7 +60,15 @@ class Restoring:
         return SimpleNamespace(restoring=self.restoring, restored_upto_seq=30, last_processed_seq=12)
 
     def __getattr__(self, name: str) -> Any:  # the rest of ResultSource: never called here
-        if name in ("open", "estimate", "trajectory", "landmarks", "keyframe_map", "events"):
+        if name in (
+            "open",
+            "estimate",
+            "trajectory",
+            "landmarks",
+            "keyframe_map",
+            "keyframe_covariances",
+            "events",
+        ):
             return lambda *a, **k: None
         raise AttributeError(name)
 
