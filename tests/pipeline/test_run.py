@@ -98,6 +98,14 @@ def test_stereo_simulated_sequence_is_tracked_accurately(stereo_sequence: Path, 
     assert report["evaluation"]["ate"]["rmse"] < 0.02
     assert report["final_ba"]["cost_after"] <= report["final_ba"]["cost_before"]
     _check_outputs(out, stereo_sequence, report)
+    # the window's covariance: the latest keyframe's, relative to the first (still in the window)
+    cov = report["pose_covariance"]
+    kf_t = [
+        round(float(line.split()[0]) * 1e9) for line in (out / "keyframes.tum").read_text().split("\n")[1:-1]
+    ]
+    assert cov["keyframes"] == len(kf_t) and cov["reference_t_ns"] == kf_t[0]
+    assert cov["latest"]["t_ns"] == kf_t[-1] and min(cov["latest"]["sigma"]) > 0.0
+    assert 1e-4 < cov["latest"]["position_sigma_m"] < 0.1
 
 
 def test_run_is_deterministic(rgbd_sequence: Path, tmp_path: Path) -> None:
