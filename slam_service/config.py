@@ -458,6 +458,19 @@ class ImuConfig(_Strict):
     init_time_s: float = Field(
         1.0, gt=0.0, description="vision only until the keyframes span this [s]; then the IMU is initialised"
     )
+    mono_init_time_s: float = Field(
+        2.0,
+        gt=0.0,
+        description="mono: vision only until the keyframes span this [s] (the scale needs more motion)",
+    )
+    mono_init_min_keyframes: int = Field(
+        5, ge=3, description="mono: ... and number at least this (a mono map's keyframes come ~0.5 s apart)"
+    )
+    refine_at_s: tuple[float, ...] = Field(
+        (5.0, 15.0),
+        description="the initialisation is estimated again once the keyframes since the first span each "
+        "of these [s] (ORB-SLAM3's refinements); mono rescales the map by it",
+    )
     init_min_keyframes: int = Field(
         10, ge=3, description="... and number at least this (ORB-SLAM3's InitializeIMU: 10)"
     )
@@ -478,6 +491,12 @@ class ImuConfig(_Strict):
         gt=0.0,
         description="an initialisation whose gravity tilt has a larger marginal sigma [deg] fails (too "
         "little rotation to tell accelerometer bias from tilt)",
+    )
+    init_max_scale_sigma: float = Field(
+        0.01,
+        gt=0.0,
+        description="mono: an initialisation whose log-scale has a larger marginal sigma (the scale's "
+        "relative sigma) fails (too little acceleration to measure the scale)",
     )
     init_max_accel_bias: float = Field(
         0.5, gt=0.0, description="an initialisation estimating a larger accelerometer bias [m/s^2] fails"
@@ -511,6 +530,11 @@ class OdometryConfig(_Strict):
     out_of_plane_sigma_trans: float = Field(
         0.01, gt=0.0, description="height change over one keyframe interval [m] (flat ground)"
     )
+    max_gap_s: float = Field(
+        0.2,
+        gt=0.0,
+        description="an interval with a longer gap between samples (or to a keyframe) gets no factor",
+    )
 
 
 class GpsConfig(_Strict):
@@ -519,8 +543,36 @@ class GpsConfig(_Strict):
     huber_k: float = Field(
         math.sqrt(7.815),
         gt=0.0,
-        description="Huber threshold in sigmas of the whitened 3-dof residual (default sqrt(7.815): the 95% "
-        "chi2 bound of 3 dof); a fix further off pulls with a constant force",
+        description="threshold k of the kernel in sigmas of the whitened 3-dof residual (default sqrt(7.815): "
+        "the 95% chi2 bound of 3 dof); a fix further off pulls with a constant (Huber) or decaying (Cauchy) "
+        "force",
+    )
+    kernel: Literal["huber", "cauchy"] = Field("huber", description="robust kernel of the fixes")
+    outlier_chi2: float = Field(
+        16.27,
+        gt=0.0,
+        description="a fix with chi2 above this at the estimate is reported rejected (99.9%, 3 dof)",
+    )
+    max_dt_s: float = Field(
+        0.1, gt=0.0, description="a keyframe takes the fix closest in time within this [s]"
+    )
+    align_min_fixes: int = Field(
+        10, ge=3, description="fixes (on keyframes) before the alignment is estimated"
+    )
+    align_max_rot_sigma_deg: float = Field(
+        5.0,
+        gt=0.0,
+        description="... and until their spread would fix its rotation to this sigma [deg] (Umeyama's "
+        "first-order covariance: sigma / sqrt of the spread's moment about each axis)",
+    )
+    align_prior_sigma_rot: float = Field(
+        0.2, gt=0.0, description="weak prior on the alignment: rotation [rad]"
+    )
+    align_prior_sigma_trans: float = Field(
+        2.0, gt=0.0, description="weak prior on the alignment: translation [m]"
+    )
+    antenna_b: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the antenna's position in the body frame [m] (lever arm)"
     )
 
 
@@ -631,3 +683,11 @@ class PipelineConfig(_Strict):
     @classmethod
     def _moved(cls, data: Any) -> Any:
         return _moved_fields(data, _MOVED_ROOT, "")
+
+    def with_imu_noise(self, noise: dict[str, float]) -> PipelineConfig:
+        """This configuration with a sensor's IMU noise (``imu0/sensor.yaml``, a session's ``setup.imu``)
+        in the ``backend.imu`` fields the user left at their defaults: what the user set wins."""
+        imu = self.backend.imu
+        update = {k: v for k, v in noise.items() if k not in imu.model_fields_set}
+        backend = self.backend.model_copy(update={"imu": imu.model_copy(update=update)})
+        return self.model_copy(update={"backend": backend})

@@ -17,7 +17,8 @@ keyframe, landmark and observation of the run.
 
 Inertial rigs (``T_b_c`` given): vision only until the IMU is initialised, then each keyframe also has
 V(k), B(k) and the IMU factor from the previous keyframe (``inertial``); a visual rig builds exactly the
-graph it did before.
+graph it did before. Mono-inertial: the initialisation measures the map's scale, the map is scaled to
+metres and the smoother rebuilt (``rescale``); the update says by how much (``BackendUpdate.scale``).
 
 Why a window with anchors, not marginalisation (gtsam's ``IncrementalFixedLagSmoother``)? Its ordering
 eliminates a leaving keyframe first, and iSAM2's default ordering puts the keys of new factors last: both
@@ -34,6 +35,7 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
+from slam_service.backend.aiding import Aiding, AidingSetup
 from slam_service.backend.bundle_adjustment import MapProblem
 from slam_service.backend.covariance import KeyframeCovariances, image_variance_factor
 from slam_service.backend.factors import FactorBuilder
@@ -45,6 +47,7 @@ from slam_service.backend.inertial import InertialWindow
 from slam_service.backend.isam import Isam
 from slam_service.backend.landmark_policy import OutlierPolicy, admissions
 from slam_service.backend.recovery import Recovery
+from slam_service.backend.rescale import rescale_map
 from slam_service.backend.validation import BackendError, check_keyframe
 from slam_service.backend.window import Window
 from slam_service.config import BackendConfig
@@ -66,15 +69,24 @@ DEPTH_LANDMARK_RELINEARIZE_M: Final = 0.1
 class VisualBackend:
     """iSAM2 over a sliding window of keyframes and their landmarks; one instance per map (module docstring)."""
 
-    def __init__(self, rig: Rig, config: BackendConfig | None = None, T_b_c: ArrayLike | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        config: BackendConfig | None = None,
+        T_b_c: ArrayLike | None = None,
+        aiding: AidingSetup | None = None,
+    ) -> None:
         """``T_b_c``: the pose of the rig's camera (stereo: the rectified left one) in the IMU's body frame,
-        for an inertial rig; None: visual only."""
+        for an inertial rig; None: visual only. ``aiding``: wheel odometry and GPS (``aiding.py``)."""
         self.rig = rig
         self.config = c = config if config is not None else BackendConfig()
         self.builder = FactorBuilder(rig, c, T_b_c)
         self.global_map = GlobalMap()
         self.window = Window(self.window_lag, c.lag_unit == "keyframes", mono=rig.kind == "mono")
-        self.inertial = InertialWindow(self.builder, c.imu, T_b_c) if T_b_c is not None else None
+        mono = rig.kind == "mono"
+        self.inertial = (
+            InertialWindow(self.builder, c.imu, T_b_c, estimate_scale=mono) if T_b_c is not None else None
+        )
         self.window.inertial = self.inertial
         self.priors = GraphPriors()
         self.isam = Isam(
@@ -85,8 +97,13 @@ class VisualBackend:
         )
         self.outlier_policy = OutlierPolicy(self.builder, c)
         self.recovery = Recovery(self.isam, self.window, self.global_map, self.priors, self.builder, c)
+        self.aiding = Aiding(aiding, c) if aiding is not None else None
+        if self.aiding is not None:
+            self.recovery.rebuilders.append(self.aiding.rebuild)
         self._last_t_ns: int | None = None
         self.covariances = KeyframeCovariances()  # on demand only (``keyframe_covariances``)
+
+        self._scale = 1.0  # the map's scaling in this update (mono-inertial: map units to metres)
 
     @property
     def window_lag(self) -> float:
@@ -126,6 +143,9 @@ class VisualBackend:
         batch.values.insert(X(kf), pose_to_gtsam(T_guess))
         if self.inertial is not None:
             self._add_inertial(batch, msg, prev)
+        if self.aiding is not None:
+            poses = {k: r.T_w_c for k, r in self.global_map.keyframes.items()}
+            self.aiding.add_keyframe(batch, msg, prev, self.window.staying(), poses)
         # New factors: gauge or scale, observations of the graph's landmarks, landmarks that enter.
         self._add_gauge_or_scale(batch, kf, T_guess)
         in_graph, pending = self._record_observations(msg)
@@ -136,6 +156,9 @@ class VisualBackend:
         # keyframe sees stays.
         for j in self.window.slide(batch, self.builder, self.global_map):
             self.global_map.landmarks[j].state = "dormant"
+        if self.aiding is not None:
+            poses = {k: r.T_w_c for k, r in self.global_map.keyframes.items()}
+            self.aiding.forget(batch, self.window.ledger, set(self.window.keyframes), poses)
         # isam.update and the estimate; the outliers it reveals leave in a second update.
         statuses = [self._commit(batch, self.config.iterations_per_keyframe, removed)]
         statuses += self._remove_outliers(removed)
@@ -159,6 +182,10 @@ class VisualBackend:
     def _initialise_inertial(self, t_ns: int, removed: list[int]) -> list[str]:
         """Vision only until due: then the inertial-only estimate, and its variables and factors enter."""
         ine = self.inertial
+        if ine is not None and ine.refine_due(t_ns):
+            poses = {k: kf.T_w_c for k, kf in self.global_map.keyframes.items() if k in ine.kf_t_ns}
+            res = ine.refine(list(self.window.keyframes), poses)
+            return [] if res is None else [self._rescale(res.scale, removed)]
         if ine is None or not ine.due(t_ns):
             return []
         poses = {k: kf.T_w_c for k, kf in self.global_map.keyframes.items() if k in ine.kf_t_ns}
@@ -166,7 +193,24 @@ class VisualBackend:
         batch = ine.initialise(kfs, poses)
         if batch is None:
             return []
+        if ine.estimate_scale and ine.init is not None:
+            # the batch is in metres, the smoother in map units: rebuilt from the scaled map instead
+            return [self._rescale(ine.init.scale, removed)]
         return [self._commit(batch, self.config.iterations_per_keyframe, removed)]
+
+    def _rescale(self, s: float, removed: list[int]) -> str:
+        """Mono-inertial: the map scaled by ``s`` (``rescale``), the smoother rebuilt from it with the IMU."""
+        assert self.inertial is not None
+        rescale_map(s, self.global_map, self.window, self.priors)
+        self._scale *= s
+        try:
+            self.recovery.rebuild(poses_only=False)
+            status = "ok"
+        except RuntimeError as e:
+            status = self.recovery.recover(e, removed)
+        self.global_map.set_estimate(*self.isam.estimate())
+        self.inertial.set_estimate(self.isam.values)
+        return status
 
     def inertial_report(self) -> dict[str, object] | None:
         """The IMU's initialisation (when, gravity, biases, attempts) and latest bias; None if visual."""
@@ -202,9 +246,17 @@ class VisualBackend:
         if kf == w.first_kf:
             # The first keyframe is the world frame: a tight prior on it fixes the gauge.
             self._add_pose_prior(batch, kf, T_guess, self.builder.gauge_sigmas)
-        elif self.rig.kind == "mono" and self.priors.scale is None and w.first_kf is not None:
+        elif (
+            self.rig.kind == "mono"
+            and self.priors.scale is None
+            and w.first_kf is not None
+            and (self.inertial is None or not self.inertial.active)  # the IMU holds the scale
+        ):
             # Mono: the images fix the map only up to scale; keep the frontend's scale as the length of the
-            # first baseline (between the first keyframe and the first one that moved away from it).
+            # first baseline (between the first keyframe and the first one that moved away from it) --
+            # unless odometry measures the baselines: then the map is metric.
+            if self.aiding is not None and self.aiding.metric:
+                return
             first = w.first_kf
             d = float(np.linalg.norm(T_guess[:3, 3] - self.global_map.keyframes[first].T_w_c[:3, 3]))
             if d > 1e-9 and first in w.keyframes and w.times[first] >= w.horizon:
@@ -300,6 +352,8 @@ class VisualBackend:
         self.global_map.set_estimate(*self.isam.estimate())
         if self.inertial is not None:
             self.inertial.set_estimate(self.isam.values)
+        if self.aiding is not None:
+            self.aiding.set_estimate(self.isam.values, list(self.window.keyframes))
         return status
 
     def _remove_outliers(self, removed: list[int]) -> list[str]:
@@ -324,7 +378,12 @@ class VisualBackend:
             removed_landmark_ids=np.array(removed, dtype=np.int64),
             update_ms=(time.perf_counter() - t_start) * 1e3,
             status="; ".join(s for s in statuses if s != "ok") or "ok",
+            scale=self._take_scale(),
         )
+
+    def _take_scale(self) -> float:
+        s, self._scale = self._scale, 1.0
+        return s
 
     # --- queries ---------------------------------------------------------------------------------------------
 
@@ -371,6 +430,15 @@ class VisualBackend:
         if w.first_kf is not None and w.first_kf in w.keyframes:
             return w.first_kf
         return next((k for k in w.keyframes if k in w.anchors), None)
+
+    def T_out_w(self) -> FloatArray:
+        """The output frame from W: with GPS the fixes' frame once aligned (``gps_window``), else W
+        (identity)."""
+        return self.aiding.T_out_w() if self.aiding is not None else np.eye(4)
+
+    def aiding_report(self) -> dict[str, object] | None:
+        """Odometry intervals used and GPS fixes used and rejected, the alignment; None without them."""
+        return self.aiding.report() if self.aiding is not None else None
 
     def window_size(self) -> tuple[int, int]:
         """(variables, factors) in the smoother's active problem."""

@@ -7,11 +7,15 @@ DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
-                     stereo-inertial: when the IMU was initialised, its gravity and biases;
+                     inertial sensors: when the IMU was initialised, its gravity and biases (mono: and
+                     the map's scale, with each refinement);
+                     --odometry / --gps: the odometry intervals used, the GPS fixes used and rejected,
+                     the alignment of the map to the fixes' frame (the outputs are then in that frame);
                      the window's keyframe pose covariance (``backend/covariance.py``)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
-The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
+The pipeline gets the frames and the sequence's IMU samples (and odometry, GPS when asked) in one
+time-ordered stream (``sensor_stream``).
 Frames are observed (decoded, features, depth) ahead of tracking, in a second process for long runs or a
 thread (``pipeline/observe.py``); the output does not depend on it.
 """
@@ -24,7 +28,7 @@ import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import yaml
@@ -40,36 +44,35 @@ from slam_service.messages import Frame, TimedSample
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
+    SensorMode,
     SensorSetup,
     SlamPipeline,
 )
 from slam_service.pipeline.threads import single_threaded_libraries, tune_malloc
 
 Progress = Callable[[int, int, float], None]  # frames done, frames total, frames per second
-RunSensor = Literal["mono", "stereo", "rgbd", "stereo-inertial"]
+RunSensor = Literal["mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial", "rgbd-inertial"]
 
 
 def sensor_setup(seq: Sequence, sensor: RunSensor) -> SensorSetup:
-    """Check that the sequence has what the sensor needs and describe its cameras (stereo-inertial: the
-    stereo cameras; the IMU goes to the backend)."""
-    if sensor == "stereo-inertial":
+    """Check that the sequence has what the sensor needs and describe its cameras (an inertial sensor: its
+    visual rig's cameras; the IMU goes to the backend)."""
+    if sensor.endswith("-inertial"):
         if len(seq.imu_t_ns) == 0:
-            raise PipelineError(
-                f"{seq.name}: --sensor stereo-inertial needs IMU samples; the sequence has none"
-            )
-        sensor = "stereo"
-    if sensor == "stereo" and len(seq.cameras) < 2:
+            raise PipelineError(f"{seq.name}: --sensor {sensor} needs IMU samples; the sequence has none")
+    mode = cast(SensorMode, sensor.removesuffix("-inertial"))
+    if mode == "stereo" and len(seq.cameras) < 2:
         raise PipelineError(
             f"{seq.name}: --sensor stereo needs two cameras; the sequence has {len(seq.cameras)}"
         )
-    if sensor == "rgbd":
+    if mode == "rgbd":
         if not seq.frame_list or seq.frame_list[0].depth is None:
             raise PipelineError(f"{seq.name}: --sensor rgbd needs depth images; the sequence has none")
         if seq.depth_scale is None:
             raise PipelineError(f"{seq.name}: --sensor rgbd needs depth_scale in camera.yaml")
-    n = 2 if sensor == "stereo" else 1
+    n = 2 if mode == "stereo" else 1
     return SensorSetup(
-        mode=sensor,
+        mode=mode,
         cameras=tuple(seq.cameras[:n]),
         T_b_c=tuple(np.asarray(T) for T in seq.T_b_c[:n]),
         depth_scale=float(seq.depth_scale or 1000.0),
@@ -77,28 +80,61 @@ def sensor_setup(seq: Sequence, sensor: RunSensor) -> SensorSetup:
     )
 
 
-def sensor_stream(seq: Sequence, frames: list[Frame]) -> list[Frame | TimedSample]:
-    """The frames and the sequence's IMU samples up to the last frame, in time order; a sample at a frame's
-    time comes before the frame (it is known when the frame is processed, as ``Sequence.measurements``)."""
+def sensor_stream(
+    seq: Sequence, frames: list[Frame], odometry: bool = False, gps: bool = False
+) -> list[Frame | TimedSample]:
+    """The frames and the sequence's IMU samples (and odometry, GPS samples when asked) up to the last
+    frame, in time order; a sample at a frame's time comes before the frame (it is known when the frame is
+    processed, as ``Sequence.measurements``)."""
     if not frames:
         return []
     end = frames[-1].t_ns
-    items: list[Frame | TimedSample] = [s for s in seq.imu() if s.t_ns <= end]
+    samples: list[TimedSample] = [*seq.imu()]
+    if odometry:
+        samples += seq.odometry()
+    if gps:
+        samples += seq.gps()
+    # stable: at equal times IMU, odometry, GPS (``Sequence.measurements``' order)
+    samples.sort(key=lambda x: x.t_ns)
+    items: list[Frame | TimedSample] = [s for s in samples if s.t_ns <= end]
     items += frames
     # stable: within one kind, the input order (both are in time order already)
     return sorted(items, key=lambda x: (x.t_ns, isinstance(x, Frame)))
 
 
+def check_aiding(seq: Sequence, odometry: bool, gps: bool) -> None:
+    """A clear error when ``--odometry`` or ``--gps`` asks for samples the sequence does not have."""
+    if odometry and len(seq.odometry_t_ns) == 0:
+        raise PipelineError(
+            f"{seq.name}: --odometry needs wheel-odometry samples (odometry.csv beside rgb.txt, or "
+            "mav0/odometry0/data.csv); the sequence has none"
+        )
+    if gps and len(seq.gps_t_ns) == 0:
+        raise PipelineError(
+            f"{seq.name}: --gps needs GPS fixes (gps.csv beside rgb.txt, or mav0/gps0/data.csv); the sequence "
+            "has none"
+        )
+
+
+def odometry_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
+    """The configuration with the sequence's odometry noise (simulation.json) for the sigmas the user left
+    at their defaults."""
+    noise, odo = seq.odometry_noise, config.backend.odometry
+    if noise is None:
+        return config
+    update = {f: getattr(noise, f) for f in ("sigma_v", "sigma_omega") if f not in odo.model_fields_set}
+    backend = config.backend.model_copy(update={"odometry": odo.model_copy(update=update)})
+    return config.model_copy(update={"backend": backend})
+
+
 def imu_config(config: PipelineConfig, seq: Sequence) -> PipelineConfig:
     """The configuration with the sequence's IMU noise (imu0/sensor.yaml) for the fields the user left
     at their defaults."""
-    noise, imu = seq.imu_noise, config.backend.imu
+    noise = seq.imu_noise
     if noise is None:
         return config
     fields = ("gyro_noise_density", "gyro_random_walk", "accel_noise_density", "accel_random_walk")
-    update = {f: getattr(noise, f) for f in fields if f not in imu.model_fields_set}
-    backend = config.backend.model_copy(update={"imu": imu.model_copy(update=update)})
-    return config.model_copy(update={"backend": backend})
+    return config.with_imu_noise({f: getattr(noise, f) for f in fields})
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -145,7 +181,7 @@ def write_outputs(pipeline: SlamPipeline, seq: Sequence, out: Path, config: Pipe
                 obs_uv.append(uv)
     model = keyframe_model(
         [pipeline.camera],
-        np.stack([k.T_w_c for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
+        np.stack([pipeline.output_pose(k.T_w_c) for k in kf_list]) if kf_list else np.zeros((0, 4, 4)),
         p_w,
         image_names=[f"kf_{k.kf_id:06d}_{k.t_ns}.png" for k in kf_list],
         colors=rgb,
@@ -171,6 +207,8 @@ def run_sequence(
     progress: Progress | None = None,
     max_frames: int | None = None,
     observe: ObserveMode = "auto",
+    odometry: bool = False,
+    gps: bool = False,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
     ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
@@ -180,13 +218,16 @@ def run_sequence(
     t_start = time.perf_counter()
     with open_sequence(path, format=format, camera=Path(camera) if camera else None) as seq:
         setup = sensor_setup(seq, sensor)
-        inertial = sensor == "stereo-inertial"
+        inertial = sensor.endswith("-inertial")
         if inertial:
             cfg = imu_config(cfg, seq)
-        pipeline = SlamPipeline(setup, cfg, inertial=inertial)
+        check_aiding(seq, odometry, gps)
+        if odometry:
+            cfg = odometry_config(cfg, seq)
+        pipeline = SlamPipeline(setup, cfg, inertial=inertial, odometry=odometry, gps=gps)
         frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
         total = len(frames)
-        stream = sensor_stream(seq, frames)
+        stream = sensor_stream(seq, frames, odometry, gps)
         tune_malloc()
         t_loop = time.perf_counter()
         done = 0
@@ -240,10 +281,20 @@ def run_sequence(
             pipeline.covariance_reference_t_ns(),
             pipeline.backend.image_variance_factor(),
         )
+        if odometry or gps:
+            report["aiding"] = pipeline.backend.aiding_report()
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
-            align: Literal["se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
+            align: Literal["none", "se3", "sim3"] = "sim3" if sensor == "mono" else "se3"
+            if gps and report["aiding"]["gps"]["aligned"]:
+                align = "none"  # the trajectory is in the fixes' frame, as the ground truth of a simulation
+            elif odometry or gps:
+                align = "se3"  # metric
             ev = evaluate(pipeline.trajectory(), gt, align=align, plot_path=out_dir / "trajectory.png")
             report["evaluation"] = ev.to_dict()
+            if sensor == "mono-inertial":
+                # how metric the IMU made it: the scale of the best Sim(3) fit (1 when exact)
+                sim3 = evaluate(pipeline.trajectory(), gt, align="sim3")
+                report["evaluation"]["sim3_scale"] = float(sim3.alignment.s)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2))
     return report

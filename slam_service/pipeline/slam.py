@@ -10,8 +10,12 @@ The pipeline records each tracked frame relative to its reference keyframe, so t
 of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
 camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
 
-Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
-observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it.
+Inertial (``inertial=True``, any rig): the backend fuses the keyframes' IMU samples; its extrinsic is the
+observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Mono: when
+the IMU gives the map its metric scale, the backend's update says by how much it scaled the map
+(``BackendUpdate.scale``), and the tracker and the frame records scale theirs before taking it. Wheel
+odometry and GPS (``odometry``, ``gps``; any mode) use the same extrinsic (``backend/aiding.py``); with
+GPS the poses and the map are reported in the fixes' frame, through the backend's ``T_out_w``.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.backend.aiding import AidingSetup
 from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
 from slam_service.config import PipelineConfig
@@ -109,7 +114,12 @@ class SlamPipeline:
     holds the trajectory and the map."""
 
     def __init__(
-        self, setup: SensorSetup, config: PipelineConfig | None = None, inertial: bool = False
+        self,
+        setup: SensorSetup,
+        config: PipelineConfig | None = None,
+        inertial: bool = False,
+        odometry: bool = False,
+        gps: bool = False,
     ) -> None:
         self.setup = setup
         self.config = config or PipelineConfig()
@@ -125,10 +135,14 @@ class SlamPipeline:
         self.tracker: Tracker = tracker_type(
             self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
         )
-        T_b_c = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0) if inertial else None
-        if inertial and self.rig.kind != "stereo":
-            raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
-        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
+        T_b_rect = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0)
+        T_b_c = T_b_rect if inertial else None
+        if gps and self.rig.kind == "mono" and not odometry:
+            # also mono-inertial: fixes would be aligned before the IMU gives the map its scale
+            raise PipelineError("GPS with a mono camera needs odometry too: the map must be metric to align")
+        aiding = AidingSetup(T_b_rect, odometry, gps) if odometry or gps else None
+        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c, aiding)
+        self._gps = gps
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added
@@ -210,10 +224,14 @@ class SlamPipeline:
         t0 = time.perf_counter()
         res = self.tracker.track(obs)
         t0 = self._timed("track", t0)
+        scale = 1.0
         if res.keyframe is not None:
             for msg in (*res.earlier_keyframes, res.keyframe):
                 update = self.backend.add_keyframe(self._with_samples(msg))
                 self.stats.backend_status[update.status] += 1
+                if update.scale != 1.0:
+                    scale *= update.scale
+                    self.tracker.rescale(update.scale)
                 self.tracker.apply_update(update)
                 self.stats.keyframes += 1
             self._timed("backend", t0)
@@ -223,6 +241,10 @@ class SlamPipeline:
         if res.state != "lost":
             self.stats.frames_tracked += 1
             self.records.append(FrameRecord(res.seq, res.t_ns, res.ref_kf_id, res.T_kf_c.copy(), res.state))
+        if scale != 1.0:
+            # the records, this frame's among them, were tracked in the old unit
+            for r in self.records:
+                r.T_kf_c[:3, 3] *= scale
         self.stats.losses = self.tracker.losses
         self.stats.segments = self.tracker.segments
         return res
@@ -238,7 +260,8 @@ class SlamPipeline:
     def keyframe_covariances(self) -> dict[int, NDArray[np.float64]]:
         """Covariance of keyframe poses T_w_c0 (left camera; rx ry rz tx ty tz, right perturbation as gtsam's
         Pose3) by keyframe t_ns, in time order: the window's computed now, those that left with their last
-        one (``backend/covariance.py``, also for the gauge they are relative to)."""
+        one (``backend/covariance.py``, also for the gauge they are relative to). With GPS the poses are
+        reported in the fixes' frame (``T_out_w``, held fixed): a right perturbation is the same there."""
         self.backend.keyframe_covariances()
         kfs = self.tracker.map.keyframes
         known = self.backend.covariances.known()
@@ -260,7 +283,14 @@ class SlamPipeline:
         kfs = sorted(self.tracker.map.keyframes.values(), key=lambda k: k.t_ns)
         if not kfs:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-        return Trajectory(np.array([k.t_ns for k in kfs]), np.stack([k.T_w_c @ self.T_rect_c0 for k in kfs]))
+        return Trajectory(
+            np.array([k.t_ns for k in kfs]),
+            np.stack([self.output_pose(k.T_w_c) @ self.T_rect_c0 for k in kfs]),
+        )
+
+    def output_pose(self, T_w_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A pose of the map in the output frame: W, or with GPS the fixes' frame (module docstring)."""
+        return self.backend.T_out_w() @ T_w_c if self._gps else T_w_c
 
     def trajectory(self) -> Trajectory:
         """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_c_c0), with the latest keyframe estimates."""
@@ -271,16 +301,21 @@ class SlamPipeline:
             if kf is None:
                 continue
             t.append(r.t_ns)
-            poses.append(kf.T_w_c @ r.T_kf_c @ self.T_rect_c0)
+            poses.append(self.output_pose(kf.T_w_c) @ r.T_kf_c @ self.T_rect_c0)
         if not t:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
         return Trajectory(np.array(t), np.stack(poses))
 
     def landmarks(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.uint8]]:
-        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera), colours."""
+        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera; with GPS
+        the fixes' frame), colours."""
         m = self.tracker.map
         ids = m.ids_alive()
-        return ids, m.p_w[ids].copy(), m.colour[ids].copy()
+        p = m.p_w[ids].copy()
+        if self._gps:
+            T = self.backend.T_out_w()
+            p = p @ T[:3, :3].T + T[:3, 3]
+        return ids, p, m.colour[ids].copy()
 
     def final_bundle_adjustment(self) -> BundleAdjustmentResult:
         """Global BA over all keyframes and landmarks; the map takes its result."""
