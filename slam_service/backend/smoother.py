@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.aiding import Aiding, AidingSetup
 from slam_service.backend.bundle_adjustment import MapProblem
+from slam_service.backend.covariance import KeyframeCovariances, image_variance_factor
 from slam_service.backend.factors import FactorBuilder
 from slam_service.backend.factors.observation import PixelObservation
 from slam_service.backend.factors.priors import DistanceMeasurement, PointMeasurement, PoseMeasurement
@@ -100,6 +101,8 @@ class VisualBackend:
         if self.aiding is not None:
             self.recovery.rebuilders.append(self.aiding.rebuild)
         self._last_t_ns: int | None = None
+        self.covariances = KeyframeCovariances()  # on demand only (``keyframe_covariances``)
+
         self._scale = 1.0  # the map's scaling in this update (mono-inertial: map units to metres)
 
     @property
@@ -409,6 +412,24 @@ class VisualBackend:
             removed_landmark_ids=self.removed_landmark_ids(),
             update_ms=0.0,
         )
+
+    def keyframe_covariances(self, latest_only: bool = False) -> dict[int, FloatArray]:
+        """Marginal covariances (6x6, rx ry rz tx ty tz, right perturbation as gtsam's Pose3) of the window's
+        keyframes, or of the latest one, computed now; relative to ``reference_keyframe`` (covariance.py)."""
+        kfs = list(self.window.keyframes)
+        return self.covariances.compute(self.isam.smoother, kfs[-1:] if latest_only else kfs)
+
+    def image_variance_factor(self) -> tuple[float, int]:
+        """(variance factor, redundancy) of the window's image factors: how well ``pixel_sigma`` fits."""
+        return image_variance_factor(self.isam.smoother)
+
+    def reference_keyframe(self) -> int | None:
+        """The keyframe the window's covariances are relative to: the first one (the world) while it is in the
+        window, else the oldest anchored one."""
+        w = self.window
+        if w.first_kf is not None and w.first_kf in w.keyframes:
+            return w.first_kf
+        return next((k for k in w.keyframes if k in w.anchors), None)
 
     def T_out_w(self) -> FloatArray:
         """The output frame from W: with GPS the fixes' frame once aligned (``gps_window``), else W

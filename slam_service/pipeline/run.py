@@ -10,7 +10,8 @@ DIR/report.json      counts, per-stage timings, speed, memory, the readers' warn
                      inertial sensors: when the IMU was initialised, its gravity and biases (mono: and
                      the map's scale, with each refinement);
                      --odometry / --gps: the odometry intervals used, the GPS fixes used and rejected,
-                     the alignment of the map to the fixes' frame (the outputs are then in that frame)
+                     the alignment of the map to the fixes' frame (the outputs are then in that frame);
+                     the window's keyframe pose covariance (``backend/covariance.py``)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
 The pipeline gets the frames and the sequence's IMU samples (and odometry, GPS when asked) in one
@@ -32,6 +33,7 @@ from typing import Any, Literal, cast
 import numpy as np
 import yaml
 
+from slam_service.backend.covariance import covariance_summary
 from slam_service.config import PipelineConfig
 from slam_service.eval import evaluate
 from slam_service.io.colmap_model import keyframe_model, write_colmap_model
@@ -274,6 +276,11 @@ def run_sequence(
         }
         if inertial:
             report["inertial"] = pipeline.backend.inertial_report()
+        report["pose_covariance"] = covariance_summary(
+            pipeline.keyframe_covariances(),
+            pipeline.covariance_reference_t_ns(),
+            pipeline.backend.image_variance_factor(),
+        )
         if odometry or gps:
             report["aiding"] = pipeline.backend.aiding_report()
         gt = seq.ground_truth_cam0()
