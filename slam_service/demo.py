@@ -3,7 +3,9 @@
 1. The service as users deploy it: start ``slam-service serve`` on a free loopback port, upload the
    bundled sample (``data/sample``: a 3 s RGB-D sequence from our simulator, with exact ground truth) as a
    batch with the client, show the operation's progress, download trajectory, map and metrics to
-   ``out/demo/slam``, print the measured accuracy, stop the server.
+   ``out/demo/slam``, print the measured accuracy; then a short simulated stereo quadrotor with IMU is
+   uploaded to the same server as stereo-inertial and as stereo (``out/demo/inertial``), to show what
+   the IMU changes; stop the server.
 2. The notes' filtering example at full scale: a ground robot drives a waypoint loop under PID control
    (notes 5.1), its wheel odometry and GPS are simulated with noise, an EKF fuses them (notes 4,
    errata 11), and dead reckoning and the EKF are scored against the exact ground truth.
@@ -137,8 +139,22 @@ def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 20.0) -> dict:
     return summary
 
 
-def run_slam_demo(sample: Path, out: Path) -> dict:
-    """The sample through a real ``slam-service serve`` subprocess and the upload client."""
+def simulate_inertial(out: Path) -> Path:
+    """A short simulated stereo quadrotor with IMU (EuRoC layout, 376x240, 6 s) whose IMU is initialised
+    within it: the inertial part of the service demo."""
+    from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+    seq = out / "sequence"
+    if not (seq / "mav0").is_dir():
+        config = {"layout": "euroc", "sensor": "stereo", "vehicle": "quadrotor", "duration_s": 6.0, "seed": 7}
+        config["camera"] = {"width": 376, "height": 240}
+        simulate_sequence(SimulationConfig.model_validate(config), seq)
+    return seq
+
+
+def run_slam_demo(uploads: list[tuple[Path, str, Path]]) -> list[dict]:
+    """Each (sequence, sensor, output folder) through one real ``slam-service serve`` subprocess and the
+    upload client, in turn; their summaries."""
     import signal
     import subprocess
     import tempfile
@@ -169,7 +185,12 @@ def run_slam_demo(sample: Path, out: Path) -> dict:
                     )
                     sys.stdout.flush()
 
-            return upload_sequence(url, sample, "rgbd", out, progress=progress)
+            results = []
+            for sequence, sensor, out in uploads:
+                print(f"upload {sequence.name} as {sensor}")
+                last[0] = -1
+                results.append(upload_sequence(url, sequence, sensor, out, progress=progress))
+            return results
         finally:
             server.send_signal(signal.SIGTERM)
             server.wait(timeout=60)
@@ -189,13 +210,19 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    r = run_slam_demo(args.sample, args.out / "slam")
-    metrics = json.loads((args.out / "slam" / "metrics.json").read_text())
-    print(
-        f"SLAM on {args.sample.name} through the service: {r['frames_done']}/{r['frames_total']} frames in "
-        f"{r['wall_time_s']:.1f} s; ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}, "
-        f"{metrics.get('matched', '?')} poses) -> {args.out / 'slam'}/"
-    )
+    quad = simulate_inertial(args.out / "inertial")
+    uploads = [
+        (args.sample, "rgbd", args.out / "slam"),
+        (quad, "stereo-inertial", args.out / "inertial" / "stereo-inertial"),
+        (quad, "stereo", args.out / "inertial" / "stereo"),
+    ]
+    for (sequence, sensor, out), r in zip(uploads, run_slam_demo(uploads), strict=True):
+        metrics = json.loads((out / "metrics.json").read_text())
+        print(
+            f"SLAM on {sequence.name} as {sensor} through the service: {r['frames_done']}/{r['frames_total']} "
+            f"frames in {r['wall_time_s']:.1f} s; ATE rmse {r['ate_rmse_m']:.4f} m ({r['alignment']}, "
+            f"{metrics.get('matched', '?')} poses) -> {out}/"
+        )
     s = run_demo(args.out / "ekf", args.seed)
     print(
         f"simulated a ground robot: {s['path_length_m']:.1f} m in {s['duration_s']:.1f} s, "

@@ -34,3 +34,12 @@ def test_demo_runs_and_reports_measured_accuracy(tmp_path: Path, capsys) -> None
     assert fusion["graph"]["alignment"] == "none" and fusion["gps"]["aligned"]
     assert g < 0.3 and e < 0.3  # both in the fixes' frame (unaligned W would be metres off)
     assert (tmp_path / "fusion" / "slam" / "trajectory.tum").stat().st_size > 0
+    # the inertial part: the same simulated quadrotor uploaded as stereo-inertial and as stereo
+    runs = {s: tmp_path / "inertial" / s for s in ("stereo-inertial", "stereo")}
+    for sensor, folder in runs.items():
+        rmse = json.loads((folder / "metrics.json").read_text())["ate"]["rmse"]
+        assert f"as {sensor} through the service: 121/121 frames" in out and f"ATE rmse {rmse:.4f} m" in out
+    # the IMU changed the estimate
+    assert (runs["stereo-inertial"] / "trajectory.tum").read_text() != (
+        runs["stereo"] / "trajectory.tum"
+    ).read_text()
