@@ -144,6 +144,31 @@ def initialise_inertial(
     values.insert(B(0), gtsam.imuBias.ConstantBias())
     for k, pim in enumerate(pims):
         graph.add(gravity_imu_factor(pim, T[k], T[k + 1], k, k + 1))
+    add_bias_and_heading_priors(graph, R0, config)
+    try:
+        est, its = optimise(graph, values, max_iterations)
+    except RuntimeError as e:
+        n = np.full(3, np.nan)
+        nan = float("nan")
+        return InertialInit(R0, n, np.full((K, 3), np.nan), n, n, nan, 0, nan, False, f"gtsam: {e}")
+    R_w_g = est.atRot3(G(0)).matrix()
+    ba, bg, v = bias_and_velocities(est, K)
+    err = float(graph.error(est))
+    g_w = R_w_g @ np.array([0.0, 0.0, -config.gravity])
+    tilt = tilt_sigma_deg(graph, est)
+    reason = ""
+    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(R_w_g)) and np.isfinite(err)):
+        reason = "not finite"
+    elif its >= max_iterations:
+        reason = f"no convergence in {max_iterations} iterations"
+    else:
+        reason = rejection(tilt, ba, bg, config)
+    return InertialInit(R_w_g, g_w, v, ba, bg, err, its, tilt, not reason, reason or "ok")
+
+
+def add_bias_and_heading_priors(graph: gtsam.NonlinearFactorGraph, R0: FloatArray, config: ImuConfig) -> None:
+    """The priors of an inertial-only estimate: the bias B(0) near zero (the configured sigmas), and G's
+    rotation about gravity held at the guess ``R0`` (unobservable), its tilt free."""
     bias_sigmas = np.array([config.prior_accel_bias_sigma] * 3 + [config.prior_gyro_bias_sigma] * 3)
     graph.add(
         gtsam.PriorFactorConstantBias(
@@ -153,34 +178,37 @@ def initialise_inertial(
     # gtsam's Rot3 prior error is Logmap(R0^-1 R): its z is the rotation about G's z, i.e. about gravity.
     yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([TILT_SIGMA, TILT_SIGMA, YAW_SIGMA]))
     graph.add(gtsam.PriorFactorRot3(G(0), gtsam.Rot3(R0), yaw))
+
+
+def optimise(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int
+) -> tuple[gtsam.Values, int]:
+    """Levenberg-Marquardt from ``values``: the estimate and the iterations it took (gtsam's RuntimeError
+    passes through)."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    try:
-        est = opt.optimize()
-    except RuntimeError as e:
-        n = np.full(3, np.nan)
-        nan = float("nan")
-        return InertialInit(R0, n, np.full((K, 3), np.nan), n, n, nan, 0, nan, False, f"gtsam: {e}")
-    R_w_g = est.atRot3(G(0)).matrix()
+    est = opt.optimize()
+    return est, int(opt.iterations())
+
+
+def bias_and_velocities(est: gtsam.Values, K: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(accelerometer bias, gyroscope bias, velocities V(0..K-1) (K, 3)) of an inertial-only estimate."""
     bias = est.atConstantBias(B(0))
-    ba, bg = np.asarray(bias.accelerometer()), np.asarray(bias.gyroscope())
     v = np.array([est.atVector(V(k)) for k in range(K)])
-    err, its = float(graph.error(est)), int(opt.iterations())
-    g_w = R_w_g @ np.array([0.0, 0.0, -config.gravity])
-    tilt = tilt_sigma_deg(graph, est)
-    reason = ""
-    if not (np.all(np.isfinite(v)) and np.all(np.isfinite(R_w_g)) and np.isfinite(err)):
-        reason = "not finite"
-    elif its >= max_iterations:
-        reason = f"no convergence in {max_iterations} iterations"
-    elif not tilt <= config.init_max_tilt_sigma_deg:
-        reason = f"gravity tilt sigma {tilt:.3f} deg > {config.init_max_tilt_sigma_deg} (too little motion)"
-    elif float(np.linalg.norm(ba)) > config.init_max_accel_bias:
-        reason = f"accelerometer bias {np.linalg.norm(ba):.3f} m/s^2 > {config.init_max_accel_bias}"
-    elif float(np.linalg.norm(bg)) > config.init_max_gyro_bias:
-        reason = f"gyroscope bias {np.linalg.norm(bg):.4f} rad/s > {config.init_max_gyro_bias}"
-    return InertialInit(R_w_g, g_w, v, ba, bg, err, its, tilt, not reason, reason or "ok")
+    return np.asarray(bias.accelerometer()), np.asarray(bias.gyroscope()), v
+
+
+def rejection(tilt_deg: float, ba: FloatArray, bg: FloatArray, config: ImuConfig) -> str:
+    """Why an inertial-only estimate is refused ("" when it is accepted): too little motion to see the
+    tilt of gravity, or a bias beyond the configured bounds."""
+    if not tilt_deg <= config.init_max_tilt_sigma_deg:
+        return f"gravity tilt sigma {tilt_deg:.3f} deg > {config.init_max_tilt_sigma_deg} (too little motion)"
+    if float(np.linalg.norm(ba)) > config.init_max_accel_bias:
+        return f"accelerometer bias {np.linalg.norm(ba):.3f} m/s^2 > {config.init_max_accel_bias}"
+    if float(np.linalg.norm(bg)) > config.init_max_gyro_bias:
+        return f"gyroscope bias {np.linalg.norm(bg):.4f} rad/s > {config.init_max_gyro_bias}"
+    return ""
 
 
 def tilt_sigma_deg(graph: gtsam.NonlinearFactorGraph, est: gtsam.Values) -> float:

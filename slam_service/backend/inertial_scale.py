@@ -25,10 +25,12 @@ from gtsam.symbol_shorthand import B, G, S, V
 from numpy.typing import ArrayLike, NDArray
 
 from slam_service.backend.inertial_init import (
-    TILT_SIGMA,
-    YAW_SIGMA,
     InertialInit,
+    add_bias_and_heading_priors,
+    bias_and_velocities,
     gravity_rotation,
+    optimise,
+    rejection,
     tilt_sigma_deg,
 )
 from slam_service.config import ImuConfig
@@ -158,28 +160,15 @@ def initialise_inertial_scaled(
     values.insert(B(0), gtsam.imuBias.ConstantBias())
     for k, pim in enumerate(pims):
         graph.add(scaled_imu_factor(pim, T[k], T[k + 1], Tcb, k, k + 1))
-    bias_sigmas = np.array([config.prior_accel_bias_sigma] * 3 + [config.prior_gyro_bias_sigma] * 3)
-    graph.add(
-        gtsam.PriorFactorConstantBias(
-            B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)
-        )
-    )
-    # the rotation about gravity is unobservable: held at the guess (inertial_init)
-    yaw = gtsam.noiseModel.Diagonal.Sigmas(np.array([TILT_SIGMA, TILT_SIGMA, YAW_SIGMA]))
-    graph.add(gtsam.PriorFactorRot3(G(0), gtsam.Rot3(R0), yaw))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iterations)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    add_bias_and_heading_priors(graph, R0, config)
     try:
-        est = opt.optimize()
+        est, its = optimise(graph, values, max_iterations)
     except RuntimeError as e:
         return failed(f"gtsam: {e}", R0)
     R_w_g = est.atRot3(G(0)).matrix()
     s = float(np.exp(est.atVector(S(0))[0]))
-    bias = est.atConstantBias(B(0))
-    ba, bg = np.asarray(bias.accelerometer()), np.asarray(bias.gyroscope())
-    v = np.array([est.atVector(V(k)) for k in range(K)])
-    err, its = float(graph.error(est)), int(opt.iterations())
+    ba, bg, v = bias_and_velocities(est, K)
+    err = float(graph.error(est))
     g_w = R_w_g @ np.array([0.0, 0.0, -config.gravity])
     tilt = tilt_sigma_deg(graph, est)
     s_sigma = log_scale_sigma(graph, est)
@@ -190,12 +179,8 @@ def initialise_inertial_scaled(
         reason = f"no convergence in {max_iterations} iterations"
     elif not s_sigma <= config.init_max_scale_sigma:
         reason = f"scale sigma {s_sigma:.4f} (relative) > {config.init_max_scale_sigma} (too little motion)"
-    elif not tilt <= config.init_max_tilt_sigma_deg:
-        reason = f"gravity tilt sigma {tilt:.3f} deg > {config.init_max_tilt_sigma_deg} (too little motion)"
-    elif float(np.linalg.norm(ba)) > config.init_max_accel_bias:
-        reason = f"accelerometer bias {np.linalg.norm(ba):.3f} m/s^2 > {config.init_max_accel_bias}"
-    elif float(np.linalg.norm(bg)) > config.init_max_gyro_bias:
-        reason = f"gyroscope bias {np.linalg.norm(bg):.4f} rad/s > {config.init_max_gyro_bias}"
+    else:
+        reason = rejection(tilt, ba, bg, config)
     return InertialInit(R_w_g, g_w, v, ba, bg, err, its, tilt, not reason, reason or "ok", s, s_sigma)
 
 
