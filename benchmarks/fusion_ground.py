@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from slam_service.demo import ekf_on_sequence
+from slam_service.demo import ekf_on_sequence, simulate_ground_robot
 from slam_service.eval import evaluate
 from slam_service.eval.alignment import umeyama
 from slam_service.geometry.lie import se3_inverse
@@ -33,7 +33,6 @@ from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import parse_tum
 from slam_service.messages import Trajectory
 from slam_service.pipeline.run import run_sequence
-from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,24 +42,6 @@ SENSORS: dict[str, dict[str, Any]] = {
     "default": {},
     "demo": {"odometry": {"sigma_v": 0.1, "sigma_omega": 0.1}, "gps": {"rate_hz": 1.0, "sigma": 0.5}},
 }
-
-
-def simulated(path: Path, duration_s: float, seed: int, sensors: str) -> Path:
-    """The benchmark's sequence at ``path`` (simulated when absent)."""
-    if not (path / "rgb.txt").is_file():
-        config = SimulationConfig.model_validate(
-            {
-                "layout": "tum",
-                "sensor": "mono",
-                "vehicle": "ground",
-                "duration_s": duration_s,
-                "seed": seed,
-                "camera": {"width": 376, "height": 240},
-                **SENSORS[sensors],
-            }
-        )
-        simulate_sequence(config, path)
-    return path
 
 
 def rigid_fit_bound(seq_path: Path) -> float:
@@ -128,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ratios = []
     for seed in args.seeds:
         name = f"{args.sensors}_{args.duration:g}s_seed{seed}"
-        seq = simulated(args.data / name, args.duration, seed, args.sensors)
+        seq = simulate_ground_robot(args.data / name, args.duration, seed, SENSORS[args.sensors])
         results = bench_sequence(seq, args.out / name, args.modes)
         print(f"sequence {seq}")
         for mode, r in results.items():

@@ -20,6 +20,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,25 +104,33 @@ def ekf_on_sequence(seq_path: Path) -> tuple[Trajectory, Trajectory, int]:
     return Trajectory(body.t_ns, body.poses @ T_b_c), gt, run.fixes_used
 
 
+def simulate_ground_robot(
+    path: Path, duration_s: float, seed: int, sensors: dict[str, Any] | None = None
+) -> Path:
+    """A ground robot with a forward mono camera (376x240), wheel odometry and GPS, in TUM layout at ``path``
+    (simulated when absent). ``sensors`` overrides the simulator's: odometry 50 Hz (0.02 m/s, 0.01 rad/s),
+    GPS 5 Hz (0.3 m)."""
+    from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+
+    if not (path / "rgb.txt").is_file():
+        config = {
+            "layout": "tum",
+            "sensor": "mono",
+            "vehicle": "ground",
+            "duration_s": duration_s,
+            "seed": seed,
+        }
+        config["camera"] = {"width": 376, "height": 240}
+        simulate_sequence(SimulationConfig.model_validate({**config, **(sensors or {})}), path)
+    return path
+
+
 def run_fusion_demo(out: Path, seed: int = 0, duration_s: float = 20.0) -> dict:
     """Part 3: simulate the ground robot with camera, odometry and GPS, run the factor graph and the EKF
     on it and score both with no alignment; returns the summary (also ``out/report.json``)."""
     from slam_service.pipeline.run import run_sequence
-    from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
-    seq = out / "sequence"
-    if not (seq / "rgb.txt").is_file():
-        config = SimulationConfig.model_validate(
-            {
-                "layout": "tum",
-                "sensor": "mono",
-                "vehicle": "ground",
-                "duration_s": duration_s,
-                "seed": seed,
-                "camera": {"width": 376, "height": 240},
-            }  # the simulator's sensors: odometry 50 Hz (0.02 m/s, 0.01 rad/s), GPS 5 Hz (0.3 m)
-        )
-        simulate_sequence(config, seq)
+    seq = simulate_ground_robot(out / "sequence", duration_s, seed)
     report = run_sequence(seq, "mono", out / "slam", odometry=True, gps=True)
     ekf, gt, fixes = ekf_on_sequence(seq)
     r_ekf = evaluate(ekf, gt, align="none", max_dt_s=0.003, plot_path=out / "ekf.png").to_dict()
