@@ -22,12 +22,12 @@ import pytest
 from api.routes_results import results_router
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
+from slam_service.demo import simulate_ground_robot
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.server import ThreadedServer
 from slam_service.service.sessions import SessionManager
 from slam_service.service.upload_input import session_setup
-from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -49,18 +49,7 @@ def seconds(t_ns: int) -> str:
 @pytest.fixture(scope="module")
 def ground(tmp_path_factory: pytest.TempPathFactory) -> Ground:
     root = tmp_path_factory.mktemp("ground")
-    folder = root / "seq"
-    cfg = SimulationConfig.model_validate(
-        {
-            "layout": "tum",
-            "sensor": "mono",
-            "vehicle": "ground",
-            "duration_s": 14.0,
-            "seed": 5,
-            "camera": {"width": 376, "height": 240},
-        }
-    )
-    simulate_sequence(cfg, folder)
+    folder = simulate_ground_robot(root / "seq", 14.0, seed=5)  # as tests/pipeline/test_run_aiding.py
     report = run_sequence(folder, "mono", root / "aided", odometry=True, gps=True)
     assert report["aiding"]["gps"]["aligned"] and report["aiding"]["odometry"]["intervals_used"] > 0
     run_sequence(folder, "mono", root / "visual")

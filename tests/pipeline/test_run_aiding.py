@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from slam_service.demo import simulate_ground_robot
 from slam_service.eval import evaluate
 from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import read_trajectory
 from slam_service.pipeline.run import run_sequence
 from slam_service.pipeline.slam import PipelineError
-from slam_service.sim.sequence import SimulationConfig, simulate_sequence
 
 pytestmark = pytest.mark.slow
 SAMPLE = Path(__file__).resolve().parents[2] / "data" / "sample"
@@ -23,19 +23,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "data" / "sample"
 
 @pytest.fixture(scope="module")
 def ground_mono(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("sim_ground") / "seq"
-    cfg = SimulationConfig.model_validate(
-        {
-            "layout": "tum",
-            "sensor": "mono",
-            "vehicle": "ground",
-            "duration_s": 14.0,
-            "seed": 5,
-            "camera": {"width": 376, "height": 240},
-        }
-    )
-    simulate_sequence(cfg, out)
-    return out
+    return simulate_ground_robot(tmp_path_factory.mktemp("sim_ground") / "seq", 14.0, seed=5)
 
 
 def _scored(out: Path, seq: Path, align: str) -> dict:
