@@ -318,6 +318,12 @@ class TrackingConfig(_Strict):
     min_inliers_ok: int = Field(40, ge=6, description="PnP inliers for state ok")
     min_inliers_weak: int = Field(15, ge=6, description="PnP inliers for state weak (below: lost)")
     max_lost_frames: int = Field(3, ge=1, description="consecutive lost frames before re-initialising")
+    inertial_bridge_s: float = Field(
+        1.5,
+        gt=0,
+        description="inertial rigs: frames the images cannot place are predicted by the IMU (state inertial, no "
+        "re-initialisation) for up to this long [s] after the last frame they placed",
+    )
     kf_tracked_ratio: float = Field(0.75, gt=0, le=1, description="keyframe when inliers < ratio x reference")
     kf_max_interval_s: float = Field(0.5, gt=0, description="keyframe at least this often")
     kf_min_frames: int = Field(1, ge=1, description="frames between keyframes at least")
@@ -495,7 +501,11 @@ class ImuConfig(_Strict):
         1e-3, gt=0.0, description="... on its gyroscope bias at its estimate [rad/s]"
     )
     max_interval_s: float = Field(
-        1.0, gt=0.0, description="keyframes further apart [s] get no IMU factor (the IMU drifts too far)"
+        2.0,
+        gt=0.0,
+        description="keyframes further apart [s] get no IMU factor (the IMU drifts too far); at least "
+        "tracking.inertial_bridge_s + kf_max_interval_s, so that the keyframes around a blackout the IMU "
+        "bridged keep their factor",
     )
 
 

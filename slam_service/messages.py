@@ -119,7 +119,8 @@ class Trajectory:
 
 # --- frontend <-> backend (DESIGN.md, "Data flow") -------------------------------------------------
 
-TrackingState = Literal["ok", "weak", "lost"]
+# inertial: the images placed nothing, the pose is the IMU's prediction (the map goes on)
+TrackingState = Literal["ok", "weak", "lost", "inertial"]
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ class PoseEvent(_Event):
     type: Literal["pose"] = Field("pose", description="event type (also the SSE `event:` line)")
     seq: int = Field(ge=0, description="frame sequence number")
     t: float = Field(description="timestamp [s]")
-    tracking: Literal["ok", "weak", "lost"] = Field(description="tracking state of this frame")
+    tracking: Literal["ok", "weak", "lost", "inertial"] = Field(description="tracking state of this frame")
     T_w_c: Matrix4 = Field(description="camera -> world, 4 rows of 4")
 
 

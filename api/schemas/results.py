@@ -37,7 +37,9 @@ class Pose(ResponseModel):
     """``GET /v1/sessions/{id}/pose``: the latest estimate of the left camera."""
 
     session_id: Id
-    tracking: TrackingState = Field(description="initializing (no pose yet) | ok | weak | lost")
+    tracking: TrackingState = Field(
+        description="initializing (no pose yet) | ok | weak | lost | inertial (IMU only)"
+    )
     reason: str | None = Field(None, description="why tracking is weak or lost (e.g. 'few PnP inliers')")
     seq: int | None = Field(None, ge=0, description="frame of the estimate; null while initializing")
     t: float | None = Field(None, description="timestamp of that frame [s]")

@@ -180,6 +180,14 @@ class VisualBackend:
         b = [np.concatenate([ine.bias[k].accelerometer(), ine.bias[k].gyroscope()]) for k in ks]
         return np.array(ks, dtype=np.int64), np.stack([ine.velocity[k] for k in ks]), np.stack(b)
 
+    def gravity_rotation(self) -> FloatArray | None:
+        """The window's estimate of R_w_g (the z-up gravity frame in the map's W); None before the IMU is
+        initialised or for a visual rig."""
+        ine = self.inertial
+        if ine is None or not ine.active or ine.R_w_g is None:
+            return None
+        return np.array(ine.R_w_g, dtype=np.float64)
+
     def _check(self, msg: KeyframeMsg) -> None:
         gm = self.global_map
         mono = self.rig.kind == "mono"

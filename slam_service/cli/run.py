@@ -96,6 +96,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "
         f"{report['landmarks']} landmarks, {report['fps']:.1f} frames/s, peak {report['peak_memory_mb']:.0f} MB"
     )
+    if report.get("frames_inertial"):
+        print(f"{report['frames_inertial']} frames placed by the IMU alone (the images placed nothing)")
     for warning in report["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
     ev = report.get("evaluation")

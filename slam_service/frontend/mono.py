@@ -87,7 +87,9 @@ class MonoTracker(Tracker):
 
     # --- public -------------------------------------------------------------------------------------
 
-    def track(self, obs: FrameObservation) -> TrackingResult:
+    def track(self, obs: FrameObservation, prediction: FloatArray | None = None) -> TrackingResult:
+        """Track one frame by its KLT tracks (initialising a map first); ``prediction``: T_w_c from another
+        sensor in place of the constant-velocity model."""
         if obs.image is None:
             raise MonoTrackingError(
                 f"frame {obs.seq}: monocular tracking needs the grey image (FrameObservation.image is None)"
@@ -100,7 +102,7 @@ class MonoTracker(Tracker):
         if self._last_T_w_c is None:
             res = self._try_initialise(obs)
         else:
-            res = self._track_frame(obs)
+            res = self._track_frame(obs, prediction)
             if res.state == "lost":
                 self._lost_frames += 1
                 if self._lost_frames >= self.config.max_lost_frames:
@@ -248,13 +250,13 @@ class MonoTracker(Tracker):
 
     # --- tracking ---------------------------------------------------------------------------------------
 
-    def _track_frame(self, obs: FrameObservation) -> TrackingResult:
+    def _track_frame(self, obs: FrameObservation, prediction: FloatArray | None = None) -> TrackingResult:
         cfg = self.config
         assert self._last_T_w_c is not None and self._prev_image is not None and obs.image is not None
         gap = max(obs.seq - self._last_seq, 1)  # frames since the last tracked one
         # the tracks are at their pixels in the previous image (also when that frame was lost)
         prev = self._last_T_w_c @ np.linalg.matrix_power(self._velocity, gap - 1)
-        pred = prev @ self._velocity
+        pred = prev @ self._velocity if prediction is None else prediction
         tr = self._tracks
         uv, ok = track_klt(
             self._prev_image,

@@ -3,6 +3,10 @@ match the projected local map in a window, estimate the pose with RANSAC PnP (no
 keyframes and create landmarks from depth. Mono runs through the same loop once
 ``frontend/mono.py`` has initialised a map.
 
+With another sensor's prediction (the IMU's, ``pipeline/imu_prediction.py``) the prediction replaces the
+constant-velocity model in every search, and a frame the images cannot place is reported at it (state
+``inertial``) instead of lost: the map goes on, with no re-initialisation (DESIGN.md, "Sensor fusion").
+
 The tracker never calls the backend: it returns a :class:`TrackingResult` whose ``keyframe`` the pipeline
 hands to the backend, and the pipeline hands the backend's update back through :meth:`apply_update`.
 """
@@ -119,12 +123,26 @@ class Tracker:
     def initialised(self) -> bool:
         return self._last_T_w_c is not None
 
-    def track(self, obs: FrameObservation) -> TrackingResult:
-        """Track one frame; the first frame (or a frame after a loss) initialises a map from depth."""
+    @property
+    def last_T_w_c(self) -> FloatArray | None:
+        """The pose of the last frame placed (after the backend's latest correction); None before a map."""
+        return None if self._last_T_w_c is None else self._last_T_w_c.copy()
+
+    def track(self, obs: FrameObservation, prediction: FloatArray | None = None) -> TrackingResult:
+        """Track one frame; the first frame (or a frame after a loss) initialises a map from depth.
+        ``prediction``: T_w_c from another sensor, in place of the constant-velocity model (module
+        docstring)."""
         if self._last_T_w_c is None:
             return self._initialise(obs, np.eye(4), new_segment=True)
-        pred = self._last_T_w_c @ self._velocity
+        pred = self._last_T_w_c @ self._velocity if prediction is None else prediction
         res = self._track_local_map(obs, pred)
+        if res.state == "lost" and prediction is not None:
+            if len(obs.features):
+                # after frames the images missed, the local map may be out of view: the prediction is
+                # good enough to search every landmark of the map
+                res = self._track_local_map(obs, prediction, whole_map=True)
+            if res.state == "lost":
+                return self._predicted(res, prediction)
         if res.state == "lost":
             self._lost_frames += 1
             if self._lost_frames >= self.config.max_lost_frames:
@@ -146,6 +164,18 @@ class Tracker:
                 self._last_T_w_c = kf.T_w_c @ self._last_T_kf_c
 
     # --- steps --------------------------------------------------------------------------------------
+
+    def _predicted(self, lost: TrackingResult, T_w_c: FloatArray) -> TrackingResult:
+        """The images placed nothing: the frame is reported at the other sensor's prediction, relative to
+        the last keyframe, and the next frame is predicted from it; the lost count does not grow."""
+        assert self._last_T_w_c is not None and self._last_kf is not None
+        self._velocity = se3_inverse(self._last_T_w_c) @ T_w_c
+        self._last_T_w_c = T_w_c.copy()
+        self._last_T_kf_c = se3_inverse(self._last_kf.T_w_c) @ T_w_c
+        self._lost_frames = 0
+        lost.state, lost.reason = "inertial", f"predicted by the IMU ({lost.reason})"
+        lost.T_w_c, lost.ref_kf_id, lost.T_kf_c = T_w_c.copy(), self._last_kf.kf_id, self._last_T_kf_c
+        return lost
 
     def _initialise(
         self, obs: FrameObservation, T_w_c: FloatArray, new_segment: bool, reason: str = "initialised"
@@ -277,11 +307,18 @@ class Tracker:
             return None, np.zeros(len(ids), bool)
         return r.T_w_c, np.asarray(r.inlier_mask, bool)
 
-    def _track_local_map(self, obs: FrameObservation, pred: FloatArray) -> TrackingResult:
+    def _track_local_map(
+        self, obs: FrameObservation, pred: FloatArray, whole_map: bool = False
+    ) -> TrackingResult:
+        """Track against the local map (``whole_map``: every landmark, which leaves the culling statistics
+        alone: most of them are not where this frame could see them)."""
         cfg = self.config
-        local = self._local_landmarks()
+        local = self.map.ids_alive() if whole_map else self._local_landmarks()
         tree = cKDTree(obs.features.uv) if len(obs.features) else None  # one per frame, for every search
-        ids, feat = self._match_by_projection(obs, pred, local, cfg.search_radius_px, tree=tree)
+        count = not whole_map
+        ids, feat = self._match_by_projection(
+            obs, pred, local, cfg.search_radius_px, tree=tree, count_visible=count
+        )
         if len(ids) < 2 * cfg.min_inliers_weak:
             ids, feat = self._match_by_projection(
                 obs, pred, local, cfg.search_radius_wide_px, tree=tree, count_visible=False
@@ -318,7 +355,9 @@ class Tracker:
             )
         # second pass: with the pose known, search a small window for more matches, then refine the pose
         # on them (no second RANSAC: the first pose already tells inliers from outliers)
-        ids2, feat2 = self._match_by_projection(obs, T, local, cfg.refine_radius_px, tree=tree)
+        ids2, feat2 = self._match_by_projection(
+            obs, T, local, cfg.refine_radius_px, tree=tree, count_visible=count
+        )
         if len(ids2) > inl.sum():
             r2 = self._refine(obs, T, ids2, feat2)
             if r2.success and r2.num_inliers >= inl.sum():

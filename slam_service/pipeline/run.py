@@ -7,7 +7,8 @@ DIR/colmap/          keyframes + landmarks + observations as a COLMAP model
 DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
-                     stereo-inertial: when the IMU was initialised, its gravity and biases
+                     stereo-inertial: when the IMU was initialised, its gravity and biases, and the frames
+                     only the IMU placed (frames_inertial)
 DIR/trajectory.png   the evaluation plot (with ground truth)
 
 The pipeline gets the frames and the sequence's IMU samples in one time-ordered stream (``sensor_stream``).
@@ -217,6 +218,7 @@ def run_sequence(
             "samples_in": st.samples_in,
             "frames_tracked": st.frames_tracked,
             "tracked_ratio": st.frames_tracked / max(st.frames_in, 1),
+            "frames_inertial": st.frames_inertial,
             "losses": st.losses,
             "segments": st.segments,
             "keyframes": st.keyframes,

@@ -11,7 +11,9 @@ of keyframes move the frames that were tracked from them. Poses are reported for
 camera (the rectified left camera of a stereo pair) converts back as ``T_w_c0 = T_w_c T_c_c0``.
 
 Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU samples; its extrinsic is the
-observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it.
+observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Once the
+backend has initialised the IMU, each frame's pose prior comes from the IMU (``pipeline/imu_prediction.py``)
+with the window's latest velocity, bias and gravity, and frames the images cannot place are bridged by it.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.geometry.lie import se3_covariance_through, se3_inverse
-from slam_service.messages import Frame, KeyframeMsg, TimedSample, Trajectory
+from slam_service.messages import Frame, ImuSample, KeyframeMsg, TimedSample, Trajectory
+from slam_service.pipeline.imu_prediction import ImuPrediction, ImuPredictor, NavState
 
 __all__ = [
     "FrameRecord",
@@ -77,6 +80,7 @@ class PipelineStats:
 
     frames_in: int = 0
     frames_tracked: int = 0
+    frames_inertial: int = 0  # placed by the IMU alone (state inertial)
     losses: int = 0
     segments: int = 0
     keyframes: int = 0
@@ -129,6 +133,11 @@ class SlamPipeline:
         if inertial and self.rig.kind != "stereo":
             raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
         self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
+        self.imu_predictor = (
+            ImuPredictor(cfg.backend.imu, T_b_c, cfg.tracking.inertial_bridge_s)
+            if T_b_c is not None
+            else None
+        )
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added
@@ -161,6 +170,8 @@ class SlamPipeline:
             )
         self._samples.append(sample)
         self.stats.samples_in += 1
+        if self.imu_predictor is not None and isinstance(sample, ImuSample):
+            self.imu_predictor.add(sample)
 
     def route(self, item: FrameObservation | TimedSample) -> TrackingResult | None:
         """One element of the time-ordered stream: an observed frame is tracked (its result returned), a
@@ -208,7 +219,8 @@ class SlamPipeline:
         or process while this runs; the results are the same, in the same order."""
         self.stats.frames_in += 1
         t0 = time.perf_counter()
-        res = self.tracker.track(obs)
+        pred = self.imu_predictor.predict(obs.t_ns) if self.imu_predictor is not None else None
+        res = self.tracker.track(obs) if pred is None else self.tracker.track(obs, pred.state.T_w_c)
         t0 = self._timed("track", t0)
         if res.keyframe is not None:
             for msg in (*res.earlier_keyframes, res.keyframe):
@@ -221,11 +233,33 @@ class SlamPipeline:
             self.stats.frames_tracked += 1
             self.records.append(FrameRecord(seq, t_ns, kf_id, T_kf_c.copy(), "ok"))
         if res.state != "lost":
-            self.stats.frames_tracked += 1
+            if res.state == "inertial":
+                self.stats.frames_inertial += 1
+            else:
+                self.stats.frames_tracked += 1
             self.records.append(FrameRecord(res.seq, res.t_ns, res.ref_kf_id, res.T_kf_c.copy(), res.state))
         self.stats.losses = self.tracker.losses
         self.stats.segments = self.tracker.segments
+        if self.imu_predictor is not None:
+            self._follow_imu(res, pred)
         return res
+
+    def _follow_imu(self, res: TrackingResult, pred: ImuPrediction | None) -> None:
+        """The IMU predictor's state after a frame (``imu_prediction``): the window's estimate at a
+        keyframe it holds, else the tracker's pose with the velocity the IMU predicted."""
+        assert self.imu_predictor is not None
+        T = self.tracker.last_T_w_c
+        if T is None or res.state == "lost":
+            return
+        R_w_g = self.backend.gravity_rotation()
+        if res.keyframe is not None and R_w_g is not None:
+            kf_ids, v_w, bias = self.backend.velocities_biases()
+            at = np.flatnonzero(kf_ids == res.keyframe.kf_id)
+            if at.size:
+                self.imu_predictor.reset(res.t_ns, T, v_w[at[0]], bias[at[0]], R_w_g)
+                return
+        if pred is not None:
+            self.imu_predictor.advance(NavState(res.t_ns, T, pred.state.v_w), seen=res.state != "inertial")
 
     def covariance_c0(self, res: TrackingResult) -> NDArray[np.float64] | None:
         """The covariance of a tracked frame's T_w_c0 (left camera; rx ry rz tx ty tz, right perturbation as

@@ -37,7 +37,7 @@ from slam_service.service.session_setup import SessionSetup, camera_from_documen
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-EstimateState = Literal["initializing", "ok", "weak", "lost"]
+EstimateState = Literal["initializing", "ok", "weak", "lost", "inertial"]
 RestoreCheck = Literal["none", "pending", "identical", "diverged"]
 
 SNAPSHOT_FORMAT: Final = "slam-service/replay-snapshot"
@@ -186,7 +186,7 @@ class PoseEvent:
     id: int
     seq: int
     t_ns: int
-    state: Literal["ok", "weak", "lost"]
+    state: Literal["ok", "weak", "lost", "inertial"]
     reason: str
     T_w_c: FloatArray | None
     num_inliers: int
@@ -239,7 +239,7 @@ class TrackingEvent:
     kind: ClassVar[str] = "tracking"
     id: int
     seq: int
-    state: Literal["ok", "weak", "lost"]
+    state: Literal["ok", "weak", "lost", "inertial"]
     previous: EstimateState
     reason: str
 

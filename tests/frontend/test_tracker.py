@@ -22,7 +22,7 @@ from slam_service.frontend.tracker import (
     hamming_rows,
 )
 from slam_service.geometry.camera import CameraModel
-from slam_service.geometry.lie import se3_inverse, so3_exp
+from slam_service.geometry.lie import se3_inverse, so3_exp, so3_log
 from slam_service.sim.observations import ObservationModel, PointObservations, observe_trajectory
 from slam_service.sim.world import make_room_world
 
@@ -200,3 +200,89 @@ def test_unrelated_frames_are_lost_then_tracking_restarts_in_the_same_world(
     # the last junk frame re-initialised the map at the motion model's prediction: same world, segment 1
     assert res.state == "ok" and res.reason == "re-initialised after loss" and not res.new_segment
     assert tracker.losses == 1 and tracker.segments == 1
+
+
+# --- another sensor's prediction (the IMU's) ---------------------------------------------------------------
+
+
+def _turned(T_w_c: np.ndarray, yaw: float) -> np.ndarray:
+    """T_w_c turned by ``yaw`` [rad] about W's vertical (z), in place: a fast turn of the camera."""
+    T = T_w_c.copy()
+    T[:3, :3] = so3_exp(np.array([0.0, 0.0, yaw])) @ T[:3, :3]
+    return T
+
+
+def test_a_fast_turn_is_tracked_with_the_predicted_rotation_and_lost_without(
+    observations: tuple[np.ndarray, list[PointObservations], np.ndarray],
+) -> None:
+    """Frame 10 turns 0.3 rad (150 px at f = 500) beyond the path in one frame: the constant-velocity model
+    searches 150 px off and loses it; a gyroscope-like prediction (the true rotation, the motion model's
+    position) puts every search window on it."""
+    T_true, _obs, desc = observations
+    world = make_room_world(seed=5, n_boxes=3, n_landmarks=6000, keep_out_xy=_path(40)[:, :2, 3])
+    T_fast = T_true[:12].copy()
+    T_fast[10:] = [_turned(T, 0.3) for T in T_fast[10:]]
+    obs = observe_trajectory(
+        CAM, T_fast, np.arange(12) * DT_NS, world, ObservationModel(sigma_px=0.5), np.random.default_rng(9)
+    )
+    for with_prediction in (False, True):
+        rng = np.random.default_rng(10)
+        tracker = Tracker(CAM)
+        for k in range(10):
+            assert tracker.track(_frame(k, obs[k], desc, rng)).state == "ok"
+        T_w0 = se3_inverse(T_fast[0])  # the tracker's world is the first camera
+        guess = None
+        if with_prediction:
+            last = tracker.last_T_w_c
+            assert last is not None
+            guess = last @ (se3_inverse(T_true[9]) @ T_true[10])  # the path's step ...
+            guess[:3, :3] = (T_w0 @ T_fast[10])[:3, :3]  # ... with the gyroscope's rotation
+        res = tracker.track(_frame(10, obs[10], desc, rng), guess)
+        if not with_prediction:
+            assert res.state == "lost" and res.reason.startswith("PnP failed"), res.reason
+            continue
+        assert res.state == "ok", res.reason
+        T_ref = T_w0 @ T_fast[10]
+        assert np.linalg.norm(res.T_w_c[:3, 3] - T_ref[:3, 3]) < 0.02
+        assert np.linalg.norm(so3_log(res.T_w_c[:3, :3].T @ T_ref[:3, :3])) < math.radians(0.2)
+
+
+def test_frames_without_images_are_placed_at_the_prediction_and_the_map_goes_on(
+    observations: tuple[np.ndarray, list[PointObservations], np.ndarray],
+) -> None:
+    """Frames 10-19 have no features (a black camera): with a prediction they are reported at it as
+    state inertial (no loss, no re-initialisation, no keyframe), and frame 20 is tracked against the
+    landmarks of before; without one, they are lost and the tracker tries to re-initialise."""
+    T_true, obs, desc = observations
+    T_w0 = se3_inverse(T_true[0])
+    nothing = _obs(0, _features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8)))
+    for with_prediction in (False, True):
+        rng = np.random.default_rng(11)
+        tracker = Tracker(CAM)
+        for k in range(10):
+            tracker.track(_frame(k, obs[k], desc, rng))
+        old_landmarks = len(tracker.map)
+        states = []
+        for k in range(10, 20):
+            guess = T_w0 @ T_true[k] if with_prediction else None
+            black = FrameObservation(k, k * DT_NS, nothing.features, nothing.depth, nothing.u_right)
+            res = tracker.track(black, guess)
+            states.append(res.state)
+            if with_prediction:
+                assert res.keyframe is None and res.reason.startswith("predicted by the IMU")
+                assert guess is not None and np.array_equal(res.T_w_c, guess)
+                kf = tracker.map.keyframes[res.ref_kf_id]
+                np.testing.assert_allclose(kf.T_w_c @ res.T_kf_c, guess, atol=1e-12)
+        if not with_prediction:
+            # lost, and each frame from the max_lost_frames-th on tries to re-initialise (it needs depth)
+            assert set(states) == {"lost"} and tracker.losses == 10 - TrackingConfig().max_lost_frames + 1
+            continue
+        assert set(states) == {"inertial"} and tracker.losses == 0
+        guess = T_w0 @ T_true[20]
+        res = tracker.track(_frame(20, obs[20], desc, rng), guess)
+        assert res.state == "ok" and res.reason == "tracked", res.reason
+        assert res.keyframe is not None  # 1 s since the last keyframe
+        seen_before = res.keyframe.landmark_ids[res.keyframe.landmark_ids < old_landmarks]
+        assert len(seen_before) >= TrackingConfig().min_inliers_ok
+        assert np.linalg.norm(res.T_w_c[:3, 3] - guess[:3, 3]) < 0.02
+        assert tracker.losses == 0 and tracker.segments == 1
