@@ -4,7 +4,7 @@
       frame  -> the sensor's observer (frontend/observer.py): decode, features, depth -> observation
              -> tracker.track -> keyframe? backend.add_keyframe -> tracker.apply_update
       sample -> kept until the next keyframe, which carries the samples of its interval
-             (``KeyframeMsg.samples``)
+             (``KeyframeMsg.samples``); inertial: IMU samples also to the tracker's IMU predictor
 
 The pipeline records each tracked frame relative to its reference keyframe, so that backend corrections
 of keyframes move the frames that were tracked from them. Poses are reported for cam0: the observer's
