@@ -14,6 +14,8 @@ Inertial (``inertial=True``, stereo): the backend fuses the keyframes' IMU sampl
 observer's camera in the body, ``T_b_rect = T_b_c0 T_c0_rect``, since keyframe poses are in it. Once the
 backend has initialised the IMU, each frame's pose prior comes from the IMU (``pipeline/imu_prediction.py``)
 with the window's latest velocity, bias and gravity, and frames the images cannot place are bridged by it.
+Wheel odometry and GPS (``odometry``, ``gps``; any mode) use the same extrinsic (``backend/aiding.py``);
+with GPS the poses and the map are reported in the fixes' frame, through the backend's ``T_out_w``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.backend.aiding import AidingSetup
 from slam_service.backend.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
 from slam_service.backend.smoother import VisualBackend
 from slam_service.config import PipelineConfig
@@ -113,7 +116,12 @@ class SlamPipeline:
     holds the trajectory and the map."""
 
     def __init__(
-        self, setup: SensorSetup, config: PipelineConfig | None = None, inertial: bool = False
+        self,
+        setup: SensorSetup,
+        config: PipelineConfig | None = None,
+        inertial: bool = False,
+        odometry: bool = False,
+        gps: bool = False,
     ) -> None:
         self.setup = setup
         self.config = config or PipelineConfig()
@@ -129,10 +137,15 @@ class SlamPipeline:
         self.tracker: Tracker = tracker_type(
             self.camera, cfg.tracking, binary=binary, pixel_sigma=cfg.backend.pixel_sigma
         )
-        T_b_c = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0) if inertial else None
+        T_b_rect = setup.T_b_c[0] @ se3_inverse(self.T_rect_c0)
+        T_b_c = T_b_rect if inertial else None
         if inertial and self.rig.kind != "stereo":
             raise PipelineError(f"inertial fusion needs a stereo rig, got {setup.mode}")
-        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c)
+        if gps and self.rig.kind == "mono" and not odometry:
+            raise PipelineError("GPS with a mono camera needs odometry too: the map must be metric to align")
+        aiding = AidingSetup(T_b_rect, odometry, gps) if odometry or gps else None
+        self.backend = VisualBackend(self.rig, cfg.backend, T_b_c, aiding)
+        self._gps = gps
         self.imu_predictor = (
             ImuPredictor(cfg.backend.imu, T_b_c, cfg.tracking.inertial_bridge_s)
             if T_b_c is not None
@@ -276,7 +289,14 @@ class SlamPipeline:
         kfs = sorted(self.tracker.map.keyframes.values(), key=lambda k: k.t_ns)
         if not kfs:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-        return Trajectory(np.array([k.t_ns for k in kfs]), np.stack([k.T_w_c @ self.T_rect_c0 for k in kfs]))
+        return Trajectory(
+            np.array([k.t_ns for k in kfs]),
+            np.stack([self.output_pose(k.T_w_c) @ self.T_rect_c0 for k in kfs]),
+        )
+
+    def output_pose(self, T_w_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A pose of the map in the output frame: W, or with GPS the fixes' frame (module docstring)."""
+        return self.backend.T_out_w() @ T_w_c if self._gps else T_w_c
 
     def trajectory(self) -> Trajectory:
         """Every tracked frame, T_w_c0 = T_w_kf T_kf_c (T_c_c0), with the latest keyframe estimates."""
@@ -287,16 +307,21 @@ class SlamPipeline:
             if kf is None:
                 continue
             t.append(r.t_ns)
-            poses.append(kf.T_w_c @ r.T_kf_c @ self.T_rect_c0)
+            poses.append(self.output_pose(kf.T_w_c) @ r.T_kf_c @ self.T_rect_c0)
         if not t:
             return Trajectory(np.zeros(0, np.int64), np.zeros((0, 4, 4)))
         return Trajectory(np.array(t), np.stack(poses))
 
     def landmarks(self) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.uint8]]:
-        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera), colours."""
+        """Alive landmarks: ids, positions in W (the world of the rectified / pinhole left camera; with GPS
+        the fixes' frame), colours."""
         m = self.tracker.map
         ids = m.ids_alive()
-        return ids, m.p_w[ids].copy(), m.colour[ids].copy()
+        p = m.p_w[ids].copy()
+        if self._gps:
+            T = self.backend.T_out_w()
+            p = p @ T[:3, :3].T + T[:3, 3]
+        return ids, p, m.colour[ids].copy()
 
     def final_bundle_adjustment(self) -> BundleAdjustmentResult:
         """Global BA over all keyframes and landmarks; the map takes its result."""

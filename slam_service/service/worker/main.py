@@ -77,8 +77,10 @@ def open_session(conn: Connection, request: OpenRequest) -> ChildSession:
         depth_scale=setup.depth_scale,
         depth_invalid=setup.depth_invalid,
     )
+    if setup.inertial and setup.imu is not None:
+        config = config.with_imu_noise(setup.imu.noise)  # as `slam-service run` takes imu0/sensor.yaml's
     try:
-        pipeline = SlamPipeline(sensor_setup, config)
+        pipeline = SlamPipeline(sensor_setup, config, inertial=setup.inertial)
     except PipelineError as e:
         raise EngineError(f"session {request.session_id!r}: {e}") from None
     return ChildSession(conn, request, pipeline)
