@@ -137,7 +137,7 @@ def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> N
     doc = _stereo_doc() | {"sensor": "stereo-inertial", "imu": IMU_DOC}
     setup = SessionSetup.from_document(doc)
     assert setup.pipeline_mode == "stereo" and setup.inertial and setup.warnings == ()
-    assert FUSED_IMU_SENSORS == {"stereo-inertial"} and fuses_imu("stereo-inertial")
+    assert FUSED_IMU_SENSORS == {"mono-inertial", "stereo-inertial"} and fuses_imu("stereo-inertial")
     assert setup.imu is not None and setup.imu.noise == {k: v for k, v in IMU_DOC.items() if k != "rate_hz"}
     assert setup.imu.time_offset_ns == 0
     back = SessionSetup.from_document(json.loads(json.dumps(setup.to_document())))
@@ -145,8 +145,7 @@ def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> N
     mono = SessionSetup.from_document(
         {"sensor": "mono-inertial", "cameras": doc["cameras"][:1], "imu": IMU_DOC}
     )
-    assert mono.pipeline_mode == "mono" and not mono.inertial
-    assert len(mono.warnings) == 1 and "fuses no IMU for it yet; it runs mono only" in mono.warnings[0]
+    assert mono.pipeline_mode == "mono" and mono.inertial and mono.warnings == ()
     # the API's schema takes the same block, with the same values (time_offset_s defaults to 0)
     try:
         from api.schemas import SessionCreate
@@ -279,10 +278,32 @@ def test_real_calibrations_invert_and_huge_coefficients_do_not() -> None:
 def test_unused_sample_streams_say_why() -> None:
     assert "sensor 'rgbd' has no IMU in its setup" in str(unused_samples_reason("rgbd", "imu"))
     assert unused_samples_reason("stereo-inertial", "imu") is None  # fused
-    mono = str(unused_samples_reason("mono-inertial", "imu"))
-    assert "fuses no IMU for sensor 'mono-inertial' yet (it runs mono tracking" in mono
-    assert "stored, not used" in mono
+    assert unused_samples_reason("mono-inertial", "imu") is None  # fused: the IMU gives it metric scale
     for sensor in ("mono", "stereo", "rgbd", "mono-inertial", "stereo-inertial"):
         for stream in ("odometry", "gps"):
             why = str(unused_samples_reason(sensor, stream))  # type: ignore[arg-type]
-            assert "the backend has no factor for" in why and "reach the keyframes, not the estimate" in why
+            assert f"aiding.{stream} is false" in why and "stored, not used" in why
+            assert unused_samples_reason(sensor, stream, **{stream: True}) is None  # type: ignore[arg-type]
+            other = "gps" if stream == "odometry" else "odometry"
+            assert unused_samples_reason(sensor, stream, **{other: True}) is not None  # type: ignore[arg-type]
+
+
+def test_aiding_in_the_setup_document() -> None:
+    doc = {
+        "sensor": "mono",
+        "cameras": [
+            {
+                "model": "pinhole",
+                "width": 64,
+                "height": 48,
+                "intrinsics": {"fu": 50, "fv": 50, "cu": 32, "cv": 24},
+            }
+        ],
+    }
+    assert (SessionSetup.from_document(doc).odometry, SessionSetup.from_document(doc).gps) == (False, False)
+    aided = SessionSetup.from_document({**doc, "aiding": {"odometry": True, "gps": True}})
+    assert (aided.odometry, aided.gps) == (True, True)
+    assert SessionSetup.from_document(aided.to_document()).to_document() == aided.to_document()
+    assert "aiding" not in SessionSetup.from_document(doc).to_document()
+    with pytest.raises(EngineError, match=r"setup\.aiding\.gps must be true or false, got 'yes'"):
+        SessionSetup.from_document({**doc, "aiding": {"gps": "yes"}})
