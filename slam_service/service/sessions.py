@@ -55,6 +55,7 @@ from slam_service.service.engine import (
     KeyframeMap,
     MapPoints,
     PipelineGauges,
+    PoseCovariances,
     SessionEngine,
     SessionSetup,
     WorkerDied,
@@ -502,6 +503,10 @@ class SessionManager:
 
     def keyframe_map(self, session_id: str) -> KeyframeMap:
         value: KeyframeMap = self._call(session_id, lambda e: e.keyframe_map())
+        return value
+
+    def keyframe_covariances(self, session_id: str) -> PoseCovariances:
+        value: PoseCovariances = self._call(session_id, lambda e: e.keyframe_covariances())
         return value
 
     # --- snapshots, eviction -----------------------------------------------------------------------------
