@@ -8,7 +8,8 @@ DIR/config.yaml      the resolved configuration
 DIR/report.json      counts, per-stage timings, speed, memory, the readers' warnings, and ATE / RPE when there
                      is ground truth;
                      inertial sensors: when the IMU was initialised, its gravity and biases (mono: and
-                     the map's scale, with each refinement);
+                     the map's scale, with each refinement), and the frames only the IMU placed
+                     (frames_inertial);
                      --odometry / --gps: the odometry intervals used, the GPS fixes used and rejected,
                      the alignment of the map to the fixes' frame (the outputs are then in that frame);
                      the window's keyframe pose covariance (``backend/covariance.py``)
@@ -260,6 +261,7 @@ def run_sequence(
             "samples_in": st.samples_in,
             "frames_tracked": st.frames_tracked,
             "tracked_ratio": st.frames_tracked / max(st.frames_in, 1),
+            "frames_inertial": st.frames_inertial,
             "losses": st.losses,
             "segments": st.segments,
             "keyframes": st.keyframes,

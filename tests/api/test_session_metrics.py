@@ -6,12 +6,13 @@ checked end to end in test_inertial_sessions.py."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import get_args
 
 from fastapi.testclient import TestClient
 
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
-from slam_service.service.engine import PipelineGauges
+from slam_service.service.engine import EstimateState, PipelineGauges
 from slam_service.service.store import SessionRecord
 
 VIO = PipelineGauges("vio", 121, 120, 13, "ok", 13, 0.75, 0.05, True)
@@ -58,7 +59,7 @@ def test_the_live_sessions_pipeline_gauges_are_in_metrics(tmp_path: Path) -> Non
     assert samples(text, "slam_session_frames_tracked") == {'session="mono"': 0, 'session="vio"': 120}
     assert samples(text, "slam_session_keyframes") == {'session="mono"': 0, 'session="vio"': 13}
     states = samples(text, "slam_session_tracking_state")
-    assert len(states) == 8 and sum(states.values()) == 2
+    assert len(states) == 2 * len(get_args(EstimateState)) and sum(states.values()) == 2
     assert states['session="vio",state="ok"'] == 1 and states['session="mono",state="initializing"'] == 1
     assert samples(text, "slam_session_backend_update_seconds_last") == {'session="vio"': 0.05}
     assert samples(text, "slam_session_backend_updates_total") == {'session="mono"': 0, 'session="vio"': 13}
