@@ -54,19 +54,20 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out / case.name.replace(" ", "_").replace("(", "").replace(")", "")
         run_sequence(case.path, case.sensor, out, observe="auto")
         measured[case.name] = output_hashes(out)
-        if args.record:
-            print(f"{case.name}: recorded {len(measured[case.name])} files", flush=True)
-            continue
         want = recorded.get(case.name)
         if want is None:
-            print(f"{case.name}: no recorded hashes (run with --record first)")
-            status = 1
+            print(
+                f"{case.name}: {'recorded' if args.record else 'no recorded hashes (run with --record first)'}"
+            )
+            status |= not args.record
             continue
         bad = sorted(
             k for k in set(want) | set(measured[case.name]) if want.get(k) != measured[case.name].get(k)
         )
-        print(f"{case.name}: {'identical' if not bad else 'DIFFERENT: ' + ', '.join(bad)}", flush=True)
-        status |= bool(bad)
+        verdict = "identical" if not bad else "DIFFERENT: " + ", ".join(bad)
+        # a recording says what it replaced, so that one run shows which cases an intended change moved
+        print(f"{case.name}: {verdict}{' (recorded)' if args.record else ''}", flush=True)
+        status |= bool(bad) and not args.record
     if args.record:
         HASHES.write_text(json.dumps({**recorded, **measured}, indent=1, sort_keys=True) + "\n")
     return status
