@@ -116,6 +116,16 @@ _BODY_DOC: Final = {
                             "default": "auto",
                             "description": "auto (detected from the layout) | tum | euroc | kitti",
                         },
+                        "odometry": {
+                            "type": "boolean",
+                            "default": False,
+                            "description": "fuse the sequence's wheel odometry (odometry.csv), any sensor",
+                        },
+                        "gps": {
+                            "type": "boolean",
+                            "default": False,
+                            "description": "fuse the sequence's GPS fixes (gps.csv); mono needs odometry too",
+                        },
                         "camera": {
                             "type": "string",
                             "format": "binary",
@@ -166,7 +176,7 @@ def operation_resource(record: OperationRecord) -> Operation:
 
 def _options(fields: Mapping[str, bytes]) -> UploadOptions:
     doc: dict[str, Any] = {}
-    for name in ("sensor", "format"):
+    for name in ("sensor", "format", "odometry", "gps"):
         if name in fields:
             try:
                 doc[name] = fields[name].decode("utf-8")
@@ -174,6 +184,12 @@ def _options(fields: Mapping[str, bytes]) -> UploadOptions:
                 raise ApiError.unprocessable(
                     f"{name}: not UTF-8 text", [{"loc": ["body", name], "msg": "not UTF-8 text"}]
                 ) from None
+    for name in ("odometry", "gps"):  # form fields are text: the booleans are spelled true / false
+        if name in doc:
+            if doc[name] not in ("true", "false"):
+                msg = f"must be true or false, got {doc[name][:20]!r}"
+                raise ApiError.unprocessable(f"{name}: {msg}", [{"loc": ["body", name], "msg": msg}])
+            doc[name] = doc[name] == "true"
     try:
         return UploadOptions.model_validate(doc)
     except ValidationError as e:
@@ -191,13 +207,16 @@ def _check_camera(data: bytes) -> None:
 
 
 def request_sha256(options: UploadOptions, archive_sha256: str, camera: bytes | None) -> str:
-    """What an Idempotency-Key is bound to: sensor, format and the archive's and camera's bytes."""
-    doc = {
+    """What an Idempotency-Key is bound to: sensor, format, the aiding sensors asked for and the archive's
+    and camera's bytes."""
+    doc: dict[str, Any] = {
         "sensor": options.sensor,
         "format": options.format,
         "archive_sha256": archive_sha256,
         "camera_sha256": None if camera is None else hashlib.sha256(camera).hexdigest(),
     }
+    if options.odometry or options.gps:  # absent when off: the digests of earlier requests still match
+        doc["aiding"] = {"odometry": options.odometry, "gps": options.gps}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
@@ -395,6 +414,8 @@ async def create_upload(
                 archive_name=form.archive_filename,
                 sensor=options.sensor,
                 format=options.format,
+                odometry=options.odometry,
+                gps=options.gps,
                 owner_key_id=caller.owner_key_id,
                 idempotency_key=idempotency_key,
                 request_sha256=None if idempotency_key is None else digest,

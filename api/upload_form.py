@@ -17,7 +17,13 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 
 from api.problems import ApiError
 
-_FIELDS: Final = {"sensor": 64, "format": 64, "camera": 1024 * 1024}  # in-memory parts and their limits
+_FIELDS: Final = {
+    "sensor": 64,
+    "format": 64,
+    "odometry": 8,
+    "gps": 8,
+    "camera": 1024 * 1024,
+}  # in-memory parts and their limits
 _MAX_HEADER_BYTES: Final = 8 * 1024
 _MAX_PARTS: Final = 16
 _FLUSH_BYTES: Final = 1024 * 1024
@@ -126,7 +132,7 @@ class UploadForm:
         else:
             self._error(
                 name,
-                f"unknown part {name!r}: an upload takes archive (file), sensor, format and camera (file)",
+                f"unknown part {name!r}: an upload takes archive (file), sensor, format, odometry, gps and camera (file)",
             )
         self._seen.add(name)
 

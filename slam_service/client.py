@@ -442,10 +442,13 @@ class SlamClient:
         camera: str | os.PathLike[str] | None = None,
         idempotency_key: str | None = None,
         timeout_s: float | None = None,
+        odometry: bool = False,
+        gps: bool = False,
     ) -> Operation:
         """``POST /v1/uploads`` of an archive file (streamed from disk, never read whole); returns the new
         operation (or, with an ``idempotency_key`` used before for the same request, that operation).
-        Without a key, one is made, so that a retried request cannot start the work twice."""
+        Without a key, one is made, so that a retried request cannot start the work twice. ``odometry`` and
+        ``gps`` fuse the sequence's wheel odometry and GPS fixes."""
         key = idempotency_key or uuid.uuid4().hex
         path = Path(archive)
         with contextlib.ExitStack() as stack:
@@ -461,7 +464,8 @@ class SlamClient:
                 "/v1/uploads",
                 Operation,
                 files=files,
-                data={"sensor": sensor, "format": format},
+                data={"sensor": sensor, "format": format}
+                | {k: "true" for k, on in (("odometry", odometry), ("gps", gps)) if on},
                 headers={"Idempotency-Key": key},
                 timeout=httpx.Timeout(self.timeout, write=timeout_s, read=timeout_s),
                 rewind=handles,

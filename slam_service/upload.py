@@ -73,12 +73,18 @@ def ground_truth_tum(sequence: str | os.PathLike[str], format: Format, camera: s
 
 
 def _upload(
-    client: SlamClient, archive: Path, sensor: str, format: str, camera: str | None, key: str
+    client: SlamClient,
+    archive: Path,
+    sensor: str,
+    format: str,
+    camera: str | None,
+    key: str,
+    aiding: dict[str, bool],
 ) -> Operation:
     """The POST, retried with the same Idempotency-Key when the connection fails (no work runs twice)."""
     for attempt in range(1, _UPLOAD_ATTEMPTS + 1):
         try:
-            return client.upload(archive, sensor, format=format, camera=camera, idempotency_key=key)
+            return client.upload(archive, sensor, format=format, camera=camera, idempotency_key=key, **aiding)
         except httpx.TransportError:
             if attempt == _UPLOAD_ATTEMPTS:
                 raise
@@ -95,6 +101,8 @@ def upload_sequence(
     format: str | None = None,
     camera: str | os.PathLike[str] | None = None,
     progress: Progress | None = None,
+    odometry: bool = False,
+    gps: bool = False,
 ) -> dict[str, Any]:
     """Run a sequence (folder or .zip / .tar / .tar.gz) through the service at ``server_url`` and download
     the results into ``out_dir`` (module docstring); returns a summary (operation, session, counts, files,
@@ -121,7 +129,7 @@ def upload_sequence(
         archive = zip_folder(seq_path, Path(tmp) / f"{seq_path.name}.zip") if seq_path.is_dir() else seq_path
         archive_bytes = archive.stat().st_size
         t_upload = time.perf_counter()
-        op = _upload(client, archive, sensor, fmt, cam, uuid.uuid4().hex)
+        op = _upload(client, archive, sensor, fmt, cam, uuid.uuid4().hex, {"odometry": odometry, "gps": gps})
         upload_s = time.perf_counter() - t_upload
         op = client.wait_operation(op.id, progress=progress)
         if op.error is not None or op.response is None:

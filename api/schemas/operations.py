@@ -49,6 +49,8 @@ class UploadOptions(RequestModel):
     format: SequenceFormat = Field(
         "auto", description="auto (detected from the layout) | tum | euroc | kitti"
     )
+    odometry: bool = Field(False, description="fuse the sequence's wheel odometry (odometry.csv), any sensor")
+    gps: bool = Field(False, description="fuse the sequence's GPS fixes (gps.csv); mono needs odometry too")
 
 
 IdempotencyKey = Annotated[str, Field(pattern=r"^[\x21-\x7e]{1,255}$", description="1-255 printable ASCII")]

@@ -28,6 +28,12 @@ def _add_upload(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", choices=["auto", "tum", "euroc", "kitti"], default="auto")
     p.add_argument("--camera", type=Path, default=None, help="camera.yaml for sequences without calibration")
     p.add_argument(
+        "--odometry", action="store_true", help="fuse the sequence's wheel odometry (odometry.csv)"
+    )
+    p.add_argument(
+        "--gps", action="store_true", help="fuse the sequence's GPS fixes (gps.csv; mono: with --odometry)"
+    )
+    p.add_argument(
         "--api-key",
         default=os.environ.get("SLAM_SERVICE_API_KEY"),
         help="X-API-Key (default $SLAM_SERVICE_API_KEY; none in open mode)",
@@ -67,6 +73,8 @@ def _cmd_upload(args: argparse.Namespace) -> int:
             format=args.format,
             camera=args.camera,
             progress=progress,
+            odometry=args.odometry,
+            gps=args.gps,
         )
     except ClientError as e:
         raise CliError(str(e)) from None

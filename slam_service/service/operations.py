@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any, Final, Literal, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
+from numpy.typing import NDArray
 
 from slam_service.io.sequence import Sequence, SequenceError, open_sequence
 from slam_service.io.sequence_source import ArchiveError, ArchiveLimits
@@ -66,6 +67,7 @@ from slam_service.service.engine import (
 )
 from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.session_errors import CapacityError, SessionError
+from slam_service.service.session_setup import SampleStreamName
 from slam_service.service.store import (
     ANY_OWNER,
     NotFoundError,
@@ -270,6 +272,8 @@ class OperationRunner:
         sensor: SensorKind,
         format: RequestedFormat,
         owner_key_id: str | None,
+        odometry: bool = False,
+        gps: bool = False,
         idempotency_key: str | None = None,
         request_sha256: str | None = None,
     ) -> tuple[OperationRecord, bool]:
@@ -282,7 +286,7 @@ class OperationRunner:
         try:
             if not staged.spool_path.is_file():
                 raise UploadError(INVALID_ARGUMENT, "the upload has no archive")
-            metadata = initial_metadata(sensor, format)
+            metadata = initial_metadata(sensor, format, odometry=odometry, gps=gps)
             self.folders.seal(staged, archive_name)
         except BaseException:
             self.discard(staged)
@@ -400,12 +404,24 @@ class OperationRunner:
                     INVALID_ARGUMENT, f"{archive.name}: the {seq.format} sequence has no frames"
                 )
             # the JSON round trip makes the setup compare equal to the stored one when resuming
-            setup = json.loads(json.dumps(self.validate_setup(session_setup(seq, sensor))))
+            aiding = job.metadata.get("aiding") or {}
+            odometry, gps = bool(aiding.get("odometry")), bool(aiding.get("gps"))
+            setup = session_setup(seq, sensor, odometry=odometry, gps=gps)
+            setup = json.loads(json.dumps(self.validate_setup(setup)))
             job.metadata.update(format=seq.format, frames_total=len(seq.frame_list))
             sid = self._session(op, job, setup)
             self._store_ground_truth(sid, seq)
             if sensor.endswith("-inertial"):
                 self._append_imu(job, sid, seq)
+            if odometry:
+                odo = seq.odometry()
+                t = np.array([s.t_ns for s in odo], dtype=np.int64)
+                self._append(job, sid, "odometry", t, np.array([[s.v, s.omega] for s in odo]).reshape(-1, 2))
+            if gps:
+                fixes = seq.gps()
+                t = np.array([s.t_ns for s in fixes], dtype=np.int64)
+                values = np.array([[*s.p_w, s.sigma] for s in fixes]).reshape(-1, 4)
+                self._append(job, sid, "gps", t, values)
             self._update(job, stage="tracking")
             self._track(job, sid, seq, sensor, setup, directory)
         job.metadata.update(stage="finished", frames_done=job.metadata["frames_total"])
@@ -457,14 +473,23 @@ class OperationRunner:
         return sid
 
     def _append_imu(self, job: UploadJob, sid: str, seq: Sequence) -> None:
-        """Store the sequence's IMU samples (a re-append after a restart is a no-op: store.append_samples)."""
-        values = np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1)
-        for i in range(0, len(seq.imu_t_ns), _IMU_BATCH):
+        """Store the sequence's IMU samples."""
+        self._append(job, sid, "imu", seq.imu_t_ns, np.concatenate([seq.imu_gyro, seq.imu_accel], axis=1))
+
+    def _append(
+        self,
+        job: UploadJob,
+        sid: str,
+        stream: SampleStreamName,
+        t_ns: NDArray[np.int64],
+        values: NDArray[np.float64],
+    ) -> None:
+        """Store one sample stream of the sequence in batches (a re-append after a restart is a no-op:
+        store.append_samples)."""
+        for i in range(0, len(t_ns), _IMU_BATCH):
             self._check(job.id)
             try:
-                self.store.append_samples(
-                    sid, "imu", seq.imu_t_ns[i : i + _IMU_BATCH], values[i : i + _IMU_BATCH]
-                )
+                self.store.append_samples(sid, stream, t_ns[i : i + _IMU_BATCH], values[i : i + _IMU_BATCH])
             except NotFoundError:
                 raise _SessionDeleted from None
 

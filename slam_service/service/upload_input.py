@@ -15,13 +15,16 @@ from slam_service.service.session_setup import camera_to_document
 from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
 
 
-def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
+def session_setup(
+    seq: Sequence, sensor: SensorKind, *, odometry: bool = False, gps: bool = False
+) -> dict[str, Any]:
     """The session setup JSON (``POST /v1/sessions``) of a sequence run with ``sensor``.
 
     Cameras, ``T_b_c`` and the depth encoding are those ``pipeline.run.sensor_setup`` gives the pipeline,
     so an upload tracks exactly as ``slam-service run`` on the same frames; an inertial sensor also needs
     the sequence's IMU noise and samples (EuRoC ``imu0/``, or a TUM layout's ``imu.csv`` with the
-    noise in ``simulation.json``)."""
+    noise in ``simulation.json``). ``odometry`` and ``gps`` ask for the sequence's wheel odometry and GPS
+    fixes too (``setup.aiding``), as ``slam-service run --odometry --gps``."""
     stereo = sensor.startswith("stereo")
     n = 2 if stereo else 1
     if len(seq.cameras) < n:
@@ -66,6 +69,15 @@ def session_setup(seq: Sequence, sensor: SensorKind) -> dict[str, Any]:
             "accel_random_walk": noise.accel_random_walk,
             "rate_hz": noise.rate_hz,
         }
+    for stream, wanted, have in (("odometry", odometry, seq.odometry), ("gps", gps, seq.gps)):
+        if wanted and not have():
+            raise UploadError(
+                INVALID_ARGUMENT,
+                f"{stream}: the {seq.format} sequence has no {stream} samples ({stream}.csv beside rgb.txt, "
+                f"or mav0/{stream}0/data.csv)",
+            )
+    if odometry or gps:
+        doc["aiding"] = {"odometry": odometry, "gps": gps}
     return doc
 
 

@@ -37,7 +37,9 @@ def safe_filename(name: str | None) -> str:
     return clean or "archive"
 
 
-def initial_metadata(sensor: SensorKind, format: RequestedFormat) -> dict[str, Any]:
+def initial_metadata(
+    sensor: SensorKind, format: RequestedFormat, *, odometry: bool = False, gps: bool = False
+) -> dict[str, Any]:
     """The stored metadata of a new upload (``api.schemas.OperationMetadata`` without the record's fields:
     state, cancel_requested, create_time and update_time come from the operation's row)."""
     if sensor not in get_args(SensorKind):
@@ -53,6 +55,8 @@ def initial_metadata(sensor: SensorKind, format: RequestedFormat) -> dict[str, A
         "session_id": None,
         "sensor": sensor,
         "format": None if format == "auto" else format,
+        # wheel odometry and GPS to fuse (absent when neither is: the metadata of earlier uploads)
+        **({"aiding": {"odometry": odometry, "gps": gps}} if odometry or gps else {}),
     }
 
 

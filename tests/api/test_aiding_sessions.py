@@ -6,11 +6,13 @@ whose GPS alignment happens within the sequence, so that odometry and GPS change
 - a mono session whose setup asks for both (``aiding``) gives the offline run's trajectory byte for byte,
   and each batch's acknowledgement says its samples are used;
 - the same setup without ``aiding`` stores the samples, says they are unused, and gives the visual run;
+- an upload of the sequence's archive with ``odometry`` and ``gps`` fuses them: the offline run again;
 - GPS with a mono camera and no odometry is refused at creation (a map without scale cannot be aligned).
 """
 
 from __future__ import annotations
 
+import tarfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +22,10 @@ import httpx
 import pytest
 
 from api.routes_results import results_router
+from api.routes_uploads import uploads_router
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
+from slam_service.client import SlamClient
 from slam_service.demo import simulate_ground_robot
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
@@ -34,6 +38,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 @dataclass(frozen=True)
 class Ground:
+    folder: Path
     aided: Path  # the offline run with --odometry --gps
     visual: Path  # the offline mono run
     setup: dict[str, Any]
@@ -60,7 +65,7 @@ def ground(tmp_path_factory: pytest.TempPathFactory) -> Ground:
         frames = [(f.t_ns, f.image.load()) for f in seq.frame_list]
     odometry = [{"t": float(seconds(s.t_ns)), "v": s.v, "omega": s.omega} for s in odo]
     fixes = [{"t": float(seconds(s.t_ns)), "p_w": list(map(float, s.p_w)), "sigma": s.sigma} for s in gps]
-    return Ground(root / "aided", root / "visual", setup, odometry, fixes, frames)
+    return Ground(folder, root / "aided", root / "visual", setup, odometry, fixes, frames)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +77,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]
         m.start()
         return m
 
-    app = build_service_app(Settings(data_dir=root), routers=[results_router], hooks_factory=manager)
+    app = build_service_app(
+        Settings(data_dir=root), routers=[uploads_router, results_router], hooks_factory=manager
+    )
     with ThreadedServer(app) as s:
         yield s
 
@@ -122,3 +129,40 @@ def test_gps_on_a_mono_camera_without_odometry_is_refused(ground: Ground, server
         r = http.post("/v1/sessions", json=setup)
     assert r.status_code == 422, r.text
     assert "aiding.odometry" in r.text
+
+
+def test_an_upload_with_odometry_and_gps_is_the_offline_run(
+    ground: Ground, server: ThreadedServer, tmp_path: Path
+) -> None:
+    archive = tmp_path / "ground.tar.gz"
+    with tarfile.open(archive, "w:gz") as t:
+        t.add(ground.folder, ground.folder.name)
+    with SlamClient(server.url, timeout=120.0) as client:
+        op = client.upload(archive, "mono", odometry=True, gps=True)
+        done = client.wait_operation(op.id, poll_s=0.2, timeout_s=900)
+        assert done.metadata.state == "succeeded" and done.response is not None, done
+        sid = done.response.session_id
+        assert client.get_session(sid).setup.aiding.model_dump() == {"odometry": True, "gps": True}
+    with httpx.Client(base_url=server.url, timeout=120.0) as http:
+        tum = http.get(f"/v1/sessions/{sid}/trajectory?format=tum").text
+    assert tum == (ground.aided / "trajectory.tum").read_text()
+
+
+def test_uploads_asking_for_what_the_archive_lacks_fail_clearly(
+    server: ThreadedServer, tmp_path: Path
+) -> None:
+    sample = Path(__file__).resolve().parents[2] / "data" / "sample"  # RGB-D with IMU and GPS, no odometry
+    archive = tmp_path / "sample.tar.gz"
+    with tarfile.open(archive, "w:gz") as t:
+        t.add(sample, "sample")
+    with SlamClient(server.url, timeout=120.0) as client:
+        op = client.upload(archive, "rgbd", odometry=True)
+        done = client.wait_operation(op.id, poll_s=0.2, timeout_s=300)
+    assert done.metadata.state == "failed" and done.error is not None
+    assert done.error.message.startswith("odometry: the tum sequence has no odometry samples (odometry.csv")
+    with httpx.Client(base_url=server.url, timeout=60.0) as http, archive.open("rb") as f:
+        r = http.post(
+            "/v1/uploads", files={"archive": ("a.tar.gz", f)}, data={"sensor": "rgbd", "gps": "yes"}
+        )
+    assert r.status_code == 422, r.text
+    assert r.json()["errors"] == [{"loc": ["body", "gps"], "msg": "must be true or false, got 'yes'"}]
