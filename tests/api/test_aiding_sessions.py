@@ -21,17 +21,13 @@ from typing import Any
 import httpx
 import pytest
 
-from api.routes_results import results_router
-from api.routes_uploads import uploads_router
-from api.service_app import ServiceState, build_service_app
-from api.settings import Settings
 from slam_service.client import SlamClient
 from slam_service.demo import simulate_ground_robot
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import SessionManager
 from slam_service.service.upload_input import session_setup
+from tests.support.live_service import live_service, manager_of, upload_folder
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -70,24 +66,13 @@ def ground(tmp_path_factory: pytest.TempPathFactory) -> Ground:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]:
-    root = tmp_path_factory.mktemp("service") / "data"
-
-    def manager(state: ServiceState) -> SessionManager:
-        m = SessionManager(state.frames, max_live=2)
-        m.start()
-        return m
-
-    app = build_service_app(
-        Settings(data_dir=root), routers=[uploads_router, results_router], hooks_factory=manager
-    )
-    with ThreadedServer(app) as s:
+    with live_service(tmp_path_factory.mktemp("service") / "data") as s:
         yield s
 
 
 def run_session(server: ThreadedServer, ground: Ground, setup: dict[str, Any], used: bool) -> str:
     """Post every odometry sample and GPS fix, then PUT the frames; the session's TUM trajectory."""
-    m = server.server.config.app.state.service.hooks
-    assert isinstance(m, SessionManager)
+    m = manager_of(server)
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         r = http.post("/v1/sessions", json=setup)
         assert r.status_code == 201, r.text
@@ -134,14 +119,8 @@ def test_gps_on_a_mono_camera_without_odometry_is_refused(ground: Ground, server
 def test_an_upload_with_odometry_and_gps_is_the_offline_run(
     ground: Ground, server: ThreadedServer, tmp_path: Path
 ) -> None:
-    archive = tmp_path / "ground.tar.gz"
-    with tarfile.open(archive, "w:gz") as t:
-        t.add(ground.folder, ground.folder.name)
-    with SlamClient(server.url, timeout=120.0) as client:
-        op = client.upload(archive, "mono", odometry=True, gps=True)
-        done = client.wait_operation(op.id, poll_s=0.2, timeout_s=900)
-        assert done.metadata.state == "succeeded" and done.response is not None, done
-        sid = done.response.session_id
+    sid = upload_folder(server, ground.folder, "mono", tmp_path, odometry=True, gps=True)
+    with SlamClient(server.url, timeout=60.0) as client:
         assert client.get_session(sid).setup.aiding.model_dump() == {"odometry": True, "gps": True}
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         tum = http.get(f"/v1/sessions/{sid}/trajectory?format=tum").text

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import signal
-import tarfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,18 +23,13 @@ from typing import Any
 import httpx
 import pytest
 
-from api.routes_results import results_router
-from api.routes_uploads import uploads_router
-from api.service_app import ServiceState, build_service_app
-from api.settings import Settings
-from slam_service.client import SlamClient
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.engine import PoseEvent, SamplesEvent
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import SessionManager
 from slam_service.service.upload_input import session_setup
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+from tests.support.live_service import live_service, manager_of, upload_folder
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -85,26 +79,8 @@ def quad(tmp_path_factory: pytest.TempPathFactory) -> Quad:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]:
-    root = tmp_path_factory.mktemp("service") / "data"
-
-    def manager(state: ServiceState) -> SessionManager:
-        m = SessionManager(state.frames, max_live=2, imu_wait_s=IMU_WAIT_S)
-        m.start()
-        return m
-
-    app = build_service_app(
-        Settings(data_dir=root, imu_wait_s=IMU_WAIT_S),
-        routers=[uploads_router, results_router],
-        hooks_factory=manager,
-    )
-    with ThreadedServer(app) as s:
+    with live_service(tmp_path_factory.mktemp("service") / "data", imu_wait_s=IMU_WAIT_S) as s:
         yield s
-
-
-def manager_of(server: ThreadedServer) -> SessionManager:
-    m = server.server.config.app.state.service.hooks
-    assert isinstance(m, SessionManager)
-    return m
 
 
 def seconds(t_ns: int) -> str:
@@ -217,14 +193,7 @@ def test_an_inertial_session_survives_kill_9_of_its_worker(quad: Quad, server: T
 def test_an_upload_of_a_stereo_inertial_archive_fuses_its_imu(
     quad: Quad, server: ThreadedServer, tmp_path: Path
 ) -> None:
-    archive = tmp_path / "quad.tar.gz"
-    with tarfile.open(archive, "w:gz") as t:
-        t.add(quad.folder, quad.folder.name)
-    with SlamClient(server.url, timeout=120.0) as client:
-        op = client.upload(archive, "stereo-inertial")
-        done = client.wait_operation(op.id, poll_s=0.2, timeout_s=900)
-        assert done.metadata.state == "succeeded" and done.response is not None, done
-        sid = done.response.session_id
+    sid = upload_folder(server, quad.folder, "stereo-inertial", tmp_path)
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         assert_offline(http, sid, quad)
 

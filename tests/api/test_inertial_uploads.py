@@ -5,22 +5,16 @@ the visual run of the same data differs)."""
 
 from __future__ import annotations
 
-import tarfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 
-from api.routes_results import results_router
-from api.routes_uploads import uploads_router
-from api.service_app import ServiceState, build_service_app
-from api.settings import Settings
-from slam_service.client import SlamClient
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.server import ThreadedServer
-from slam_service.service.sessions import SessionManager
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
+from tests.support.live_service import live_service, upload_folder
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
@@ -32,17 +26,7 @@ CASES = {
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]:
-    root = tmp_path_factory.mktemp("service") / "data"
-
-    def manager(state: ServiceState) -> SessionManager:
-        m = SessionManager(state.frames, max_live=1)
-        m.start()
-        return m
-
-    app = build_service_app(
-        Settings(data_dir=root), routers=[uploads_router, results_router], hooks_factory=manager
-    )
-    with ThreadedServer(app) as s:
+    with live_service(tmp_path_factory.mktemp("service") / "data", max_live=1) as s:
         yield s
 
 
@@ -59,13 +43,6 @@ def test_an_upload_fuses_the_archives_imu(sensor: str, server: ThreadedServer, t
     offline = (tmp_path / "run/trajectory.tum").read_text()
     assert (tmp_path / "visual/trajectory.tum").read_text() != offline
 
-    archive = tmp_path / "seq.tar.gz"
-    with tarfile.open(archive, "w:gz") as t:
-        t.add(folder, folder.name)
-    with SlamClient(server.url, timeout=120.0) as client:
-        op = client.upload(archive, sensor)
-        done = client.wait_operation(op.id, poll_s=0.2, timeout_s=900)
-        assert done.metadata.state == "succeeded" and done.response is not None, done
-        sid = done.response.session_id
+    sid = upload_folder(server, folder, sensor, tmp_path)
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         assert http.get(f"/v1/sessions/{sid}/trajectory?format=tum").text == offline
