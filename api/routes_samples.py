@@ -25,6 +25,7 @@ import asyncio
 from collections.abc import Callable
 from typing import Any, Final
 
+import numpy as np
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, ValidationError
 
@@ -162,7 +163,21 @@ async def ingest(
         t_last=ns_to_seconds(int(columns.t_ns[-1])),
         used=unused is None,
         note=unused,
+        warnings=imu_gaps(columns, state.settings.imu_wait_s) if stream == "imu" and unused is None else [],
     )
+
+
+def imu_gaps(columns: SampleColumns, horizon_s: float, most: int = 5) -> list[str]:
+    """The gaps between consecutive IMU samples of a batch longer than the frames' wait for IMU: stored all
+    the same (a dropout is data, and splitting the batch would not change it), and said in the answer."""
+    dt = np.diff(columns.t_ns)
+    at = np.flatnonzero(dt > horizon_s * 1e9)
+    said = [
+        f"IMU gap of {dt[i] * 1e-9:.3f} s between samples[{i}] (t = {columns.t_ns[i] * 1e-9:.9f} s) and "
+        f"samples[{i + 1}], over the server's imu_wait_s of {horizon_s:g} s: frames in it are tracked without IMU"
+        for i in at[:most]
+    ]
+    return said + ([f"and {len(at) - most} more such gaps"] if len(at) > most else [])
 
 
 _RESPONSES: Final = problem_responses(404, 409, 413, 415)

@@ -181,3 +181,9 @@ class SampleBatchAck(ResponseModel):
     note: str | None = Field(
         None, description="why the stream is not used, when `used` is false (e.g. a mono session's IMU)"
     )
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="what the batch leaves uncovered but does not make invalid: an IMU gap longer than the "
+        "server's imu_wait_s (the frames in it are tracked without IMU: their pose events say imu_covered "
+        "false)",
+    )

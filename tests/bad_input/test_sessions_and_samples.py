@@ -511,3 +511,21 @@ def test_a_repeated_key_in_a_json_ground_truth_is_refused_and_nothing_is_stored(
     )
     assert r.status_code == 201, r.text
     assert r.json()["poses"] == 2
+
+
+def test_an_imu_gap_over_the_horizon_is_stored_and_said(http: httpx.Client) -> None:
+    """A dropout is data: the batch is stored whole, and the answer names the gap, the samples around it and
+    the horizon (the frames in it will be tracked without IMU); a gap within the horizon says nothing."""
+    sid = session(http, STEREO_INERTIAL)
+    rows = imu_rows(4) + [{**row, "t": row["t"] + 2.0} for row in imu_rows(3)]  # 1.985 s between [3] and [4]
+    r = http.post(f"/v1/sessions/{sid}/imu", json=rows)
+    assert r.status_code == 202, r.text
+    ack = r.json()
+    assert ack["appended"] == 7 and ack["used"] is True
+    assert len(ack["warnings"]) == 1
+    assert ack["warnings"][0].startswith(
+        "IMU gap of 1.985 s between samples[3] (t = 1.015000000 s) and samples[4]"
+    )
+    assert "over the server's imu_wait_s of" in ack["warnings"][0]
+    r = http.post(f"/v1/sessions/{sid}/imu", json=[{**row, "t": row["t"] + 10.0} for row in imu_rows(5)])
+    assert r.status_code == 202 and r.json()["warnings"] == []
