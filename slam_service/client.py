@@ -294,13 +294,15 @@ class SlamClient:
     def pose(self, session_id: str) -> Pose:
         return self._json("GET", f"/v1/sessions/{session_id}/pose", Pose)
 
-    def trajectory(self, session_id: str, *, keyframes: bool = False) -> TrajectoryResponse:
-        return self._json(
-            "GET",
-            f"/v1/sessions/{session_id}/trajectory",
-            TrajectoryResponse,
-            params={"format": "json", "keyframes": str(keyframes).lower()},
-        )
+    def trajectory(
+        self, session_id: str, *, keyframes: bool = False, covariance: bool = False
+    ) -> TrajectoryResponse:
+        """The trajectory as JSON; ``covariance`` adds each keyframe pose's 6x6 marginal covariance from the
+        backend's window (None for frames that are no keyframe)."""
+        params = {"format": "json", "keyframes": str(keyframes).lower()}
+        if covariance:
+            params["covariance"] = "true"
+        return self._json("GET", f"/v1/sessions/{session_id}/trajectory", TrajectoryResponse, params=params)
 
     def trajectory_text(
         self, session_id: str, *, format: Literal["tum", "kitti", "euroc"] = "tum", keyframes: bool = False

@@ -21,8 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 
+from slam_service.client import SlamClient
 from slam_service.io.sequence import open_sequence
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.engine import PoseEvent, SamplesEvent
@@ -169,6 +171,14 @@ def test_a_live_stereo_inertial_session_is_the_offline_run(quad: Quad, server: T
         last = metric(text, "slam_session_backend_update_seconds_last", session=sid)
         total = metric(text, "slam_session_backend_update_seconds_total", session=sid)
         assert 0.0 < last <= total
+
+    # the keyframes' window covariances through the client: symmetric positive definite 6x6 where present
+    with SlamClient(server.url, timeout=120.0) as client:
+        kfs = client.trajectory(sid, keyframes=True, covariance=True).poses
+    assert len(kfs) == quad.report["keyframes"]
+    covs = [np.asarray(p.covariance) for p in kfs if p.covariance is not None]
+    assert covs and all(np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0 for C in covs)
+    assert kfs[-1].covariance is not None  # the latest keyframe is in the window: computed on the query
 
 
 def test_an_inertial_session_survives_kill_9_of_its_worker(quad: Quad, server: ThreadedServer) -> None:
