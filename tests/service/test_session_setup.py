@@ -133,11 +133,12 @@ IMU_DOC = {
 }
 
 
-def test_stereo_inertial_fuses_the_imu_and_mono_inertial_says_it_does_not() -> None:
+def test_every_inertial_sensor_fuses_the_imu() -> None:
     doc = _stereo_doc() | {"sensor": "stereo-inertial", "imu": IMU_DOC}
     setup = SessionSetup.from_document(doc)
     assert setup.pipeline_mode == "stereo" and setup.inertial and setup.warnings == ()
-    assert FUSED_IMU_SENSORS == {"mono-inertial", "stereo-inertial"} and fuses_imu("stereo-inertial")
+    assert FUSED_IMU_SENSORS == {"mono-inertial", "stereo-inertial", "rgbd-inertial"}
+    assert fuses_imu("stereo-inertial") and not fuses_imu("stereo")
     assert setup.imu is not None and setup.imu.noise == {k: v for k, v in IMU_DOC.items() if k != "rate_hz"}
     assert setup.imu.time_offset_ns == 0
     back = SessionSetup.from_document(json.loads(json.dumps(setup.to_document())))
