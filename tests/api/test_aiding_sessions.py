@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 
 from slam_service.client import SlamClient
@@ -91,7 +92,12 @@ def run_session(server: ThreadedServer, ground: Ground, setup: dict[str, Any], u
             assert r.status_code == 202, r.text
         status = m.wait_processed(sid, len(ground.frames) - 1, timeout=900)
         assert status.frames_failed == 0
-        return http.get(f"/v1/sessions/{sid}/trajectory?format=tum").text
+        tum = http.get(f"/v1/sessions/{sid}/trajectory?format=tum").text
+        # the live estimate is in the trajectory's frame (with GPS the fixes'): its last line's position
+        pose = http.get(f"/v1/sessions/{sid}/pose").json()
+        last = [float(x) for x in tum.splitlines()[-1].split()]
+        assert np.allclose(np.asarray(pose["T_w_c"])[:3, 3], last[1:4], atol=1e-6)
+        return tum
 
 
 def test_a_live_session_with_odometry_and_gps_is_the_offline_run(

@@ -559,15 +559,15 @@ class ChildSession:
         if res.state != "lost":
             rec = p.records[-1]
             assert rec.seq == res.seq
-            T = p.tracker.map.keyframes[rec.ref_kf_id].T_w_c @ rec.T_kf_c @ T_rect_c0
+            T = p.output_pose(p.tracker.map.keyframes[rec.ref_kf_id].T_w_c) @ rec.T_kf_c @ T_rect_c0
         elif p.tracker.initialised:
-            T = np.asarray(res.T_w_c) @ T_rect_c0  # the motion model's prediction
+            T = p.output_pose(np.asarray(res.T_w_c)) @ T_rect_c0  # the motion model's prediction
         else:
             T = None  # no map yet (initialisation failed)
         updated: list[tuple[int, FloatArray]] = []
         if res.keyframe is not None:
             for kf_id, kf in p.tracker.map.keyframes.items():
-                T_kf = kf.T_w_c @ T_rect_c0
+                T_kf = p.output_pose(kf.T_w_c) @ T_rect_c0  # with GPS: in the fixes' frame, as the map
                 old = self._kf_sent.get(kf_id)
                 if old is None or not np.array_equal(old, T_kf):
                     self._kf_sent[kf_id] = T_kf
@@ -619,7 +619,8 @@ def keyframe_map_of(pipeline: SlamPipeline) -> KeyframeMap:
 
     The same model ``pipeline.run.write_outputs`` writes for the offline run's COLMAP folder (which builds
     it inline, so it is rebuilt here from the same attributes): the tracker's keyframes
-    (``tracker.map.keyframes[k].landmark_ids`` / ``.uv``) in the pipeline's camera."""
+    (``tracker.map.keyframes[k].landmark_ids`` / ``.uv``) in the pipeline's camera, poses and points in the
+    output frame (``SlamPipeline.output_pose``: with GPS, the fixes')."""
     ids, p_w, colour = pipeline.landmarks()
     kfs = sorted(pipeline.tracker.map.keyframes.values(), key=lambda k: k.kf_id)
     order = np.argsort(ids, kind="stable")
@@ -636,7 +637,7 @@ def keyframe_map_of(pipeline: SlamPipeline) -> KeyframeMap:
         camera=pipeline.camera,
         kf_ids=np.array([k.kf_id for k in kfs], np.int64),
         kf_t_ns=np.array([k.t_ns for k in kfs], np.int64),
-        T_w_c=np.stack([k.T_w_c for k in kfs]) if kfs else np.zeros((0, 4, 4)),
+        T_w_c=np.stack([pipeline.output_pose(k.T_w_c) for k in kfs]) if kfs else np.zeros((0, 4, 4)),
         points=MapPoints(ids.copy(), p_w.copy(), colour.copy()),
         obs_image=np.concatenate(obs_image) if obs_image else np.zeros(0, np.int64),
         obs_point=np.concatenate(obs_point) if obs_point else np.zeros(0, np.int64),
