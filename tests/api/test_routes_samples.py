@@ -110,6 +110,7 @@ def test_json_batches_of_every_stream_are_stored_exactly(client: TestClient) -> 
             "t_last": batch[-1]["t"],
             "used": False,  # a mono session: no stream changes its trajectory
             "note": unused_samples_reason("mono", stream),  # type: ignore[arg-type]
+            "warnings": [],  # gaps are said only for an IMU the session fuses
         }
         stored = service(client).store.read_samples(sid, stream)  # type: ignore[arg-type]
         assert stored.t_ns.tolist() == [ns(s["t"]) for s in batch]
