@@ -207,8 +207,12 @@ def test_a_stream_ends_when_the_server_stops(
     }
     assert not srv._thread.is_alive()
     assert fake.closed  # the server got through its shutdown: the lifespan closed the hooks
-    # no thread of the server is left (uvicorn's, the event loop's executor)
-    assert [t.name for t in threading.enumerate() if t not in before] == []
+    # no thread of the server is left (uvicorn's, the event loop's executor); an idle AnyIO worker ends a
+    # moment after its loop closed (seen once in a clean-clone run on a loaded machine): given 5 s to
+    left = [t for t in threading.enumerate() if t not in before]
+    for t in left:
+        t.join(timeout=5.0)
+    assert [t.name for t in left if t.is_alive()] == []
 
 
 @pytest.mark.timeout(60)
