@@ -682,12 +682,46 @@ class BackendConfig(_Strict):
 # --- the pipeline: the root of the tree ------------------------------------------------------------
 
 
+class LoopConfig(_Strict):
+    """Loop closure (pipeline/loop_closing.py; notes 7.4): place recognition by bag of words, geometric
+    verification, and the pose-graph correction of the map. Stereo and RGB-D without IMU or GPS only."""
+
+    enabled: bool = Field(True, description="detect and close loops (stereo and RGB-D visual modes)")
+    vocabulary: str | None = Field(
+        None, description="vocabulary file (slam-service vocabulary build); default: the shipped ORB one"
+    )
+    candidates: int = Field(3, ge=1, le=20, description="best-scoring keyframes verified per keyframe")
+    region_keyframes: int = Field(
+        5,
+        ge=0,
+        le=50,
+        description="a candidate's covisible keyframes whose landmarks are matched with its own",
+    )
+    min_matches: int = Field(20, ge=6, description="descriptor matches with a candidate's region at least")
+    min_inliers: int = Field(15, ge=6, description="RANSAC PnP inliers at least")
+    min_refined: int = Field(50, ge=6, description="inliers after the search by projection at least")
+    confirmations: int = Field(
+        3, ge=1, le=10, description="consecutive keyframes that must find the same region (ORB-SLAM3: 3)"
+    )
+    max_disagreement_m: float = Field(
+        0.05, gt=0, description="confirmations agree on the correction's translation within this [m]"
+    )
+    max_disagreement_deg: float = Field(
+        2.0, gt=0, description="confirmations agree on the correction's rotation within this [deg]"
+    )
+    min_covisible: int = Field(
+        100, ge=1, description="shared landmarks of a covisibility edge of the pose graph (ORB-SLAM: 100)"
+    )
+    cooldown_keyframes: int = Field(10, ge=0, description="keyframes after a correction before the next loop")
+
+
 class PipelineConfig(_Strict):
     """The resolved configuration of a run (written to DIR/config.yaml)."""
 
     features: DetectorConfig = Field(default_factory=DetectorConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
 
     @model_validator(mode="before")
     @classmethod

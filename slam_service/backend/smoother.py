@@ -46,6 +46,13 @@ from slam_service.backend.graph import Batch, GraphPriors
 from slam_service.backend.inertial import InertialWindow
 from slam_service.backend.isam import Isam
 from slam_service.backend.landmark_policy import OutlierPolicy, admissions
+from slam_service.backend.loop_correction import (
+    EssentialGraphResult,
+    LoopEdge,
+    correct_map,
+    fuse_landmarks,
+    optimise_essential_graph,
+)
 from slam_service.backend.recovery import Recovery
 from slam_service.backend.rescale import rescale_map
 from slam_service.backend.validation import BackendError, check_keyframe
@@ -104,6 +111,7 @@ class VisualBackend:
         self.covariances = KeyframeCovariances()  # on demand only (``keyframe_covariances``)
 
         self._scale = 1.0  # the map's scaling in this update (mono-inertial: map units to metres)
+        self.loops: list[LoopEdge] = []  # every loop closed, for the next loop's essential graph
 
     @property
     def window_lag(self) -> float:
@@ -164,6 +172,44 @@ class VisualBackend:
         statuses += self._remove_outliers(removed)
         statuses += self._initialise_inertial(t_ns, removed)
         return self._update_message(statuses, removed, t_start)
+
+    # --- loops ---------------------------------------------------------------------------------------------
+
+    def close_loop(
+        self, loop: LoopEdge, initial: dict[int, FloatArray], fused: dict[int, int], min_covisible: int
+    ) -> tuple[BackendUpdate, EssentialGraphResult]:
+        """Correct the whole map for a verified loop (``loop_correction``): the essential graph with every
+        loop so far, every pose and point moved with its keyframe, the loop's landmarks fused (``fused``:
+        new id -> old id), and the smoother rebuilt from the corrected window. The update holds every
+        keyframe and landmark of the map (they all moved) and, as removed, the fused newer landmarks."""
+        t_start = time.perf_counter()
+        self.loops.append(loop)
+        graph = optimise_essential_graph(self.global_map, self.loops, loop.kf_old, initial, min_covisible)
+        correct_map(graph.T_w_c, self.global_map, self.window, self.priors)
+        removed = fuse_landmarks(fused, self.global_map, self.window, self.priors)
+        for j in self.window.landmarks:
+            self.outlier_policy.reset(j)
+        try:
+            self.recovery.rebuild(poses_only=False)
+            status = "ok"
+        except RuntimeError as e:
+            status = self.recovery.recover(e, removed)
+        self.global_map.set_estimate(*self.isam.estimate())
+        if self.aiding is not None:
+            self.aiding.set_estimate(self.isam.values, list(self.window.keyframes))
+        gm = self.global_map
+        kf_ids, T = gm.keyframe_poses()
+        lm_ids = np.array(sorted(j for j, lm in gm.landmarks.items() if lm.state != "removed"), np.int64)
+        update = BackendUpdate(
+            kf_ids=kf_ids,
+            T_w_c=T,
+            landmark_ids=lm_ids,
+            landmark_p_w=np.array([gm.landmarks[j].p_w for j in lm_ids.tolist()]).reshape(-1, 3),
+            removed_landmark_ids=np.array(removed, dtype=np.int64),
+            update_ms=(time.perf_counter() - t_start) * 1e3,
+            status=status,
+        )
+        return update, graph
 
     # --- inertial ------------------------------------------------------------------------------------------
 

@@ -95,6 +95,39 @@ def match_descriptors(
     return Matches(qi[ok].astype(np.int64), best[ok].astype(np.int64), d_best[ok].astype(np.float64))
 
 
+def match_descriptors_bf(
+    a: NDArray, b: NDArray, ratio: float = 0.8, max_distance: float | None = None
+) -> Matches:
+    """``match_descriptors`` with the ratio and mutual checks, all pairs, by OpenCV's brute-force matcher
+    (``cv2.BFMatcher``: Hamming for uint8 descriptors, L2 for float ones): the same checks in C++, for sets
+    of thousands of descriptors (a keyframe against a region of the map). Ties between equally distant
+    candidates may resolve otherwise than ``match_descriptors``."""
+    if not 0.0 < ratio <= 1.0:
+        raise MatchingError(f"ratio must be in (0, 1]; got {ratio}")
+    if a.dtype != b.dtype or a.shape[1:] != b.shape[1:]:
+        raise MatchingError(f"descriptor mismatch: {a.dtype}{a.shape[1:]} vs {b.dtype}{b.shape[1:]}")
+    if len(a) == 0 or len(b) == 0:
+        return _empty()
+    norm = cv2.NORM_HAMMING if a.dtype == np.uint8 else cv2.NORM_L2
+    a = np.ascontiguousarray(a if a.dtype == np.uint8 else a.astype(np.float32))
+    b = np.ascontiguousarray(b if b.dtype == np.uint8 else b.astype(np.float32))
+    matcher = cv2.BFMatcher(norm)
+    k = 2 if len(b) >= 2 else 1
+    knn = matcher.knnMatch(a, b, k=k)
+    qi = np.array([m[0].queryIdx for m in knn], np.int64)
+    ti = np.array([m[0].trainIdx for m in knn], np.int64)
+    d1 = np.array([m[0].distance for m in knn], np.float64)
+    d2 = np.array([m[1].distance if len(m) > 1 else np.inf for m in knn], np.float64)
+    ok = (d1 < ratio * d2) | np.isinf(d2)
+    if max_distance is not None:
+        ok &= d1 <= max_distance
+    back = np.full(len(b), -1, np.int64)
+    for m in matcher.match(b, a):
+        back[m.queryIdx] = m.trainIdx
+    ok &= back[ti] == qi
+    return Matches(qi[ok], ti[ok], d1[ok])
+
+
 def window_mask(predicted_uv: NDArray, uv: NDArray, radius: float) -> NDArray[np.bool_]:
     """(Np, N) mask of features within ``radius`` px of each predicted position (guided search)."""
     d2 = ((predicted_uv[:, None, :] - uv[None, :, :]) ** 2).sum(-1)

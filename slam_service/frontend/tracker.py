@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from slam_service.config import TrackingConfig
 from slam_service.frontend.features import FLOAT_DISTANCE_FACTOR, Features
 from slam_service.frontend.local_map import KeyframeRecord, LocalMap
+from slam_service.frontend.matching import match_descriptors_bf
 from slam_service.geometry.camera import CameraModel
 from slam_service.geometry.estimator_common import EstimatorError
 from slam_service.geometry.lie import se3_inverse
@@ -29,6 +30,18 @@ from slam_service.geometry.pnp import PnPResult, estimate_pnp, pose_covariance, 
 from slam_service.messages import BackendUpdate, KeyframeMsg, TrackingState
 
 FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Located:
+    """A frame placed against a set of map landmarks without a prior pose (``Tracker.locate``): its pose,
+    and the landmarks matched to its features after the search by projection (the inliers)."""
+
+    T_w_c: FloatArray
+    num_matches: int  # descriptor matches
+    num_inliers: int  # RANSAC PnP inliers among them
+    landmark_ids: NDArray[np.int64]  # (n,) the refined inliers
+    feature_idx: NDArray[np.int64]  # (n,) their features in the frame
 
 
 @dataclass(frozen=True)
@@ -169,6 +182,63 @@ class Tracker:
             kf = self.map.keyframes.get(self._last_kf.kf_id)
             if kf is not None:
                 self._last_T_w_c = kf.T_w_c @ self._last_T_kf_c
+
+    def locate(
+        self,
+        obs: FrameObservation,
+        landmark_ids: NDArray[np.int64],
+        min_matches: int,
+        min_inliers: int,
+        min_refined: int,
+    ) -> Located | None:
+        """Place ``obs`` against the landmarks ``landmark_ids`` with no pose to start from (ORB-SLAM's
+        relocalisation and loop verification; notes 7.2.1): descriptor matches (ratio test, mutual), RANSAC
+        PnP on them, then a search by projection of the same landmarks from that pose and a refinement on
+        its matches. None unless each step keeps its minimum. The culling statistics are left alone."""
+        cfg = self.config
+        ids = landmark_ids[self.map.alive[landmark_ids]]
+        if len(ids) < min_matches or len(obs.features) < min_matches:
+            return None
+        bound = cfg.max_descriptor_distance * (1.0 if self.binary else FLOAT_DISTANCE_FACTOR)
+        m = match_descriptors_bf(obs.features.descriptors, self.map.descriptors[ids], 0.8, bound)
+        if len(m.query) < min_matches:
+            return None
+        T, inl = self._pnp(obs, ids[m.train], m.query)
+        if T is None or inl.sum() < min_inliers:
+            return None
+        tree = cKDTree(obs.features.uv)
+        ids2, feat2 = self._match_by_projection(
+            obs, T, ids, cfg.search_radius_px, tree=tree, count_visible=False
+        )
+        if len(ids2) < min_refined:
+            return None
+        r = self._refine(obs, T, ids2, feat2)
+        if not r.success or r.num_inliers < min_refined:
+            return None
+        assert r.T_w_c is not None
+        keep = np.asarray(r.inlier_mask, bool)
+        return Located(r.T_w_c, len(m.query), int(inl.sum()), ids2[keep], feat2[keep])
+
+    def take_loop(self, update: BackendUpdate, fused: dict[int, int]) -> None:
+        """A loop correction (``pipeline/loop_closing.py``): the backend's corrected keyframes and landmarks,
+        and the landmarks fused into older ones (``fused``: new id -> old id) replaced by them in the
+        keyframes' records, so that the local map goes on with the older landmarks."""
+        if fused:
+            new = np.fromiter(fused, np.int64, len(fused))
+            old = np.fromiter(fused.values(), np.int64, len(fused))
+            for kf in self.map.keyframes.values():
+                hit = np.isin(kf.landmark_ids, new)
+                if hit.any():
+                    kf.landmark_ids = kf.landmark_ids.copy()
+                    kf.landmark_ids[hit] = [fused[int(j)] for j in kf.landmark_ids[hit]]
+            self.map.alive[old] = True
+            self.map.remove(new)
+            if len(self._last_matched_ids):
+                last = self._last_matched_ids.copy()
+                hit = np.isin(last, new)
+                last[hit] = [fused[int(j)] for j in last[hit]]
+                self._last_matched_ids = np.unique(last)
+        self.apply_update(update)
 
     def rescale(self, s: float) -> None:
         """The backend scaled its map by ``s`` (``BackendUpdate.scale``): so do the local map and the poses

@@ -285,6 +285,7 @@ def run_sequence(
         )
         if odometry or gps:
             report["aiding"] = pipeline.backend.aiding_report()
+        report["loop_closing"] = pipeline.loop_closing_report()
         gt = seq.ground_truth_cam0()
         if gt is not None and files["trajectory"] >= 3:
             align: Literal["none", "se3", "sim3"] = "sim3" if sensor == "mono" else "se3"

@@ -42,9 +42,12 @@ from slam_service.frontend.observe_rgbd import RgbdObserver
 from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
+from slam_service.frontend.vocabulary import VocabularyError
+from slam_service.frontend.vocabulary_file import default_vocabulary_path, load_vocabulary
 from slam_service.geometry.lie import se3_covariance_through, se3_inverse
 from slam_service.messages import Frame, ImuSample, KeyframeMsg, TimedSample, Trajectory
 from slam_service.pipeline.imu_prediction import ImuPrediction, ImuPredictor, NavState
+from slam_service.pipeline.loop_closing import LoopCloser, LoopRecord
 
 __all__ = [
     "FrameRecord",
@@ -153,10 +156,36 @@ class SlamPipeline:
             if T_b_c is not None
             else None
         )
+        self.loop_closer, self.loop_closing_off = self._loop_closer(inertial, odometry, gps)
+        self.new_loops: list[LoopRecord] = []  # accepted since the caller last took them (events)
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added
         self._last_kf_t_ns: int | None = None
+
+    def _loop_closer(self, inertial: bool, odometry: bool, gps: bool) -> tuple[LoopCloser | None, str]:
+        """The loop closer of this run, or None and why not (``pipeline/loop_closing.py``)."""
+        cfg = self.config.loop
+        if not cfg.enabled:
+            return None, "loop.enabled is false"
+        if self.rig.kind == "mono":
+            return None, "not built for mono (a mono loop needs a Sim(3) correction)"
+        if inertial:
+            return None, "not built with the IMU (an inertial loop needs a 4-DoF correction of the window)"
+        if odometry or gps:
+            return None, "not built with odometry or GPS"
+        path = cfg.vocabulary or default_vocabulary_path()
+        try:
+            vocabulary = load_vocabulary(path)
+        except VocabularyError as e:
+            raise PipelineError(f"loop.vocabulary: {e}") from None
+        want = "hamming" if self.tracker.binary else "l2"
+        if vocabulary.metric != want:
+            raise PipelineError(
+                f"loop.vocabulary {path}: a {vocabulary.metric} vocabulary, but the features' descriptors "
+                f"need {want} (build one with slam-service vocabulary build)"
+            )
+        return LoopCloser(vocabulary, cfg), ""
 
     # --- the stream ----------------------------------------------------------------------------------
 
@@ -247,7 +276,12 @@ class SlamPipeline:
                     self.tracker.rescale(update.scale)
                 self.tracker.apply_update(update)
                 self.stats.keyframes += 1
-            self._timed("backend", t0)
+            t0 = self._timed("backend", t0)
+            if self.loop_closer is not None:
+                loop = self.loop_closer.add_keyframe(res.keyframe.kf_id, obs, self.tracker, self.backend)
+                if loop is not None:
+                    self.new_loops.append(loop)
+                self._timed("loop", t0)
         for seq, t_ns, kf_id, T_kf_c in res.recovered_frames:
             self.stats.frames_tracked += 1
             self.records.append(FrameRecord(seq, t_ns, kf_id, T_kf_c.copy(), "ok"))
@@ -312,6 +346,13 @@ class SlamPipeline:
         return None if kf is None else kf.t_ns
 
     # --- results ------------------------------------------------------------------------------------
+
+    def loop_closing_report(self) -> dict[str, object]:
+        """``report.json``'s ``loop_closing``: the loop closer's report (every loop, the keyframe's t_ns),
+        or ``{"enabled": false, "reason": ...}`` when this run does not close loops."""
+        if self.loop_closer is None:
+            return {"enabled": False, "reason": self.loop_closing_off}
+        return {"enabled": True, **self.loop_closer.report()}
 
     def keyframe_trajectory(self) -> Trajectory:
         """Keyframe poses T_w_c0 (left camera) in time order."""
