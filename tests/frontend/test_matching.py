@@ -10,6 +10,7 @@ from slam_service.frontend.matching import (
     MatchingError,
     descriptor_distances,
     match_descriptors,
+    match_descriptors_bf,
     track_klt,
     window_mask,
 )
@@ -75,3 +76,27 @@ def test_klt_recovers_known_shift() -> None:
 def test_mismatched_descriptors_raise() -> None:
     with pytest.raises(MatchingError, match="mismatch"):
         descriptor_distances(np.zeros((2, 32), np.uint8), np.zeros((2, 128), np.float32))
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_the_brute_force_matcher_equals_ours(binary: bool) -> None:
+    """OpenCV's BFMatcher with the same ratio and mutual checks gives our numpy matcher's matches."""
+    rng = np.random.default_rng(11)
+    if binary:
+        b = rng.integers(0, 256, (600, 32), dtype=np.uint8)
+        a = b[rng.permutation(600)[:300]].copy()
+        a ^= np.packbits(rng.random((300, 256)) < 0.05, axis=1)
+        a = np.concatenate([a, rng.integers(0, 256, (100, 32), dtype=np.uint8)])
+        bound = 80.0
+    else:
+        b = rng.normal(size=(600, 128)).astype(np.float32)
+        a = (b[rng.permutation(600)[:300]] + 0.2 * rng.normal(size=(300, 128))).astype(np.float32)
+        a = np.concatenate([a, rng.normal(size=(100, 128)).astype(np.float32)])
+        bound = 8.0
+    ours = match_descriptors(a, b, ratio=0.8, mutual=True, max_distance=bound)
+    bf = match_descriptors_bf(a, b, ratio=0.8, max_distance=bound)
+    assert len(ours) > 250
+    np.testing.assert_array_equal(bf.query, ours.query)
+    np.testing.assert_array_equal(bf.train, ours.train)
+    np.testing.assert_allclose(bf.distance, ours.distance, rtol=1e-5)
+    assert len(match_descriptors_bf(a[:0], b)) == 0

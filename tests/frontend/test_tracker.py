@@ -286,3 +286,27 @@ def test_frames_without_images_are_placed_at_the_prediction_and_the_map_goes_on(
         assert len(seen_before) >= TrackingConfig().min_inliers_ok
         assert np.linalg.norm(res.T_w_c[:3, 3] - guess[:3, 3]) < 0.02
         assert tracker.losses == 0 and tracker.segments == 1
+
+
+# --- placing a frame without a prior pose (relocalisation, loop verification) -------------------------------
+
+
+def test_locate_places_a_frame_against_the_map_without_a_prior_pose(
+    observations: tuple[np.ndarray, list[PointObservations], np.ndarray],
+) -> None:
+    T_true, obs, desc = observations
+    rng = np.random.default_rng(7)
+    tracker = Tracker(CAM)
+    for k in range(20):
+        tracker.track(_frame(k, obs[k], desc, rng))
+    # frame 30 from nowhere: the tracker never saw frames 20-29, and locate gets no pose to start from
+    frame = _frame(30, obs[30], desc, rng)
+    located = tracker.locate(frame, tracker.map.ids_alive(), 20, 15, 50)
+    assert located is not None
+    T_ref = se3_inverse(T_true[0]) @ T_true[30]
+    assert np.linalg.norm(located.T_w_c[:3, 3] - T_ref[:3, 3]) < 0.02
+    assert math.degrees(np.linalg.norm(so3_log(located.T_w_c[:3, :3].T @ T_ref[:3, :3]))) < 0.2
+    assert len(located.landmark_ids) >= 50 and located.num_inliers <= located.num_matches
+    # a frame of other descriptors (another place) is not placed
+    other = _obs(31, _features(obs[30].pixels, rng.integers(0, 256, (len(obs[30]), 32), dtype=np.uint8)))
+    assert tracker.locate(other, tracker.map.ids_alive(), 20, 15, 50) is None
