@@ -713,6 +713,12 @@ class LoopConfig(_Strict):
         100, ge=1, description="shared landmarks of a covisibility edge of the pose graph (ORB-SLAM: 100)"
     )
     cooldown_keyframes: int = Field(10, ge=0, description="keyframes after a correction before the next loop")
+    relocalise_s: float = Field(
+        2.0,
+        ge=0,
+        description="a lost camera is relocalised in the map for this long (frames with features) before a "
+        "new map is started at the motion model's pose",
+    )
 
 
 class PipelineConfig(_Strict):

@@ -87,9 +87,11 @@ class MonoTracker(Tracker):
 
     # --- public -------------------------------------------------------------------------------------
 
-    def track(self, obs: FrameObservation, prediction: FloatArray | None = None) -> TrackingResult:
+    def track(
+        self, obs: FrameObservation, prediction: FloatArray | None = None, reinitialise: bool = True
+    ) -> TrackingResult:
         """Track one frame by its KLT tracks (initialising a map first); ``prediction``: T_w_c from another
-        sensor in place of the constant-velocity model."""
+        sensor in place of the constant-velocity model; ``reinitialise=False``: a loss does not restart."""
         if obs.image is None:
             raise MonoTrackingError(
                 f"frame {obs.seq}: monocular tracking needs the grey image (FrameObservation.image is None)"
@@ -105,7 +107,7 @@ class MonoTracker(Tracker):
             res = self._track_frame(obs, prediction)
             if res.state == "lost":
                 self._lost_frames += 1
-                if self._lost_frames >= self.config.max_lost_frames:
+                if self._lost_frames >= self.config.max_lost_frames and reinitialise:
                     self._restart()
             else:
                 self._lost_frames = 0

@@ -148,10 +148,13 @@ class Tracker:
         """The pose of the last frame placed (after the backend's latest correction); None before a map."""
         return None if self._last_T_w_c is None else self._last_T_w_c.copy()
 
-    def track(self, obs: FrameObservation, prediction: FloatArray | None = None) -> TrackingResult:
+    def track(
+        self, obs: FrameObservation, prediction: FloatArray | None = None, reinitialise: bool = True
+    ) -> TrackingResult:
         """Track one frame; the first frame (or a frame after a loss) initialises a map from depth.
         ``prediction``: T_w_c from another sensor, in place of the constant-velocity model (module
-        docstring)."""
+        docstring). ``reinitialise=False``: a loss does not start a map again (the caller is trying to
+        relocalise, ``relocalise``)."""
         if self._last_T_w_c is None:
             return self._initialise(obs, np.eye(4), new_segment=True)
         pred = self._last_T_w_c @ self._velocity if prediction is None else prediction
@@ -165,7 +168,7 @@ class Tracker:
                 return self._predicted(res, prediction)
         if res.state == "lost":
             self._lost_frames += 1
-            if self._lost_frames >= self.config.max_lost_frames:
+            if self._lost_frames >= self.config.max_lost_frames and reinitialise:
                 # Keep the world frame: re-initialise at the motion model's prediction.
                 self.losses += 1
                 self._velocity = np.eye(4)
@@ -218,6 +221,16 @@ class Tracker:
         assert r.T_w_c is not None
         keep = np.asarray(r.inlier_mask, bool)
         return Located(r.T_w_c, len(m.query), int(inl.sum()), ids2[keep], feat2[keep])
+
+    def relocalise(self, obs: FrameObservation, T_w_c: FloatArray) -> TrackingResult:
+        """Track a lost frame from the pose ``locate`` found for it, against every landmark of the map; on
+        success tracking goes on from there, with no motion (the last one is stale)."""
+        res = self._track_local_map(obs, T_w_c, whole_map=True)
+        if res.state != "lost":
+            self._lost_frames = 0
+            self._velocity = np.eye(4)
+            res.reason = "relocalised"
+        return res
 
     def take_loop(self, update: BackendUpdate, fused: dict[int, int]) -> None:
         """A loop correction (``pipeline/loop_closing.py``): the backend's corrected keyframes and landmarks,

@@ -91,6 +91,7 @@ class LoopCloser:
         self.loops: list[LoopRecord] = []
         self.candidates_verified = 0
         self.regions_found = 0
+        self.relocalisations = 0
         self._pending: _Pending | None = None
         self._cooldown = 0
 
@@ -111,6 +112,29 @@ class LoopCloser:
                 record = self._confirm(kf_id, obs, tracker, backend, *found, t0=t0)
         self.index.add(kf_id, bow)
         return record
+
+    def relocalise(
+        self, obs: FrameObservation, tracker: Tracker, backend: VisualBackend
+    ) -> FloatArray | None:
+        """The pose of a lost frame in the map: the keyframes most like it, verified as loop candidates
+        are (ORB-SLAM's ``Tracking::Relocalization``); None when none verifies."""
+        cfg = self.config
+        if len(obs.features) < cfg.min_matches or not len(self.index):
+            return None
+        bow = self.vocabulary.transform(obs.features.descriptors)
+        for match in self.index.query(bow, cfg.candidates):
+            region = self._region(match.kf_id, backend)
+            located = tracker.locate(
+                obs,
+                self._region_landmarks(region, tracker),
+                cfg.min_matches,
+                cfg.min_inliers,
+                cfg.min_refined,
+            )
+            if located is not None:
+                self.relocalisations += 1
+                return located.T_w_c
+        return None
 
     # --- detection -----------------------------------------------------------------------------------
 
@@ -257,5 +281,6 @@ class LoopCloser:
             "keyframes_indexed": len(self.index),
             "candidates_verified": self.candidates_verified,
             "regions_found": self.regions_found,
+            "relocalisations": self.relocalisations,
             "loops": [r.as_dict() for r in self.loops],
         }

@@ -157,6 +157,7 @@ class SlamPipeline:
             else None
         )
         self.loop_closer, self.loop_closing_off = self._loop_closer(inertial, odometry, gps)
+        self._lost_since_ns: int | None = None  # the first frame with features lost since tracking went
         self.new_loops: list[LoopRecord] = []  # accepted since the caller last took them (events)
         self.records: list[FrameRecord] = []
         self._samples: list[TimedSample] = []  # since the last keyframe, in time order
@@ -264,7 +265,16 @@ class SlamPipeline:
         self.stats.frames_in += 1
         t0 = time.perf_counter()
         pred = self.imu_predictor.predict(obs.t_ns) if self.imu_predictor is not None else None
-        res = self.tracker.track(obs) if pred is None else self.tracker.track(obs, pred.state.T_w_c)
+        prediction = None if pred is None else pred.state.T_w_c
+        res = self.tracker.track(obs, prediction, reinitialise=not self._relocalising(obs))
+        if res.state == "lost" and self.loop_closer is not None and self.tracker.initialised:
+            T = self.loop_closer.relocalise(obs, self.tracker, self.backend)
+            if T is not None:
+                res = self.tracker.relocalise(obs, T)
+        if res.state != "lost":
+            self._lost_since_ns = None
+        elif self._lost_since_ns is None and len(obs.features) >= self.config.loop.min_matches:
+            self._lost_since_ns = obs.t_ns
         t0 = self._timed("track", t0)
         scale = 1.0
         if res.keyframe is not None:
@@ -300,6 +310,15 @@ class SlamPipeline:
         if self.imu_predictor is not None:
             self._follow_imu(res, pred)
         return res
+
+    def _relocalising(self, obs: FrameObservation) -> bool:
+        """Whether a loss must wait for relocalisation rather than start a map again: with a place index,
+        until frames with features have failed to relocalise for ``loop.relocalise_s``."""
+        if self.loop_closer is None or not self.tracker.initialised:
+            return False
+        if self._lost_since_ns is None:
+            return True  # not lost yet, or lost only on frames without features: the time has not begun
+        return (obs.t_ns - self._lost_since_ns) * 1e-9 < self.config.loop.relocalise_s
 
     def _follow_imu(self, res: TrackingResult, pred: ImuPrediction | None) -> None:
         """The IMU predictor's state after a frame (``imu_prediction``): the window's estimate at a
