@@ -21,6 +21,7 @@ an inconsistent tree with a :class:`VocabularyFileError` naming the file and wha
 
 from __future__ import annotations
 
+import hashlib
 import importlib.resources
 import io
 import json
@@ -67,8 +68,8 @@ def _npy(a: NDArray) -> bytes:
     return buf.getvalue()
 
 
-def vocabulary_bytes(vocab: Vocabulary) -> bytes:
-    """The file's bytes (module docstring)."""
+def _payload(vocab: Vocabulary) -> dict[str, bytes]:
+    """Each member's uncompressed bytes, by name."""
     header = {
         "format": FORMAT,
         "version": VERSION,
@@ -80,13 +81,18 @@ def vocabulary_bytes(vocab: Vocabulary) -> bytes:
         "n_words": vocab.n_words,
         "meta": vocab.meta,
     }
-    payload = {
+    return {
         "header.json": json.dumps(header, indent=1, sort_keys=True).encode() + b"\n",
         "parent.npy": _npy(vocab.parent.astype(np.int32)),
         "centres.npy": _npy(vocab.centres),
         "word.npy": _npy(vocab.word.astype(np.int32)),
         "idf.npy": _npy(vocab.idf.astype(np.float64)),
     }
+
+
+def vocabulary_bytes(vocab: Vocabulary) -> bytes:
+    """The file's bytes (module docstring)."""
+    payload = _payload(vocab)
     out = io.BytesIO()
     with zipfile.ZipFile(out, "w") as zf:
         for name in _MEMBERS:
@@ -95,6 +101,17 @@ def vocabulary_bytes(vocab: Vocabulary) -> bytes:
             info.external_attr = 0o644 << 16
             zf.writestr(info, payload[name], compresslevel=9)
     return out.getvalue()
+
+
+def vocabulary_digest(vocab: Vocabulary) -> str:
+    """``"sha256:<hex>"`` of the vocabulary's members (their uncompressed bytes, each name and length first,
+    in file order): its identity, which a map file records so that it is never queried with another one.
+    Of the content, not of the zip, so the deflate library's version does not change it."""
+    h = hashlib.sha256()
+    for name, data in _payload(vocab).items():
+        h.update(f"{name}\0{len(data)}\0".encode())
+        h.update(data)
+    return f"sha256:{h.hexdigest()}"
 
 
 def save_vocabulary(vocab: Vocabulary, path: str | os.PathLike[str]) -> None:
