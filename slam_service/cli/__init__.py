@@ -2,8 +2,8 @@
 
 Subcommands, one module each: ``eval`` (trajectory accuracy), ``run`` (SLAM over a sequence), ``simulate``
 (a seeded sequence with ground truth), ``optimize`` (a pose graph), ``serve`` (the HTTP service), ``keys``
-(API keys of a data directory), ``upload`` (a sequence through a server) and ``vocabulary`` (visual words for
-place recognition). Invalid input ends with one
+(API keys of a data directory), ``upload`` (a sequence through a server), ``vocabulary`` (visual words for
+place recognition) and ``map`` (saved maps). Invalid input ends with one
 clear line on stderr and exit status 2; ``--debug`` shows the traceback instead.
 """
 
@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from slam_service.cli.errors import EXIT_INPUT, EXIT_OK, CliError
 from slam_service.cli.eval import _add_eval
 from slam_service.cli.keys import _add_keys
+from slam_service.cli.map import _add_map
 from slam_service.cli.optimize import _add_optimize
 from slam_service.cli.run import _add_run
 from slam_service.cli.serve import _add_serve, serve_settings, session_manager_factory
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_keys(sub)
     _add_upload(sub)
     _add_vocabulary(sub)
+    _add_map(sub)
     return parser
 
 

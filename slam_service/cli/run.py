@@ -44,6 +44,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         "in the fixes' frame",
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument(
+        "--map-out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="also save the whole map (keyframes, landmarks, observations, descriptors) to FILE, a map file "
+        "(`slam-service map info FILE` describes it)",
+    )
     p.set_defaults(func=_cmd_run)
 
 
@@ -82,6 +90,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     if not args.sequence.exists():
         raise CliError(f"{args.sequence}: no such file or folder")
+    if args.map_out is not None and args.map_out.is_dir():
+        raise CliError(f"{args.map_out}: is a directory (--map-out names the map file to write)")
+    if args.map_out is not None and not args.map_out.parent.is_dir():
+        raise CliError(f"{args.map_out}: the folder {args.map_out.parent} does not exist")
     config = _load_pipeline_config(args.config, args.detector)
     tty = sys.stderr.isatty()
 
@@ -106,6 +118,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         observe="auto",  # a second process for long runs (pipeline/observe.py)
         odometry=args.odometry,
         gps=args.gps,
+        map_out=args.map_out,
     )
     print(
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "
@@ -130,5 +143,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     ev = report.get("evaluation")
     if ev:
         print(f"ATE rmse {ev['ate']['rmse']:.4f} m ({ev['alignment']}, {ev['matched']} poses)")
+    if report.get("map_file"):
+        mf = report["map_file"]
+        print(
+            f"map saved to {mf['path']}: {mf['keyframes']} keyframes, {mf['landmarks']} landmarks, "
+            f"{mf['observations']} observations"
+        )
     print(f"outputs in {args.out}/")
     return EXIT_OK

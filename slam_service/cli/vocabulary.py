@@ -115,7 +115,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from slam_service.frontend.vocabulary_file import load_vocabulary
+    from slam_service.frontend.vocabulary_file import load_vocabulary, vocabulary_digest
 
     vocab = load_vocabulary(args.file)
     print(
@@ -126,6 +126,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
                 "metric": vocab.metric,
                 "n_nodes": vocab.n_nodes,
                 "n_words": vocab.n_words,
+                "digest": vocabulary_digest(vocab),  # what a map file made with it records
                 "meta": vocab.meta,
             },
             indent=1,

@@ -268,7 +268,9 @@ def _camera(value: Any, where: str, name: str) -> CameraModel:
                 f"header {name}.distortion must be null or a radtan or equidistant model",
             )
             make, ks = models[d["model"]]
-            _check(set(d) == {"model", *ks}, where, f"header {name}.distortion must have model, {', '.join(ks)}")
+            _check(
+                set(d) == {"model", *ks}, where, f"header {name}.distortion must have model, {', '.join(ks)}"
+            )
             _check(all(_is_number(d[k]) for k in ks), where, f"header {name}.distortion needs numbers")
             dist = make(**{k: float(d[k]) for k in ks})
         return CameraModel(
@@ -497,8 +499,14 @@ def check_map(m: SlamMap, where: str = "map") -> None:
     known = (lm_row < L) & (m.lm_ids[np.minimum(lm_row, max(L - 1, 0))] == m.obs_lm_ids) if L else lm_row < 0
     if not known.all():
         i = int(np.flatnonzero(~known)[0])
-        raise MapFileError(f"{where}: obs_lm_ids.npy: row {i} names landmark {int(m.obs_lm_ids[i])}, not in lm_ids")
-    _check(bool((np.diff(kf_row) >= 0).all()), where, "obs_kf_ids.npy must be grouped by keyframe in kf_ids order")
+        raise MapFileError(
+            f"{where}: obs_lm_ids.npy: row {i} names landmark {int(m.obs_lm_ids[i])}, not in lm_ids"
+        )
+    _check(
+        bool((np.diff(kf_row) >= 0).all()),
+        where,
+        "obs_kf_ids.npy must be grouped by keyframe in kf_ids order",
+    )
     pairs = kf_row.astype(np.int64) * max(L, 1) + lm_row
     _check(np.unique(pairs).size == N, where, "obs_kf_ids/obs_lm_ids: a keyframe observes a landmark twice")
     _first_non_finite(m.obs_uv, "obs_uv", where)

@@ -14,6 +14,7 @@ DIR/report.json      counts, per-stage timings, speed, memory, the readers' warn
                      the alignment of the map to the fixes' frame (the outputs are then in that frame);
                      the window's keyframe pose covariance (``backend/covariance.py``)
 DIR/trajectory.png   the evaluation plot (with ground truth)
+MAP (``map_out``)    the whole map as a map file (``io/map_file.py``), after the final bundle adjustment
 
 The pipeline gets the frames and the sequence's IMU samples (and odometry, GPS when asked) in one
 time-ordered stream (``sensor_stream``).
@@ -38,10 +39,12 @@ from slam_service.backend.covariance import covariance_summary
 from slam_service.config import PipelineConfig
 from slam_service.eval import evaluate
 from slam_service.io.colmap_model import keyframe_model, write_colmap_model
+from slam_service.io.map_file import save_map
 from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
 from slam_service.messages import Frame, TimedSample
+from slam_service.pipeline.map_export import map_from_pipeline
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
@@ -210,10 +213,12 @@ def run_sequence(
     observe: ObserveMode = "auto",
     odometry: bool = False,
     gps: bool = False,
+    map_out: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
     ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
-    second process for long runs, else a thread), ``thread`` or ``process``."""
+    second process for long runs, else a thread), ``thread`` or ``process``. ``map_out``: save the map
+    there too (a map file, after the final bundle adjustment)."""
     cfg = config or PipelineConfig()
     out_dir = Path(out)
     t_start = time.perf_counter()
@@ -252,6 +257,16 @@ def run_sequence(
                 "status": r.status,
             }
         files = write_outputs(pipeline, seq, out_dir, cfg)
+        map_report: dict[str, Any] | None = None
+        if map_out is not None:
+            slam_map = map_from_pipeline(pipeline)  # no place index yet: the file holds no bags of words
+            save_map(slam_map, map_out)
+            map_report = {
+                "path": str(map_out),
+                "keyframes": len(slam_map.kf_ids),
+                "landmarks": len(slam_map.lm_ids),
+                "observations": len(slam_map.obs_kf_ids),
+            }
         st = pipeline.stats
         report: dict[str, Any] = {
             "sequence": str(path),
@@ -273,6 +288,7 @@ def run_sequence(
             "fps": st.frames_in / max(loop_s, 1e-9),
             "peak_memory_mb": peak_memory_mb(),
             "final_ba": ba_report,
+            "map_file": map_report,
             # what the readers left out or found odd (frames without a partner, gaps in sample files)
             "warnings": list(seq.warnings),
         }
