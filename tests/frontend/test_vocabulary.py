@@ -4,6 +4,7 @@ one-descriptor-at-a-time reference, tf-idf against a hand computation, determini
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -23,6 +24,7 @@ from slam_service.frontend.vocabulary_file import (
     load_vocabulary,
     save_vocabulary,
     vocabulary_bytes,
+    vocabulary_digest,
     vocabulary_from_bytes,
 )
 from slam_service.frontend.vocabulary_training import train_vocabulary
@@ -200,6 +202,27 @@ def test_file_round_trip_is_bit_identical(tmp_path: Path) -> None:
     assert (back.k, back.depth, back.metric, back.meta) == (vocab.k, vocab.depth, vocab.metric, vocab.meta)
     desc, _ = _binary_hierarchy(1)
     assert np.array_equal(back.words_of(desc), vocab.words_of(desc))
+
+
+def test_digest_names_the_content_not_the_zip(tmp_path: Path) -> None:
+    vocab = _small_vocab()
+    digest = vocabulary_digest(vocab)
+    assert digest.startswith("sha256:") and len(digest) == 7 + 64
+    save_vocabulary(vocab, tmp_path / "v.vocab")
+    assert vocabulary_digest(load_vocabulary(tmp_path / "v.vocab")) == digest
+    # the same members stored uncompressed: another file, the same vocabulary, the same digest
+    with zipfile.ZipFile(tmp_path / "v.vocab") as src, zipfile.ZipFile(tmp_path / "w.vocab", "w") as dst:
+        for name in src.namelist():
+            dst.writestr(name, src.read(name), compress_type=zipfile.ZIP_STORED)
+    assert (tmp_path / "w.vocab").read_bytes() != (tmp_path / "v.vocab").read_bytes()
+    assert vocabulary_digest(load_vocabulary(tmp_path / "w.vocab")) == digest
+    # one weight, or the meta, changed: another vocabulary
+    idf = vocab.idf.copy()
+    idf[0] += 1e-9
+    other = dataclasses.replace(vocab, idf=idf)
+    assert vocabulary_digest(other) != digest
+    other = dataclasses.replace(vocab, meta={})
+    assert vocabulary_digest(other) != digest
 
 
 def test_truncated_file_gives_a_clear_error() -> None:

@@ -17,6 +17,8 @@ from slam_service.pipeline.map_export import map_from_pipeline
 from slam_service.pipeline.run import RunSensor, sensor_setup, sensor_stream
 from slam_service.pipeline.slam import PipelineError, SlamPipeline
 
+pytestmark = pytest.mark.slow
+
 SAMPLE = Path(__file__).resolve().parents[2] / "data" / "sample"
 
 

@@ -1,0 +1,91 @@
+"""`slam-service run --map-out` and `slam-service map info` as a user runs them: the map of a run is saved
+whole, the same run saves the same bytes, and a bad map file ends in one clear line with status 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_service.io.map_file import load_map
+from slam_service.io.trajectory_io import read_trajectory
+
+CLI = [sys.executable, "-m", "slam_service.cli"]
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "data" / "sample"
+
+pytestmark = pytest.mark.slow
+
+
+def _run(*args: str | Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+def _one_line_error(p: subprocess.CompletedProcess[str], *needles: str) -> None:
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert "Traceback" not in p.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_run_saves_the_map_and_info_describes_it(tmp_path: Path) -> None:
+    maps = []
+    for name in ("a", "b"):
+        out, map_file = tmp_path / name, tmp_path / f"{name}.slammap"
+        p = _run(
+            "run",
+            SAMPLE,
+            "--sensor",
+            "rgbd",
+            "--max-frames",
+            "30",
+            "--final-ba",
+            "--out",
+            out,
+            "--map-out",
+            map_file,
+        )
+        assert p.returncode == 0, p.stderr
+        assert f"map saved to {map_file}" in p.stdout
+        maps.append(map_file)
+    # the same run, the same file bit for bit
+    assert maps[0].read_bytes() == maps[1].read_bytes()
+    report = json.loads((tmp_path / "a" / "report.json").read_text())
+    m = load_map(maps[0])
+    assert report["map_file"]["keyframes"] == len(m.kf_ids) == report["keyframes"] >= 3
+    # the map's keyframes are the run's keyframes.tum (written with 9 decimals, quaternions)
+    kf = read_trajectory(tmp_path / "a" / "keyframes.tum", "tum")
+    assert np.array_equal(kf.t_ns, m.kf_t_ns)
+    assert np.allclose(kf.poses, m.keyframe_poses_c0(), atol=1e-6)
+    p = _run("map", "info", maps[0])
+    assert p.returncode == 0, p.stderr
+    info = json.loads(p.stdout)
+    assert (info["format"], info["version"], info["sensor"]) == ("slam-service-map", 1, "rgbd")
+    assert info["keyframes"] == len(m.kf_ids)
+    assert info["landmarks"] == len(m.lm_ids) == report["map_file"]["landmarks"]
+    assert info["observations"] == len(m.obs_kf_ids) > info["landmarks"]
+    assert info["vocabulary"] is None and info["bow_keyframes"] == 0
+
+
+def test_bad_map_files_are_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.slammap"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    _one_line_error(_run("map", "info", bad), "bad.slammap", "not a map file")
+    _one_line_error(_run("map", "info", tmp_path / "none.slammap"), "none.slammap", "cannot read")
+    _one_line_error(_run("map", "info", tmp_path), "cannot read")
+    # refused before the run starts
+    _one_line_error(
+        _run("run", SAMPLE, "--sensor", "rgbd", "--out", tmp_path / "o", "--map-out", tmp_path),
+        "is a directory",
+    )
+    _one_line_error(
+        _run("run", SAMPLE, "--sensor", "rgbd", "--out", tmp_path / "o", "--map-out", tmp_path / "x" / "m"),
+        "does not exist",
+    )
+    assert not (tmp_path / "o").exists()
