@@ -336,13 +336,10 @@ def _header(m: SlamMap) -> dict[str, Any]:
 
 
 def _counts(m: SlamMap) -> tuple[int, ...]:
-    return (
-        len(m.kf_ids),
-        len(m.lm_ids),
-        len(m.obs_kf_ids),
-        len(m.bow_kf_ids),
-        len(m.bow_words),
-    )
+    """(K, L, N, B, P), each the length of the array that defines it (-1 for one that is not an array of
+    at least one dimension: the shape checks then name it)."""
+    arrays = (m.kf_ids, m.lm_ids, m.obs_kf_ids, m.bow_kf_ids, m.bow_words)
+    return tuple(a.shape[0] if isinstance(a, np.ndarray) and a.ndim else -1 for a in arrays)
 
 
 def _from_header(h: dict[str, Any], arrays: dict[str, NDArray[Any]], where: str) -> SlamMap:
@@ -464,10 +461,12 @@ def check_map(m: SlamMap, where: str = "map") -> None:
         _check(isinstance(a, np.ndarray), where, f"{name}.npy is not an array")
         want_dtype = dtype if want is None else want
         want_shape = tuple(dims[s] if isinstance(s, str) else s for s in shape)
+        # a count that is not known (its own array is not one) is shown by its name
+        text = ", ".join(str(n) if n >= 0 else str(s) for n, s in zip(want_shape, shape, strict=True))
         _check(
             a.dtype == want_dtype and a.shape == want_shape,
             where,
-            f"{name}.npy must be {want_shape} {want_dtype}, got {a.shape} {a.dtype}",
+            f"{name}.npy must be ({text}{',' if len(shape) == 1 else ''}) {want_dtype}, got {a.shape} {a.dtype}",
         )
     # keyframes: distinct ids in time order, rigid poses
     _check(bool((m.kf_ids >= 0).all()), where, "kf_ids.npy has a negative id")

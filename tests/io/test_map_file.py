@@ -281,6 +281,10 @@ def test_wrong_dtype_or_shape_is_named() -> None:
     assert "lm_p_w.npy must be (40, 3) float64, got (39, 3)" in msg
     msg = _error(_with(GOOD, lm_descriptors__npy=_npy(m.lm_descriptors[:, :16])))
     assert "lm_descriptors.npy must be (40, 32) uint8" in msg
+    assert "kf_ids.npy must be (K,) int64, got () int64" in _error(_with(GOOD, kf_ids__npy=_npy(np.array(5))))
+    assert "bow_start.npy must be (4,) int64, got () int64" in _error(
+        _with(GOOD, bow_start__npy=_npy(np.array(0)))
+    )
     msg = _error(_header_with(GOOD, descriptor_metric="l2"))
     assert "descriptor_metric is l2, lm_descriptors.npy holds hamming" in msg
 

@@ -12,6 +12,7 @@ import pytest
 
 from slam_service.demo import simulate_ground_robot
 from slam_service.eval import evaluate
+from slam_service.io.map_file import load_map
 from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import read_trajectory
 from slam_service.pipeline.run import run_sequence
@@ -47,7 +48,9 @@ def test_odometry_gives_mono_its_metric_scale(ground_mono: Path, tmp_path: Path)
 
 
 def test_gps_puts_the_trajectory_in_the_fixes_frame(ground_mono: Path, tmp_path: Path) -> None:
-    report = run_sequence(ground_mono, "mono", tmp_path / "mog", odometry=True, gps=True)
+    report = run_sequence(
+        ground_mono, "mono", tmp_path / "mog", odometry=True, gps=True, map_out=tmp_path / "mog.slammap"
+    )
     gps = report["aiding"]["gps"]
     assert gps["aligned"] and gps["fixes_used"] > 30 and gps["fixes_rejected"] <= 2
     # scored with no alignment at all: the simulator's world is the fixes' frame
@@ -59,6 +62,12 @@ def test_gps_puts_the_trajectory_in_the_fixes_frame(ground_mono: Path, tmp_path:
     assert np.linalg.norm(w["translation"]) < 0.5
     saved = json.loads((tmp_path / "mog" / "report.json").read_text())
     assert saved["aiding"]["gps"]["T_e_w"] == gps["T_e_w"]
+    # the map file keeps the map in W and W's place in the fixes' frame: its keyframes are keyframes.tum
+    m = load_map(tmp_path / "mog.slammap")
+    assert (m.sensor, m.odometry, m.gps) == ("mono", True, True)
+    assert np.linalg.norm(m.T_out_w[:3, 3]) > 0.5  # the fixes' frame is not W
+    kf = read_trajectory(tmp_path / "mog" / "keyframes.tum", "tum")
+    assert np.array_equal(kf.t_ns, m.kf_t_ns) and np.allclose(kf.poses, m.keyframe_poses_c0(), atol=1e-6)
 
 
 def test_a_sequence_without_the_samples_asked_for_is_a_clear_error(tmp_path: Path) -> None:
