@@ -147,7 +147,8 @@ def map_bytes(m: SlamMap, where: str = "map") -> bytes:
             info = zipfile.ZipInfo(name, date_time=_EPOCH)
             info.compress_type = zipfile.ZIP_DEFLATED
             info.external_attr = 0o644 << 16
-            zf.writestr(info, payload[name], compresslevel=6)
+            # the fastest level: most of a map is floats, which deflate hardly shrinks at any level
+            zf.writestr(info, payload[name], compresslevel=1)
     return out.getvalue()
 
 

@@ -157,7 +157,7 @@ def check_map(m: SlamMap, where: str = "map") -> None:
         )
     # keyframes: distinct ids in time order, rigid poses
     require(bool((m.kf_ids >= 0).all()), where, "kf_ids.npy has a negative id")
-    require(np.unique(m.kf_ids).size == K, where, "kf_ids.npy has a repeated keyframe id")
+    require(_distinct(m.kf_ids), where, "kf_ids.npy has a repeated keyframe id")
     require(bool((np.diff(m.kf_t_ns) > 0).all()), where, "kf_t_ns.npy must increase strictly (time order)")
     require(bool((m.kf_frame_seq >= 0).all()), where, "kf_frame_seq.npy has a negative frame number")
     rigid = is_se3(m.kf_T_w_c) if K else np.ones(0, bool)
@@ -194,7 +194,7 @@ def check_map(m: SlamMap, where: str = "map") -> None:
         "obs_kf_ids.npy must be grouped by keyframe in kf_ids order",
     )
     pairs = kf_row.astype(np.int64) * max(L, 1) + lm_row
-    require(np.unique(pairs).size == N, where, "obs_kf_ids/obs_lm_ids: a keyframe observes a landmark twice")
+    require(_distinct(pairs), where, "obs_kf_ids/obs_lm_ids: a keyframe observes a landmark twice")
     _first_non_finite(m.obs_uv, "obs_uv", where)
     require(not np.isinf(m.obs_u_right).any(), where, "obs_u_right.npy has an infinite value (NaN: none)")
     if m.rig.kind == "mono":
@@ -229,6 +229,11 @@ def check_map(m: SlamMap, where: str = "map") -> None:
         require(bool((np.isfinite(w) & (w > 0)).all()), where, "bow_weights.npy must be finite and > 0")
         sums = np.add.reduceat(w, s[:-1][np.diff(s) > 0])
         require(bool((np.abs(sums - 1.0) < 1e-9).all()), where, "bow_weights.npy must sum to 1 per keyframe")
+
+
+def _distinct(a: IntArray) -> bool:
+    """No value twice (by sorting: numpy's hashing unique is slower on a million ids)."""
+    return bool((np.diff(np.sort(a)) != 0).all())
 
 
 def _rows(ids: IntArray, refs: IntArray, name: str, of: str, where: str) -> IntArray:
