@@ -138,8 +138,13 @@ def _npy(a: NDArray[Any]) -> bytes:
 def map_bytes(m: SlamMap, where: str = "map") -> bytes:
     """The file's bytes (module docstring); MapFileError if the map is not consistent."""
     check_map(m, where)
-    header = {"format": FORMAT, "version": VERSION, **header_json(m)}
-    payload = {"header.json": json.dumps(header, indent=1, sort_keys=True).encode() + b"\n"}
+    try:
+        text = json.dumps({"format": FORMAT, "version": VERSION, **header_json(m)}, indent=1, sort_keys=True)
+    except (TypeError, ValueError) as e:  # features holding something JSON cannot write
+        raise MapFileError(f"{where}: the header cannot be written as JSON ({e})") from None
+    # the reader's checks of the header too: a map that is written reads back
+    _validated(json.loads(text), {name: getattr(m, name) for name in ARRAYS}, where)
+    payload = {"header.json": text.encode() + b"\n"}
     payload.update({f"{name}.npy": _npy(getattr(m, name)) for name in ARRAYS})
     out = io.BytesIO()
     with zipfile.ZipFile(out, "w") as zf:
@@ -219,11 +224,17 @@ def map_from_bytes(data: bytes, where: str = "map") -> SlamMap:
         raise
     except _DAMAGED as e:  # a CRC mismatch, a cut member, a damaged directory entry
         raise MapFileError(f"{where}: corrupted ({type(e).__name__}: {e})") from None
+    m = _validated(header, arrays, where)
+    for a in arrays.values():
+        a.setflags(write=False)  # a frozen map: its arrays too
+    return m
+
+
+def _validated(header: dict[str, Any], arrays: dict[str, NDArray[Any]], where: str) -> SlamMap:
+    """The map a header and its arrays describe, once every check passed (module docstring)."""
     m = map_from_header(header, arrays, where)
     check_map(m, where)
     check_against_header(header, m, where)
-    for a in arrays.values():
-        a.setflags(write=False)  # a frozen map: its arrays too
     return m
 
 

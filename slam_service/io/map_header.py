@@ -108,6 +108,7 @@ def _pose(value: Any, where: str, name: str) -> FloatArray:
 
 
 def header_json(m: SlamMap) -> dict[str, Any]:
+    """``header.json``'s fields of ``m`` but ``format`` and ``version`` (``io/map_file.py``)."""
     return {
         "sensor": m.sensor,
         "odometry": m.odometry,

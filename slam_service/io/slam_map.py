@@ -139,9 +139,9 @@ def counts(m: SlamMap) -> tuple[int, ...]:
 
 def check_map(m: SlamMap, where: str = "map") -> None:
     """Raise MapFileError (naming ``where`` and the member) unless every array has its dtype and shape and
-    the map is consistent (module docstring)."""
+    the map is consistent (``io/map_file.py``'s docstring)."""
     K, L, N, B, P = counts(m)
-    dtype, D = DESCRIPTORS.get(m.descriptor_metric, (None, -1))
+    dtype, D = DESCRIPTORS[m.descriptor_metric]
     dims: dict[str, int] = {"K": K, "L": L, "N": N, "B": B, "B+1": B + 1, "P": P, "D": D}
     for name, (want, shape) in ARRAYS.items():
         a = getattr(m, name)

@@ -173,6 +173,16 @@ def test_saving_is_atomic_and_refuses_an_invalid_map(tmp_path: Path) -> None:
         save_map(bad, path)
     assert path.read_bytes() == before  # the old file is whole
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.slammap"]  # no temporary file
+    # a header field the reader would refuse is refused on saving too
+    with pytest.raises(MapFileError, match=r"m\.slammap: header T_out_w is not in SE\(3\)"):
+        save_map(replace(random_map(4), T_out_w=2 * np.eye(4)), path)
+    with pytest.raises(
+        MapFileError, match=r"header setup\.cameras must list 2 camera\(s\) for sensor stereo"
+    ):
+        save_map(replace(random_map(4), cameras=random_map(4).cameras[:1]), path)
+    with pytest.raises(MapFileError, match="the header cannot be written as JSON"):
+        save_map(replace(random_map(4), features={"max_features": {1, 2}}), path)
+    assert path.read_bytes() == before
     with pytest.raises(MapFileError, match="is a directory"):
         save_map(random_map(4), tmp_path)
     with pytest.raises(MapFileError, match="cannot write"):
