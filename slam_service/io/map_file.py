@@ -35,7 +35,7 @@ in those bags; ``D`` is 32 for ``uint8`` binary descriptors (metric ``hamming``)
 - ``kf_frame_seq.npy`` (K,) int64: the sequence number of the frame each keyframe was made from.
 - ``kf_T_w_c.npy`` (K, 4, 4) float64: the rig camera's pose in W (camera to world), in SE(3).
 - ``lm_ids.npy`` (L,) int64: landmark ids (the frontend's map rows), strictly increasing, >= 0.
-- ``lm_p_w.npy`` (L, 3) float64: positions in W [m], finite.
+- ``lm_p_w.npy`` (L, 3) float64: positions in W [m; a mono map without IMU or odometry: its own unit], finite.
 - ``lm_descriptors.npy`` (L, D): each landmark's descriptor (from the keyframe that created it).
 - ``lm_colour.npy`` (L, 3) uint8: RGB at the landmark's first observation (zeros when not ``coloured``).
 - ``lm_state.npy`` (L,) uint8: the backend's state, 0 pending (not yet constrained enough to enter the
@@ -54,19 +54,20 @@ in those bags; ``D`` is 32 for ``uint8`` binary descriptors (metric ``hamming``)
 The map in memory is :class:`SlamMap` (``io/slam_map.py``, with the checks of its arrays); the header's
 fields are read and written by ``io/map_header.py``.
 
-Version rule: a reader reads its own version only; any change of a member's meaning, dtype or shape, or a
-member added or removed, is a new version. Members are deflated with a fixed timestamp, so the same map
+Version rule: a reader reads its own version only; any change of a member's or a header key's meaning,
+dtype or shape, or one added or removed, is a new version (a reader refuses members and keys it does not
+know). Members are deflated with a fixed timestamp, so the same map
 gives the same file bit for bit. :func:`load_map` checks everything above and raises one
 :class:`MapFileError` naming the file, the member or field and what is wrong.
 
 What a loader that continues a map must do (``--map-in``, not built yet): refuse a run whose setup differs
 from ``setup`` (cameras, extrinsics, depth settings), whose ``features`` differ, or whose vocabulary has
-another digest; rebuild the frontend's ``LocalMap`` with rows 0 .. max(lm_ids) (rows not saved dead,
-``alive`` = ``lm_tracked``, colours back to BGR, each keyframe's ``KeyframeRecord`` from its observations)
-and the backend's ``GlobalMap`` (keyframes with their observations in order, landmarks with their state;
-the new window starts empty, so active ones become dormant); add the bags of words to a ``PlaceIndex``;
-give new keyframes and landmarks ids above the map's; relocalise before tracking (the map's W is not the
-new run's first camera).
+another digest (``SlamMap.require_vocabulary``); rebuild the frontend's ``LocalMap`` with rows 0 ..
+max(lm_ids) (rows not saved dead, ``alive`` = ``lm_tracked``, colours back to BGR, each keyframe's
+``KeyframeRecord`` from its observations) and the backend's ``GlobalMap`` (keyframes with their
+observations in order, landmarks with their state; the new window starts empty, so active ones become
+dormant); add the bags of words to a ``PlaceIndex``; give new keyframes and landmarks ids above the map's;
+relocalise before tracking (the map's W is not the new run's first camera).
 """
 
 from __future__ import annotations

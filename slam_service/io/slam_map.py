@@ -83,6 +83,16 @@ class SlamMap:
         """(K, 4, 4) cam0's pose in the output frame, ``T_out_w T_w_c T_c_c0`` (as ``keyframes.tum``)."""
         return (self.T_out_w @ self.kf_T_w_c) @ self.T_c_c0
 
+    def require_vocabulary(self, digest: str, where: str = "map") -> None:
+        """MapFileError unless the map's bags of words are of the vocabulary with ``digest`` (a map queried
+        with another vocabulary's words would match nothing it should)."""
+        if self.vocabulary is None:
+            raise MapFileError(f"{where}: the map holds no bags of words (saved without a place index)")
+        if self.vocabulary.digest != digest:
+            raise MapFileError(
+                f"{where}: the map's bags of words are of vocabulary {self.vocabulary.digest}, not {digest}"
+            )
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, SlamMap):
             return NotImplemented

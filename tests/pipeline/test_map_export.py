@@ -3,6 +3,7 @@ trajectory, its points the run's map, its observations the backend's, and the ba
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 
 from slam_service.frontend.place_index import PlaceIndex
 from slam_service.frontend.vocabulary_file import default_vocabulary_path, load_vocabulary, vocabulary_digest
-from slam_service.io.map_file import LANDMARK_STATES, load_map, save_map
+from slam_service.io.map_file import LANDMARK_STATES, MapFileError, load_map, save_map
 from slam_service.io.sequence import open_sequence
 from slam_service.messages import Frame
 from slam_service.pipeline.map_export import map_from_pipeline
@@ -95,6 +96,14 @@ def test_bags_of_words_are_the_index_entries(rgbd: SlamPipeline) -> None:
         assert np.array_equal(saved.bow_words[s:e], v.words) and np.array_equal(
             saved.bow_weights[s:e], v.weights
         )
+    saved.require_vocabulary(vocabulary_digest(vocab))
+    other = dataclasses.replace(vocab, meta={**vocab.meta, "retrained": True})
+    with pytest.raises(
+        MapFileError, match=r"the map's bags of words are of vocabulary sha256:\w+, not sha256:"
+    ):
+        saved.require_vocabulary(vocabulary_digest(other))
+    with pytest.raises(MapFileError, match="holds no bags of words"):
+        map_from_pipeline(rgbd).require_vocabulary(vocabulary_digest(vocab))
     with pytest.raises(PipelineError, match="both the place index and its vocabulary"):
         map_from_pipeline(rgbd, index)
     with pytest.raises(PipelineError, match="not its index"):
@@ -110,3 +119,10 @@ def test_a_mono_map_has_no_right_columns(tmp_path: Path) -> None:
     save_map(m, tmp_path / "mono.slammap")
     assert load_map(tmp_path / "mono.slammap") == m
     assert np.array_equal(m.keyframe_poses_c0(), p.keyframe_trajectory().poses)
+
+
+def test_an_inertial_run_says_so() -> None:
+    p = _pipeline("rgbd-inertial", 30)
+    m = map_from_pipeline(p)
+    assert (m.sensor, m.mode, m.odometry, m.gps) == ("rgbd-inertial", "rgbd", False, False)
+    assert np.array_equal(m.T_b_c[0], p.setup.T_b_c[0]) and len(m.kf_ids) == p.stats.keyframes
