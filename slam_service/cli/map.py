@@ -1,4 +1,5 @@
-"""``slam-service map``: describe a map file (``io/map_file.py``; ``slam-service run --map-out`` writes one)."""
+"""``slam-service map``: describe a map file (``io/map_file.py``; ``slam-service run --map-out`` writes
+one)."""
 
 from __future__ import annotations
 

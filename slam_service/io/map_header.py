@@ -250,8 +250,8 @@ def check_against_header(h: dict[str, Any], m: SlamMap, where: str) -> None:
     require(
         h["descriptor_metric"] == m.descriptor_metric,
         where,
-        f"header descriptor_metric is {h['descriptor_metric']}, lm_descriptors.npy holds {m.descriptor_metric} "
-        "descriptors",
+        f"header descriptor_metric is {h['descriptor_metric']}, lm_descriptors.npy holds "
+        f"{m.descriptor_metric} descriptors",
     )
     for key, n in zip(COUNTS, counts(m), strict=True):
         require(c[key] == n, where, f"header counts.{key} is {c[key]}, the arrays hold {n}")

@@ -163,7 +163,8 @@ def check_map(m: SlamMap, where: str = "map") -> None:
         require(
             a.dtype == want_dtype and a.shape == want_shape,
             where,
-            f"{name}.npy must be ({text}{',' if len(shape) == 1 else ''}) {want_dtype}, got {a.shape} {a.dtype}",
+            f"{name}.npy must be ({text}{',' if len(shape) == 1 else ''}) {want_dtype}, "
+            f"got {a.shape} {a.dtype}",
         )
     # keyframes: distinct ids in time order, rigid poses
     require(bool((m.kf_ids >= 0).all()), where, "kf_ids.npy has a negative id")

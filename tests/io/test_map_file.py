@@ -1,5 +1,6 @@
-"""The map file (io/map_file.py): a map saved and loaded is the same map, bit for bit the same file for the same
-map, and every damaged, foreign or inconsistent file is one MapFileError naming the file and the problem."""
+"""The map file (io/map_file.py): a map saved and loaded is the same map, bit for bit the same file for the
+same map, and every damaged, foreign or inconsistent file is one MapFileError naming the file and the
+problem."""
 
 from __future__ import annotations
 
