@@ -259,7 +259,12 @@ def run_sequence(
         files = write_outputs(pipeline, seq, out_dir, cfg)
         map_report: dict[str, Any] | None = None
         if map_out is not None:
-            slam_map = map_from_pipeline(pipeline)  # no place index yet: the file holds no bags of words
+            lc = pipeline.loop_closer
+            slam_map = (
+                map_from_pipeline(pipeline, lc.index, lc.vocabulary)
+                if lc is not None
+                else map_from_pipeline(pipeline)
+            )
             save_map(slam_map, map_out)
             map_report = {
                 "path": str(map_out),
