@@ -70,7 +70,8 @@ def test_run_saves_the_map_and_info_describes_it(tmp_path: Path) -> None:
     assert info["keyframes"] == len(m.kf_ids)
     assert info["landmarks"] == len(m.lm_ids) == report["map_file"]["landmarks"]
     assert info["observations"] == len(m.obs_kf_ids) > info["landmarks"]
-    assert info["vocabulary"] is None and info["bow_keyframes"] == 0
+    # the loop closer's index: every keyframe's bag of words, of the shipped vocabulary
+    assert info["vocabulary"].startswith("sha256:") and info["bow_keyframes"] == len(m.kf_ids)
 
 
 def test_bad_map_files_are_one_line(tmp_path: Path) -> None:

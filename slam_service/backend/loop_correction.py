@@ -17,7 +17,7 @@ keyframes see it, so that tracking and the smoother go on in the older map.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -57,6 +57,7 @@ class EssentialGraphResult:
     error_before: float
     error_after: float
     iterations: int
+    phase_ms: dict[str, float] = field(default_factory=dict)  # the correction's phases (``close_loop``)
 
 
 def covisibility_pairs(global_map: GlobalMap, min_shared: int) -> list[tuple[int, int]]:

@@ -183,18 +183,29 @@ class VisualBackend:
         new id -> old id), and the smoother rebuilt from the corrected window. The update holds every
         keyframe and landmark of the map (they all moved) and, as removed, the fused newer landmarks."""
         t_start = time.perf_counter()
+        phase_ms: dict[str, float] = {}
+
+        def timed(phase: str, t0: float) -> float:
+            t1 = time.perf_counter()
+            phase_ms[phase] = (t1 - t0) * 1e3
+            return t1
+
         self.loops.append(loop)
         graph = optimise_essential_graph(self.global_map, self.loops, loop.kf_old, initial, min_covisible)
+        t = timed("essential_graph", t_start)
         correct_map(graph.T_w_c, self.global_map, self.window, self.priors)
         removed = fuse_landmarks(fused, self.global_map, self.window, self.priors)
         for j in self.window.landmarks:
             self.outlier_policy.reset(j)
+        t = timed("move_and_fuse", t)
         try:
             self.recovery.rebuild(poses_only=False)
             status = "ok"
         except RuntimeError as e:
             status = self.recovery.recover(e, removed)
         self.global_map.set_estimate(*self.isam.estimate())
+        timed("rebuild", t)
+        graph.phase_ms.update(phase_ms)
         if self.aiding is not None:
             self.aiding.set_estimate(self.isam.values, list(self.window.keyframes))
         gm = self.global_map

@@ -49,6 +49,7 @@ class LoopRecord:
     t_ns: int
     kf_id: int  # the keyframe that accepted it
     loop_kf_id: int  # the older keyframe it was found at
+    loop_t_ns: int
     score: float
     matches: int
     inliers: int
@@ -59,9 +60,10 @@ class LoopRecord:
     graph_edges: int
     graph_error_before: float
     graph_error_after: float
-    time_ms: float
+    time_ms: float  # detection to correction, all of it in the pipeline's thread
+    phase_ms: dict[str, float]
 
-    def as_dict(self) -> dict[str, float | int]:
+    def as_dict(self) -> dict[str, object]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
@@ -244,6 +246,7 @@ class LoopCloser:
             t_ns=obs.t_ns,
             kf_id=kf_id,
             loop_kf_id=p.loop_kf_id,
+            loop_t_ns=tracker.map.keyframes[p.loop_kf_id].t_ns,
             score=p.score,
             matches=located.num_matches,
             inliers=located.num_inliers,
@@ -255,6 +258,7 @@ class LoopCloser:
             graph_error_before=graph.error_before,
             graph_error_after=graph.error_after,
             time_ms=(time.perf_counter() - t0) * 1e3,
+            phase_ms={k: round(v, 3) for k, v in graph.phase_ms.items()},
         )
         self.loops.append(record)
         return record
