@@ -52,6 +52,20 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="also save the whole map (keyframes, landmarks, observations, descriptors) to FILE, a map file "
         "(`slam-service map info FILE` describes it)",
     )
+    p.add_argument(
+        "--map-in",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="go on from the map in FILE (saved by --map-out with the same sensor, cameras and features): "
+        "the camera is relocalised in it and new keyframes extend it",
+    )
+    p.add_argument(
+        "--localize-only",
+        action="store_true",
+        help="with --map-in: track against the map without changing it (no keyframes, no landmarks)",
+    )
+    p.add_argument("--first-frame", type=int, default=0, metavar="N", help="start at frame N (0-based)")
     p.set_defaults(func=_cmd_run)
 
 
@@ -94,6 +108,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"{args.map_out}: is a directory (--map-out names the map file to write)")
     if args.map_out is not None and not args.map_out.parent.is_dir():
         raise CliError(f"{args.map_out}: the folder {args.map_out.parent} does not exist")
+    if args.localize_only and args.map_in is None:
+        raise CliError("--localize-only needs --map-in FILE: the map to localise in")
+    if args.first_frame < 0:
+        raise CliError(f"--first-frame must be >= 0, got {args.first_frame}")
     config = _load_pipeline_config(args.config, args.detector)
     tty = sys.stderr.isatty()
 
@@ -119,6 +137,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
         odometry=args.odometry,
         gps=args.gps,
         map_out=args.map_out,
+        map_in=args.map_in,
+        localize_only=args.localize_only,
+        first_frame=args.first_frame,
     )
     print(
         f"tracked {report['frames_tracked']}/{report['frames_in']} frames, {report['keyframes']} keyframes, "

@@ -44,6 +44,9 @@ class LocalMap:
         self.times_found = np.zeros(capacity, np.int64)  # matched when in view
         self.first_kf = np.full(capacity, -1, np.int64)
         self.keyframes: dict[int, KeyframeRecord] = {}
+        # (keyframe ids, landmark id per observation, keyframe row per observation) for covisible_keyframes;
+        # made on first use and kept: only a map that takes no keyframes uses it (localisation)
+        self._observers: tuple[list[int], NDArray[np.int64], NDArray[np.int64]] | None = None
 
     def __len__(self) -> int:
         return self._n
@@ -92,6 +95,50 @@ class LocalMap:
         self.first_kf[ids] = kf_id
         self._n += m
         return ids
+
+    def restore(
+        self,
+        ids: NDArray[np.int64],
+        p_w: NDArray,
+        descriptors: NDArray,
+        colour: NDArray,
+        alive: NDArray[np.bool_],
+        keyframes: list[KeyframeRecord],
+    ) -> None:
+        """Take a saved map's landmarks (ids need not be dense: the rows between stay dead) and keyframes
+        (``pipeline/map_import.py``); the statistics start afresh."""
+        if self._n or self.keyframes:
+            raise ValueError("a map can be restored only into an empty one")
+        n = int(ids.max()) + 1 if len(ids) else 0
+        self._grow(n)
+        self.p_w[ids] = p_w
+        self.descriptors[ids] = descriptors
+        self.colour[ids] = colour
+        self.alive[ids] = alive
+        self.num_obs[ids] = 1
+        self._n = n
+        for kf in keyframes:
+            self.keyframes[kf.kf_id] = kf
+            self.first_kf[kf.landmark_ids[self.first_kf[kf.landmark_ids] < 0]] = kf.kf_id
+        self._observers = None
+
+    def covisible_keyframes(self, ids: NDArray[np.int64], n: int) -> list[int]:
+        """The ``n`` keyframes that observe the most of the landmarks ``ids`` (ORB-SLAM's local map: the
+        keyframes sharing points with the last frame), most first."""
+        if self._observers is None:
+            kfs = list(self.keyframes)
+            rows = (
+                np.concatenate([self.keyframes[k].landmark_ids for k in kfs])
+                if kfs
+                else np.zeros(0, np.int64)
+            )
+            cols = np.repeat(np.arange(len(kfs)), [len(self.keyframes[k].landmark_ids) for k in kfs])
+            self._observers = (kfs, rows, cols)
+        kfs, rows, cols = self._observers
+        hit = np.isin(rows, ids)
+        counts = np.bincount(cols[hit], minlength=len(kfs))
+        order = np.lexsort((np.arange(len(kfs)), -counts))
+        return [kfs[i] for i in order[:n] if counts[i] > 0]
 
     def ids_alive(self) -> NDArray[np.int64]:
         return np.flatnonzero(self.alive[: self._n]).astype(np.int64)

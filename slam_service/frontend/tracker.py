@@ -136,6 +136,7 @@ class Tracker:
         self._keyframe_msg: KeyframeMsg | None = None
         self.segments = 0
         self.losses = 0
+        self.localize_only = False  # tracking in a restored map that it must not change (``resume``)
 
     # --- public -------------------------------------------------------------------------------------
 
@@ -221,6 +222,21 @@ class Tracker:
         assert r.T_w_c is not None
         keep = np.asarray(r.inlier_mask, bool)
         return Located(r.T_w_c, len(m.query), int(inl.sum()), ids2[keep], feat2[keep])
+
+    def resume(self, localize_only: bool) -> None:
+        """Go on from a restored map (``LocalMap.restore``): lost at its last keyframe, so that the first
+        frame is tracked from there or relocalised. ``localize_only``: no keyframes and no new landmarks;
+        the local map is the keyframes that see the last frame's landmarks."""
+        last = max(self.map.keyframes.values(), key=lambda k: k.t_ns)
+        self._next_kf = max(self.map.keyframes) + 1
+        self._last_kf = last
+        self._last_T_w_c = last.T_w_c.copy()
+        self._last_T_kf_c = np.eye(4)
+        self._velocity = np.eye(4)
+        self._lost_frames = 1
+        self._ref_inliers = len(last.landmark_ids)
+        self.segments = 1
+        self.localize_only = localize_only
 
     def relocalise(self, obs: FrameObservation, T_w_c: FloatArray) -> TrackingResult:
         """Track a lost frame from the pose ``locate`` found for it, against every landmark of the map; on
@@ -320,7 +336,10 @@ class Tracker:
         )
 
     def _local_landmarks(self) -> NDArray[np.int64]:
-        kf_ids = sorted(self.map.keyframes)[-self.config.local_keyframes :]
+        if self.localize_only:
+            kf_ids = self.map.covisible_keyframes(self._last_matched_ids, self.config.local_keyframes)
+        else:
+            kf_ids = sorted(self.map.keyframes)[-self.config.local_keyframes :]
         ids = self.map.local_ids(kf_ids)
         if len(self._last_matched_ids):
             ids = np.union1d(ids, self._last_matched_ids[self.map.alive[self._last_matched_ids]])
@@ -539,6 +558,8 @@ class Tracker:
 
     def _need_keyframe(self, obs: FrameObservation, n_inliers: int, state: TrackingState) -> bool:
         cfg = self.config
+        if self.localize_only:
+            return False
         if self._last_kf is None:
             return True
         if self._frames_since_kf < cfg.kf_min_frames:

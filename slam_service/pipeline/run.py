@@ -39,12 +39,13 @@ from slam_service.backend.covariance import covariance_summary
 from slam_service.config import PipelineConfig
 from slam_service.eval import evaluate
 from slam_service.io.colmap_model import keyframe_model, write_colmap_model
-from slam_service.io.map_file import save_map
+from slam_service.io.map_file import load_map, save_map
 from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
 from slam_service.messages import Frame, TimedSample
 from slam_service.pipeline.map_export import map_from_pipeline
+from slam_service.pipeline.map_import import take_map
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
     PipelineError,
@@ -214,11 +215,16 @@ def run_sequence(
     odometry: bool = False,
     gps: bool = False,
     map_out: str | os.PathLike[str] | None = None,
+    map_in: str | os.PathLike[str] | None = None,
+    localize_only: bool = False,
+    first_frame: int = 0,
 ) -> dict[str, Any]:
     """Run the pipeline over a sequence and write DIR/...; returns the report (also DIR/report.json).
     ``observe`` says where frames are observed ahead of tracking (``pipeline/observe.py``): ``auto`` (a
     second process for long runs, else a thread), ``thread`` or ``process``. ``map_out``: save the map
-    there too (a map file, after the final bundle adjustment)."""
+    there too (a map file, after the final bundle adjustment). ``map_in``: go on from a saved map
+    (``map_import``), ``localize_only``: only localise in it. ``first_frame``: start at that frame (and
+    ``max_frames`` counts from it)."""
     cfg = config or PipelineConfig()
     out_dir = Path(out)
     t_start = time.perf_counter()
@@ -231,7 +237,12 @@ def run_sequence(
         if odometry:
             cfg = odometry_config(cfg, seq)
         pipeline = SlamPipeline(setup, cfg, inertial=inertial, odometry=odometry, gps=gps)
-        frames = seq.frame_list[:max_frames] if max_frames else seq.frame_list
+        if localize_only and map_in is None:
+            raise PipelineError("localize_only needs a map to localise in (map_in)")
+        if map_in is not None:
+            take_map(pipeline, load_map(map_in), localize_only, str(map_in))
+        frames = seq.frame_list[first_frame:]
+        frames = frames[:max_frames] if max_frames else frames
         total = len(frames)
         stream = sensor_stream(seq, frames, odometry, gps)
         tune_malloc()
@@ -244,7 +255,7 @@ def run_sequence(
                     progress(done, total, done / max(time.perf_counter() - t_loop, 1e-9))
         loop_s = time.perf_counter() - t_loop
         ba_report: dict[str, Any] | None = None
-        if final_ba and pipeline.stats.keyframes >= 2:
+        if final_ba and pipeline.stats.keyframes >= 2 and not localize_only:
             r = pipeline.final_bundle_adjustment()
             ba_report = {
                 "method": r.method,

@@ -157,6 +157,7 @@ class SlamPipeline:
             else None
         )
         self.loop_closer, self.loop_closing_off = self._loop_closer(inertial, odometry, gps)
+        self.localize_only = False  # tracking in a loaded map without changing it (``map_import``)
         self._lost_since_ns: int | None = None  # the first frame with features lost since tracking went
         self.new_loops: list[LoopRecord] = []  # accepted since the caller last took them (events)
         self.records: list[FrameRecord] = []
@@ -314,6 +315,8 @@ class SlamPipeline:
     def _relocalising(self, obs: FrameObservation) -> bool:
         """Whether a loss must wait for relocalisation rather than start a map again: with a place index,
         until frames with features have failed to relocalise for ``loop.relocalise_s``."""
+        if self.localize_only:
+            return True  # the map is not to change: relocalise, however long it takes
         if self.loop_closer is None or not self.tracker.initialised:
             return False
         if self._lost_since_ns is None:
