@@ -176,10 +176,15 @@ class VisualBackend:
     # --- loops ---------------------------------------------------------------------------------------------
 
     def close_loop(
-        self, loop: LoopEdge, initial: dict[int, FloatArray], fused: dict[int, int], min_covisible: int
+        self,
+        edges: list[LoopEdge],
+        loop_kf: int,
+        initial: dict[int, FloatArray],
+        fused: dict[int, int],
+        min_covisible: int,
     ) -> tuple[BackendUpdate, EssentialGraphResult]:
         """Correct the whole map for a verified loop (``loop_correction``): the essential graph with every
-        loop so far, every pose and point moved with its keyframe, the loop's landmarks fused (``fused``:
+        loop edge so far (``edges``: this loop's, from its older keyframe ``loop_kf``, held fixed), every pose and point moved with its keyframe, the loop's landmarks fused (``fused``:
         new id -> old id), and the smoother rebuilt from the corrected window. The update holds every
         keyframe and landmark of the map (they all moved) and, as removed, the fused newer landmarks."""
         t_start = time.perf_counter()
@@ -190,8 +195,8 @@ class VisualBackend:
             phase_ms[phase] = (t1 - t0) * 1e3
             return t1
 
-        self.loops.append(loop)
-        graph = optimise_essential_graph(self.global_map, self.loops, loop.kf_old, initial, min_covisible)
+        self.loops.extend(edges)
+        graph = optimise_essential_graph(self.global_map, self.loops, loop_kf, initial, min_covisible)
         t = timed("essential_graph", t_start)
         correct_map(graph.T_w_c, self.global_map, self.window, self.priors)
         removed = fuse_landmarks(fused, self.global_map, self.window, self.priors)

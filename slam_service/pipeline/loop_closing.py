@@ -235,11 +235,13 @@ class LoopCloser:
     ) -> LoopRecord:
         gm = backend.global_map
         T_old = gm.keyframes[p.loop_kf_id].T_w_c
-        edge = LoopEdge(p.loop_kf_id, kf_id, se3_inverse(T_old) @ located.T_w_c)
-        # the keyframes the window holds start where the loop puts them, the rest where they are
+        # the keyframes the window holds start where the loop puts them, the rest where they are; each of
+        # them is a loop edge to the older keyframe (ORB-SLAM's loop connections: one edge alone would
+        # give way to the many edges of the path that drifted)
         initial = {k: p.correction @ gm.keyframes[k].T_w_c for k in backend.window.keyframes}
+        edges = [LoopEdge(p.loop_kf_id, k, se3_inverse(T_old) @ T) for k, T in initial.items()]
         fused = self._fusions(kf_id, obs, located, tracker)
-        update, graph = backend.close_loop(edge, initial, fused, self.config.min_covisible)
+        update, graph = backend.close_loop(edges, p.loop_kf_id, initial, fused, self.config.min_covisible)
         tracker.take_loop(update, fused)
         c = p.correction
         record = LoopRecord(

@@ -33,7 +33,9 @@ BLACK = range(70, 90)  # 3.5 s to 4.5 s: after the IMU's initialisation, 1 s wit
 # a keyframe at least every 0.2 s, so that the IMU's initialisation (10 keyframes) comes before 3.5 s
 # stereo alone: after the blackout the camera sees a part of the room no keyframe saw, so relocalisation
 # fails and a new map starts 0.5 s later
-CONFIG = PipelineConfig.model_validate({"tracking": {"kf_max_interval_s": 0.2}, "loop": {"relocalise_s": 0.5}})
+CONFIG = PipelineConfig.model_validate(
+    {"tracking": {"kf_max_interval_s": 0.2}, "loop": {"relocalise_s": 0.5}}
+)
 
 
 @pytest.fixture(scope="module")
