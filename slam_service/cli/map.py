@@ -1,5 +1,5 @@
 """``slam-service map``: describe a map file (``io/map_file.py``; ``slam-service run --map-out`` writes
-one)."""
+one) and merge two maps of the same place (``pipeline/map_merge.py``)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from slam_service.cli.errors import EXIT_OK
+from slam_service.cli.errors import EXIT_OK, CliError
 
 
 def _add_map(sub: argparse._SubParsersAction) -> None:
@@ -26,10 +26,37 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     )
     i.add_argument("file", type=Path)
     i.set_defaults(func=_cmd_info)
+    m = msub.add_parser(
+        "merge",
+        help="merge two maps of the same place into one",
+        description="Find the places the two maps share (bags of words, then 3D matches and RANSAC), "
+        "move B into A's frame, fuse the shared landmarks and bundle-adjust the merged map; writes it to "
+        "--out and prints how the maps were joined as JSON.",
+    )
+    m.add_argument("a", type=Path, help="the first map: the merged map is in its frame")
+    m.add_argument("b", type=Path)
+    m.add_argument("--out", type=Path, required=True, help="the merged map file")
+    m.add_argument(
+        "--config", type=Path, default=None, help="pipeline configuration (YAML): loop.*, backend.*"
+    )
+    m.set_defaults(func=_cmd_merge)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from slam_service.io.map_file import load_map, map_summary
 
     print(json.dumps(map_summary(load_map(args.file)), indent=1))
+    return EXIT_OK
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from slam_service.cli.run import _load_pipeline_config
+    from slam_service.io.map_file import load_map, save_map
+    from slam_service.pipeline.map_merge import merge_maps
+
+    if not args.out.parent.is_dir():
+        raise CliError(f"{args.out}: the folder {args.out.parent} does not exist")
+    merged, report = merge_maps(load_map(args.a), load_map(args.b), _load_pipeline_config(args.config, None))
+    save_map(merged, args.out)
+    print(json.dumps(report.as_dict(), indent=1))
     return EXIT_OK
