@@ -7,8 +7,8 @@ python -m benchmarks.loop_closure loops RUN_DIR SEQUENCE
 python -m benchmarks.loop_closure split PART1_DIR PART2_DIR SEQUENCE
     the ATE of the second part's trajectory in the first part's frame: the SE(3) alignment of the first
     part's trajectory to the ground truth, applied to the second part's, no new fit.
-python -m benchmarks.loop_closure keyframes RUN_DIR SEQUENCE
-    the ATE of RUN_DIR/keyframes.tum (a merged or extended map's keyframes), SE(3).
+python -m benchmarks.loop_closure mapfile MAP SEQUENCE
+    the ATE of a map file's keyframes (a merged map's), SE(3).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 from slam_service.eval.alignment import align, apply_alignment
 from slam_service.eval.association import associate, subset
 from slam_service.geometry.lie import se3_inverse
+from slam_service.io.map_file import load_map
 from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import read_trajectory
 from slam_service.messages import Trajectory
@@ -116,8 +117,8 @@ def main() -> None:
     b.add_argument("part1", type=Path)
     b.add_argument("part2", type=Path)
     b.add_argument("sequence", type=Path)
-    c = sub.add_parser("keyframes")
-    c.add_argument("run", type=Path)
+    c = sub.add_parser("mapfile")
+    c.add_argument("map", type=Path)
     c.add_argument("sequence", type=Path)
     args = ap.parse_args()
     if args.cmd == "loops":
@@ -125,9 +126,9 @@ def main() -> None:
     elif args.cmd == "split":
         out = split(args.part1, args.part2, args.sequence)
     else:
-        out = {
-            "keyframes_ate_m": ate_se3(read_trajectory(args.run / "keyframes.tum", "tum"), _gt(args.sequence))
-        }
+        m = load_map(args.map)
+        kfs = Trajectory(m.kf_t_ns, m.keyframe_poses_c0())
+        out = {"keyframes": len(kfs), "keyframes_ate_m": ate_se3(kfs, _gt(args.sequence))}
     print(json.dumps(out, indent=1))
 
 

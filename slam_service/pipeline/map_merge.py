@@ -158,6 +158,12 @@ def merge_maps(a: SlamMap, b: SlamMap, config: PipelineConfig | None = None) -> 
     is found in A."""
     cfg = config or PipelineConfig()
     _check_compatible(a, b)
+    same = np.intersect1d(a.kf_t_ns, b.kf_t_ns)
+    if same.size:
+        raise PipelineError(
+            f"map merge: {same.size} keyframes of both maps have the same times (t_ns {int(same[0])}, ...): "
+            "two maps of one recording must not share frames"
+        )
     found = _verify_pairs(a, b, cfg.loop)
     keep = _agreeing(found, cfg.loop) if found else []
     if len(keep) < cfg.loop.confirmations:

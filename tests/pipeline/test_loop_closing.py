@@ -15,11 +15,12 @@ from slam_service.config import PipelineConfig
 from slam_service.eval.alignment import Alignment, align, apply_alignment
 from slam_service.eval.association import associate, subset
 from slam_service.geometry.lie import se3_inverse
-from slam_service.io.map_file import load_map, save_map
+from slam_service.io.map_file import load_map, map_bytes, map_from_bytes, save_map
 from slam_service.io.sequence import open_sequence
 from slam_service.messages import Trajectory
 from slam_service.pipeline.map_export import map_from_pipeline
 from slam_service.pipeline.map_import import take_map
+from slam_service.pipeline.map_merge import merge_maps
 from slam_service.pipeline.run import sensor_setup, sensor_stream
 from slam_service.pipeline.slam import PipelineError, SlamPipeline
 from slam_service.sim.sequence import SimulationConfig, simulate_sequence
@@ -144,3 +145,25 @@ def test_a_map_of_another_sensor_or_vocabulary_is_refused(sim_loop: Path, tmp_pa
         )
         with pytest.raises(PipelineError, match="features differ from this run's in name"):
             take_map(orb, load_map(path), localize_only=True)
+
+
+def test_two_maps_of_the_same_place_are_merged_into_one_in_the_first_ones_frame(sim_loop: Path) -> None:
+    first, gt = _run(sim_loop, PipelineConfig(), slice(0, SPLIT))
+    second, _ = _run(sim_loop, PipelineConfig(), slice(SPLIT, None))  # its own map, in its own frame
+    a = map_from_pipeline(first, first.loop_closer.index, first.loop_closer.vocabulary)  # type: ignore[union-attr]
+    b = map_from_pipeline(second, second.loop_closer.index, second.loop_closer.vocabulary)  # type: ignore[union-attr]
+    merged, report = merge_maps(a, b)
+    assert len(merged.kf_ids) == len(a.kf_ids) + len(b.kf_ids) == report.keyframes
+    assert report.fused > 100 and report.pairs_agreeing >= 3
+    assert len(merged.lm_ids) == len(a.lm_ids) + len(b.lm_ids) - report.fused
+    assert report.ba_cost_after <= report.ba_cost_before
+    # the alignment found is the one the truth gives: each part's own fit to it, composed
+    g_a, g_b = _fit(first.trajectory(), gt), _fit(second.trajectory(), gt)
+    T_gt_a, T_gt_b = np.eye(4), np.eye(4)
+    T_gt_a[:3, :3], T_gt_a[:3, 3] = g_a.R, g_a.t
+    T_gt_b[:3, :3], T_gt_b[:3, 3] = g_b.R, g_b.t
+    d = se3_inverse(se3_inverse(T_gt_a) @ T_gt_b) @ report.T_a_b
+    assert np.linalg.norm(d[:3, 3]) < 0.05 and np.degrees(np.arccos((np.trace(d[:3, :3]) - 1) / 2)) < 2.0
+    # one map: its keyframes fit the truth with one rigid motion
+    assert _ate(Trajectory(merged.kf_t_ns, merged.keyframe_poses_c0()), gt) < 0.05
+    assert map_from_bytes(map_bytes(merged)) == merged  # a valid map file
