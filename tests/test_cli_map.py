@@ -90,3 +90,45 @@ def test_bad_map_files_are_one_line(tmp_path: Path) -> None:
         "does not exist",
     )
     assert not (tmp_path / "o").exists()
+
+
+def test_map_in_localize_only_and_merge_from_the_command_line(tmp_path: Path) -> None:
+    """The first 60 frames mapped, frames 20-49 localised in that map without changing it (the map saved
+    after is the same) and in its frame (the poses are the first run's); bad uses are one line."""
+    first = tmp_path / "first.slammap"
+    p = _run(
+        "run", SAMPLE, "--sensor", "rgbd", "--max-frames", "60", "--out", tmp_path / "a", "--map-out", first
+    )
+    assert p.returncode == 0, p.stderr
+    p = _run(
+        "run", SAMPLE, "--sensor", "rgbd", "--first-frame", "20", "--max-frames", "30", "--out", tmp_path / "b",
+        "--map-in", first, "--localize-only", "--map-out", tmp_path / "again.slammap",
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    report = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert report["keyframes"] == 0 and report["frames_tracked"] >= 27
+    assert report["segments"] == 1 and report["losses"] == 0
+    # the map did not change (the landmarks' states aside: the first run's window is gone, they are dormant)
+    again, before = load_map(tmp_path / "again.slammap"), load_map(first)
+    for name in (
+        "kf_t_ns",
+        "kf_T_w_c",
+        "lm_ids",
+        "lm_p_w",
+        "lm_descriptors",
+        "obs_lm_ids",
+        "obs_uv",
+        "bow_words",
+    ):
+        assert np.array_equal(getattr(again, name), getattr(before, name)), name
+    mapped = read_trajectory(tmp_path / "a" / "trajectory.tum", "tum")
+    placed = read_trajectory(tmp_path / "b" / "trajectory.tum", "tum")
+    same = np.isin(mapped.t_ns, placed.t_ns)
+    assert same.sum() == len(placed)
+    d = np.linalg.norm(mapped.poses[same, :3, 3] - placed.poses[:, :3, 3], axis=1)
+    assert d.max() < 0.03  # the first run's frame: no alignment
+    _one_line_error(
+        _run("run", SAMPLE, "--sensor", "rgbd", "--out", tmp_path / "c", "--localize-only"),
+        "--localize-only needs",
+    )
+    _one_line_error(_run("map", "merge", first, first, "--out", tmp_path / "m.slammap"), "same times")
