@@ -137,10 +137,14 @@ def correct_map(
     """Move every pose and point of the backend with its keyframe's correction (module docstring)."""
     kfs = global_map.keyframes
     dT = {k: corrected[k] @ se3_inverse(kf.T_w_c) for k, kf in kfs.items() if k in corrected}
-    for lm in global_map.landmarks.values():
-        ref = next(iter(lm.obs), None)
-        if ref is not None and ref in dT:
-            lm.p_w = moved_point(dT[ref], np.asarray(lm.p_w, dtype=np.float64))
+    # every landmark at once: its first observer's correction applied to its point
+    row = {k: i for i, k in enumerate(dT)}
+    moved = [lm for lm in global_map.landmarks.values() if next(iter(lm.obs), None) in row]
+    if moved:
+        D = np.stack(list(dT.values()))[[row[next(iter(lm.obs))] for lm in moved]]
+        P = np.array([lm.p_w for lm in moved], dtype=np.float64)
+        for lm, p in zip(moved, np.einsum("nij,nj->ni", D[:, :3, :3], P) + D[:, :3, 3], strict=True):
+            lm.p_w = p
     for k in dT:
         kfs[k].T_w_c = corrected[k].copy()
     window.anchors = {k: dT[k] @ A if k in dT else A for k, A in window.anchors.items()}
