@@ -147,6 +147,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     if report.get("frames_inertial"):
         print(f"{report['frames_inertial']} frames placed by the IMU alone (the images placed nothing)")
+    lc = report.get("loop_closing") or {}
+    if lc.get("enabled"):
+        print(f"loop closing: {len(lc['loops'])} loops closed, {lc['relocalisations']} relocalisations")
     for warning in report["warnings"]:
         print(f"warning: {warning}", file=sys.stderr)
     aiding = report.get("aiding") or {}
