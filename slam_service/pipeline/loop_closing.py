@@ -125,14 +125,7 @@ class LoopCloser:
             return None
         bow = self.vocabulary.transform(obs.features.descriptors)
         for match in self.index.query(bow, cfg.candidates):
-            region = self._region(match.kf_id, backend)
-            located = tracker.locate(
-                obs,
-                self._region_landmarks(region, tracker),
-                cfg.min_matches,
-                cfg.min_inliers,
-                cfg.min_refined,
-            )
+            located = self._locate_in(obs, self._region(match.kf_id, backend), tracker)
             if located is not None:
                 self.relocalisations += 1
                 return located.T_w_c
@@ -144,8 +137,11 @@ class LoopCloser:
         covisible = list(backend.global_map.covisible(kf_id))
         return [kf_id, *covisible[: self.config.region_keyframes]]
 
-    def _region_landmarks(self, region: list[int], tracker: Tracker) -> NDArray[np.int64]:
-        return tracker.map.local_ids(region)
+    def _locate_in(self, obs: FrameObservation, region: list[int], tracker: Tracker) -> Located | None:
+        """``obs`` placed against the landmarks of the keyframes ``region`` (their minimums: ``loop.*``)."""
+        cfg = self.config
+        ids = tracker.map.local_ids(region)
+        return tracker.locate(obs, ids, cfg.min_matches, cfg.min_inliers, cfg.min_refined)
 
     def _detect(
         self, kf_id: int, obs: FrameObservation, bow: BowVector, tracker: Tracker, backend: VisualBackend
@@ -161,13 +157,7 @@ class LoopCloser:
                 break
             self.candidates_verified += 1
             region = self._region(match.kf_id, backend)
-            located = tracker.locate(
-                obs,
-                self._region_landmarks(region, tracker),
-                cfg.min_matches,
-                cfg.min_inliers,
-                cfg.min_refined,
-            )
+            located = self._locate_in(obs, region, tracker)
             if located is not None:
                 self.regions_found += 1
                 return match.kf_id, region, located, match.score
@@ -177,11 +167,9 @@ class LoopCloser:
         self, obs: FrameObservation, tracker: Tracker
     ) -> tuple[int, list[int], Located, float] | None:
         """The pending region verified again from this keyframe (no index query: it is known where)."""
-        p, cfg = self._pending, self.config
+        p = self._pending
         assert p is not None
-        located = tracker.locate(
-            obs, self._region_landmarks(p.region, tracker), cfg.min_matches, cfg.min_inliers, cfg.min_refined
-        )
+        located = self._locate_in(obs, p.region, tracker)
         if located is None:
             p.misses += 1
             if p.misses > 1:
