@@ -26,9 +26,7 @@ import importlib.resources
 import io
 import json
 import os
-import struct
 import zipfile
-import zlib
 from pathlib import Path
 from typing import Any, Final
 
@@ -36,36 +34,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam_service.frontend.vocabulary import BINARY_BYTES, FLOAT_DIM, Vocabulary, VocabularyError
+from slam_service.io.array_zip import DAMAGED, npy_bytes, read_npy, zip_bytes
 
 FORMAT: Final = "slam-service-vocabulary"
 VERSION: Final = 1
 DEFAULT_VOCABULARY: Final = "orb_k10_l4.vocab"
 _MEMBERS: Final = ("header.json", "parent.npy", "centres.npy", "word.npy", "idf.npy")
-_EPOCH: Final = (1980, 1, 1, 0, 0, 0)  # zip's earliest date: no build time in the file
-# what zipfile raises on a damaged archive besides BadZipFile: a cut or altered deflate stream, an
-# impossible "version needed" or compression method, bad field lengths, undecodable member names
-_DAMAGED: Final = (
-    zipfile.BadZipFile,
-    zlib.error,
-    EOFError,
-    NotImplementedError,
-    struct.error,
-    OverflowError,
-    UnicodeDecodeError,
-    RuntimeError,
-    OSError,
-    ValueError,
-)
 
 
 class VocabularyFileError(VocabularyError):
     """A vocabulary file that is not one, is of another version, truncated or corrupted."""
-
-
-def _npy(a: NDArray) -> bytes:
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
 
 
 def _payload(vocab: Vocabulary) -> dict[str, bytes]:
@@ -83,24 +61,17 @@ def _payload(vocab: Vocabulary) -> dict[str, bytes]:
     }
     return {
         "header.json": json.dumps(header, indent=1, sort_keys=True).encode() + b"\n",
-        "parent.npy": _npy(vocab.parent.astype(np.int32)),
-        "centres.npy": _npy(vocab.centres),
-        "word.npy": _npy(vocab.word.astype(np.int32)),
-        "idf.npy": _npy(vocab.idf.astype(np.float64)),
+        "parent.npy": npy_bytes(vocab.parent.astype(np.int32)),
+        "centres.npy": npy_bytes(vocab.centres),
+        "word.npy": npy_bytes(vocab.word.astype(np.int32)),
+        "idf.npy": npy_bytes(vocab.idf.astype(np.float64)),
     }
 
 
 def vocabulary_bytes(vocab: Vocabulary) -> bytes:
     """The file's bytes (module docstring)."""
     payload = _payload(vocab)
-    out = io.BytesIO()
-    with zipfile.ZipFile(out, "w") as zf:
-        for name in _MEMBERS:
-            info = zipfile.ZipInfo(name, date_time=_EPOCH)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            zf.writestr(info, payload[name], compresslevel=9)
-    return out.getvalue()
+    return zip_bytes(payload, _MEMBERS, compresslevel=9)
 
 
 def vocabulary_digest(vocab: Vocabulary) -> str:
@@ -119,17 +90,6 @@ def save_vocabulary(vocab: Vocabulary, path: str | os.PathLike[str]) -> None:
     Path(path).write_bytes(vocabulary_bytes(vocab))
 
 
-def _array(zf: zipfile.ZipFile, name: str, where: str) -> NDArray:
-    try:
-        data = zf.read(name)
-    except KeyError:
-        raise VocabularyFileError(f"{where}: member {name} is missing") from None
-    try:
-        return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, EOFError, OSError) as e:
-        raise VocabularyFileError(f"{where}: member {name} is not a valid .npy array ({e})") from None
-
-
 def _check(cond: bool, where: str, what: str) -> None:
     if not cond:
         raise VocabularyFileError(f"{where}: {what}")
@@ -139,7 +99,7 @@ def vocabulary_from_bytes(data: bytes, where: str = "vocabulary") -> Vocabulary:
     """A vocabulary read from a file's bytes; ``where`` names the file in errors."""
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
-    except _DAMAGED as e:
+    except DAMAGED as e:
         raise VocabularyFileError(f"{where}: not a vocabulary file (not a zip archive: {e})") from None
     try:
         with zf:
@@ -160,10 +120,10 @@ def vocabulary_from_bytes(data: bytes, where: str = "vocabulary") -> Vocabulary:
                 where,
                 f"version {header.get('version')!r} is not supported (this reader reads version {VERSION})",
             )
-            arrays = {name: _array(zf, name, where) for name in _MEMBERS[1:]}
+            arrays = {name: read_npy(zf, name, where, VocabularyFileError) for name in _MEMBERS[1:]}
     except VocabularyFileError:
         raise
-    except _DAMAGED as e:  # a CRC mismatch, a cut member, a damaged directory entry
+    except DAMAGED as e:  # a CRC mismatch, a cut member, a damaged directory entry
         raise VocabularyFileError(f"{where}: corrupted ({type(e).__name__}: {e})") from None
     return _validated(header, arrays, where)
 

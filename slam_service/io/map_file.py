@@ -75,16 +75,14 @@ from __future__ import annotations
 import io
 import json
 import os
-import struct
 import tempfile
 import zipfile
-import zlib
 from pathlib import Path
 from typing import Any, Final
 
-import numpy as np
 from numpy.typing import NDArray
 
+from slam_service.io.array_zip import DAMAGED, npy_bytes, read_npy, zip_bytes
 from slam_service.io.map_header import check_against_header, header_json, map_from_header
 from slam_service.io.slam_map import (
     ARRAYS,
@@ -114,26 +112,6 @@ __all__ = [
 FORMAT: Final = "slam-service-map"
 VERSION: Final = 1
 _MEMBERS: Final = ("header.json", *(f"{name}.npy" for name in ARRAYS))
-_EPOCH: Final = (1980, 1, 1, 0, 0, 0)  # zip's earliest date: no save time in the file
-# what zipfile raises on a damaged archive besides BadZipFile (as vocabulary_file.py)
-_DAMAGED: Final = (
-    zipfile.BadZipFile,
-    zlib.error,
-    EOFError,
-    NotImplementedError,
-    struct.error,
-    OverflowError,
-    UnicodeDecodeError,
-    RuntimeError,
-    OSError,
-    ValueError,
-)
-
-
-def _npy(a: NDArray[Any]) -> bytes:
-    buf = io.BytesIO()
-    np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
 
 
 def map_bytes(m: SlamMap, where: str = "map") -> bytes:
@@ -146,16 +124,9 @@ def map_bytes(m: SlamMap, where: str = "map") -> bytes:
     # the reader's checks of the header too: a map that is written reads back
     _validated(json.loads(text), {name: getattr(m, name) for name in ARRAYS}, where)
     payload = {"header.json": text.encode() + b"\n"}
-    payload.update({f"{name}.npy": _npy(getattr(m, name)) for name in ARRAYS})
-    out = io.BytesIO()
-    with zipfile.ZipFile(out, "w") as zf:
-        for name in _MEMBERS:
-            info = zipfile.ZipInfo(name, date_time=_EPOCH)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = 0o644 << 16
-            # the fastest level: most of a map is floats, which deflate hardly shrinks at any level
-            zf.writestr(info, payload[name], compresslevel=1)
-    return out.getvalue()
+    payload.update({f"{name}.npy": npy_bytes(getattr(m, name)) for name in ARRAYS})
+    # the fastest level: most of a map is floats, which deflate hardly shrinks at any level
+    return zip_bytes(payload, _MEMBERS, compresslevel=1)
 
 
 def save_map(m: SlamMap, path: str | os.PathLike[str]) -> None:
@@ -182,22 +153,11 @@ def save_map(m: SlamMap, path: str | os.PathLike[str]) -> None:
             Path(tmp).unlink(missing_ok=True)
 
 
-def _array(zf: zipfile.ZipFile, name: str, where: str) -> NDArray[Any]:
-    try:
-        data = zf.read(name)
-    except KeyError:
-        raise MapFileError(f"{where}: member {name} is missing") from None
-    try:
-        return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, EOFError, OSError) as e:
-        raise MapFileError(f"{where}: member {name} is not a valid .npy array ({e})") from None
-
-
 def map_from_bytes(data: bytes, where: str = "map") -> SlamMap:
     """A map read from a file's bytes and checked (module docstring); ``where`` names the file in errors."""
     try:
         zf = zipfile.ZipFile(io.BytesIO(data))
-    except _DAMAGED as e:
+    except DAMAGED as e:
         raise MapFileError(f"{where}: not a map file (not a zip archive: {e})") from None
     try:
         with zf:
@@ -220,10 +180,10 @@ def map_from_bytes(data: bytes, where: str = "map") -> SlamMap:
             )
             extra = sorted(set(zf.namelist()) - set(_MEMBERS))
             require(not extra, where, f"unknown member {', '.join(extra)}")
-            arrays = {name: _array(zf, f"{name}.npy", where) for name in ARRAYS}
+            arrays = {name: read_npy(zf, f"{name}.npy", where, MapFileError) for name in ARRAYS}
     except MapFileError:
         raise
-    except _DAMAGED as e:  # a CRC mismatch, a cut member, a damaged directory entry
+    except DAMAGED as e:  # a CRC mismatch, a cut member, a damaged directory entry
         raise MapFileError(f"{where}: corrupted ({type(e).__name__}: {e})") from None
     m = _validated(header, arrays, where)
     for a in arrays.values():
