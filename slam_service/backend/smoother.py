@@ -203,12 +203,7 @@ class VisualBackend:
         for j in self.window.landmarks:
             self.outlier_policy.reset(j)
         t = timed("move_and_fuse", t)
-        try:
-            self.recovery.rebuild(poses_only=False)
-            status = "ok"
-        except RuntimeError as e:
-            status = self.recovery.recover(e, removed)
-        self.global_map.set_estimate(*self.isam.estimate())
+        status = self._rebuild_from_map(removed)
         timed("rebuild", t)
         graph.phase_ms.update(phase_ms)
         if self.aiding is not None:
@@ -265,13 +260,19 @@ class VisualBackend:
         assert self.inertial is not None
         rescale_map(s, self.global_map, self.window, self.priors)
         self._scale *= s
+        status = self._rebuild_from_map(removed)
+        self.inertial.set_estimate(self.isam.values)
+        return status
+
+    def _rebuild_from_map(self, removed: list[int]) -> str:
+        """A new smoother from the map after it was changed outside the smoother (scaled, corrected for a
+        loop), and the map takes its estimate; the status (``recovery`` when gtsam raises)."""
         try:
             self.recovery.rebuild(poses_only=False)
             status = "ok"
         except RuntimeError as e:
             status = self.recovery.recover(e, removed)
         self.global_map.set_estimate(*self.isam.estimate())
-        self.inertial.set_estimate(self.isam.values)
         return status
 
     def inertial_report(self) -> dict[str, object] | None:
