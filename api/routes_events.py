@@ -26,6 +26,7 @@ from api.schemas import (
     Event,
     FrameErrorEvent,
     KeyframeEvent,
+    LoopEvent,
     PoseEvent,
     SamplesEvent,
     SessionEvent,
@@ -36,6 +37,7 @@ from api.state import ServiceState
 from slam_service.service.engine import Event as EngineEvent
 from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
+from slam_service.service.engine import LoopEvent as EngineLoopEvent
 from slam_service.service.engine import PoseEvent as EnginePoseEvent
 from slam_service.service.engine import SamplesEvent as EngineSamplesEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
@@ -47,7 +49,15 @@ log = logging.getLogger("api.routes_events")
 MAX_EVENT_ID: Final = 2**63 - 1
 EVENT_STREAM: Final = "text/event-stream"
 RETRY_MS: Final = 2000  # the SSE `retry:` a client waits before reconnecting
-_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, FrameErrorEvent, SamplesEvent, SessionEvent)
+_EVENT_MODELS: Final = (
+    PoseEvent,
+    KeyframeEvent,
+    TrackingEvent,
+    FrameErrorEvent,
+    SamplesEvent,
+    LoopEvent,
+    SessionEvent,
+)
 
 
 @dataclass(frozen=True)
@@ -99,8 +109,9 @@ def sse_message(ev: EngineEvent) -> str | None:
     - tracking -> ``TrackingEvent``; frame_error -> ``FrameErrorEvent`` (the engine's message is its
       ``reason``): an acknowledged frame the worker could not process;
     - samples -> ``SamplesEvent``: late samples (stored after a later frame was tracked) and what the
-      pipeline did with them."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
+      pipeline did with them;
+    - loop -> ``LoopEvent``: a loop closed, the map corrected."""
+    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent
     if isinstance(ev, EnginePoseEvent):
         if ev.T_w_c is None:
             return None
@@ -132,6 +143,19 @@ def sse_message(ev: EngineEvent) -> str | None:
     elif isinstance(ev, EngineSamplesEvent):
         model = SamplesEvent(
             id=ev.id, seq=ev.seq, stream=ev.stream, late=ev.late, dropped=ev.dropped, reason=ev.message
+        )
+    elif isinstance(ev, EngineLoopEvent):
+        model = LoopEvent(
+            id=ev.id,
+            seq=ev.seq,
+            t=ns_to_seconds(ev.t_ns),
+            kf_id=ev.kf_id,
+            loop_kf_id=ev.loop_kf_id,
+            loop_t=ns_to_seconds(ev.loop_t_ns),
+            inliers=ev.inliers,
+            fused=ev.fused,
+            correction_m=ev.correction_m,
+            correction_deg=ev.correction_deg,
         )
     else:
         return None

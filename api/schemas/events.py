@@ -77,6 +77,24 @@ class SamplesEvent(_Event):
     reason: str = Field(description="what happened to them")
 
 
+class LoopEvent(_Event):
+    """The session closed a loop: keyframe ``kf_id`` found the place of the older ``loop_kf_id`` and the
+    map was corrected (re-read the trajectory; the next keyframe event carries the moved keyframes)."""
+
+    type: Literal["loop"] = Field("loop", description="event type (also the SSE `event:` line)")
+    seq: int = Field(ge=0, description="the frame whose keyframe closed the loop")
+    t: float = Field(description="timestamp of that keyframe [s]")
+    kf_id: int = Field(ge=0, description="the keyframe that closed the loop")
+    loop_kf_id: int = Field(ge=0, description="the older keyframe whose place it found")
+    loop_t: float = Field(description="timestamp of the older keyframe [s]")
+    inliers: int = Field(
+        ge=0, description="landmarks of the older place matched (after the search by projection)"
+    )
+    fused: int = Field(ge=0, description="landmarks fused into older ones")
+    correction_m: float = Field(ge=0, description="how far the keyframe moved [m]")
+    correction_deg: float = Field(ge=0, description="how far it turned [deg]")
+
+
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
@@ -86,6 +104,6 @@ class SessionEvent(_Event):
 
 
 Event = Annotated[
-    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | SessionEvent,
+    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent | SessionEvent,
     Field(discriminator="type"),
 ]

@@ -323,7 +323,28 @@ class SamplesEvent:
         }
 
 
-Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
+@dataclass(frozen=True)
+class LoopEvent:
+    """The pipeline closed a loop at keyframe ``kf_id`` (frame ``seq``) with the older ``loop_kf_id``:
+    the map was corrected (the next keyframe event carries every keyframe that moved)."""
+
+    kind: ClassVar[str] = "loop"
+    id: int
+    seq: int
+    t_ns: int
+    kf_id: int
+    loop_kf_id: int
+    loop_t_ns: int
+    inliers: int  # landmarks the keyframe matched in the older region, after the search by projection
+    fused: int
+    correction_m: float
+    correction_deg: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent
 EventSink = Callable[[Event], object]  # its return value is ignored
 
 

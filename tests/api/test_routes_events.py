@@ -257,3 +257,17 @@ def test_an_inertial_pose_says_whether_the_imu_covered_it_and_late_samples_are_a
         "id": 4, "type": "samples", "seq": 10, "stream": "imu", "late": 9, "dropped": 3,
         "reason": "9 imu samples ...; 3 not used: older",
     }  # fmt: skip
+
+
+def test_a_closed_loop_is_an_event() -> None:
+    from api.routes_events import sse_message
+    from api.schemas import LoopEvent as LoopModel
+    from slam_service.service.engine import LoopEvent
+
+    message = sse_message(LoopEvent(7, 120, 6_000_000_000, 21, 2, 1_150_000_000, 124, 119, 0.065, 2.27))
+    assert message is not None and message.startswith("id: 7\nevent: loop\n")
+    (ev,) = events_of(parse_sse(message))
+    assert LoopModel.model_validate(ev).model_dump() == {
+        "id": 7, "type": "loop", "seq": 120, "t": 6.0, "kf_id": 21, "loop_kf_id": 2, "loop_t": 1.15,
+        "inliers": 124, "fused": 119, "correction_m": 0.065, "correction_deg": 2.27,
+    }  # fmt: skip

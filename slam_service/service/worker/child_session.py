@@ -49,6 +49,7 @@ from slam_service.service.engine import (
     FrameErrorEvent,
     KeyframeEvent,
     KeyframeMap,
+    LoopEvent,
     MapPoints,
     OpenRequest,
     PipelineGauges,
@@ -611,6 +612,22 @@ class ChildSession:
                         len(res.keyframe.landmark_ids),
                     )
                 )
+            for loop in p.new_loops:
+                events.append(
+                    LoopEvent(
+                        self._next_id(),
+                        res.seq,
+                        loop.t_ns,
+                        loop.kf_id,
+                        loop.loop_kf_id,
+                        loop.loop_t_ns,
+                        loop.refined,
+                        loop.fused,
+                        loop.correction_m,
+                        loop.correction_deg,
+                    )
+                )
+            p.new_loops.clear()
         return events
 
 
