@@ -381,6 +381,16 @@ class InertialWindow:
                 self.velocity[k] = np.asarray(values.atVector(V(k)), dtype=np.float64)
                 self.bias[k] = values.atConstantBias(B(k))
 
+    def rotate(self, dR: dict[int, FloatArray]) -> None:
+        """A loop's correction turned keyframe k by ``dR[k]`` (about gravity, ``loop_correction``): so do
+        its velocity and its velocity prior (biases are in the body and gravity did not move)."""
+        for k, R in dR.items():
+            if k in self.velocity:
+                self.velocity[k] = R @ self.velocity[k]
+            if k in self.priors:
+                vm, bm = self.priors[k]
+                self.priors[k] = (VelocityMeasurement(k, R @ np.asarray(vm.v_w, np.float64), vm.sigma), bm)
+
     def rebuild(self, batch: Batch, window_kfs: list[int], anchored: list[int]) -> None:
         """Recovery: the window's inertial variables at their estimates, its IMU factors and priors, and
         the anchored keyframes held at their current velocity and bias."""

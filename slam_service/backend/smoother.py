@@ -198,12 +198,19 @@ class VisualBackend:
         self.loops.extend(edges)
         graph = optimise_essential_graph(self.global_map, self.loops, loop_kf, initial, min_covisible)
         t = timed("essential_graph", t_start)
+        if self.inertial is not None and self.inertial.active:
+            kfs = self.global_map.keyframes
+            self.inertial.rotate(
+                {k: graph.T_w_c[k][:3, :3] @ kfs[k].T_w_c[:3, :3].T for k in self.inertial.velocity}
+            )
         correct_map(graph.T_w_c, self.global_map, self.window, self.priors)
         removed = fuse_landmarks(fused, self.global_map, self.window, self.priors)
         for j in self.window.landmarks:
             self.outlier_policy.reset(j)
         t = timed("move_and_fuse", t)
         status = self._rebuild_from_map(removed)
+        if self.inertial is not None:
+            self.inertial.set_estimate(self.isam.values)
         timed("rebuild", t)
         graph.phase_ms.update(phase_ms)
         if self.aiding is not None:

@@ -83,6 +83,27 @@ def rotation_deg(R: FloatArray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def about_gravity(correction: FloatArray, T_kf: FloatArray, R_w_g: FloatArray) -> FloatArray:
+    """The 4-DoF part of a loop's correction with the IMU on: its rotation about gravity only (roll and
+    pitch are observable by the IMU, and the window's velocities and gravity stay consistent), and the
+    translation that still takes the keyframe's centre where the loop puts it (ORB-SLAM3's 4-DoF loop)."""
+    g = R_w_g[:, 2]  # the gravity frame's z in W
+    R = correction[:3, :3]
+    # the yaw of R about g: the rotation of a vector perpendicular to g, projected on the plane
+    e = np.cross(g, [1.0, 0.0, 0.0] if abs(g[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e /= np.linalg.norm(e)
+    r = R @ e
+    r -= (r @ g) * g
+    yaw = np.arctan2(np.cross(e, r) @ g, e @ r)
+    K = np.array([[0.0, -g[2], g[1]], [g[2], 0.0, -g[0]], [-g[1], g[0], 0.0]])
+    R_yaw = np.eye(3) + np.sin(yaw) * K + (1.0 - np.cos(yaw)) * (K @ K)
+    out = np.eye(4)
+    out[:3, :3] = R_yaw
+    c = T_kf[:3, 3]
+    out[:3, 3] = (correction[:3, :3] @ c + correction[:3, 3]) - R_yaw @ c
+    return out
+
+
 class LoopCloser:
     """The keyframe index and the loop detector of one map (module docstring)."""
 
@@ -194,6 +215,9 @@ class LoopCloser:
         cfg = self.config
         T_kf = backend.global_map.keyframes[kf_id].T_w_c
         correction = located.T_w_c @ se3_inverse(T_kf)
+        R_w_g = backend.gravity_rotation()
+        if R_w_g is not None:
+            correction = about_gravity(correction, T_kf, R_w_g)
         p = self._pending
         agrees = False
         if p is not None:

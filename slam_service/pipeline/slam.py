@@ -172,8 +172,6 @@ class SlamPipeline:
             return None, "loop.enabled is false"
         if self.rig.kind == "mono":
             return None, "not built for mono (a mono loop needs a Sim(3) correction)"
-        if inertial:
-            return None, "not built with the IMU (an inertial loop needs a 4-DoF correction of the window)"
         if odometry or gps:
             return None, "not built with odometry or GPS"
         path = cfg.vocabulary or default_vocabulary_path()
