@@ -684,9 +684,10 @@ class BackendConfig(_Strict):
 
 class LoopConfig(_Strict):
     """Loop closure (pipeline/loop_closing.py; notes 7.4): place recognition by bag of words, geometric
-    verification, and the pose-graph correction of the map. Stereo and RGB-D without IMU or GPS only."""
+    verification, and the pose-graph correction of the map. Stereo and RGB-D (with or without the IMU), without
+    odometry or GPS."""
 
-    enabled: bool = Field(True, description="detect and close loops (stereo and RGB-D visual modes)")
+    enabled: bool = Field(True, description="detect and close loops (stereo and RGB-D, also with the IMU)")
     vocabulary: str | None = Field(
         None, description="vocabulary file (slam-service vocabulary build); default: the shipped ORB one"
     )

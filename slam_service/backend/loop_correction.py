@@ -5,7 +5,8 @@ A verified loop says where the current keyframe is in the older part of the map 
 essential graph spreads that correction over the path that drifted: one relative-pose factor per
 consecutive pair of keyframes (the spanning tree of a run in keyframe order), per pair sharing at least
 ``min_covisible`` landmarks, and per loop, solved by LM with the older loop keyframe held fixed. SE(3):
-the modes that close loops (stereo, RGB-D) measure scale.
+the modes that close loops (stereo, RGB-D) measure scale; with the IMU the loop's correction is 4-DoF
+(``pipeline/loop_closing.about_gravity``) and the window's velocities turn with it (``close_loop``).
 
 Everything of the backend that holds a pose or a point then moves with its keyframe's correction
 ``dT_k = T_new T_old^-1``: the keyframes, each landmark with the keyframe that first observed it, the

@@ -12,6 +12,7 @@ For each new keyframe, after the backend took it:
    older part of the map, ``T_w_loop``, and the correction ``T_w_loop T_w_kf^-1``.
 3. A loop is accepted once ``confirmations`` consecutive keyframes found the same region with corrections
    that agree (ORB-SLAM3's three coincidences); one miss in between is forgiven.
+   With the IMU initialised the correction keeps only its rotation about gravity (``about_gravity``).
 4. The backend corrects the map (``backend/loop_correction.py``): the current keyframe and the window
    start at the loop's pose, the essential graph spreads the correction, the loop's landmark matches are
    fused. The tracker takes the corrected map; frames recorded relative to keyframes move with them.
