@@ -24,6 +24,7 @@ from api.problems import ApiError, problem_content
 from api.routes_sessions import SessionId
 from api.schemas import (
     Event,
+    FinishedEvent,
     FrameErrorEvent,
     KeyframeEvent,
     PoseEvent,
@@ -34,12 +35,14 @@ from api.schemas import (
 )
 from api.state import ServiceState
 from slam_service.service.engine import Event as EngineEvent
+from slam_service.service.engine import FinishedEvent as EngineFinishedEvent
 from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
 from slam_service.service.engine import PoseEvent as EnginePoseEvent
 from slam_service.service.engine import SamplesEvent as EngineSamplesEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
 from slam_service.service.event_log import EventLog
+from slam_service.service.finish import FINISH_KIND
 from slam_service.service.store import ANY_OWNER, NotFoundError, SessionRecord
 
 log = logging.getLogger("api.routes_events")
@@ -47,7 +50,15 @@ log = logging.getLogger("api.routes_events")
 MAX_EVENT_ID: Final = 2**63 - 1
 EVENT_STREAM: Final = "text/event-stream"
 RETRY_MS: Final = 2000  # the SSE `retry:` a client waits before reconnecting
-_EVENT_MODELS: Final = (PoseEvent, KeyframeEvent, TrackingEvent, FrameErrorEvent, SamplesEvent, SessionEvent)
+_EVENT_MODELS: Final = (
+    PoseEvent,
+    KeyframeEvent,
+    TrackingEvent,
+    FrameErrorEvent,
+    SamplesEvent,
+    FinishedEvent,
+    SessionEvent,
+)
 
 
 @dataclass(frozen=True)
@@ -99,8 +110,9 @@ def sse_message(ev: EngineEvent) -> str | None:
     - tracking -> ``TrackingEvent``; frame_error -> ``FrameErrorEvent`` (the engine's message is its
       ``reason``): an acknowledged frame the worker could not process;
     - samples -> ``SamplesEvent``: late samples (stored after a later frame was tracked) and what the
-      pipeline did with them."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
+      pipeline did with them;
+    - finished -> ``FinishedEvent``: the finish operation stored the final results."""
+    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | FinishedEvent
     if isinstance(ev, EnginePoseEvent):
         if ev.T_w_c is None:
             return None
@@ -132,6 +144,15 @@ def sse_message(ev: EngineEvent) -> str | None:
     elif isinstance(ev, EngineSamplesEvent):
         model = SamplesEvent(
             id=ev.id, seq=ev.seq, stream=ev.stream, late=ev.late, dropped=ev.dropped, reason=ev.message
+        )
+    elif isinstance(ev, EngineFinishedEvent):
+        model = FinishedEvent(
+            id=ev.id,
+            operation_id=ev.operation_id,
+            frames=ev.frames_processed,
+            keyframes=ev.keyframes,
+            bundle_adjustment=ev.bundle_adjustment,
+            note=ev.note,
         )
     else:
         return None
@@ -175,7 +196,7 @@ events_router = APIRouter()
         "the event (`x-event-data`). Without Last-Event-ID the stream starts at the oldest event the "
         "service holds; with it, after that id (410 when events after it were dropped). `: keep-alive` "
         "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
-        "failed), or when the service stops (reconnect and resume). A `frame_error` names an "
+        "failed; a session being finished sends `finished` first, once its final results are stored), or when the service stops (reconnect and resume). A `frame_error` names an "
         "acknowledged frame the worker could not process (`seq`, `reason`); a `samples` event, samples stored "
         "after a later frame was tracked (`late`, of which `dropped` could not be used). A `pose` of a "
         "session that fuses the IMU says whether IMU covered its frame (`imu_covered`). Not sent: poses of frames lost "
@@ -291,6 +312,10 @@ async def ending(state: ServiceState, session_id: str, src: ResultSource, event_
         return ""
     if record.state == "open":
         return None
+    if record.state == "closed":  # a session being finished is closed: its stream waits for `finished`
+        op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
+        if op is not None and not op.done:
+            return None
     detail = "its worker kept dying; see the service log" if record.state == "failed" else None
     ev = SessionEvent(id=event_id, state=record.state, detail=detail)
     return _frame(ev.id, ev.type, ev.model_dump_json())

@@ -13,7 +13,10 @@ session is a 404, as in ``routes_sessions``.
   (``engine.Estimate``), null for a lost frame or when the tracker gives none.
 - trajectory: JSON (``TrajectoryResponse``), or TUM / KITTI text (text/plain) or EuRoC csv (text/csv) as an
   attachment named as ``slam-service run`` names its files; ``covariance=true`` adds the keyframes'
-  covariances to the JSON (a 422 with a text format: it has no column for them).
+  covariances to the JSON (a 422 with a text format: it has no column for them). ``stage``: ``online`` (as
+  tracked) or ``final`` (after the final bundle adjustment of ``POST :finish``; 409 before it), by
+  default ``final`` once the session is finished, else ``online``. A finished session's stages are the
+  files its finish stored (``service.stage_files``): no worker serves them.
 - map: JSON (``MapResponse``, with limit and bbox), binary PLY (application/octet-stream) or the zipped
   COLMAP text model (application/zip; 409 when the camera has no COLMAP form).
 - events: Server-Sent Events, :mod:`api.routes_events` (its router is included here).
@@ -48,6 +51,7 @@ from api.schemas import (
     MetricsQuery,
     MetricsResponse,
     Pose,
+    ResultStage,
     TrajectoryFormat,
     TrajectoryQuery,
     TrajectoryResponse,
@@ -56,12 +60,14 @@ from api.schemas import (
 )
 from api.state import ServiceState
 from slam_service.messages import Trajectory
-from slam_service.service import results
+from slam_service.service import results, stage_files
 from slam_service.service.durable import write_durable
 from slam_service.service.engine import (
     Estimate,
     KeyframeMap,
+    StageResults,
 )
+from slam_service.service.finish import FINISH_KIND
 from slam_service.service.keys import Principal
 from slam_service.service.results import GROUND_TRUTH_FILE, MAX_DT_S
 from slam_service.service.store import NotFoundError, SessionRecord
@@ -177,7 +183,11 @@ async def get_pose(session_id: SessionId, state: State, caller: Caller) -> Pose:
         "tum / kitti / euroc are the text `slam-service run` writes (trajectory.tum, keyframes.tum); "
         "kitti carries no time. Before the first tracked frame: no poses (the text formats' header "
         "only). `kf_id` is null: the engine gives keyframe poses without their ids. `covariance=true` "
-        "(json only) adds each keyframe pose's 6x6 covariance from the backend's window."
+        "(json only) adds each keyframe pose's 6x6 covariance from the backend's window. `stage`: online "
+        "(as tracked) or final (after the final bundle adjustment of POST /v1/sessions/{id}:finish; a 409 "
+        "of type not-finished before it); by default final once the session is finished, else online. "
+        "A finished session's final trajectory is byte for byte what `slam-service run --final-ba` writes "
+        "for the same frames."
     ),
     responses={
         200: {
@@ -194,7 +204,35 @@ async def get_trajectory(
     session_id: SessionId, query: Annotated[TrajectoryQuery, Query()], state: State, caller: Caller
 ) -> Response:
     return await trajectory_response(
-        state, session_id, caller, query.format, query.keyframes, query.covariance
+        state, session_id, caller, query.format, query.keyframes, query.covariance, query.stage
+    )
+
+
+async def stored_stage(
+    state: ServiceState, session_id: str, stage: ResultStage | None
+) -> StageResults | None:
+    """The results of ``stage`` a finished session stored (``stage_files``; None: ``final``); None for a
+    session not finished, whose online results its engine serves. ``stage=final`` before the finish is a
+    409 saying whether a finish runs."""
+    exports = state.frames.data_dir.exports_dir(session_id)
+    if await asyncio.to_thread(stage_files.is_finished, exports):
+        try:
+            return await asyncio.to_thread(stage_files.read_stage, exports, stage or "final")
+        except stage_files.StageFileError as e:
+            raise ApiError(500, f"session {session_id!r}: its stored results do not read: {e}") from None
+    if stage != "final":
+        return None
+    op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
+    if op is not None and not op.done:
+        why = f"it is being finished: poll operation {op.id!r} (GET /v1/operations/{op.id}) until it is done"
+    elif op is not None:
+        why = f"its finish operation {op.id!r} {op.state}; POST /v1/sessions/{session_id}:finish again"
+    else:
+        why = f"POST /v1/sessions/{session_id}:finish runs the final bundle adjustment"
+    raise ApiError(
+        409,
+        f"session {session_id!r} has no final results yet: {why}",
+        type_slug="not-finished",
     )
 
 
@@ -205,17 +243,32 @@ async def trajectory_response(
     fmt: TrajectoryFormat,
     keyframes: bool,
     covariance: bool = False,
+    stage: ResultStage | None = None,
 ) -> Response:
-    """The trajectory of ``session_id`` in ``fmt``; the text formats as an attachment named as
-    ``slam-service run`` names its files. ``covariance``: JSON only (422 for a text format)."""
+    """The trajectory of ``session_id`` in ``fmt`` at ``stage`` (module docstring); the text formats as an
+    attachment named as ``slam-service run`` names its files. ``covariance``: JSON and the online stage
+    only (422 otherwise)."""
     if covariance and fmt != "json":
         msg = f"covariance=true needs format=json: {fmt} has no column for a covariance"
         raise ApiError.unprocessable(msg, [{"loc": ["query", "covariance"], "msg": msg}])
     await session(state, session_id, caller)
-    src = await settled(state, session_id)
-    traj = await call(session_id, src.trajectory, session_id, keyframes=keyframes)
+    stored = await stored_stage(state, session_id, stage)
+    if covariance and stored is not None and stage != "online":
+        msg = (
+            f"covariance=true needs stage=online: session {session_id!r} is finished, and its final "
+            "bundle adjustment computes no covariances"
+        )
+        raise ApiError.unprocessable(msg, [{"loc": ["query", "covariance"], "msg": msg}])
+    if stored is not None and not covariance:
+        traj = stored.keyframes if keyframes else stored.trajectory
+    else:
+        src = await settled(state, session_id)
+        traj = await call(session_id, src.trajectory, session_id, keyframes=keyframes)
     if fmt == "json":
-        covs = await call(session_id, src.keyframe_covariances, session_id) if covariance else None
+        covs = None
+        if covariance:
+            src = await settled(state, session_id)
+            covs = await call(session_id, src.keyframe_covariances, session_id)
         doc = results.trajectory_document(session_id, traj, keyframes, covs)
         return Response(_json(doc), media_type=JSON_MEDIA)
     base = "keyframes" if keyframes else "trajectory"
@@ -228,6 +281,12 @@ async def trajectory_response(
 # One operation per text format as well: a client generated from the OpenAPI document parses a 200 by
 # the one media type its operation declares (openapi-python-client reads the first it knows).
 Keyframes = Annotated[bool, Query(description="keyframe poses only")]
+Stage = Annotated[
+    ResultStage | None,
+    Query(
+        description="online | final (after POST :finish; 409 before); default: final once finished, else online"
+    ),
+]
 _TEXT_PROBLEMS: Final = {**problem_content(*V1_PROBLEMS, 404, 409, 503)}
 
 
@@ -252,9 +311,13 @@ _TRAJECTORY_TEXT: Final[dict[results.TextFormat, tuple[str, str]]] = {
 
 def _add_trajectory_text_route(fmt: results.TextFormat, summary: str, what: str) -> None:
     async def endpoint(
-        session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
+        session_id: SessionId,
+        state: State,
+        caller: Caller,
+        keyframes: Keyframes = False,
+        stage: Stage = None,
     ) -> Response:
-        return await trajectory_response(state, session_id, caller, fmt, keyframes)
+        return await trajectory_response(state, session_id, caller, fmt, keyframes, stage=stage)
 
     results_router.add_api_route(
         f"/sessions/{{session_id}}/trajectory/{fmt}",

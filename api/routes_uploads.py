@@ -59,6 +59,7 @@ from api.state import ServiceState
 from api.upload_form import UploadForm, check_archive_head, limited, too_large
 from slam_service.io.camera_yaml import CameraYamlError, parse_camera_yaml
 from slam_service.io.sequence_source import ArchiveLimits
+from slam_service.service.finish import FINISH_KIND
 from slam_service.service.operations import BatchSessions, FrameCheck, OperationRunner, SetupValidator
 from slam_service.service.store import NotFoundError, OperationRecord
 from slam_service.service.upload_errors import INVALID_ARGUMENT, UploadError
@@ -149,10 +150,11 @@ def operation_location(op_id: str) -> str:
 
 
 def operation_resource(record: OperationRecord) -> Operation:
-    """The API resource of a stored upload operation (metadata from its row and its stored progress)."""
+    """The API resource of a stored upload or finish operation (metadata from its row and its stored
+    progress)."""
     md = record.metadata
     metadata = OperationMetadata(
-        kind="upload",
+        kind="finish" if record.kind == FINISH_KIND else "upload",
         state=record.state,
         stage=md["stage"],
         frames_total=md.get("frames_total"),
@@ -435,7 +437,7 @@ async def create_upload(
 
 def _get(state: ServiceState, op_id: str, owner: str | None) -> OperationRecord:
     record = state.store.get_operation(op_id, owner=owner)
-    if record.kind != KIND:
+    if record.kind not in (KIND, FINISH_KIND):
         raise NotFoundError(f"operation {op_id!r} not found")
     return record
 
@@ -454,11 +456,22 @@ async def get_operation(operation_id: OperationId, state: State, caller: Caller)
     "/operations/{operation_id}:cancel",
     response_model=Operation,
     summary="Ask an operation to stop (checked between frames); a finished one is unchanged",
-    responses=problem_responses(404),
+    description=(
+        "An upload stops between two frames. A finish cannot be cancelled (409): its session is closed "
+        "already, and the final bundle adjustment runs in one piece."
+    ),
+    responses=problem_responses(404, 409),
 )
 async def cancel_operation(operation_id: OperationId, state: State, caller: Caller) -> Operation:
     def cancel() -> OperationRecord:
-        _get(state, operation_id, caller.owner_key_id)
+        record = _get(state, operation_id, caller.owner_key_id)
+        if record.kind == FINISH_KIND and not record.done:
+            raise ApiError(
+                409,
+                f"operation {operation_id!r} finishes session {record.session_id!r}: it cannot be "
+                "cancelled (the session is closed, and its final bundle adjustment runs in one piece)",
+                type_slug="not-cancellable",
+            )
         return state.store.request_cancel(operation_id, owner=caller.owner_key_id)
 
     return operation_resource(await asyncio.to_thread(cancel))

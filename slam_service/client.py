@@ -295,24 +295,38 @@ class SlamClient:
         return self._json("GET", f"/v1/sessions/{session_id}/pose", Pose)
 
     def trajectory(
-        self, session_id: str, *, keyframes: bool = False, covariance: bool = False
+        self,
+        session_id: str,
+        *,
+        keyframes: bool = False,
+        covariance: bool = False,
+        stage: Literal["online", "final"] | None = None,
     ) -> TrajectoryResponse:
         """The trajectory as JSON; ``covariance`` adds each keyframe pose's 6x6 marginal covariance from the
-        backend's window (None for frames that are no keyframe)."""
+        backend's window (None for frames that are no keyframe). ``stage``: online (as tracked) or final
+        (after :meth:`finish`; a 409 :class:`ClientError` before); None: the server's default, final once
+        the session is finished, else online."""
         params = {"format": "json", "keyframes": str(keyframes).lower()}
         if covariance:
             params["covariance"] = "true"
+        if stage is not None:
+            params["stage"] = stage
         return self._json("GET", f"/v1/sessions/{session_id}/trajectory", TrajectoryResponse, params=params)
 
     def trajectory_text(
-        self, session_id: str, *, format: Literal["tum", "kitti", "euroc"] = "tum", keyframes: bool = False
+        self,
+        session_id: str,
+        *,
+        format: Literal["tum", "kitti", "euroc"] = "tum",
+        keyframes: bool = False,
+        stage: Literal["online", "final"] | None = None,
     ) -> str:
-        """The trajectory as TUM / KITTI / EuRoC text, as ``slam-service run`` writes it."""
-        return self.request(
-            "GET",
-            f"/v1/sessions/{session_id}/trajectory",
-            params={"format": format, "keyframes": str(keyframes).lower()},
-        ).text
+        """The trajectory as TUM / KITTI / EuRoC text, as ``slam-service run`` writes it (the final stage:
+        as ``run --final-ba`` writes it)."""
+        params = {"format": format, "keyframes": str(keyframes).lower()}
+        if stage is not None:
+            params["stage"] = stage
+        return self.request("GET", f"/v1/sessions/{session_id}/trajectory", params=params).text
 
     def map(
         self,
@@ -473,6 +487,24 @@ class SlamClient:
                 rewind=handles,
             )
 
+    def finish(
+        self,
+        session_id: str,
+        *,
+        wait: bool = True,
+        progress: Progress | None = None,
+        poll_s: float = 0.2,
+        timeout_s: float | None = None,
+    ) -> Operation:
+        """``POST /v1/sessions/{id}:finish``: close the session and run its final bundle adjustment; with
+        ``wait`` (the default) poll the operation until it is done (:meth:`wait_operation`) and return it
+        done, else return it as the server answered. Safe to repeat: the session's operation is answered
+        again."""
+        op = self._json("POST", f"/v1/sessions/{session_id}:finish", Operation)
+        if not wait or op.done:
+            return op
+        return self.wait_operation(op.id, progress=progress, poll_s=poll_s, timeout_s=timeout_s)
+
     def get_operation(self, operation_id: str) -> Operation:
         return self._json("GET", f"/v1/operations/{_op_id(operation_id)}", Operation)
 
@@ -559,7 +591,7 @@ def _parse_event(message: _Message) -> Event | RawEvent:
         doc.setdefault("type", message.event)
         if message.id is not None:
             doc.setdefault("id", message.id)
-        if doc.get("type") in ("pose", "keyframe", "tracking", "frame_error", "session"):
+        if doc.get("type") in ("pose", "keyframe", "tracking", "frame_error", "finished", "session"):
             try:
                 return _EVENT.validate_python(doc)
             except ValidationError as e:

@@ -32,6 +32,7 @@ from api.schemas.common import (
     Matrix6,
     OperationStage,
     OperationState,
+    ResultStage,
     Row3,
     Row4,
     Row6,
@@ -51,6 +52,7 @@ from api.schemas.common import (
 )
 from api.schemas.events import (
     Event,
+    FinishedEvent,
     FrameErrorEvent,
     KeyframeEvent,
     PoseEvent,
@@ -82,6 +84,7 @@ from api.schemas.metrics import (
     RpeResult,
 )
 from api.schemas.operations import (
+    FinalBundleAdjustment,
     IdempotencyKey,
     Operation,
     OperationError,
@@ -160,6 +163,8 @@ __all__ = [
     "DriftResult",
     "ErrorStats",
     "Event",
+    "FinalBundleAdjustment",
+    "FinishedEvent",
     "FrameAck",
     "FrameErrorEvent",
     "GpsBatch",
@@ -198,6 +203,7 @@ __all__ = [
     "ProblemItem",
     "Readiness",
     "RejectedFrame",
+    "ResultStage",
     "Row3",
     "Row4",
     "Row6",

@@ -49,6 +49,7 @@ SequenceFormat = Literal["auto", "tum", "euroc", "kitti"]
 SessionState = Literal["open", "closed", "failed"]
 OperationState = Literal["pending", "running", "succeeded", "failed", "cancelled"]
 OperationStage = Literal["queued", "unpacking", "tracking", "optimizing", "exporting", "finished"]
+ResultStage = Literal["online", "final"]
 TrackingState = Literal["initializing", "ok", "weak", "lost", "inertial"]
 SampleStream = Literal["imu", "odometry", "gps"]
 

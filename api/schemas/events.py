@@ -77,6 +77,18 @@ class SamplesEvent(_Event):
     reason: str = Field(description="what happened to them")
 
 
+class FinishedEvent(_Event):
+    """The session was finished (POST :finish): its final trajectory is stored (``trajectory?stage=final``)
+    and it takes no more frames; a ``session`` event (closed) follows and ends the stream."""
+
+    type: Literal["finished"] = Field("finished", description="event type (also the SSE `event:` line)")
+    operation_id: str = Field(description="the finish operation (GET /v1/operations/{id})")
+    frames: int = Field(ge=0, description="frames the session's pipeline processed")
+    keyframes: int = Field(ge=0, description="the session's keyframes")
+    bundle_adjustment: bool = Field(description="whether the final bundle adjustment ran")
+    note: str | None = Field(None, description="why it did not (fewer than 2 keyframes)")
+
+
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
@@ -86,6 +98,6 @@ class SessionEvent(_Event):
 
 
 Event = Annotated[
-    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | SessionEvent,
+    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | FinishedEvent | SessionEvent,
     Field(discriminator="type"),
 ]

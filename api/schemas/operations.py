@@ -1,4 +1,5 @@
-"""``POST /v1/uploads`` and ``/v1/operations/{id}``: long-running upload operations (AIP-151, AIP-193)."""
+"""``POST /v1/uploads``, ``POST /v1/sessions/{id}:finish`` and ``/v1/operations/{id}``: long-running
+operations (AIP-151, AIP-193): a batch upload, the finish of a live session."""
 
 from __future__ import annotations
 
@@ -59,12 +60,17 @@ IdempotencyKey = Annotated[str, Field(pattern=r"^[\x21-\x7e]{1,255}$", descripti
 class OperationMetadata(ResponseModel):
     """Progress of a long-running operation."""
 
-    kind: Literal["upload"] = Field("upload", description="what the operation does")
+    kind: Literal["upload", "finish"] = Field(
+        "upload",
+        description="what the operation does: upload (POST /v1/uploads) | finish (POST /v1/sessions/{id}:finish)",
+    )
     state: OperationState = Field(description="pending | running | succeeded | failed | cancelled")
     stage: OperationStage = Field(
         description="queued | unpacking | tracking | optimizing | exporting | finished"
     )
-    frames_total: int | None = Field(None, ge=0, description="frames in the sequence, once known")
+    frames_total: int | None = Field(
+        None, ge=0, description="frames in the sequence, once known (finish: the session's stored frames)"
+    )
     frames_done: int = Field(0, ge=0, description="frames processed")
     fps: float | None = Field(None, ge=0.0, description="recent processing rate [frames/s]")
     session_id: Id | None = Field(
@@ -85,10 +91,33 @@ class OperationMetadata(ResponseModel):
         return self
 
 
+class FinalBundleAdjustment(ResponseModel):
+    """The final global bundle adjustment of a finished session: what ``slam-service run --final-ba``
+    writes to report.json's ``final_ba``."""
+
+    method: str = Field(description="the optimizer (gtsam's LM, GN or Dogleg)")
+    cost_before: float = Field(description="gtsam's 0.5 sum of robust whitened squares, before")
+    cost_after: float = Field(description="the same, after")
+    rms_px_before: float = Field(description="RMS reprojection residual per axis [px], before")
+    rms_px_after: float = Field(description="the same, after")
+    iterations: int = Field(ge=0, description="optimizer iterations")
+    time_s: float = Field(ge=0.0, description="time the adjustment took [s]")
+    status: str = Field(description="ok, or the gtsam error it recovered from")
+
+
 class OperationResult(ResponseModel):
-    """What a successful upload produced."""
+    """What a successful operation produced: an upload's session; a finish's session with the final
+    bundle adjustment (``final_ba``, null when none ran: ``note`` says why)."""
 
     session_id: Id = Field(description="the session holding the trajectory, map, events and metrics")
+    frames: int | None = Field(None, ge=0, description="finish: frames the session's pipeline processed")
+    keyframes: int | None = Field(None, ge=0, description="finish: the session's keyframes")
+    final_ba: FinalBundleAdjustment | None = Field(
+        None, description="finish: the final bundle adjustment; null when none ran"
+    )
+    note: str | None = Field(
+        None, description="finish: why no final bundle adjustment ran (fewer than 2 keyframes)"
+    )
 
 
 class OperationError(ResponseModel):

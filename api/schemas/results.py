@@ -14,6 +14,7 @@ from api.schemas.common import (
     Matrix4,
     Matrix6,
     ResponseModel,
+    ResultStage,
     SchemaError,
     TrackingState,
     TrajectoryFormat,
@@ -133,7 +134,12 @@ class TrajectoryQuery(BaseModel):
     keyframes: bool = Field(False, description="keyframe poses only")
     covariance: bool = Field(
         False,
-        description="add each keyframe pose's covariance (format=json only: a 422 for the text formats)",
+        description="add each keyframe pose's covariance (format=json and stage=online only: else a 422)",
+    )
+    stage: ResultStage | None = Field(
+        None,
+        description="online (as tracked) | final (after the final bundle adjustment of POST :finish; a 409 "
+        "before it); default: final once the session is finished, else online",
     )
 
 

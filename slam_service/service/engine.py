@@ -194,6 +194,33 @@ class PoseCovariances:
     covariance: FloatArray
 
 
+@dataclass(frozen=True, eq=False)
+class StageResults:
+    """A session's results at one stage (online: as tracked; final: after the final bundle adjustment):
+    every tracked frame's ``T_w_c`` of the left camera, the keyframes' and the alive landmarks."""
+
+    trajectory: Trajectory
+    keyframes: Trajectory
+    points: MapPoints
+
+
+@dataclass(frozen=True, eq=False)
+class FinishResult:
+    """What finishing a session's pipeline gave (``SessionEngine.finish``): its results before and after the
+    final global bundle adjustment (``SlamPipeline.final_bundle_adjustment``, run after every frame, as
+    ``slam-service run --final-ba`` runs it). ``bundle_adjustment`` is the report ``run --final-ba`` writes
+    to report.json's ``final_ba`` (method, costs, RMS, iterations, time, status); None when none ran, and
+    ``note`` says why (fewer than 2 keyframes): ``final`` is then ``online``, as the offline run writes
+    it."""
+
+    online: StageResults
+    final: StageResults
+    frames_processed: int
+    keyframes: int
+    bundle_adjustment: dict[str, Any] | None
+    note: str | None = None
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """An engine snapshot covering the frames up to ``upto_seq`` (-1: none), stored by ``files.put_snapshot``."""
@@ -323,7 +350,33 @@ class SamplesEvent:
         }
 
 
-Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent
+@dataclass(frozen=True)
+class FinishedEvent:
+    """The session was finished (``service/finish.py``): its final results are stored, it takes no more
+    frames. ``bundle_adjustment`` says whether the final bundle adjustment ran (``note``: why not). The
+    finish operation appends it once the results are stored (the worker does not: a client told of it
+    finds them)."""
+
+    kind: ClassVar[str] = "finished"
+    id: int
+    operation_id: str
+    frames_processed: int
+    keyframes: int
+    bundle_adjustment: bool
+    note: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "operation_id": self.operation_id,
+            "frames_processed": self.frames_processed,
+            "keyframes": self.keyframes,
+            "bundle_adjustment": self.bundle_adjustment,
+            "note": self.note,
+        }
+
+
+Event = PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | FinishedEvent
 EventSink = Callable[[Event], object]  # its return value is ignored
 
 
@@ -380,11 +433,19 @@ class WaitRequest:
 
 
 @dataclass(frozen=True)
+class FinishRequest:
+    """Reply (with a :class:`FinishResult`) once every frame ingested before this request is processed and
+    the final bundle adjustment ran; asked again, the same result (the adjustment runs once per engine)."""
+
+    rid: int
+
+
+@dataclass(frozen=True)
 class CloseRequest:
     rid: int
 
 
-Request = OpenRequest | IngestRequest | QueryRequest | WaitRequest | CloseRequest
+Request = OpenRequest | IngestRequest | QueryRequest | WaitRequest | FinishRequest | CloseRequest
 
 
 @dataclass(frozen=True)
@@ -526,7 +587,9 @@ class SessionEngine(Protocol):
     ``open`` starts it (restoring ``snapshot`` if given: the frames up to its ``upto_seq`` are replayed
     from the store, then the caller ingests the frames logged after it); ``ingest`` tells it that frame
     ``seq`` is durable (it returns at once: processing is asynchronous, in seq order); events go to
-    ``on_event`` as they happen. Calls block (the API calls them from threads, not the event loop)."""
+    ``on_event`` as they happen; ``finish`` runs the final bundle adjustment after every frame ingested and
+    answers the results before and after it. Calls block (the API calls them from threads, not the event
+    loop)."""
 
     def open(
         self,
@@ -555,6 +618,8 @@ class SessionEngine(Protocol):
     def keyframe_covariances(self) -> PoseCovariances: ...
 
     def snapshot(self) -> Snapshot: ...
+
+    def finish(self, timeout: float) -> FinishResult: ...
 
     def close(self) -> None: ...
 

@@ -35,6 +35,10 @@ session. The upload's folder is removed once the operation is done.
 The runner is one module past 500 lines because its stages share the private stop, cancel and
 session-deleted exits and the store updates that end every operation exactly once.
 
+The runner also runs the ``finish`` operations of live sessions (``POST /v1/sessions/{id}:finish``,
+:meth:`OperationRunner.finish`; the job is :mod:`~slam_service.service.finish`) in a thread of their own,
+so that a final bundle adjustment does not wait behind a long upload; they resume at start-up as uploads do.
+
 This module imports neither gtsam nor OpenCV (the API process imports it).
 """
 
@@ -66,6 +70,7 @@ from slam_service.service.engine import (
     WorkerDied,
 )
 from slam_service.service.files import FrameStore, PutResult
+from slam_service.service.finish import FINISH_KIND, FinishSessions, FinishStopped, request_finish, run_finish
 from slam_service.service.session_errors import CapacityError, SessionError
 from slam_service.service.session_setup import SampleStreamName
 from slam_service.service.store import (
@@ -118,7 +123,7 @@ class _SessionDeleted(Exception):
 
 
 @runtime_checkable
-class BatchSessions(Protocol):
+class BatchSessions(FinishSessions, Protocol):
     """What the runner needs of the session manager (``sessions.SessionManager`` has it)."""
 
     def session_created(self, session: SessionRecord) -> None: ...
@@ -185,6 +190,7 @@ class OperationRunner:
         self.clock = clock
         self.folders = UploadFolders(frames.data_dir.root / UPLOADS_DIR)
         self._queue: queue.Queue[str | None] = queue.Queue()
+        self._finish_queue: queue.Queue[str | None] = queue.Queue()  # finish operations (module docstring)
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -199,26 +205,26 @@ class OperationRunner:
             return []
         self._stop.clear()
         self._cleanup()
-        for i in range(self.max_parallel):
-            t = threading.Thread(target=self._loop, name=f"upload-runner-{i}", daemon=True)
+        loops = [(f"upload-runner-{i}", self._queue) for i in range(self.max_parallel)]
+        for name, q in [*loops, ("finish-runner", self._finish_queue)]:
+            t = threading.Thread(target=self._loop, args=(q,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        resumed = [
-            op.id
-            for op in self.store.list_operations(owner=ANY_OWNER, states=("pending", "running"))
-            if op.kind == KIND
-        ]
-        for op_id in resumed:
-            self._enqueue(op_id)
+        unfinished = self.store.list_operations(owner=ANY_OWNER, states=("pending", "running"))
+        resumed = [op for op in unfinished if op.kind in (KIND, FINISH_KIND)]
+        for op in resumed:
+            self._enqueue(op.id, op.kind)
         if resumed:
-            log.info("resuming %d unfinished upload operations: %s", len(resumed), ", ".join(resumed))
-        return resumed
+            names = ", ".join(f"{op.id} ({op.kind})" for op in resumed)
+            log.info("resuming %d unfinished operations: %s", len(resumed), names)
+        return [op.id for op in resumed]
 
     def shutdown(self, timeout_s: float = 60.0) -> None:
         """Stop after the frame in flight; unfinished operations stay so and resume at the next start."""
         self._stop.set()
-        for _ in self._threads:
+        for _ in self._threads:  # one stop marker per thread in each queue: enough for every thread
             self._queue.put(None)
+            self._finish_queue.put(None)
         deadline = time.monotonic() + timeout_s
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
@@ -306,23 +312,31 @@ class OperationRunner:
             self.discard(staged)
             return op, False
         self.folders.place(staged, op.id)
-        self._enqueue(op.id)
+        self._enqueue(op.id, KIND)
         return op, True
 
     def cancel(self, op_id: str, *, owner: OwnerFilter) -> OperationRecord:
         """Ask an operation to stop (cooperative); a finished one is unchanged."""
         return self.store.request_cancel(op_id, owner=owner)
 
-    def _enqueue(self, op_id: str) -> None:
+    def finish(self, session_id: str, *, owner: OwnerFilter) -> tuple[OperationRecord, bool]:
+        """The session's finish operation (``finish.request_finish``: created and the session closed, or the
+        existing one), queued unless done; ``(operation, created)``."""
+        op, created = request_finish(self.store, session_id, owner=owner)
+        if not op.done:
+            self._enqueue(op.id, FINISH_KIND)
+        return op, created
+
+    def _enqueue(self, op_id: str, kind: str) -> None:
         with self._lock:
             if op_id in self._queued:
                 return
             self._queued.add(op_id)
-        self._queue.put(op_id)
+        (self._finish_queue if kind == FINISH_KIND else self._queue).put(op_id)
 
-    def _loop(self) -> None:
+    def _loop(self, jobs: queue.Queue[str | None]) -> None:
         while True:
-            op_id = self._queue.get()
+            op_id = jobs.get()
             if op_id is None or self._stop.is_set():
                 return
             try:
@@ -340,6 +354,16 @@ class OperationRunner:
         op = self.store.get_operation(op_id, owner=ANY_OWNER)
         if op.done:
             return op
+        if op.kind == FINISH_KIND:
+            try:
+                run_finish(op, self.frames, self.sessions, self._stop)
+            except FinishStopped as e:
+                log.info(
+                    "finish operation %s: stopped with the server (%s); it resumes at the next start",
+                    op_id,
+                    e,
+                )
+            return self.store.get_operation(op_id, owner=ANY_OWNER)
         job = UploadJob(op, self.clock)
         try:
             if op.cancel_requested:

@@ -24,6 +24,11 @@ class SessionFailedError(SessionError):
     """The session's worker kept dying; the session is marked failed."""
 
 
+class ServiceStoppingError(SessionError):
+    """The service is stopping: a dead worker is not restarted (what waited for it resumes at the next
+    start)."""
+
+
 class SessionDeletedError(NotFoundError):
     """The session is being deleted (``session_deleted``): no worker starts for it again, so a caller still
     running for it (a batch upload, a frame hand-over) stops instead of reopening it."""

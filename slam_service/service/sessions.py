@@ -51,6 +51,7 @@ from slam_service.service.engine import (
     EngineStatus,
     Estimate,
     Event,
+    FinishResult,
     FrameErrorEvent,
     KeyframeMap,
     MapPoints,
@@ -66,6 +67,7 @@ from slam_service.service.handover import FrameHandOver
 from slam_service.service.session_errors import (
     CapacityError,
     FrameOrderError,
+    ServiceStoppingError,
     SessionDeletedError,
     SessionError,
     SessionFailedError,
@@ -508,6 +510,30 @@ class SessionManager:
     def keyframe_covariances(self, session_id: str) -> PoseCovariances:
         value: PoseCovariances = self._call(session_id, lambda e: e.keyframe_covariances())
         return value
+
+    def finish(self, session_id: str, timeout: float = 3600.0) -> FinishResult:
+        """The session's final bundle adjustment, in its worker, after every stored frame (those queued by
+        :meth:`frame_committed` are handed over first). A worker that dies meanwhile (kill -9 during the
+        adjustment) is restarted from its snapshot and the replay of its frames, which reproduces the state
+        the adjustment started from bit for bit, and is asked again; after ``max_restarts`` deaths the
+        session is failed (:class:`SessionFailedError`). While the service stops, a dead worker is not
+        restarted: :class:`ServiceStoppingError` (the finish operation resumes at the next start)."""
+        self.wait_handed_over(session_id, timeout)
+        while True:
+            live = self._live_session(session_id)
+            try:
+                value: FinishResult = live.engine.finish(timeout)
+                return value
+            except WorkerDied as e:
+                if self._stop.is_set():
+                    raise ServiceStoppingError(
+                        f"session {session_id!r}: the service is stopping ({str(e).splitlines()[0]})"
+                    ) from None
+                with self._session_locks[session_id]:
+                    with self._lock:
+                        current = self._live.get(session_id)
+                    if current is live:  # else the monitor restarted it already
+                        self._restart(live)
 
     # --- snapshots, eviction -----------------------------------------------------------------------------
 

@@ -10,6 +10,7 @@ from typing import Final
 # google.rpc.Code values (api.schemas.RpcCode; this layer does not import the API).
 CANCELLED: Final = 1
 INVALID_ARGUMENT: Final = 3
+DEADLINE_EXCEEDED: Final = 4
 FAILED_PRECONDITION: Final = 9
 ABORTED: Final = 10
 INTERNAL: Final = 13

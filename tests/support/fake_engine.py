@@ -24,11 +24,13 @@ from slam_service.service.engine import (
     EngineStatus,
     Estimate,
     EventSink,
+    FinishResult,
     KeyframeMap,
     MapPoints,
     PoseCovariances,
     SessionSetup,
     Snapshot,
+    StageResults,
 )
 from slam_service.service.files import FrameStore
 
@@ -104,6 +106,12 @@ class FakeEngine:
 
     def snapshot(self) -> Snapshot:
         return Snapshot(self.processed[-1] if self.processed else -1, json.dumps(self.processed).encode())
+
+    def finish(self, timeout: float) -> FinishResult:
+        """Its (empty) results as both stages: it keeps no keyframes, so no bundle adjustment runs."""
+        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), self.landmarks())
+        note = "no final bundle adjustment: the session has 0 keyframes, and it needs at least 2"
+        return FinishResult(results, results, len(self.processed), 0, None, note)
 
     def close(self) -> None:
         self._alive = False

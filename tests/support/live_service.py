@@ -10,8 +10,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from api.routes_results import results_router
-from api.routes_uploads import uploads_router
+from api.routers import SERVICE_ROUTERS
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.client import SlamClient
@@ -31,9 +30,7 @@ def live_service(
         m.start()
         return m
 
-    app = build_service_app(
-        Settings(data_dir=root, **wait), routers=[uploads_router, results_router], hooks_factory=manager
-    )
+    app = build_service_app(Settings(data_dir=root, **wait), routers=SERVICE_ROUTERS, hooks_factory=manager)
     with ThreadedServer(app) as s:
         yield s
 

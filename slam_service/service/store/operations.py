@@ -117,6 +117,14 @@ class Operations(Aggregate):
             raise NotFoundError(f"operation {op_id!r} not found{owner_text(owner)}")
         return _operation(row)
 
+    def session_operation(self, session_id: str, kind: str) -> OperationRecord | None:
+        """The newest operation of ``kind`` on the session (an upload's session, the finish of one), or None."""
+        row = self.db.row(
+            "SELECT * FROM operations WHERE session_id = ? AND kind = ? ORDER BY created_ns DESC, id LIMIT 1",
+            (session_id, kind),
+        )
+        return None if row is None else _operation(row)
+
     def list_operations(
         self, *, owner: OwnerFilter, states: Sequence[OperationState] | None = None
     ) -> list[OperationRecord]:

@@ -45,6 +45,7 @@ from slam_service.service.engine import (
     Estimate,
     EstimateState,
     Event,
+    FinishResult,
     FloatArray,
     FrameErrorEvent,
     KeyframeEvent,
@@ -62,6 +63,7 @@ from slam_service.service.engine import (
     SampleCut,
     SamplesEvent,
     Snapshot,
+    StageResults,
     TrackingEvent,
     WaitRequest,
 )
@@ -100,7 +102,14 @@ class _ReplayCheck:
     """Queue marker: the replay of a snapshot's frames ends here; compare the digest."""
 
 
-_Item = int | _ReplayCheck
+@dataclass(frozen=True)
+class _Finish:
+    """Queue marker: every frame before it is processed; run the final bundle adjustment, answer ``rid``."""
+
+    rid: int
+
+
+_Item = int | _ReplayCheck | _Finish
 
 
 @dataclass
@@ -136,6 +145,8 @@ class ChildSession:
         self.restoring = False
         self.restore_check: RestoreCheck = "none"
         self.stopping = False
+        self.finishing = 0  # finish markers queued or running: pending work (no idle eviction meanwhile)
+        self.finished: FinishResult | None = None  # the final bundle adjustment runs once (its map moved)
         self._kf_sent: dict[int, FloatArray] = {}
         self.versions = library_versions()
         self.fuses_imu = request.setup.inertial and pipeline.backend.inertial is not None
@@ -238,7 +249,9 @@ class ChildSession:
                 frames_processed=self.frames_processed,
                 frames_failed=self.frames_failed,
                 frames_late=self.frames_late,
-                pending=sum(isinstance(i, int) for i in self.queue) + (self.in_progress is not None),
+                pending=sum(isinstance(i, int) for i in self.queue)
+                + (self.in_progress is not None)
+                + self.finishing,
                 last_event_id=self.event_id,
                 restoring=self.restoring,
                 restore_check=self.restore_check,
@@ -314,6 +327,74 @@ class ChildSession:
         st = self.status()
         for w in done:
             self.reply(w.rid, st)
+
+    def finish(self, rid: int) -> None:
+        """Queue the final bundle adjustment behind every frame ingested so far (``_finish``)."""
+        with self.cond:
+            self.finishing += 1
+            self.queue.append(_Finish(rid))
+            self.cond.notify_all()
+
+    def _finish(self, rid: int) -> None:
+        """Answer ``rid`` with the session's :class:`FinishResult`, running the final bundle adjustment the
+        first time: once it ran, the map is the adjusted one, and adjusting it again would move it."""
+        try:
+            with self.pipeline_lock:
+                if self.finished is None:
+                    self.finished = self._final_bundle_adjustment()
+            self.reply(rid, self.finished)
+        except Exception as e:
+            log.error("final bundle adjustment failed\n%s", traceback.format_exc())
+            self.reply(rid, error=f"final bundle adjustment: {type(e).__name__}: {e}")
+        finally:
+            with self.cond:
+                self.finishing -= 1
+
+    def _final_bundle_adjustment(self) -> FinishResult:
+        """The results, then ``SlamPipeline.final_bundle_adjustment`` as ``slam-service run --final-ba``
+        runs it (only with 2 keyframes or more), then the results again (called with the pipeline lock)."""
+        p = self.pipeline
+        online = self._stage_results()
+        keyframes = p.stats.keyframes
+        with self.cond:
+            frames = self.frames_processed
+        if keyframes < 2:
+            note = (
+                f"no final bundle adjustment: the session has {keyframes} keyframe"
+                f"{'' if keyframes == 1 else 's'}, and it needs at least 2"
+            )
+            log.info("%s", note)
+            return FinishResult(online, online, frames, keyframes, None, note)
+        log.info("final bundle adjustment of %d keyframes: started", keyframes)
+        r = p.final_bundle_adjustment()
+        log.info(
+            "final bundle adjustment: done in %.3f s (%s, cost %.6g -> %.6g)",
+            r.time_s,
+            r.status,
+            r.cost_before,
+            r.cost_after,
+        )
+        report = {  # the fields of report.json's final_ba (pipeline/run.py)
+            "method": r.method,
+            "cost_before": r.cost_before,
+            "cost_after": r.cost_after,
+            "rms_px_before": r.rms_px_before,
+            "rms_px_after": r.rms_px_after,
+            "iterations": r.iterations,
+            "time_s": r.time_s,
+            "status": r.status,
+        }
+        return FinishResult(online, self._stage_results(), frames, keyframes, report)
+
+    def _stage_results(self) -> StageResults:
+        """Copies of the trajectory, keyframes and landmarks (called with the pipeline lock held)."""
+        t, k = self.pipeline.trajectory(), self.pipeline.keyframe_trajectory()
+        ids, p_w, colour = self.pipeline.landmarks()
+        return StageResults(
+            Trajectory(t.t_ns.copy(), t.poses.copy()),
+            Trajectory(k.t_ns.copy(), k.poses.copy()),
+            MapPoints(ids.copy(), p_w.copy(), colour.copy()),
+        )
 
     def stop(self) -> None:
         with self.cond:
@@ -420,6 +501,9 @@ class ChildSession:
                         self._check_replay()
                         with self.cond:
                             self._release_waiters()
+                        continue
+                    if isinstance(item, _Finish):
+                        self._finish(item.rid)
                         continue
                     seq = item
                     queued = self._peek_many(_OBSERVER_AHEAD)

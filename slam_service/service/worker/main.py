@@ -21,6 +21,7 @@ from slam_service.service.engine import (
     CloseRequest,
     EngineError,
     EngineInfo,
+    FinishRequest,
     IngestRequest,
     OpenRequest,
     QueryRequest,
@@ -175,6 +176,8 @@ def worker_main(
                 session.reply(req.rid, error=f"{req.what}: {type(e).__name__}: {e}")
         elif isinstance(req, WaitRequest):
             session.wait(req)
+        elif isinstance(req, FinishRequest):
+            session.finish(req.rid)
         elif isinstance(req, CloseRequest):
             session.stop()
             session.reply(req.rid, None)

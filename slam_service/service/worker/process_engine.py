@@ -36,6 +36,8 @@ from slam_service.service.engine import (
     EngineTimeout,
     Estimate,
     EventSink,
+    FinishRequest,
+    FinishResult,
     IngestRequest,
     KeyframeMap,
     MapPoints,
@@ -459,6 +461,12 @@ class LocalProcessEngine:
 
     def snapshot(self) -> Snapshot:
         value: Snapshot = self._query("snapshot")
+        return value
+
+    def finish(self, timeout: float) -> FinishResult:
+        """The final bundle adjustment, after every frame ingested so far (``engine.FinishRequest``);
+        :class:`EngineTimeout` after ``timeout`` seconds, :class:`WorkerDied` if the worker dies meanwhile."""
+        value: FinishResult = self._call(lambda rid: FinishRequest(rid), "finish", timeout)
         return value
 
     def close(self) -> None:
