@@ -31,6 +31,7 @@ from slam_service.service.engine import (
     Estimate,
     Event,
     EventSink,
+    FinishResult,
     FrameErrorEvent,
     KeyframeMap,
     MapPoints,
@@ -39,12 +40,14 @@ from slam_service.service.engine import (
     SessionEngine,
     SessionSetup,
     Snapshot,
+    StageResults,
     WorkerDied,
 )
 from slam_service.service.files import FrameStore
 from slam_service.service.session_errors import (
     CapacityError,
     FrameOrderError,
+    ServiceStoppingError,
     SessionDeletedError,
     SessionFailedError,
 )
@@ -72,6 +75,8 @@ class FakeEngine:
         self.processed: list[int] = []
         self.queue: list[int] = []
         self.hold = False
+        self.die_on_finish = False  # a kill -9 while the finish is asked: the call gets WorkerDied
+        self.finishes = 0
         self.opened_with: bytes | None = None
         self.session_id = ""
         self._alive = False
@@ -159,6 +164,17 @@ class FakeEngine:
         upto = self.processed[-1] if self.processed else -1
         return Snapshot(upto, json.dumps({"upto": upto, "seqs": self.processed}).encode())
 
+    def finish(self, timeout: float) -> FinishResult:
+        """Every queued frame, then its results as both stages (it has no keyframes to adjust)."""
+        self._check()
+        self.finishes += 1
+        if self.die_on_finish:
+            self._alive = False
+            raise WorkerDied(f"fake engine of {self.session_id!r} was killed during the finish")
+        self.drain()
+        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), self.landmarks())
+        return FinishResult(results, results, len(self.processed), 0, None, "fake: no keyframes")
+
     def close(self) -> None:
         self._alive = False
 
@@ -203,6 +219,46 @@ def _put(m: SessionManager, sid: str, *seqs: int) -> None:
 
 def test_the_fake_is_a_session_engine(frames: FrameStore) -> None:
     assert isinstance(FakeEngine(frames, []), SessionEngine)
+
+
+def test_finish_processes_every_frame_then_answers_and_survives_a_dying_worker(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0, 1, 2)
+    made[0].hold = True
+    _put(m, "a", 3)  # queued in the engine: the finish comes after it
+    made[0].die_on_finish = True
+    result = m.finish("a", timeout=10)
+    # the first worker died while asked; its replacement restored the session and answered
+    assert len(made) == 2 and not made[0].alive and made[1].alive and made[1].finishes == 1
+    assert made[1].processed == [0, 1, 2, 3] and result.frames_processed == 4
+    np.testing.assert_array_equal(result.final.trajectory.t_ns, [1_000_000, 2_000_000, 3_000_000, 4_000_000])
+
+
+def test_finish_does_not_restart_a_worker_while_the_service_stops(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m, _ = _manager(frames, made)
+    _put(m, "a", 0)
+    made[0].die_on_finish = True
+    m._stop.set()  # what shutdown() sets first
+    with pytest.raises(ServiceStoppingError, match="session 'a': the service is stopping"):
+        m.finish("a", timeout=10)
+    assert len(made) == 1
+
+
+def test_finish_of_a_worker_that_keeps_dying_fails_the_session(frames: FrameStore) -> None:
+    made: list[FakeEngine] = []
+    m = SessionManager(frames, engine_factory=lambda: _dying(frames, made), max_restarts=2, clock=Clock())
+    _put(m, "a", 0)
+    with pytest.raises(SessionFailedError, match="died 3 times"):
+        m.finish("a", timeout=10)
+    assert frames.store.get_session("a", owner=None).state == "failed" and len(made) == 3
+
+
+def _dying(frames: FrameStore, made: list[FakeEngine]) -> FakeEngine:
+    engine = FakeEngine(frames, made)
+    engine.die_on_finish = True
+    return engine
 
 
 def test_frames_are_stored_then_ingested_in_seq_order(frames: FrameStore) -> None:
