@@ -1,0 +1,63 @@
+"""service.stage_files: a finished session's stages read back bit for bit; ``final.npz`` says the session is
+finished; a damaged file is a StageFileError naming it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slam_service.messages import Trajectory
+from slam_service.service.engine import FinishResult, MapPoints, StageResults
+from slam_service.service.stage_files import (
+    StageFileError,
+    is_finished,
+    read_stage,
+    stage_path,
+    write_stages,
+)
+
+
+def _stage(seed: int, n: int) -> StageResults:
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    poses[:, :3, 3] = rng.normal(size=(n, 3))
+    t = np.cumsum(rng.integers(1, 10**8, n)).astype(np.int64)
+    points = MapPoints(
+        np.arange(5, dtype=np.int64) * 7, rng.normal(size=(5, 3)), rng.integers(0, 256, (5, 3), np.uint8)
+    )
+    return StageResults(Trajectory(t, poses), Trajectory(t[::2], poses[::2]), points)
+
+
+def test_both_stages_read_back_bit_for_bit(tmp_path: Path) -> None:
+    online, final = _stage(1, 9), _stage(2, 9)
+    assert not is_finished(tmp_path) and read_stage(tmp_path, "final") is None
+    write_stages(tmp_path, FinishResult(online, final, 9, 5, {"method": "lm"}))
+    assert is_finished(tmp_path)
+    for stage, want in (("online", online), ("final", final)):
+        got = read_stage(tmp_path, stage)
+        assert got is not None
+        for a, b in (
+            (got.trajectory.t_ns, want.trajectory.t_ns),
+            (got.trajectory.poses, want.trajectory.poses),
+            (got.keyframes.t_ns, want.keyframes.t_ns),
+            (got.keyframes.poses, want.keyframes.poses),
+            (got.points.ids, want.points.ids),
+            (got.points.p_w, want.points.p_w),
+            (got.points.colour, want.points.colour),
+        ):
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def test_a_damaged_stage_file_names_itself(tmp_path: Path) -> None:
+    write_stages(tmp_path, FinishResult(_stage(1, 3), _stage(1, 3), 3, 0, None, "no keyframes"))
+    stage_path(tmp_path, "final").write_bytes(b"not a zip")
+    with pytest.raises(StageFileError, match=r"final\.npz does not read"):
+        read_stage(tmp_path, "final")
+    buf = stage_path(tmp_path, "online")
+    np.savez(buf, t_ns=np.zeros(0, np.int64))
+    with pytest.raises(StageFileError, match=r"online\.npz: arrays \['poses'"):
+        read_stage(tmp_path, "online")
