@@ -18,11 +18,13 @@ session is a 404, as in ``routes_sessions``.
   default ``final`` once the session is finished, else ``online``. A finished session's stages are the
   files its finish stored (``service.stage_files``): no worker serves them.
 - map: JSON (``MapResponse``, with limit and bbox), binary PLY (application/octet-stream) or the zipped
-  COLMAP text model (application/zip; 409 when the camera has no COLMAP form).
+  COLMAP text model (application/zip; 409 when the camera has no COLMAP form); ``stage`` as the
+  trajectory's.
 - events: Server-Sent Events, :mod:`api.routes_events` (its router is included here).
 - ground truth: TUM text (text/plain) or the same poses as JSON (``GroundTruth``, application/json); a
   422 names the TUM line or the JSON pose.
-- metrics: the whole trajectory against the ground truth; 409 while there is none.
+- metrics: the whole trajectory (``stage`` as the trajectory's) against the ground truth; 409 while there
+  is none.
 """
 
 from __future__ import annotations
@@ -342,7 +344,8 @@ for _fmt, (_summary, _what) in _TRAJECTORY_TEXT.items():
     description=(
         "Colours for RGB-D sessions only. colmap: cameras.txt (the camera the pipeline measures in: the "
         "rectified left camera for stereo), images.txt (the keyframes, with their 2-D observations), "
-        "points3D.txt (with tracks) (+ rigs.txt, frames.txt) at the zip's root."
+        "points3D.txt (with tracks) (+ rigs.txt, frames.txt) at the zip's root. `stage`: online | final "
+        "(after POST /v1/sessions/{id}:finish; a 409 before it), by default final once finished."
     ),
     responses={
         200: {
@@ -364,12 +367,18 @@ async def get_map(
 async def map_response(state: ServiceState, session_id: str, caller: Principal, query: MapQuery) -> Response:
     """The map of ``session_id`` as ``query`` asks; PLY and COLMAP as attachments."""
     record = await session(state, session_id, caller)
-    src = await settled(state, session_id)
+    stored = await stored_stage(state, session_id, query.stage)
     if query.format == "colmap":  # the landmarks with their observations, read in one query
-        kmap = await call(session_id, src.keyframe_map, session_id)
+        if stored is not None:
+            kmap = stored.map
+        else:
+            kmap = await call(session_id, (await settled(state, session_id)).keyframe_map, session_id)
         data = await asyncio.to_thread(colmap_zip, record, kmap)
         return Response(data, media_type=ZIP_MEDIA, headers=_attachment("colmap.zip"))
-    points = await call(session_id, src.landmarks, session_id)
+    if stored is not None:
+        points = stored.points
+    else:
+        points = await call(session_id, (await settled(state, session_id)).landmarks, session_id)
     if query.format == "json":
         doc = await asyncio.to_thread(
             results.map_document, session_id, points, record.sensor, query.box, query.effective_limit
@@ -395,8 +404,8 @@ _MAP_FILES: Final[dict[Literal["ply", "colmap"], tuple[str, str, str]]] = {
 
 
 def _add_map_file_route(fmt: Literal["ply", "colmap"], media: str, summary: str, what: str) -> None:
-    async def endpoint(session_id: SessionId, state: State, caller: Caller) -> Response:
-        return await map_response(state, session_id, caller, MapQuery(format=fmt))
+    async def endpoint(session_id: SessionId, state: State, caller: Caller, stage: Stage = None) -> Response:
+        return await map_response(state, session_id, caller, MapQuery(format=fmt, stage=stage))
 
     results_router.add_api_route(
         f"/sessions/{{session_id}}/map/{fmt}",
@@ -520,7 +529,9 @@ async def store_ground_truth(
         "`eval.evaluate` of every tracked frame against the ground truth (poses paired by time within "
         f"{MAX_DT_S} s). align=auto: sim3 for mono sensors, else se3. 409 (type "
         "tag:slam-service,2026:problems/no-ground-truth) while no ground truth was PUT, or when nothing "
-        "can be evaluated yet."
+        "can be evaluated yet. `stage`: the trajectory evaluated, online | final (after "
+        "POST /v1/sessions/{id}:finish; a 409 of type not-finished before it), by default final once "
+        "finished."
     ),
     responses=problem_responses(409),
 )
@@ -543,8 +554,12 @@ async def get_metrics(
             f"/v1/sessions/{session_id}/ground-truth first",
             type_slug="no-ground-truth",
         )
-    src = await settled(state, session_id)
-    est = await call(session_id, src.trajectory, session_id)
+    stored = await stored_stage(state, session_id, query.stage)
+    if stored is not None:
+        est = stored.trajectory
+    else:
+        src = await settled(state, session_id)
+        est = await call(session_id, src.trajectory, session_id)
     align = results.alignment(record.sensor, query.align)
 
     def compute() -> MetricsResponse:

@@ -7,7 +7,7 @@ from typing import Annotated, Final, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from api.schemas.common import Id, RequestModel, ResponseModel, Row3, Seconds, Vec3
+from api.schemas.common import Id, RequestModel, ResponseModel, ResultStage, Row3, Seconds, Vec3
 
 MAX_GROUND_TRUTH_POSES: Final = 1_000_000
 
@@ -101,3 +101,8 @@ class MetricsQuery(BaseModel):
     align: Literal["auto", "se3", "sim3", "none"] = Field("auto", description="auto: sim3 for mono, else se3")
     rpe_delta: float = Field(1.0, gt=0.0, le=1.0e6, description="RPE pair distance")
     rpe_unit: Literal["f", "m"] = Field("f", description="f (frames) | m (metres of path)")
+    stage: ResultStage | None = Field(
+        None,
+        description="the trajectory evaluated: online | final (after POST :finish; a 409 before it); "
+        "default: final once the session is finished, else online",
+    )

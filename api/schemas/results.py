@@ -187,6 +187,11 @@ class MapQuery(BaseModel):
         None,
         description="xmin,ymin,zmin,xmax,ymax,zmax [m] in W (OGC API bbox order); points inside it only (json)",
     )
+    stage: ResultStage | None = Field(
+        None,
+        description="online (as tracked) | final (after the final bundle adjustment of POST :finish; a 409 "
+        "before it); default: final once the session is finished, else online",
+    )
 
     @field_validator("bbox")
     @classmethod

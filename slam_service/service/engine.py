@@ -184,6 +184,21 @@ class KeyframeMap:
 
 
 @dataclass(frozen=True, eq=False)
+class StageResults:
+    """A session's results at one stage (online: as tracked; final: after the final bundle adjustment):
+    every tracked frame's ``T_w_c`` of the left camera, the keyframes', and the map with its observations
+    (its ``points``: the alive landmarks)."""
+
+    trajectory: Trajectory
+    keyframes: Trajectory
+    map: KeyframeMap
+
+    @property
+    def points(self) -> MapPoints:
+        return self.map.points
+
+
+@dataclass(frozen=True, eq=False)
 class PoseCovariances:
     """Keyframe pose covariances from the backend's window (``backend/covariance.py``): keyframe timestamps
     (K,) in time order and the 6x6 covariance of each keyframe's ``T_w_c`` of the left camera (K, 6, 6), tangent
@@ -192,16 +207,6 @@ class PoseCovariances:
 
     t_ns: IntArray
     covariance: FloatArray
-
-
-@dataclass(frozen=True, eq=False)
-class StageResults:
-    """A session's results at one stage (online: as tracked; final: after the final bundle adjustment):
-    every tracked frame's ``T_w_c`` of the left camera, the keyframes' and the alive landmarks."""
-
-    trajectory: Trajectory
-    keyframes: Trajectory
-    points: MapPoints
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,9 +9,9 @@
 - The job (:func:`run_finish`): ``SessionManager.finish`` runs ``SlamPipeline.final_bundle_adjustment`` in
   the session's worker after every stored frame, as ``slam-service run --final-ba`` does after its last
   one (none with fewer than 2 keyframes: the response's ``note`` says so); the results before and after
-  it are stored (``stage_files``); the operation succeeds with the adjustment's report; a ``finished``
-  event goes to the session's event log; the worker, whose map the adjustment moved, is evicted, so a
-  later read it serves (pose, COLMAP model, covariances) replays the online state.
+  it are stored (``stage_files``); a ``finished`` event goes to the session's event log; the worker, whose
+  map the adjustment moved, is evicted, so a later read it serves (pose, covariances) replays the online
+  state; then the operation succeeds with the adjustment's report.
 - Crash safety: a worker killed during the adjustment is restarted from its snapshot and the replay of its
   frames and asked again (``SessionManager.finish``; the replay is bit-identical, so is the result). An API
   process killed meanwhile leaves the operation unfinished: the runner resumes it at the next start
@@ -123,6 +123,7 @@ def run_finish(
         metadata["stage"] = "exporting"
         store.update_operation(op.id, metadata=metadata)
         write_stages(frames.data_dir.exports_dir(sid), result)
+        _announce(sessions, sid, op.id, result)
         metadata.update(stage="finished", frames_done=result.frames_processed)
         with store.write():
             store.get_session(sid, owner=ANY_OWNER)  # deleted meanwhile: nothing is left to report
@@ -141,11 +142,17 @@ def run_finish(
         code = DEADLINE_EXCEEDED if isinstance(e, EngineTimeout) else INTERNAL
         _end(store, op.id, metadata, "failed", code, f"session {sid!r} could not be finished: {e}")
         return
+    log.info("session %s finished (operation %s)", sid, op.id)
+
+
+def _announce(sessions: FinishSessions, sid: str, op_id: str, result: FinishResult) -> None:
+    """Once the results are stored, before the operation is done (a client that sees it done finds both):
+    the ``finished`` event, then the worker's eviction (its map is the adjusted one; module docstring)."""
     events = sessions.events(sid)
     events.append(
         FinishedEvent(
             events.last_id + 1,
-            op.id,
+            op_id,
             result.frames_processed,
             result.keyframes,
             result.bundle_adjustment is not None,
@@ -153,7 +160,6 @@ def run_finish(
         )
     )
     sessions.evict(sid)
-    log.info("session %s finished (operation %s)", sid, op.id)
 
 
 def _end(store: Store, op_id: str, metadata: dict[str, Any], state: Any, code: int, message: str) -> None:

@@ -47,7 +47,7 @@ SAMPLE = REPO / "data" / "sample"
 PACKAGE = "slam_service_client"
 #: Operations the test uses, by tag module: a renamed or skipped operation fails here, not deep inside.
 OPERATIONS = {
-    "sessions": ("create_session", "get_session", "list_sessions", "delete_session"),
+    "sessions": ("create_session", "get_session", "list_sessions", "delete_session", "finish_session"),
     "frames": ("put_frame",),
     "samples": ("post_imu", "post_imu_csv", "post_odometry", "post_gps"),
     "results": (

@@ -6,7 +6,8 @@ final bundle adjustment moves the trajectory (so equal to it means adjusted, not
 - a live session PUT frame by frame, then finished through the client: the operation succeeds with the
   offline run's ``final_ba`` figures, ``trajectory?stage=final`` (and the default once finished) is the
   offline ``--final-ba`` trajectory.tum and keyframes.tum byte for byte, ``stage=online`` the run
-  without it; the event stream ends with ``finished`` then ``session`` (closed);
+  without it, and so are the maps (map.ply) and the metrics (ATE); the event stream ends with
+  ``finished`` then ``session`` (closed);
 - a kill -9 of the worker during the final bundle adjustment (seen in the worker's log): the operation
   still succeeds, by a restarted worker (snapshot + replay), with the same bytes;
 - errors: an unknown session 404, another key's session 404 (it cannot be finished), ``stage=final``
@@ -31,6 +32,7 @@ import pytest
 
 from slam_service.client import ClientError, SlamClient
 from slam_service.io.sequence import open_sequence
+from slam_service.io.trajectory_io import format_tum
 from slam_service.pipeline.run import run_sequence
 from slam_service.service.engine import FinishedEvent
 from slam_service.service.files import FrameStore
@@ -51,8 +53,10 @@ class Flight:
     final: Path  # run --final-ba
     online: Path  # run without it
     report: dict[str, Any]
+    online_report: dict[str, Any]
     setup: dict[str, Any]
     frames: list[tuple[int, bytes, bytes]]  # (t_ns, left, right)
+    ground_truth: str  # TUM text of the left camera
 
 
 @pytest.fixture(scope="module")
@@ -70,15 +74,16 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> Flight:
     )
     simulate_sequence(cfg, folder)
     report = run_sequence(folder, "stereo", root / "final", final_ba=True)
-    run_sequence(folder, "stereo", root / "online")
+    online = run_sequence(folder, "stereo", root / "online")
     assert report["final_ba"] is not None and report["keyframes"] >= 2
     # the adjustment moves the trajectory: equal to the final run means the adjustment ran
     assert (root / "final/trajectory.tum").read_text() != (root / "online/trajectory.tum").read_text()
     with open_sequence(folder) as seq:
         setup = session_setup(seq, "stereo")
         frames = [(f.t_ns, f.image.load(), f.right.load()) for f in seq.frame_list if f.right is not None]
-    assert len(frames) == report["frames_in"]
-    return Flight(root / "final", root / "online", report, setup, frames)
+        gt = seq.ground_truth_cam0()
+    assert len(frames) == report["frames_in"] and gt is not None
+    return Flight(root / "final", root / "online", report, online, setup, frames, format_tum(gt, "gt"))
 
 
 @pytest.fixture(scope="module")
@@ -132,6 +137,15 @@ def assert_final(http: httpx.Client, sid: str, flight: Flight) -> None:
         assert http.get(f"{base}/tum", params={"keyframes": keyframes, "stage": "final"}).text == final
         online = http.get(base, params={"format": "tum", "keyframes": keyframes, "stage": "online"}).text
         assert online == (flight.online / name).read_text()
+    # the map: the offline runs' map.ply, byte for byte; the COLMAP model moves with the adjustment
+    ply = f"/v1/sessions/{sid}/map/ply"
+    assert http.get(ply).content == (flight.final / "map.ply").read_bytes()
+    assert http.get(ply, params={"stage": "final"}).content == (flight.final / "map.ply").read_bytes()
+    assert http.get(ply, params={"stage": "online"}).content == (flight.online / "map.ply").read_bytes()
+    colmap = f"/v1/sessions/{sid}/map/colmap"
+    final_zip, online_zip = (http.get(colmap, params={"stage": s}) for s in ("final", "online"))
+    assert final_zip.status_code == online_zip.status_code == 200
+    assert final_zip.content != online_zip.content
 
 
 def test_finishing_a_live_session_is_the_offline_final_ba_run(flight: Flight, server: ThreadedServer) -> None:
@@ -169,6 +183,14 @@ def test_finishing_a_live_session_is_the_offline_final_ba_run(flight: Flight, se
         assert got[-1].state == "closed"
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         assert_final(http, sid, flight)
+        # the metrics of each stage are the offline runs' (the ground truth goes through TUM text)
+        put = http.put(f"/v1/sessions/{sid}/ground-truth/tum", content=flight.ground_truth)
+        assert put.status_code == 201, put.text
+        for stage, report in (("final", flight.report), ("online", flight.online_report)):
+            ate = http.get(f"/v1/sessions/{sid}/metrics", params={"stage": stage}).json()["ate"]["rmse"]
+            assert ate == pytest.approx(report["evaluation"]["ate"]["rmse"], rel=1e-6), stage
+        default = http.get(f"/v1/sessions/{sid}/metrics").json()["ate"]["rmse"]
+        assert default == pytest.approx(flight.report["evaluation"]["ate"]["rmse"], rel=1e-6)
 
 
 def test_a_kill_9_during_the_final_bundle_adjustment_leaves_it_finishable(
@@ -222,6 +244,9 @@ def test_finish_errors(flight: Flight, server: ThreadedServer) -> None:
         assert ":finish" in r.json()["detail"]
         r = http.get(f"/v1/sessions/{sid}/trajectory", params={"stage": "best"})
         assert r.status_code == 422 and "stage" in r.text
+        for path in ("map", "map/ply", "map/colmap", "trajectory/euroc"):
+            r = http.get(f"/v1/sessions/{sid}/{path}", params={"stage": "final"})
+            assert r.status_code == 409 and r.json()["type"].endswith("/not-finished"), (path, r.text)
         # online before the finish: the engine's, as ever
         assert http.get(f"/v1/sessions/{sid}/trajectory", params={"stage": "online"}).status_code == 200
 

@@ -172,7 +172,17 @@ class FakeEngine:
             self._alive = False
             raise WorkerDied(f"fake engine of {self.session_id!r} was killed during the finish")
         self.drain()
-        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), self.landmarks())
+        kmap = KeyframeMap(
+            SETUP.cameras[0],
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 4, 4)),
+            self.landmarks(),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+        )
+        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), kmap)
         return FinishResult(results, results, len(self.processed), 0, None, "fake: no keyframes")
 
     def close(self) -> None:

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from slam_service.geometry.camera import CameraModel
 from slam_service.messages import Trajectory
-from slam_service.service.engine import FinishResult, MapPoints, StageResults
+from slam_service.service.engine import FinishResult, KeyframeMap, MapPoints, StageResults
 from slam_service.service.stage_files import (
     StageFileError,
     is_finished,
@@ -29,7 +30,18 @@ def _stage(seed: int, n: int) -> StageResults:
     points = MapPoints(
         np.arange(5, dtype=np.int64) * 7, rng.normal(size=(5, 3)), rng.integers(0, 256, (5, 3), np.uint8)
     )
-    return StageResults(Trajectory(t, poses), Trajectory(t[::2], poses[::2]), points)
+    obs = rng.integers(0, 5, 11)
+    kmap = KeyframeMap(
+        CameraModel(376, 240, 190.25, 190.5, 187.5, 119.5),
+        np.arange(n // 2 + 1, dtype=np.int64),
+        t[::2],
+        poses[::2],
+        points,
+        obs % (n // 2 + 1),
+        obs,
+        rng.uniform(0, 376, (11, 2)),
+    )
+    return StageResults(Trajectory(t, poses), Trajectory(t[::2], poses[::2]), kmap)
 
 
 def test_both_stages_read_back_bit_for_bit(tmp_path: Path) -> None:
@@ -48,8 +60,15 @@ def test_both_stages_read_back_bit_for_bit(tmp_path: Path) -> None:
             (got.points.ids, want.points.ids),
             (got.points.p_w, want.points.p_w),
             (got.points.colour, want.points.colour),
+            (got.map.kf_ids, want.map.kf_ids),
+            (got.map.kf_t_ns, want.map.kf_t_ns),
+            (got.map.T_w_c, want.map.T_w_c),
+            (got.map.obs_image, want.map.obs_image),
+            (got.map.obs_point, want.map.obs_point),
+            (got.map.obs_uv, want.map.obs_uv),
         ):
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+        assert got.map.camera == want.map.camera
 
 
 def test_a_damaged_stage_file_names_itself(tmp_path: Path) -> None:

@@ -109,7 +109,18 @@ class FakeEngine:
 
     def finish(self, timeout: float) -> FinishResult:
         """Its (empty) results as both stages: it keeps no keyframes, so no bundle adjustment runs."""
-        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), self.landmarks())
+        assert self.setup is not None
+        empty = KeyframeMap(
+            self.setup.cameras[0],
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 4, 4)),
+            self.landmarks(),
+            np.zeros(0, np.int64),
+            np.zeros(0, np.int64),
+            np.zeros((0, 2)),
+        )
+        results = StageResults(self.trajectory(), self.trajectory(keyframes=True), empty)
         note = "no final bundle adjustment: the session has 0 keyframes, and it needs at least 2"
         return FinishResult(results, results, len(self.processed), 0, None, note)
 

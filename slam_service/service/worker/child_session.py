@@ -387,13 +387,12 @@ class ChildSession:
         return FinishResult(online, self._stage_results(), frames, keyframes, report)
 
     def _stage_results(self) -> StageResults:
-        """Copies of the trajectory, keyframes and landmarks (called with the pipeline lock held)."""
+        """Copies of the trajectory, keyframes and map (called with the pipeline lock held)."""
         t, k = self.pipeline.trajectory(), self.pipeline.keyframe_trajectory()
-        ids, p_w, colour = self.pipeline.landmarks()
         return StageResults(
             Trajectory(t.t_ns.copy(), t.poses.copy()),
             Trajectory(k.t_ns.copy(), k.poses.copy()),
-            MapPoints(ids.copy(), p_w.copy(), colour.copy()),
+            keyframe_map_of(self.pipeline),
         )
 
     def stop(self) -> None:

@@ -173,6 +173,41 @@ def test_keyframe_covariances_are_served_and_the_query_changes_nothing(setting: 
     assert set(want) <= set(got)
 
 
+def test_finish_adjusts_once_after_every_queued_frame_as_the_offline_run(setting: Setting) -> None:
+    """Every frame ingested, then the finish at once (it queues behind them); asked again, the same
+    result without a second adjustment. The oracle: the same pipeline and final_bundle_adjustment here."""
+    engine = LocalProcessEngine(setting.root)
+    try:
+        engine.open("w1", setting.setup, None)
+        for seq in range(setting.n):
+            engine.ingest(seq)
+        result = engine.finish(timeout=300)
+        again = engine.finish(timeout=300)
+        status = engine.status()
+        after = engine.trajectory()
+    finally:
+        engine.close()
+    with open_sequence(setting.seq_dir) as seq:
+        pipeline = SlamPipeline(sensor_setup(seq, "rgbd"))
+        for f in seq.frame_list:
+            pipeline.process(f)
+        ba = pipeline.final_bundle_adjustment()
+    assert result.frames_processed == status.frames_processed == setting.n and status.pending == 0
+    assert result.keyframes == pipeline.stats.keyframes >= 2 and result.note is None
+    assert result.bundle_adjustment is not None
+    assert result.bundle_adjustment["cost_after"] == ba.cost_after
+    assert result.bundle_adjustment["iterations"] == ba.iterations
+    np.testing.assert_array_equal(result.online.trajectory.poses, setting.ref.trajectory.poses)
+    np.testing.assert_array_equal(result.final.trajectory.poses, pipeline.trajectory().poses)
+    np.testing.assert_array_equal(result.final.keyframes.poses, pipeline.keyframe_trajectory().poses)
+    np.testing.assert_array_equal(result.final.points.p_w, pipeline.landmarks()[1])
+    assert not np.array_equal(result.final.trajectory.poses, result.online.trajectory.poses)
+    # asked again: the same adjusted map, not adjusted twice (the engine's trajectory is the final one)
+    np.testing.assert_array_equal(again.final.trajectory.poses, result.final.trajectory.poses)
+    np.testing.assert_array_equal(after.poses, result.final.trajectory.poses)
+    assert again.bundle_adjustment == result.bundle_adjustment
+
+
 def test_bad_frames_are_reported_and_the_session_goes_on(setting: Setting) -> None:
     frames = setting.frames
     good = frames.read_frame("w1", 0).parts
