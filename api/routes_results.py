@@ -215,16 +215,23 @@ async def stored_stage(
 ) -> StageResults | None:
     """The results of ``stage`` a finished session stored (``stage_files``; None: ``final``); None for a
     session not finished, whose online results its engine serves. ``stage=final`` before the finish is a
-    409 saying whether a finish runs."""
+    409 saying whether a finish runs; any other stage while one runs a 503 with ``Retry-After``."""
     exports = state.frames.data_dir.exports_dir(session_id)
     if await asyncio.to_thread(stage_files.is_finished, exports):
         try:
             return await asyncio.to_thread(stage_files.read_stage, exports, stage or "final")
         except stage_files.StageFileError as e:
             raise ApiError(500, f"session {session_id!r}: its stored results do not read: {e}") from None
-    if stage != "final":
-        return None
     op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
+    if stage != "final":
+        if op is not None and not op.done:
+            # the worker holds its pipeline for the adjustment: a read would wait for it, then time out
+            raise ApiError.unavailable(
+                f"session {session_id!r} is being finished (operation {op.id!r}): its results are served "
+                "again once the final bundle adjustment is done; retry shortly",
+                retry_after_s=2,
+            )
+        return None
     if op is not None and not op.done:
         why = f"it is being finished: poll operation {op.id!r} (GET /v1/operations/{op.id}) until it is done"
     elif op is not None:

@@ -38,6 +38,7 @@ from api.schemas import (
 from api.service_app import build_service_app
 from api.settings import Settings
 from slam_service.eval import evaluate
+from slam_service.geometry.camera import CameraModel
 from slam_service.io.trajectory_io import (
     format_euroc,
     format_kitti,
@@ -47,9 +48,18 @@ from slam_service.io.trajectory_io import (
     parse_tum,
 )
 from slam_service.messages import Trajectory
-from slam_service.service.engine import EngineError, Estimate
+from slam_service.service.engine import (
+    EngineError,
+    Estimate,
+    FinishResult,
+    KeyframeMap,
+    MapPoints,
+    StageResults,
+)
+from slam_service.service.finish import request_finish
 from slam_service.service.server import ThreadedServer
 from slam_service.service.session_errors import CapacityError, SessionFailedError
+from slam_service.service.stage_files import write_stages
 from tests.support.fake_results import (
     FakeResults,
     FloatArray,
@@ -820,3 +830,59 @@ def test_end_to_end_workers_uvicorn_and_a_real_sequence(tmp_path: Path, shared_d
             assert events_of(reader.messages)[-1] == {
                 "id": last + 1, "type": "session", "state": "closed", "detail": "the session was deleted",
             }  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------- stages
+def _stage(traj: Trajectory) -> StageResults:
+    n0 = np.zeros(0, np.int64)
+    points = MapPoints(
+        np.arange(2, dtype=np.int64), np.array([[0.0, 0.0, 1.0], [1.0, 2.0, 3.0]]), np.zeros((2, 3), np.uint8)
+    )
+    kmap = KeyframeMap(
+        CameraModel(64, 48, 50.0, 50.0, 31.5, 23.5),
+        n0,
+        n0,
+        np.zeros((0, 4, 4)),
+        points,
+        n0,
+        n0,
+        np.zeros((0, 2)),
+    )
+    return StageResults(traj, Trajectory(traj.t_ns[:1], traj.poses[:1]), kmap)
+
+
+def test_stages_while_and_after_a_finish(client: TestClient, fake: FakeResults) -> None:
+    """A finish operation with no runner stays pending (the service's own is tested in test_routes_finish.py):
+    the online results are a 503 meanwhile (the worker is busy adjusting), the final a 409 naming the
+    operation; once the stages are stored, they are served from the files, final by default."""
+    sid = create(client, "rgbd")
+    state = service(client)
+    op, _ = request_finish(state.store, sid, owner=None)
+    for path in ("trajectory", "trajectory?stage=online", "map/ply", "metrics"):
+        r = client.get(f"/v1/sessions/{sid}/{path}")
+        if path == "metrics":
+            assert problem(r, 409)["type"].endswith("/no-ground-truth")  # no ground truth: checked first
+            continue
+        assert "being finished" in problem(r, 503)["detail"] and r.headers["retry-after"] == "2", path
+    r = client.get(f"/v1/sessions/{sid}/trajectory", params={"stage": "final"})
+    assert op.id in problem(r, 409)["detail"] and r.json()["type"].endswith("/not-finished")
+    online = fake.sessions[sid].trajectory
+    final = Trajectory(online.t_ns, online.poses.copy())
+    final.poses[:, :3, 3] += 0.25
+    write_stages(
+        state.frames.data_dir.exports_dir(sid),
+        FinishResult(_stage(online), _stage(final), len(online), 1, None, "one keyframe"),
+    )
+    state.store.finish_operation(op.id, "succeeded", response={"session_id": sid})
+    fake.sessions[sid].trajectory = Trajectory(online.t_ns[:0], online.poses[:0])  # the engine is not asked
+    tum = client.get(f"/v1/sessions/{sid}/trajectory/tum")
+    assert tum.text == format_tum(final, f"trajectory of {sid}")
+    assert client.get(f"/v1/sessions/{sid}/trajectory/tum?stage=online").text == format_tum(
+        online, f"trajectory of {sid}"
+    )
+    kfs = client.get(f"/v1/sessions/{sid}/trajectory", params={"keyframes": "true", "stage": "online"}).json()
+    assert [p["t_ns"] for p in kfs["poses"]] == online.t_ns[:1].tolist()
+    doc = client.get(f"/v1/sessions/{sid}/map").json()
+    assert doc["total"] == 2 and doc["points"][1]["xyz"] == [1.0, 2.0, 3.0]
+    r = client.get(f"/v1/sessions/{sid}/trajectory", params={"covariance": "true"})
+    assert "stage=online" in problem(r, 422)["detail"]
