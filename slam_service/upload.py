@@ -5,7 +5,9 @@ uploads it (``POST /v1/uploads`` with an Idempotency-Key, so a retried upload ca
 the operation with a progress callback, stores the sequence's ground truth in the session when it has one
 (``PUT .../ground-truth``: the left camera's ``T_w_c``, as ``Sequence.ground_truth_cam0``), then
 downloads ``trajectory.tum``, ``keyframes.tum``, ``map.ply`` and, with ground truth, ``metrics.json`` into
-the output folder. It needs more than the client (:mod:`slam_service.io` reads the ground truth), hence a
+the output folder. With ``final_ba`` the session is finished first (``POST /v1/sessions/{id}:finish``:
+the final global bundle adjustment, as ``slam-service run --final-ba``), and the downloads are its final
+stage. It needs more than the client (:mod:`slam_service.io` reads the ground truth), hence a
 module of its own.
 """
 
@@ -103,11 +105,13 @@ def upload_sequence(
     progress: Progress | None = None,
     odometry: bool = False,
     gps: bool = False,
+    final_ba: bool = False,
 ) -> dict[str, Any]:
     """Run a sequence (folder or .zip / .tar / .tar.gz) through the service at ``server_url`` and download
     the results into ``out_dir`` (module docstring); returns a summary (operation, session, counts, files,
-    ATE when there is ground truth). ``progress`` is called with the operation at each poll. A failed or
-    cancelled operation raises :class:`UploadError` with the service's message."""
+    ATE when there is ground truth; with ``final_ba``, the finish operation and its ``final_ba`` report).
+    ``progress`` is called with the operation at each poll. A failed or cancelled operation raises
+    :class:`UploadError` with the service's message."""
     seq_path = Path(sequence_path)
     if not seq_path.exists():
         raise UploadError(f"{seq_path}: no such file or folder")
@@ -137,6 +141,13 @@ def upload_sequence(
             message = op.error.message if op.error is not None else "no response"
             raise UploadError(f"operation {op.id} {op.metadata.state} (code {code}): {message}")
         sid = op.response.session_id
+        finish: Operation | None = None
+        if final_ba:  # the downloads below are then the final stage (the server's default once finished)
+            finish = client.finish(sid, progress=progress)
+            if finish.error is not None or finish.response is None:
+                code = finish.error.code if finish.error is not None else "?"
+                message = finish.error.message if finish.error is not None else "no response"
+                raise UploadError(f"operation {finish.id} {finish.metadata.state} (code {code}): {message}")
         files: dict[str, str] = {}
         traj = f"/v1/sessions/{sid}/trajectory"
         files["trajectory"] = str(client.download(traj, out / "trajectory.tum", params={"format": "tum"}))
@@ -179,4 +190,8 @@ def upload_sequence(
         "ate_rmse_m": None if metrics is None or "ate" not in metrics else metrics["ate"]["rmse"],
         "alignment": None if metrics is None else metrics.get("alignment"),
         "metrics": metrics,
+        "finish_operation": None if finish is None else finish.id,
+        "final_ba": None
+        if finish is None or finish.response is None or finish.response.final_ba is None
+        else finish.response.final_ba.model_dump(mode="json"),
     }

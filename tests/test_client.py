@@ -37,8 +37,8 @@ import httpx
 import numpy as np
 import pytest
 
-from api.routes_results import results_router
-from api.routes_uploads import RunnerOptions, configure_uploads, uploads_router
+from api.routers import SERVICE_ROUTERS
+from api.routes_uploads import RunnerOptions, configure_uploads
 from api.schemas import FrameErrorEvent, KeyframeEvent, Operation, PoseEvent, SessionEvent, TrackingEvent
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
@@ -203,7 +203,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadedServer]
     # frames are tracked in about a second, and the cancel test needs the upload still midway.
     app = build_service_app(
         Settings(data_dir=root),
-        routers=[uploads_router, results_router],
+        routers=SERVICE_ROUTERS,
         hooks_factory=manager,
         status_for={CapacityError: 503},
     )
@@ -301,6 +301,35 @@ def test_upload_sequence_gives_what_slam_service_run_gives(
         assert len(c.map(sid, limit=10).points) == min(10, len(theirs.points))
         assert c.map_bytes(sid, format="ply") == (out / "map.ply").read_bytes()
         assert c.trajectory_text(sid, format="tum", keyframes=True) == (out / "keyframes.tum").read_text()
+
+
+def test_upload_with_final_ba_gives_what_run_final_ba_gives(server: ThreadedServer, tmp_path: Path) -> None:
+    """A simulated stereo flight uploaded with final_ba: the session is finished (the final bundle
+    adjustment) before the downloads, which are byte for byte `slam-service run --final-ba`'s files."""
+    cfg = SimulationConfig.model_validate(
+        {
+            "layout": "euroc",
+            "sensor": "stereo",
+            "duration_s": 3.0,
+            "seed": 4,
+            "camera": {"width": 376, "height": 240},
+        }
+    )
+    folder = tmp_path / "seq"
+    simulate_sequence(cfg, folder)
+    report = run_sequence(folder, "stereo", tmp_path / "run", final_ba=True)
+    assert report["final_ba"] is not None
+    out = tmp_path / "out"
+    summary = upload_sequence(server.url, folder, "stereo", out, final_ba=True)
+    assert (
+        summary["finish_operation"] is not None
+        and summary["final_ba"]["cost_after"] == report["final_ba"]["cost_after"]
+    )
+    for name in ("trajectory.tum", "keyframes.tum", "map.ply"):
+        assert (out / name).read_bytes() == (tmp_path / "run" / name).read_bytes(), name
+    assert summary["ate_rmse_m"] == pytest.approx(report["evaluation"]["ate"]["rmse"], rel=1e-6)
+    with SlamClient(server.url) as c:
+        assert c.get_session(summary["session_id"]).state == "closed"
 
 
 def test_a_simulated_stereo_upload_with_progress_and_events(tmp_path: Path, client: SlamClient) -> None:

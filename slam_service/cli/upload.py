@@ -16,7 +16,9 @@ def _add_upload(sub: argparse._SubParsersAction) -> None:
         help="run a sequence through a slam-service server (batch upload) and download the results",
         description="Zip the sequence folder if needed (an archive is sent as it is), POST /v1/uploads, follow "
         "the operation with a progress bar, then write DIR/trajectory.tum, keyframes.tum, map.ply and, when "
-        "the sequence has ground truth, metrics.json.",
+        "the sequence has ground truth, metrics.json. With --final-ba the session is finished first (the "
+        "final global bundle adjustment, as `slam-service run --final-ba`), and the files are its final "
+        "stage.",
     )
     p.add_argument("sequence", type=Path, help="sequence folder or .zip/.tar/.tar.gz archive")
     p.add_argument("--server", required=True, help="the service's base URL, e.g. http://127.0.0.1:8000")
@@ -32,6 +34,11 @@ def _add_upload(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--gps", action="store_true", help="fuse the sequence's GPS fixes (gps.csv; mono: with --odometry)"
+    )
+    p.add_argument(
+        "--final-ba",
+        action="store_true",
+        help="finish the session (POST :finish: global bundle adjustment at the end) before downloading",
     )
     p.add_argument(
         "--api-key",
@@ -75,6 +82,7 @@ def _cmd_upload(args: argparse.Namespace) -> int:
             progress=progress,
             odometry=args.odometry,
             gps=args.gps,
+            final_ba=args.final_ba,
         )
     except ClientError as e:
         raise CliError(str(e)) from None
@@ -84,6 +92,11 @@ def _cmd_upload(args: argparse.Namespace) -> int:
         f"{s['frames_done']}/{s['frames_total']} frames ({s['format']}, {s['sensor']}) in session "
         f"{s['session_id']}, {s['wall_time_s']:.1f} s"
     )
+    if s["final_ba"] is not None:
+        ba = s["final_ba"]
+        print(
+            f"final bundle adjustment: cost {ba['cost_before']:.6g} -> {ba['cost_after']:.6g} ({ba['status']})"
+        )
     if s["ate_rmse_m"] is not None:
         print(f"ATE rmse {s['ate_rmse_m']:.4f} m ({s['alignment']})")
     print(f"outputs in {args.out}/")

@@ -1,5 +1,6 @@
 """Finishing a live session (``POST /v1/sessions/{id}:finish``): a long-running operation of kind
-``finish`` that the upload operations' runner (``operations.OperationRunner``) runs beside its uploads.
+``finish`` that the upload operations' runner (``operations.OperationRunner``) runs beside its uploads
+(DESIGN.md, "Process model": the adjustment runs in the session's worker, never in the API process).
 
 - The request (:func:`request_finish`) closes the session and creates the operation in one transaction: from
   then on frames and samples are refused (409, "session ... is closed"), so the final result covers
