@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any, Final, Protocol, runtime_checkable
+from typing import Any, Final, Literal, Protocol, runtime_checkable
 
 from slam_service.service.engine import EngineError, EngineTimeout, FinishedEvent, FinishResult
 from slam_service.service.event_log import EventLog
@@ -143,6 +143,12 @@ def run_finish(
         code = DEADLINE_EXCEEDED if isinstance(e, EngineTimeout) else INTERNAL
         _end(store, op.id, metadata, "failed", code, f"session {sid!r} could not be finished: {e}")
         return
+    except Exception as e:  # e.g. the disk full when storing the stages: fail it, the runner goes on
+        if stopping.is_set():  # the store closing under us at shutdown: resume at the next start
+            raise FinishStopped(f"{type(e).__name__}: {e}") from None
+        log.exception("finish operation %s: unexpected error", op.id)
+        _end(store, op.id, metadata, "failed", INTERNAL, f"{type(e).__name__}: {e}")
+        return
     log.info("session %s finished (operation %s)", sid, op.id)
 
 
@@ -160,10 +166,21 @@ def _announce(sessions: FinishSessions, sid: str, op_id: str, result: FinishResu
             result.note,
         )
     )
-    sessions.evict(sid)
+    try:
+        sessions.evict(sid)
+    except Exception:  # the results are stored; the worker goes when idle (its reads: the adjusted map)
+        log.exception("session %s: evicting the finished worker failed", sid)
 
 
-def _end(store: Store, op_id: str, metadata: dict[str, Any], state: Any, code: int, message: str) -> None:
+def _end(
+    store: Store,
+    op_id: str,
+    metadata: dict[str, Any],
+    state: Literal["failed", "cancelled"],
+    code: int,
+    message: str,
+) -> None:
+    """End the operation ``state`` with a google.rpc ``code`` and ``message``."""
     log.warning("finish operation %s %s: %s", op_id, state, message)
     try:
         store.update_operation(op_id, metadata=metadata)

@@ -25,7 +25,7 @@ from slam_service.service.operations import OperationRunner
 from slam_service.service.sessions import SessionManager
 from slam_service.service.stage_files import is_finished, read_stage
 from slam_service.service.store import ANY_OWNER, ConflictError, NotFoundError, OperationRecord
-from slam_service.service.upload_errors import CANCELLED
+from slam_service.service.upload_errors import CANCELLED, INTERNAL
 from slam_service.service.upload_staging import KIND as UPLOAD_KIND
 from tests.support.fake_engine import FakeEngine
 
@@ -154,3 +154,18 @@ def test_a_session_deleted_before_its_finish_ran_cancels_it(svc: Service) -> Non
     done = svc.wait(op.id)
     assert done.state == "cancelled" and done.error is not None and done.error["code"] == CANCELLED
     assert "deleted" in done.error["message"]
+
+
+def test_a_finish_that_cannot_store_its_results_fails_naming_why_and_can_be_asked_again(svc: Service) -> None:
+    svc.session("a", 1)
+    exports = svc.frames.data_dir.exports_dir("a")
+    exports.parent.mkdir(parents=True, exist_ok=True)
+    exports.write_bytes(b"not a directory")  # where the stages go
+    svc.runner.start()
+    op, _ = svc.runner.finish("a", owner=None)
+    done = svc.wait(op.id)
+    assert done.state == "failed" and done.error is not None and done.error["code"] == INTERNAL
+    assert done.error["message"].startswith("FileExistsError") and str(exports) in done.error["message"]
+    exports.unlink()
+    retry, created = svc.runner.finish("a", owner=None)
+    assert created and svc.wait(retry.id).state == "succeeded" and is_finished(exports)
