@@ -193,43 +193,58 @@ def test_finishing_a_live_session_is_the_offline_final_ba_run(flight: Flight, se
         assert default == pytest.approx(flight.report["evaluation"]["ate"]["rmse"], rel=1e-6)
 
 
-def test_a_kill_9_during_the_final_bundle_adjustment_leaves_it_finishable(
-    flight: Flight, server: ThreadedServer
-) -> None:
+def finish_and_kill_during_the_adjustment(server: ThreadedServer, sid: str) -> tuple[str, int, int, bool]:
+    """POST :finish, then kill -9 the worker as soon as its log says the final adjustment started;
+    ``(operation id, pid killed, log offset before, whether the adjustment was still running)``."""
     manager = manager_of(server)
-    n = len(flight.frames)
-    sid = live_session(server, flight, range(n), snapshot_at=n // 2)
     pid = manager.status(sid).pid
     assert pid is not None
     log = manager.frames.data_dir.logs_dir(sid) / "worker.log"
     start = log.stat().st_size
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         r = http.post(f"/v1/sessions/{sid}:finish")
-        assert r.status_code == 202, r.text
-        op_id = r.json()["name"].removeprefix("operations/")
-        assert r.headers["location"] == f"/v1/operations/{op_id}"
-        # the worker's log says when the adjustment starts: kill it then, before it is done
-        deadline = time.monotonic() + 600
-        while True:
-            with open(log, "rb") as f:
-                f.seek(start)
-                text = f.read().decode(errors="replace")
-            if BA_STARTED in text:
-                os.kill(pid, signal.SIGKILL)
-                break
-            assert time.monotonic() < deadline, "the final bundle adjustment did not start"
-            time.sleep(0.001)
-        assert BA_DONE not in text, "the adjustment ended before the kill: nothing was tested"
-        with SlamClient(server.url, timeout=120.0) as client:
-            op = client.wait_operation(op_id, poll_s=0.2, timeout_s=900)
-            assert op.metadata.state == "succeeded", op
-            assert client.finish(sid).id == op_id  # asked again: the same operation, done
-        status = manager.status(sid)  # the finished worker was evicted: a replay serves the status
-        assert status.pid != pid
+    assert r.status_code == 202, r.text
+    op_id: str = r.json()["name"].removeprefix("operations/")
+    assert r.headers["location"] == f"/v1/operations/{op_id}"
+    deadline = time.monotonic() + 600
+    while True:
         with open(log, "rb") as f:
             f.seek(start)
-            after = f.read().decode(errors="replace")
-        assert after.count(BA_STARTED) == 2 and after.count(BA_DONE) == 1  # killed once, then run again
+            text = f.read().decode(errors="replace")
+        if BA_STARTED in text:
+            os.kill(pid, signal.SIGKILL)
+            break
+        assert time.monotonic() < deadline, "the final bundle adjustment did not start"
+        time.sleep(0.001)
+    return op_id, pid, start, BA_DONE not in text
+
+
+def test_a_kill_9_during_the_final_bundle_adjustment_leaves_it_finishable(
+    flight: Flight, server: ThreadedServer
+) -> None:
+    """The adjustment takes about 0.1 s here: a kill that came after it is done tests nothing, so the
+    test tries again on a new session (at most 3); the log after the kill proves where it landed."""
+    manager = manager_of(server)
+    n = len(flight.frames)
+    for _attempt in range(3):
+        sid = live_session(server, flight, range(n), snapshot_at=n // 2)
+        op_id, pid, start, mid_adjustment = finish_and_kill_during_the_adjustment(server, sid)
+        with SlamClient(server.url, timeout=120.0) as client:
+            op = client.wait_operation(op_id, poll_s=0.2, timeout_s=900)
+            assert op.metadata.state == "succeeded", op  # killed mid-adjustment or not
+            assert client.finish(sid).id == op_id  # asked again: the same operation, done
+        if mid_adjustment:
+            break
+    else:
+        pytest.fail("3 kills in a row came after the adjustment was done: nothing was tested")
+    status = manager.status(sid)  # the finished worker was evicted: a replay serves the status
+    assert status.pid != pid
+    log = manager.frames.data_dir.logs_dir(sid) / "worker.log"
+    with open(log, "rb") as f:
+        f.seek(start)
+        after = f.read().decode(errors="replace")
+    assert after.count(BA_STARTED) == 2 and after.count(BA_DONE) == 1  # killed once, then run again
+    with httpx.Client(base_url=server.url, timeout=120.0) as http:
         assert_final(http, sid, flight)
 
 
