@@ -14,13 +14,17 @@ final bundle adjustment moves the trajectory (so equal to it means adjusted, not
   before the finish 409, frames and samples after it 409, a bad stage 422, covariance with the final
   stage 422, cancelling a finish 409;
 - idempotency: finishing again answers the same operation (200), also once done; a session with fewer
-  than 2 keyframes is finished (closed) without an adjustment, and the response says why.
+  than 2 keyframes is finished (closed) without an adjustment, and the response says why;
+- a kill -9 of the API process (``slam-service serve``) during the finish: the next server resumes the
+  operation to the same final trajectory.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -44,6 +48,7 @@ from tests.support.live_service import live_service, manager_of
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
+REPO = Path(__file__).resolve().parents[2]
 BA_STARTED = "final bundle adjustment of"  # the worker's log line as the adjustment starts
 BA_DONE = "final bundle adjustment: done"
 
@@ -331,3 +336,57 @@ def test_another_key_cannot_finish_a_session(tmp_path: Path, flight: Flight) -> 
         events = manager_of(server).events(sid).after(0)
         finished = [e for e in events if isinstance(e, FinishedEvent)]
         assert len(finished) == 1 and finished[0].bundle_adjustment is False
+
+
+def _serve(data: Path, log: Path) -> tuple[subprocess.Popen[str], str]:
+    """``slam-service serve`` on a free port (its log appended to ``log``) and its URL."""
+    with open(log, "a") as err:  # the child keeps its copy
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "slam_service.cli", "serve", "--data-dir", str(data), "--port", "0"],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            cwd=REPO,
+        )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert "listening on http://127.0.0.1:" in line, (line, log.read_text())
+    return proc, line.strip().rsplit(" ", 1)[-1]
+
+
+def test_a_finish_the_server_was_killed_during_resumes_at_its_next_start(
+    flight: Flight, tmp_path: Path
+) -> None:
+    """kill -9 of the API process (its workers go with it) while the finish replays the session: the
+    operation is unfinished in the store, and the next server resumes it to the same final trajectory."""
+    data, log = tmp_path / "data", tmp_path / "serve.log"
+    proc, url = _serve(data, log)
+    try:
+        with SlamClient(url, timeout=120.0) as client:
+            sid = client.create_session(flight.setup).id
+            for k, (t_ns, left, right) in enumerate(flight.frames):
+                client.put_frame(sid, k, left, right=right, t_ns=t_ns)
+        # a clean stop evicts the session: the finish below first replays every frame (seconds)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 0
+        proc, url = _serve(data, log)
+        with httpx.Client(base_url=url, timeout=120.0) as http:
+            r = http.post(f"/v1/sessions/{sid}:finish")
+        assert r.status_code == 202 and r.json()["done"] is False, r.text
+        op_id = r.json()["name"].removeprefix("operations/")
+        proc.kill()  # SIGKILL
+        proc.wait(timeout=60)
+        frames = FrameStore.open(data)
+        try:
+            op = frames.store.get_operation(op_id, owner=None)
+            assert not op.done and frames.store.get_session(sid, owner=None).state == "closed"
+        finally:
+            frames.close()
+        proc, url = _serve(data, log)  # its start-up resumes the unfinished operation
+        with SlamClient(url, timeout=120.0) as client:
+            done = client.wait_operation(op_id, timeout_s=900)
+            assert done.metadata.state == "succeeded", done
+            assert client.trajectory_text(sid, stage="final") == (flight.final / "trajectory.tum").read_text()
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
