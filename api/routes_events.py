@@ -312,10 +312,12 @@ async def ending(state: ServiceState, session_id: str, src: ResultSource, event_
         return ""
     if record.state == "open":
         return None
+    detail = "its worker kept dying; see the service log" if record.state == "failed" else None
     if record.state == "closed":  # a session being finished is closed: its stream waits for `finished`
         op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
         if op is not None and not op.done:
             return None
-    detail = "its worker kept dying; see the service log" if record.state == "failed" else None
+        if op is not None and op.state == "succeeded":
+            detail = f"finished by operation {op.id}: its final results are at stage=final"
     ev = SessionEvent(id=event_id, state=record.state, detail=detail)
     return _frame(ev.id, ev.type, ev.model_dump_json())

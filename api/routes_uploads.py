@@ -19,6 +19,9 @@ The operation stores the archive's ground truth as its session's and closes the 
 (later frames and samples: 409); deleting the session mid-run cancels the operation
 (``slam_service.service.operations``, module docstring).
 
+``GET /v1/operations/{id}`` also answers the ``finish`` operations of ``POST /v1/sessions/{id}:finish``
+(``api.routes_finish``), which the same runner runs; they cannot be cancelled (409).
+
 Operations run only where a session manager runs the sessions (``SessionManager`` as the app's hooks):
 without one, ``POST /v1/uploads`` answers 503. The runner starts with the app (the router's lifespan, after
 the store opened, resuming unfinished operations), with the :class:`RunnerOptions` of

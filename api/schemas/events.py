@@ -94,7 +94,7 @@ class SessionEvent(_Event):
 
     type: Literal["session"] = Field("session", description="event type (also the SSE `event:` line)")
     state: SessionState = Field(description="the new session state")
-    detail: str | None = Field(None, description="why a session failed")
+    detail: str | None = Field(None, description="why a session failed, or the operation that finished it")
 
 
 Event = Annotated[

@@ -185,7 +185,7 @@ def test_finishing_a_live_session_is_the_offline_final_ba_run(flight: Flight, se
         assert kinds[-2:] == ["finished", "session"], kinds[-5:]
         finished = got[-2]
         assert finished.bundle_adjustment is True and finished.operation_id == op.id
-        assert got[-1].state == "closed"
+        assert got[-1].state == "closed" and op.id in (got[-1].detail or "")
     with httpx.Client(base_url=server.url, timeout=120.0) as http:
         assert_final(http, sid, flight)
         # the metrics of each stage are the offline runs' (the ground truth goes through TUM text)
