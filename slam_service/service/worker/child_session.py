@@ -338,17 +338,20 @@ class ChildSession:
     def _finish(self, rid: int) -> None:
         """Answer ``rid`` with the session's :class:`FinishResult`, running the final bundle adjustment the
         first time: once it ran, the map is the adjusted one, and adjusting it again would move it."""
+        error: str | None = None
         try:
             with self.pipeline_lock:
                 if self.finished is None:
                     self.finished = self._final_bundle_adjustment()
-            self.reply(rid, self.finished)
         except Exception as e:
             log.error("final bundle adjustment failed\n%s", traceback.format_exc())
-            self.reply(rid, error=f"final bundle adjustment: {type(e).__name__}: {e}")
-        finally:
-            with self.cond:
-                self.finishing -= 1
+            error = f"final bundle adjustment: {type(e).__name__}: {e}"
+        with self.cond:  # before the reply: a status asked after it must not count this finish pending
+            self.finishing -= 1
+        if error is not None:
+            self.reply(rid, error=error)
+        else:
+            self.reply(rid, self.finished)
 
     def _final_bundle_adjustment(self) -> FinishResult:
         """The results, then ``SlamPipeline.final_bundle_adjustment`` as ``slam-service run --final-ba``
