@@ -29,6 +29,7 @@ from api.schemas import Operation, Problem
 from api.service_app import ServiceState, build_service_app
 from api.settings import Settings
 from slam_service.service.files import FrameStore
+from slam_service.service.finish import request_finish
 from slam_service.service.operations import OperationRunner
 from slam_service.service.session_errors import CapacityError
 from slam_service.service.sessions import SessionManager
@@ -389,3 +390,19 @@ def test_the_routes_import_neither_gtsam_nor_opencv() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_finish_operation_is_read_here_and_cannot_be_cancelled(client: TestClient) -> None:
+    """``POST /v1/sessions/{id}:finish`` makes operations of kind finish (api.routes_finish, not mounted
+    here): made in the store, never queued, it stays pending, as one the server has not reached yet."""
+    store = state_of(client).store
+    store.create_session("mono", {"sensor": "mono"}, owner_key_id=None, session_id="s1")
+    op, _ = request_finish(store, "s1", owner=None)
+    r = client.get(f"/v1/operations/{op.id}")
+    assert r.status_code == 200, r.text
+    got = Operation.model_validate(r.json())
+    assert (got.metadata.kind, got.metadata.stage, got.metadata.session_id) == ("finish", "queued", "s1")
+    assert not got.done and got.metadata.sensor == "mono" and got.metadata.frames_total == 0
+    body = problem(client.post(f"/v1/operations/{op.id}:cancel"), 409)
+    assert body.type.endswith("/not-cancellable") and "cannot be cancelled" in body.detail
+    assert not store.get_operation(op.id, owner=None).cancel_requested
