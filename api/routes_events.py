@@ -24,6 +24,7 @@ from api.problems import ApiError, problem_content
 from api.routes_sessions import SessionId
 from api.schemas import (
     Event,
+    FinishedEvent,
     FrameErrorEvent,
     KeyframeEvent,
     LoopEvent,
@@ -35,6 +36,7 @@ from api.schemas import (
 )
 from api.state import ServiceState
 from slam_service.service.engine import Event as EngineEvent
+from slam_service.service.engine import FinishedEvent as EngineFinishedEvent
 from slam_service.service.engine import FrameErrorEvent as EngineFrameErrorEvent
 from slam_service.service.engine import KeyframeEvent as EngineKeyframeEvent
 from slam_service.service.engine import LoopEvent as EngineLoopEvent
@@ -42,6 +44,7 @@ from slam_service.service.engine import PoseEvent as EnginePoseEvent
 from slam_service.service.engine import SamplesEvent as EngineSamplesEvent
 from slam_service.service.engine import TrackingEvent as EngineTrackingEvent
 from slam_service.service.event_log import EventLog
+from slam_service.service.finish import FINISH_KIND
 from slam_service.service.store import ANY_OWNER, NotFoundError, SessionRecord
 
 log = logging.getLogger("api.routes_events")
@@ -56,6 +59,7 @@ _EVENT_MODELS: Final = (
     FrameErrorEvent,
     SamplesEvent,
     LoopEvent,
+    FinishedEvent,
     SessionEvent,
 )
 
@@ -110,8 +114,11 @@ def sse_message(ev: EngineEvent) -> str | None:
       ``reason``): an acknowledged frame the worker could not process;
     - samples -> ``SamplesEvent``: late samples (stored after a later frame was tracked) and what the
       pipeline did with them;
-    - loop -> ``LoopEvent``: a loop closed, the map corrected."""
-    model: PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent
+    - loop -> ``LoopEvent``: a loop closed, the map corrected;
+    - finished -> ``FinishedEvent``: the finish operation stored the final results."""
+    model: (
+        PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent | FinishedEvent
+    )
     if isinstance(ev, EnginePoseEvent):
         if ev.T_w_c is None:
             return None
@@ -157,6 +164,15 @@ def sse_message(ev: EngineEvent) -> str | None:
             correction_m=ev.correction_m,
             correction_deg=ev.correction_deg,
         )
+    elif isinstance(ev, EngineFinishedEvent):
+        model = FinishedEvent(
+            id=ev.id,
+            operation_id=ev.operation_id,
+            frames=ev.frames_processed,
+            keyframes=ev.keyframes,
+            bundle_adjustment=ev.bundle_adjustment,
+            note=ev.note,
+        )
     else:
         return None
     # a session that fuses no IMU sends the pose events it always did (no imu_covered member)
@@ -199,7 +215,7 @@ events_router = APIRouter()
         "the event (`x-event-data`). Without Last-Event-ID the stream starts at the oldest event the "
         "service holds; with it, after that id (410 when events after it were dropped). `: keep-alive` "
         "comments come after 15 s of silence. The stream ends after a `session` event (deleted, closed, "
-        "failed), or when the service stops (reconnect and resume). A `frame_error` names an "
+        "failed; a session being finished sends `finished` first, once its final results are stored), or when the service stops (reconnect and resume). A `frame_error` names an "
         "acknowledged frame the worker could not process (`seq`, `reason`); a `samples` event, samples stored "
         "after a later frame was tracked (`late`, of which `dropped` could not be used). A `pose` of a "
         "session that fuses the IMU says whether IMU covered its frame (`imu_covered`). Not sent: poses of frames lost "
@@ -316,5 +332,11 @@ async def ending(state: ServiceState, session_id: str, src: ResultSource, event_
     if record.state == "open":
         return None
     detail = "its worker kept dying; see the service log" if record.state == "failed" else None
+    if record.state == "closed":  # a session being finished is closed: its stream waits for `finished`
+        op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
+        if op is not None and not op.done:
+            return None
+        if op is not None and op.state == "succeeded":
+            detail = f"finished by operation {op.id}: its final results are at stage=final"
     ev = SessionEvent(id=event_id, state=record.state, detail=detail)
     return _frame(ev.id, ev.type, ev.model_dump_json())

@@ -13,13 +13,18 @@ session is a 404, as in ``routes_sessions``.
   (``engine.Estimate``), null for a lost frame or when the tracker gives none.
 - trajectory: JSON (``TrajectoryResponse``), or TUM / KITTI text (text/plain) or EuRoC csv (text/csv) as an
   attachment named as ``slam-service run`` names its files; ``covariance=true`` adds the keyframes'
-  covariances to the JSON (a 422 with a text format: it has no column for them).
+  covariances to the JSON (a 422 with a text format: it has no column for them). ``stage``: ``online`` (as
+  tracked) or ``final`` (after the final bundle adjustment of ``POST :finish``; 409 before it), by
+  default ``final`` once the session is finished, else ``online``. A finished session's stages are the
+  files its finish stored (``service.stage_files``): no worker serves them.
 - map: JSON (``MapResponse``, with limit and bbox), binary PLY (application/octet-stream) or the zipped
-  COLMAP text model (application/zip; 409 when the camera has no COLMAP form).
+  COLMAP text model (application/zip; 409 when the camera has no COLMAP form); ``stage`` as the
+  trajectory's.
 - events: Server-Sent Events, :mod:`api.routes_events` (its router is included here).
 - ground truth: TUM text (text/plain) or the same poses as JSON (``GroundTruth``, application/json); a
   422 names the TUM line or the JSON pose.
-- metrics: the whole trajectory against the ground truth; 409 while there is none.
+- metrics: the whole trajectory (``stage`` as the trajectory's) against the ground truth; 409 while there
+  is none.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from api.schemas import (
     MetricsQuery,
     MetricsResponse,
     Pose,
+    ResultStage,
     TrajectoryFormat,
     TrajectoryQuery,
     TrajectoryResponse,
@@ -56,12 +62,14 @@ from api.schemas import (
 )
 from api.state import ServiceState
 from slam_service.messages import Trajectory
-from slam_service.service import results
+from slam_service.service import results, stage_files
 from slam_service.service.durable import write_durable
 from slam_service.service.engine import (
     Estimate,
     KeyframeMap,
+    StageResults,
 )
+from slam_service.service.finish import FINISH_KIND
 from slam_service.service.keys import Principal
 from slam_service.service.results import GROUND_TRUTH_FILE, MAX_DT_S
 from slam_service.service.store import NotFoundError, SessionRecord
@@ -177,7 +185,11 @@ async def get_pose(session_id: SessionId, state: State, caller: Caller) -> Pose:
         "tum / kitti / euroc are the text `slam-service run` writes (trajectory.tum, keyframes.tum); "
         "kitti carries no time. Before the first tracked frame: no poses (the text formats' header "
         "only). `kf_id` is null: the engine gives keyframe poses without their ids. `covariance=true` "
-        "(json only) adds each keyframe pose's 6x6 covariance from the backend's window."
+        "(json only) adds each keyframe pose's 6x6 covariance from the backend's window. `stage`: online "
+        "(as tracked) or final (after the final bundle adjustment of POST /v1/sessions/{id}:finish; a 409 "
+        "of type not-finished before it); by default final once the session is finished, else online. "
+        "A finished session's final trajectory is byte for byte what `slam-service run --final-ba` writes "
+        "for the same frames."
     ),
     responses={
         200: {
@@ -194,7 +206,42 @@ async def get_trajectory(
     session_id: SessionId, query: Annotated[TrajectoryQuery, Query()], state: State, caller: Caller
 ) -> Response:
     return await trajectory_response(
-        state, session_id, caller, query.format, query.keyframes, query.covariance
+        state, session_id, caller, query.format, query.keyframes, query.covariance, query.stage
+    )
+
+
+async def stored_stage(
+    state: ServiceState, session_id: str, stage: ResultStage | None
+) -> StageResults | None:
+    """The results of ``stage`` a finished session stored (``stage_files``; None: ``final``); None for a
+    session not finished, whose online results its engine serves. ``stage=final`` before the finish is a
+    409 saying whether a finish runs; any other stage while one runs a 503 with ``Retry-After``."""
+    exports = state.frames.data_dir.exports_dir(session_id)
+    if await asyncio.to_thread(stage_files.is_finished, exports):
+        try:
+            return await asyncio.to_thread(stage_files.read_stage, exports, stage or "final")
+        except stage_files.StageFileError as e:
+            raise ApiError(500, f"session {session_id!r}: its stored results do not read: {e}") from None
+    op = await asyncio.to_thread(state.store.session_operation, session_id, FINISH_KIND)
+    if stage != "final":
+        if op is not None and not op.done:
+            # the worker holds its pipeline for the adjustment: a read would wait for it, then time out
+            raise ApiError.unavailable(
+                f"session {session_id!r} is being finished (operation {op.id!r}): its results are served "
+                "again once the final bundle adjustment is done; retry shortly",
+                retry_after_s=2,
+            )
+        return None
+    if op is not None and not op.done:
+        why = f"it is being finished: poll operation {op.id!r} (GET /v1/operations/{op.id}) until it is done"
+    elif op is not None:
+        why = f"its finish operation {op.id!r} {op.state}; POST /v1/sessions/{session_id}:finish again"
+    else:
+        why = f"POST /v1/sessions/{session_id}:finish runs the final bundle adjustment"
+    raise ApiError(
+        409,
+        f"session {session_id!r} has no final results yet: {why}",
+        type_slug="not-finished",
     )
 
 
@@ -205,17 +252,32 @@ async def trajectory_response(
     fmt: TrajectoryFormat,
     keyframes: bool,
     covariance: bool = False,
+    stage: ResultStage | None = None,
 ) -> Response:
-    """The trajectory of ``session_id`` in ``fmt``; the text formats as an attachment named as
-    ``slam-service run`` names its files. ``covariance``: JSON only (422 for a text format)."""
+    """The trajectory of ``session_id`` in ``fmt`` at ``stage`` (module docstring); the text formats as an
+    attachment named as ``slam-service run`` names its files. ``covariance``: JSON and the online stage
+    only (422 otherwise)."""
     if covariance and fmt != "json":
         msg = f"covariance=true needs format=json: {fmt} has no column for a covariance"
         raise ApiError.unprocessable(msg, [{"loc": ["query", "covariance"], "msg": msg}])
     await session(state, session_id, caller)
-    src = await settled(state, session_id)
-    traj = await call(session_id, src.trajectory, session_id, keyframes=keyframes)
+    stored = await stored_stage(state, session_id, stage)
+    if covariance and stored is not None and stage != "online":
+        msg = (
+            f"covariance=true needs stage=online: session {session_id!r} is finished, and its final "
+            "bundle adjustment computes no covariances"
+        )
+        raise ApiError.unprocessable(msg, [{"loc": ["query", "covariance"], "msg": msg}])
+    if stored is not None and not covariance:
+        traj = stored.keyframes if keyframes else stored.trajectory
+    else:
+        src = await settled(state, session_id)
+        traj = await call(session_id, src.trajectory, session_id, keyframes=keyframes)
     if fmt == "json":
-        covs = await call(session_id, src.keyframe_covariances, session_id) if covariance else None
+        covs = None
+        if covariance:
+            src = await settled(state, session_id)
+            covs = await call(session_id, src.keyframe_covariances, session_id)
         doc = results.trajectory_document(session_id, traj, keyframes, covs)
         return Response(_json(doc), media_type=JSON_MEDIA)
     base = "keyframes" if keyframes else "trajectory"
@@ -228,6 +290,12 @@ async def trajectory_response(
 # One operation per text format as well: a client generated from the OpenAPI document parses a 200 by
 # the one media type its operation declares (openapi-python-client reads the first it knows).
 Keyframes = Annotated[bool, Query(description="keyframe poses only")]
+Stage = Annotated[
+    ResultStage | None,
+    Query(
+        description="online | final (after POST :finish; 409 before); default: final once finished, else online"
+    ),
+]
 _TEXT_PROBLEMS: Final = {**problem_content(*V1_PROBLEMS, 404, 409, 503)}
 
 
@@ -252,9 +320,13 @@ _TRAJECTORY_TEXT: Final[dict[results.TextFormat, tuple[str, str]]] = {
 
 def _add_trajectory_text_route(fmt: results.TextFormat, summary: str, what: str) -> None:
     async def endpoint(
-        session_id: SessionId, state: State, caller: Caller, keyframes: Keyframes = False
+        session_id: SessionId,
+        state: State,
+        caller: Caller,
+        keyframes: Keyframes = False,
+        stage: Stage = None,
     ) -> Response:
-        return await trajectory_response(state, session_id, caller, fmt, keyframes)
+        return await trajectory_response(state, session_id, caller, fmt, keyframes, stage=stage)
 
     results_router.add_api_route(
         f"/sessions/{{session_id}}/trajectory/{fmt}",
@@ -279,7 +351,8 @@ for _fmt, (_summary, _what) in _TRAJECTORY_TEXT.items():
     description=(
         "Colours for RGB-D sessions only. colmap: cameras.txt (the camera the pipeline measures in: the "
         "rectified left camera for stereo), images.txt (the keyframes, with their 2-D observations), "
-        "points3D.txt (with tracks) (+ rigs.txt, frames.txt) at the zip's root."
+        "points3D.txt (with tracks) (+ rigs.txt, frames.txt) at the zip's root. `stage`: online | final "
+        "(after POST /v1/sessions/{id}:finish; a 409 before it), by default final once finished."
     ),
     responses={
         200: {
@@ -301,12 +374,18 @@ async def get_map(
 async def map_response(state: ServiceState, session_id: str, caller: Principal, query: MapQuery) -> Response:
     """The map of ``session_id`` as ``query`` asks; PLY and COLMAP as attachments."""
     record = await session(state, session_id, caller)
-    src = await settled(state, session_id)
+    stored = await stored_stage(state, session_id, query.stage)
     if query.format == "colmap":  # the landmarks with their observations, read in one query
-        kmap = await call(session_id, src.keyframe_map, session_id)
+        if stored is not None:
+            kmap = stored.map
+        else:
+            kmap = await call(session_id, (await settled(state, session_id)).keyframe_map, session_id)
         data = await asyncio.to_thread(colmap_zip, record, kmap)
         return Response(data, media_type=ZIP_MEDIA, headers=_attachment("colmap.zip"))
-    points = await call(session_id, src.landmarks, session_id)
+    if stored is not None:
+        points = stored.points
+    else:
+        points = await call(session_id, (await settled(state, session_id)).landmarks, session_id)
     if query.format == "json":
         doc = await asyncio.to_thread(
             results.map_document, session_id, points, record.sensor, query.box, query.effective_limit
@@ -332,8 +411,8 @@ _MAP_FILES: Final[dict[Literal["ply", "colmap"], tuple[str, str, str]]] = {
 
 
 def _add_map_file_route(fmt: Literal["ply", "colmap"], media: str, summary: str, what: str) -> None:
-    async def endpoint(session_id: SessionId, state: State, caller: Caller) -> Response:
-        return await map_response(state, session_id, caller, MapQuery(format=fmt))
+    async def endpoint(session_id: SessionId, state: State, caller: Caller, stage: Stage = None) -> Response:
+        return await map_response(state, session_id, caller, MapQuery(format=fmt, stage=stage))
 
     results_router.add_api_route(
         f"/sessions/{{session_id}}/map/{fmt}",
@@ -457,7 +536,9 @@ async def store_ground_truth(
         "`eval.evaluate` of every tracked frame against the ground truth (poses paired by time within "
         f"{MAX_DT_S} s). align=auto: sim3 for mono sensors, else se3. 409 (type "
         "tag:slam-service,2026:problems/no-ground-truth) while no ground truth was PUT, or when nothing "
-        "can be evaluated yet."
+        "can be evaluated yet. `stage`: the trajectory evaluated, online | final (after "
+        "POST /v1/sessions/{id}:finish; a 409 of type not-finished before it), by default final once "
+        "finished."
     ),
     responses=problem_responses(409),
 )
@@ -480,8 +561,12 @@ async def get_metrics(
             f"/v1/sessions/{session_id}/ground-truth first",
             type_slug="no-ground-truth",
         )
-    src = await settled(state, session_id)
-    est = await call(session_id, src.trajectory, session_id)
+    stored = await stored_stage(state, session_id, query.stage)
+    if stored is not None:
+        est = stored.trajectory
+    else:
+        src = await settled(state, session_id)
+        est = await call(session_id, src.trajectory, session_id)
     align = results.alignment(record.sensor, query.align)
 
     def compute() -> MetricsResponse:

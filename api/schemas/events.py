@@ -95,15 +95,34 @@ class LoopEvent(_Event):
     correction_deg: float = Field(ge=0, description="how far it turned [deg]")
 
 
+class FinishedEvent(_Event):
+    """The session was finished (POST :finish): its final trajectory is stored (``trajectory?stage=final``)
+    and it takes no more frames; a ``session`` event (closed) follows and ends the stream."""
+
+    type: Literal["finished"] = Field("finished", description="event type (also the SSE `event:` line)")
+    operation_id: str = Field(description="the finish operation (GET /v1/operations/{id})")
+    frames: int = Field(ge=0, description="frames the session's pipeline processed")
+    keyframes: int = Field(ge=0, description="the session's keyframes")
+    bundle_adjustment: bool = Field(description="whether the final bundle adjustment ran")
+    note: str | None = Field(None, description="why it did not (fewer than 2 keyframes)")
+
+
 class SessionEvent(_Event):
     """A change of the session's state; the stream ends after closed / failed."""
 
     type: Literal["session"] = Field("session", description="event type (also the SSE `event:` line)")
     state: SessionState = Field(description="the new session state")
-    detail: str | None = Field(None, description="why a session failed")
+    detail: str | None = Field(None, description="why a session failed, or the operation that finished it")
 
 
 Event = Annotated[
-    PoseEvent | KeyframeEvent | TrackingEvent | FrameErrorEvent | SamplesEvent | LoopEvent | SessionEvent,
+    PoseEvent
+    | KeyframeEvent
+    | TrackingEvent
+    | FrameErrorEvent
+    | SamplesEvent
+    | LoopEvent
+    | FinishedEvent
+    | SessionEvent,
     Field(discriminator="type"),
 ]
