@@ -6,7 +6,8 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from api.routes_finish import finish_router
+from api.routes_maps import maps_router
 from api.routes_results import results_router
 from api.routes_uploads import uploads_router
 
-SERVICE_ROUTERS: tuple[APIRouter, ...] = (results_router, uploads_router, finish_router)
+SERVICE_ROUTERS: tuple[APIRouter, ...] = (results_router, uploads_router, finish_router, maps_router)

@@ -7,6 +7,9 @@ created ``open`` with its validated setup stored with defaults resolved; 201 car
 setup's ``config`` is validated here against the pipeline's configuration tree
 (``slam_service.config.PipelineConfig``, as the worker reads it), so a bad one is a 422 naming the field,
 not a failure when the session opens; the body is read by ``api.json_body`` (a repeated key is a 422).
+A session from a map (``map_id``, ``mode``) is checked against the map's setup here too
+(``service.maps.map_mismatch``: a 422 on ``body.map_id`` naming what differs; another key's or an unknown
+map a 404), and gets its copy of the map file before its row exists (``service.maps``).
 
 The router is module-level; the routes take the app's state and the caller as dependencies
 (``api.dependencies``).
@@ -15,7 +18,8 @@ The router is module-level; the routes take the app's state and the caller as de
 from __future__ import annotations
 
 import asyncio
-from typing import Annotated, Final
+import uuid
+from typing import Annotated, Any, Final
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from pydantic import ValidationError
@@ -34,7 +38,11 @@ from api.schemas import (
     utc_from_ns,
 )
 from api.schemas.sessions import STORED_SETUP
+from api.state import ServiceState
 from slam_service.config import PipelineConfig
+from slam_service.service import maps
+from slam_service.service.engine_errors import EngineError
+from slam_service.service.session_setup import SessionSetup
 from slam_service.service.store import SessionRecord, Store
 
 SessionId = Annotated[str, Path(pattern=ID_PATTERN, description="session id (from POST /v1/sessions)")]
@@ -90,6 +98,21 @@ def check_config(body: SessionCreate) -> None:
         raise ApiError.from_validation_error(e, ("body", "config")) from None
 
 
+def start_map(state: ServiceState, body: SessionCreate, setup: dict[str, Any], owner: str | None) -> bytes:
+    """The bytes of the map the new session starts from, once it fits the session's setup: 404 for a map
+    the caller does not own, 422 on ``body.map_id`` naming what differs."""
+    assert body.map_id is not None
+    slam_map, data = maps.load_start_map(state.frames, body.map_id, owner=owner)
+    try:
+        why = maps.map_mismatch(slam_map, SessionSetup.from_document(setup), body.config)
+    except EngineError as e:
+        why = str(e)
+    if why is not None:
+        detail = f"map_id: map {body.map_id!r} does not fit the session: {why}"
+        raise ApiError.unprocessable(detail, [{"loc": ["body", "map_id"], "msg": detail}])
+    return data
+
+
 def require_json(request: Request) -> None:
     """415 unless the body is JSON (``application/json`` or ``application/*+json``)."""
     value = request.headers.get("content-type")
@@ -121,9 +144,18 @@ async def create_session(body: SessionCreate, response: Response, state: State, 
     check_pixel_limit(body, state.settings.max_image_pixels)
     check_config(body)
     setup = body.model_dump(mode="json")
-    record = await asyncio.to_thread(
-        state.store.create_session, body.sensor, setup, owner_key_id=caller.owner_key_id
-    )
+
+    def create() -> SessionRecord:
+        if body.map_id is None:
+            return state.store.create_session(body.sensor, setup, owner_key_id=caller.owner_key_id)
+        data = start_map(state, body, setup, caller.owner_key_id)
+        sid = uuid.uuid4().hex
+        maps.store_start_map(state.frames, sid, data)  # a crash before the row: recovery removes it
+        return state.store.create_session(
+            body.sensor, setup, owner_key_id=caller.owner_key_id, session_id=sid
+        )
+
+    record = await asyncio.to_thread(create)
     await asyncio.to_thread(state.session_created, record)
     response.headers["Location"] = session_location(record.id)
     return session_resource(record, 0)

@@ -74,6 +74,7 @@ from api.schemas.health import (
     Health,
     Readiness,
 )
+from api.schemas.maps import MapInfo, MapList, MapListQuery
 from api.schemas.metrics import (
     DriftResult,
     ErrorStats,
@@ -183,6 +184,9 @@ __all__ = [
     "KeyframeEvent",
     "LoopEvent",
     "MapFormat",
+    "MapInfo",
+    "MapList",
+    "MapListQuery",
     "MapPoint",
     "MapQuery",
     "MapResponse",

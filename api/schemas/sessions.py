@@ -23,7 +23,7 @@ from api.schemas.common import (
 )
 from slam_service.geometry.camera import CameraModel, Equidistant, RadTan
 from slam_service.messages import SensorKind
-from slam_service.service.session_setup import distortion_fault
+from slam_service.service.session_setup import MapMode, distortion_fault
 
 STORED_SETUP: Final = "stored_setup"
 """Validation context key: ``{STORED_SETUP: True}`` re-reads a setup the store holds (validated when it was
@@ -194,6 +194,25 @@ class SessionCreate(RequestModel):
         description="pipeline configuration overrides (the slam_service.config tree, as in config.yaml); "
         "validated at creation: a 422 names each invalid field",
     )
+    map_id: Id | None = Field(
+        None,
+        description="start from this map (GET /v1/maps): the session's pipeline takes it before its first "
+        "frame and tracks in its frame; its sensor, cameras, depth and features must be the session's "
+        "(a 422 names what differs), an unknown map a 404",
+    )
+    mode: MapMode | None = Field(
+        None,
+        description="with map_id: localize (track in the map, add nothing to it) or extend (new keyframes "
+        "and landmarks join it); default extend",
+    )
+
+    @model_validator(mode="after")
+    def _map(self) -> SessionCreate:
+        if self.mode is not None and self.map_id is None:
+            raise SchemaError("'mode' is only for a session that starts from a map: give 'map_id' too")
+        if self.map_id is not None and self.mode is None:
+            self.mode = "extend"
+        return self
 
     @model_validator(mode="after")
     def _setup(self) -> SessionCreate:

@@ -8,6 +8,8 @@ Layout under ``DATA_DIR``::
     sessions/<id>/snapshots/<upto_seq>-<token>.snap   engine snapshots (unique names: never overwritten)
     sessions/<id>/logs/                      worker process logs (text); sample logs are rows in the store
     sessions/<id>/exports/                   trajectories, maps, metrics written for download
+    sessions/<id>/start.map                  the map a session starts from (a copy of the map file of
+                                             POST /v1/sessions' ``map_id``, so a replay has it still)
 
 Imports neither gtsam nor OpenCV (the API process imports it).
 """
@@ -57,6 +59,10 @@ class DataDir:
 
     def exports_dir(self, session_id: str) -> Path:
         return self.session_dir(session_id) / "exports"
+
+    def start_map_path(self, session_id: str) -> Path:
+        """The map file the session's pipeline takes before its first frame (``map_id``)."""
+        return self.session_dir(session_id) / "start.map"
 
     def relative(self, path: Path) -> str:
         """``path`` relative to the root, as stored in the database (the data directory may move)."""

@@ -216,7 +216,9 @@ class FinishResult:
     ``slam-service run --final-ba`` runs it). ``bundle_adjustment`` is the report ``run --final-ba`` writes
     to report.json's ``final_ba`` (method, costs, RMS, iterations, time, status); None when none ran, and
     ``note`` says why (fewer than 2 keyframes): ``final`` is then ``online``, as the offline run writes
-    it."""
+    it. ``map_file`` is the final map as a map file's bytes (``io/map_file.py``, what ``run --final-ba
+    --map-out`` saves), None when the pipeline has no loop closer (mono, odometry, GPS, ``loop.enabled``
+    false): a map without its place index could not be relocalised in."""
 
     online: StageResults
     final: StageResults
@@ -224,6 +226,7 @@ class FinishResult:
     keyframes: int
     bundle_adjustment: dict[str, Any] | None
     note: str | None = None
+    map_file: bytes | None = None
 
 
 @dataclass(frozen=True)

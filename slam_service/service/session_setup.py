@@ -210,6 +210,9 @@ def distortion_fault(camera: CameraModel) -> DistortionFault | None:
 
 SampleStreamName = Literal["imu", "odometry", "gps"]
 
+MapMode = Literal["localize", "extend"]
+"""How a session takes the map it starts from: only localise in it, or extend it with new keyframes."""
+
 SAMPLE_STREAMS: Final[tuple[SampleStreamName, ...]] = ("imu", "odometry", "gps")
 
 FUSED_IMU_SENSORS: Final[frozenset[str]] = frozenset({"mono-inertial", "stereo-inertial", "rgbd-inertial"})
@@ -331,6 +334,10 @@ class SessionSetup:
     imu: ImuSetup | None = None  # None: the configuration's ImuConfig noise (the API requires it)
     odometry: bool = False  # fuse wheel odometry (setup.aiding.odometry)
     gps: bool = False  # fuse GPS fixes (setup.aiding.gps)
+    # the map the session starts from (setup.map_id; its copy is DataDir.start_map_path) and whether it
+    # only localises in it (setup.mode: localize) or extends it (extend)
+    map_id: str | None = None
+    map_mode: MapMode | None = None
 
     def __post_init__(self) -> None:
         if self.sensor not in get_args(SensorKind):
@@ -345,10 +352,21 @@ class SessionSetup:
             raise EngineError(f"depth scale must be a positive number, got {self.depth_scale!r}")
         if self.imu is not None and not self.sensor.endswith("-inertial"):
             raise EngineError(f"setup.imu is only for the inertial sensors, not {self.sensor!r}")
+        if (self.map_id is None) != (self.map_mode is None):
+            raise EngineError("setup.mode goes with setup.map_id: both or neither")
+        if self.map_mode is not None and self.map_mode not in get_args(MapMode):
+            raise EngineError(
+                f"setup.mode must be one of {', '.join(get_args(MapMode))}, got {self.map_mode!r}"
+            )
 
     @property
     def pipeline_mode(self) -> Literal["mono", "stereo", "rgbd"]:
         return _visual_mode(self.sensor)
+
+    @property
+    def localize_only(self) -> bool:
+        """Whether the pipeline only localises in its start map (``map_import.take_map``)."""
+        return self.map_mode == "localize"
 
     @property
     def inertial(self) -> bool:
@@ -384,6 +402,12 @@ class SessionSetup:
         for k, v in flags.items():
             if not isinstance(v, bool):
                 raise EngineError(f"setup.aiding.{k} must be true or false, got {v!r}")
+        map_id = doc.get("map_id")
+        if map_id is not None and not isinstance(map_id, str):
+            raise EngineError(f"setup.map_id must be a string, got {map_id!r}")
+        map_mode = doc.get("mode")
+        if map_id is not None and map_mode is None:
+            map_mode = "extend"  # the API's default
         return cls(
             sensor=sensor,
             cameras=tuple(c for c, _ in parsed),
@@ -394,6 +418,8 @@ class SessionSetup:
             imu=None if imu is None else ImuSetup.from_document(imu),
             odometry=flags["odometry"],
             gps=flags["gps"],
+            map_id=map_id,
+            map_mode=map_mode,
         )
 
     def to_document(self) -> dict[str, Any]:
@@ -408,4 +434,7 @@ class SessionSetup:
             doc["imu"] = self.imu.to_document()
         if self.odometry or self.gps:
             doc["aiding"] = {"odometry": self.odometry, "gps": self.gps}
+        if self.map_id is not None:
+            doc["map_id"] = self.map_id
+            doc["mode"] = self.map_mode
         return doc

@@ -6,7 +6,10 @@ moves its map; the results before it (``online``) and after it (``final``) are s
 session's ``exports/`` directory, as ``online.npz`` and ``final.npz``: the exact float64 poses, points and
 observations of ``engine.StageResults`` (a text format would round them; the map's camera is its session
 JSON, ``session_setup.camera_to_document``), each written with ``durable.write_durable`` (fsynced,
-atomic). ``final.npz`` is written last, so a session whose final stage reads is finished. The
+atomic). A pipeline with a loop closer (stereo, RGB-D) also gives its final map as a map file
+(``io/map_file.py``, the bytes ``slam-service run --final-ba --map-out`` saves), stored as ``final.map``
+before ``final.npz``: the map ``GET /v1/maps/{id}`` serves (``service/maps.py``). ``final.npz`` is
+written last, so a session whose final stage reads is finished. The
 trajectory routes turn them into JSON or TUM / KITTI / EuRoC text with the same writers as the live
 results (``results.py``), so the final TUM text is byte for byte ``slam-service run --final-ba``'s; the
 map routes make JSON, PLY and the COLMAP model of it the same way.
@@ -81,9 +84,17 @@ def _encode(results: StageResults) -> bytes:
     return buf.getvalue()
 
 
+def map_path(exports_dir: Path) -> Path:
+    """The session's final map file (module docstring)."""
+    return exports_dir / "final.map"
+
+
 def write_stages(exports_dir: Path, result: FinishResult) -> None:
-    """Store both stages of a finish (``final.npz`` last: its presence says the session is finished)."""
+    """Store both stages of a finish and its map file (``final.npz`` last: its presence says the session
+    is finished, so a finished session's map is there when it has one)."""
     write_durable(stage_path(exports_dir, "online"), _encode(result.online))
+    if result.map_file is not None:
+        write_durable(map_path(exports_dir), result.map_file)
     write_durable(stage_path(exports_dir, "final"), _encode(result.final))
 
 

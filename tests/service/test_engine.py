@@ -134,7 +134,7 @@ def test_importing_the_service_does_not_import_gtsam() -> None:
         "import slam_service.service.upload_input, slam_service.service.upload_job\n"
         "import slam_service.service.upload_staging, slam_service.service.session_errors\n"
         "import slam_service.service.event_log, slam_service.service.handover\n"
-        "import slam_service.service.data_dir, slam_service.service.durable\n"
+        "import slam_service.service.data_dir, slam_service.service.durable, slam_service.service.maps\n"
         "print(sorted(m for m in ('gtsam', 'cv2', 'slam_service.pipeline.slam') if m in sys.modules))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -308,3 +308,23 @@ def test_aiding_in_the_setup_document() -> None:
     assert "aiding" not in SessionSetup.from_document(doc).to_document()
     with pytest.raises(EngineError, match=r"setup\.aiding\.gps must be true or false, got 'yes'"):
         SessionSetup.from_document({**doc, "aiding": {"gps": "yes"}})
+
+
+def test_a_start_map_in_the_setup_document() -> None:
+    """``map_id`` with ``mode`` (extend by default) survive the round trip; a mode needs its map."""
+    doc = _stereo_doc()
+    plain = SessionSetup.from_document(doc)
+    assert (plain.map_id, plain.map_mode, plain.localize_only) == (None, None, False)
+    assert "map_id" not in plain.to_document() and "mode" not in plain.to_document()
+    extend = SessionSetup.from_document({**doc, "map_id": "m1"})
+    assert (extend.map_id, extend.map_mode, extend.localize_only) == ("m1", "extend", False)
+    localize = SessionSetup.from_document({**doc, "map_id": "m1", "mode": "localize"})
+    again = SessionSetup.from_document(localize.to_document())
+    assert localize.localize_only and again.to_document() == localize.to_document()
+    assert (again.map_id, again.map_mode) == ("m1", "localize")
+    with pytest.raises(EngineError, match=r"setup\.mode goes with setup\.map_id"):
+        SessionSetup.from_document({**doc, "mode": "localize"})
+    with pytest.raises(EngineError, match=r"setup\.mode must be one of localize, extend, got 'later'"):
+        SessionSetup.from_document({**doc, "map_id": "m1", "mode": "later"})
+    with pytest.raises(EngineError, match=r"setup\.map_id must be a string"):
+        SessionSetup.from_document({**doc, "map_id": 7})

@@ -15,6 +15,7 @@ from slam_service.service.engine import FinishResult, KeyframeMap, MapPoints, St
 from slam_service.service.stage_files import (
     StageFileError,
     is_finished,
+    map_path,
     read_stage,
     stage_path,
     write_stages,
@@ -69,6 +70,16 @@ def test_both_stages_read_back_bit_for_bit(tmp_path: Path) -> None:
         ):
             assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
         assert got.map.camera == want.map.camera
+
+
+def test_the_map_file_is_stored_when_the_finish_gives_one(tmp_path: Path) -> None:
+    """A pipeline with a loop closer gives its map file's bytes: stored as they are; none without."""
+    without, with_map = tmp_path / "a", tmp_path / "b"
+    write_stages(without, FinishResult(_stage(1, 3), _stage(1, 3), 3, 0, None, "no keyframes"))
+    assert is_finished(without) and not map_path(without).exists()
+    data = bytes(range(256)) * 3
+    write_stages(with_map, FinishResult(_stage(1, 3), _stage(2, 3), 3, 2, {"method": "lm"}, map_file=data))
+    assert is_finished(with_map) and map_path(with_map).read_bytes() == data
 
 
 def test_a_damaged_stage_file_names_itself(tmp_path: Path) -> None:

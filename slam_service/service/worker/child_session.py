@@ -368,7 +368,7 @@ class ChildSession:
                 f"{'' if keyframes == 1 else 's'}, and it needs at least 2"
             )
             log.info("%s", note)
-            return FinishResult(online, online, frames, keyframes, None, note)
+            return FinishResult(online, online, frames, keyframes, None, note, self._map_file())
         log.info("final bundle adjustment of %d keyframes: started", keyframes)
         r = p.final_bundle_adjustment()
         log.info(
@@ -388,7 +388,20 @@ class ChildSession:
             "time_s": r.time_s,
             "status": r.status,
         }
-        return FinishResult(online, self._stage_results(), frames, keyframes, report)
+        return FinishResult(
+            online, self._stage_results(), frames, keyframes, report, map_file=self._map_file()
+        )
+
+    def _map_file(self) -> bytes | None:
+        """The map file of the pipeline now, as ``slam-service run --map-out`` saves it after the run; None
+        without a loop closer (a map with no bags of words could not be relocalised in, so none is kept)."""
+        from slam_service.io.map_file import map_bytes
+        from slam_service.pipeline.map_export import map_from_pipeline
+
+        lc = self.pipeline.loop_closer
+        if lc is None:
+            return None
+        return map_bytes(map_from_pipeline(self.pipeline, lc.index, lc.vocabulary))
 
     def _stage_results(self) -> StageResults:
         """Copies of the trajectory, keyframes and map (called with the pipeline lock held)."""

@@ -15,7 +15,7 @@ import sys
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 from slam_service.service.engine import (
     CloseRequest,
@@ -30,6 +30,9 @@ from slam_service.service.engine import (
 )
 from slam_service.service.worker.child_session import ChildSession
 from slam_service.service.worker.priority import lower_priority, own_session
+
+if TYPE_CHECKING:  # imported inside the worker process only (open_session)
+    from slam_service.pipeline.slam import SlamPipeline
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +89,27 @@ def open_session(conn: Connection, request: OpenRequest) -> ChildSession:
         )
     except PipelineError as e:
         raise EngineError(f"session {request.session_id!r}: {e}") from None
+    if setup.map_id is not None:
+        _take_start_map(pipeline, request)
     return ChildSession(conn, request, pipeline)
+
+
+def _take_start_map(pipeline: SlamPipeline, request: OpenRequest) -> None:
+    """Load the session's start map (``setup.map_id``; its copy in the session's folder) into the new
+    pipeline before any frame, at every open: a replay after a restart starts from the same map."""
+    from slam_service.io.map_file import MapFileError, load_map
+    from slam_service.pipeline.map_import import take_map
+    from slam_service.pipeline.slam import PipelineError
+    from slam_service.service.data_dir import DataDir
+
+    sid, map_id = request.session_id, request.setup.map_id
+    where = f"map {map_id!r}"
+    try:
+        slam_map = load_map(DataDir(request.data_dir).start_map_path(sid))
+        take_map(pipeline, slam_map, request.setup.localize_only, where)
+    except (MapFileError, PipelineError) as e:
+        raise EngineError(f"session {sid!r}: the start map does not fit: {e}") from None
+    log.info("session %s: %s taken (%s)", sid, where, request.setup.map_mode)
 
 
 def _log_to(log_path: str | None) -> None:
