@@ -19,7 +19,7 @@ from api.problems import problem_responses
 from api.schemas import ID_PATTERN, MapInfo, MapList, MapListQuery, utc_from_ns
 from slam_service.service import maps
 
-MAP_MEDIA: Final = "application/vnd.slam-service.map+zip"  # a zip of .npy arrays and a JSON header
+MAP_MEDIA: Final = "application/octet-stream"  # a zip of .npy arrays and a JSON header (io/map_file.py)
 
 MapId = Annotated[str, Path(pattern=ID_PATTERN, description="map id (its session's id)")]
 

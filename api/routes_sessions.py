@@ -41,7 +41,8 @@ from api.schemas.sessions import STORED_SETUP
 from api.state import ServiceState
 from slam_service.config import PipelineConfig
 from slam_service.service import maps
-from slam_service.service.engine_errors import EngineError
+from slam_service.service.engine_errors import START_MAP_REFUSED, EngineError
+from slam_service.service.session_errors import SessionError
 from slam_service.service.session_setup import SessionSetup
 from slam_service.service.store import SessionRecord, Store
 
@@ -156,7 +157,14 @@ async def create_session(body: SessionCreate, response: Response, state: State, 
         )
 
     record = await asyncio.to_thread(create)
-    await asyncio.to_thread(state.session_created, record)
+    try:
+        await asyncio.to_thread(state.session_created, record)  # the session is deleted if it is refused
+    except SessionError as e:
+        if body.map_id is None or START_MAP_REFUSED not in str(e):
+            raise
+        # what only the worker checks (the vocabulary of the map's bags of words, the file's content)
+        detail = f"map_id: map {body.map_id!r} does not fit the session: {e}"
+        raise ApiError.unprocessable(detail, [{"loc": ["body", "map_id"], "msg": detail}]) from None
     response.headers["Location"] = session_location(record.id)
     return session_resource(record, 0)
 

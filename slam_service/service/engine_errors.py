@@ -13,3 +13,8 @@ class EngineTimeout(EngineError):
 
 class WorkerDied(EngineError):
     """The engine's worker is gone (killed, crashed or closed); its session is restorable."""
+
+
+START_MAP_REFUSED = "the start map does not fit"
+"""What a worker's open error says when the session's start map (``setup.map_id``) cannot be taken: the
+session can never run, so the manager marks it failed (``sessions.SessionManager``)."""

@@ -61,6 +61,7 @@ from slam_service.service.engine import (
     SessionSetup,
     WorkerDied,
 )
+from slam_service.service.engine_errors import START_MAP_REFUSED
 from slam_service.service.event_log import EventLog
 from slam_service.service.files import FrameStore, PutResult
 from slam_service.service.handover import FrameHandOver
@@ -354,6 +355,9 @@ class SessionManager:
                 info = engine.open(session_id, setup, config, on_event=sink)
             except EngineError as e:
                 engine.close()
+                if setup.map_id is not None and START_MAP_REFUSED in str(e):  # it can never run
+                    self.store.set_session_state(session_id, "failed", owner=ANY_OWNER)
+                    raise SessionFailedError(f"session {session_id!r} failed: {e}") from e
                 raise SessionError(f"session {session_id!r} cannot open: {e}") from e
         live = _Live(session_id, engine, info, self.clock(), upto if upto >= 0 else None, upto)
         try:

@@ -65,6 +65,7 @@ OPERATIONS = {
         "get_events",
     ),
     "uploads": ("create_upload", "get_operation", "cancel_operation"),
+    "maps": ("list_maps", "get_saved_map", "download_map"),
     "health": ("healthz", "readyz", "prometheus_metrics"),
 }
 

@@ -8,12 +8,16 @@ worker processes, httpx and the client, on the bundled RGB-D sample (``data/samp
   map's frame (the first session's poses at the same timestamps) and adds no keyframe; evicted, its worker
   replays from the map again to the same trajectory;
 - bad input: ``mode`` without ``map_id`` 422, an unknown or another key's ``map_id`` 404, a map that does
-  not fit the setup (cameras, sensor, loop closing off) 422 on ``body.map_id`` naming what differs.
+  not fit the setup (cameras, sensor, loop closing off) 422 on ``body.map_id`` naming what differs; a
+  start map the worker cannot take fails the session with the reason.
 """
 
 from __future__ import annotations
 
 import copy
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,7 +141,7 @@ def test_a_finished_rgbd_session_is_a_map_with_the_offline_map_file(
         assert info["landmarks"] == sample.report["map_file"]["landmarks"] > 0
         assert info["size_bytes"] == len(sample.map_file)
         r = http.get(f"/v1/maps/{mapped}/file")
-        assert r.status_code == 200 and r.headers["content-type"] == "application/vnd.slam-service.map+zip"
+        assert r.status_code == 200 and r.headers["content-type"] == "application/octet-stream"
         assert r.content == sample.map_file  # run --final-ba --map-out's bytes
         assert http.get("/v1/maps", params={"limit": 0}).status_code == 422
         unknown = http.get("/v1/maps/nosuchmap")
@@ -201,7 +205,9 @@ def test_a_session_from_the_map_localises_in_its_frame(service: Service, sample:
         assert r.json()["setup"]["mode"] == "extend"
 
 
-def test_bad_map_requests_are_clear_4xx(service: Service, sample: Sample, mapped: str) -> None:
+def test_bad_map_requests_are_clear_4xx(
+    service: Service, sample: Sample, mapped: str, tmp_path: Path
+) -> None:
     with _http(service, service.mine) as http:
         before = len(http.get("/v1/sessions").json()["sessions"])
         r = http.post("/v1/sessions", json={**sample.setup, "mode": "localize"})
@@ -223,6 +229,46 @@ def test_bad_map_requests_are_clear_4xx(service: Service, sample: Sample, mapped
         r = http.post("/v1/sessions", json=off)
         assert r.status_code == 422 and "loop.enabled" in r.json()["detail"], r.text
         assert len(http.get("/v1/sessions").json()["sessions"]) == before  # nothing made by the refusals
+        # what only the worker checks: the vocabulary of the map's bags of words (422, nothing created)
+        vocab = tmp_path / "other.vocab"
+        built = subprocess.run(
+            [sys.executable, "-m", "slam_service.cli", "vocabulary", "build", "--out", str(vocab), "--k", "4",
+             "--depth", "2", str(SAMPLE)],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert built.returncode == 0, built.stderr
+        other_vocab = {**sample.setup, "map_id": mapped, "config": {"loop": {"vocabulary": str(vocab)}}}
+        r = http.post("/v1/sessions", json=other_vocab)
+        assert r.status_code == 422 and "vocabulary" in r.json()["detail"], r.text
+        assert r.json()["errors"][0]["loc"] == ["body", "map_id"]
+        assert len(http.get("/v1/sessions").json()["sessions"]) == before
+        # a start map its worker cannot take at a later open (here its copy damaged on disk, the worker
+        # evicted): the session is failed (the reason is in its worker's log)
+        r = http.post("/v1/sessions", json={**sample.setup, "map_id": mapped})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        manager = manager_of(service.server)
+        manager.frames.data_dir.start_map_path(sid).write_bytes(b"not a map")
+        assert manager.evict(sid)
+        t, rgb, depth = sample.frames[0]
+        r = http.put(
+            f"/v1/sessions/{sid}/frames/0",
+            files={"image": ("c.jpg", rgb, "image/jpeg"), "depth": ("d.png", depth, "image/png")},
+            data={"timestamp": _seconds(t)},
+        )
+        assert r.status_code == 202, r.text  # stored durably; its hand-over to the worker opens the session
+        deadline = time.monotonic() + 120
+        while http.get(f"/v1/sessions/{sid}").json()["state"] != "failed":
+            assert time.monotonic() < deadline, "the session was not failed"
+            time.sleep(0.2)
+        later = http.put(
+            f"/v1/sessions/{sid}/frames/1",
+            files={"image": ("c.jpg", rgb, "image/jpeg"), "depth": ("d.png", depth, "image/png")},
+            data={"timestamp": _seconds(t + 1)},
+        )
+        assert later.status_code == 409 and "failed" in later.json()["detail"], later.text
+        pose = http.get(f"/v1/sessions/{sid}/pose")
+        assert pose.status_code == 409 and pose.json()["type"].endswith("session-failed"), pose.text
     with _http(service, service.theirs) as other:
         r = other.post("/v1/sessions", json={**sample.setup, "map_id": mapped})
         assert r.status_code == 404 and mapped in r.json()["detail"]

@@ -28,6 +28,7 @@ from slam_service.service.engine import (
     Reply,
     WaitRequest,
 )
+from slam_service.service.engine_errors import START_MAP_REFUSED
 from slam_service.service.worker.child_session import ChildSession
 from slam_service.service.worker.priority import lower_priority, own_session
 
@@ -108,7 +109,7 @@ def _take_start_map(pipeline: SlamPipeline, request: OpenRequest) -> None:
         slam_map = load_map(DataDir(request.data_dir).start_map_path(sid))
         take_map(pipeline, slam_map, request.setup.localize_only, where)
     except (MapFileError, PipelineError) as e:
-        raise EngineError(f"session {sid!r}: the start map does not fit: {e}") from None
+        raise EngineError(f"session {sid!r}: {START_MAP_REFUSED}: {e}") from None
     log.info("session %s: %s taken (%s)", sid, where, request.setup.map_mode)
 
 
