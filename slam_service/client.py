@@ -44,6 +44,8 @@ from api.schemas import (
     Health,
     ImuBatch,
     ImuSample,
+    MapInfo,
+    MapList,
     MapResponse,
     MetricsResponse,
     OdometryBatch,
@@ -346,6 +348,19 @@ class SlamClient:
     def map_bytes(self, session_id: str, *, format: Literal["ply", "colmap"] = "ply") -> bytes:
         """The map as binary PLY, or a zip of the COLMAP text model."""
         return self.request("GET", f"/v1/sessions/{session_id}/map", params={"format": format}).content
+
+    # --- maps (GET /v1/maps) ---------------------------------------------------------------------------
+
+    def list_maps(self, *, limit: int = 100) -> list[MapInfo]:
+        """The maps of the caller's finished stereo and RGB-D sessions (a map's id is its session's)."""
+        return self._json("GET", "/v1/maps", MapList, params={"limit": limit}).maps
+
+    def get_map(self, map_id: str) -> MapInfo:
+        return self._json("GET", f"/v1/maps/{map_id}", MapInfo)
+
+    def map_file(self, map_id: str) -> bytes:
+        """The map file's bytes (``io/map_file.py``; ``slam-service map info`` reads it)."""
+        return self.request("GET", f"/v1/maps/{map_id}/file").content
 
     def download(
         self, path: str, dest: str | os.PathLike[str], *, params: Mapping[str, Any] | None = None

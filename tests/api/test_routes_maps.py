@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 
 from slam_service.client import SlamClient
+from slam_service.io.map_file import map_from_bytes
 from slam_service.io.sequence import open_sequence
 from slam_service.io.trajectory_io import parse_tum
 from slam_service.pipeline.run import run_sequence
@@ -146,6 +147,12 @@ def test_a_finished_rgbd_session_is_a_map_with_the_offline_map_file(
         assert http.get("/v1/maps", params={"limit": 0}).status_code == 422
         unknown = http.get("/v1/maps/nosuchmap")
         assert unknown.status_code == 404 and "nosuchmap" in unknown.json()["detail"]
+    with SlamClient(service.server.url, timeout=120.0, api_key=service.mine) as client:
+        assert [m.id for m in client.list_maps()] == [mapped]
+        assert client.get_map(mapped).model_dump(mode="json") == info
+        data = client.map_file(mapped)
+        assert data == sample.map_file
+        assert len(map_from_bytes(data).kf_ids) == info["keyframes"]
     with _http(service, service.theirs) as other:
         assert other.get("/v1/maps").json() == {"maps": []}
         assert other.get(f"/v1/maps/{mapped}").status_code == 404
