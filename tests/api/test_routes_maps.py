@@ -6,7 +6,8 @@ worker processes, httpx and the client, on the bundled RGB-D sample (``data/samp
   byte; another key neither lists nor reads it; a finished mono session has no map;
 - a session created from it with ``mode: localize``, fed frames of the same sequence, tracks them in the
   map's frame (the first session's poses at the same timestamps) and adds no keyframe; evicted, its worker
-  replays from the map again to the same trajectory;
+  replays from the map again to the same trajectory; a map of the first half extended (the default mode)
+  by the second half adds its keyframes in the map's frame;
 - bad input: ``mode`` without ``map_id`` 422, an unknown or another key's ``map_id`` 404, a map that does
   not fit the setup (cameras, sensor, loop closing off) 422 on ``body.map_id`` naming what differs; a
   start map the worker cannot take fails the session with the reason.
@@ -210,6 +211,35 @@ def test_a_session_from_the_map_localises_in_its_frame(service: Service, sample:
         r = http.post("/v1/sessions", json={**sample.setup, "map_id": mapped})
         assert r.status_code == 201, r.text
         assert r.json()["setup"]["mode"] == "extend"
+
+
+def test_a_session_extends_a_map_in_its_frame(service: Service, sample: Sample, mapped: str) -> None:
+    """A map of the first half of the sample, extended by a session of the second half: the new keyframes
+    join the map's (kept as they were, in its frame), the poses are the whole sample's session's, and its
+    finish stores the larger map."""
+    half = len(sample.frames) // 2
+    with _http(service, service.mine) as http:
+        first = _stream(service, http, sample.setup, sample.frames[:half])
+        with SlamClient(service.server.url, timeout=120.0, api_key=service.mine) as client:
+            assert client.finish(first, timeout_s=600).metadata.state == "succeeded"
+            first_map = client.get_map(first)
+            sid = _stream(service, http, {**sample.setup, "map_id": first}, sample.frames[half:])
+            assert client.get_session(sid).setup.mode == "extend"
+            assert client.finish(sid, timeout_s=600).metadata.state == "succeeded"
+            extended = client.get_map(sid)
+        assert extended.keyframes > first_map.keyframes and extended.landmarks > first_map.landmarks
+        old = _tum(http, first, keyframes="true", stage="final")
+        online = _tum(http, sid, keyframes="true", stage="online")
+        assert np.array_equal(online.t_ns[: len(old.t_ns)], old.t_ns)
+        assert np.array_equal(online.poses[: len(old.t_ns)], old.poses)  # moved only by the final BA
+        assert len(online.t_ns) == extended.keyframes
+        whole = _tum(http, mapped, stage="final")
+        placed = _tum(http, sid, stage="final")
+        assert len(placed.t_ns) >= len(sample.frames) - half - 3
+        same = np.isin(whole.t_ns, placed.t_ns)
+        assert same.sum() == len(placed.t_ns)
+        d = np.linalg.norm(whole.poses[same, :3, 3] - placed.poses[:, :3, 3], axis=1)
+        assert d.max() < 0.05  # the map's frame: no alignment
 
 
 def test_bad_map_requests_are_clear_4xx(
