@@ -71,6 +71,19 @@ class BundleAdjustmentResult:
     time_s: float
     status: str = "ok"  # or the reason a RuntimeError from gtsam was recovered from
 
+    def report(self) -> dict[str, float | int | str]:
+        """How the adjustment went, as ``report.json``'s ``final_ba`` gives it (and a finish operation)."""
+        return {
+            "method": self.method,
+            "cost_before": self.cost_before,
+            "cost_after": self.cost_after,
+            "rms_px_before": self.rms_px_before,
+            "rms_px_after": self.rms_px_after,
+            "iterations": self.iterations,
+            "time_s": self.time_s,
+            "status": self.status,
+        }
+
 
 def _check_problem(p: MapProblem) -> None:
     def shape(name: str, arr: np.ndarray, tail: tuple[int, ...], n: int | None = None) -> int:

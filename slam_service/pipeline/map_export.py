@@ -111,3 +111,14 @@ def _sensor(mode: str, inertial: bool) -> SensorKind:
         ("rgbd", True): "rgbd-inertial",
     }
     return kinds[(mode, inertial)]
+
+
+def saved_map(pipeline: SlamPipeline) -> SlamMap:
+    """The map ``run --map-out`` and a finished session save: with the loop closer's bags of words when the
+    pipeline has one (a map without them cannot be relocalised in)."""
+    lc = pipeline.loop_closer
+    return (
+        map_from_pipeline(pipeline, lc.index, lc.vocabulary)
+        if lc is not None
+        else map_from_pipeline(pipeline)
+    )

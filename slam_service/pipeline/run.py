@@ -44,7 +44,7 @@ from slam_service.io.ply import write_ply
 from slam_service.io.sequence import Sequence, open_sequence
 from slam_service.io.trajectory_io import write_tum
 from slam_service.messages import Frame, TimedSample
-from slam_service.pipeline.map_export import map_from_pipeline
+from slam_service.pipeline.map_export import saved_map
 from slam_service.pipeline.map_import import take_map
 from slam_service.pipeline.observe import ObserveMode, observed
 from slam_service.pipeline.slam import (
@@ -256,26 +256,11 @@ def run_sequence(
         loop_s = time.perf_counter() - t_loop
         ba_report: dict[str, Any] | None = None
         if final_ba and pipeline.stats.keyframes >= 2 and not localize_only:
-            r = pipeline.final_bundle_adjustment()
-            ba_report = {
-                "method": r.method,
-                "cost_before": r.cost_before,
-                "cost_after": r.cost_after,
-                "rms_px_before": r.rms_px_before,
-                "rms_px_after": r.rms_px_after,
-                "iterations": r.iterations,
-                "time_s": r.time_s,
-                "status": r.status,
-            }
+            ba_report = pipeline.final_bundle_adjustment().report()
         files = write_outputs(pipeline, seq, out_dir, cfg)
         map_report: dict[str, Any] | None = None
         if map_out is not None:
-            lc = pipeline.loop_closer
-            slam_map = (
-                map_from_pipeline(pipeline, lc.index, lc.vocabulary)
-                if lc is not None
-                else map_from_pipeline(pipeline)
-            )
+            slam_map = saved_map(pipeline)
             save_map(slam_map, map_out)
             map_report = {
                 "path": str(map_out),

@@ -378,16 +378,7 @@ class ChildSession:
             r.cost_before,
             r.cost_after,
         )
-        report = {  # the fields of report.json's final_ba (pipeline/run.py)
-            "method": r.method,
-            "cost_before": r.cost_before,
-            "cost_after": r.cost_after,
-            "rms_px_before": r.rms_px_before,
-            "rms_px_after": r.rms_px_after,
-            "iterations": r.iterations,
-            "time_s": r.time_s,
-            "status": r.status,
-        }
+        report = r.report()  # report.json's final_ba (pipeline/run.py)
         return FinishResult(
             online, self._stage_results(), frames, keyframes, report, map_file=self._map_file()
         )
@@ -396,12 +387,11 @@ class ChildSession:
         """The map file of the pipeline now, as ``slam-service run --map-out`` saves it after the run; None
         without a loop closer (a map with no bags of words could not be relocalised in, so none is kept)."""
         from slam_service.io.map_file import map_bytes
-        from slam_service.pipeline.map_export import map_from_pipeline
+        from slam_service.pipeline.map_export import saved_map
 
-        lc = self.pipeline.loop_closer
-        if lc is None:
+        if self.pipeline.loop_closer is None:
             return None
-        return map_bytes(map_from_pipeline(self.pipeline, lc.index, lc.vocabulary))
+        return map_bytes(saved_map(self.pipeline))
 
     def _stage_results(self) -> StageResults:
         """Copies of the trajectory, keyframes and map (called with the pipeline lock held)."""
