@@ -156,7 +156,7 @@ class SlamPipeline:
             if T_b_c is not None
             else None
         )
-        self.loop_closer, self.loop_closing_off = self._loop_closer(inertial, odometry, gps)
+        self.loop_closer, self.loop_closing_off = self._loop_closer(odometry, gps)
         self.localize_only = False  # tracking in a loaded map without changing it (``map_import``)
         self._lost_since_ns: int | None = None  # the first frame with features lost since tracking went
         self.new_loops: list[LoopRecord] = []  # accepted since the caller last took them (events)
@@ -165,7 +165,7 @@ class SlamPipeline:
         self._last_t_ns: int | None = None  # of the last frame tracked or sample added
         self._last_kf_t_ns: int | None = None
 
-    def _loop_closer(self, inertial: bool, odometry: bool, gps: bool) -> tuple[LoopCloser | None, str]:
+    def _loop_closer(self, odometry: bool, gps: bool) -> tuple[LoopCloser | None, str]:
         """The loop closer of this run, or None and why not (``pipeline/loop_closing.py``)."""
         cfg = self.config.loop
         if not cfg.enabled:
@@ -174,12 +174,18 @@ class SlamPipeline:
             return None, "not built for mono (a mono loop needs a Sim(3) correction)"
         if odometry or gps:
             return None, "not built with odometry or GPS"
+        want = "hamming" if self.tracker.binary else "l2"
+        if cfg.vocabulary is None and want != "hamming":
+            # the shipped vocabulary is of ORB descriptors: float ones need one built for them
+            return None, (
+                "the shipped vocabulary is for binary descriptors; for SIFT build one (slam-service "
+                "vocabulary build --features sift) and set loop.vocabulary"
+            )
         path = cfg.vocabulary or default_vocabulary_path()
         try:
             vocabulary = load_vocabulary(path)
         except VocabularyError as e:
             raise PipelineError(f"loop.vocabulary: {e}") from None
-        want = "hamming" if self.tracker.binary else "l2"
         if vocabulary.metric != want:
             raise PipelineError(
                 f"loop.vocabulary {path}: a {vocabulary.metric} vocabulary, but the features' descriptors "
