@@ -1,4 +1,4 @@
-"""Loop closing, relocalisation and map reuse measured against ground truth (issue 12's table).
+"""Loop closing, relocalisation and map reuse measured against ground truth.
 
 python -m benchmarks.loop_closure loops RUN_DIR SEQUENCE
     every loop in RUN_DIR/report.json checked against the ground truth: the error of the relative pose
