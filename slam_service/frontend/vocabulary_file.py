@@ -21,6 +21,7 @@ an inconsistent tree with a :class:`VocabularyFileError` naming the file and wha
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.resources
 import io
@@ -203,3 +204,10 @@ def default_vocabulary_path() -> Path:
     """The vocabulary shipped in the package (``slam_service/data/``, for the pipeline's default features:
     Harris corners with ORB descriptors; ``tools/make_vocabulary.py`` says how it was made)."""
     return Path(str(importlib.resources.files("slam_service").joinpath("data", DEFAULT_VOCABULARY)))
+
+
+@functools.lru_cache(maxsize=1)
+def shipped_vocabulary() -> Vocabulary:
+    """The shipped vocabulary, read once per process (every pipeline with a loop closer uses it; a
+    vocabulary is never changed once made)."""
+    return load_vocabulary(default_vocabulary_path())

@@ -43,7 +43,7 @@ from slam_service.frontend.observe_stereo import StereoObserver
 from slam_service.frontend.observer import ObserveError, Observer, SensorMode, SensorSetup
 from slam_service.frontend.tracker import FrameObservation, Tracker, TrackingResult
 from slam_service.frontend.vocabulary import VocabularyError
-from slam_service.frontend.vocabulary_file import default_vocabulary_path, load_vocabulary
+from slam_service.frontend.vocabulary_file import default_vocabulary_path, load_vocabulary, shipped_vocabulary
 from slam_service.geometry.lie import se3_covariance_through, se3_inverse
 from slam_service.messages import Frame, ImuSample, KeyframeMsg, TimedSample, Trajectory
 from slam_service.pipeline.imu_prediction import ImuPrediction, ImuPredictor, NavState
@@ -183,7 +183,7 @@ class SlamPipeline:
             )
         path = cfg.vocabulary or default_vocabulary_path()
         try:
-            vocabulary = load_vocabulary(path)
+            vocabulary = load_vocabulary(path) if cfg.vocabulary else shipped_vocabulary()
         except VocabularyError as e:
             raise PipelineError(f"loop.vocabulary: {e}") from None
         if vocabulary.metric != want:
